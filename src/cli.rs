@@ -1,0 +1,200 @@
+//! The command line: the only place that knows about flags and files on the command line.
+
+use crate::render::{self, Outputs, Renderer, View};
+use crate::scene::{self, Pose, Scene};
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use glam::Vec3;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+/// simgap: render labelled synthetic views of BIM/CAD scenes and measure the sim-to-real gap.
+#[derive(Debug, Parser)]
+#[command(name = "simgap", version, about)]
+pub struct Cli {
+    /// Adapter to render with: an index from `simgap adapters` or part of its name.
+    #[arg(long, global = true, env = "SIMGAP_ADAPTER")]
+    pub adapter: Option<String>,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// List the Vulkan adapters wgpu sees.
+    Adapters,
+    /// Scene-file commands.
+    Scene {
+        /// What to do with the scene.
+        #[command(subcommand)]
+        action: SceneAction,
+    },
+    /// Render one view of a scene (RGB, depth, normals, ids and camera JSON).
+    Preview(PreviewArgs),
+    /// Render the preview set of a scene: every camera, all outputs, into a folder.
+    Previews {
+        /// The scene file.
+        scene: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Regenerate the procedural textures shipped in `textures/`.
+    Textures {
+        /// Output folder.
+        #[arg(long, default_value = "textures")]
+        out: PathBuf,
+    },
+}
+
+/// `simgap scene ...`.
+#[derive(Debug, Subcommand)]
+pub enum SceneAction {
+    /// Validate a scene file and print a summary.
+    Check {
+        /// The scene file.
+        scene: PathBuf,
+    },
+}
+
+/// `simgap preview` flags.
+#[derive(Debug, Args)]
+pub struct PreviewArgs {
+    /// The scene file.
+    pub scene: PathBuf,
+    /// Camera pose `x,y,z,yaw,pitch,roll` (metres, degrees); default: the camera's own.
+    #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
+    pub pose: Option<Pose>,
+    /// Camera name from the scene file; default: the scene's default camera.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Output PNG; the other outputs are written beside it (`.depth.exr`, `.semantic.png`...).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Only write the RGB image and the camera JSON.
+    #[arg(long)]
+    pub rgb_only: bool,
+}
+
+/// Parses `x,y,z,yaw,pitch,roll`.
+pub fn parse_pose(s: &str) -> Result<Pose, String> {
+    let v: Vec<f32> = s.split(',').map(|p| p.trim().parse::<f32>().map_err(|_| format!("`{p}` is not a number"))).collect::<Result<_, _>>()?;
+    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("expected 6 finite numbers x,y,z,yaw,pitch,roll, got `{s}`"));
+    }
+    Ok(Pose::from_ypr_deg(Vec3::new(v[0], v[1], v[2]), v[3], v[4], v[5]))
+}
+
+/// Runs the command line and maps errors to a message and a non-zero exit.
+pub fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Runs one parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Adapters => {
+            let adapters = render::list_adapters();
+            if adapters.is_empty() {
+                bail!(render::RenderError::NoAdapter);
+            }
+            for (i, a) in adapters.iter().enumerate() {
+                println!("{i}: {}", render::device::describe(a));
+            }
+            Ok(())
+        }
+        Command::Scene { action: SceneAction::Check { scene } } => {
+            let s = scene::load(&scene)?;
+            print_summary(&s);
+            Ok(())
+        }
+        Command::Preview(args) => preview(args, cli.adapter.as_deref()),
+        Command::Previews { scene, out } => previews(&scene, &out, cli.adapter.as_deref()),
+        Command::Textures { out } => {
+            scene::texgen::write_all(&out).with_context(|| format!("writing textures to {}", out.display()))?;
+            println!("wrote {} textures to {}", scene::texgen::NAMES.len(), out.display());
+            Ok(())
+        }
+    }
+}
+
+fn print_summary(s: &Scene) {
+    let lamps = s.lights.len();
+    println!("scene `{}` ({})", s.name, s.source.display());
+    println!("  elements:  {}", s.elements.len());
+    println!("  triangles: {}", s.triangle_count());
+    println!("  materials: {} ({} textures)", s.materials.len(), s.textures.len());
+    println!("  lights:    {lamps} (+ ambient sky {:.0} lux){}", s.ambient.sky.max_element(), if s.fog.is_some() { ", fog" } else { "" });
+    println!("  cameras:   {}", s.cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "));
+    if let Some((lo, hi)) = s.bounds() {
+        println!("  bounds:    [{:.2}, {:.2}, {:.2}] .. [{:.2}, {:.2}, {:.2}] m", lo.x, lo.y, lo.z, hi.x, hi.y, hi.z);
+    }
+    let mut per_class: Vec<(String, usize)> = Vec::new();
+    for e in &s.elements {
+        match per_class.iter_mut().find(|(c, _)| *c == e.class.name()) {
+            Some((_, n)) => *n += 1,
+            None => per_class.push((e.class.name(), 1)),
+        }
+    }
+    println!("  classes:   {}", per_class.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", "));
+}
+
+/// Opens the adapter and prints which one is in use.
+fn open_renderer(scene: &Scene, adapter: Option<&str>) -> Result<Renderer> {
+    let gpu = render::device::open(adapter)?;
+    eprintln!("adapter: {}", render::device::describe(&gpu.info));
+    Ok(Renderer::new(gpu, scene)?)
+}
+
+fn ensure_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+fn preview(args: PreviewArgs, adapter: Option<&str>) -> Result<()> {
+    let s = scene::load(&args.scene)?;
+    let cam = match &args.camera {
+        Some(name) => s.camera(name).with_context(|| format!("{}: no camera named `{name}` (have: {})", args.scene.display(), s.cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")))?,
+        None => &s.cameras[s.default_camera],
+    };
+    if args.out.extension().and_then(|e| e.to_str()) != Some("png") {
+        bail!("--out {}: the output file must end in .png", args.out.display());
+    }
+    ensure_parent(&args.out)?;
+    let view = View { pose: args.pose.unwrap_or(cam.pose), intrinsics: cam.intrinsics, exposure_ev100: cam.exposure_ev100 };
+    let mut renderer = open_renderer(&s, adapter)?;
+    let outputs = if args.rgb_only { Outputs::RGB } else { Outputs::ALL };
+    let frame = renderer.render(&view, outputs)?;
+    let written = frame.write_all(&args.out.with_extension("")).with_context(|| format!("writing {}", args.out.display()))?;
+    for p in written {
+        println!("{}", p.display());
+    }
+    Ok(())
+}
+
+fn previews(scene_path: &Path, out: &Path, adapter: Option<&str>) -> Result<()> {
+    let s = scene::load(scene_path)?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create output folder {}", out.display()))?;
+    let mut renderer = open_renderer(&s, adapter)?;
+    let views: Vec<View> = s.cameras.iter().map(|c| View { pose: c.pose, intrinsics: c.intrinsics, exposure_ev100: c.exposure_ev100 }).collect();
+    renderer.render_batch(&views, Outputs::ALL, |i, frame| -> Result<()> {
+        let stem = out.join(&s.cameras[i].name);
+        frame.write_all(&stem).with_context(|| format!("writing {}", stem.display()))?;
+        println!("{}.png", stem.display());
+        Ok(())
+    })?;
+    Ok(())
+}

@@ -1,0 +1,5 @@
+//! The `simgap` command; see `simgap --help`.
+
+fn main() -> std::process::ExitCode {
+    simgap::cli::main()
+}

@@ -1,0 +1,243 @@
+//! Uploading a [`Scene`] to the GPU: one merged vertex/index buffer (opaque triangles
+//! first, then blended ones), the material table, a mipmapped sRGB texture array, and the
+//! lighting uniform.
+
+use crate::scene::color::{linear_to_srgb, srgb_to_linear};
+use crate::scene::{Ambient, Fog, Light, Scene};
+use bytemuck::{Pod, Zeroable};
+use glam::{Mat4, Vec3};
+use image::RgbaImage;
+use wgpu::util::DeviceExt;
+
+/// Side of every layer of the texture array.
+pub const TEXTURE_SIZE: u32 = 512;
+/// Capacity of the lamp array in the lighting uniform (matches `scene.wgsl`).
+pub const MAX_LAMPS: usize = 64;
+
+/// A vertex as the shaders read it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct Vertex {
+    position: [f32; 3],
+    normal: [f32; 3],
+    uv: [f32; 2],
+    material: u32,
+    /// Semantic class in the low 16 bits, instance id in the high 16.
+    ids: u32,
+}
+
+impl Vertex {
+    /// The vertex buffer layout matching `VsIn` in `scene.wgsl`.
+    pub const LAYOUT: wgpu::VertexBufferLayout<'static> = wgpu::VertexBufferLayout {
+        array_stride: std::mem::size_of::<Vertex>() as u64,
+        step_mode: wgpu::VertexStepMode::Vertex,
+        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x2, 3 => Uint32, 4 => Uint32],
+    };
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct MaterialGpu {
+    base_color: [f32; 4],
+    emissive: [f32; 4],
+    params: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct LampGpu {
+    pos_range: [f32; 4],
+    color: [f32; 4],
+    dir_cos_outer: [f32; 4],
+    cos_inner: [f32; 4],
+}
+
+/// The lighting uniform (matches `Lighting` in `scene.wgsl`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+pub struct LightingGpu {
+    sun_dir: [f32; 4],
+    sun_color: [f32; 4],
+    sun_view_proj: [[f32; 4]; 4],
+    sky: [f32; 4],
+    ground: [f32; 4],
+    lamps: [LampGpu; MAX_LAMPS],
+}
+
+/// The lights a frame is rendered with; starts as the scene's and may be changed
+/// between frames (lighting randomisation) without re-uploading geometry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lighting {
+    /// Sun, point and spot lights (at most one sun is used; at most 64 lamps).
+    pub lights: Vec<Light>,
+    /// Hemisphere ambient.
+    pub ambient: Ambient,
+    /// Fog.
+    pub fog: Option<Fog>,
+}
+
+impl Lighting {
+    /// The scene's own lighting.
+    pub fn of(scene: &Scene) -> Self {
+        Lighting { lights: scene.lights.clone(), ambient: scene.ambient, fog: scene.fog }
+    }
+
+    /// The uniform for these lights, with the sun's shadow frustum fitted to `bounds`;
+    /// also the lamp count and whether a sun is on.
+    pub fn to_gpu(&self, bounds: (Vec3, Vec3)) -> (LightingGpu, u32, bool) {
+        let mut g = LightingGpu::zeroed();
+        let mut count = 0usize;
+        let mut sun = false;
+        for light in &self.lights {
+            match *light {
+                Light::Sun { direction, illuminance, color } if !sun => {
+                    sun = true;
+                    g.sun_dir = direction.normalize().extend(0.0).to_array();
+                    g.sun_color = (color * illuminance).extend(0.0).to_array();
+                    g.sun_view_proj = sun_matrix(direction, bounds).to_cols_array_2d();
+                }
+                Light::Sun { .. } => {}
+                Light::Point { position, intensity, color, range } if count < MAX_LAMPS => {
+                    g.lamps[count] = LampGpu { pos_range: position.extend(range).to_array(), color: (color * intensity).extend(0.0).to_array(), dir_cos_outer: [0.0, -1.0, 0.0, -2.0], cos_inner: [1.0; 4] };
+                    count += 1;
+                }
+                Light::Spot { position, direction, intensity, color, range, inner_deg, outer_deg } if count < MAX_LAMPS => {
+                    g.lamps[count] = LampGpu {
+                        pos_range: position.extend(range).to_array(),
+                        color: (color * intensity).extend(0.0).to_array(),
+                        dir_cos_outer: direction.normalize().extend(outer_deg.to_radians().cos()).to_array(),
+                        cos_inner: [inner_deg.to_radians().cos(), 0.0, 0.0, 0.0],
+                    };
+                    count += 1;
+                }
+                _ => {}
+            }
+        }
+        g.sky = self.ambient.sky.extend(0.0).to_array();
+        g.ground = self.ambient.ground.extend(0.0).to_array();
+        (g, count as u32, sun)
+    }
+}
+
+/// An orthographic clip-from-world matrix looking along −`direction` that covers `bounds`.
+fn sun_matrix(direction: Vec3, (lo, hi): (Vec3, Vec3)) -> Mat4 {
+    let centre = (lo + hi) / 2.0;
+    let radius = ((hi - lo).length() / 2.0).max(0.5);
+    let d = direction.normalize();
+    let up = if d.y.abs() > 0.99 { Vec3::Z } else { Vec3::Y };
+    let view = Mat4::look_at_rh(centre + d * radius * 2.0, centre, up);
+    Mat4::orthographic_rh(-radius, radius, -radius, radius, 0.0, radius * 4.0) * view
+}
+
+/// Geometry and materials resident on the GPU.
+pub struct GpuScene {
+    /// Merged vertices of every element.
+    pub vertices: wgpu::Buffer,
+    /// Merged indices; opaque triangles occupy `0..opaque`, blended ones `opaque..total`.
+    pub indices: wgpu::Buffer,
+    /// Number of opaque indices.
+    pub opaque: u32,
+    /// Number of indices in all.
+    pub total: u32,
+    /// The material table.
+    pub materials: wgpu::Buffer,
+    /// The texture array (at least one white layer).
+    pub texture_view: wgpu::TextureView,
+    /// World bounds of the geometry.
+    pub bounds: (Vec3, Vec3),
+}
+
+fn material_table(scene: &Scene) -> Vec<MaterialGpu> {
+    let mut table: Vec<MaterialGpu> = scene
+        .materials
+        .iter()
+        .map(|m| MaterialGpu {
+            base_color: m.base_color.extend(m.opacity).to_array(),
+            emissive: m.emissive.extend(m.texture.map(|t| t as f32).unwrap_or(-1.0)).to_array(),
+            params: [m.roughness, m.metallic, m.uv_scale.x, m.uv_scale.y],
+        })
+        .collect();
+    if table.is_empty() {
+        table.push(MaterialGpu::zeroed());
+    }
+    table
+}
+
+/// Halves an sRGB image, averaging in linear light.
+fn downsample(img: &RgbaImage) -> RgbaImage {
+    let (w, h) = ((img.width() / 2).max(1), (img.height() / 2).max(1));
+    RgbaImage::from_fn(w, h, |x, y| {
+        let mut acc = [0.0f32; 4];
+        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let p = img.get_pixel((2 * x + dx).min(img.width() - 1), (2 * y + dy).min(img.height() - 1));
+            for c in 0..3 {
+                acc[c] += srgb_to_linear(p[c] as f32 / 255.0) / 4.0;
+            }
+            acc[3] += p[3] as f32 / 255.0 / 4.0;
+        }
+        let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        image::Rgba([q(linear_to_srgb(acc[0])), q(linear_to_srgb(acc[1])), q(linear_to_srgb(acc[2])), q(acc[3])])
+    })
+}
+
+impl GpuScene {
+    /// Uploads `scene`.
+    pub fn new(device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene) -> Self {
+        let (mut vertices, mut opaque_idx, mut blend_idx) = (Vec::<Vertex>::new(), Vec::<u32>::new(), Vec::<u32>::new());
+        for e in &scene.elements {
+            let ids = u32::from(e.class.id()) | (u32::from(e.instance) << 16);
+            for (material, mesh) in &e.surfaces {
+                let base = vertices.len() as u32;
+                for i in 0..mesh.positions.len() {
+                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids });
+                }
+                let blended = scene.materials.get(*material).is_some_and(|m| m.opacity < 1.0);
+                let target = if blended { &mut blend_idx } else { &mut opaque_idx };
+                target.extend(mesh.indices.iter().map(|i| i + base));
+            }
+        }
+        if vertices.is_empty() {
+            vertices.push(Vertex::zeroed());
+        }
+        let opaque = opaque_idx.len() as u32;
+        opaque_idx.extend(blend_idx);
+        let total = opaque_idx.len() as u32;
+        if opaque_idx.is_empty() {
+            opaque_idx.extend([0, 0, 0]);
+        }
+        let init = |label: &str, contents: &[u8], usage| device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage });
+        let vertex_buf = init("vertices", bytemuck::cast_slice(&vertices), wgpu::BufferUsages::VERTEX);
+        let index_buf = init("indices", bytemuck::cast_slice(&opaque_idx), wgpu::BufferUsages::INDEX);
+        let materials = init("materials", bytemuck::cast_slice(&material_table(scene)), wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST);
+        let layers = scene.textures.len().max(1) as u32;
+        let mips = TEXTURE_SIZE.ilog2() + 1;
+        let texture = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("textures"),
+            size: wgpu::Extent3d { width: TEXTURE_SIZE, height: TEXTURE_SIZE, depth_or_array_layers: layers },
+            mip_level_count: mips,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba8UnormSrgb,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        for layer in 0..layers {
+            let mut level = match scene.textures.get(layer as usize) {
+                Some(t) => image::imageops::resize(&t.image, TEXTURE_SIZE, TEXTURE_SIZE, image::imageops::FilterType::Triangle),
+                None => RgbaImage::from_pixel(TEXTURE_SIZE, TEXTURE_SIZE, image::Rgba([255; 4])),
+            };
+            for mip in 0..mips {
+                queue.write_texture(
+                    wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: mip, origin: wgpu::Origin3d { x: 0, y: 0, z: layer }, aspect: wgpu::TextureAspect::All },
+                    level.as_raw(),
+                    wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(4 * level.width()), rows_per_image: Some(level.height()) },
+                    wgpu::Extent3d { width: level.width(), height: level.height(), depth_or_array_layers: 1 },
+                );
+                level = downsample(&level);
+            }
+        }
+        let texture_view = texture.create_view(&wgpu::TextureViewDescriptor { dimension: Some(wgpu::TextureViewDimension::D2Array), ..Default::default() });
+        let bounds = scene.bounds().unwrap_or((Vec3::splat(-1.0), Vec3::splat(1.0)));
+        GpuScene { vertices: vertex_buf, indices: index_buf, opaque, total, materials, texture_view, bounds }
+    }
+}

@@ -1,0 +1,580 @@
+//! The renderer: pipelines built once per scene, targets once per camera model, and a
+//! ring of readback buffers so that up to [`RING`] frames are in flight at once.
+
+use super::device::Gpu;
+use super::frame::{CameraRecord, Frame, Outputs};
+use super::gpu_scene::{GpuScene, Lighting, Vertex};
+use super::lens::{face_from_camera, RayTable};
+use super::RenderError;
+use crate::scene::{Intrinsics, Lens, Pose, Scene};
+use bytemuck::{Pod, Zeroable};
+use glam::{Mat4, Vec3};
+use std::sync::mpsc;
+
+/// Every WGSL source of the renderer, by file name (validated by the test suite).
+pub const SHADERS: [(&str, &str); 3] = [
+    ("scene.wgsl", include_str!("../../shaders/scene.wgsl")),
+    ("remap.wgsl", include_str!("../../shaders/remap.wgsl")),
+    ("ceiling.wgsl", include_str!("../../shaders/ceiling.wgsl")),
+];
+
+/// Readback buffers in flight.
+pub const RING: usize = 3;
+const NEAR: f32 = 0.05;
+const SHADOW_SIZE: u32 = 2048;
+const SLOT: u64 = 256;
+const COLOR: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
+const DEPTH_Z: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
+const NORMAL: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
+const IDS: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
+const DEPTH: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+const TARGET_FORMATS: [wgpu::TextureFormat; 4] = [COLOR, DEPTH_Z, NORMAL, IDS];
+
+/// One view to render: where the camera is, its lens, and its exposure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct View {
+    /// World-from-camera pose.
+    pub pose: Pose,
+    /// Lens and image size.
+    pub intrinsics: Intrinsics,
+    /// Exposure value at ISO 100.
+    pub exposure_ev100: f32,
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct ViewGpu {
+    view_proj: [[f32; 4]; 4],
+    cam_from_world: [[f32; 4]; 4],
+    camera: [f32; 4],
+    fog: [f32; 4],
+    params: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Pod, Zeroable)]
+struct RemapGpu {
+    face_from_cam: [[[f32; 4]; 4]; 6],
+    size: [u32; 4],
+}
+
+/// Reverse-Z, infinite-far perspective for pinhole intrinsics (glTF camera axes).
+fn projection(fx: f32, fy: f32, cx: f32, cy: f32, w: f32, h: f32) -> Mat4 {
+    Mat4::from_cols(
+        glam::Vec4::new(2.0 * fx / w, 0.0, 0.0, 0.0),
+        glam::Vec4::new(0.0, 2.0 * fy / h, 0.0, 0.0),
+        glam::Vec4::new(1.0 - 2.0 * cx / w, 2.0 * cy / h - 1.0, 0.0, -1.0),
+        glam::Vec4::new(0.0, 0.0, NEAR, 0.0),
+    )
+}
+
+fn texture(device: &wgpu::Device, label: &str, w: u32, h: u32, layers: u32, format: wgpu::TextureFormat, usage: wgpu::TextureUsages) -> wgpu::Texture {
+    device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: layers },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format,
+        usage,
+        view_formats: &[],
+    })
+}
+
+fn layer_view(t: &wgpu::Texture, layer: u32) -> wgpu::TextureView {
+    t.create_view(&wgpu::TextureViewDescriptor { dimension: Some(wgpu::TextureViewDimension::D2), base_array_layer: layer, array_layer_count: Some(1), ..Default::default() })
+}
+
+/// Four colour targets and a depth buffer of one size.
+struct TargetSet {
+    textures: [wgpu::Texture; 4],
+    views: Vec<[wgpu::TextureView; 4]>,
+    depth: wgpu::TextureView,
+}
+
+impl TargetSet {
+    fn new(device: &wgpu::Device, w: u32, h: u32, layers: u32, usage: wgpu::TextureUsages) -> Self {
+        let textures = TARGET_FORMATS.map(|f| texture(device, "target", w, h, layers, f, usage | wgpu::TextureUsages::RENDER_ATTACHMENT));
+        let views = (0..layers).map(|l| [0, 1, 2, 3].map(|i| layer_view(&textures[i], l))).collect();
+        let depth = texture(device, "depth", w, h, 1, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT).create_view(&Default::default());
+        TargetSet { textures, views, depth }
+    }
+}
+
+/// The cube faces and remap resources of a distorting lens.
+struct Cube {
+    targets: TargetSet,
+    faces_used: [bool; 6],
+    face_size: u32,
+    bind_group: wgpu::BindGroup,
+}
+
+/// Everything sized by one camera model.
+struct Targets {
+    key: Intrinsics,
+    out: TargetSet,
+    cube: Option<Cube>,
+    /// (offset, bytes per row) of each output in the readback buffer; `None` when not read.
+    layout: [Option<(u64, u32)>; 4],
+    outputs: Outputs,
+    readback_size: u64,
+}
+
+struct Pending {
+    index: usize,
+    submission: wgpu::SubmissionIndex,
+    done: mpsc::Receiver<Result<(), wgpu::BufferAsyncError>>,
+    camera: CameraRecord,
+    layout: [Option<(u64, u32)>; 4],
+    width: u32,
+    height: u32,
+}
+
+struct Slot {
+    buffer: Option<wgpu::Buffer>,
+    size: u64,
+    pending: Option<Pending>,
+}
+
+/// A scene loaded on the GPU, ready to render views of it in batches.
+pub struct Renderer {
+    gpu: Gpu,
+    scene: GpuScene,
+    opaque: wgpu::RenderPipeline,
+    blended: wgpu::RenderPipeline,
+    shadow_pipeline: wgpu::RenderPipeline,
+    remap_pipeline: wgpu::RenderPipeline,
+    remap_layout: wgpu::BindGroupLayout,
+    bind_group: wgpu::BindGroup,
+    shadow_bind_group: wgpu::BindGroup,
+    shadow_view: wgpu::TextureView,
+    view_buffer: wgpu::Buffer,
+    lighting_buffer: wgpu::Buffer,
+    linear_sampler: wgpu::Sampler,
+    lighting: Lighting,
+    lamp_count: u32,
+    sun_on: bool,
+    shadow_dirty: bool,
+    background: Vec3,
+    targets: Option<Targets>,
+    ring: Vec<Slot>,
+}
+
+fn entry(binding: u32, visibility: wgpu::ShaderStages, ty: wgpu::BindingType) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry { binding, visibility, ty, count: None }
+}
+
+fn uniform(dynamic: bool) -> wgpu::BindingType {
+    wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: dynamic, min_binding_size: None }
+}
+
+fn tex(sample_type: wgpu::TextureSampleType) -> wgpu::BindingType {
+    wgpu::BindingType::Texture { sample_type, view_dimension: wgpu::TextureViewDimension::D2Array, multisampled: false }
+}
+
+fn targets(blend: Option<wgpu::BlendState>) -> [Option<wgpu::ColorTargetState>; 4] {
+    TARGET_FORMATS.map(|format| Some(wgpu::ColorTargetState { format, blend: if format == COLOR { blend } else { None }, write_mask: wgpu::ColorWrites::ALL }))
+}
+
+impl Renderer {
+    /// Uploads `scene` and builds the pipelines. Shader compilation happens here, once.
+    pub fn new(gpu: Gpu, scene: &Scene) -> Result<Self, RenderError> {
+        let device = &gpu.device;
+        let gpu_scene = GpuScene::new(device, &gpu.queue, scene);
+        let module = |name: &str, src: &str| device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(src.into()) });
+        let scene_module = module("scene.wgsl", SHADERS[0].1);
+        let remap_module = module("remap.wgsl", SHADERS[1].1);
+        let vf = wgpu::ShaderStages::VERTEX_FRAGMENT;
+        let fs = wgpu::ShaderStages::FRAGMENT;
+        let scene_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("scene"),
+            entries: &[
+                entry(0, vf, uniform(true)),
+                entry(1, vf, uniform(false)),
+                entry(2, fs, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only: true }, has_dynamic_offset: false, min_binding_size: None }),
+                entry(3, fs, tex(wgpu::TextureSampleType::Float { filterable: true })),
+                entry(4, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
+                entry(5, fs, wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }),
+                entry(6, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison)),
+            ],
+        });
+        let shadow_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some("shadow"), entries: &[entry(1, wgpu::ShaderStages::VERTEX, uniform(false))] });
+        let remap_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("remap"),
+            entries: &[
+                entry(0, fs, uniform(false)),
+                entry(1, fs, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only: true }, has_dynamic_offset: false, min_binding_size: None }),
+                entry(2, fs, tex(wgpu::TextureSampleType::Float { filterable: true })),
+                entry(3, fs, tex(wgpu::TextureSampleType::Float { filterable: false })),
+                entry(4, fs, tex(wgpu::TextureSampleType::Float { filterable: false })),
+                entry(5, fs, tex(wgpu::TextureSampleType::Uint)),
+                entry(6, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
+            ],
+        });
+        let layout = |bgl: &wgpu::BindGroupLayout| device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: None, bind_group_layouts: &[Some(bgl)], immediate_size: 0 });
+        let scene_pl = layout(&scene_layout);
+        let main_pipeline = |blend: Option<wgpu::BlendState>, depth_write: bool| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(if blend.is_some() { "blended" } else { "opaque" }),
+                layout: Some(&scene_pl),
+                vertex: wgpu::VertexState { module: &scene_module, entry_point: Some("vs_main"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
+                primitive: wgpu::PrimitiveState { cull_mode: Some(wgpu::Face::Back), ..Default::default() },
+                depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(depth_write), depth_compare: Some(wgpu::CompareFunction::Greater), stencil: Default::default(), bias: Default::default() }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState { module: &scene_module, entry_point: Some("fs_main"), compilation_options: Default::default(), targets: &targets(blend) }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        let opaque = main_pipeline(None, true);
+        let blended = main_pipeline(Some(wgpu::BlendState::ALPHA_BLENDING), false);
+        let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("shadow"),
+            layout: Some(&layout(&shadow_layout)),
+            vertex: wgpu::VertexState { module: &scene_module, entry_point: Some("vs_shadow"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
+            primitive: Default::default(),
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: wgpu::DepthBiasState { constant: 2, slope_scale: 2.0, clamp: 0.0 },
+            }),
+            multisample: Default::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
+        let remap_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("remap"),
+            layout: Some(&layout(&remap_layout)),
+            vertex: wgpu::VertexState { module: &remap_module, entry_point: Some("vs_fullscreen"), compilation_options: Default::default(), buffers: &[] },
+            primitive: Default::default(),
+            depth_stencil: None,
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState { module: &remap_module, entry_point: Some("fs_remap"), compilation_options: Default::default(), targets: &targets(None) }),
+            multiview_mask: None,
+            cache: None,
+        });
+        let view_buffer = device.create_buffer(&wgpu::BufferDescriptor { label: Some("views"), size: SLOT * 7, usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
+        let lighting_buffer = device.create_buffer(&wgpu::BufferDescriptor { label: Some("lighting"), size: std::mem::size_of::<super::gpu_scene::LightingGpu>() as u64, usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
+        let shadow_view = texture(device, "shadow", SHADOW_SIZE, SHADOW_SIZE, 1, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING).create_view(&Default::default());
+        let linear_sampler = device.create_sampler(&wgpu::SamplerDescriptor { mag_filter: wgpu::FilterMode::Linear, min_filter: wgpu::FilterMode::Linear, mipmap_filter: wgpu::MipmapFilterMode::Linear, ..Default::default() });
+        let repeat_sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            address_mode_u: wgpu::AddressMode::Repeat,
+            address_mode_v: wgpu::AddressMode::Repeat,
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            mipmap_filter: wgpu::MipmapFilterMode::Linear,
+            ..Default::default()
+        });
+        let shadow_sampler = device.create_sampler(&wgpu::SamplerDescriptor { mag_filter: wgpu::FilterMode::Linear, min_filter: wgpu::FilterMode::Linear, compare: Some(wgpu::CompareFunction::LessEqual), ..Default::default() });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("scene"),
+            layout: &scene_layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &view_buffer, offset: 0, size: wgpu::BufferSize::new(std::mem::size_of::<ViewGpu>() as u64) }) },
+                wgpu::BindGroupEntry { binding: 1, resource: lighting_buffer.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: gpu_scene.materials.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&gpu_scene.texture_view) },
+                wgpu::BindGroupEntry { binding: 4, resource: wgpu::BindingResource::Sampler(&repeat_sampler) },
+                wgpu::BindGroupEntry { binding: 5, resource: wgpu::BindingResource::TextureView(&shadow_view) },
+                wgpu::BindGroupEntry { binding: 6, resource: wgpu::BindingResource::Sampler(&shadow_sampler) },
+            ],
+        });
+        let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("shadow"), layout: &shadow_layout, entries: &[wgpu::BindGroupEntry { binding: 1, resource: lighting_buffer.as_entire_binding() }] });
+        let mut renderer = Renderer {
+            scene: gpu_scene,
+            opaque,
+            blended,
+            shadow_pipeline,
+            remap_pipeline,
+            remap_layout,
+            bind_group,
+            shadow_bind_group,
+            shadow_view,
+            view_buffer,
+            lighting_buffer,
+            linear_sampler,
+            lighting: Lighting::of(scene),
+            lamp_count: 0,
+            sun_on: false,
+            shadow_dirty: true,
+            background: scene.background,
+            targets: None,
+            ring: (0..RING).map(|_| Slot { buffer: None, size: 0, pending: None }).collect(),
+            gpu,
+        };
+        renderer.set_lighting(Lighting::of(scene));
+        Ok(renderer)
+    }
+
+    /// The adapter in use.
+    pub fn adapter(&self) -> &wgpu::AdapterInfo {
+        &self.gpu.info
+    }
+
+    /// The lighting frames are rendered with.
+    pub fn lighting(&self) -> &Lighting {
+        &self.lighting
+    }
+
+    /// Changes the lighting for the following frames (the sun's shadow map is redrawn
+    /// once, on the next frame, when the lights changed).
+    pub fn set_lighting(&mut self, lighting: Lighting) {
+        let (g, count, sun) = lighting.to_gpu(self.scene.bounds);
+        self.gpu.queue.write_buffer(&self.lighting_buffer, 0, bytemuck::bytes_of(&g));
+        self.lamp_count = count;
+        self.sun_on = sun;
+        self.shadow_dirty = sun;
+        self.lighting = lighting;
+    }
+
+    fn ensure_targets(&mut self, k: &Intrinsics, outputs: Outputs) -> Result<(), RenderError> {
+        if self.targets.as_ref().is_some_and(|t| t.key == *k && t.outputs == outputs) {
+            return Ok(());
+        }
+        let limit = self.gpu.device.limits().max_texture_dimension_2d;
+        if k.width > limit || k.height > limit {
+            return Err(RenderError::Limits(format!("{}x{} exceeds this adapter's {limit}-pixel texture limit", k.width, k.height)));
+        }
+        let device = &self.gpu.device;
+        let out = TargetSet::new(device, k.width, k.height, 1, wgpu::TextureUsages::COPY_SRC);
+        let cube = k.needs_remap().then(|| {
+            let table = RayTable::new(k);
+            let n = table.face_size.min(limit);
+            let targets = TargetSet::new(device, n, n, 6, wgpu::TextureUsages::TEXTURE_BINDING);
+            let rays = wgpu::util::DeviceExt::create_buffer_init(device, &wgpu::util::BufferInitDescriptor { label: Some("rays"), contents: bytemuck::cast_slice(&table.rays), usage: wgpu::BufferUsages::STORAGE });
+            let remap = RemapGpu { face_from_cam: std::array::from_fn(|f| face_from_camera(f).to_cols_array_2d()), size: [k.width, k.height, n, 0] };
+            let remap_buf = wgpu::util::DeviceExt::create_buffer_init(device, &wgpu::util::BufferInitDescriptor { label: Some("remap"), contents: bytemuck::bytes_of(&remap), usage: wgpu::BufferUsages::UNIFORM });
+            let array_views: Vec<wgpu::TextureView> = targets.textures.iter().map(|t| t.create_view(&wgpu::TextureViewDescriptor { dimension: Some(wgpu::TextureViewDimension::D2Array), ..Default::default() })).collect();
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("remap"),
+                layout: &self.remap_layout,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: remap_buf.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 1, resource: rays.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(&array_views[0]) },
+                    wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&array_views[1]) },
+                    wgpu::BindGroupEntry { binding: 4, resource: wgpu::BindingResource::TextureView(&array_views[2]) },
+                    wgpu::BindGroupEntry { binding: 5, resource: wgpu::BindingResource::TextureView(&array_views[3]) },
+                    wgpu::BindGroupEntry { binding: 6, resource: wgpu::BindingResource::Sampler(&self.linear_sampler) },
+                ],
+            });
+            Cube { targets, faces_used: table.faces_used, face_size: n, bind_group }
+        });
+        let wanted = [true, outputs.depth, outputs.normals, outputs.ids];
+        let mut layout = [None; 4];
+        let mut offset = 0u64;
+        for (i, want) in wanted.iter().enumerate() {
+            if *want {
+                let bpr = (k.width * 4).next_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT);
+                layout[i] = Some((offset, bpr));
+                offset += u64::from(bpr) * u64::from(k.height);
+            }
+        }
+        self.targets = Some(Targets { key: *k, out, cube, layout, outputs, readback_size: offset });
+        Ok(())
+    }
+
+    fn view_uniform(&self, view: &View, view_proj: Mat4) -> ViewGpu {
+        let fog = self.lighting.fog.map(|f| f.color.extend(f.density)).unwrap_or(glam::Vec4::ZERO);
+        let exposure = 1.0 / (1.2 * 2f32.powf(view.exposure_ev100));
+        ViewGpu {
+            view_proj: view_proj.to_cols_array_2d(),
+            cam_from_world: view.pose.camera_from_world().to_cols_array_2d(),
+            camera: view.pose.position.extend(exposure).to_array(),
+            fog: fog.to_array(),
+            params: [self.lamp_count as f32, if self.sun_on { 1.0 } else { 0.0 }, 1.0 / SHADOW_SIZE as f32, 0.0],
+        }
+    }
+
+    fn clear_color(&self) -> wgpu::Color {
+        let bg = self.lighting.fog.filter(|f| f.density > 0.0).map(|f| f.color).unwrap_or(self.background);
+        wgpu::Color { r: bg.x as f64, g: bg.y as f64, b: bg.z as f64, a: 1.0 }
+    }
+
+    fn scene_pass(&self, encoder: &mut wgpu::CommandEncoder, views: &[wgpu::TextureView; 4], depth: &wgpu::TextureView, slot: u32) {
+        let clears = [self.clear_color(), wgpu::Color { r: f64::INFINITY, g: 0.0, b: 0.0, a: 0.0 }, wgpu::Color { r: 0.5, g: 0.5, b: 0.5, a: 1.0 }, wgpu::Color::TRANSPARENT];
+        let attachments: Vec<Option<wgpu::RenderPassColorAttachment>> = views
+            .iter()
+            .zip(clears)
+            .map(|(view, clear)| Some(wgpu::RenderPassColorAttachment { view, depth_slice: None, resolve_target: None, ops: wgpu::Operations { load: wgpu::LoadOp::Clear(clear), store: wgpu::StoreOp::Store } }))
+            .collect();
+        let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("scene"),
+            color_attachments: &attachments,
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment { view: depth, depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(0.0), store: wgpu::StoreOp::Discard }), stencil_ops: None }),
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_bind_group(0, &self.bind_group, &[slot * SLOT as u32]);
+        pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
+        pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
+        pass.set_pipeline(&self.opaque);
+        pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
+        if self.scene.total > self.scene.opaque {
+            pass.set_pipeline(&self.blended);
+            pass.draw_indexed(self.scene.opaque..self.scene.total, 0, 0..1);
+        }
+    }
+
+    fn shadow_pass(&self, encoder: &mut wgpu::CommandEncoder) {
+        let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("shadow"),
+            color_attachments: &[],
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment { view: &self.shadow_view, depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Store }), stencil_ops: None }),
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_pipeline(&self.shadow_pipeline);
+        pass.set_bind_group(0, &self.shadow_bind_group, &[]);
+        pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
+        pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
+        pass.draw_indexed(0..self.scene.total, 0, 0..1);
+    }
+
+    /// Renders one view and reads it back.
+    pub fn render(&mut self, view: &View, outputs: Outputs) -> Result<Frame, RenderError> {
+        let mut out = None;
+        self.render_batch(std::slice::from_ref(view), outputs, |_, f| {
+            out = Some(f);
+            Ok::<(), RenderError>(())
+        })?;
+        out.ok_or_else(|| RenderError::Readback("no frame came back".into()))
+    }
+
+    /// Renders `views` in order, keeping up to [`RING`] frames in flight, and hands each
+    /// finished frame to `sink` with its index, in order. Pipelines, buffers and targets
+    /// are reused across views (targets are rebuilt only when the camera model changes).
+    pub fn render_batch<E: From<RenderError>>(&mut self, views: &[View], outputs: Outputs, mut sink: impl FnMut(usize, Frame) -> Result<(), E>) -> Result<(), E> {
+        for (index, view) in views.iter().enumerate() {
+            let slot = index % RING;
+            if let Some(p) = self.ring[slot].pending.take() {
+                let frame = self.finish(slot, p)?;
+                sink(frame.0, frame.1)?;
+            }
+            self.submit(index, slot, view, outputs)?;
+        }
+        // Drain in submission order.
+        let n = views.len();
+        for index in n.saturating_sub(RING)..n {
+            let slot = index % RING;
+            if let Some(p) = self.ring[slot].pending.take() {
+                let frame = self.finish(slot, p)?;
+                sink(frame.0, frame.1)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn submit(&mut self, index: usize, slot: usize, view: &View, outputs: Outputs) -> Result<(), RenderError> {
+        let k = view.intrinsics;
+        self.ensure_targets(&k, outputs)?;
+        let t = self.targets.as_ref().expect("targets were just made");
+        // Per-view uniforms: slot 0 is the camera itself, slots 1..=6 the cube faces.
+        let cam_from_world = view.pose.camera_from_world();
+        let mut uniforms = vec![0u8; (SLOT * 7) as usize];
+        let mut put = |i: usize, u: ViewGpu| uniforms[i * SLOT as usize..i * SLOT as usize + std::mem::size_of::<ViewGpu>()].copy_from_slice(bytemuck::bytes_of(&u));
+        match (k.lens, &t.cube) {
+            (Lens::Pinhole { fx, fy, cx, cy }, _) => put(0, self.view_uniform(view, projection(fx, fy, cx, cy, k.width as f32, k.height as f32) * cam_from_world)),
+            (_, Some(cube)) => {
+                let n = cube.face_size as f32;
+                let proj = projection(n / 2.0, n / 2.0, n / 2.0, n / 2.0, n, n);
+                for f in 0..6 {
+                    put(1 + f, self.view_uniform(view, proj * face_from_camera(f) * cam_from_world));
+                }
+            }
+            _ => unreachable!("distorting lenses always have cube targets"),
+        }
+        let queue = &self.gpu.queue;
+        queue.write_buffer(&self.view_buffer, 0, &uniforms);
+        let mut encoder = self.gpu.device.create_command_encoder(&Default::default());
+        if self.shadow_dirty {
+            self.shadow_pass(&mut encoder);
+        }
+        match &t.cube {
+            None => self.scene_pass(&mut encoder, &t.out.views[0], &t.out.depth, 0),
+            Some(cube) => {
+                for f in (0..6).filter(|f| cube.faces_used[*f]) {
+                    self.scene_pass(&mut encoder, &cube.targets.views[f], &cube.targets.depth, 1 + f as u32);
+                }
+                let attachments: Vec<Option<wgpu::RenderPassColorAttachment>> = t.out.views[0]
+                    .iter()
+                    .map(|view| Some(wgpu::RenderPassColorAttachment { view, depth_slice: None, resolve_target: None, ops: wgpu::Operations { load: wgpu::LoadOp::Clear(wgpu::Color::BLACK), store: wgpu::StoreOp::Store } }))
+                    .collect();
+                let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor { label: Some("remap"), color_attachments: &attachments, depth_stencil_attachment: None, timestamp_writes: None, occlusion_query_set: None, multiview_mask: None });
+                pass.set_pipeline(&self.remap_pipeline);
+                pass.set_bind_group(0, &cube.bind_group, &[]);
+                pass.draw(0..3, 0..1);
+            }
+        }
+        let s = &mut self.ring[slot];
+        if s.size < t.readback_size || s.buffer.is_none() {
+            s.buffer = Some(self.gpu.device.create_buffer(&wgpu::BufferDescriptor { label: Some("readback"), size: t.readback_size, usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ, mapped_at_creation: false }));
+            s.size = t.readback_size;
+        }
+        let buffer = s.buffer.as_ref().expect("readback buffer exists");
+        for (i, l) in t.layout.iter().enumerate() {
+            if let Some((offset, bpr)) = l {
+                encoder.copy_texture_to_buffer(
+                    wgpu::TexelCopyTextureInfo { texture: &t.out.textures[i], mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+                    wgpu::TexelCopyBufferInfo { buffer, layout: wgpu::TexelCopyBufferLayout { offset: *offset, bytes_per_row: Some(*bpr), rows_per_image: Some(k.height) } },
+                    wgpu::Extent3d { width: k.width, height: k.height, depth_or_array_layers: 1 },
+                );
+            }
+        }
+        let submission = queue.submit([encoder.finish()]);
+        self.shadow_dirty = false;
+        let (tx, rx) = mpsc::channel();
+        buffer.slice(..t.readback_size).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        s.pending = Some(Pending { index, submission, done: rx, camera: CameraRecord::new(k, view.pose), layout: t.layout, width: k.width, height: k.height });
+        Ok(())
+    }
+
+    fn finish(&mut self, slot: usize, p: Pending) -> Result<(usize, Frame), RenderError> {
+        let device = &self.gpu.device;
+        let result = loop {
+            if let Ok(r) = p.done.try_recv() {
+                break r;
+            }
+            device.poll(wgpu::PollType::Wait { submission_index: Some(p.submission.clone()), timeout: None }).map_err(|e| RenderError::Readback(e.to_string()))?;
+        };
+        result.map_err(|e| RenderError::Readback(e.to_string()))?;
+        let buffer = self.ring[slot].buffer.as_ref().expect("pending slot has a buffer");
+        let (w, h) = (p.width as usize, p.height as usize);
+        let frame = {
+            let data = buffer.slice(..).get_mapped_range().map_err(|e| RenderError::Readback(e.to_string()))?;
+            let rows = |i: usize| -> Option<Vec<u8>> {
+                let (offset, bpr) = p.layout[i]?;
+                let mut out = Vec::with_capacity(w * h * 4);
+                for y in 0..h {
+                    let start = offset as usize + y * bpr as usize;
+                    out.extend_from_slice(&data[start..start + w * 4]);
+                }
+                Some(out)
+            };
+            let rgba = rows(0).expect("colour is always read");
+            let rgb = rgba.chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect();
+            let depth = rows(1).map(|b| bytemuck::cast_slice::<u8, f32>(&b).to_vec());
+            let normals = rows(2).map(|b| b.chunks_exact(4).flat_map(|c| [c[0], c[1], c[2]]).collect());
+            let ids = rows(3).map(|b| bytemuck::cast_slice::<u8, u32>(&b).to_vec());
+            Frame {
+                width: p.width,
+                height: p.height,
+                rgb,
+                depth,
+                normals,
+                semantic: ids.as_ref().map(|v| v.iter().map(|i| (i & 0xffff) as u16).collect()),
+                instance: ids.as_ref().map(|v| v.iter().map(|i| (i >> 16) as u16).collect()),
+                camera: p.camera,
+            }
+        };
+        buffer.unmap();
+        Ok((p.index, frame))
+    }
+}
