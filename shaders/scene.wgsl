@@ -4,42 +4,6 @@
 // spot lights, a sky/ground hemisphere ambient and emissive surfaces; then exposure, a
 // filmic (ACES fit) tone map, and exponential fog.
 
-struct View {
-    // Clip-from-world of the rasterised view (the camera, or one cube face).
-    view_proj: mat4x4<f32>,
-    // Camera-from-world of the camera whose depth and normals are written.
-    cam_from_world: mat4x4<f32>,
-    // xyz: camera position; w: exposure multiplier.
-    camera: vec4<f32>,
-    // rgb: fog colour (linear, display-referred); w: fog density per metre.
-    fog: vec4<f32>,
-    // x: lamp count; y: 1 when the sun is on; z: shadow-map texel size.
-    params: vec4<f32>,
-};
-
-struct Lamp {
-    // xyz: position; w: range.
-    pos_range: vec4<f32>,
-    // rgb: colour × intensity (cd).
-    color: vec4<f32>,
-    // xyz: spot direction; w: cos(outer angle), or -2 for a point light.
-    dir_cos_outer: vec4<f32>,
-    // x: cos(inner angle).
-    cos_inner: vec4<f32>,
-};
-
-struct Lighting {
-    // xyz: unit vector towards the sun.
-    sun_dir: vec4<f32>,
-    // rgb: colour × illuminance (lux).
-    sun_color: vec4<f32>,
-    sun_view_proj: mat4x4<f32>,
-    // Hemisphere illuminance from above and below (lux).
-    sky: vec4<f32>,
-    ground: vec4<f32>,
-    lamps: array<Lamp, 64>,
-};
-
 struct Material {
     // rgb: linear base colour; a: opacity.
     base_color: vec4<f32>,
@@ -49,6 +13,13 @@ struct Material {
     params: vec4<f32>,
 };
 
+// Pipeline constants: lavapipe executes both sides of a branch under a mask, so the
+// lighting configuration is compiled in and unused code is removed, not skipped.
+// Whether a sun is on (shadow-mapped directional light).
+override SUN: bool = false;
+// Whether any lamp is a spot light (otherwise the cone term is compiled out).
+override SPOTS: bool = false;
+
 @group(0) @binding(0) var<uniform> view: View;
 @group(0) @binding(1) var<uniform> lighting: Lighting;
 @group(0) @binding(2) var<storage, read> materials: array<Material>;
@@ -56,6 +27,8 @@ struct Material {
 @group(0) @binding(4) var tex_sampler: sampler;
 @group(0) @binding(5) var shadow_map: texture_depth_2d;
 @group(0) @binding(6) var shadow_sampler: sampler_comparison;
+// Per 16×16-pixel tile, a 64-bit mask of the lamps that can reach it (from cull.wgsl).
+@group(0) @binding(7) var<storage, read> tiles: array<vec2<u32>>;
 
 struct VsIn {
     @location(0) position: vec3<f32>,
@@ -63,6 +36,7 @@ struct VsIn {
     @location(2) uv: vec2<f32>,
     @location(3) material: u32,
     @location(4) ids: u32,
+    @location(5) uv_density: f32,
 };
 
 struct VsOut {
@@ -72,6 +46,7 @@ struct VsOut {
     @location(2) uv: vec2<f32>,
     @location(3) @interpolate(flat) material: u32,
     @location(4) @interpolate(flat) ids: u32,
+    @location(5) @interpolate(flat) uv_density: f32,
 };
 
 struct FsOut {
@@ -90,6 +65,7 @@ fn vs_main(v: VsIn) -> VsOut {
     out.uv = v.uv;
     out.material = v.material;
     out.ids = v.ids;
+    out.uv_density = v.uv_density;
     return out;
 }
 
@@ -100,18 +76,19 @@ fn vs_shadow(v: VsIn) -> @builtin(position) vec4<f32> {
 
 const PI: f32 = 3.14159265;
 
-fn ggx_specular(n: vec3<f32>, l: vec3<f32>, v: vec3<f32>, roughness: f32, f0: vec3<f32>) -> vec3<f32> {
+// GGX microfacet specular (D · V · F) with Smith-GGX height-correlated visibility in its
+// fast approximation and Schlick's Fresnel. `a` is roughness², `nv` = max(n·v, ε).
+fn ggx_specular(n: vec3<f32>, l: vec3<f32>, v: vec3<f32>, nl: f32, nv: f32, a: f32, f0: vec3<f32>) -> vec3<f32> {
     let h = normalize(l + v);
     let nh = max(dot(n, h), 0.0);
-    let nv = max(dot(n, v), 1e-4);
-    let nl = max(dot(n, l), 1e-4);
-    let a = roughness * roughness;
     let a2 = a * a;
-    let d = a2 / (PI * pow(nh * nh * (a2 - 1.0) + 1.0, 2.0));
-    let k = (roughness + 1.0) * (roughness + 1.0) / 8.0;
-    let g = (nv / (nv * (1.0 - k) + k)) * (nl / (nl * (1.0 - k) + k));
-    let f = f0 + (1.0 - f0) * pow(1.0 - max(dot(h, v), 0.0), 5.0);
-    return d * g * f / (4.0 * nv * nl);
+    let t = nh * nh * (a2 - 1.0) + 1.0;
+    let d = a2 / (PI * t * t);
+    let vis = 0.5 / mix(2.0 * nl * nv, nl + nv, a);
+    let x = 1.0 - max(dot(h, v), 0.0);
+    let x2 = x * x;
+    let f = f0 + (1.0 - f0) * (x2 * x2 * x);
+    return d * vis * f;
 }
 
 fn sun_visibility(world: vec3<f32>, n: vec3<f32>) -> f32 {
@@ -142,16 +119,25 @@ fn fs_main(in: VsOut, @builtin(front_facing) front: bool) -> FsOut {
     let m = materials[in.material];
     let layer = i32(m.emissive.w);
     var base = m.base_color;
-    let texel = textureSample(textures, tex_sampler, in.uv * m.params.zw, max(layer, 0));
-    if (layer >= 0) {
-        base = base * texel;
-    }
     var n = normalize(in.normal);
     if (!front) {
         n = -n;
     }
-    let v = normalize(view.camera.xyz - in.world);
+    let to_eye = view.camera.xyz - in.world;
+    let dist = length(to_eye);
+    let v = to_eye / max(dist, 1e-6);
+    // Mip level from the pixel footprint, not from screen-space derivatives: lavapipe's
+    // derivatives are wrong along shared triangle edges (a dotted line of blurred texels).
+    // texels per pixel = texels per UV × UV per metre × metres per pixel / cos(view angle).
+    let uv_scale = m.params.zw;
+    let footprint = f32(textureDimensions(textures).x) * max(abs(uv_scale.x), abs(uv_scale.y)) * in.uv_density * dist / (view.raster_k.x * max(abs(dot(n, v)), 0.05));
+    let texel = textureSampleLevel(textures, tex_sampler, in.uv * uv_scale, max(layer, 0), log2(max(footprint, 1e-6)));
+    if (layer >= 0) {
+        base = base * texel;
+    }
     let roughness = clamp(m.params.x, 0.03, 1.0);
+    let a = roughness * roughness;
+    let nv = max(dot(n, v), 1e-4);
     let metallic = m.params.y;
     let diffuse = base.rgb * (1.0 - metallic) / PI;
     let f0 = mix(vec3<f32>(0.04), base.rgb, metallic);
@@ -160,39 +146,42 @@ fn fs_main(in: VsOut, @builtin(front_facing) front: bool) -> FsOut {
     let hemi = mix(lighting.ground.rgb, lighting.sky.rgb, n.y * 0.5 + 0.5);
     var radiance = diffuse * hemi + f0 * hemi * 0.02 + m.emissive.rgb;
 
-    if (view.params.y > 0.5) {
+    if (SUN) {
         let l = lighting.sun_dir.xyz;
         let nl = dot(n, l);
         if (nl > 0.0) {
             let vis = sun_visibility(in.world, n);
-            radiance += (diffuse + ggx_specular(n, l, v, roughness, f0)) * lighting.sun_color.rgb * nl * vis;
+            radiance += (diffuse + ggx_specular(n, l, v, nl, nv, a, f0)) * lighting.sun_color.rgb * (nl * vis);
         }
     }
-    let count = u32(view.params.x);
-    for (var i = 0u; i < count; i++) {
-        let lamp = lighting.lamps[i];
-        let to_light = lamp.pos_range.xyz - in.world;
-        let d2 = max(dot(to_light, to_light), 1e-4);
-        let range = lamp.pos_range.w;
-        if (d2 >= range * range) {
-            continue;
+    // Lamps of this pixel's tile: inverse-square falloff windowed to zero at the lamp's
+    // range. The body is branch-free because every lane of a SIMD group runs it anyway;
+    // tiles are aligned so that a group shares one mask.
+    let tile = tiles[(u32(in.clip.y) / TILE) * u32(view.params.x) + u32(in.clip.x) / TILE];
+    for (var word = 0u; word < 2u; word++) {
+        var bits = tile[word];
+        while (bits != 0u) {
+            let i = word * 32u + firstTrailingBit(bits);
+            bits &= bits - 1u;
+            let pos_range = lighting.lamps[i].pos_range;
+            let to_light = pos_range.xyz - in.world;
+            let d2 = max(dot(to_light, to_light), 1e-4);
+            let inv_d = inverseSqrt(d2);
+            let l = to_light * inv_d;
+            let nl = max(dot(n, l), 0.0);
+            let ratio = d2 * pos_range.w;
+            let window = clamp(1.0 - ratio * ratio, 0.0, 1.0);
+            var atten = window * window * inv_d * inv_d * nl;
+            if (SPOTS) {
+                let dir_cos = lighting.lamps[i].dir_cos_outer;
+                let cone = smoothstep(dir_cos.w, lighting.lamps[i].cos_inner.x, dot(-l, dir_cos.xyz));
+                atten *= select(cone, 1.0, dir_cos.w < -1.5);
+            }
+            radiance += (diffuse + ggx_specular(n, l, v, max(nl, 1e-4), nv, a, f0)) * lighting.lamps[i].color.rgb * atten;
         }
-        let l = to_light * inverseSqrt(d2);
-        let nl = dot(n, l);
-        if (nl <= 0.0) {
-            continue;
-        }
-        let ratio = d2 / (range * range);
-        var e = lamp.color.rgb / d2 * pow(clamp(1.0 - ratio * ratio, 0.0, 1.0), 2.0);
-        let cos_outer = lamp.dir_cos_outer.w;
-        if (cos_outer > -1.5) {
-            e *= smoothstep(cos_outer, lamp.cos_inner.x, dot(-l, lamp.dir_cos_outer.xyz));
-        }
-        radiance += (diffuse + ggx_specular(n, l, v, roughness, f0)) * e * nl;
     }
 
     var color = aces(radiance * view.camera.w);
-    let dist = length(view.camera.xyz - in.world);
     color = mix(color, view.fog.rgb, 1.0 - exp(-view.fog.w * dist));
 
     var out: FsOut;

@@ -149,7 +149,9 @@ pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> s
     let channel = AnyChannel::new("Z", FlatSamples::F32(depth.to_vec()));
     let layer = Layer::new((width as usize, height as usize), LayerAttributes::named("depth"), Encoding::FAST_LOSSLESS, AnyChannels::sort(vec![channel].into()));
     let image = Image::from_layer(layer);
-    write_atomic(path, |f| image.write().to_buffered(std::io::BufWriter::new(f)).map_err(std::io::Error::other))
+    // Non-parallel: parallel compression writes chunks in completion order, so the same
+    // depth map would give different bytes from run to run.
+    write_atomic(path, |f| image.write().non_parallel().to_buffered(std::io::BufWriter::new(f)).map_err(std::io::Error::other))
 }
 
 /// Reads a depth EXR written by [`write_depth_exr`]: (width, height, values).

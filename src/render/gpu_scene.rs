@@ -24,6 +24,8 @@ pub struct Vertex {
     material: u32,
     /// Semantic class in the low 16 bits, instance id in the high 16.
     ids: u32,
+    /// UV units per metre of this vertex's surface (picks the mip level).
+    uv_density: f32,
 }
 
 impl Vertex {
@@ -31,7 +33,7 @@ impl Vertex {
     pub const LAYOUT: wgpu::VertexBufferLayout<'static> = wgpu::VertexBufferLayout {
         array_stride: std::mem::size_of::<Vertex>() as u64,
         step_mode: wgpu::VertexStepMode::Vertex,
-        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x2, 3 => Uint32, 4 => Uint32],
+        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x2, 3 => Uint32, 4 => Uint32, 5 => Float32],
     };
 }
 
@@ -82,12 +84,13 @@ impl Lighting {
         Lighting { lights: scene.lights.clone(), ambient: scene.ambient, fog: scene.fog }
     }
 
-    /// The uniform for these lights, with the sun's shadow frustum fitted to `bounds`;
-    /// also the lamp count and whether a sun is on.
-    pub fn to_gpu(&self, bounds: (Vec3, Vec3)) -> (LightingGpu, u32, bool) {
+    /// The uniform for these lights, with the sun's shadow frustum fitted to `bounds`,
+    /// and the shader configuration it needs.
+    pub fn to_gpu(&self, bounds: (Vec3, Vec3)) -> (LightingGpu, ShadingKey) {
         let mut g = LightingGpu::zeroed();
         let mut count = 0usize;
         let mut sun = false;
+        let mut spots = false;
         for light in &self.lights {
             match *light {
                 Light::Sun { direction, illuminance, color } if !sun => {
@@ -98,12 +101,13 @@ impl Lighting {
                 }
                 Light::Sun { .. } => {}
                 Light::Point { position, intensity, color, range } if count < MAX_LAMPS => {
-                    g.lamps[count] = LampGpu { pos_range: position.extend(range).to_array(), color: (color * intensity).extend(0.0).to_array(), dir_cos_outer: [0.0, -1.0, 0.0, -2.0], cos_inner: [1.0; 4] };
+                    g.lamps[count] = LampGpu { pos_range: position.extend(inv_square(range)).to_array(), color: (color * intensity).extend(0.0).to_array(), dir_cos_outer: [0.0, -1.0, 0.0, -2.0], cos_inner: [1.0; 4] };
                     count += 1;
                 }
                 Light::Spot { position, direction, intensity, color, range, inner_deg, outer_deg } if count < MAX_LAMPS => {
+                    spots = true;
                     g.lamps[count] = LampGpu {
-                        pos_range: position.extend(range).to_array(),
+                        pos_range: position.extend(inv_square(range)).to_array(),
                         color: (color * intensity).extend(0.0).to_array(),
                         dir_cos_outer: direction.normalize().extend(outer_deg.to_radians().cos()).to_array(),
                         cos_inner: [inner_deg.to_radians().cos(), 0.0, 0.0, 0.0],
@@ -113,9 +117,37 @@ impl Lighting {
                 _ => {}
             }
         }
+        g.sun_dir[3] = count as f32;
         g.sky = self.ambient.sky.extend(0.0).to_array();
         g.ground = self.ambient.ground.extend(0.0).to_array();
-        (g, count as u32, sun)
+        (g, ShadingKey { sun, spots })
+    }
+}
+
+/// 1 / r², the form the shader's range window uses (a zero range switches a lamp off).
+fn inv_square(range: f32) -> f32 {
+    if range > 0.0 {
+        1.0 / (range * range)
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// The lighting configuration compiled into a shading pipeline (WGSL override constants):
+/// on lavapipe both sides of a branch run under a mask, so unused lighting code must be
+/// compiled out rather than skipped at run time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ShadingKey {
+    /// A shadow-mapped sun is on.
+    pub sun: bool,
+    /// Some lamp is a spot light.
+    pub spots: bool,
+}
+
+impl ShadingKey {
+    /// The override constants of `scene.wgsl` for this configuration.
+    pub fn constants(&self) -> [(&'static str, f64); 2] {
+        [("SUN", f64::from(u8::from(self.sun))), ("SPOTS", f64::from(u8::from(self.spots)))]
     }
 }
 
@@ -163,6 +195,22 @@ fn material_table(scene: &Scene) -> Vec<MaterialGpu> {
     table
 }
 
+/// UV units per metre of a surface: √(UV area / world area) over its triangles (1 when
+/// it has no area).
+fn uv_density(mesh: &crate::scene::Mesh) -> f32 {
+    let (mut uv_area, mut area) = (0.0f64, 0.0f64);
+    for t in mesh.indices.chunks_exact(3) {
+        let [a, b, c] = [t[0], t[1], t[2]].map(|i| i as usize);
+        area += f64::from((mesh.positions[b] - mesh.positions[a]).cross(mesh.positions[c] - mesh.positions[a]).length());
+        uv_area += f64::from((mesh.uvs[b] - mesh.uvs[a]).perp_dot(mesh.uvs[c] - mesh.uvs[a]).abs());
+    }
+    if area > 1e-12 && uv_area > 0.0 {
+        (uv_area / area).sqrt() as f32
+    } else {
+        1.0
+    }
+}
+
 /// Halves an sRGB image, averaging in linear light.
 fn downsample(img: &RgbaImage) -> RgbaImage {
     let (w, h) = ((img.width() / 2).max(1), (img.height() / 2).max(1));
@@ -188,8 +236,9 @@ impl GpuScene {
             let ids = u32::from(e.class.id()) | (u32::from(e.instance) << 16);
             for (material, mesh) in &e.surfaces {
                 let base = vertices.len() as u32;
+                let uv_density = uv_density(mesh);
                 for i in 0..mesh.positions.len() {
-                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids });
+                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids, uv_density });
                 }
                 let blended = scene.materials.get(*material).is_some_and(|m| m.opacity < 1.0);
                 let target = if blended { &mut blend_idx } else { &mut opaque_idx };

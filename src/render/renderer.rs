@@ -3,7 +3,8 @@
 
 use super::device::Gpu;
 use super::frame::{CameraRecord, Frame, Outputs};
-use super::gpu_scene::{GpuScene, Lighting, Vertex};
+use super::gpu_scene::{GpuScene, Lighting, ShadingKey, Vertex};
+use std::collections::HashMap;
 use super::lens::{face_from_camera, RayTable};
 use super::RenderError;
 use crate::scene::{Intrinsics, Lens, Pose, Scene};
@@ -12,8 +13,10 @@ use glam::{Mat4, Vec3};
 use std::sync::mpsc;
 
 /// Every WGSL source of the renderer, by file name (validated by the test suite).
-pub const SHADERS: [(&str, &str); 3] = [
-    ("scene.wgsl", include_str!("../../shaders/scene.wgsl")),
+/// `scene.wgsl` and `cull.wgsl` are prefixed with `common.wgsl`, their shared structures.
+pub const SHADERS: [(&str, &str); 4] = [
+    ("scene.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/scene.wgsl"))),
+    ("cull.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/cull.wgsl"))),
     ("remap.wgsl", include_str!("../../shaders/remap.wgsl")),
     ("ceiling.wgsl", include_str!("../../shaders/ceiling.wgsl")),
 ];
@@ -23,6 +26,10 @@ pub const RING: usize = 3;
 const NEAR: f32 = 0.05;
 const SHADOW_SIZE: u32 = 2048;
 const SLOT: u64 = 256;
+/// Side of a light-culling tile (matches `TILE` in `common.wgsl`).
+const TILE: u32 = 16;
+/// Largest side of any render target (the scene loader's resolution limit).
+const MAX_SIDE: u32 = 8192;
 const COLOR: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const DEPTH_Z: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
 const NORMAL: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
@@ -46,9 +53,22 @@ pub struct View {
 struct ViewGpu {
     view_proj: [[f32; 4]; 4],
     cam_from_world: [[f32; 4]; 4],
+    raster_from_world: [[f32; 4]; 4],
     camera: [f32; 4],
     fog: [f32; 4],
     params: [f32; 4],
+    raster_k: [f32; 4],
+}
+
+/// The pinhole camera a pass rasterises: the view itself or one cube face.
+#[derive(Debug, Clone, Copy)]
+struct Raster {
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    width: u32,
+    height: u32,
 }
 
 #[repr(C)]
@@ -59,7 +79,8 @@ struct RemapGpu {
 }
 
 /// Reverse-Z, infinite-far perspective for pinhole intrinsics (glTF camera axes).
-fn projection(fx: f32, fy: f32, cx: f32, cy: f32, w: f32, h: f32) -> Mat4 {
+fn projection(r: &Raster) -> Mat4 {
+    let (Raster { fx, fy, cx, cy, .. }, w, h) = (*r, r.width as f32, r.height as f32);
     Mat4::from_cols(
         glam::Vec4::new(2.0 * fx / w, 0.0, 0.0, 0.0),
         glam::Vec4::new(0.0, 2.0 * fy / h, 0.0, 0.0),
@@ -96,7 +117,7 @@ impl TargetSet {
     fn new(device: &wgpu::Device, w: u32, h: u32, layers: u32, usage: wgpu::TextureUsages) -> Self {
         let textures = TARGET_FORMATS.map(|f| texture(device, "target", w, h, layers, f, usage | wgpu::TextureUsages::RENDER_ATTACHMENT));
         let views = (0..layers).map(|l| [0, 1, 2, 3].map(|i| layer_view(&textures[i], l))).collect();
-        let depth = texture(device, "depth", w, h, 1, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT).create_view(&Default::default());
+        let depth = texture(device, "depth", w, h, 1, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING).create_view(&Default::default());
         TargetSet { textures, views, depth }
     }
 }
@@ -118,6 +139,8 @@ struct Targets {
     layout: [Option<(u64, u32)>; 4],
     outputs: Outputs,
     readback_size: u64,
+    /// Light culling reads the depth buffer the scene passes draw into.
+    cull: wgpu::BindGroup,
 }
 
 struct Pending {
@@ -136,12 +159,49 @@ struct Slot {
     pending: Option<Pending>,
 }
 
+/// The shading pipelines of one lighting configuration: opaque geometry with an ordinary
+/// depth test, then blended geometry (glass) over it. (Shading only where the pre-pass
+/// depth is `Equal` would save overdraw, but lavapipe's depth-only pipeline rasterises
+/// shared triangle edges slightly differently, which leaves cracks.)
+struct Shading {
+    opaque: wgpu::RenderPipeline,
+    blended: wgpu::RenderPipeline,
+}
+
+impl Shading {
+    fn new(device: &wgpu::Device, module: &wgpu::ShaderModule, layout: &wgpu::PipelineLayout, key: ShadingKey) -> Self {
+        let constants = key.constants();
+        let pipeline = |label: &str, blend: Option<wgpu::BlendState>, depth_write: bool| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(label),
+                layout: Some(layout),
+                vertex: wgpu::VertexState { module, entry_point: Some("vs_main"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
+                primitive: wgpu::PrimitiveState { cull_mode: Some(wgpu::Face::Back), ..Default::default() },
+                depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(depth_write), depth_compare: Some(wgpu::CompareFunction::Greater), stencil: Default::default(), bias: Default::default() }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState { module, entry_point: Some("fs_main"), compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() }, targets: &targets(blend) }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        Shading { opaque: pipeline("opaque", None, true), blended: pipeline("blended", Some(wgpu::BlendState::ALPHA_BLENDING), false) }
+    }
+}
+
 /// A scene loaded on the GPU, ready to render views of it in batches.
 pub struct Renderer {
     gpu: Gpu,
     scene: GpuScene,
-    opaque: wgpu::RenderPipeline,
-    blended: wgpu::RenderPipeline,
+    scene_module: wgpu::ShaderModule,
+    scene_layout: wgpu::PipelineLayout,
+    prepass: wgpu::RenderPipeline,
+    shading: HashMap<ShadingKey, Shading>,
+    key: ShadingKey,
+    ceiling: wgpu::RenderPipeline,
+    ceiling_on: bool,
+    cull: wgpu::ComputePipeline,
+    cull_layout: wgpu::BindGroupLayout,
+    tiles: wgpu::Buffer,
     shadow_pipeline: wgpu::RenderPipeline,
     remap_pipeline: wgpu::RenderPipeline,
     remap_layout: wgpu::BindGroupLayout,
@@ -152,8 +212,6 @@ pub struct Renderer {
     lighting_buffer: wgpu::Buffer,
     linear_sampler: wgpu::Sampler,
     lighting: Lighting,
-    lamp_count: u32,
-    sun_on: bool,
     shadow_dirty: bool,
     background: Vec3,
     targets: Option<Targets>,
@@ -166,6 +224,10 @@ fn entry(binding: u32, visibility: wgpu::ShaderStages, ty: wgpu::BindingType) ->
 
 fn uniform(dynamic: bool) -> wgpu::BindingType {
     wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: dynamic, min_binding_size: None }
+}
+
+fn storage(read_only: bool) -> wgpu::BindingType {
+    wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only }, has_dynamic_offset: false, min_binding_size: None }
 }
 
 fn tex(sample_type: wgpu::TextureSampleType) -> wgpu::BindingType {
@@ -183,7 +245,7 @@ impl Renderer {
         let gpu_scene = GpuScene::new(device, &gpu.queue, scene);
         let module = |name: &str, src: &str| device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(src.into()) });
         let scene_module = module("scene.wgsl", SHADERS[0].1);
-        let remap_module = module("remap.wgsl", SHADERS[1].1);
+        let remap_module = module("remap.wgsl", SHADERS[2].1);
         let vf = wgpu::ShaderStages::VERTEX_FRAGMENT;
         let fs = wgpu::ShaderStages::FRAGMENT;
         let scene_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -196,6 +258,17 @@ impl Renderer {
                 entry(4, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
                 entry(5, fs, wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }),
                 entry(6, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison)),
+                entry(7, fs, storage(true)),
+            ],
+        });
+        let cs = wgpu::ShaderStages::COMPUTE;
+        let cull_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("cull"),
+            entries: &[
+                entry(0, cs, uniform(true)),
+                entry(1, cs, uniform(false)),
+                entry(2, cs, wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }),
+                entry(3, cs, storage(false)),
             ],
         });
         let shadow_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some("shadow"), entries: &[entry(1, wgpu::ShaderStages::VERTEX, uniform(false))] });
@@ -213,21 +286,33 @@ impl Renderer {
         });
         let layout = |bgl: &wgpu::BindGroupLayout| device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: None, bind_group_layouts: &[Some(bgl)], immediate_size: 0 });
         let scene_pl = layout(&scene_layout);
-        let main_pipeline = |blend: Option<wgpu::BlendState>, depth_write: bool| {
-            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                label: Some(if blend.is_some() { "blended" } else { "opaque" }),
-                layout: Some(&scene_pl),
-                vertex: wgpu::VertexState { module: &scene_module, entry_point: Some("vs_main"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
-                primitive: wgpu::PrimitiveState { cull_mode: Some(wgpu::Face::Back), ..Default::default() },
-                depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(depth_write), depth_compare: Some(wgpu::CompareFunction::Greater), stencil: Default::default(), bias: Default::default() }),
-                multisample: Default::default(),
-                fragment: Some(wgpu::FragmentState { module: &scene_module, entry_point: Some("fs_main"), compilation_options: Default::default(), targets: &targets(blend) }),
-                multiview_mask: None,
-                cache: None,
-            })
-        };
-        let opaque = main_pipeline(None, true);
-        let blended = main_pipeline(Some(wgpu::BlendState::ALPHA_BLENDING), false);
+        let prepass = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("depth pre-pass"),
+            layout: Some(&scene_pl),
+            vertex: wgpu::VertexState { module: &scene_module, entry_point: Some("vs_main"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
+            primitive: wgpu::PrimitiveState { cull_mode: Some(wgpu::Face::Back), ..Default::default() },
+            depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(true), depth_compare: Some(wgpu::CompareFunction::Greater), stencil: Default::default(), bias: Default::default() }),
+            multisample: Default::default(),
+            fragment: None,
+            multiview_mask: None,
+            cache: None,
+        });
+        let cull_module = module("cull.wgsl", SHADERS[1].1);
+        let cull = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor { label: Some("cull"), layout: Some(&layout(&cull_layout)), module: &cull_module, entry_point: Some("cull_lamps"), compilation_options: Default::default(), cache: None });
+        let tiles_per_side = u64::from(MAX_SIDE.min(device.limits().max_texture_dimension_2d).div_ceil(TILE));
+        let tiles = device.create_buffer(&wgpu::BufferDescriptor { label: Some("tiles"), size: tiles_per_side * tiles_per_side * 8, usage: wgpu::BufferUsages::STORAGE, mapped_at_creation: false });
+        let ceiling_module = module("ceiling.wgsl", SHADERS[3].1);
+        let ceiling = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("ceiling"),
+            layout: None,
+            vertex: wgpu::VertexState { module: &ceiling_module, entry_point: Some("vs_fullscreen"), compilation_options: Default::default(), buffers: &[] },
+            primitive: Default::default(),
+            depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(false), depth_compare: Some(wgpu::CompareFunction::Always), stencil: Default::default(), bias: Default::default() }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState { module: &ceiling_module, entry_point: Some("fs_flat"), compilation_options: Default::default(), targets: &targets(None) }),
+            multiview_mask: None,
+            cache: None,
+        });
         let shadow_pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("shadow"),
             layout: Some(&layout(&shadow_layout)),
@@ -280,13 +365,22 @@ impl Renderer {
                 wgpu::BindGroupEntry { binding: 4, resource: wgpu::BindingResource::Sampler(&repeat_sampler) },
                 wgpu::BindGroupEntry { binding: 5, resource: wgpu::BindingResource::TextureView(&shadow_view) },
                 wgpu::BindGroupEntry { binding: 6, resource: wgpu::BindingResource::Sampler(&shadow_sampler) },
+                wgpu::BindGroupEntry { binding: 7, resource: tiles.as_entire_binding() },
             ],
         });
         let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("shadow"), layout: &shadow_layout, entries: &[wgpu::BindGroupEntry { binding: 1, resource: lighting_buffer.as_entire_binding() }] });
         let mut renderer = Renderer {
             scene: gpu_scene,
-            opaque,
-            blended,
+            scene_module,
+            scene_layout: scene_pl,
+            prepass,
+            shading: HashMap::new(),
+            key: ShadingKey { sun: false, spots: false },
+            ceiling,
+            ceiling_on: false,
+            cull,
+            cull_layout,
+            tiles,
             shadow_pipeline,
             remap_pipeline,
             remap_layout,
@@ -297,8 +391,6 @@ impl Renderer {
             lighting_buffer,
             linear_sampler,
             lighting: Lighting::of(scene),
-            lamp_count: 0,
-            sun_on: false,
             shadow_dirty: true,
             background: scene.background,
             targets: None,
@@ -322,12 +414,22 @@ impl Renderer {
     /// Changes the lighting for the following frames (the sun's shadow map is redrawn
     /// once, on the next frame, when the lights changed).
     pub fn set_lighting(&mut self, lighting: Lighting) {
-        let (g, count, sun) = lighting.to_gpu(self.scene.bounds);
+        let (g, key) = lighting.to_gpu(self.scene.bounds);
         self.gpu.queue.write_buffer(&self.lighting_buffer, 0, bytemuck::bytes_of(&g));
-        self.lamp_count = count;
-        self.sun_on = sun;
-        self.shadow_dirty = sun;
+        if !self.shading.contains_key(&key) {
+            let s = Shading::new(&self.gpu.device, &self.scene_module, &self.scene_layout, key);
+            self.shading.insert(key, s);
+        }
+        self.key = key;
+        self.shadow_dirty = key.sun;
         self.lighting = lighting;
+    }
+
+    /// Benchmark ceiling: while on, every view is drawn as one full-screen triangle with a
+    /// trivial fragment shader into the same targets, with the same readback, so that
+    /// scene/ceiling isolates the cost of the scene itself.
+    pub fn set_benchmark_ceiling(&mut self, on: bool) {
+        self.ceiling_on = on;
     }
 
     fn ensure_targets(&mut self, k: &Intrinsics, outputs: Outputs) -> Result<(), RenderError> {
@@ -342,7 +444,7 @@ impl Renderer {
         let out = TargetSet::new(device, k.width, k.height, 1, wgpu::TextureUsages::COPY_SRC);
         let cube = k.needs_remap().then(|| {
             let table = RayTable::new(k);
-            let n = table.face_size.min(limit);
+            let n = table.face_size.min(limit).min(MAX_SIDE);
             let targets = TargetSet::new(device, n, n, 6, wgpu::TextureUsages::TEXTURE_BINDING);
             let rays = wgpu::util::DeviceExt::create_buffer_init(device, &wgpu::util::BufferInitDescriptor { label: Some("rays"), contents: bytemuck::cast_slice(&table.rays), usage: wgpu::BufferUsages::STORAGE });
             let remap = RemapGpu { face_from_cam: std::array::from_fn(|f| face_from_camera(f).to_cols_array_2d()), size: [k.width, k.height, n, 0] };
@@ -373,19 +475,34 @@ impl Renderer {
                 offset += u64::from(bpr) * u64::from(k.height);
             }
         }
-        self.targets = Some(Targets { key: *k, out, cube, layout, outputs, readback_size: offset });
+        let raster_depth = cube.as_ref().map_or(&out.depth, |c| &c.targets.depth);
+        let cull = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("cull"),
+            layout: &self.cull_layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &self.view_buffer, offset: 0, size: wgpu::BufferSize::new(std::mem::size_of::<ViewGpu>() as u64) }) },
+                wgpu::BindGroupEntry { binding: 1, resource: self.lighting_buffer.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(raster_depth) },
+                wgpu::BindGroupEntry { binding: 3, resource: self.tiles.as_entire_binding() },
+            ],
+        });
+        self.targets = Some(Targets { key: *k, out, cube, layout, outputs, readback_size: offset, cull });
         Ok(())
     }
 
-    fn view_uniform(&self, view: &View, view_proj: Mat4) -> ViewGpu {
+    fn view_uniform(&self, view: &View, raster: &Raster, raster_from_cam: Mat4) -> ViewGpu {
+        let cam_from_world = view.pose.camera_from_world();
+        let raster_from_world = raster_from_cam * cam_from_world;
         let fog = self.lighting.fog.map(|f| f.color.extend(f.density)).unwrap_or(glam::Vec4::ZERO);
         let exposure = 1.0 / (1.2 * 2f32.powf(view.exposure_ev100));
         ViewGpu {
-            view_proj: view_proj.to_cols_array_2d(),
-            cam_from_world: view.pose.camera_from_world().to_cols_array_2d(),
+            view_proj: (projection(raster) * raster_from_world).to_cols_array_2d(),
+            cam_from_world: cam_from_world.to_cols_array_2d(),
+            raster_from_world: raster_from_world.to_cols_array_2d(),
             camera: view.pose.position.extend(exposure).to_array(),
             fog: fog.to_array(),
-            params: [self.lamp_count as f32, if self.sun_on { 1.0 } else { 0.0 }, 1.0 / SHADOW_SIZE as f32, 0.0],
+            params: [raster.width.div_ceil(TILE) as f32, raster.width as f32, 1.0 / SHADOW_SIZE as f32, raster.height as f32],
+            raster_k: [raster.fx, raster.fy, raster.cx, raster.cy],
         }
     }
 
@@ -394,7 +511,31 @@ impl Renderer {
         wgpu::Color { r: bg.x as f64, g: bg.y as f64, b: bg.z as f64, a: 1.0 }
     }
 
-    fn scene_pass(&self, encoder: &mut wgpu::CommandEncoder, views: &[wgpu::TextureView; 4], depth: &wgpu::TextureView, slot: u32) {
+    /// Draws one raster view (`size` pixels) in three steps: a depth pre-pass, tiled light
+    /// culling from that depth, then shading.
+    fn scene_pass(&self, encoder: &mut wgpu::CommandEncoder, views: &[wgpu::TextureView; 4], depth: &wgpu::TextureView, cull: &wgpu::BindGroup, size: (u32, u32), slot: u32) {
+        let offsets = [slot * SLOT as u32];
+        if !self.ceiling_on {
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("depth pre-pass"),
+                color_attachments: &[],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment { view: depth, depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(0.0), store: wgpu::StoreOp::Store }), stencil_ops: None }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.prepass);
+            pass.set_bind_group(0, &self.bind_group, &offsets);
+            pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
+            pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
+            pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
+        }
+        if !self.ceiling_on {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("cull"), timestamp_writes: None });
+            pass.set_pipeline(&self.cull);
+            pass.set_bind_group(0, cull, &offsets);
+            pass.dispatch_workgroups(size.0.div_ceil(TILE), size.1.div_ceil(TILE), 1);
+        }
         let clears = [self.clear_color(), wgpu::Color { r: f64::INFINITY, g: 0.0, b: 0.0, a: 0.0 }, wgpu::Color { r: 0.5, g: 0.5, b: 0.5, a: 1.0 }, wgpu::Color::TRANSPARENT];
         let attachments: Vec<Option<wgpu::RenderPassColorAttachment>> = views
             .iter()
@@ -409,13 +550,19 @@ impl Renderer {
             occlusion_query_set: None,
             multiview_mask: None,
         });
-        pass.set_bind_group(0, &self.bind_group, &[slot * SLOT as u32]);
+        if self.ceiling_on {
+            pass.set_pipeline(&self.ceiling);
+            pass.draw(0..3, 0..1);
+            return;
+        }
+        let shading = &self.shading[&self.key];
+        pass.set_bind_group(0, &self.bind_group, &offsets);
         pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
         pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
-        pass.set_pipeline(&self.opaque);
+        pass.set_pipeline(&shading.opaque);
         pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
         if self.scene.total > self.scene.opaque {
-            pass.set_pipeline(&self.blended);
+            pass.set_pipeline(&shading.blended);
             pass.draw_indexed(self.scene.opaque..self.scene.total, 0, 0..1);
         }
     }
@@ -475,16 +622,15 @@ impl Renderer {
         self.ensure_targets(&k, outputs)?;
         let t = self.targets.as_ref().expect("targets were just made");
         // Per-view uniforms: slot 0 is the camera itself, slots 1..=6 the cube faces.
-        let cam_from_world = view.pose.camera_from_world();
         let mut uniforms = vec![0u8; (SLOT * 7) as usize];
         let mut put = |i: usize, u: ViewGpu| uniforms[i * SLOT as usize..i * SLOT as usize + std::mem::size_of::<ViewGpu>()].copy_from_slice(bytemuck::bytes_of(&u));
         match (k.lens, &t.cube) {
-            (Lens::Pinhole { fx, fy, cx, cy }, _) => put(0, self.view_uniform(view, projection(fx, fy, cx, cy, k.width as f32, k.height as f32) * cam_from_world)),
+            (Lens::Pinhole { fx, fy, cx, cy }, _) => put(0, self.view_uniform(view, &Raster { fx, fy, cx, cy, width: k.width, height: k.height }, Mat4::IDENTITY)),
             (_, Some(cube)) => {
-                let n = cube.face_size as f32;
-                let proj = projection(n / 2.0, n / 2.0, n / 2.0, n / 2.0, n, n);
+                let h = cube.face_size as f32 / 2.0;
+                let face = Raster { fx: h, fy: h, cx: h, cy: h, width: cube.face_size, height: cube.face_size };
                 for f in 0..6 {
-                    put(1 + f, self.view_uniform(view, proj * face_from_camera(f) * cam_from_world));
+                    put(1 + f, self.view_uniform(view, &face, face_from_camera(f)));
                 }
             }
             _ => unreachable!("distorting lenses always have cube targets"),
@@ -496,10 +642,10 @@ impl Renderer {
             self.shadow_pass(&mut encoder);
         }
         match &t.cube {
-            None => self.scene_pass(&mut encoder, &t.out.views[0], &t.out.depth, 0),
+            None => self.scene_pass(&mut encoder, &t.out.views[0], &t.out.depth, &t.cull, (k.width, k.height), 0),
             Some(cube) => {
                 for f in (0..6).filter(|f| cube.faces_used[*f]) {
-                    self.scene_pass(&mut encoder, &cube.targets.views[f], &cube.targets.depth, 1 + f as u32);
+                    self.scene_pass(&mut encoder, &cube.targets.views[f], &cube.targets.depth, &t.cull, (cube.face_size, cube.face_size), 1 + f as u32);
                 }
                 let attachments: Vec<Option<wgpu::RenderPassColorAttachment>> = t.out.views[0]
                     .iter()

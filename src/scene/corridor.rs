@@ -261,6 +261,7 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
     let light_m = if light_spots.is_empty() { 0 } else { mat("light_material", &def.light_material, "light_panel")? };
     let color = kelvin_to_rgb(num(def.light_temperature_k, 4000.0));
     let intensity = num(def.light_intensity, 600.0);
+    let light_range = crate::scene::default_range(intensity);
     // Transform local plan and fixtures into the world.
     let origin = def.origin.as_ref().map(v3).unwrap_or(Vec3::ZERO);
     let world = Mat4::from_rotation_translation(Quat::from_rotation_y(num(def.heading_deg, 0.0).to_radians()), origin) * Mat4::from_scale(Vec3::new(mirror, 1.0, 1.0));
@@ -271,7 +272,7 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
     for spot in light_spots {
         let local = Mat4::from_translation(Vec3::new(spot.x, h - 0.01, spot.y)) * Mat4::from_rotation_x(std::f32::consts::FRAC_PI_2);
         fixtures.push((SemanticClass::Light, Shape::Panel(Vec2::new(0.6, 1.2)), local, light_m));
-        built.lights.push(Light::Point { position: world.transform_point3(Vec3::new(spot.x, h - 0.3, spot.y)), intensity, color, range: 12.0 });
+        built.lights.push(Light::Point { position: world.transform_point3(Vec3::new(spot.x, h - 0.3, spot.y)), intensity, color, range: light_range });
     }
     for (k, run) in runs.into_iter().enumerate() {
         // Extend each run by half the thickness so that corners close.

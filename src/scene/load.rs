@@ -359,21 +359,20 @@ impl Ctx {
                     ambient.sky += l.sky.as_ref().map(srgb3).unwrap_or(color) * e;
                     ambient.ground += l.ground.as_ref().map(srgb3).unwrap_or(color * 0.3) * e;
                 }
-                "point" => lights.push(Light::Point {
-                    position: position()?,
-                    intensity: positive(&l.intensity, None, "intensity")?,
-                    color,
-                    range: positive(&l.range, Some(20.0), "range")?.max(0.01),
-                }),
+                "point" => {
+                    let intensity = positive(&l.intensity, None, "intensity")?;
+                    lights.push(Light::Point { position: position()?, intensity, color, range: positive(&l.range, Some(super::default_range(intensity)), "range")?.max(0.01) })
+                }
                 "spot" => {
                     let direction = l.direction.as_ref().map(|d| v3(d.get_ref())).unwrap_or(-Vec3::Y).normalize_or(-Vec3::Y);
                     let outer = positive(&l.outer_deg, Some(45.0), "outer_deg")?.min(89.0);
+                    let intensity = positive(&l.intensity, None, "intensity")?;
                     lights.push(Light::Spot {
                         position: position()?,
                         direction,
-                        intensity: positive(&l.intensity, None, "intensity")?,
+                        intensity,
                         color,
-                        range: positive(&l.range, Some(20.0), "range")?.max(0.01),
+                        range: positive(&l.range, Some(super::default_range(intensity)), "range")?.max(0.01),
                         inner_deg: l.inner_deg.map(|n| n.0).unwrap_or(outer * 0.7).clamp(0.0, outer),
                         outer_deg: outer,
                     })
@@ -390,8 +389,12 @@ impl Ctx {
             let name = format!("walls[{k}]");
             let both = w.material.as_ref();
             let side = |s: Option<&Spanned<String>>, which: &str| -> Result<MaterialId, SceneError> {
-                let s = s.or(both).ok_or_else(|| self.err(def.span(), &format!("{name}.{which}"), "a wall needs `material` or `material_left` and `material_right`"))?;
-                self.spanned_material(s, &format!("{name}.{which}"))
+                let (s, field) = match (s, both) {
+                    (Some(s), _) => (s, which),
+                    (None, Some(b)) => (b, "material"),
+                    (None, None) => return Err(self.err(def.span(), &format!("{name}.{which}"), "a wall needs `material` or `material_left` and `material_right`")),
+                };
+                self.spanned_material(s, &format!("{name}.{field}"))
             };
             let mut openings = Vec::new();
             for (j, o) in w.openings.iter().enumerate() {
@@ -471,7 +474,7 @@ impl Ctx {
                     position: transform.transform_point3(local),
                     intensity: light.intensity.0.max(0.0),
                     color: light.color_temperature_k.map(|t| kelvin_to_rgb(t.0)).unwrap_or(Vec3::ONE),
-                    range: light.range.map(|n| n.0).unwrap_or(10.0).max(0.01),
+                    range: light.range.map(|n| n.0).unwrap_or_else(|| super::default_range(light.intensity.0)).max(0.01),
                 });
             }
             out.push(self, def.span(), name, class, vec![(fixture.material, fixture.build())])?;

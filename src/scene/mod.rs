@@ -97,6 +97,11 @@ impl SemanticClass {
         serde_json::to_value(self).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default()
     }
 
+    /// The class with mask id `id`, if any.
+    pub fn from_id(id: u16) -> Option<Self> {
+        Self::ALL.get(usize::from(id)).copied()
+    }
+
     /// Looks a class up by its scene-file name.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|c| c.name() == name)
@@ -161,6 +166,17 @@ pub enum Light {
     Point { position: Vec3, intensity: f32, color: Vec3, range: f32 },
     /// A spot light: a point light limited to a cone with a smooth edge.
     Spot { position: Vec3, direction: Vec3, intensity: f32, color: Vec3, range: f32, inner_deg: f32, outer_deg: f32 },
+}
+
+/// Illuminance (lux) at which a lamp's default range ends: about 2 % of typical indoor
+/// task lighting, so cutting the lamp off there changes little while keeping the number
+/// of lamps each pixel evaluates small.
+pub const RANGE_CUTOFF_LUX: f32 = 8.0;
+
+/// The default range of a lamp of `intensity` candela: where its inverse-square
+/// illuminance falls to [`RANGE_CUTOFF_LUX`] (at least 0.5 m).
+pub fn default_range(intensity: f32) -> f32 {
+    (intensity.max(0.0) / RANGE_CUTOFF_LUX).sqrt().max(0.5)
 }
 
 /// Hemisphere ambient light: sky illuminance from above, ground bounce from below (lux).

@@ -41,9 +41,6 @@ pub fn validate(points: &[Vec2]) -> Result<(), String> {
             return Err(format!("points {i} and {} coincide (degenerate polygon)", (i + 1) % n));
         }
     }
-    if signed_area2(points).abs() / 2.0 < 1e-4 {
-        return Err("the polygon has no area (degenerate polygon)".into());
-    }
     for i in 0..n {
         for j in i + 1..n {
             let adjacent = j == i + 1 || (i == 0 && j == n - 1);
@@ -54,6 +51,9 @@ pub fn validate(points: &[Vec2]) -> Result<(), String> {
                 return Err(format!("edges {i} and {j} intersect (self-intersecting polygon)"));
             }
         }
+    }
+    if signed_area2(points).abs() / 2.0 < 1e-4 {
+        return Err("the polygon has no area (degenerate polygon)".into());
     }
     Ok(())
 }

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# simgap's two entry points on a fresh Debian 12 machine with the Rust toolchain:
+#   ./simgap.sh demo   render the default scene's preview set and write its report
+#   ./simgap.sh test   run the test suite
+# Both install the Vulkan CPU driver (Mesa lavapipe) with apt when no Vulkan driver is
+# installed, then build in release mode (the renderer and the models are far too slow
+# unoptimised).
+set -euo pipefail
+cd "$(dirname "$0")"
+
+have_vulkan() {
+    # The loader plus lavapipe's driver manifest: lavapipe is the adapter that is always
+    # there (a GPU driver, when installed, is used in addition).
+    ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' &&
+        ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1
+}
+
+ensure_vulkan() {
+    if have_vulkan; then
+        return
+    fi
+    echo "simgap: no Vulkan driver found; installing mesa-vulkan-drivers libvulkan1" >&2
+    local sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    $sudo apt-get update -q
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q mesa-vulkan-drivers libvulkan1
+}
+
+# The Vulkan loader complains when this is unset (harmless, but noisy).
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-${TMPDIR:-/tmp}}"
+
+case "${1:-}" in
+    demo)
+        ensure_vulkan
+        cargo build --release --locked
+        ./target/release/simgap adapters
+        ./target/release/simgap previews scenes/office_corridor.toml --out out/demo
+        echo "report: out/demo/index.html (also report.md, report.json)"
+        ;;
+    test)
+        ensure_vulkan
+        cargo test --release --locked
+        ;;
+    *)
+        echo "usage: $0 demo|test" >&2
+        exit 2
+        ;;
+esac

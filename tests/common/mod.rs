@@ -1,0 +1,87 @@
+//! Helpers shared by the integration tests: scenes written to temporary folders, one
+//! lavapipe device per test, and pixel lookups by projected 3D point.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use glam::Vec3;
+use simgap::render::{Frame, Outputs, Renderer, View};
+use simgap::scene::{Intrinsics, Pose, Scene};
+use std::path::{Path, PathBuf};
+
+/// A scene file written into its own temporary folder (assets can be put beside it).
+pub struct TempScene {
+    /// Keeps the folder alive.
+    pub dir: tempfile::TempDir,
+    /// The scene file.
+    pub path: PathBuf,
+}
+
+impl TempScene {
+    /// Writes `toml` as `scene.toml` in a new folder.
+    pub fn new(toml: &str) -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("scene.toml");
+        std::fs::write(&path, toml).expect("write scene");
+        TempScene { dir, path }
+    }
+
+    /// A path beside the scene file.
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    /// Loads the scene, panicking with its error.
+    pub fn load(&self) -> Scene {
+        simgap::scene::load(&self.path).unwrap_or_else(|e| panic!("{e}"))
+    }
+}
+
+/// A renderer for `scene` on the default adapter.
+pub fn renderer(scene: &Scene) -> Renderer {
+    let gpu = simgap::render::device::open(None).expect("a Vulkan adapter (install mesa-vulkan-drivers)");
+    Renderer::new(gpu, scene).expect("renderer")
+}
+
+/// Renders every output of `camera` (by name).
+pub fn render_camera(renderer: &mut Renderer, scene: &Scene, camera: &str) -> Frame {
+    let cam = scene.camera(camera).unwrap_or_else(|| panic!("no camera {camera}"));
+    renderer.render(&View { pose: cam.pose, intrinsics: cam.intrinsics, exposure_ev100: cam.exposure_ev100 }, Outputs::ALL).expect("render")
+}
+
+/// The pixel (column, row) that world point `p` projects to, if inside the image.
+pub fn pixel_of(k: &Intrinsics, pose: &Pose, p: Vec3) -> Option<(u32, u32)> {
+    let uv = k.project(pose.to_camera(p))?;
+    (uv.x >= 0.0 && uv.y >= 0.0 && uv.x < k.width as f32 && uv.y < k.height as f32).then(|| (uv.x as u32, uv.y as u32))
+}
+
+/// Row-major index of a pixel.
+pub fn idx(frame: &Frame, (x, y): (u32, u32)) -> usize {
+    (y * frame.width + x) as usize
+}
+
+/// Mean Rec. 709 luma (0..255) of the (2r+1)² patch around a pixel.
+pub fn patch_luma(frame: &Frame, (x, y): (u32, u32), r: i32) -> f32 {
+    let mut sum = 0.0;
+    let mut n = 0.0;
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let (px, py) = (x as i32 + dx, y as i32 + dy);
+            if px >= 0 && py >= 0 && (px as u32) < frame.width && (py as u32) < frame.height {
+                let c = frame.rgb_at(px as u32, py as u32);
+                sum += 0.2126 * c[0] as f32 + 0.7152 * c[1] as f32 + 0.0722 * c[2] as f32;
+                n += 1.0;
+            }
+        }
+    }
+    sum / n
+}
+
+/// Mean luma of a whole frame.
+pub fn mean_luma(frame: &Frame) -> f32 {
+    let n = (frame.width * frame.height) as f32;
+    frame.rgb.chunks_exact(3).map(|c| 0.2126 * c[0] as f32 + 0.7152 * c[1] as f32 + 0.0722 * c[2] as f32).sum::<f32>() / n
+}
+
+/// The shipped scenes folder.
+pub fn scenes_dir() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes"))
+}
