@@ -3,8 +3,8 @@
 //! through that pixel's centre.
 //!
 //! Tolerances: pinhole 2 mm (depth is interpolated at the pixel centre, exact up to f32);
-//! fisheye 1 % of the distance (the remap takes the nearest texel of the cube face,
-//! whose ray differs from the fisheye pixel's by up to half a cube texel).
+//! fisheye 1 % of the distance along the ray (the remap takes the nearest texel of the
+//! cube face, whose ray differs from the fisheye pixel's by up to half a cube texel).
 
 mod common;
 use common::*;
@@ -79,6 +79,8 @@ fn face(i: usize) -> (Vec3, Vec3) {
     (direction(az, el) * d, -direction(az, el))
 }
 
+/// Checks every target the camera sees; `tolerance` maps the distance along the pixel's
+/// ray to the allowed depth error. Returns how many targets were in view.
 fn check(scene: &Scene, camera: &str, tolerance: impl Fn(f32) -> f32) -> usize {
     let mut renderer = renderer(scene);
     let frame = render_camera(&mut renderer, scene, camera);
@@ -99,7 +101,7 @@ fn check(scene: &Scene, camera: &str, tolerance: impl Fn(f32) -> f32) -> usize {
         let t = normal.dot(centre) / normal.dot(ray);
         let expected_z = -(ray * t).z;
         let got = depth[j];
-        assert!((got - expected_z).abs() <= tolerance(expected_z), "{camera}: target {i} depth {got} vs expected {expected_z}");
+        assert!((got - expected_z).abs() <= tolerance((ray * t).length()), "{camera}: target {i} depth {got} vs expected {expected_z}");
     }
     // Background pixels: the top-left corner sees nothing.
     assert_eq!(instance[0], 0);
@@ -121,7 +123,7 @@ fn fisheye_pixels_hold_the_projected_instance_and_depth() {
     let t = TempScene::new(&scene_text());
     let scene = t.load();
     // Every target, up to 80° off axis, is inside a 190° fisheye.
-    let seen = check(&scene, "fisheye", |z| 0.01 * z.abs().max(1.0));
+    let seen = check(&scene, "fisheye", |distance| 0.01 * distance);
     assert_eq!(seen, TARGETS.len());
     // Outside the image circle the fisheye writes no scene: black, no id, infinite depth.
     let mut renderer = renderer(&scene);

@@ -97,7 +97,7 @@ pub fn generate(name: &str) -> Option<RgbaImage> {
             }
             "asphalt" => {
                 let speck = if g > 0.97 { 0.18 } else { 0.0 };
-                let tone = 0.16 + 0.05 * c + 0.05 * (f - 0.5) + speck;
+                let tone = 0.30 + 0.05 * c + 0.05 * (f - 0.5) + speck;
                 [tone, tone, tone * 1.02]
             }
             "concrete" => {
