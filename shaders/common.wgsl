@@ -1,5 +1,5 @@
-// Structures shared by scene.wgsl and cull.wgsl (prepended to both by the renderer; WGSL
-// has no include). Matches `ViewGpu` and `LightingGpu` in src/render.
+// Declarations shared by every shader (the renderer prepends this file to each; WGSL has
+// no include). Matches `ViewGpu` and `LightingGpu` in src/render.
 
 // The reverse-Z near plane (metres); depth-buffer value d means camera distance NEAR / d.
 const NEAR: f32 = 0.05;
@@ -46,3 +46,18 @@ struct Lighting {
     lamps: array<Lamp, 64>,
 };
 
+// The four render targets every colour pass writes: tone-mapped colour, camera-space
+// depth (m), camera-space normal encoded as (n + 1) / 2, and ids (semantic | instance << 16).
+struct FsOut {
+    @location(0) color: vec4<f32>,
+    @location(1) depth: f32,
+    @location(2) normal: vec4<f32>,
+    @location(3) ids: u32,
+};
+
+// A triangle covering the whole target (for the remap and ceiling passes).
+@vertex
+fn vs_fullscreen(@builtin(vertex_index) i: u32) -> @builtin(position) vec4<f32> {
+    let xy = vec2<f32>(f32((i << 1u) & 2u), f32(i & 2u));
+    return vec4<f32>(xy * 2.0 - 1.0, 0.0, 1.0);
+}

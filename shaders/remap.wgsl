@@ -18,19 +18,6 @@ struct Remap {
 @group(0) @binding(5) var cube_ids: texture_2d_array<u32>;
 @group(0) @binding(6) var linear_sampler: sampler;
 
-struct FsOut {
-    @location(0) color: vec4<f32>,
-    @location(1) depth: f32,
-    @location(2) normal: vec4<f32>,
-    @location(3) ids: u32,
-};
-
-@vertex
-fn vs_fullscreen(@builtin(vertex_index) i: u32) -> @builtin(position) vec4<f32> {
-    let xy = vec2<f32>(f32((i << 1u) & 2u), f32(i & 2u));
-    return vec4<f32>(xy * 2.0 - 1.0, 0.0, 1.0);
-}
-
 @fragment
 fn fs_remap(@builtin(position) pos: vec4<f32>) -> FsOut {
     let px = vec2<u32>(pos.xy);

@@ -49,13 +49,6 @@ struct VsOut {
     @location(5) @interpolate(flat) uv_density: f32,
 };
 
-struct FsOut {
-    @location(0) color: vec4<f32>,
-    @location(1) depth: f32,
-    @location(2) normal: vec4<f32>,
-    @location(3) ids: u32,
-};
-
 @vertex
 fn vs_main(v: VsIn) -> VsOut {
     var out: VsOut;

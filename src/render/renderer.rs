@@ -13,12 +13,12 @@ use glam::{Mat4, Vec3};
 use std::sync::mpsc;
 
 /// Every WGSL source of the renderer, by file name (validated by the test suite).
-/// `scene.wgsl` and `cull.wgsl` are prefixed with `common.wgsl`, their shared structures.
+/// Each is prefixed with `common.wgsl`, the declarations they share.
 pub const SHADERS: [(&str, &str); 4] = [
     ("scene.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/scene.wgsl"))),
     ("cull.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/cull.wgsl"))),
-    ("remap.wgsl", include_str!("../../shaders/remap.wgsl")),
-    ("ceiling.wgsl", include_str!("../../shaders/ceiling.wgsl")),
+    ("remap.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/remap.wgsl"))),
+    ("ceiling.wgsl", concat!(include_str!("../../shaders/common.wgsl"), include_str!("../../shaders/ceiling.wgsl"))),
 ];
 
 /// Readback buffers in flight.
