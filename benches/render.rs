@@ -27,7 +27,7 @@ fn setup() -> (Scene, Renderer) {
 
 fn views(scene: &Scene, size: u32) -> Vec<View> {
     let cam = scene.camera("pinhole").expect("the corridor has a pinhole camera");
-    vec![View { pose: cam.pose, intrinsics: Intrinsics::pinhole_hfov(size, size, 80.0), exposure_ev100: cam.exposure_ev100 }; BATCH]
+    vec![View { intrinsics: Intrinsics::pinhole_hfov(size, size, 80.0), ..View::of(cam) }; BATCH]
 }
 
 fn run(bencher: Bencher, size: u32, outputs: Outputs, ceiling: bool) {

@@ -184,7 +184,7 @@ fn preview(args: PreviewArgs, adapter: Option<&str>) -> Result<()> {
         bail!("--out {}: the output file must end in .png", args.out.display());
     }
     ensure_parent(&args.out)?;
-    let view = View { pose: args.pose.unwrap_or(cam.pose), intrinsics: cam.intrinsics, exposure_ev100: cam.exposure_ev100 };
+    let view = View { pose: args.pose.unwrap_or(cam.pose), ..View::of(cam) };
     let mut renderer = open_renderer(&s, adapter)?;
     let outputs = if args.rgb_only { Outputs::RGB } else { Outputs::ALL };
     let frame = renderer.render(&view, outputs)?;
@@ -199,7 +199,7 @@ fn previews(scene_path: &Path, out: &Path, adapter: Option<&str>) -> Result<()> 
     let s = scene::load(scene_path)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create output folder {}", out.display()))?;
     let mut renderer = open_renderer(&s, adapter)?;
-    let views: Vec<View> = s.cameras.iter().map(|c| View { pose: c.pose, intrinsics: c.intrinsics, exposure_ev100: c.exposure_ev100 }).collect();
+    let views: Vec<View> = s.cameras.iter().map(View::of).collect();
     let started = std::time::Instant::now();
     let mut rows = Vec::new();
     renderer.render_batch(&views, Outputs::ALL, |i, frame| -> Result<()> {

@@ -19,12 +19,16 @@ hfov_deg = 60
 position = [0, 1, 3]
 "#;
 
-/// Loads `GOOD` + `extra` and returns the error text, asserting it names the scene file.
-fn error_of(extra: &str) -> String {
-    let t = TempScene::new(&format!("{GOOD}{extra}"));
-    let e = simgap::scene::load(&t.path).err().unwrap_or_else(|| panic!("accepted:\n{extra}")).to_string();
+/// Loads the scene and returns its error text, asserting it names the scene file.
+fn load_error(t: &TempScene) -> String {
+    let e = simgap::scene::load(&t.path).err().unwrap_or_else(|| panic!("accepted:\n{}", std::fs::read_to_string(&t.path).unwrap())).to_string();
     assert!(e.contains("scene.toml"), "no file name in: {e}");
     e
+}
+
+/// The error of `GOOD` + `extra`.
+fn error_of(extra: &str) -> String {
+    load_error(&TempScene::new(&format!("{GOOD}{extra}")))
 }
 
 /// Asserts `e` points at `line` (1-based, of GOOD + extra) and mentions every `words`.
@@ -65,7 +69,7 @@ fn missing_texture_names_the_texture_path() {
 fn corrupt_texture_is_reported() {
     let t = TempScene::new(&format!("{GOOD}\n[[materials]]\nname = \"carpet\"\ntexture = \"carpet.png\"\n"));
     std::fs::write(t.file("carpet.png"), b"\x89PNG\r\n\x1a\nthis is not a png").unwrap();
-    let e = simgap::scene::load(&t.path).unwrap_err().to_string();
+    let e = load_error(&t);
     assert!(e.contains("carpet.png"), "{e}");
 }
 
@@ -74,7 +78,7 @@ fn corrupt_meshes_are_reported() {
     for (name, bytes) in [("broken.obj", &b"v 1 2\nf 1 2 9\n"[..]), ("broken.glb", &b"glTF\x02\x00\x00\x00garbage"[..]), ("broken.gltf", &b"{ not json"[..])] {
         let t = TempScene::new(&format!("{GOOD}\n[[meshes]]\npath = \"{name}\"\n"));
         std::fs::write(t.file(name), bytes).unwrap();
-        let e = simgap::scene::load(&t.path).unwrap_err().to_string();
+        let e = load_error(&t);
         assert!(e.contains(name), "{name}: {e}");
     }
 }
@@ -106,8 +110,7 @@ fn non_finite_number() {
 #[test]
 fn resolution_too_large_to_allocate() {
     let text = GOOD.replace("resolution = [64, 64]", "resolution = [100000, 100000]");
-    let t = TempScene::new(&text);
-    let e = simgap::scene::load(&t.path).unwrap_err().to_string();
+    let e = load_error(&TempScene::new(&text));
     assert_names(&e, line_of("", "resolution"), &["cameras.cam.resolution", "8192"]);
 }
 

@@ -12,7 +12,7 @@ fn same_view_twice_in_one_process_is_byte_identical() {
     let scene = simgap::scene::load(&scenes_dir().join("office_corridor.toml")).unwrap();
     let mut r = renderer(&scene);
     let cam = scene.camera("pinhole").unwrap();
-    let view = View { pose: cam.pose, intrinsics: Intrinsics::pinhole_hfov(96, 96, 80.0), exposure_ev100: cam.exposure_ev100 };
+    let view = View { intrinsics: Intrinsics::pinhole_hfov(96, 96, 80.0), ..View::of(cam) };
     let other = View { pose: scene.camera("junction").unwrap().pose, ..view };
     let a = r.render(&view, Outputs::ALL).unwrap();
     // Something else in between, in a batch, must not leak into the next frame.

@@ -4,12 +4,12 @@
 use super::device::Gpu;
 use super::frame::{CameraRecord, Frame, Outputs};
 use super::gpu_scene::{GpuScene, Lighting, ShadingKey, Vertex};
-use std::collections::HashMap;
 use super::lens::{face_from_camera, RayTable};
 use super::RenderError;
-use crate::scene::{Intrinsics, Lens, Pose, Scene};
+use crate::scene::{CameraSpec, Intrinsics, Lens, Pose, Scene};
 use bytemuck::{Pod, Zeroable};
 use glam::{Mat4, Vec3};
+use std::collections::HashMap;
 use std::sync::mpsc;
 
 /// Every WGSL source of the renderer, by file name (validated by the test suite).
@@ -46,6 +46,13 @@ pub struct View {
     pub intrinsics: Intrinsics,
     /// Exposure value at ISO 100.
     pub exposure_ev100: f32,
+}
+
+impl View {
+    /// The view a scene camera takes: its pose, lens and exposure.
+    pub fn of(camera: &CameraSpec) -> Self {
+        View { pose: camera.pose, intrinsics: camera.intrinsics, exposure_ev100: camera.exposure_ev100 }
+    }
 }
 
 #[repr(C)]
@@ -230,6 +237,15 @@ fn storage(read_only: bool) -> wgpu::BindingType {
     wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only }, has_dynamic_offset: false, min_binding_size: None }
 }
 
+/// One `ViewGpu` slot of the view buffer (the slot is picked by a dynamic offset).
+fn view_binding(buffer: &wgpu::Buffer) -> wgpu::BindingResource<'_> {
+    wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer, offset: 0, size: wgpu::BufferSize::new(std::mem::size_of::<ViewGpu>() as u64) })
+}
+
+fn depth_texture() -> wgpu::BindingType {
+    wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }
+}
+
 fn tex(sample_type: wgpu::TextureSampleType) -> wgpu::BindingType {
     wgpu::BindingType::Texture { sample_type, view_dimension: wgpu::TextureViewDimension::D2Array, multisampled: false }
 }
@@ -253,10 +269,10 @@ impl Renderer {
             entries: &[
                 entry(0, vf, uniform(true)),
                 entry(1, vf, uniform(false)),
-                entry(2, fs, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only: true }, has_dynamic_offset: false, min_binding_size: None }),
+                entry(2, fs, storage(true)),
                 entry(3, fs, tex(wgpu::TextureSampleType::Float { filterable: true })),
                 entry(4, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
-                entry(5, fs, wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }),
+                entry(5, fs, depth_texture()),
                 entry(6, fs, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Comparison)),
                 entry(7, fs, storage(true)),
             ],
@@ -267,7 +283,7 @@ impl Renderer {
             entries: &[
                 entry(0, cs, uniform(true)),
                 entry(1, cs, uniform(false)),
-                entry(2, cs, wgpu::BindingType::Texture { sample_type: wgpu::TextureSampleType::Depth, view_dimension: wgpu::TextureViewDimension::D2, multisampled: false }),
+                entry(2, cs, depth_texture()),
                 entry(3, cs, storage(false)),
             ],
         });
@@ -276,7 +292,7 @@ impl Renderer {
             label: Some("remap"),
             entries: &[
                 entry(0, fs, uniform(false)),
-                entry(1, fs, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { read_only: true }, has_dynamic_offset: false, min_binding_size: None }),
+                entry(1, fs, storage(true)),
                 entry(2, fs, tex(wgpu::TextureSampleType::Float { filterable: true })),
                 entry(3, fs, tex(wgpu::TextureSampleType::Float { filterable: false })),
                 entry(4, fs, tex(wgpu::TextureSampleType::Float { filterable: false })),
@@ -358,7 +374,7 @@ impl Renderer {
             label: Some("scene"),
             layout: &scene_layout,
             entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &view_buffer, offset: 0, size: wgpu::BufferSize::new(std::mem::size_of::<ViewGpu>() as u64) }) },
+                wgpu::BindGroupEntry { binding: 0, resource: view_binding(&view_buffer) },
                 wgpu::BindGroupEntry { binding: 1, resource: lighting_buffer.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 2, resource: gpu_scene.materials.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 3, resource: wgpu::BindingResource::TextureView(&gpu_scene.texture_view) },
@@ -416,10 +432,7 @@ impl Renderer {
     pub fn set_lighting(&mut self, lighting: Lighting) {
         let (g, key) = lighting.to_gpu(self.scene.bounds);
         self.gpu.queue.write_buffer(&self.lighting_buffer, 0, bytemuck::bytes_of(&g));
-        if !self.shading.contains_key(&key) {
-            let s = Shading::new(&self.gpu.device, &self.scene_module, &self.scene_layout, key);
-            self.shading.insert(key, s);
-        }
+        self.shading.entry(key).or_insert_with(|| Shading::new(&self.gpu.device, &self.scene_module, &self.scene_layout, key));
         self.key = key;
         self.shadow_dirty = key.sun;
         self.lighting = lighting;
@@ -480,7 +493,7 @@ impl Renderer {
             label: Some("cull"),
             layout: &self.cull_layout,
             entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &self.view_buffer, offset: 0, size: wgpu::BufferSize::new(std::mem::size_of::<ViewGpu>() as u64) }) },
+                wgpu::BindGroupEntry { binding: 0, resource: view_binding(&self.view_buffer) },
                 wgpu::BindGroupEntry { binding: 1, resource: self.lighting_buffer.as_entire_binding() },
                 wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::TextureView(raster_depth) },
                 wgpu::BindGroupEntry { binding: 3, resource: self.tiles.as_entire_binding() },
@@ -529,8 +542,7 @@ impl Renderer {
             pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
             pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
             pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
-        }
-        if !self.ceiling_on {
+            drop(pass);
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("cull"), timestamp_writes: None });
             pass.set_pipeline(&self.cull);
             pass.set_bind_group(0, cull, &offsets);

@@ -44,7 +44,7 @@ pub fn renderer(scene: &Scene) -> Renderer {
 /// Renders every output of `camera` (by name).
 pub fn render_camera(renderer: &mut Renderer, scene: &Scene, camera: &str) -> Frame {
     let cam = scene.camera(camera).unwrap_or_else(|| panic!("no camera {camera}"));
-    renderer.render(&View { pose: cam.pose, intrinsics: cam.intrinsics, exposure_ev100: cam.exposure_ev100 }, Outputs::ALL).expect("render")
+    renderer.render(&View::of(cam), Outputs::ALL).expect("render")
 }
 
 /// The pixel (column, row) that world point `p` projects to, if inside the image.
