@@ -76,6 +76,18 @@ pub struct PreviewArgs {
     /// Only write the RGB image and the camera JSON.
     #[arg(long)]
     pub rgb_only: bool,
+    /// Anti-alias the RGB image with this many samples per pixel (1 or 4); labels stay exact.
+    #[arg(long, default_value_t = 1, value_parser = parse_msaa)]
+    pub msaa: u32,
+}
+
+/// Parses an MSAA sample count: 1 (off) or 4.
+pub fn parse_msaa(s: &str) -> Result<u32, String> {
+    match s.trim() {
+        "1" => Ok(1),
+        "4" => Ok(4),
+        _ => Err(format!("`{s}`: MSAA takes 1 (off) or 4 samples per pixel")),
+    }
 }
 
 /// Parses `x,y,z,yaw,pitch,roll`.
@@ -186,6 +198,7 @@ fn preview(args: PreviewArgs, adapter: Option<&str>) -> Result<()> {
     ensure_parent(&args.out)?;
     let view = View { pose: args.pose.unwrap_or(cam.pose), ..View::of(cam) };
     let mut renderer = open_renderer(&s, adapter)?;
+    renderer.set_msaa(args.msaa)?;
     let outputs = if args.rgb_only { Outputs::RGB } else { Outputs::ALL };
     let frame = renderer.render(&view, outputs)?;
     let written = frame.write_all(&args.out.with_extension("")).with_context(|| format!("writing {}", args.out.display()))?;

@@ -6,6 +6,7 @@
 //! lavapipe ("llvmpipe") CPU driver otherwise.
 
 use super::RenderError;
+use std::sync::{Arc, Mutex};
 
 /// An opened GPU: the device, its queue, and what the adapter is.
 pub struct Gpu {
@@ -15,6 +16,21 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     /// Name, driver and type of the adapter in use.
     pub info: wgpu::AdapterInfo,
+    /// The first validation or out-of-memory error the device reported since the last
+    /// [`Gpu::take_error`] (wgpu's default handler would panic instead).
+    errors: Arc<Mutex<Option<String>>>,
+}
+
+impl Gpu {
+    /// Takes the first error the device reported since the last call, as a
+    /// [`RenderError::Gpu`]; `Ok` when there was none. The renderer calls it after each
+    /// frame, so a bad command surfaces as an error of that frame instead of a panic.
+    pub fn take_error(&self) -> Result<(), RenderError> {
+        match self.errors.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            Some(message) => Err(RenderError::Gpu(message)),
+            None => Ok(()),
+        }
+    }
 }
 
 fn instance() -> wgpu::Instance {
@@ -61,5 +77,10 @@ pub fn open(selector: Option<&str>) -> Result<Gpu, RenderError> {
         trace: wgpu::Trace::Off,
     }))
     .map_err(|e| RenderError::Device(e.to_string()))?;
-    Ok(Gpu { device, queue, info })
+    let errors = Arc::new(Mutex::new(None));
+    let sink = Arc::clone(&errors);
+    device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+        sink.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert_with(|| e.to_string());
+    }));
+    Ok(Gpu { device, queue, info, errors })
 }

@@ -29,6 +29,9 @@ pub enum RenderError {
     /// A view asks for more than the device allows.
     #[error("{0}")]
     Limits(String),
+    /// The device reported a validation or out-of-memory error.
+    #[error("the GPU device reported an error: {0}")]
+    Gpu(String),
     /// Mapping a readback buffer failed.
     #[error("reading the frame back from the GPU failed: {0}")]
     Readback(String),

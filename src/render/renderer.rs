@@ -97,11 +97,16 @@ fn projection(r: &Raster) -> Mat4 {
 }
 
 fn texture(device: &wgpu::Device, label: &str, w: u32, h: u32, layers: u32, format: wgpu::TextureFormat, usage: wgpu::TextureUsages) -> wgpu::Texture {
+    multisampled(device, label, w, h, layers, 1, format, usage)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn multisampled(device: &wgpu::Device, label: &str, w: u32, h: u32, layers: u32, samples: u32, format: wgpu::TextureFormat, usage: wgpu::TextureUsages) -> wgpu::Texture {
     device.create_texture(&wgpu::TextureDescriptor {
         label: Some(label),
         size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: layers },
         mip_level_count: 1,
-        sample_count: 1,
+        sample_count: samples,
         dimension: wgpu::TextureDimension::D2,
         format,
         usage,
@@ -118,14 +123,34 @@ struct TargetSet {
     textures: [wgpu::Texture; 4],
     views: Vec<[wgpu::TextureView; 4]>,
     depth: wgpu::TextureView,
+    msaa: Option<Msaa>,
+}
+
+/// Multisampled colour and depth buffers of one raster size. The colour pass draws into
+/// them and resolves into the single-sampled colour target; the label targets (depth,
+/// normals, ids) come from the single-sampled pass, so they are never blended.
+struct Msaa {
+    color: wgpu::TextureView,
+    depth: wgpu::TextureView,
+    /// For layered targets (cube faces): a 2D texture to resolve into, then copied into the
+    /// layer. Resolving straight into a layer view of an array texture left the layer
+    /// unchanged on lavapipe (measured: byte-identical images with and without MSAA).
+    staging: Option<wgpu::Texture>,
 }
 
 impl TargetSet {
-    fn new(device: &wgpu::Device, w: u32, h: u32, layers: u32, usage: wgpu::TextureUsages) -> Self {
-        let textures = TARGET_FORMATS.map(|f| texture(device, "target", w, h, layers, f, usage | wgpu::TextureUsages::RENDER_ATTACHMENT));
+    fn new(device: &wgpu::Device, w: u32, h: u32, layers: u32, samples: u32, usage: wgpu::TextureUsages) -> Self {
+        let staged = samples > 1 && layers > 1;
+        let copy_dst = if staged { wgpu::TextureUsages::COPY_DST } else { wgpu::TextureUsages::empty() };
+        let textures = TARGET_FORMATS.map(|f| texture(device, "target", w, h, layers, f, usage | copy_dst | wgpu::TextureUsages::RENDER_ATTACHMENT));
         let views = (0..layers).map(|l| [0, 1, 2, 3].map(|i| layer_view(&textures[i], l))).collect();
         let depth = texture(device, "depth", w, h, 1, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING).create_view(&Default::default());
-        TargetSet { textures, views, depth }
+        let msaa = (samples > 1).then(|| Msaa {
+            color: multisampled(device, "msaa colour", w, h, 1, samples, COLOR, wgpu::TextureUsages::RENDER_ATTACHMENT).create_view(&Default::default()),
+            depth: multisampled(device, "msaa depth", w, h, 1, samples, DEPTH, wgpu::TextureUsages::RENDER_ATTACHMENT).create_view(&Default::default()),
+            staging: staged.then(|| texture(device, "msaa staging", w, h, 1, COLOR, wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC)),
+        });
+        TargetSet { textures, views, depth, msaa }
     }
 }
 
@@ -140,6 +165,7 @@ struct Cube {
 /// Everything sized by one camera model.
 struct Targets {
     key: Intrinsics,
+    samples: u32,
     out: TargetSet,
     cube: Option<Cube>,
     /// (offset, bytes per row) of each output in the readback buffer; `None` when not read.
@@ -166,18 +192,27 @@ struct Slot {
     pending: Option<Pending>,
 }
 
-/// The shading pipelines of one lighting configuration: opaque geometry with an ordinary
-/// depth test, then blended geometry (glass) over it. (Shading only where the pre-pass
-/// depth is `Equal` would save overdraw, but lavapipe's depth-only pipeline rasterises
-/// shared triangle edges slightly differently, which leaves cracks.)
+/// The shading pipelines of one lighting configuration and sample count: opaque geometry
+/// with an ordinary depth test, then blended geometry (glass) over it. (Shading only where
+/// the pre-pass depth is `Equal` would save overdraw, but lavapipe's depth-only pipeline
+/// rasterises shared triangle edges slightly differently, which leaves cracks.) The
+/// multisampled variant writes colour only.
 struct Shading {
     opaque: wgpu::RenderPipeline,
     blended: wgpu::RenderPipeline,
 }
 
 impl Shading {
-    fn new(device: &wgpu::Device, module: &wgpu::ShaderModule, layout: &wgpu::PipelineLayout, key: ShadingKey) -> Self {
+    fn new(device: &wgpu::Device, module: &wgpu::ShaderModule, layout: &wgpu::PipelineLayout, key: ShadingKey, samples: u32) -> Self {
         let constants = key.constants();
+        let multisample = wgpu::MultisampleState { count: samples, ..Default::default() };
+        let targets = |blend| {
+            let mut t = targets(blend);
+            if samples > 1 {
+                t[1..].fill(None);
+            }
+            t
+        };
         let pipeline = |label: &str, blend: Option<wgpu::BlendState>, depth_write: bool| {
             device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                 label: Some(label),
@@ -185,7 +220,7 @@ impl Shading {
                 vertex: wgpu::VertexState { module, entry_point: Some("vs_main"), compilation_options: Default::default(), buffers: &[Some(Vertex::LAYOUT)] },
                 primitive: wgpu::PrimitiveState { cull_mode: Some(wgpu::Face::Back), ..Default::default() },
                 depth_stencil: Some(wgpu::DepthStencilState { format: DEPTH, depth_write_enabled: Some(depth_write), depth_compare: Some(wgpu::CompareFunction::Greater), stencil: Default::default(), bias: Default::default() }),
-                multisample: Default::default(),
+                multisample,
                 fragment: Some(wgpu::FragmentState { module, entry_point: Some("fs_main"), compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() }, targets: &targets(blend) }),
                 multiview_mask: None,
                 cache: None,
@@ -202,8 +237,10 @@ pub struct Renderer {
     scene_module: wgpu::ShaderModule,
     scene_layout: wgpu::PipelineLayout,
     prepass: wgpu::RenderPipeline,
-    shading: HashMap<ShadingKey, Shading>,
+    /// Shading pipelines by lighting configuration and sample count.
+    shading: HashMap<(ShadingKey, u32), Shading>,
     key: ShadingKey,
+    samples: u32,
     ceiling: wgpu::RenderPipeline,
     ceiling_on: bool,
     cull: wgpu::ComputePipeline,
@@ -392,6 +429,7 @@ impl Renderer {
             prepass,
             shading: HashMap::new(),
             key: ShadingKey { sun: false, spots: false },
+            samples: 1,
             ceiling,
             ceiling_on: false,
             cull,
@@ -414,6 +452,7 @@ impl Renderer {
             gpu,
         };
         renderer.set_lighting(Lighting::of(scene));
+        renderer.gpu.take_error()?;
         Ok(renderer)
     }
 
@@ -432,10 +471,29 @@ impl Renderer {
     pub fn set_lighting(&mut self, lighting: Lighting) {
         let (g, key) = lighting.to_gpu(self.scene.bounds);
         self.gpu.queue.write_buffer(&self.lighting_buffer, 0, bytemuck::bytes_of(&g));
-        self.shading.entry(key).or_insert_with(|| Shading::new(&self.gpu.device, &self.scene_module, &self.scene_layout, key));
         self.key = key;
+        self.ensure_shading();
         self.shadow_dirty = key.sun;
         self.lighting = lighting;
+    }
+
+    /// Multisample anti-aliasing of the colour image: `samples` is 1 (off, the default) or
+    /// 4. Depth, normals and ids always come from one sample per pixel, so labels stay
+    /// exact (no blended ids at object edges); colour costs one more geometry pass.
+    pub fn set_msaa(&mut self, samples: u32) -> Result<(), RenderError> {
+        if samples != 1 && samples != 4 {
+            return Err(RenderError::Limits(format!("MSAA takes 1 or 4 samples per pixel, not {samples}")));
+        }
+        self.samples = samples;
+        self.ensure_shading();
+        Ok(())
+    }
+
+    fn ensure_shading(&mut self) {
+        for samples in [1, self.samples] {
+            let (device, module, layout, key) = (&self.gpu.device, &self.scene_module, &self.scene_layout, self.key);
+            self.shading.entry((key, samples)).or_insert_with(|| Shading::new(device, module, layout, key, samples));
+        }
     }
 
     /// Benchmark ceiling: while on, every view is drawn as one full-screen triangle with a
@@ -446,7 +504,7 @@ impl Renderer {
     }
 
     fn ensure_targets(&mut self, k: &Intrinsics, outputs: Outputs) -> Result<(), RenderError> {
-        if self.targets.as_ref().is_some_and(|t| t.key == *k && t.outputs == outputs) {
+        if self.targets.as_ref().is_some_and(|t| t.key == *k && t.outputs == outputs && t.samples == self.samples) {
             return Ok(());
         }
         let limit = self.gpu.device.limits().max_texture_dimension_2d;
@@ -454,11 +512,12 @@ impl Renderer {
             return Err(RenderError::Limits(format!("{}x{} exceeds this adapter's {limit}-pixel texture limit", k.width, k.height)));
         }
         let device = &self.gpu.device;
-        let out = TargetSet::new(device, k.width, k.height, 1, wgpu::TextureUsages::COPY_SRC);
-        let cube = k.needs_remap().then(|| {
+        let needs_remap = k.needs_remap();
+        let out = TargetSet::new(device, k.width, k.height, 1, if needs_remap { 1 } else { self.samples }, wgpu::TextureUsages::COPY_SRC);
+        let cube = needs_remap.then(|| {
             let table = RayTable::new(k);
             let n = table.face_size.min(limit).min(MAX_SIDE);
-            let targets = TargetSet::new(device, n, n, 6, wgpu::TextureUsages::TEXTURE_BINDING);
+            let targets = TargetSet::new(device, n, n, 6, self.samples, wgpu::TextureUsages::TEXTURE_BINDING);
             let rays = wgpu::util::DeviceExt::create_buffer_init(device, &wgpu::util::BufferInitDescriptor { label: Some("rays"), contents: bytemuck::cast_slice(&table.rays), usage: wgpu::BufferUsages::STORAGE });
             let remap = RemapGpu { face_from_cam: std::array::from_fn(|f| face_from_camera(f).to_cols_array_2d()), size: [k.width, k.height, n, 0] };
             let remap_buf = wgpu::util::DeviceExt::create_buffer_init(device, &wgpu::util::BufferInitDescriptor { label: Some("remap"), contents: bytemuck::bytes_of(&remap), usage: wgpu::BufferUsages::UNIFORM });
@@ -499,7 +558,7 @@ impl Renderer {
                 wgpu::BindGroupEntry { binding: 3, resource: self.tiles.as_entire_binding() },
             ],
         });
-        self.targets = Some(Targets { key: *k, out, cube, layout, outputs, readback_size: offset, cull });
+        self.targets = Some(Targets { key: *k, samples: self.samples, out, cube, layout, outputs, readback_size: offset, cull });
         Ok(())
     }
 
@@ -524,9 +583,11 @@ impl Renderer {
         wgpu::Color { r: bg.x as f64, g: bg.y as f64, b: bg.z as f64, a: 1.0 }
     }
 
-    /// Draws one raster view (`size` pixels) in three steps: a depth pre-pass, tiled light
-    /// culling from that depth, then shading.
-    fn scene_pass(&self, encoder: &mut wgpu::CommandEncoder, views: &[wgpu::TextureView; 4], depth: &wgpu::TextureView, cull: &wgpu::BindGroup, size: (u32, u32), slot: u32) {
+    /// Draws layer `layer` of `set` (`size` pixels) in three steps: a depth pre-pass, tiled
+    /// light culling from that depth, then shading; with MSAA, a fourth pass shades colour
+    /// again at several samples per pixel and resolves it over the first.
+    fn scene_pass(&self, encoder: &mut wgpu::CommandEncoder, set: &TargetSet, layer: usize, cull: &wgpu::BindGroup, size: (u32, u32), slot: u32) {
+        let (views, depth) = (&set.views[layer], &set.depth);
         let offsets = [slot * SLOT as u32];
         if !self.ceiling_on {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -567,8 +628,31 @@ impl Renderer {
             pass.draw(0..3, 0..1);
             return;
         }
-        let shading = &self.shading[&self.key];
-        pass.set_bind_group(0, &self.bind_group, &offsets);
+        self.draw_shaded(&mut pass, &self.shading[&(self.key, 1)], &offsets);
+        drop(pass);
+        let Some(msaa) = &set.msaa else { return };
+        let staging = msaa.staging.as_ref().map(|t| t.create_view(&Default::default()));
+        let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("scene msaa"),
+            color_attachments: &[Some(wgpu::RenderPassColorAttachment { view: &msaa.color, depth_slice: None, resolve_target: Some(staging.as_ref().unwrap_or(&views[0])), ops: wgpu::Operations { load: wgpu::LoadOp::Clear(clears[0]), store: wgpu::StoreOp::Discard } }), None, None, None],
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment { view: &msaa.depth, depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(0.0), store: wgpu::StoreOp::Discard }), stencil_ops: None }),
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        self.draw_shaded(&mut pass, &self.shading[&(self.key, self.samples)], &offsets);
+        drop(pass);
+        if let Some(staging) = &msaa.staging {
+            encoder.copy_texture_to_texture(
+                staging.as_image_copy(),
+                wgpu::TexelCopyTextureInfo { texture: &set.textures[0], mip_level: 0, origin: wgpu::Origin3d { x: 0, y: 0, z: layer as u32 }, aspect: wgpu::TextureAspect::All },
+                wgpu::Extent3d { width: size.0, height: size.1, depth_or_array_layers: 1 },
+            );
+        }
+    }
+
+    fn draw_shaded(&self, pass: &mut wgpu::RenderPass<'_>, shading: &Shading, offsets: &[u32]) {
+        pass.set_bind_group(0, &self.bind_group, offsets);
         pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
         pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
         pass.set_pipeline(&shading.opaque);
@@ -654,10 +738,10 @@ impl Renderer {
             self.shadow_pass(&mut encoder);
         }
         match &t.cube {
-            None => self.scene_pass(&mut encoder, &t.out.views[0], &t.out.depth, &t.cull, (k.width, k.height), 0),
+            None => self.scene_pass(&mut encoder, &t.out, 0, &t.cull, (k.width, k.height), 0),
             Some(cube) => {
                 for f in (0..6).filter(|f| cube.faces_used[*f]) {
-                    self.scene_pass(&mut encoder, &cube.targets.views[f], &cube.targets.depth, &t.cull, (cube.face_size, cube.face_size), 1 + f as u32);
+                    self.scene_pass(&mut encoder, &cube.targets, f, &t.cull, (cube.face_size, cube.face_size), 1 + f as u32);
                 }
                 let attachments: Vec<Option<wgpu::RenderPassColorAttachment>> = t.out.views[0]
                     .iter()
@@ -733,6 +817,7 @@ impl Renderer {
             }
         };
         buffer.unmap();
+        self.gpu.take_error()?;
         Ok((p.index, frame))
     }
 }
