@@ -11,6 +11,8 @@ struct Material {
     emissive: vec4<f32>,
     // x: roughness; y: metallic; zw: UV scale.
     params: vec4<f32>,
+    // xy: UV offset (repeats), added after scaling.
+    uv_offset: vec4<f32>,
 };
 
 // Pipeline constants: lavapipe executes both sides of a branch under a mask, so the
@@ -124,7 +126,7 @@ fn fs_main(in: VsOut, @builtin(front_facing) front: bool) -> FsOut {
     // texels per pixel = texels per UV × UV per metre × metres per pixel / cos(view angle).
     let uv_scale = m.params.zw;
     let footprint = f32(textureDimensions(textures).x) * max(abs(uv_scale.x), abs(uv_scale.y)) * in.uv_density * dist / (view.raster_k.x * max(abs(dot(n, v)), 0.05));
-    let texel = textureSampleLevel(textures, tex_sampler, in.uv * uv_scale, max(layer, 0), log2(max(footprint, 1e-6)));
+    let texel = textureSampleLevel(textures, tex_sampler, in.uv * uv_scale + m.uv_offset.xy, max(layer, 0), log2(max(footprint, 1e-6)));
     if (layer >= 0) {
         base = base * texel;
     }

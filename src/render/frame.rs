@@ -81,39 +81,39 @@ impl Frame {
         [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
     }
 
-    /// Writes every output it holds as `<stem>.png`, `<stem>.depth.exr`,
-    /// `<stem>.normals.png`, `<stem>.semantic.png`, `<stem>.instance.png` and
-    /// `<stem>.camera.json`; returns the paths written.
-    pub fn write_all(&self, stem: &Path) -> std::io::Result<Vec<PathBuf>> {
-        let with = |suffix: &str| PathBuf::from(format!("{}{suffix}", stem.display()));
-        let mut written = Vec::new();
-        let rgb = with(".png");
-        write_png(&rgb, self.width, self.height, image::ColorType::Rgb8, &self.rgb)?;
-        written.push(rgb);
+    /// Encodes every output this frame holds, as (file suffix, bytes): `png` (RGB),
+    /// `depth.exr`, `normals.png`, `semantic.png`, `instance.png` and `camera.json`.
+    /// Encoding is deterministic: the same frame always gives the same bytes.
+    pub fn encode(&self) -> std::io::Result<Vec<(&'static str, Vec<u8>)>> {
+        let mut out = vec![("png", encode_png(self.width, self.height, image::ColorType::Rgb8, &self.rgb)?)];
         if let Some(depth) = &self.depth {
-            let p = with(".depth.exr");
-            write_depth_exr(&p, self.width, self.height, depth)?;
-            written.push(p);
+            out.push(("depth.exr", encode_depth_exr(self.width, self.height, depth)?));
         }
         if let Some(n) = &self.normals {
-            let p = with(".normals.png");
-            write_png(&p, self.width, self.height, image::ColorType::Rgb8, n)?;
-            written.push(p);
+            out.push(("normals.png", encode_png(self.width, self.height, image::ColorType::Rgb8, n)?));
         }
-        for (suffix, ids) in [(".semantic.png", &self.semantic), (".instance.png", &self.instance)] {
+        for (suffix, ids) in [("semantic.png", &self.semantic), ("instance.png", &self.instance)] {
             if let Some(ids) = ids {
-                let p = with(suffix);
-                write_png(&p, self.width, self.height, image::ColorType::L16, bytemuck::cast_slice(ids))?;
-                written.push(p);
+                out.push((suffix, encode_png(self.width, self.height, image::ColorType::L16, bytemuck::cast_slice(ids))?));
             }
         }
-        let p = with(".camera.json");
-        let json = serde_json::to_vec_pretty(&self.camera).map_err(std::io::Error::other)?;
-        write_atomic(&p, |f| f.write_all(&json))?;
-        written.push(p);
+        out.push(("camera.json", serde_json::to_vec_pretty(&self.camera).map_err(std::io::Error::other)?));
+        Ok(out)
+    }
+
+    /// Writes every output beside `stem` (`stem.png`, `stem.depth.exr`, ...), each
+    /// atomically, and returns the paths written.
+    pub fn write_all(&self, stem: &Path) -> std::io::Result<Vec<PathBuf>> {
+        let mut written = Vec::new();
+        for (suffix, bytes) in self.encode()? {
+            let path = PathBuf::from(format!("{}.{suffix}", stem.display()));
+            write_atomic(&path, |f| f.write_all(&bytes))?;
+            written.push(path);
+        }
         Ok(written)
     }
 }
+
 
 /// Writes a file through `write` to a temporary sibling, syncs it and renames it into place.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>) -> std::io::Result<()> {
@@ -133,25 +133,26 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&mut std::fs::File) -> std::
     }
 }
 
-/// Encodes and atomically writes a PNG. 16-bit samples are given in native byte order.
-pub fn write_png(path: &Path, width: u32, height: u32, color: image::ColorType, data: &[u8]) -> std::io::Result<()> {
+/// Encodes 8-bit RGB or 16-bit grey pixels as PNG (fast compression, adaptive filter).
+pub fn encode_png(width: u32, height: u32, color: image::ColorType, data: &[u8]) -> std::io::Result<Vec<u8>> {
     use image::ImageEncoder;
-    write_atomic(path, |f| {
-        let buf = std::io::BufWriter::new(f);
-        let encoder = image::codecs::png::PngEncoder::new_with_quality(buf, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::Adaptive);
-        encoder.write_image(data, width, height, color.into()).map_err(std::io::Error::other)
-    })
+    let mut buf = Vec::new();
+    let encoder = image::codecs::png::PngEncoder::new_with_quality(&mut buf, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::Adaptive);
+    encoder.write_image(data, width, height, color.into()).map_err(std::io::Error::other)?;
+    Ok(buf)
 }
 
-/// Atomically writes a single-channel (`Z`) 32-bit float EXR.
-pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> std::io::Result<()> {
+/// Encodes a depth map as a single-channel (`Z`) 32-bit float OpenEXR.
+pub fn encode_depth_exr(width: u32, height: u32, depth: &[f32]) -> std::io::Result<Vec<u8>> {
     use exr::prelude::*;
     let channel = AnyChannel::new("Z", FlatSamples::F32(depth.to_vec()));
     let layer = Layer::new((width as usize, height as usize), LayerAttributes::named("depth"), Encoding::FAST_LOSSLESS, AnyChannels::sort(vec![channel].into()));
     let image = Image::from_layer(layer);
+    let mut buf = std::io::Cursor::new(Vec::new());
     // Non-parallel: parallel compression writes chunks in completion order, so the same
     // depth map would give different bytes from run to run.
-    write_atomic(path, |f| image.write().non_parallel().to_buffered(std::io::BufWriter::new(f)).map_err(std::io::Error::other))
+    image.write().non_parallel().to_buffered(&mut buf).map_err(std::io::Error::other)?;
+    Ok(buf.into_inner())
 }
 
 /// Reads a depth EXR written by [`write_depth_exr`]: (width, height, values).

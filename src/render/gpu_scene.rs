@@ -3,7 +3,7 @@
 //! lighting uniform.
 
 use crate::scene::color::{linear_to_srgb, srgb_to_linear};
-use crate::scene::{Ambient, Fog, Light, Scene};
+use crate::scene::{Ambient, Element, Fog, Light, Material, Scene};
 use bytemuck::{Pod, Zeroable};
 use glam::{Mat4, Vec3};
 use image::RgbaImage;
@@ -43,6 +43,7 @@ struct MaterialGpu {
     base_color: [f32; 4],
     emissive: [f32; 4],
     params: [f32; 4],
+    uv_offset: [f32; 4],
 }
 
 #[repr(C)]
@@ -161,32 +162,74 @@ fn sun_matrix(direction: Vec3, (lo, hi): (Vec3, Vec3)) -> Mat4 {
     Mat4::orthographic_rh(-radius, radius, -radius, radius, 0.0, radius * 4.0) * view
 }
 
-/// Geometry and materials resident on the GPU.
-pub struct GpuScene {
-    /// Merged vertices of every element.
+/// A vertex and index buffer pair: opaque triangles occupy indices `0..opaque`, blended
+/// ones `opaque..total`.
+pub struct Geometry {
+    /// Vertices.
     pub vertices: wgpu::Buffer,
-    /// Merged indices; opaque triangles occupy `0..opaque`, blended ones `opaque..total`.
+    /// Indices.
     pub indices: wgpu::Buffer,
     /// Number of opaque indices.
     pub opaque: u32,
     /// Number of indices in all.
     pub total: u32,
+}
+
+impl Geometry {
+    /// Builds the merged buffers of `elements` (materials decide which are blended).
+    pub fn new(device: &wgpu::Device, elements: &[Element], materials: &[Material]) -> Self {
+        let (mut vertices, mut opaque_idx, mut blend_idx) = (Vec::<Vertex>::new(), Vec::<u32>::new(), Vec::<u32>::new());
+        for e in elements {
+            let ids = u32::from(e.class.id()) | (u32::from(e.instance) << 16);
+            for (material, mesh) in &e.surfaces {
+                let base = vertices.len() as u32;
+                let uv_density = uv_density(mesh);
+                for i in 0..mesh.positions.len() {
+                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids, uv_density });
+                }
+                let blended = materials.get(*material).is_some_and(|m| m.opacity < 1.0);
+                let target = if blended { &mut blend_idx } else { &mut opaque_idx };
+                target.extend(mesh.indices.iter().map(|i| i + base));
+            }
+        }
+        if vertices.is_empty() {
+            vertices.push(Vertex::zeroed());
+        }
+        let opaque = opaque_idx.len() as u32;
+        opaque_idx.extend(blend_idx);
+        let total = opaque_idx.len() as u32;
+        if opaque_idx.is_empty() {
+            opaque_idx.extend([0, 0, 0]);
+        }
+        let init = |label: &str, contents: &[u8], usage| device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage });
+        Geometry { vertices: init("vertices", bytemuck::cast_slice(&vertices), wgpu::BufferUsages::VERTEX), indices: init("indices", bytemuck::cast_slice(&opaque_idx), wgpu::BufferUsages::INDEX), opaque, total }
+    }
+}
+
+/// Geometry and materials resident on the GPU.
+pub struct GpuScene {
+    /// The scene's own geometry.
+    pub geometry: Geometry,
     /// The material table.
     pub materials: wgpu::Buffer,
+    /// Number of materials in the table.
+    pub material_count: usize,
+    /// Number of texture layers.
+    pub texture_count: usize,
     /// The texture array (at least one white layer).
     pub texture_view: wgpu::TextureView,
     /// World bounds of the geometry.
     pub bounds: (Vec3, Vec3),
 }
 
-fn material_table(scene: &Scene) -> Vec<MaterialGpu> {
-    let mut table: Vec<MaterialGpu> = scene
-        .materials
+fn material_table(materials: &[Material]) -> Vec<MaterialGpu> {
+    let mut table: Vec<MaterialGpu> = materials
         .iter()
         .map(|m| MaterialGpu {
             base_color: m.base_color.extend(m.opacity).to_array(),
             emissive: m.emissive.extend(m.texture.map(|t| t as f32).unwrap_or(-1.0)).to_array(),
             params: [m.roughness, m.metallic, m.uv_scale.x, m.uv_scale.y],
+            uv_offset: [m.uv_offset.x, m.uv_offset.y, 0.0, 0.0],
         })
         .collect();
     if table.is_empty() {
@@ -231,33 +274,9 @@ fn downsample(img: &RgbaImage) -> RgbaImage {
 impl GpuScene {
     /// Uploads `scene`.
     pub fn new(device: &wgpu::Device, queue: &wgpu::Queue, scene: &Scene) -> Self {
-        let (mut vertices, mut opaque_idx, mut blend_idx) = (Vec::<Vertex>::new(), Vec::<u32>::new(), Vec::<u32>::new());
-        for e in &scene.elements {
-            let ids = u32::from(e.class.id()) | (u32::from(e.instance) << 16);
-            for (material, mesh) in &e.surfaces {
-                let base = vertices.len() as u32;
-                let uv_density = uv_density(mesh);
-                for i in 0..mesh.positions.len() {
-                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids, uv_density });
-                }
-                let blended = scene.materials.get(*material).is_some_and(|m| m.opacity < 1.0);
-                let target = if blended { &mut blend_idx } else { &mut opaque_idx };
-                target.extend(mesh.indices.iter().map(|i| i + base));
-            }
-        }
-        if vertices.is_empty() {
-            vertices.push(Vertex::zeroed());
-        }
-        let opaque = opaque_idx.len() as u32;
-        opaque_idx.extend(blend_idx);
-        let total = opaque_idx.len() as u32;
-        if opaque_idx.is_empty() {
-            opaque_idx.extend([0, 0, 0]);
-        }
-        let init = |label: &str, contents: &[u8], usage| device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents, usage });
-        let vertex_buf = init("vertices", bytemuck::cast_slice(&vertices), wgpu::BufferUsages::VERTEX);
-        let index_buf = init("indices", bytemuck::cast_slice(&opaque_idx), wgpu::BufferUsages::INDEX);
-        let materials = init("materials", bytemuck::cast_slice(&material_table(scene)), wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST);
+        let geometry = Geometry::new(device, &scene.elements, &scene.materials);
+        let table = material_table(&scene.materials);
+        let materials = device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("materials"), contents: bytemuck::cast_slice(&table), usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST });
         let layers = scene.textures.len().max(1) as u32;
         let mips = TEXTURE_SIZE.ilog2() + 1;
         let texture = device.create_texture(&wgpu::TextureDescriptor {
@@ -287,6 +306,19 @@ impl GpuScene {
         }
         let texture_view = texture.create_view(&wgpu::TextureViewDescriptor { dimension: Some(wgpu::TextureViewDimension::D2Array), ..Default::default() });
         let bounds = scene.bounds().unwrap_or((Vec3::splat(-1.0), Vec3::splat(1.0)));
-        GpuScene { vertices: vertex_buf, indices: index_buf, opaque, total, materials, texture_view, bounds }
+        GpuScene { geometry, materials, material_count: scene.materials.len(), texture_count: scene.textures.len(), texture_view, bounds }
+    }
+
+    /// Rewrites the material table (same number of materials as the scene's; texture
+    /// indices must name existing layers). Used by material randomisation.
+    pub fn write_materials(&self, queue: &wgpu::Queue, materials: &[Material]) -> Result<(), String> {
+        if materials.len() != self.material_count {
+            return Err(format!("{} materials given, the scene has {}", materials.len(), self.material_count));
+        }
+        if let Some(m) = materials.iter().find(|m| m.texture.is_some_and(|t| t >= self.texture_count)) {
+            return Err(format!("material `{}` names texture {} of {}", m.name, m.texture.unwrap_or(0), self.texture_count));
+        }
+        queue.write_buffer(&self.materials, 0, bytemuck::cast_slice(&material_table(materials)));
+        Ok(())
     }
 }

@@ -3,10 +3,10 @@
 
 use super::device::Gpu;
 use super::frame::{CameraRecord, Frame, Outputs};
-use super::gpu_scene::{GpuScene, Lighting, ShadingKey, Vertex};
+use super::gpu_scene::{Geometry, GpuScene, Lighting, ShadingKey, Vertex};
 use super::lens::{face_from_camera, RayTable};
 use super::RenderError;
-use crate::scene::{CameraSpec, Intrinsics, Lens, Pose, Scene};
+use crate::scene::{CameraSpec, Element, Intrinsics, Lens, Material, Pose, Scene};
 use bytemuck::{Pod, Zeroable};
 use glam::{Mat4, Vec3};
 use std::collections::HashMap;
@@ -234,6 +234,10 @@ impl Shading {
 pub struct Renderer {
     gpu: Gpu,
     scene: GpuScene,
+    /// Elements added for the next frames only (distractors), drawn after the scene's.
+    extra: Option<Geometry>,
+    /// The scene's materials, used to build the extra elements' geometry.
+    materials: Vec<Material>,
     scene_module: wgpu::ShaderModule,
     scene_layout: wgpu::PipelineLayout,
     prepass: wgpu::RenderPipeline,
@@ -424,6 +428,8 @@ impl Renderer {
         let shadow_bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("shadow"), layout: &shadow_layout, entries: &[wgpu::BindGroupEntry { binding: 1, resource: lighting_buffer.as_entire_binding() }] });
         let mut renderer = Renderer {
             scene: gpu_scene,
+            extra: None,
+            materials: scene.materials.clone(),
             scene_module,
             scene_layout: scene_pl,
             prepass,
@@ -475,6 +481,28 @@ impl Renderer {
         self.ensure_shading();
         self.shadow_dirty = key.sun;
         self.lighting = lighting;
+    }
+
+    /// Replaces the material table for the following frames (material randomisation):
+    /// `materials` must be as many as the scene's, in the same order, and name only the
+    /// scene's textures.
+    pub fn set_materials(&mut self, materials: &[Material]) -> Result<(), RenderError> {
+        self.scene.write_materials(&self.gpu.queue, materials).map_err(RenderError::Limits)?;
+        self.materials = materials.to_vec();
+        Ok(())
+    }
+
+    /// Adds `elements` (using the scene's materials) to the following frames, replacing
+    /// any added before; an empty slice removes them. They cast sun shadows, so the
+    /// shadow map is redrawn.
+    pub fn set_extra_elements(&mut self, elements: &[Element]) -> Result<(), RenderError> {
+        if let Some(bad) = elements.iter().flat_map(|e| &e.surfaces).find(|(m, _)| *m >= self.materials.len()) {
+            return Err(RenderError::Limits(format!("an extra element uses material {} of {}", bad.0, self.materials.len())));
+        }
+        let had = self.extra.is_some();
+        self.extra = (!elements.is_empty()).then(|| Geometry::new(&self.gpu.device, elements, &self.materials));
+        self.shadow_dirty |= self.key.sun && (had || self.extra.is_some());
+        Ok(())
     }
 
     /// Multisample anti-aliasing of the colour image: `samples` is 1 (off, the default) or
@@ -600,9 +628,7 @@ impl Renderer {
             });
             pass.set_pipeline(&self.prepass);
             pass.set_bind_group(0, &self.bind_group, &offsets);
-            pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
-            pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
-            pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
+            self.draw(&mut pass, |g| 0..g.opaque);
             drop(pass);
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("cull"), timestamp_writes: None });
             pass.set_pipeline(&self.cull);
@@ -653,13 +679,22 @@ impl Renderer {
 
     fn draw_shaded(&self, pass: &mut wgpu::RenderPass<'_>, shading: &Shading, offsets: &[u32]) {
         pass.set_bind_group(0, &self.bind_group, offsets);
-        pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
-        pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
         pass.set_pipeline(&shading.opaque);
-        pass.draw_indexed(0..self.scene.opaque, 0, 0..1);
-        if self.scene.total > self.scene.opaque {
-            pass.set_pipeline(&shading.blended);
-            pass.draw_indexed(self.scene.opaque..self.scene.total, 0, 0..1);
+        self.draw(pass, |g| 0..g.opaque);
+        pass.set_pipeline(&shading.blended);
+        self.draw(pass, |g| g.opaque..g.total);
+    }
+
+    /// Draws the index range `range` picks of the scene's geometry and of the extra
+    /// elements (distractors), skipping empty ranges.
+    fn draw(&self, pass: &mut wgpu::RenderPass<'_>, range: impl Fn(&Geometry) -> std::ops::Range<u32>) {
+        for g in std::iter::once(&self.scene.geometry).chain(&self.extra) {
+            let r = range(g);
+            if !r.is_empty() {
+                pass.set_vertex_buffer(0, g.vertices.slice(..));
+                pass.set_index_buffer(g.indices.slice(..), wgpu::IndexFormat::Uint32);
+                pass.draw_indexed(r, 0, 0..1);
+            }
         }
     }
 
@@ -674,9 +709,7 @@ impl Renderer {
         });
         pass.set_pipeline(&self.shadow_pipeline);
         pass.set_bind_group(0, &self.shadow_bind_group, &[]);
-        pass.set_vertex_buffer(0, self.scene.vertices.slice(..));
-        pass.set_index_buffer(self.scene.indices.slice(..), wgpu::IndexFormat::Uint32);
-        pass.draw_indexed(0..self.scene.total, 0, 0..1);
+        self.draw(&mut pass, |g| 0..g.total);
     }
 
     /// Renders one view and reads it back.

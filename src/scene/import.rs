@@ -138,6 +138,7 @@ fn load_gltf(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
                         None => None,
                     };
                     let material = Material {
+                        uv_offset: glam::Vec2::ZERO,
                         name: format!("{file_name}#{}", mat.name().map(str::to_owned).unwrap_or_else(|| format!("material{}", mat.index().unwrap_or(0)))),
                         base_color: Vec3::new(r, g, b),
                         texture: None,
@@ -194,6 +195,7 @@ fn load_obj(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
                 };
                 let d = src.and_then(|s| s.diffuse).unwrap_or([0.8, 0.8, 0.8]);
                 let material = Material {
+                    uv_offset: glam::Vec2::ZERO,
                     name: format!("{file_name}#{}", src.map(|s| s.name.clone()).unwrap_or_else(|| "default".into())),
                     // MTL colours are conventionally sRGB-encoded.
                     base_color: Vec3::new(srgb_to_linear(d[0]), srgb_to_linear(d[1]), srgb_to_linear(d[2])),

@@ -247,6 +247,7 @@ impl Ctx {
             };
             let nits = self.unit(&m.emissive_nits, 0.0, 0.0, 1e6, &f("emissive_nits"))?;
             let material = Material {
+                uv_offset: glam::Vec2::ZERO,
                 name: m.name.get_ref().clone(),
                 base_color,
                 texture,

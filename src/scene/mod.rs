@@ -125,6 +125,8 @@ pub struct Material {
     pub emissive: Vec3,
     /// Texture repeats per metre (or per UV unit for imported meshes).
     pub uv_scale: Vec2,
+    /// Texture offset in repeats, added after scaling (moves the pattern on the surface).
+    pub uv_offset: Vec2,
     /// Opacity in (0, 1]; below 1 the surface is blended (glass).
     pub opacity: f32,
 }
