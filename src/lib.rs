@@ -1,8 +1,9 @@
 //! simgap: a synthetic-scene renderer and sim-to-real domain-gap workbench.
 //!
 //! Data flows one way: [`scene`] (scene files, builders, loaders) → [`render`] (headless
-//! wgpu renderer) → dataset → train → eval → report. `cli` is the command line.
+//! wgpu renderer) → [`dataset`] → train → eval → report. `cli` is the command line.
 
 pub mod cli;
+pub mod dataset;
 pub mod render;
 pub mod scene;

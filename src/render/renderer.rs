@@ -725,18 +725,26 @@ impl Renderer {
     /// Renders `views` in order, keeping up to [`RING`] frames in flight, and hands each
     /// finished frame to `sink` with its index, in order. Pipelines, buffers and targets
     /// are reused across views (targets are rebuilt only when the camera model changes).
-    pub fn render_batch<E: From<RenderError>>(&mut self, views: &[View], outputs: Outputs, mut sink: impl FnMut(usize, Frame) -> Result<(), E>) -> Result<(), E> {
-        for (index, view) in views.iter().enumerate() {
+    pub fn render_batch<E: From<RenderError>>(&mut self, views: &[View], outputs: Outputs, sink: impl FnMut(usize, Frame) -> Result<(), E>) -> Result<(), E> {
+        self.render_each(views.len(), outputs, |_, i| Ok(views[i]), sink)
+    }
+
+    /// Renders `count` frames like [`Renderer::render_batch`], asking `prepare` for each
+    /// frame's view just before it is submitted. `prepare` may change the lighting,
+    /// materials and extra elements: those changes apply from that frame on, while the
+    /// frames already in flight keep what they were submitted with.
+    pub fn render_each<E: From<RenderError>>(&mut self, count: usize, outputs: Outputs, mut prepare: impl FnMut(&mut Self, usize) -> Result<View, E>, mut sink: impl FnMut(usize, Frame) -> Result<(), E>) -> Result<(), E> {
+        for index in 0..count {
             let slot = index % RING;
             if let Some(p) = self.ring[slot].pending.take() {
                 let frame = self.finish(slot, p)?;
                 sink(frame.0, frame.1)?;
             }
-            self.submit(index, slot, view, outputs)?;
+            let view = prepare(self, index)?;
+            self.submit(index, slot, &view, outputs)?;
         }
         // Drain in submission order.
-        let n = views.len();
-        for index in n.saturating_sub(RING)..n {
+        for index in count.saturating_sub(RING)..count {
             let slot = index % RING;
             if let Some(p) = self.ring[slot].pending.take() {
                 let frame = self.finish(slot, p)?;

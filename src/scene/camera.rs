@@ -100,6 +100,19 @@ impl Intrinsics {
         Self { width, height, lens }
     }
 
+    /// The same lens for an image of `width` × `height` pixels: focal lengths and the
+    /// principal point scale with the image (by width and height respectively), so the
+    /// field of view is kept. Used for `--size` overrides of a scene camera.
+    pub fn resized(&self, width: u32, height: u32) -> Self {
+        let (sx, sy) = (width as f32 / self.width as f32, height as f32 / self.height as f32);
+        let lens = match self.lens {
+            Lens::Pinhole { fx, fy, cx, cy } => Lens::Pinhole { fx: fx * sx, fy: fy * sy, cx: cx * sx, cy: cy * sy },
+            Lens::Fisheye { f, cx, cy, fov_deg } => Lens::Fisheye { f: f * sx.min(sy), cx: cx * sx, cy: cy * sy, fov_deg },
+            Lens::RadTan { fx, fy, cx, cy, k1, k2, p1, p2 } => Lens::RadTan { fx: fx * sx, fy: fy * sy, cx: cx * sx, cy: cy * sy, k1, k2, p1, p2 },
+        };
+        Self { width, height, lens }
+    }
+
     /// True for lenses a plain perspective rasteriser cannot produce directly.
     pub fn needs_remap(&self) -> bool {
         !matches!(self.lens, Lens::Pinhole { .. })

@@ -21,7 +21,7 @@ pub mod texture;
 
 pub use camera::{Intrinsics, Lens, Pose};
 pub use error::SceneError;
-pub use load::{load, load_str};
+pub use load::{load, load_str, sun_direction};
 pub use mesh::Mesh;
 pub use texture::Texture;
 

@@ -63,6 +63,12 @@ pub struct SceneFile {
     pub corridor: Vec<Spanned<super::corridor::CorridorDef>>,
     #[serde(default)]
     pub junction: Vec<Spanned<super::junction::JunctionDef>>,
+    /// Training-set pose sets: read and validated by `dataset::config`, skipped here.
+    #[serde(rename = "pose_sets")]
+    pub _pose_sets: Option<de::IgnoredAny>,
+    /// Domain-randomisation profiles: read and validated by `dataset::config`.
+    #[serde(rename = "randomization")]
+    pub _randomization: Option<de::IgnoredAny>,
 }
 
 /// `[scene]`: name, default camera, background colour.

@@ -1,0 +1,792 @@
+//! Pose sets: where the camera goes for each frame of a training set, and which class
+//! the frame belongs to. Frame `i` of a pose set depends only on `(seed, i)`.
+//!
+//! Kinds: views of a target (K directions), places or orientations along a path,
+//! junction trajectories (every approach arm and manoeuvre), walks along a polyline, and
+//! explicit poses from a CSV file. Random poses that would put the camera inside or too
+//! close to geometry are rejected and drawn again from the same generator.
+
+use super::collide::Collider;
+use super::config::{span, RangeDef, Source, Span};
+use super::rng::{stream, unit_hash};
+use super::DatasetError;
+use crate::scene::error::SceneError;
+use crate::scene::Pose;
+use glam::{Vec2, Vec3};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::ops::Range;
+
+/// Most frames one pose set may describe.
+pub const MAX_FRAMES: u64 = 100_000_000;
+/// Draws before a random pose set gives up finding a free camera position.
+const MAX_ATTEMPTS: u32 = 200;
+
+/// A named set of camera poses with class labels.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseSet {
+    /// Name (unique in its file).
+    pub name: String,
+    /// Scene camera whose lens and image size the frames use (`None`: the default camera).
+    pub camera: Option<String>,
+    /// Minimum distance from the camera to any surface (m).
+    pub clearance: f32,
+    /// Side of the position grid whose cells are assigned to splits (m).
+    pub split_cell: f32,
+    /// What generates the poses.
+    pub kind: PoseSetKind,
+}
+
+/// The pose generators.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum PoseSetKind {
+    /// Views of a target from `directions` evenly spaced azimuths.
+    Target(TargetSpec),
+    /// Positions along a polyline, in place or orientation classes.
+    Path(PathSpec),
+    /// Smooth drives through a road junction: every approach arm and manoeuvre.
+    Junction(JunctionSpec),
+    /// Walks along a polyline at a fixed step.
+    Walk(WalkSpec),
+    /// Poses listed in a CSV file.
+    Explicit(Vec<ExplicitPose>),
+}
+
+/// `kind = "target"`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TargetSpec {
+    /// The point looked at (m).
+    pub target: Vec3,
+    /// Azimuth of each class (degrees; 0 = camera on the target's +Z side looking −Z).
+    pub azimuths_deg: Vec<f32>,
+    /// Viewing-angle offset range about each class azimuth (degrees).
+    pub offset_deg: Span,
+    /// Horizontal distance from the target (m).
+    pub distance: Span,
+    /// Camera height above the floor (world y, m).
+    pub height: Span,
+    /// Aim jitter: yaw/pitch offsets from looking exactly at the target (degrees).
+    pub aim_deg: Span,
+    /// Frames per class.
+    pub per_class: u64,
+}
+
+/// How a path pose set labels its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PathClasses {
+    /// The path is cut into equal-length places; the camera heads along the path.
+    Places,
+    /// Each class is a heading relative to the path direction.
+    Orientations,
+}
+
+/// `kind = "path"`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PathSpec {
+    /// Plan polyline `(x, z)`.
+    pub path: Vec<Vec2>,
+    /// Places or orientations.
+    pub classes: PathClasses,
+    /// Number of places (for `places`).
+    pub places: usize,
+    /// Heading of each orientation class relative to the path direction (degrees).
+    pub yaws_deg: Vec<f32>,
+    /// Left/right swing about the class heading (degrees).
+    pub swing_deg: Span,
+    /// Pitch range (degrees).
+    pub pitch_deg: Span,
+    /// Camera height (m).
+    pub height: Span,
+    /// Sideways offset from the path (m, + is to the right of the path direction).
+    pub lateral: Span,
+    /// Frames per class.
+    pub per_class: u64,
+}
+
+/// `kind = "junction"`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JunctionSpec {
+    /// Plan centre `(x, z)`.
+    pub centre: Vec2,
+    /// Direction of each arm from the centre (degrees; 0 = +Z, 90 = +X).
+    pub arms_deg: Vec<f32>,
+    /// Distance from the centre where a drive starts and ends (m).
+    pub arm_length: f32,
+    /// Distance from the centre to the junction box edge, where turns start (m).
+    pub box_half: f32,
+    /// Distance of the driving line right of the road centre (m; right-hand traffic).
+    pub lane_offset: f32,
+    /// Metres between frames.
+    pub step: f32,
+    /// Camera height (m), drawn once per traversal.
+    pub height: Span,
+    /// Sideways offset of a traversal from the lane line (m), drawn once per traversal.
+    pub lateral: Span,
+    /// Traversals of each route.
+    pub traversals: u32,
+    /// How frames are labelled.
+    pub class_by: ClassBy,
+}
+
+/// Labels of junction frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClassBy {
+    /// One class: the junction (the pose set's name), for junction recognition.
+    Junction,
+    /// The approach arm (`arm0`, `arm1`, ...).
+    Approach,
+    /// `left`, `straight` or `right`.
+    Manoeuvre,
+    /// Arm and manoeuvre (`arm0-left`).
+    Route,
+}
+
+/// `kind = "walk"`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WalkSpec {
+    /// Plan polyline `(x, z)`.
+    pub path: Vec<Vec2>,
+    /// Metres between frames.
+    pub step: f32,
+    /// Camera height (m), drawn once per traversal.
+    pub height: Span,
+    /// Sideways offset (m), drawn once per traversal.
+    pub lateral: Span,
+    /// Also walk the path backwards.
+    pub both_directions: bool,
+    /// Traversals per direction.
+    pub traversals: u32,
+}
+
+/// One row of a CSV pose file.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExplicitPose {
+    /// Class label (the pose set's name when the file has no `class` column).
+    pub class: String,
+    /// Clip id, when the file has a `clip` column.
+    pub clip: Option<u64>,
+    /// The pose.
+    pub pose: Pose,
+}
+
+/// A frame's place in a sequence.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Clip {
+    /// Traversal number, unique in the pose set.
+    pub id: u64,
+    /// Frame number within the traversal, from 0, in driving order.
+    pub index: u64,
+    /// What the traversal is (`arm0-left#1`, `forward#0`).
+    pub name: String,
+}
+
+/// Everything the pose set decides about one frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FramePose {
+    /// Class label.
+    pub class: String,
+    /// Index of the class in [`PoseSet::classes`].
+    pub class_index: usize,
+    /// The camera pose.
+    pub pose: Pose,
+    /// Sequence membership (trajectories, walks, CSV files with clips).
+    pub clip: Option<Clip>,
+    /// The leakage unit: frames with the same key always share a split (a grid cell of
+    /// positions, or a clip).
+    pub split_key: String,
+    /// Values drawn for this pose (offsets, distances, path position...), for the manifest.
+    pub drawn: serde_json::Value,
+    /// Draws rejected because the camera was inside or too close to geometry.
+    pub rejected: u32,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Common {
+    name: String,
+    kind: String,
+    camera: Option<String>,
+    clearance: Option<f64>,
+    split_cell: Option<f64>,
+}
+
+const COMMON: [&str; 5] = ["name", "kind", "camera", "clearance", "split_cell"];
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TargetDef {
+    target: [f64; 3],
+    directions: Option<u32>,
+    first_azimuth_deg: Option<f64>,
+    azimuths_deg: Option<Vec<f64>>,
+    offset_deg: Option<RangeDef>,
+    distance: RangeDef,
+    height: Option<RangeDef>,
+    aim_deg: Option<RangeDef>,
+    per_class: u64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PathDef {
+    path: Vec<[f64; 2]>,
+    classes: PathClasses,
+    places: Option<usize>,
+    orientations: Option<usize>,
+    yaws_deg: Option<Vec<f64>>,
+    swing_deg: Option<RangeDef>,
+    pitch_deg: Option<RangeDef>,
+    height: Option<RangeDef>,
+    lateral: Option<RangeDef>,
+    per_class: u64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JunctionDef {
+    centre: Option<[f64; 2]>,
+    arms_deg: Vec<f64>,
+    arm_length: f64,
+    box_half: f64,
+    lane_offset: f64,
+    step: f64,
+    height: Option<RangeDef>,
+    lateral: Option<RangeDef>,
+    traversals: Option<u32>,
+    class_by: Option<ClassBy>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WalkDef {
+    path: Vec<[f64; 2]>,
+    step: f64,
+    height: Option<RangeDef>,
+    lateral: Option<RangeDef>,
+    both_directions: Option<bool>,
+    traversals: Option<u32>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CsvDef {
+    file: String,
+}
+
+fn without_common(table: &toml::Table) -> toml::Table {
+    table.iter().filter(|(k, _)| !COMMON.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect()
+}
+
+fn polyline(src: &Source, span: &Range<usize>, field: &str, points: &[[f64; 2]]) -> Result<Vec<Vec2>, SceneError> {
+    let pts: Vec<Vec2> = points.iter().map(|p| Vec2::new(p[0] as f32, p[1] as f32)).collect();
+    if pts.len() < 2 || pts.iter().any(|p| !p.is_finite()) {
+        return Err(src.err(span, field, "needs at least two finite [x, z] points"));
+    }
+    if pts.windows(2).any(|w| w[0].distance(w[1]) < 1e-3) {
+        return Err(src.err(span, field, "has two consecutive points closer than 1 mm"));
+    }
+    Ok(pts)
+}
+
+fn positive(src: &Source, span: &Range<usize>, field: &str, v: f64, max: f64) -> Result<f32, SceneError> {
+    if !(v.is_finite() && v > 0.0 && v <= max) {
+        return Err(src.err(span, field, format!("must be a number in (0, {max}], got {v}")));
+    }
+    Ok(v as f32)
+}
+
+impl PoseSet {
+    /// Reads one `[[pose_sets]]` table.
+    pub fn from_table(src: &Source, table: &toml::Table, sp: &Range<usize>, field: &str) -> Result<Self, SceneError> {
+        let common_table: toml::Table = table.iter().filter(|(k, _)| COMMON.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let common: Common = src.parse(&common_table, sp, field)?;
+        let rest = without_common(table);
+        let f = |k: &str| format!("{field}.{k}");
+        let kind = match common.kind.as_str() {
+            "target" => {
+                let d: TargetDef = src.parse(&rest, sp, field)?;
+                let azimuths_deg = match (d.azimuths_deg, d.directions) {
+                    (Some(list), None) if !list.is_empty() && list.len() <= 360 => list.iter().map(|a| *a as f32).collect(),
+                    (None, Some(n)) if (1..=360).contains(&n) => (0..n).map(|k| d.first_azimuth_deg.unwrap_or(0.0) as f32 + k as f32 * 360.0 / n as f32).collect(),
+                    _ => return Err(src.err(sp, &f("directions"), "give either `directions` (1..=360) or a non-empty `azimuths_deg` list")),
+                };
+                PoseSetKind::Target(TargetSpec {
+                    target: Vec3::new(d.target[0] as f32, d.target[1] as f32, d.target[2] as f32),
+                    azimuths_deg,
+                    offset_deg: span(src, sp, &f("offset_deg"), d.offset_deg, Span(-10.0, 10.0), -180.0, 180.0)?,
+                    distance: span(src, sp, &f("distance"), Some(d.distance), Span::fixed(2.0), 0.05, 1e4)?,
+                    height: span(src, sp, &f("height"), d.height, Span(1.0, 1.6), -1e4, 1e4)?,
+                    aim_deg: span(src, sp, &f("aim_deg"), d.aim_deg, Span::fixed(0.0), -45.0, 45.0)?,
+                    per_class: d.per_class,
+                })
+            }
+            "path" => {
+                let d: PathDef = src.parse(&rest, sp, field)?;
+                let path = polyline(src, sp, &f("path"), &d.path)?;
+                let yaws_deg: Vec<f32> = match (d.classes, d.yaws_deg, d.orientations) {
+                    (PathClasses::Orientations, Some(list), None) if !list.is_empty() => list.iter().map(|a| *a as f32).collect(),
+                    (PathClasses::Orientations, None, Some(n)) if (1..=360).contains(&n) => (0..n).map(|k| k as f32 * 360.0 / n as f32).collect(),
+                    (PathClasses::Orientations, ..) => return Err(src.err(sp, &f("orientations"), "orientation classes need `orientations` (1..=360) or a `yaws_deg` list")),
+                    (PathClasses::Places, ..) => vec![0.0],
+                };
+                let places = match d.classes {
+                    PathClasses::Places => d.places.filter(|n| (1..=100_000).contains(n)).ok_or_else(|| src.err(sp, &f("places"), "place classes need `places` in 1..=100000"))?,
+                    PathClasses::Orientations => 1,
+                };
+                PoseSetKind::Path(PathSpec {
+                    path,
+                    classes: d.classes,
+                    places,
+                    yaws_deg,
+                    swing_deg: span(src, sp, &f("swing_deg"), d.swing_deg, Span(-10.0, 10.0), -180.0, 180.0)?,
+                    pitch_deg: span(src, sp, &f("pitch_deg"), d.pitch_deg, Span::fixed(0.0), -89.0, 89.0)?,
+                    height: span(src, sp, &f("height"), d.height, Span(1.0, 1.2), -1e4, 1e4)?,
+                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
+                    per_class: d.per_class,
+                })
+            }
+            "junction" => {
+                let d: JunctionDef = src.parse(&rest, sp, field)?;
+                if !(2..=8).contains(&d.arms_deg.len()) {
+                    return Err(src.err(sp, &f("arms_deg"), "a junction has 2 to 8 arms"));
+                }
+                let arm_length = positive(src, sp, &f("arm_length"), d.arm_length, 1e4)?;
+                let box_half = positive(src, sp, &f("box_half"), d.box_half, 1e4)?;
+                if box_half >= arm_length {
+                    return Err(src.err(sp, &f("box_half"), "must be less than `arm_length`"));
+                }
+                PoseSetKind::Junction(JunctionSpec {
+                    centre: d.centre.map_or(Vec2::ZERO, |c| Vec2::new(c[0] as f32, c[1] as f32)),
+                    arms_deg: d.arms_deg.iter().map(|a| *a as f32).collect(),
+                    arm_length,
+                    box_half,
+                    lane_offset: span(src, sp, &f("lane_offset"), Some(RangeDef::One(d.lane_offset)), Span::fixed(0.0), 0.0, 1e3)?.0,
+                    step: positive(src, sp, &f("step"), d.step, 1e3)?,
+                    height: span(src, sp, &f("height"), d.height, Span(1.3, 1.6), -1e4, 1e4)?,
+                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
+                    traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
+                    class_by: d.class_by.unwrap_or(ClassBy::Route),
+                })
+            }
+            "walk" => {
+                let d: WalkDef = src.parse(&rest, sp, field)?;
+                PoseSetKind::Walk(WalkSpec {
+                    path: polyline(src, sp, &f("path"), &d.path)?,
+                    step: positive(src, sp, &f("step"), d.step, 1e3)?,
+                    height: span(src, sp, &f("height"), d.height, Span::fixed(1.5), -1e4, 1e4)?,
+                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
+                    both_directions: d.both_directions.unwrap_or(false),
+                    traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
+                })
+            }
+            "csv" => {
+                let d: CsvDef = src.parse(&rest, sp, field)?;
+                PoseSetKind::Explicit(read_csv(&src.resolve(&d.file), &common.name)?)
+            }
+            other => return Err(src.err(sp, &f("kind"), format!("unknown pose-set kind `{other}` (expected one of {})", PoseSetKind::KINDS))),
+        };
+        let set = PoseSet {
+            name: common.name,
+            camera: common.camera,
+            clearance: common.clearance.map_or(Ok(0.15), |c| if (0.0..=10.0).contains(&c) { Ok(c as f32) } else { Err(src.err(sp, &f("clearance"), "must be in [0, 10] m")) })?,
+            split_cell: common.split_cell.map_or(Ok(1.0), |c| if c > 0.0 && c <= 1e4 { Ok(c as f32) } else { Err(src.err(sp, &f("split_cell"), "must be in (0, 10000] m")) })?,
+            kind,
+        };
+        let n = set.len();
+        if n == 0 || n > MAX_FRAMES {
+            return Err(src.err(sp, field, format!("describes {n} frames; between 1 and {MAX_FRAMES} are allowed")));
+        }
+        Ok(set)
+    }
+
+    /// The class labels, in index order.
+    pub fn classes(&self) -> Vec<String> {
+        match &self.kind {
+            PoseSetKind::Target(t) => (0..t.azimuths_deg.len()).map(|k| format!("dir{k}")).collect(),
+            PoseSetKind::Path(p) => match p.classes {
+                PathClasses::Places => (0..p.places).map(|k| format!("place{k:03}")).collect(),
+                PathClasses::Orientations => (0..p.yaws_deg.len()).map(|k| format!("orient{k}")).collect(),
+            },
+            PoseSetKind::Junction(j) => {
+                let mut names: Vec<String> = Vec::new();
+                for r in j.routes() {
+                    let c = j.class_of(&self.name, &r);
+                    if !names.contains(&c) {
+                        names.push(c);
+                    }
+                }
+                names
+            }
+            PoseSetKind::Walk(w) => if w.both_directions { vec!["forward".into(), "backward".into()] } else { vec!["forward".into()] },
+            PoseSetKind::Explicit(rows) => {
+                let mut names: Vec<String> = Vec::new();
+                for r in rows {
+                    if !names.contains(&r.class) {
+                        names.push(r.class.clone());
+                    }
+                }
+                names
+            }
+        }
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> u64 {
+        match &self.kind {
+            PoseSetKind::Target(t) => t.per_class.saturating_mul(t.azimuths_deg.len() as u64),
+            PoseSetKind::Path(p) => p.per_class.saturating_mul(if p.classes == PathClasses::Places { p.places } else { p.yaws_deg.len() } as u64),
+            PoseSetKind::Junction(j) => j.routes().iter().map(|r| r.frames(j.step)).sum::<u64>() * u64::from(j.traversals),
+            PoseSetKind::Walk(w) => frames_along(length(&w.path), w.step) * u64::from(w.traversals) * if w.both_directions { 2 } else { 1 },
+            PoseSetKind::Explicit(rows) => rows.len() as u64,
+        }
+    }
+
+    /// Always false: a pose set has at least one frame.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Replaces the per-class count of a class-based pose set (`--per-class`); sequences
+    /// and CSV files keep their own length.
+    pub fn with_per_class(mut self, n: u64) -> Result<Self, String> {
+        match &mut self.kind {
+            PoseSetKind::Target(t) => t.per_class = n,
+            PoseSetKind::Path(p) => p.per_class = n,
+            _ => return Err(format!("pose set `{}` is a sequence or a list; --per-class applies to target and path pose sets", self.name)),
+        }
+        if n == 0 || self.len() > MAX_FRAMES {
+            return Err(format!("--per-class {n} gives {} frames; between 1 and {MAX_FRAMES} are allowed", self.len()));
+        }
+        Ok(self)
+    }
+
+    /// Frame `index`: its class, pose, clip and split key, from `(seed, index)` only.
+    pub fn frame(&self, seed: u64, index: u64, collider: &Collider) -> Result<FramePose, DatasetError> {
+        let classes = self.classes();
+        let class_of = |name: &str| classes.iter().position(|c| c == name).unwrap_or(0);
+        let mut rng = stream(seed, index, "pose");
+        let cell = |p: Vec3| {
+            let c = (p / self.split_cell).floor();
+            format!("cell:{}:{}:{}", c.x as i64, c.y as i64, c.z as i64)
+        };
+        let sample = |rng: &mut rand_pcg::Pcg64, draw: &dyn Fn(&mut rand_pcg::Pcg64) -> (Pose, serde_json::Value)| -> Result<(Pose, serde_json::Value, u32), DatasetError> {
+            for attempt in 0..MAX_ATTEMPTS {
+                let (pose, drawn) = draw(rng);
+                if collider.is_free(pose.position, self.clearance) {
+                    return Ok((pose, drawn, attempt));
+                }
+            }
+            Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: no free camera position in {MAX_ATTEMPTS} draws (every draw was inside or within {} m of geometry)", self.name, self.clearance)))
+        };
+        match &self.kind {
+            PoseSetKind::Target(t) => {
+                let k = (index / t.per_class) as usize;
+                let draw = |rng: &mut rand_pcg::Pcg64| {
+                    let offset = uniform(rng, t.offset_deg);
+                    let distance = uniform(rng, t.distance);
+                    let height = uniform(rng, t.height);
+                    let (aim_yaw, aim_pitch) = (uniform(rng, t.aim_deg), uniform(rng, t.aim_deg));
+                    let az = (t.azimuths_deg[k] + offset).to_radians();
+                    let eye = Vec3::new(t.target.x + distance * az.sin(), height, t.target.z + distance * az.cos());
+                    let look = Pose::look_at(eye, t.target);
+                    let (yaw, pitch, _) = look.ypr_deg();
+                    let pose = Pose::from_ypr_deg(eye, yaw + aim_yaw, pitch + aim_pitch, 0.0);
+                    (pose, serde_json::json!({"azimuth_deg": t.azimuths_deg[k] + offset, "offset_deg": offset, "distance": distance, "height": height, "aim_deg": [aim_yaw, aim_pitch]}))
+                };
+                let (pose, drawn, rejected) = sample(&mut rng, &draw)?;
+                Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
+            }
+            PoseSetKind::Path(p) => {
+                let k = (index / p.per_class) as usize;
+                let total = length(&p.path);
+                let (s_range, yaw_class) = match p.classes {
+                    PathClasses::Places => (Span(total * k as f32 / p.places as f32, total * (k + 1) as f32 / p.places as f32), 0.0),
+                    PathClasses::Orientations => (Span(0.0, total), p.yaws_deg[k]),
+                };
+                let draw = |rng: &mut rand_pcg::Pcg64| {
+                    let s = uniform(rng, s_range);
+                    let (lateral, height) = (uniform(rng, p.lateral), uniform(rng, p.height));
+                    let (swing, pitch) = (uniform(rng, p.swing_deg), uniform(rng, p.pitch_deg));
+                    let (at, dir) = point_at(&p.path, s);
+                    let plan = at + right_of(dir) * lateral;
+                    let yaw = heading_deg(dir) + yaw_class + swing;
+                    let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), yaw, pitch, 0.0);
+                    (pose, serde_json::json!({"s": s, "lateral": lateral, "height": height, "swing_deg": swing, "pitch_deg": pitch, "yaw_deg": yaw}))
+                };
+                let (pose, drawn, rejected) = sample(&mut rng, &draw)?;
+                Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
+            }
+            PoseSetKind::Junction(j) => {
+                let routes = j.routes();
+                let mut rest = index;
+                let mut clip_id = 0u64;
+                for route in &routes {
+                    let n = route.frames(j.step);
+                    for traversal in 0..j.traversals {
+                        if rest < n {
+                            // Height and lateral offset are per traversal: drawn from (seed, clip).
+                            let mut clip_rng = stream(seed, clip_id, "clip");
+                            let (height, lateral) = (uniform(&mut clip_rng, j.height), uniform(&mut clip_rng, j.lateral));
+                            let s = rest as f32 * j.step;
+                            let (at, dir) = point_at(&route.line, s.min(length(&route.line)));
+                            let plan = at + right_of(dir) * lateral;
+                            let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0);
+                            if !collider.is_free(pose.position, self.clearance) {
+                                return Err(DatasetError::Poses(format!("pose set `{}`, frame {index} ({}): the camera at {:?} is inside or within {} m of geometry; move the junction centre/arms or lower `lateral`", self.name, route.name, pose.position, self.clearance)));
+                            }
+                            let class = j.class_of(&self.name, route);
+                            let name = format!("{}#{traversal}", route.name);
+                            return Ok(FramePose {
+                                class_index: class_of(&class),
+                                class,
+                                pose,
+                                split_key: format!("clip:{clip_id}"),
+                                clip: Some(Clip { id: clip_id, index: rest, name }),
+                                drawn: serde_json::json!({"route": route.name, "manoeuvre": route.manoeuvre, "s": s, "height": height, "lateral": lateral}),
+                                rejected: 0,
+                            });
+                        }
+                        rest -= n;
+                        clip_id += 1;
+                    }
+                }
+                Err(DatasetError::Poses(format!("pose set `{}` has {} frames; frame {index} does not exist", self.name, self.len())))
+            }
+            PoseSetKind::Walk(w) => {
+                let n = frames_along(length(&w.path), w.step);
+                let clip_id = index / n;
+                let backward = w.both_directions && clip_id >= u64::from(w.traversals);
+                let mut line = w.path.clone();
+                if backward {
+                    line.reverse();
+                }
+                let mut clip_rng = stream(seed, clip_id, "clip");
+                let (height, lateral) = (uniform(&mut clip_rng, w.height), uniform(&mut clip_rng, w.lateral));
+                let s = (index % n) as f32 * w.step;
+                let (at, dir) = point_at(&line, s.min(length(&line)));
+                let plan = at + right_of(dir) * lateral;
+                let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0);
+                if !collider.is_free(pose.position, self.clearance) {
+                    return Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: the camera at {:?} is inside or within {} m of geometry", self.name, pose.position, self.clearance)));
+                }
+                let class = if backward { "backward" } else { "forward" }.to_string();
+                Ok(FramePose {
+                    class_index: class_of(&class),
+                    clip: Some(Clip { id: clip_id, index: index % n, name: format!("{class}#{}", clip_id % u64::from(w.traversals)) }),
+                    class,
+                    pose,
+                    split_key: format!("clip:{clip_id}"),
+                    drawn: serde_json::json!({"s": s, "height": height, "lateral": lateral}),
+                    rejected: 0,
+                })
+            }
+            PoseSetKind::Explicit(rows) => {
+                let row = rows.get(index as usize).ok_or_else(|| DatasetError::Poses(format!("pose set `{}` has {} rows; frame {index} does not exist", self.name, rows.len())))?;
+                let clip = row.clip.map(|id| Clip { id, index: rows[..index as usize].iter().filter(|r| r.clip == Some(id)).count() as u64, name: format!("clip{id}") });
+                Ok(FramePose {
+                    class_index: class_of(&row.class),
+                    class: row.class.clone(),
+                    pose: row.pose,
+                    split_key: clip.as_ref().map_or_else(|| cell(row.pose.position), |c| format!("clip:{}", c.id)),
+                    clip,
+                    drawn: serde_json::json!({"row": index}),
+                    rejected: 0,
+                })
+            }
+        }
+    }
+
+    /// The split of a frame: its split key hashed with the seed, against cumulative
+    /// fractions (train, val, test). Frames that share a key share a split, so no grid
+    /// cell of positions and no clip is in two splits.
+    pub fn split_of(seed: u64, split_key: &str, fractions: [f32; 3]) -> &'static str {
+        let u = unit_hash(seed, split_key);
+        if u < fractions[0] as f64 {
+            "train"
+        } else if u < (fractions[0] + fractions[1]) as f64 {
+            "val"
+        } else {
+            "test"
+        }
+    }
+}
+
+/// One drive through a junction.
+#[derive(Debug, Clone)]
+pub struct Route {
+    /// `arm0-left`.
+    pub name: String,
+    /// Approach arm index.
+    pub arm: usize,
+    /// `left`, `straight` or `right`.
+    pub manoeuvre: &'static str,
+    /// The driving line (plan), densely sampled.
+    pub line: Vec<Vec2>,
+}
+
+impl Route {
+    fn frames(&self, step: f32) -> u64 {
+        frames_along(length(&self.line), step)
+    }
+}
+
+impl JunctionSpec {
+    fn arm_dir(&self, k: usize) -> Vec2 {
+        let a = self.arms_deg[k].to_radians();
+        Vec2::new(a.sin(), a.cos())
+    }
+
+    /// Every route: from each arm into each other arm, classified by the turn angle.
+    pub fn routes(&self) -> Vec<Route> {
+        let mut out = Vec::new();
+        for a in 0..self.arms_deg.len() {
+            let inbound = -self.arm_dir(a);
+            for b in (0..self.arms_deg.len()).filter(|b| *b != a) {
+                let outbound = self.arm_dir(b);
+                // Signed turn from inbound to outbound heading; positive = turning left
+                // (counter-clockwise seen from above, with plan axes x right, z down).
+                let turn = inbound.perp_dot(outbound).atan2(inbound.dot(outbound)).to_degrees();
+                let manoeuvre = if turn.abs() < 30.0 {
+                    "straight"
+                } else if turn < 0.0 {
+                    "left"
+                } else {
+                    "right"
+                };
+                if turn.abs() > 170.0 {
+                    continue; // a U-turn is not a manoeuvre here
+                }
+                let entry_start = self.centre - inbound * self.arm_length + right_of(inbound) * self.lane_offset;
+                let entry_end = self.centre - inbound * self.box_half + right_of(inbound) * self.lane_offset;
+                let exit_start = self.centre + outbound * self.box_half + right_of(outbound) * self.lane_offset;
+                let exit_end = self.centre + outbound * self.arm_length + right_of(outbound) * self.lane_offset;
+                // The turn: a quadratic Bézier whose control point is where the two lane
+                // lines cross (the box edge midpoint for a straight drive).
+                let control = intersect(entry_end, inbound, exit_start, outbound).unwrap_or((entry_end + exit_start) / 2.0);
+                let mut line = vec![entry_start];
+                let n = 48;
+                for i in 0..=n {
+                    let t = i as f32 / n as f32;
+                    line.push(entry_end * (1.0 - t) * (1.0 - t) + control * 2.0 * t * (1.0 - t) + exit_start * t * t);
+                }
+                line.push(exit_end);
+                line.dedup_by(|p, q| p.distance(*q) < 1e-4);
+                out.push(Route { name: format!("arm{a}-{manoeuvre}"), arm: a, manoeuvre, line });
+            }
+        }
+        out
+    }
+
+    fn class_of(&self, set: &str, r: &Route) -> String {
+        match self.class_by {
+            ClassBy::Junction => set.to_string(),
+            ClassBy::Approach => format!("arm{}", r.arm),
+            ClassBy::Manoeuvre => r.manoeuvre.to_string(),
+            ClassBy::Route => r.name.clone(),
+        }
+    }
+}
+
+fn intersect(p: Vec2, d: Vec2, q: Vec2, e: Vec2) -> Option<Vec2> {
+    let denom = d.perp_dot(e);
+    (denom.abs() > 1e-4).then(|| p + d * ((q - p).perp_dot(e) / denom))
+}
+
+/// Frames at `0, step, 2·step, ...` along a line of `len` metres (at least one).
+fn frames_along(len: f32, step: f32) -> u64 {
+    (len / step).floor() as u64 + 1
+}
+
+/// Length of a polyline.
+pub fn length(line: &[Vec2]) -> f32 {
+    line.windows(2).map(|w| w[0].distance(w[1])).sum()
+}
+
+/// The point `s` metres along a polyline and the unit direction there.
+pub fn point_at(line: &[Vec2], s: f32) -> (Vec2, Vec2) {
+    let mut left = s.max(0.0);
+    for w in line.windows(2) {
+        let seg = w[0].distance(w[1]);
+        let dir = (w[1] - w[0]) / seg;
+        if left <= seg {
+            return (w[0] + dir * left, dir);
+        }
+        left -= seg;
+    }
+    let n = line.len();
+    (line[n - 1], (line[n - 1] - line[n - 2]).normalize())
+}
+
+/// The unit vector to the right of plan direction `d` (x right, z towards the viewer).
+pub fn right_of(d: Vec2) -> Vec2 {
+    Vec2::new(-d.y, d.x)
+}
+
+/// The camera yaw (degrees) that looks along plan direction `d`.
+pub fn heading_deg(d: Vec2) -> f32 {
+    (-d.x).atan2(-d.y).to_degrees()
+}
+
+fn uniform(rng: &mut rand_pcg::Pcg64, s: Span) -> f32 {
+    if s.1 > s.0 {
+        rng.random_range(s.0..=s.1)
+    } else {
+        s.0
+    }
+}
+
+/// Reads a CSV pose file: a header naming `x,y,z` and either `qx,qy,qz,qw` or
+/// `yaw,pitch,roll` (degrees), with optional `class` and `clip` columns.
+pub fn read_csv(path: &std::path::Path, default_class: &str) -> Result<Vec<ExplicitPose>, SceneError> {
+    let text = std::fs::read_to_string(path).map_err(|e| SceneError::file(path, format!("cannot read pose file: {e}")))?;
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let (_, header) = lines.next().ok_or_else(|| SceneError::file(path, "empty pose file (expected a header line)"))?;
+    let cols: Vec<String> = header.split(',').map(|c| c.trim().to_lowercase()).collect();
+    let col = |name: &str| cols.iter().position(|c| c == name);
+    let at = |line: usize, message: String| SceneError { file: path.to_path_buf(), line: Some(line + 1), field: None, message };
+    let xyz = [col("x"), col("y"), col("z")];
+    let quat = [col("qx"), col("qy"), col("qz"), col("qw")];
+    let ypr = [col("yaw"), col("pitch"), col("roll")];
+    if xyz.iter().any(Option::is_none) || (quat.iter().any(Option::is_none) && ypr.iter().any(Option::is_none)) {
+        return Err(at(0, "header must name x,y,z and either qx,qy,qz,qw or yaw,pitch,roll".into()));
+    }
+    let mut rows = Vec::new();
+    for (n, line) in lines {
+        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+        if cells.len() != cols.len() {
+            return Err(at(n, format!("{} values, the header has {}", cells.len(), cols.len())));
+        }
+        let num = |i: Option<usize>| -> Result<f32, SceneError> {
+            let i = i.expect("column checked");
+            cells[i].parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| at(n, format!("column `{}`: `{}` is not a finite number", cols[i], cells[i])))
+        };
+        let position = Vec3::new(num(xyz[0])?, num(xyz[1])?, num(xyz[2])?);
+        let pose = if quat.iter().all(Option::is_some) {
+            let q = glam::Quat::from_xyzw(num(quat[0])?, num(quat[1])?, num(quat[2])?, num(quat[3])?);
+            if (q.length() - 1.0).abs() > 1e-2 {
+                return Err(at(n, format!("quaternion has length {:.4}, expected 1", q.length())));
+            }
+            Pose { position, rotation: q.normalize() }
+        } else {
+            Pose::from_ypr_deg(position, num(ypr[0])?, num(ypr[1])?, num(ypr[2])?)
+        };
+        let class = col("class").map_or(default_class.to_string(), |i| cells[i].to_string());
+        if class.is_empty() || class.contains(['/', '\\', '.']) {
+            return Err(at(n, format!("class `{class}` must be non-empty and contain no `/`, `\\` or `.`")));
+        }
+        let clip = match col("clip") {
+            Some(i) => Some(cells[i].parse::<u64>().map_err(|_| at(n, format!("clip `{}` is not a whole number", cells[i])))?),
+            None => None,
+        };
+        rows.push(ExplicitPose { class, clip, pose });
+        if rows.len() as u64 > MAX_FRAMES {
+            return Err(at(n, format!("more than {MAX_FRAMES} rows")));
+        }
+    }
+    if rows.is_empty() {
+        return Err(SceneError::file(path, "no poses after the header"));
+    }
+    Ok(rows)
+}

@@ -1,0 +1,394 @@
+//! The sensor model, applied to a rendered RGB image in linear light, in the order a
+//! camera produces them: exposure and white balance, defocus blur, motion blur,
+//! chromatic aberration, rain streaks (weather), vignetting, shot + read noise, then
+//! 8-bit sRGB encoding and, optionally, a JPEG round trip. Labels (depth, ids) are not
+//! touched: they describe the scene, not the sensor.
+
+use super::config::{span, Source, Span};
+use crate::scene::color::{linear_to_srgb, srgb_to_linear};
+use crate::scene::error::SceneError;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+use std::ops::Range;
+
+/// `[randomization.sensor]`: the range of each sensor effect (a zero range is off).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SensorModel {
+    /// Exposure shift (EV).
+    pub exposure_ev: Span,
+    /// Gain of the red and of the blue channel relative to green.
+    pub white_balance: Span,
+    /// Defocus: Gaussian blur σ (pixels).
+    pub defocus_px: Span,
+    /// Motion blur length (pixels), in a random direction.
+    pub motion_px: Span,
+    /// Lateral chromatic aberration: red/blue shift at the image corner (pixels).
+    pub chromatic_px: Span,
+    /// Vignetting: fraction of light lost at the image corner.
+    pub vignetting: Span,
+    /// Shot noise: variance per unit of linear signal.
+    pub shot_noise: Span,
+    /// Read noise: standard deviation in linear units.
+    pub read_noise: Span,
+    /// Probability of a JPEG round trip.
+    pub jpeg: f32,
+    /// JPEG quality (1–100).
+    pub jpeg_quality: Span,
+}
+
+/// The sensor parameters drawn for one frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SensorParams {
+    /// Exposure shift (EV).
+    pub exposure_ev: f32,
+    /// Red and blue gains.
+    pub white_balance: [f32; 2],
+    /// Gaussian blur σ (pixels).
+    pub defocus_px: f32,
+    /// Motion blur length (pixels) and direction (degrees).
+    pub motion: [f32; 2],
+    /// Chromatic shift at the corner (pixels).
+    pub chromatic_px: f32,
+    /// Corner light loss.
+    pub vignetting: f32,
+    /// Shot-noise variance per unit signal.
+    pub shot_noise: f32,
+    /// Read-noise standard deviation.
+    pub read_noise: f32,
+    /// JPEG quality of the round trip, when there is one.
+    pub jpeg_quality: Option<u8>,
+    /// Rain streaks drawn over the image (from the weather factor).
+    pub rain_streaks: u32,
+    /// Seed of the per-pixel noise and streak positions.
+    pub noise_seed: u64,
+}
+
+impl SensorParams {
+    /// Parameters that change nothing.
+    pub fn identity() -> Self {
+        SensorParams { exposure_ev: 0.0, white_balance: [1.0, 1.0], defocus_px: 0.0, motion: [0.0, 0.0], chromatic_px: 0.0, vignetting: 0.0, shot_noise: 0.0, read_noise: 0.0, jpeg_quality: None, rain_streaks: 0, noise_seed: 0 }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SensorDef {
+    enabled: Option<bool>,
+    exposure_ev: Option<super::config::RangeDef>,
+    white_balance: Option<super::config::RangeDef>,
+    defocus_px: Option<super::config::RangeDef>,
+    motion_px: Option<super::config::RangeDef>,
+    chromatic_px: Option<super::config::RangeDef>,
+    vignetting: Option<super::config::RangeDef>,
+    shot_noise: Option<super::config::RangeDef>,
+    read_noise: Option<super::config::RangeDef>,
+    jpeg: Option<f64>,
+    jpeg_quality: Option<super::config::RangeDef>,
+}
+
+fn uniform(rng: &mut Pcg64, s: Span) -> f32 {
+    if s.1 > s.0 {
+        rng.random_range(s.0..=s.1)
+    } else {
+        s.0
+    }
+}
+
+/// A standard normal draw (Box–Muller).
+fn normal(rng: &mut Pcg64) -> f32 {
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+impl SensorModel {
+    /// Reads `[randomization.sensor]`; `None` when `enabled = false`.
+    pub fn from_table(src: &Source, table: &toml::Table, sp: &Range<usize>, field: &str) -> Result<Option<Self>, SceneError> {
+        let d: SensorDef = src.parse(table, sp, field)?;
+        let f = |k: &str| format!("{field}.{k}");
+        let jpeg = match d.jpeg {
+            None => 0.0,
+            Some(p) if (0.0..=1.0).contains(&p) => p as f32,
+            Some(p) => return Err(src.err(sp, &f("jpeg"), format!("is a probability; {p} is not in [0, 1]"))),
+        };
+        let model = SensorModel {
+            exposure_ev: span(src, sp, &f("exposure_ev"), d.exposure_ev, Span::fixed(0.0), -10.0, 10.0)?,
+            white_balance: span(src, sp, &f("white_balance"), d.white_balance, Span::fixed(1.0), 0.1, 10.0)?,
+            defocus_px: span(src, sp, &f("defocus_px"), d.defocus_px, Span::fixed(0.0), 0.0, 20.0)?,
+            motion_px: span(src, sp, &f("motion_px"), d.motion_px, Span::fixed(0.0), 0.0, 64.0)?,
+            chromatic_px: span(src, sp, &f("chromatic_px"), d.chromatic_px, Span::fixed(0.0), 0.0, 16.0)?,
+            vignetting: span(src, sp, &f("vignetting"), d.vignetting, Span::fixed(0.0), 0.0, 1.0)?,
+            shot_noise: span(src, sp, &f("shot_noise"), d.shot_noise, Span::fixed(0.0), 0.0, 1.0)?,
+            read_noise: span(src, sp, &f("read_noise"), d.read_noise, Span::fixed(0.0), 0.0, 1.0)?,
+            jpeg,
+            jpeg_quality: span(src, sp, &f("jpeg_quality"), d.jpeg_quality, Span(70.0, 95.0), 1.0, 100.0)?,
+        };
+        Ok(d.enabled.unwrap_or(true).then_some(model))
+    }
+
+    /// Draws one frame's parameters.
+    pub fn draw(&self, rng: &mut Pcg64) -> SensorParams {
+        SensorParams {
+            exposure_ev: uniform(rng, self.exposure_ev),
+            white_balance: [uniform(rng, self.white_balance), uniform(rng, self.white_balance)],
+            defocus_px: uniform(rng, self.defocus_px),
+            motion: [uniform(rng, self.motion_px), rng.random_range(0.0..180.0)],
+            chromatic_px: uniform(rng, self.chromatic_px),
+            vignetting: uniform(rng, self.vignetting),
+            shot_noise: uniform(rng, self.shot_noise),
+            read_noise: uniform(rng, self.read_noise),
+            jpeg_quality: (rng.random::<f32>() < self.jpeg).then(|| uniform(rng, self.jpeg_quality).round().clamp(1.0, 100.0) as u8),
+            rain_streaks: 0,
+            noise_seed: rng.random(),
+        }
+    }
+}
+
+/// A linear-light RGB image, row-major.
+struct Linear {
+    w: usize,
+    h: usize,
+    px: Vec<[f32; 3]>,
+}
+
+impl Linear {
+    fn at(&self, x: i64, y: i64) -> [f32; 3] {
+        let (x, y) = (x.clamp(0, self.w as i64 - 1) as usize, y.clamp(0, self.h as i64 - 1) as usize);
+        self.px[y * self.w + x]
+    }
+
+    /// Bilinear sample of channel `c` at continuous pixel coordinates (centres at +0.5).
+    fn bilinear(&self, x: f32, y: f32, c: usize) -> f32 {
+        let (fx, fy) = (x - 0.5, y - 0.5);
+        let (x0, y0) = (fx.floor(), fy.floor());
+        let (tx, ty) = (fx - x0, fy - y0);
+        let (x0, y0) = (x0 as i64, y0 as i64);
+        let a = self.at(x0, y0)[c] * (1.0 - tx) + self.at(x0 + 1, y0)[c] * tx;
+        let b = self.at(x0, y0 + 1)[c] * (1.0 - tx) + self.at(x0 + 1, y0 + 1)[c] * tx;
+        a * (1.0 - ty) + b * ty
+    }
+
+    /// Separable Gaussian blur.
+    fn gaussian(&mut self, sigma: f32) {
+        let r = (3.0 * sigma).ceil() as i64;
+        let kernel: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp()).collect();
+        let sum: f32 = kernel.iter().sum();
+        for horizontal in [true, false] {
+            let src = Linear { w: self.w, h: self.h, px: self.px.clone() };
+            for y in 0..self.h {
+                for x in 0..self.w {
+                    let mut acc = [0.0f32; 3];
+                    for (k, wgt) in kernel.iter().enumerate() {
+                        let o = k as i64 - r;
+                        let p = if horizontal { src.at(x as i64 + o, y as i64) } else { src.at(x as i64, y as i64 + o) };
+                        for c in 0..3 {
+                            acc[c] += p[c] * wgt / sum;
+                        }
+                    }
+                    self.px[y * self.w + x] = acc;
+                }
+            }
+        }
+    }
+
+    /// Box blur along a line of `length` pixels at `angle_deg`.
+    fn motion(&mut self, length: f32, angle_deg: f32) {
+        let n = length.ceil().max(1.0) as usize + 1;
+        let (dx, dy) = (angle_deg.to_radians().cos(), angle_deg.to_radians().sin());
+        let src = Linear { w: self.w, h: self.h, px: self.px.clone() };
+        for y in 0..self.h {
+            for x in 0..self.w {
+                let mut acc = [0.0f32; 3];
+                for i in 0..n {
+                    let t = (i as f32 / (n - 1) as f32 - 0.5) * length;
+                    for (c, a) in acc.iter_mut().enumerate() {
+                        *a += src.bilinear(x as f32 + 0.5 + dx * t, y as f32 + 0.5 + dy * t, c) / n as f32;
+                    }
+                }
+                self.px[y * self.w + x] = acc;
+            }
+        }
+    }
+}
+
+/// Applies `params` to an 8-bit sRGB RGB image in place.
+pub fn apply(params: &SensorParams, width: u32, height: u32, rgb: &mut [u8]) -> Result<(), String> {
+    let (w, h) = (width as usize, height as usize);
+    let lut: Vec<f32> = (0..256).map(|v| srgb_to_linear(v as f32 / 255.0)).collect();
+    let mut img = Linear { w, h, px: rgb.chunks_exact(3).map(|c| [lut[c[0] as usize], lut[c[1] as usize], lut[c[2] as usize]]).collect() };
+    let mut rng = Pcg64::seed_from_u64(params.noise_seed);
+    let gain = 2f32.powf(params.exposure_ev);
+    let gains = [gain * params.white_balance[0], gain, gain * params.white_balance[1]];
+    for p in &mut img.px {
+        for c in 0..3 {
+            p[c] *= gains[c];
+        }
+    }
+    if params.defocus_px > 0.05 {
+        img.gaussian(params.defocus_px);
+    }
+    if params.motion[0] > 0.5 {
+        img.motion(params.motion[0], params.motion[1]);
+    }
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    let corner = (cx * cx + cy * cy).sqrt();
+    if params.chromatic_px > 0.01 {
+        let k = params.chromatic_px / corner;
+        let src = Linear { w, h, px: img.px.clone() };
+        for y in 0..h {
+            for x in 0..w {
+                let (ox, oy) = (x as f32 + 0.5 - cx, y as f32 + 0.5 - cy);
+                let r = src.bilinear(cx + ox * (1.0 + k), cy + oy * (1.0 + k), 0);
+                let b = src.bilinear(cx + ox * (1.0 - k), cy + oy * (1.0 - k), 2);
+                img.px[y * w + x][0] = r;
+                img.px[y * w + x][2] = b;
+            }
+        }
+    }
+    for _ in 0..params.rain_streaks {
+        let (x0, y0) = (rng.random_range(0.0..w as f32), rng.random_range(0.0..h as f32));
+        let len = rng.random_range(0.04..0.12) * h as f32;
+        let angle = rng.random_range(-12.0f32..12.0).to_radians();
+        let alpha = rng.random_range(0.08..0.25);
+        let steps = len.ceil() as usize;
+        for i in 0..steps {
+            let t = i as f32;
+            let (x, y) = ((x0 + t * angle.sin()) as i64, (y0 + t * angle.cos()) as i64);
+            if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                let p = &mut img.px[y as usize * w + x as usize];
+                for v in p.iter_mut() {
+                    *v = *v * (1.0 - alpha) + 0.9 * alpha;
+                }
+            }
+        }
+    }
+    let noisy = params.shot_noise > 0.0 || params.read_noise > 0.0;
+    for y in 0..h {
+        for x in 0..w {
+            let (ox, oy) = ((x as f32 + 0.5 - cx) / corner, (y as f32 + 0.5 - cy) / corner);
+            let v = 1.0 - params.vignetting * (ox * ox + oy * oy);
+            let p = &mut img.px[y * w + x];
+            for value in p.iter_mut() {
+                *value *= v;
+                if noisy {
+                    let var = params.shot_noise * value.max(0.0) + params.read_noise * params.read_noise;
+                    *value += var.sqrt() * normal(&mut rng);
+                }
+            }
+        }
+    }
+    for (out, p) in rgb.chunks_exact_mut(3).zip(&img.px) {
+        for c in 0..3 {
+            out[c] = (linear_to_srgb(p[c].clamp(0.0, 1.0)) * 255.0).round() as u8;
+        }
+    }
+    if let Some(q) = params.jpeg_quality {
+        let mut buf = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, q).encode(rgb, width, height, image::ExtendedColorType::Rgb8).map_err(|e| format!("JPEG encoding failed: {e}"))?;
+        let decoded = image::load_from_memory_with_format(&buf, image::ImageFormat::Jpeg).map_err(|e| format!("JPEG decoding failed: {e}"))?.to_rgb8();
+        rgb.copy_from_slice(decoded.as_raw());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flat(v: u8) -> Vec<u8> {
+        vec![v; 64 * 64 * 3]
+    }
+
+    fn variance(img: &[u8]) -> f64 {
+        let n = img.len() as f64;
+        let mean = img.iter().map(|v| *v as f64).sum::<f64>() / n;
+        img.iter().map(|v| (*v as f64 - mean).powi(2)).sum::<f64>() / n
+    }
+
+    /// Sum of squared horizontal and vertical differences.
+    fn gradient_energy(img: &[u8], w: usize) -> f64 {
+        let h = img.len() / 3 / w;
+        let mut e = 0.0;
+        for y in 0..h - 1 {
+            for x in 0..w - 1 {
+                for c in 0..3 {
+                    let p = img[(y * w + x) * 3 + c] as f64;
+                    e += (img[(y * w + x + 1) * 3 + c] as f64 - p).powi(2) + (img[((y + 1) * w + x) * 3 + c] as f64 - p).powi(2);
+                }
+            }
+        }
+        e
+    }
+
+    #[test]
+    fn identity_changes_nothing() {
+        let mut img: Vec<u8> = (0..64 * 64 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        let before = img.clone();
+        apply(&SensorParams::identity(), 64, 64, &mut img).unwrap();
+        assert_eq!(img, before);
+    }
+
+    #[test]
+    fn noise_raises_the_variance_of_a_flat_wall() {
+        let mut img = flat(128);
+        assert_eq!(variance(&img), 0.0);
+        apply(&SensorParams { shot_noise: 0.002, read_noise: 0.01, noise_seed: 3, ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        // σ in linear ≈ sqrt(0.002·0.216 + 1e-4) ≈ 0.023 → ≈ 4 sRGB codes at mid grey.
+        let v = variance(&img);
+        assert!(v > 4.0 && v < 100.0, "variance {v}");
+    }
+
+    #[test]
+    fn blur_lowers_gradient_energy() {
+        let checker: Vec<u8> = (0..64 * 64).flat_map(|i| {
+            let (x, y) = (i % 64, i / 64);
+            let v = if (x / 4 + y / 4) % 2 == 0 { 230 } else { 30 };
+            [v, v, v]
+        }).collect();
+        let before = gradient_energy(&checker, 64);
+        for params in [SensorParams { defocus_px: 1.5, ..SensorParams::identity() }, SensorParams { motion: [6.0, 30.0], ..SensorParams::identity() }] {
+            let mut img = checker.clone();
+            apply(&params, 64, 64, &mut img).unwrap();
+            let after = gradient_energy(&img, 64);
+            assert!(after < 0.6 * before, "{params:?}: gradient energy {before} -> {after}");
+        }
+    }
+
+    #[test]
+    fn vignetting_darkens_corners_not_the_centre() {
+        let mut img = flat(200);
+        apply(&SensorParams { vignetting: 0.5, ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        let at = |x: usize, y: usize| img[(y * 64 + x) * 3];
+        assert!(at(32, 32) >= 199, "centre {}", at(32, 32));
+        assert!(at(0, 0) < 170, "corner {}", at(0, 0));
+    }
+
+    #[test]
+    fn exposure_and_white_balance_scale_linear_light() {
+        let mut img = flat(128);
+        apply(&SensorParams { exposure_ev: -1.0, white_balance: [2.0, 0.5], ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        // Linear 0.2158: red ×1 (2·0.5), green ×0.5, blue ×0.25.
+        let expect = |l: f32| (linear_to_srgb(l) * 255.0).round() as u8;
+        assert_eq!(&img[..3], &[expect(0.21586), expect(0.10793), expect(0.053965)]);
+    }
+
+    #[test]
+    fn chromatic_aberration_separates_channels_at_edges_only() {
+        let mut img: Vec<u8> = (0..64 * 64).flat_map(|i| if (i % 64) < 48 { [200, 200, 200] } else { [20, 20, 20] }).collect();
+        apply(&SensorParams { chromatic_px: 3.0, ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        let px = |x: usize, y: usize| &img[(y * 64 + x) * 3..(y * 64 + x) * 3 + 3];
+        assert_eq!(px(20, 32)[0], px(20, 32)[2], "flat interior stays grey");
+        let split = (40..56).any(|x| px(x, 4)[0].abs_diff(px(x, 4)[2]) > 30);
+        assert!(split, "red and blue should separate near the edge at the image side");
+    }
+
+    #[test]
+    fn jpeg_round_trip_changes_pixels_a_little() {
+        let mut img: Vec<u8> = (0..64 * 64 * 3).map(|i| ((i / 3) % 64 * 4) as u8).collect();
+        let before = img.clone();
+        apply(&SensorParams { jpeg_quality: Some(60), ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        let diff: f64 = img.iter().zip(&before).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / img.len() as f64;
+        assert!(diff > 0.1 && diff < 8.0, "mean abs change {diff}");
+    }
+}
