@@ -4,6 +4,10 @@
 use crate::scene::{Element, Scene};
 use glam::Vec3;
 
+/// Directions of the inside test: off-axis, so that rays through a box centre do not run
+/// along the diagonal shared by a face's two triangles (which would count twice).
+const RAYS: [Vec3; 3] = [Vec3::new(0.0131, 0.9998, 0.0173), Vec3::new(-0.0211, -0.9997, 0.0113), Vec3::new(0.6, 0.0031, 0.8)];
+
 /// One element's triangles and bounds.
 struct Solid {
     lo: Vec3,
@@ -38,7 +42,7 @@ impl Collider {
             if clearance > 0.0 && s.triangles.iter().any(|t| closest_on_triangle(p, t).distance_squared(p) < c2) {
                 return false;
             }
-            if p.cmpge(s.lo).all() && p.cmple(s.hi).all() && [Vec3::Y, Vec3::NEG_Y, Vec3::new(0.6, 0.0, 0.8)].iter().all(|d| s.triangles.iter().filter(|t| ray_hits(p, *d, t)).count() % 2 == 1) {
+            if p.cmpge(s.lo).all() && p.cmple(s.hi).all() && RAYS.iter().all(|d| s.triangles.iter().filter(|t| ray_hits(p, *d, t)).count() % 2 == 1) {
                 return false;
             }
         }

@@ -64,6 +64,9 @@ pub struct Record {
     pub class_index: usize,
     /// `train`, `val` or `test`.
     pub split: String,
+    /// The leakage unit the split was assigned to (`cell:x:y:z` of the pose before
+    /// camera jitter, or `clip:N`); every frame of a unit is in the same split.
+    pub split_unit: String,
     /// Sequence membership.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clip: Option<ClipRecord>,

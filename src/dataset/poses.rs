@@ -598,11 +598,34 @@ impl PoseSet {
         }
     }
 
-    /// The split of a frame: its split key hashed with the seed, against cumulative
-    /// fractions (train, val, test). Frames that share a key share a split, so no grid
-    /// cell of positions and no clip is in two splits.
-    pub fn split_of(seed: u64, split_key: &str, fractions: [f32; 3]) -> &'static str {
-        let u = unit_hash(seed, split_key);
+    /// Number of clips of a sequence pose set (junction, walk), known before rendering.
+    pub fn clip_count(&self) -> Option<u64> {
+        match &self.kind {
+            PoseSetKind::Junction(j) => Some(j.routes().len() as u64 * u64::from(j.traversals)),
+            PoseSetKind::Walk(w) => Some(u64::from(w.traversals) * if w.both_directions { 2 } else { 1 }),
+            _ => None,
+        }
+    }
+
+    /// The split of a frame from its split key. Frames that share a key share a split,
+    /// so no grid cell of positions and no clip is in two splits. Clips of a sequence
+    /// pose set are ranked by a hash of (seed, clip) and cut by the fractions, so even a
+    /// few clips fill every split with a non-zero fraction; grid cells (not known in
+    /// advance) compare their hash with the cumulative fractions.
+    pub fn split_of(&self, seed: u64, split_key: &str, fractions: [f32; 3]) -> &'static str {
+        let u = match (self.clip_count(), split_key.strip_prefix("clip:").and_then(|c| c.parse::<u64>().ok())) {
+            (Some(n), Some(clip)) if n >= 3 => {
+                let mine = unit_hash(seed, split_key);
+                let rank = (0..n).filter(|c| { let h = unit_hash(seed, &format!("clip:{c}")); h < mine || (h == mine && *c < clip) }).count();
+                // Whole clips per split, at least one for each non-zero fraction.
+                let share = |f: f32| ((f as f64 * n as f64).round() as u64).max(u64::from(f > 0.0));
+                let (val, test) = (share(fractions[1]), share(fractions[2]));
+                let train = n.saturating_sub(val + test);
+                let rank = rank as u64;
+                return if rank < train { "train" } else if rank < train + val { "val" } else { "test" };
+            }
+            _ => unit_hash(seed, split_key),
+        };
         if u < fractions[0] as f64 {
             "train"
         } else if u < (fractions[0] + fractions[1]) as f64 {
