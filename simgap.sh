@@ -26,6 +26,21 @@ ensure_vulkan() {
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q mesa-vulkan-drivers libvulkan1
 }
 
+# The webdataset test reads simgap's tar shards with the Python `webdataset` package.
+ensure_webdataset() {
+    if ! command -v python3 >/dev/null; then
+        local sudo=""
+        if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+        $sudo apt-get update -q
+        DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q python3 python3-pip
+    fi
+    if ! python3 -c 'import webdataset' 2>/dev/null; then
+        echo "simgap: installing the Python webdataset package (used by one test)" >&2
+        python3 -m pip install --quiet webdataset 2>/dev/null ||
+            python3 -m pip install --quiet --break-system-packages webdataset
+    fi
+}
+
 # The Vulkan loader complains when this is unset (harmless, but noisy).
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-${TMPDIR:-/tmp}}"
 
@@ -35,10 +50,13 @@ case "${1:-}" in
         cargo build --release --locked
         ./target/release/simgap adapters
         ./target/release/simgap previews scenes/office_corridor.toml --out out/demo
-        echo "report: out/demo/index.html (also report.md, report.json)"
+        rm -rf out/demo/trainset
+        ./target/release/simgap render scenes/office_corridor.toml --per-class 5 --with depth,masks --out out/demo/trainset
+        echo "report: out/demo/index.html (also report.md, report.json); training set: out/demo/trainset"
         ;;
     test)
         ensure_vulkan
+        ensure_webdataset
         cargo test --release --locked
         ;;
     *)

@@ -144,20 +144,47 @@ pub struct Counts {
 impl Counts {
     /// Tallies `records`.
     pub fn of(records: &[Record]) -> Self {
-        let mut c = Counts::default();
-        let mut clips: BTreeMap<String, std::collections::BTreeSet<u64>> = BTreeMap::new();
-        for r in records {
-            c.frames += 1;
-            *c.per_class.entry(r.class.clone()).or_default() += 1;
-            *c.per_split.entry(r.split.clone()).or_default() += 1;
-            *c.per_class_split.entry(format!("{}/{}", r.class, r.split)).or_default() += 1;
-            if let Some(clip) = &r.clip {
-                clips.entry(r.split.clone()).or_default().insert(clip.id);
-            }
-        }
-        c.clips_per_split = clips.into_iter().map(|(k, v)| (k, v.len() as u64)).collect();
-        c
+        let mut c = Tally::default();
+        records.iter().for_each(|r| c.add(r));
+        c.finish()
     }
+}
+
+/// Counts built one record at a time (memory grows with classes and clips, not frames).
+#[derive(Debug, Default)]
+pub struct Tally {
+    counts: Counts,
+    clips: BTreeMap<String, std::collections::BTreeSet<u64>>,
+}
+
+impl Tally {
+    /// Counts one record.
+    pub fn add(&mut self, r: &Record) {
+        let c = &mut self.counts;
+        c.frames += 1;
+        *c.per_class.entry(r.class.clone()).or_default() += 1;
+        *c.per_split.entry(r.split.clone()).or_default() += 1;
+        *c.per_class_split.entry(format!("{}/{}", r.class, r.split)).or_default() += 1;
+        if let Some(clip) = &r.clip {
+            self.clips.entry(r.split.clone()).or_default().insert(clip.id);
+        }
+    }
+
+    /// The counts.
+    pub fn finish(mut self) -> Counts {
+        self.counts.clips_per_split = self.clips.into_iter().map(|(k, v)| (k, v.len() as u64)).collect();
+        self.counts
+    }
+}
+
+/// Streams the records of a manifest one at a time (the caller's memory stays flat).
+pub fn stream(path: &Path) -> Result<impl Iterator<Item = Result<Record, DatasetError>>, DatasetError> {
+    let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+    let path = path.to_path_buf();
+    Ok(std::io::BufReader::new(file).lines().enumerate().map(move |(n, line)| {
+        let line = line.map_err(|e| DatasetError::io(&path, e))?;
+        serde_json::from_str::<Record>(&line).map_err(|e| DatasetError::Output(format!("{}:{}: not a manifest record: {e}", path.display(), n + 1)))
+    }))
 }
 
 /// `dataset.json`.

@@ -83,5 +83,5 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<manifest::Counts, DatasetEr
     std::fs::write(out.join(manifest::RUN), &config_text).map_err(|e| DatasetError::io(&out.join(manifest::RUN), e))?;
     let summary: manifest::Summary = serde_json::from_str(&std::fs::read_to_string(dirs[0].join(manifest::SUMMARY)).map_err(|e| DatasetError::io(&dirs[0].join(manifest::SUMMARY), e))?).map_err(|e| DatasetError::Output(format!("{}: {e}", dirs[0].join(manifest::SUMMARY).display())))?;
     write_manifest(out, &merged)?;
-    write_summary(out, &merged, summary.config, summary.split_rule, dirs.len() as u32)
+    write_summary(out, manifest::Counts::of(&merged), summary.config, summary.split_rule, dirs.len() as u32)
 }

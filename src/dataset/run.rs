@@ -4,7 +4,9 @@
 //! resumed runs and any `--jobs` produce the same files.
 
 use super::collide::Collider;
-use super::manifest::{self, ClipRecord, Counts, PoseRecord, Record, Summary};
+use super::manifest::{self, ClipRecord, Counts, PoseRecord, Record, Summary, Tally};
+use std::collections::BTreeMap;
+use std::io::Write;
 use super::poses::PoseSet;
 use super::randomize::{Profile, Randomizer};
 use super::rng::frame_seed;
@@ -279,9 +281,38 @@ pub fn write_manifest(dir: &Path, records: &[Record]) -> Result<(), DatasetError
     write_atomic_text(&dir.join(manifest::MANIFEST), &text)
 }
 
-/// Writes `dataset.json` for the records of a folder.
-pub fn write_summary(dir: &Path, records: &[Record], config: serde_json::Value, split_rule: String, shards: u32) -> Result<Counts, DatasetError> {
-    let counts = Counts::of(records);
+/// The manifest holds two id-sorted runs: the `kept` records of an earlier run, then the
+/// new ones. Merges them into one sorted file (streaming both, so memory stays flat) and
+/// counts the records.
+fn finish_manifest(dir: &Path, kept: usize) -> Result<Counts, DatasetError> {
+    let path = dir.join(manifest::MANIFEST);
+    let mut tally = Tally::default();
+    let mut earlier = manifest::stream(&path)?.take(kept).peekable();
+    let mut later = manifest::stream(&path)?.skip(kept).peekable();
+    let tmp = dir.join(".manifest.jsonl.sorting");
+    let mut out = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(|e| DatasetError::io(&tmp, e))?);
+    loop {
+        let take_earlier = match (earlier.peek(), later.peek()) {
+            (None, None) => break,
+            (Some(Ok(a)), Some(Ok(b))) => a.id < b.id,
+            (Some(_), None) => true,
+            (None, Some(_)) => false,
+            (Some(Err(_)), _) => true,
+            (_, Some(Err(_))) => false,
+        };
+        let record = if take_earlier { earlier.next() } else { later.next() }.expect("peeked")?;
+        tally.add(&record);
+        let mut line = serde_json::to_vec(&record).map_err(|e| DatasetError::Output(e.to_string()))?;
+        line.push(b'\n');
+        out.write_all(&line).map_err(|e| DatasetError::io(&tmp, e))?;
+    }
+    out.into_inner().map_err(|e| DatasetError::io(&tmp, e.into_error()))?.sync_data().map_err(|e| DatasetError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| DatasetError::io(&path, e))?;
+    Ok(tally.finish())
+}
+
+/// Writes `dataset.json`.
+pub fn write_summary(dir: &Path, counts: Counts, config: serde_json::Value, split_rule: String, shards: u32) -> Result<Counts, DatasetError> {
     let summary = Summary { counts: counts.clone(), config, split_rule, shards };
     write_atomic_text(&dir.join(manifest::SUMMARY), &serde_json::to_string_pretty(&summary).map_err(|e| DatasetError::Output(e.to_string()))?)?;
     Ok(counts)
@@ -337,14 +368,26 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
         }
         drop(tx);
         progress(kept.len() as u64, total);
+        // Frames are written in id order: workers finish chunks out of order, so early
+        // arrivals wait here (at most a few chunks per worker). The manifest and the tars
+        // then grow in id order, and a kill loses only frames not yet written.
+        let mut waiting: BTreeMap<u64, (Record, Vec<Encoded>)> = BTreeMap::new();
+        let mut order = pending.iter().copied().peekable();
         for msg in rx {
-            let outcome = msg.and_then(|(record, files)| sink.write(record, files));
-            if let Err(e) = outcome {
+            let step = msg.and_then(|(record, files)| {
+                waiting.insert(record.id, (record, files));
+                while let Some((record, files)) = order.peek().and_then(|id| waiting.remove(id)) {
+                    order.next();
+                    sink.write(record, files)?;
+                    written += 1;
+                    progress(kept.len() as u64 + written, total);
+                }
+                Ok(())
+            });
+            if let Err(e) = step {
                 stop.store(true, Ordering::Relaxed);
                 return Err(e);
             }
-            written += 1;
-            progress(kept.len() as u64 + written, total);
         }
         Ok(())
     });
@@ -353,10 +396,7 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
     if written < pending.len() as u64 {
         return Err(DatasetError::Output(format!("{} of {} frames were rendered; the workers stopped early", written, pending.len())));
     }
-    // The final manifest: sorted by id, so any shard split or job count gives the same file.
-    let mut records = manifest::read(&dir.join(manifest::MANIFEST))?;
-    records.sort_by_key(|r| r.id);
-    write_manifest(&dir, &records)?;
-    let counts = write_summary(&dir, &records, config, split_rule(&cfg.pose_set, cfg.splits), 1)?;
+    let counts = finish_manifest(&dir, kept.len())?;
+    write_summary(&dir, counts.clone(), config, split_rule(&cfg.pose_set, cfg.splits), 1)?;
     Ok(Outcome { dir, rendered: written, kept: kept.len() as u64, counts, seconds: started.elapsed().as_secs_f64(), adapter: adapter.into_inner().unwrap_or_else(|p| p.into_inner()) })
 }
