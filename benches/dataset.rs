@@ -58,7 +58,10 @@ fn renderer_only(text: &str) -> f64 {
     let mut renderer = Renderer::new(simgap::render::device::open(None).expect("adapter"), &j.scene).expect("renderer");
     renderer.render(&views[0], Outputs::RGB).expect("warm-up");
     let t = Instant::now();
-    renderer.render_batch(&views, Outputs::RGB, |_, f| Ok::<_, simgap::render::RenderError>(drop(f))).expect("batch");
+    renderer.render_batch(&views, Outputs::RGB, |_, f| {
+        let _: () = drop(f);
+        Ok::<_, simgap::render::RenderError>(())
+    }).expect("batch");
     FRAMES as f64 / t.elapsed().as_secs_f64()
 }
 

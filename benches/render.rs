@@ -36,7 +36,10 @@ fn run(bencher: Bencher, size: u32, outputs: Outputs, ceiling: bool) {
     let views = views(&scene, size);
     renderer.render(&views[0], outputs).expect("warm-up frame");
     bencher.counter(ItemsCount::new(BATCH)).bench_local(|| {
-        renderer.render_batch(&views, outputs, |_, f| Ok::<_, simgap::render::RenderError>(drop(divan::black_box(f)))).expect("batch");
+        renderer.render_batch(&views, outputs, |_, f| {
+            let _: () = drop(divan::black_box(f));
+            Ok::<_, simgap::render::RenderError>(())
+        }).expect("batch");
     });
 }
 
@@ -60,7 +63,10 @@ fn ceiling_rgb_depth_ids(bencher: Bencher, size: u32) {
 
 fn fps(renderer: &mut Renderer, views: &[View], outputs: Outputs) -> f64 {
     let t = Instant::now();
-    renderer.render_batch(views, outputs, |_, f| Ok::<_, simgap::render::RenderError>(drop(f))).expect("batch");
+    renderer.render_batch(views, outputs, |_, f| {
+        let _: () = drop(f);
+        Ok::<_, simgap::render::RenderError>(())
+    }).expect("batch");
     views.len() as f64 / t.elapsed().as_secs_f64()
 }
 

@@ -17,7 +17,10 @@ fn same_view_twice_in_one_process_is_byte_identical() {
     let a = r.render(&view, Outputs::ALL).unwrap();
     // Something else in between, in a batch, must not leak into the next frame.
     let mut batch = Vec::new();
-    r.render_batch(&[other, view, other], Outputs::ALL, |i, f| Ok::<_, simgap::render::RenderError>(batch.push((i, f)))).unwrap();
+    r.render_batch(&[other, view, other], Outputs::ALL, |i, f| {
+        let _: () = batch.push((i, f));
+        Ok::<_, simgap::render::RenderError>(())
+    }).unwrap();
     assert_eq!(batch.iter().map(|(i, _)| *i).collect::<Vec<_>>(), [0, 1, 2], "frames come back in order");
     assert_eq!(a, batch[1].1);
     assert_ne!(a.rgb, batch[0].1.rgb);

@@ -37,6 +37,17 @@ fn luma(c: [u8; 3]) -> f32 {
     0.2126 * c[0] as f32 + 0.7152 * c[1] as f32 + 0.0722 * c[2] as f32
 }
 
+/// Renders the scene's `front` camera without and then with 4x MSAA, on one renderer.
+fn single_and_multi(toml: &str) -> (simgap::render::Renderer, View, simgap::render::Frame, simgap::render::Frame) {
+    let scene = TempScene::new(toml).load();
+    let mut r = renderer(&scene);
+    let view = View::of(scene.camera("front").unwrap());
+    let single = r.render(&view, Outputs::ALL).unwrap();
+    r.set_msaa(4).unwrap();
+    let multi = r.render(&view, Outputs::ALL).unwrap();
+    (r, view, single, multi)
+}
+
 /// Pixels whose luma lies clearly between the black background and the box (`inside`).
 fn between(f: &simgap::render::Frame, inside: f32) -> usize {
     (0..f.height).flat_map(|y| (0..f.width).map(move |x| (x, y))).filter(|&(x, y)| (20.0..inside - 20.0).contains(&luma(f.rgb_at(x, y)))).count()
@@ -44,13 +55,7 @@ fn between(f: &simgap::render::Frame, inside: f32) -> usize {
 
 #[test]
 fn msaa_blends_colour_edges_and_leaves_labels_exact() {
-    let t = TempScene::new(EDGE_SCENE);
-    let scene = t.load();
-    let mut r = renderer(&scene);
-    let view = View::of(scene.camera("front").unwrap());
-    let single = r.render(&view, Outputs::ALL).unwrap();
-    r.set_msaa(4).unwrap();
-    let multi = r.render(&view, Outputs::ALL).unwrap();
+    let (mut r, view, single, multi) = single_and_multi(EDGE_SCENE);
 
     let inside = luma(single.rgb_at(48, 40));
     assert!(inside > 200.0, "box interior should be bright, got {inside}");
@@ -72,13 +77,7 @@ fn msaa_blends_colour_edges_and_leaves_labels_exact() {
 
 #[test]
 fn msaa_works_through_the_fisheye_remap() {
-    let t = TempScene::new(&EDGE_SCENE.replace("hfov_deg = 40", "model = \"fisheye\"\nfov_deg = 120"));
-    let scene = t.load();
-    let mut r = renderer(&scene);
-    let view = View::of(scene.camera("front").unwrap());
-    let single = r.render(&view, Outputs::ALL).unwrap();
-    r.set_msaa(4).unwrap();
-    let multi = r.render(&view, Outputs::ALL).unwrap();
+    let (_, _, single, multi) = single_and_multi(&EDGE_SCENE.replace("hfov_deg = 40", "model = \"fisheye\"\nfov_deg = 120"));
     assert_eq!(single.instance, multi.instance);
     let (aliased, smoothed) = (between(&single, 200.0), between(&multi, 200.0));
     // Measured on lavapipe: 28 intermediate pixels (the remap's bilinear filter) vs 51.

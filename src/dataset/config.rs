@@ -34,6 +34,16 @@ impl Span {
         Span(v, v)
     }
 
+    /// A uniform draw from the range (its value when `lo == hi`, consuming no randomness).
+    pub fn sample(&self, rng: &mut rand_pcg::Pcg64) -> f32 {
+        use rand::Rng;
+        if self.1 > self.0 {
+            rng.random_range(self.0..=self.1)
+        } else {
+            self.0
+        }
+    }
+
     /// Whether `v` lies in the range (inclusive, with a little float slack).
     pub fn contains(&self, v: f32) -> bool {
         v >= self.0 - 1e-4 * self.0.abs().max(1.0) && v <= self.1 + 1e-4 * self.1.abs().max(1.0)

@@ -13,7 +13,6 @@ use super::DatasetError;
 use crate::scene::error::SceneError;
 use crate::scene::Pose;
 use glam::{Vec2, Vec3};
-use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
@@ -484,10 +483,10 @@ impl PoseSet {
             PoseSetKind::Target(t) => {
                 let k = (index / t.per_class) as usize;
                 let draw = |rng: &mut rand_pcg::Pcg64| {
-                    let offset = uniform(rng, t.offset_deg);
-                    let distance = uniform(rng, t.distance);
-                    let height = uniform(rng, t.height);
-                    let (aim_yaw, aim_pitch) = (uniform(rng, t.aim_deg), uniform(rng, t.aim_deg));
+                    let offset = t.offset_deg.sample(rng);
+                    let distance = t.distance.sample(rng);
+                    let height = t.height.sample(rng);
+                    let (aim_yaw, aim_pitch) = (t.aim_deg.sample(rng), t.aim_deg.sample(rng));
                     let az = (t.azimuths_deg[k] + offset).to_radians();
                     let eye = Vec3::new(t.target.x + distance * az.sin(), height, t.target.z + distance * az.cos());
                     let look = Pose::look_at(eye, t.target);
@@ -506,9 +505,9 @@ impl PoseSet {
                     PathClasses::Orientations => (Span(0.0, total), p.yaws_deg[k]),
                 };
                 let draw = |rng: &mut rand_pcg::Pcg64| {
-                    let s = uniform(rng, s_range);
-                    let (lateral, height) = (uniform(rng, p.lateral), uniform(rng, p.height));
-                    let (swing, pitch) = (uniform(rng, p.swing_deg), uniform(rng, p.pitch_deg));
+                    let s = s_range.sample(rng);
+                    let (lateral, height) = (p.lateral.sample(rng), p.height.sample(rng));
+                    let (swing, pitch) = (p.swing_deg.sample(rng), p.pitch_deg.sample(rng));
                     let (at, dir) = point_at(&p.path, s);
                     let plan = at + right_of(dir) * lateral;
                     let yaw = heading_deg(dir) + yaw_class + swing;
@@ -528,7 +527,7 @@ impl PoseSet {
                         if rest < n {
                             // Height and lateral offset are per traversal: drawn from (seed, clip).
                             let mut clip_rng = stream(seed, clip_id, "clip");
-                            let (height, lateral) = (uniform(&mut clip_rng, j.height), uniform(&mut clip_rng, j.lateral));
+                            let (height, lateral) = (j.height.sample(&mut clip_rng), j.lateral.sample(&mut clip_rng));
                             let s = rest as f32 * j.step;
                             let (at, dir) = point_at(&route.line, s.min(length(&route.line)));
                             let plan = at + right_of(dir) * lateral;
@@ -563,7 +562,7 @@ impl PoseSet {
                     line.reverse();
                 }
                 let mut clip_rng = stream(seed, clip_id, "clip");
-                let (height, lateral) = (uniform(&mut clip_rng, w.height), uniform(&mut clip_rng, w.lateral));
+                let (height, lateral) = (w.height.sample(&mut clip_rng), w.lateral.sample(&mut clip_rng));
                 let s = (index % n) as f32 * w.step;
                 let (at, dir) = point_at(&line, s.min(length(&line)));
                 let plan = at + right_of(dir) * lateral;
@@ -752,13 +751,6 @@ pub fn heading_deg(d: Vec2) -> f32 {
     (-d.x).atan2(-d.y).to_degrees()
 }
 
-fn uniform(rng: &mut rand_pcg::Pcg64, s: Span) -> f32 {
-    if s.1 > s.0 {
-        rng.random_range(s.0..=s.1)
-    } else {
-        s.0
-    }
-}
 
 /// Reads a CSV pose file: a header naming `x,y,z` and either `qx,qy,qz,qw` or
 /// `yaw,pitch,roll` (degrees), with optional `class` and `clip` columns.

@@ -451,13 +451,6 @@ pub struct Randomizer {
     collider: Collider,
 }
 
-fn uniform(rng: &mut Pcg64, s: Span) -> f32 {
-    if s.1 > s.0 {
-        rng.random_range(s.0..=s.1)
-    } else {
-        s.0
-    }
-}
 
 /// Hue rotation, saturation and value scaling of a linear RGB colour (in HSV space).
 pub fn shift_hsv(c: Vec3, hue_deg: f32, saturation: f32, value: f32) -> Vec3 {
@@ -554,8 +547,8 @@ impl Randomizer {
             draws.materials = Some(self.draw_materials(m, &mut rng, &mut materials));
         }
         if let Some(c) = &self.profile.camera {
-            let offset = Vec3::new(uniform(&mut rng, c.position_m), uniform(&mut rng, c.position_m), uniform(&mut rng, c.position_m));
-            let ypr = [uniform(&mut rng, c.yaw_deg), uniform(&mut rng, c.pitch_deg), uniform(&mut rng, c.roll_deg)];
+            let offset = Vec3::new(c.position_m.sample(&mut rng), c.position_m.sample(&mut rng), c.position_m.sample(&mut rng));
+            let ypr = [c.yaw_deg.sample(&mut rng), c.pitch_deg.sample(&mut rng), c.roll_deg.sample(&mut rng)];
             let original = pose.position;
             let jittered = Pose { position: original + offset, rotation: pose.rotation * Pose::from_ypr_deg(Vec3::ZERO, ypr[0], ypr[1], ypr[2]).rotation };
             // Keep the unjittered position when the offset would enter geometry.
@@ -568,7 +561,7 @@ impl Randomizer {
             draws.distractors = Some(placed);
         }
         if let Some(w) = &self.profile.weather {
-            let fog_density = if rng.random::<f32>() < w.fog { uniform(&mut rng, w.fog_density) } else { 0.0 };
+            let fog_density = if rng.random::<f32>() < w.fog { w.fog_density.sample(&mut rng) } else { 0.0 };
             if fog_density > 0.0 {
                 lighting.fog = Some(Fog { density: fog_density, color: w.fog_color });
             }
@@ -579,7 +572,7 @@ impl Randomizer {
                     m.base_color *= 0.75;
                 }
             }
-            let rain_streaks = if rng.random::<f32>() < w.rain { uniform(&mut rng, w.rain_streaks).round() as u32 } else { 0 };
+            let rain_streaks = if rng.random::<f32>() < w.rain { w.rain_streaks.sample(&mut rng).round() as u32 } else { 0 };
             draws.weather = Some(WeatherDraw { fog_density, wet, rain_streaks });
         }
         if let Some(s) = &self.profile.sensor {
@@ -599,13 +592,13 @@ impl Randomizer {
             let (e, i, a, t, ev) = p.ranges();
             (Some(e), Some(i), Some(a), Some(t), ev)
         });
-        let azimuth = l.sun_azimuth_deg.map(|s| uniform(rng, s));
-        let elevation = l.sun_elevation_deg.or(pe).map(|s| uniform(rng, s));
-        let illuminance = l.sun_illuminance.or(pi).map(|s| uniform(rng, s));
-        let temperature = l.color_temperature_k.or(pt).map(|s| uniform(rng, s));
-        let ambient_scale = l.ambient_scale.or(pa).map_or(1.0, |s| uniform(rng, s));
+        let azimuth = l.sun_azimuth_deg.map(|s| s.sample(rng));
+        let elevation = l.sun_elevation_deg.or(pe).map(|s| s.sample(rng));
+        let illuminance = l.sun_illuminance.or(pi).map(|s| s.sample(rng));
+        let temperature = l.color_temperature_k.or(pt).map(|s| s.sample(rng));
+        let ambient_scale = l.ambient_scale.or(pa).map_or(1.0, |s| s.sample(rng));
         let lamps_on = preset == Some(Preset::Night) || rng.random::<f32>() < l.lamps_on;
-        let lamp_intensity = uniform(rng, l.lamp_intensity);
+        let lamp_intensity = l.lamp_intensity.sample(rng);
         let mut sun = None;
         let has_sun = lighting.lights.iter().any(|x| matches!(x, Light::Sun { .. }));
         lighting.lights.retain_mut(|light| match light {
@@ -637,11 +630,11 @@ impl Randomizer {
     fn draw_materials(&self, m: &MaterialRanges, rng: &mut Pcg64, materials: &mut [Material]) -> Vec<MaterialDraw> {
         let mut out = Vec::new();
         for mat in materials.iter_mut().take(self.distractor_material) {
-            let hsv = [uniform(rng, m.hue_deg), uniform(rng, m.saturation), uniform(rng, m.value)];
-            let roughness = uniform(rng, m.roughness);
+            let hsv = [m.hue_deg.sample(rng), m.saturation.sample(rng), m.value.sample(rng)];
+            let roughness = m.roughness.sample(rng);
             let swap = mat.texture.is_some() && rng.random::<f32>() < m.texture_swap && self.texture_names.len() > 1;
             let texture = swap.then(|| rng.random_range(0..self.texture_names.len()));
-            let uv = [uniform(rng, m.uv_offset), uniform(rng, m.uv_offset), uniform(rng, m.uv_scale)];
+            let uv = [m.uv_offset.sample(rng), m.uv_offset.sample(rng), m.uv_scale.sample(rng)];
             if mat.emissive.max_element() <= 0.0 {
                 mat.base_color = shift_hsv(mat.base_color, hsv[0], hsv[1], hsv[2]);
             }
@@ -657,7 +650,7 @@ impl Randomizer {
     }
 
     fn draw_distractors(&self, d: &DistractorRanges, rng: &mut Pcg64, pose: Pose, materials: &mut [Material], extras: &mut Vec<Element>) -> Vec<DistractorDraw> {
-        let count = uniform(rng, d.count).round() as u32;
+        let count = d.count.sample(rng).round() as u32;
         let mut placed = Vec::new();
         let Some(&(_, total)) = self.floors.last() else { return placed };
         for k in 0..count.min(MAX_DISTRACTORS) {

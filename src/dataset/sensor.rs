@@ -87,13 +87,6 @@ struct SensorDef {
     jpeg_quality: Option<super::config::RangeDef>,
 }
 
-fn uniform(rng: &mut Pcg64, s: Span) -> f32 {
-    if s.1 > s.0 {
-        rng.random_range(s.0..=s.1)
-    } else {
-        s.0
-    }
-}
 
 /// A standard normal draw (Box–Muller).
 fn normal(rng: &mut Pcg64) -> f32 {
@@ -130,15 +123,15 @@ impl SensorModel {
     /// Draws one frame's parameters.
     pub fn draw(&self, rng: &mut Pcg64) -> SensorParams {
         SensorParams {
-            exposure_ev: uniform(rng, self.exposure_ev),
-            white_balance: [uniform(rng, self.white_balance), uniform(rng, self.white_balance)],
-            defocus_px: uniform(rng, self.defocus_px),
-            motion: [uniform(rng, self.motion_px), rng.random_range(0.0..180.0)],
-            chromatic_px: uniform(rng, self.chromatic_px),
-            vignetting: uniform(rng, self.vignetting),
-            shot_noise: uniform(rng, self.shot_noise),
-            read_noise: uniform(rng, self.read_noise),
-            jpeg_quality: (rng.random::<f32>() < self.jpeg).then(|| uniform(rng, self.jpeg_quality).round().clamp(1.0, 100.0) as u8),
+            exposure_ev: self.exposure_ev.sample(rng),
+            white_balance: [self.white_balance.sample(rng), self.white_balance.sample(rng)],
+            defocus_px: self.defocus_px.sample(rng),
+            motion: [self.motion_px.sample(rng), rng.random_range(0.0..180.0)],
+            chromatic_px: self.chromatic_px.sample(rng),
+            vignetting: self.vignetting.sample(rng),
+            shot_noise: self.shot_noise.sample(rng),
+            read_noise: self.read_noise.sample(rng),
+            jpeg_quality: (rng.random::<f32>() < self.jpeg).then(|| self.jpeg_quality.sample(rng).round().clamp(1.0, 100.0) as u8),
             rain_streaks: 0,
             noise_seed: rng.random(),
         }

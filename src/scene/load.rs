@@ -62,7 +62,7 @@ pub fn load_str(text: &str, path: &Path) -> Result<Scene, SceneError> {
         let built = junction::build(j.get_ref(), &ctx, j.span(), &format!("junction[{k}]"))?;
         out.add_built(&ctx, j.span(), built)?;
     }
-    lights.extend(out.lights.drain(..));
+    lights.append(&mut out.lights);
     let lamp_count = lights.iter().filter(|l| !matches!(l, Light::Sun { .. })).count();
     if lamp_count > MAX_LIGHTS {
         return Err(SceneError { file: ctx.file.clone(), line: None, field: Some("lights".into()), message: format!("{lamp_count} point/spot lights, more than the {MAX_LIGHTS} supported") });

@@ -50,7 +50,7 @@ pub fn render_camera(renderer: &mut Renderer, scene: &Scene, camera: &str) -> Fr
 /// The pixel (column, row) that world point `p` projects to, if inside the image.
 pub fn pixel_of(k: &Intrinsics, pose: &Pose, p: Vec3) -> Option<(u32, u32)> {
     let uv = k.project(pose.to_camera(p))?;
-    (uv.x >= 0.0 && uv.y >= 0.0 && uv.x < k.width as f32 && uv.y < k.height as f32).then(|| (uv.x as u32, uv.y as u32))
+    (uv.x >= 0.0 && uv.y >= 0.0 && uv.x < k.width as f32 && uv.y < k.height as f32).then_some((uv.x as u32, uv.y as u32))
 }
 
 /// Row-major index of a pixel.
