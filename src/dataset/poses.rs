@@ -56,7 +56,8 @@ pub enum PoseSetKind {
 pub struct TargetSpec {
     /// The point looked at (m).
     pub target: Vec3,
-    /// Azimuth of each class (degrees; 0 = camera on the target's +Z side looking −Z).
+    /// Azimuth of each class: direction from the target to the camera (degrees; 0 =
+    /// north = −Z, 90 = east = +X, as for the sun).
     pub azimuths_deg: Vec<f32>,
     /// Viewing-angle offset range about each class azimuth (degrees).
     pub offset_deg: Span,
@@ -108,7 +109,7 @@ pub struct PathSpec {
 pub struct JunctionSpec {
     /// Plan centre `(x, z)`.
     pub centre: Vec2,
-    /// Direction of each arm from the centre (degrees; 0 = +Z, 90 = +X).
+    /// Direction of each arm from the centre (degrees; 0 = north = −Z, 90 = east = +X).
     pub arms_deg: Vec<f32>,
     /// Distance from the centre where a drive starts and ends (m).
     pub arm_length: f32,
@@ -488,7 +489,7 @@ impl PoseSet {
                     let height = t.height.sample(rng);
                     let (aim_yaw, aim_pitch) = (t.aim_deg.sample(rng), t.aim_deg.sample(rng));
                     let az = (t.azimuths_deg[k] + offset).to_radians();
-                    let eye = Vec3::new(t.target.x + distance * az.sin(), height, t.target.z + distance * az.cos());
+                    let eye = Vec3::new(t.target.x + distance * az.sin(), height, t.target.z - distance * az.cos());
                     let look = Pose::look_at(eye, t.target);
                     let (yaw, pitch, _) = look.ypr_deg();
                     let pose = Pose::from_ypr_deg(eye, yaw + aim_yaw, pitch + aim_pitch, 0.0);
@@ -657,7 +658,7 @@ impl Route {
 impl JunctionSpec {
     fn arm_dir(&self, k: usize) -> Vec2 {
         let a = self.arms_deg[k].to_radians();
-        Vec2::new(a.sin(), a.cos())
+        Vec2::new(a.sin(), -a.cos())
     }
 
     /// Every route: from each arm into each other arm, classified by the turn angle.
