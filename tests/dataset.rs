@@ -523,3 +523,27 @@ fn bad_dataset_input_is_a_clear_error_and_writes_nothing() {
     let err = fails(&["render", t.path.to_str().unwrap(), "--out", &p(&ds), "--per-class", "1", "--profile", "none", "--seed", "5", "--resume"]);
     assert!(err.contains("different configuration"), "{err}");
 }
+
+#[test]
+fn a_full_disk_is_a_clear_error_and_leaves_only_complete_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mnt = tmp.path().join("tiny");
+    std::fs::create_dir(&mnt).unwrap();
+    // A 400 KiB filesystem; needs root (CI runs as root). Elsewhere there is nothing to test.
+    let mounted = Command::new("mount").args(["-t", "tmpfs", "-o", "size=400k", "tmpfs"]).arg(&mnt).status().is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a small tmpfs here (needs root)");
+        return;
+    }
+    let dir = mnt.join("ds");
+    let out = simgap(&["render", &corridor(), "--per-class", "10", "--size", "160x120", "--with", "depth,masks", "--profile", "none", "--out", &p(&dir)]);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let leftovers: Vec<PathBuf> = walk(&dir).into_iter().filter(|p| p.to_string_lossy().ends_with(".tmp")).collect();
+    let recs: Vec<Value> = std::fs::read_to_string(dir.join("manifest.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let complete = recs.iter().all(|r| r["files"].as_object().unwrap().values().all(|f| std::fs::metadata(dir.join(f["path"].as_str().unwrap())).is_ok_and(|m| m.len() == f["bytes"].as_u64().unwrap())));
+    let _ = Command::new("umount").arg(&mnt).status();
+    assert!(!out.status.success(), "120 frames with depth and masks cannot fit in 400 KiB");
+    assert!(stderr.contains("No space left on device") && stderr.contains(dir.to_str().unwrap()), "{stderr}");
+    assert!(leftovers.is_empty(), "half-written files left: {leftovers:?}");
+    assert!(complete, "every manifest line must point at complete files");
+}
