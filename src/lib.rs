@@ -5,5 +5,6 @@
 
 pub mod cli;
 pub mod dataset;
+pub mod model;
 pub mod render;
 pub mod scene;

@@ -1,0 +1,82 @@
+//! The mLSTM cell of Vision-LSTM in its stabilised parallel form (what the model
+//! computes) and its recurrent form (a step-by-step oracle for tests).
+//!
+//! Shapes: q, k, v (B, NH, S, DH); input and forget pre-activations ĩ, f̃ (B, NH, S).
+
+use super::ops::{log_sigmoid, lower_ones};
+use candle_core::{Result, Tensor, D};
+
+/// A large finite negative used for masked (s > t) log-decay entries.
+const MASKED: f64 = -1e30;
+
+/// The stabilised parallel mLSTM: for every query t, h_t = Σ_s C_ts / (n_t + 1e-6) · v_s
+/// with C_ts = (q_t·k_s/√DH)·exp(log D_ts − m_t), log D_ts = F_t − F_s + ĩ_s (s ≤ t),
+/// m_t = max_s log D_ts, n_t = max(|Σ_s C_ts|, exp(−m_t)), F_t = Σ_{r≤t} log σ(f̃_r).
+pub fn parallel(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tensor) -> Result<Tensor> {
+    let (_, _, s, dh) = q.dims4()?;
+    let dev = q.device();
+    let tri = lower_ones(s, dev)?; // tri[t, r] = 1 for r ≤ t
+    // F (B, NH, S): cumulative log forget gates, as a matmul with the triangle.
+    let logf = log_sigmoid(fgate)?;
+    let f_cum = logf.broadcast_matmul(&tri.t()?)?;
+    // log D (B, NH, S, S) = F_t − F_s + ĩ_s, masked above the diagonal.
+    let mask = tri.affine(-MASKED, MASKED)?; // 0 where s ≤ t, MASKED elsewhere
+    let log_d = f_cum.unsqueeze(D::Minus1)?.broadcast_sub(&f_cum.unsqueeze(2)?)?.broadcast_add(&igate.unsqueeze(2)?)?.broadcast_add(&mask)?;
+    let m = log_d.max_keepdim(D::Minus1)?; // (B, NH, S, 1)
+    let decay = log_d.broadcast_sub(&m)?.exp()?;
+    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
+    let c = (scores * decay)?;
+    let n = c.sum_keepdim(D::Minus1)?.abs()?.maximum(&m.neg()?.exp()?)?;
+    c.broadcast_div(&(n + 1e-6)?)?.matmul(v)
+}
+
+/// The recurrent mLSTM, one step at a time (tests compare it with [`parallel`]).
+pub fn recurrent(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tensor) -> Result<Tensor> {
+    let (b, nh, s, dh) = q.dims4()?;
+    let dev = q.device();
+    let scale = 1.0 / (dh as f64).sqrt();
+    let mut c = Tensor::zeros((b, nh, dh, dh), q.dtype(), dev)?;
+    let mut n = Tensor::zeros((b, nh, dh, 1), q.dtype(), dev)?;
+    // m₀ = −∞, so that m_t = max_s log D_ts exactly as in the parallel form.
+    let mut m = (Tensor::ones((b, nh, 1, 1), q.dtype(), dev)? * MASKED)?;
+    let logf_all = log_sigmoid(fgate)?;
+    let mut out = Vec::with_capacity(s);
+    for t in 0..s {
+        let qt = q.narrow(2, t, 1)?.transpose(2, 3)?; // (B, NH, DH, 1)
+        let kt = (k.narrow(2, t, 1)?.transpose(2, 3)? * scale)?;
+        let vt = v.narrow(2, t, 1)?; // (B, NH, 1, DH)
+        let logf = logf_all.narrow(2, t, 1)?.unsqueeze(D::Minus1)?; // (B, NH, 1, 1)
+        let it = igate.narrow(2, t, 1)?.unsqueeze(D::Minus1)?;
+        let m_new = (logf.clone() + &m)?.maximum(&it)?;
+        let f = (logf + &m)?.sub(&m_new)?.exp()?;
+        let i = it.sub(&m_new)?.exp()?;
+        c = (c.broadcast_mul(&f)? + kt.matmul(&vt)?.broadcast_mul(&i)?)?;
+        n = (n.broadcast_mul(&f)? + kt.broadcast_mul(&i)?)?;
+        m = m_new;
+        let num = qt.transpose(2, 3)?.matmul(&c)?; // (B, NH, 1, DH)
+        let den = qt.transpose(2, 3)?.matmul(&n)?.abs()?.maximum(&m.neg()?.exp()?)?; // (B, NH, 1, 1)
+        out.push(num.broadcast_div(&(den + 1e-6)?)?);
+    }
+    Tensor::cat(&out, 2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn parallel_equals_recurrent_step_by_step() {
+        let dev = Device::Cpu;
+        let (b, nh, s, dh) = (2, 4, 13, 8);
+        let q = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
+        let i = Tensor::randn(0f32, 2.0, (b, nh, s), &dev).unwrap();
+        let f = (Tensor::randn(0f32, 2.0, (b, nh, s), &dev).unwrap() + 2.0).unwrap();
+        let p = parallel(&q, &k, &v, &i, &f).unwrap();
+        let r = recurrent(&q, &k, &v, &i, &f).unwrap();
+        let diff = (p - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff <= 1e-4, "max |parallel − recurrent| = {diff}");
+    }
+}

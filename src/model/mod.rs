@@ -1,0 +1,74 @@
+//! Image models in candle behind one interface: Vision-LSTM ([`vil`]) and the baselines
+//! the seed paper compares it with ([`vit`], [`resnet`]). Every model returns logits and
+//! a pooled embedding (for retrieval); parameters carry official checkpoint names.
+
+pub mod mlstm;
+pub mod ops;
+pub mod params;
+pub mod resnet;
+pub mod vil;
+pub mod vit;
+pub mod weights;
+
+use candle_core::{Device, Tensor};
+pub use params::Params;
+
+/// What can go wrong building, loading or running a model.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// A tensor operation failed.
+    #[error("{0}")]
+    Tensor(#[from] candle_core::Error),
+    /// The configuration is not valid.
+    #[error("{0}")]
+    Config(String),
+    /// Weights could not be read, or do not fit the model.
+    #[error("{0}")]
+    Weights(String),
+}
+
+/// A forward pass's result.
+#[derive(Debug, Clone)]
+pub struct Output {
+    /// Class scores (B, classes).
+    pub logits: Tensor,
+    /// The pooled features before the head (B, features), for retrieval.
+    pub embedding: Tensor,
+}
+
+/// A trainable image model.
+pub trait ImageModel: Send + Sync {
+    /// Images (B, 3, S, S), normalised, to logits and embeddings.
+    fn forward(&self, images: &Tensor) -> Result<Output, ModelError>;
+    /// The parameters.
+    fn params(&self) -> &Params;
+    /// The parameters, for loading and freezing.
+    fn params_mut(&mut self) -> &mut Params;
+    /// Input image side.
+    fn input_size(&self) -> usize;
+    /// A one-line description.
+    fn name(&self) -> String;
+    /// Name prefixes of the lower feature-extraction layers: the stem and the first
+    /// `layers` stages/blocks (what fine-tuning freezes).
+    fn freeze_prefixes(&self, layers: usize) -> Vec<String>;
+    /// Switches train-time behaviour (batch statistics) on or off; most models have none.
+    fn set_training(&mut self, _training: bool) {}
+}
+
+/// The model presets: `vil-t`, `vil-s`, `vil-b`, `vil-micro`, `vit-tiny`, `vit-micro`,
+/// `resnet18`, `resnet-micro`.
+pub const PRESETS: [&str; 8] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro"];
+
+/// Builds a preset for `classes` outputs at `size`² input, initialised from `seed`.
+pub fn build(preset: &str, classes: usize, size: usize, seed: u64, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
+    if let Some(c) = vil::VilConfig::preset(preset, classes, size) {
+        return Ok(Box::new(vil::Vil::new(c, seed, device)?));
+    }
+    if let Some(c) = vit::VitConfig::preset(preset, classes, size) {
+        return Ok(Box::new(vit::Vit::new(c, seed, device)?));
+    }
+    if let Some(c) = resnet::ResNetConfig::preset(preset, classes, size) {
+        return Ok(Box::new(resnet::ResNet::new(c, seed, device)?));
+    }
+    Err(ModelError::Config(format!("unknown model `{preset}` (presets: {})", PRESETS.join(", "))))
+}

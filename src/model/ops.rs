@@ -1,0 +1,126 @@
+//! Differentiable building blocks written from candle's basic ops, because some of
+//! candle's fused ops have no gradient (`LayerNorm` with a bias, `softmax_last_dim`; see
+//! `../shared/docs/toolchain-notes.md`).
+
+use candle_core::{Result, Tensor, D};
+
+/// LayerNorm over the last dimension: (x − mean) / √(var + eps) · gamma + beta.
+pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(gamma)?.broadcast_add(beta)
+}
+
+/// Normalisation over the last dimension without an affine part.
+pub fn normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)
+}
+
+/// log σ(x) = min(x, 0) − log(1 + e^(−|x|)), stable for large |x|.
+pub fn log_sigmoid(x: &Tensor) -> Result<Tensor> {
+    let neg_abs = x.abs()?.neg()?;
+    x.minimum(0f64)? - (neg_abs.exp()? + 1.0)?.log()?
+}
+
+/// x · σ(x).
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    x * candle_nn::ops::sigmoid(x)?
+}
+
+/// x Wᵀ + b for x (…, in), W (out, in), b (out).
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let inner = dims[dims.len() - 1];
+    let rows = x.elem_count() / inner;
+    let y = x.reshape((rows, inner))?.matmul(&w.t()?)?;
+    let y = match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut out = dims;
+    let last = out.len() - 1;
+    out[last] = w.dim(0)?;
+    y.reshape(out)
+}
+
+/// Reverses axis `dim` (differentiable: an index_select).
+pub fn flip(x: &Tensor, dim: usize) -> Result<Tensor> {
+    let n = x.dim(dim)?;
+    let idx = Tensor::from_vec((0..n as u32).rev().collect::<Vec<u32>>(), n, x.device())?;
+    x.index_select(&idx, dim)
+}
+
+/// A lower-triangular (t ≥ s) matrix of ones, for cumulative sums as matmuls.
+pub fn lower_ones(n: usize, device: &candle_core::Device) -> Result<Tensor> {
+    let v: Vec<f32> = (0..n * n).map(|i| if i % n <= i / n { 1.0 } else { 0.0 }).collect();
+    Tensor::from_vec(v, (n, n), device)
+}
+
+/// Depthwise 3×3 convolution (padding 1) on channels-last x (B, H, W, C) with weight
+/// (C, 1, 3, 3) and bias (C): nine shifted slices times per-channel weights, which is
+/// much faster in candle than a grouped convolution.
+pub fn depthwise3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (_, h, wd, c) = x.dims4()?;
+    let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+    let taps = w.reshape((c, 9))?.t()?.contiguous()?; // (9, C)
+    let mut acc: Option<Tensor> = None;
+    for ky in 0..3 {
+        for kx in 0..3 {
+            let tap = taps.narrow(0, ky * 3 + kx, 1)?.reshape(c)?;
+            let term = padded.narrow(1, ky, h)?.narrow(2, kx, wd)?.broadcast_mul(&tap)?;
+            acc = Some(match acc {
+                None => term,
+                Some(a) => (a + term)?,
+            });
+        }
+    }
+    acc.expect("nine taps").broadcast_add(b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn log_sigmoid_matches_the_definition() {
+        let x = Tensor::new(&[-30.0f32, -2.0, 0.0, 1.5, 40.0], &Device::Cpu).unwrap();
+        let got = log_sigmoid(&x).unwrap().to_vec1::<f32>().unwrap();
+        for (g, v) in got.iter().zip([-30.0f32, -2.0, 0.0, 1.5, 40.0]) {
+            let want = -((-v as f64).exp().ln_1p()) as f32;
+            assert!((g - want).abs() < 1e-5, "{v}: {g} vs {want}");
+        }
+    }
+
+    #[test]
+    fn depthwise_equals_grouped_convolution() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 4, 3), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (3, 1, 3, 3), &dev).unwrap();
+        let b = Tensor::new(&[0.1f32, -0.2, 0.3], &dev).unwrap();
+        let ours = depthwise3x3(&x, &w, &b).unwrap();
+        let nchw = x.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap();
+        let theirs = nchw.conv2d(&w, 1, 1, 1, 3).unwrap().broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap()).unwrap().permute((0, 2, 3, 1)).unwrap();
+        let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "max difference {diff}");
+    }
+
+    #[test]
+    fn layer_norm_has_gradients_for_input_and_affine() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 8), &dev).unwrap()).unwrap();
+        let g = candle_core::Var::from_tensor(&Tensor::ones(8, candle_core::DType::F32, &dev).unwrap()).unwrap();
+        let b = candle_core::Var::from_tensor(&Tensor::zeros(8, candle_core::DType::F32, &dev).unwrap()).unwrap();
+        let y = layer_norm(&x, &g, &b, 1e-5).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (3, 8), &dev).unwrap();
+        let grads = (y * w).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &g, &b] {
+            let gr = grads.get(v.as_tensor()).expect("a gradient");
+            assert!(gr.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        }
+    }
+}

@@ -1,0 +1,188 @@
+//! ResNet (He et al.) with basic blocks: ResNet-18 as in torchvision (names included), and
+//! a narrow `resnet-micro` for CPU tests. BatchNorm is written from differentiable ops:
+//! batch statistics while training (updating the running statistics), running
+//! statistics otherwise.
+
+use super::ops::linear;
+use super::params::{Init, Params};
+use super::{ImageModel, ModelError, Output};
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// A ResNet configuration.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ResNetConfig {
+    /// Widths of the four stages.
+    pub widths: [usize; 4],
+    /// Basic blocks per stage.
+    pub blocks: [usize; 4],
+    /// Image side.
+    pub size: usize,
+    /// Classes.
+    pub classes: usize,
+}
+
+impl ResNetConfig {
+    /// `resnet18` or `resnet-micro` (widths 8–64, one block per stage).
+    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+        match name {
+            "resnet18" => Some(ResNetConfig { widths: [64, 128, 256, 512], blocks: [2, 2, 2, 2], size, classes }),
+            "resnet-micro" => Some(ResNetConfig { widths: [8, 16, 32, 64], blocks: [1, 1, 1, 1], size, classes }),
+            _ => None,
+        }
+    }
+}
+
+/// A ResNet over its parameters.
+pub struct ResNet {
+    /// The configuration.
+    pub config: ResNetConfig,
+    /// Parameters and BatchNorm buffers (torchvision names).
+    pub params: Params,
+    training: AtomicBool,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+fn conv(p: &mut Params, name: &str, out: usize, inp: usize, k: usize) -> Result<(), ModelError> {
+    // Kaiming normal, fan_out, ReLU gain (torchvision's ResNet init).
+    p.make(&format!("{name}.weight"), &[out, inp, k, k], Init::Normal((2.0 / (out * k * k) as f32).sqrt()))?;
+    Ok(())
+}
+
+fn bn(p: &mut Params, name: &str, c: usize, zero_gamma: bool) -> Result<(), ModelError> {
+    p.make(&format!("{name}.weight"), &[c], if zero_gamma { Init::Zeros } else { Init::Ones })?;
+    p.make(&format!("{name}.bias"), &[c], Init::Zeros)?;
+    p.make(&format!("{name}.running_mean"), &[c], Init::Zeros)?;
+    p.make(&format!("{name}.running_var"), &[c], Init::Ones)?;
+    Ok(())
+}
+
+impl ResNet {
+    /// A freshly initialised model.
+    pub fn new(config: ResNetConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
+        if config.size < 32 || config.classes == 0 {
+            return Err(ModelError::Config(format!("ResNet needs images of at least 32² (got {}) and a class", config.size)));
+        }
+        let mut p = Params::new(seed, device);
+        let w = config.widths;
+        conv(&mut p, "conv1", w[0], 3, 7)?;
+        bn(&mut p, "bn1", w[0], false)?;
+        let mut inp = w[0];
+        for (s, (&width, &n)) in w.iter().zip(&config.blocks).enumerate() {
+            for b in 0..n {
+                let pre = format!("layer{}.{b}", s + 1);
+                conv(&mut p, &format!("{pre}.conv1"), width, inp, 3)?;
+                bn(&mut p, &format!("{pre}.bn1"), width, false)?;
+                conv(&mut p, &format!("{pre}.conv2"), width, width, 3)?;
+                bn(&mut p, &format!("{pre}.bn2"), width, false)?;
+                if b == 0 && (s > 0 || inp != width) {
+                    conv(&mut p, &format!("{pre}.downsample.0"), width, inp, 1)?;
+                    bn(&mut p, &format!("{pre}.downsample.1"), width, false)?;
+                }
+                inp = width;
+            }
+        }
+        p.make("fc.weight", &[config.classes, w[3]], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
+        p.make("fc.bias", &[config.classes], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
+        Ok(ResNet { config, params: p, training: AtomicBool::new(false) })
+    }
+
+    fn bn(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
+        let g = |s: &str| self.params.get(&format!("{name}.{s}"));
+        let c = x.dim(1)?;
+        let shape = (1, c, 1, 1);
+        let (mean, var) = if self.training.load(Ordering::Relaxed) {
+            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let n = (x.elem_count() / c) as f64;
+            let rm = ((g("running_mean")? * (1.0 - BN_MOMENTUM))? + (mean.flatten_all()?.detach() * BN_MOMENTUM)?)?;
+            let rv = ((g("running_var")? * (1.0 - BN_MOMENTUM))? + (var.flatten_all()?.detach() * (BN_MOMENTUM * n / (n - 1.0).max(1.0)))?)?;
+            self.params.set(&format!("{name}.running_mean"), &rm)?;
+            self.params.set(&format!("{name}.running_var"), &rv)?;
+            (mean, var)
+        } else {
+            (g("running_mean")?.reshape(shape)?, g("running_var")?.reshape(shape)?)
+        };
+        let y = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
+        Ok(y.broadcast_mul(&g("weight")?.reshape(shape)?)?.broadcast_add(&g("bias")?.reshape(shape)?)?)
+    }
+
+    fn conv(&self, x: &Tensor, name: &str, stride: usize, padding: usize) -> Result<Tensor, ModelError> {
+        Ok(x.conv2d(&self.params.get(&format!("{name}.weight"))?, padding, stride, 1, 1)?)
+    }
+}
+
+/// 3×3 max pooling with stride 2 and padding 1: the maximum of nine shifted slices, then
+/// every second row and column (candle's pooling has no backward for stride ≠ size). The
+/// input follows a ReLU (≥ 0), so zero padding acts as −∞ padding.
+fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor, ModelError> {
+    let (_, _, h, w) = x.dims4()?;
+    let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+    let mut m: Option<Tensor> = None;
+    for dy in 0..3 {
+        for dx in 0..3 {
+            let s = padded.narrow(2, dy, h)?.narrow(3, dx, w)?;
+            m = Some(match m {
+                None => s,
+                Some(a) => a.maximum(&s)?,
+            });
+        }
+    }
+    let m = m.expect("nine taps");
+    let rows = Tensor::from_vec((0..h.div_ceil(2) as u32).map(|i| 2 * i).collect::<Vec<_>>(), h.div_ceil(2), x.device())?;
+    let cols = Tensor::from_vec((0..w.div_ceil(2) as u32).map(|i| 2 * i).collect::<Vec<_>>(), w.div_ceil(2), x.device())?;
+    Ok(m.index_select(&rows, 2)?.index_select(&cols, 3)?)
+}
+
+impl ImageModel for ResNet {
+    fn forward(&self, images: &Tensor) -> Result<Output, ModelError> {
+        let mut x = self.bn(&self.conv(images, "conv1", 2, 3)?, "bn1")?.relu()?;
+        x = max_pool_3x3_s2(&x)?;
+        for (s, &n) in self.config.blocks.iter().enumerate() {
+            for b in 0..n {
+                let pre = format!("layer{}.{b}", s + 1);
+                let stride = if b == 0 && s > 0 { 2 } else { 1 };
+                let y = self.bn(&self.conv(&x, &format!("{pre}.conv1"), stride, 1)?, &format!("{pre}.bn1"))?.relu()?;
+                let y = self.bn(&self.conv(&y, &format!("{pre}.conv2"), 1, 1)?, &format!("{pre}.bn2"))?;
+                let shortcut = if self.params.all().contains_key(&format!("{pre}.downsample.0.weight")) {
+                    self.bn(&self.conv(&x, &format!("{pre}.downsample.0"), stride, 0)?, &format!("{pre}.downsample.1"))?
+                } else {
+                    x.clone()
+                };
+                x = (y + shortcut)?.relu()?;
+            }
+        }
+        let embedding = x.mean(3)?.mean(2)?;
+        let logits = linear(&embedding, &self.params.get("fc.weight")?, Some(&self.params.get("fc.bias")?))?;
+        Ok(Output { logits, embedding })
+    }
+
+    fn params(&self) -> &Params {
+        &self.params
+    }
+
+    fn params_mut(&mut self) -> &mut Params {
+        &mut self.params
+    }
+
+    fn input_size(&self) -> usize {
+        self.config.size
+    }
+
+    fn name(&self) -> String {
+        format!("resnet(widths {:?}, blocks {:?}, {}², {} classes)", self.config.widths, self.config.blocks, self.config.size, self.config.classes)
+    }
+
+    fn freeze_prefixes(&self, layers: usize) -> Vec<String> {
+        let mut out = vec!["conv1.".to_string(), "bn1.".to_string()];
+        out.extend((0..layers.min(4)).map(|i| format!("layer{}.", i + 1)));
+        out
+    }
+
+    fn set_training(&mut self, training: bool) {
+        self.training.store(training, Ordering::Relaxed);
+    }
+}

@@ -1,0 +1,149 @@
+//! ViT (Dosovitskiy et al.): patch embedding, class token, learnable position embedding,
+//! pre-norm transformer blocks (multi-head self-attention, GELU MLP), final norm, class
+//! token to the head. LayerNorm and softmax are written from differentiable ops.
+//! Parameter names follow timm's `vit_tiny_patch16_224`.
+
+use super::ops::{layer_norm, linear};
+use super::params::{Init, Params};
+use super::vil::patchify;
+use super::{ImageModel, ModelError, Output};
+use candle_core::{Device, Tensor, D};
+use serde::Serialize;
+
+/// A ViT configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct VitConfig {
+    /// Token width.
+    pub dim: usize,
+    /// Transformer blocks.
+    pub depth: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Patch side.
+    pub patch: usize,
+    /// Image side.
+    pub size: usize,
+    /// Classes.
+    pub classes: usize,
+}
+
+impl VitConfig {
+    /// `vit-tiny` (192, 12 blocks, 3 heads, patch 16) or `vit-micro` (32, 2, 2, patch 8).
+    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+        let (dim, depth, heads, patch) = match name {
+            "vit-tiny" => (192, 12, 3, 16),
+            "vit-micro" => (32, 2, 2, 8),
+            _ => return None,
+        };
+        Some(VitConfig { dim, depth, heads, patch, size, classes })
+    }
+}
+
+/// A ViT over its parameters.
+pub struct Vit {
+    /// The configuration.
+    pub config: VitConfig,
+    /// Parameters (timm names).
+    pub params: Params,
+}
+
+const EPS: f64 = 1e-6;
+
+impl Vit {
+    /// A freshly initialised model.
+    pub fn new(config: VitConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
+        if config.size % config.patch != 0 || config.dim % config.heads != 0 || config.classes == 0 {
+            return Err(ModelError::Config(format!("ViT: size {} must be a multiple of patch {}, dim {} of heads {}", config.size, config.patch, config.dim, config.heads)));
+        }
+        let mut p = Params::new(seed, device);
+        let (d, pp) = (config.dim, config.patch);
+        let n = (config.size / pp).pow(2);
+        p.make("patch_embed.proj.weight", &[d, 3, pp, pp], Init::Uniform(1.0 / ((3 * pp * pp) as f32).sqrt()))?;
+        p.make("patch_embed.proj.bias", &[d], Init::Zeros)?;
+        p.make("cls_token", &[1, 1, d], Init::TruncNormal(0.02))?;
+        p.make("pos_embed", &[1, n + 1, d], Init::TruncNormal(0.02))?;
+        for i in 0..config.depth {
+            let b = |s: &str| format!("blocks.{i}.{s}");
+            for (name, out, inp) in [("attn.qkv", 3 * d, d), ("attn.proj", d, d), ("mlp.fc1", 4 * d, d), ("mlp.fc2", d, 4 * d)] {
+                p.make(&b(&format!("{name}.weight")), &[out, inp], Init::TruncNormal(0.02))?;
+                p.make(&b(&format!("{name}.bias")), &[out], Init::Zeros)?;
+            }
+            for norm in ["norm1", "norm2"] {
+                p.make(&b(&format!("{norm}.weight")), &[d], Init::Ones)?;
+                p.make(&b(&format!("{norm}.bias")), &[d], Init::Zeros)?;
+            }
+        }
+        p.make("norm.weight", &[d], Init::Ones)?;
+        p.make("norm.bias", &[d], Init::Zeros)?;
+        p.make("head.weight", &[config.classes, d], Init::TruncNormal(0.02))?;
+        p.make("head.bias", &[config.classes], Init::Zeros)?;
+        Ok(Vit { config, params: p })
+    }
+
+    fn norm(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
+        Ok(layer_norm(x, &self.params.get(&format!("{prefix}.weight"))?, &self.params.get(&format!("{prefix}.bias"))?, EPS)?)
+    }
+
+    fn lin(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
+        Ok(linear(x, &self.params.get(&format!("{prefix}.weight"))?, Some(&self.params.get(&format!("{prefix}.bias"))?))?)
+    }
+}
+
+/// GELU (tanh approximation), from differentiable ops.
+fn gelu(x: &Tensor) -> candle_core::Result<Tensor> {
+    let c = (2.0f64 / std::f64::consts::PI).sqrt();
+    let inner = ((x + (x.powf(3.0)? * 0.044715)?)? * c)?.tanh()?;
+    (x * ((inner + 1.0)? * 0.5)?)?.contiguous()
+}
+
+impl ImageModel for Vit {
+    fn forward(&self, images: &Tensor) -> Result<Output, ModelError> {
+        let c = &self.config;
+        let (b, _, h, w) = images.dims4()?;
+        if h != c.size || w != c.size {
+            return Err(ModelError::Config(format!("ViT expects {s}×{s} images, got {h}×{w}", s = c.size)));
+        }
+        let d = c.dim;
+        let pw = self.params.get("patch_embed.proj.weight")?.reshape((d, 3 * c.patch * c.patch))?;
+        let x = linear(&patchify(images, c.patch)?, &pw, Some(&self.params.get("patch_embed.proj.bias")?))?;
+        let cls = self.params.get("cls_token")?.broadcast_as((b, 1, d))?;
+        let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.params.get("pos_embed")?)?;
+        let n = x.dim(1)?;
+        let hd = d / c.heads;
+        for i in 0..c.depth {
+            let pre = |s: &str| format!("blocks.{i}.{s}");
+            let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?.reshape((b, n, 3, c.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+            let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+            let att = candle_nn::ops::softmax(&(q.matmul(&k.t()?)? / (hd as f64).sqrt())?, D::Minus1)?;
+            let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+            x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
+            let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
+            x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;
+        }
+        let embedding = self.norm(&x, "norm")?.narrow(1, 0, 1)?.squeeze(1)?;
+        let logits = self.lin(&embedding, "head")?;
+        Ok(Output { logits, embedding })
+    }
+
+    fn params(&self) -> &Params {
+        &self.params
+    }
+
+    fn params_mut(&mut self) -> &mut Params {
+        &mut self.params
+    }
+
+    fn input_size(&self) -> usize {
+        self.config.size
+    }
+
+    fn name(&self) -> String {
+        format!("vit(dim {}, {} blocks, {} heads, patch {}, {}², {} classes)", self.config.dim, self.config.depth, self.config.heads, self.config.patch, self.config.size, self.config.classes)
+    }
+
+    fn freeze_prefixes(&self, layers: usize) -> Vec<String> {
+        let mut out = vec!["patch_embed.".to_string(), "cls_token".to_string(), "pos_embed".to_string()];
+        out.extend((0..layers.min(self.config.depth)).map(|i| format!("blocks.{i}.")));
+        out
+    }
+}

@@ -1,0 +1,166 @@
+//! Models: exact parameter counts, gradients reach every trainable tensor, a
+//! finite-difference check of ViL's gradient, weights round-trip and official names load.
+
+use candle_core::{DType, Device, Tensor};
+use simgap::model::{self, ImageModel};
+
+fn input(b: usize, size: usize, seed: u64) -> Tensor {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let v: Vec<f32> = (0..b * 3 * size * size).map(|_| rng.random_range(-1.0..1.0)).collect();
+    Tensor::from_vec(v, (b, 3, size, size), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn parameter_counts_are_exact() {
+    for (preset, size, want) in [
+        ("vil-t", 224, 6_391_528),
+        ("vil-t", 192, 6_381_544),
+        ("vil-s", 224, 23_398_696),
+        ("vil-s", 192, 23_378_728),
+        ("vit-tiny", 224, 5_717_416),
+        ("resnet18", 224, 11_689_512),
+    ] {
+        let m = model::build(preset, 1000, size, 0, &Device::Cpu).unwrap();
+        assert_eq!(m.params().count(), want, "{preset} at {size}²");
+    }
+    let vil = model::build("vil-t", 1000, 224, 0, &Device::Cpu).unwrap();
+    let one_sub_block: usize = vil.params().all().iter().filter(|(n, _)| n.starts_with("blocks.0.rowwise_from_top_left.")).map(|(_, v)| v.elem_count()).sum();
+    assert_eq!(one_sub_block, 242_504);
+}
+
+#[test]
+fn vil_b_parameter_count_is_exact() {
+    let m = model::build("vil-b", 1000, 224, 0, &Device::Cpu).unwrap();
+    assert_eq!(m.params().count(), 89_263_528);
+}
+
+/// Cross-entropy of the model on a fixed batch.
+fn loss(m: &dyn ImageModel, x: &Tensor, labels: &Tensor) -> Tensor {
+    let out = m.forward(x).unwrap();
+    candle_nn::loss::cross_entropy(&out.logits, labels).unwrap()
+}
+
+#[test]
+fn every_trainable_tensor_of_every_model_gets_a_gradient() {
+    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32)] {
+        let mut m = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
+        m.set_training(true);
+        let x = input(4, size, 2);
+        let labels = Tensor::new(&[0u32, 1, 2, 1], &Device::Cpu).unwrap();
+        let grads = loss(m.as_ref(), &x, &labels).backward().unwrap();
+        let trainable = m.params().trainable();
+        assert!(!trainable.is_empty());
+        for (name, var) in trainable {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{preset}: no gradient for {name}"));
+            let norm = g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{preset}: gradient of {name} is {norm}");
+        }
+    }
+}
+
+#[test]
+fn vil_gradient_matches_finite_differences() {
+    let m = model::build("vil-micro", 3, 16, 3, &Device::Cpu).unwrap();
+    let x = input(2, 16, 4);
+    let labels = Tensor::new(&[2u32, 0], &Device::Cpu).unwrap();
+    // A larger head so the loss is sensitive to every layer.
+    let head = m.params().all()["head.weight"].clone();
+    head.set(&Tensor::randn(0f32, 0.5, head.dims(), &Device::Cpu).unwrap()).unwrap();
+    let grads = loss(m.as_ref(), &x, &labels).backward().unwrap();
+    let names = [
+        ("blocks.0.rowwise_from_top_left.layer.q_proj.weight", 5),
+        ("blocks.0.rowwise_from_bot_right.layer.mlstm_cell.fgate.bias", 1),
+        ("blocks.1.rowwise_from_top_left.layer.mlstm_cell.igate.weight", 17),
+        ("blocks.1.rowwise_from_bot_right.layer.proj_down.weight", 40),
+        ("blocks.0.rowwise_from_top_left.layer.conv.weight", 3),
+        ("pos_embed.embed", 11),
+        ("patch_embed.proj.weight", 100),
+        ("norm.weight", 7),
+    ];
+    for (name, index) in names {
+        let var = m.params().all()[name].clone();
+        let analytic = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()[index];
+        let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let h = 1e-2f32;
+        let mut at = |delta: f32| {
+            let mut v = base.clone();
+            v[index] += delta;
+            var.set(&Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap()).unwrap();
+            loss(m.as_ref(), &x, &labels).to_scalar::<f32>().unwrap()
+        };
+        let numeric = (at(h) - at(-h)) / (2.0 * h);
+        var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu).unwrap()).unwrap();
+        let tol = 2e-3f32.max(0.05 * analytic.abs().max(numeric.abs()));
+        assert!((analytic - numeric).abs() <= tol, "{name}[{index}]: analytic {analytic:e}, numeric {numeric:e}");
+    }
+}
+
+#[test]
+fn saved_weights_reload_to_identical_logits_and_official_names_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = model::build("vil-micro", 4, 32, 5, &Device::Cpu).unwrap();
+    let x = input(2, 32, 6);
+    let path = dir.path().join("w.safetensors");
+    a.params().save(&path).unwrap();
+    let mut b = model::build("vil-micro", 4, 32, 99, &Device::Cpu).unwrap();
+    model::weights::load(b.as_mut(), &path, false).unwrap();
+    let (la, lb) = (a.forward(&x).unwrap().logits, b.forward(&x).unwrap().logits);
+    assert_eq!(la.to_vec2::<f32>().unwrap(), lb.to_vec2::<f32>().unwrap(), "logits must be bit-identical");
+
+    // The same weights under the raw training names of the official release.
+    let raw: std::collections::HashMap<String, Tensor> = a
+        .params()
+        .all()
+        .iter()
+        .map(|(n, v)| {
+            let mut raw = n.replace(".rowwise_from_top_left.", ".FWD.").replace(".rowwise_from_bot_right.", ".BWD.");
+            if let Some(rest) = raw.strip_prefix("blocks.") {
+                let (i, tail) = rest.split_once('.').unwrap();
+                let i: usize = i.parse().unwrap();
+                let (j, tail) = if let Some(t) = tail.strip_prefix("FWD.") { (2 * i, t) } else { (2 * i + 1, tail.strip_prefix("BWD.").unwrap()) };
+                let tail = match tail.strip_prefix("layer.") {
+                    Some(t) => format!("xlstm.{}", t.replacen("conv.", "conv1d.", usize::from(t.starts_with("conv.")))),
+                    None => tail.replacen("norm.", "xlstm_norm.", 1),
+                };
+                raw = format!("xlstm.blocks.{j}.{tail}");
+            }
+            raw = raw.replacen("legacy_norm.", "head.0.", 1);
+            if raw.starts_with("head.") && !raw.starts_with("head.0.") {
+                raw = raw.replacen("head.", "head.1.", 1);
+            }
+            if raw.starts_with("norm.") {
+                raw = raw.replacen("norm.", "post_blocks_norm.", 1);
+            }
+            (raw, v.as_tensor().clone())
+        })
+        .collect();
+    assert!(raw.keys().any(|k| k.contains(".xlstm.conv1d.")));
+    let raw_path = dir.path().join("raw.safetensors");
+    candle_core::safetensors::save(&raw, &raw_path).unwrap();
+    let mut c = model::build("vil-micro", 4, 32, 7, &Device::Cpu).unwrap();
+    model::weights::load(c.as_mut(), &raw_path, false).unwrap();
+    assert_eq!(c.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), la.to_vec2::<f32>().unwrap());
+
+    // Another resolution: the position embedding is interpolated; another head is skipped.
+    let mut d = model::build("vil-micro", 7, 48, 8, &Device::Cpu).unwrap();
+    let skipped = model::weights::load(d.as_mut(), &path, true).unwrap();
+    assert_eq!(skipped, ["head.bias", "head.weight"]);
+    assert_eq!(d.forward(&input(1, 48, 9)).unwrap().logits.dims(), [1, 7]);
+    // Without `partial`, a mismatched head is an error naming the tensor.
+    let err = model::weights::load(d.as_mut(), &path, false).unwrap_err().to_string();
+    assert!(err.contains("head"), "{err}");
+}
+
+#[test]
+fn forward_shapes_and_embeddings() {
+    for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64)] {
+        let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();
+        let out = m.forward(&input(3, size, 1)).unwrap();
+        assert_eq!(out.logits.dims(), [3, 5], "{preset}");
+        assert_eq!(out.embedding.dims(), [3, features], "{preset}");
+        assert_eq!(out.logits.dtype(), DType::F32);
+    }
+    assert!(model::build("vil-micro", 5, 30, 0, &Device::Cpu).is_err(), "30 is not a multiple of the patch");
+    assert!(model::build("nope", 5, 32, 0, &Device::Cpu).is_err());
+}
