@@ -8,3 +8,5 @@ pub mod dataset;
 pub mod model;
 pub mod render;
 pub mod scene;
+pub mod train;
+pub mod eval;

@@ -1,6 +1,8 @@
 //! The command line: the only place that knows about flags and files on the command line.
 
 mod dataset;
+mod learn;
+mod model;
 mod preview;
 
 use crate::render;
@@ -56,6 +58,18 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Image models: parameter counts, one forward pass on a given input.
+    Model {
+        /// What to do.
+        #[command(subcommand)]
+        action: model::ModelAction,
+    },
+    /// Train a model on a rendered training set (or an ImageFolder tree).
+    Train(learn::TrainArgs),
+    /// Fine-tune a trained run on a little (real) data with its lower layers frozen.
+    Finetune(learn::FinetuneArgs),
+    /// Classification metrics (and embeddings) of a run on a dataset split.
+    Eval(learn::EvalArgs),
     /// Regenerate the procedural textures shipped in `textures/`.
     Textures {
         /// Output folder.
@@ -160,6 +174,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Previews { scene, out } => preview::previews(&scene, &out, cli.adapter.as_deref()),
         Command::Render(args) => dataset::render(args, cli.adapter),
         Command::Merge { dirs, out } => dataset::merge(&dirs, &out),
+        Command::Model { action } => model::run(action),
+        Command::Train(args) => learn::train(args),
+        Command::Finetune(args) => learn::finetune(args),
+        Command::Eval(args) => learn::eval(args),
         Command::Textures { out } => {
             scene::texgen::write_all(&out).with_context(|| format!("writing textures to {}", out.display()))?;
             println!("wrote {} textures to {}", scene::texgen::NAMES.len(), out.display());

@@ -94,7 +94,8 @@ impl ResNet {
         let g = |s: &str| self.params.get(&format!("{name}.{s}"));
         let c = x.dim(1)?;
         let shape = (1, c, 1, 1);
-        let (mean, var) = if self.training.load(Ordering::Relaxed) {
+        // Frozen layers (fine-tuning) keep their running statistics.
+        let (mean, var) = if self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight")) {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let n = (x.elem_count() / c) as f64;

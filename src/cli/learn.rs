@@ -1,0 +1,202 @@
+//! `simgap train`, `simgap finetune` and `simgap eval`.
+
+use crate::eval::Classification;
+use crate::model::{self, ImageModel};
+use crate::train::{self, data::ImageSet, Recipe};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, D};
+use clap::Args;
+use std::path::{Path, PathBuf};
+
+/// `simgap train` flags (defaults: the seed paper's recipe).
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Dataset folder (a simgap dataset or an ImageFolder tree).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Model preset.
+    #[arg(long, default_value = "vil-t")]
+    pub model: String,
+    /// Epochs.
+    #[arg(long, default_value_t = 150)]
+    pub epochs: u64,
+    /// Batch size.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Peak learning rate (AdamW, cosine annealing).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Input image side.
+    #[arg(long, default_value_t = 224)]
+    pub size: usize,
+    /// Warm-up epochs.
+    #[arg(long, default_value_t = 5)]
+    pub warmup: u64,
+    /// AdamW weight decay (not on biases, norms, position embeddings).
+    #[arg(long, default_value_t = 0.05)]
+    pub weight_decay: f64,
+    /// Gradient-norm clip (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    pub clip: f64,
+    /// Label smoothing.
+    #[arg(long, default_value_t = 0.0)]
+    pub label_smoothing: f64,
+    /// No horizontal flips (they swap left and right pose classes).
+    #[arg(long)]
+    pub no_flip: bool,
+    /// Seed (initialisation, order, augmentation).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run in OUT from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `simgap finetune` flags.
+#[derive(Debug, Args)]
+pub struct FinetuneArgs {
+    /// The run to start from (its best weights).
+    #[arg(long)]
+    pub from: PathBuf,
+    /// Fine-tuning data (e.g. 10–20 % real images).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Freeze the patch embedding and the first N blocks (or stages), or a comma-separated
+    /// list of parameter-name prefixes.
+    #[arg(long, default_value = "6")]
+    pub freeze: String,
+    /// Epochs.
+    #[arg(long, default_value_t = 20)]
+    pub epochs: u64,
+    /// Learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Run folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from the last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `simgap eval` flags.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The run to evaluate.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Data to evaluate on (class names must be the run's).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Split of the data to use (`all` for every image).
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Which weights: best or last.
+    #[arg(long, default_value = "best")]
+    pub weights: String,
+    /// Output JSON of the metrics.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the pooled embedding of every image as JSON lines (for retrieval).
+    #[arg(long)]
+    pub embeddings: Option<PathBuf>,
+}
+
+fn bar(len: u64) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len);
+    b.set_style(indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} batches  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    b
+}
+
+fn run_training(recipe: &Recipe, out: &Path, resume: bool) -> Result<()> {
+    let pb = bar(0);
+    let state = train::train(
+        recipe,
+        out,
+        resume,
+        |epoch, done, total| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+            pb.set_message(format!("epoch {epoch}/{}", recipe.epochs));
+        },
+        |m| pb.println(format!("epoch {:>3}: loss {:.4}  train acc {:.3}  val acc {}  lr {:.2e}  {:.1} img/s", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}")), m.lr, m.images_per_s)),
+    )
+    .with_context(|| format!("training into {}", out.display()))?;
+    pb.finish_and_clear();
+    println!("{}: {} epochs; best {} at epoch {}", out.display(), state.epoch, state.best.map_or("-".into(), |b| format!("{:.3}", b.0)), state.best.map_or(0, |b| b.1));
+    Ok(())
+}
+
+/// Runs `simgap train`.
+pub fn train(a: TrainArgs) -> Result<()> {
+    let set = ImageSet::open(&a.data)?;
+    let mut r = Recipe::paper(&a.model, set.classes, a.size, a.data.clone());
+    r.epochs = a.epochs;
+    r.batch = a.batch;
+    r.lr = a.lr;
+    r.warmup_epochs = a.warmup.min(a.epochs);
+    r.adamw.weight_decay = a.weight_decay;
+    r.clip = (a.clip > 0.0).then_some(a.clip);
+    r.label_smoothing = a.label_smoothing;
+    r.augment.flip = !a.no_flip;
+    r.seed = a.seed;
+    if a.batch == 0 || a.epochs == 0 || !(a.lr > 0.0) {
+        bail!("--batch, --epochs and --lr must be positive");
+    }
+    run_training(&r, &a.out, a.resume)
+}
+
+/// Runs `simgap finetune`.
+pub fn finetune(a: FinetuneArgs) -> Result<()> {
+    let r = train::finetune_recipe(&a.from, &a.data, &a.freeze, a.epochs, a.lr)?;
+    eprintln!("fine-tuning {} from {}: frozen {}", r.model, a.from.display(), r.frozen.join(" "));
+    run_training(&r, &a.out, a.resume)
+}
+
+/// Runs `simgap eval`.
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let recipe = train::read_recipe(&a.run)?;
+    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, 0, &Device::Cpu)?;
+    let weights = a.run.join(format!("{}.safetensors", a.weights));
+    model::weights::load(m.as_mut(), &weights, false)?;
+    let set = ImageSet::open(&a.data)?;
+    let mut samples = if a.split == "all" { set.samples.clone() } else { set.split(&a.split) };
+    if samples.is_empty() {
+        bail!("{}: no images in split `{}`", a.data.display(), a.split);
+    }
+    // Map the data's class indices to the run's by name.
+    for s in &mut samples {
+        let name = &set.classes[s.label];
+        s.label = recipe.classes.iter().position(|c| c == name).with_context(|| format!("class `{name}` of {} is not one of the run's classes", a.data.display()))?;
+    }
+    let (truth, predicted, embeddings) = predict(m.as_ref(), &samples)?;
+    let metrics = Classification::of(&recipe.classes, &truth, &predicted);
+    let json = serde_json::json!({"run": a.run, "weights": weights, "data": a.data, "split": a.split, "classification": metrics});
+    std::fs::write(&a.out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", a.out.display()))?;
+    if let Some(path) = &a.embeddings {
+        let mut text = String::new();
+        for (s, e) in samples.iter().zip(&embeddings) {
+            text += &serde_json::to_string(&serde_json::json!({"path": s.path, "label": s.label, "embedding": e}))?;
+            text.push('\n');
+        }
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!("{}: top-1 {:.4}, macro P {:.4} R {:.4} F1 {:.4} on {} images", a.out.display(), metrics.top1, metrics.macro_precision, metrics.macro_recall, metrics.macro_f1, metrics.samples);
+    Ok(())
+}
+
+/// Labels, predictions and pooled embeddings of `samples`.
+pub fn predict(m: &dyn ImageModel, samples: &[train::data::Sample]) -> Result<(Vec<usize>, Vec<usize>, Vec<Vec<f32>>)> {
+    let (mut truth, mut predicted, mut embeddings) = (Vec::new(), Vec::new(), Vec::new());
+    for b in train::data::batches(samples.to_vec(), 16, m.input_size() as u32, None, false, 0, 0) {
+        let (x, y) = b?;
+        let out = m.forward(&x)?;
+        truth.extend(y.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
+        predicted.extend(out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
+        embeddings.extend(out.embedding.to_vec2::<f32>()?);
+    }
+    Ok((truth, predicted, embeddings))
+}

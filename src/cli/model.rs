@@ -1,0 +1,110 @@
+//! `simgap model info` and `simgap model forward`.
+
+use crate::model::{self, weights};
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use clap::Subcommand;
+use std::path::PathBuf;
+
+/// `simgap model ...`.
+#[derive(Debug, Subcommand)]
+pub enum ModelAction {
+    /// Parameter count of a preset, with a per-module breakdown.
+    Info {
+        /// Preset: vil-t, vil-s, vil-b, vil-micro, vit-tiny, vit-micro, resnet18, resnet-micro.
+        preset: String,
+        /// Output classes.
+        #[arg(long, default_value_t = 1000)]
+        classes: usize,
+        /// Input image side.
+        #[arg(long, default_value_t = 224)]
+        size: usize,
+    },
+    /// One forward pass on a given input: writes the logits and the pooled embedding.
+    Forward {
+        /// Preset.
+        preset: String,
+        /// Weights (.safetensors, or an official .pth/.th).
+        #[arg(long)]
+        weights: PathBuf,
+        /// Input: a safetensors file with one (B, 3, H, W) f32 tensor (named `input`, or the only one).
+        #[arg(long)]
+        input: PathBuf,
+        /// Output safetensors with `logits` and `embedding`.
+        #[arg(long)]
+        out: PathBuf,
+        /// Classes (default: read from the weights' head).
+        #[arg(long)]
+        classes: Option<usize>,
+    },
+}
+
+/// Runs `simgap model ...`.
+pub fn run(action: ModelAction) -> Result<()> {
+    match action {
+        ModelAction::Info { preset, classes, size } => {
+            let m = model::build(&preset, classes, size, 0, &Device::Cpu)?;
+            println!("{} — {} parameters", m.name(), group_digits(m.params().count()));
+            let mut groups: Vec<(String, usize)> = Vec::new();
+            for (name, var) in m.params().all() {
+                if model::params::is_buffer(name) {
+                    continue;
+                }
+                let parts: Vec<&str> = name.split('.').collect();
+                let key = if parts.len() > 2 && (parts[0] == "blocks" || parts[0].starts_with("layer")) { format!("{}.{}", parts[0], parts[1]) } else { parts[0].to_string() };
+                match groups.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, n)) => *n += var.elem_count(),
+                    None => groups.push((key, var.elem_count())),
+                }
+            }
+            groups.sort_by_key(|(k, _)| {
+                let n: usize = k.split('.').nth(1).and_then(|i| i.parse().ok()).unwrap_or(0);
+                (k.split('.').next().map(str::to_string), n)
+            });
+            for (k, n) in groups {
+                println!("  {k:<28} {:>14}", group_digits(n));
+            }
+            Ok(())
+        }
+        ModelAction::Forward { preset, weights: wpath, input, out, classes } => {
+            let dev = Device::Cpu;
+            let tensors = model::Params::read_safetensors(&input, &dev)?;
+            let x = match tensors.get("input") {
+                Some(t) => t.clone(),
+                None if tensors.len() == 1 => tensors.values().next().expect("one tensor").clone(),
+                None => bail!("{}: expected a tensor named `input` or a single tensor, found {}", input.display(), tensors.len()),
+            };
+            let (_, c, h, w) = x.dims4().with_context(|| format!("{}: input must be (B, 3, H, W)", input.display()))?;
+            if c != 3 || h != w {
+                bail!("{}: input must be (B, 3, S, S), got {:?}", input.display(), x.dims());
+            }
+            let classes = match classes {
+                Some(c) => c,
+                None => {
+                    let w = weights::read(&wpath, &dev)?;
+                    w.get("head.weight").or_else(|| w.get("fc.weight")).map(|t| t.dim(0)).transpose()?.with_context(|| format!("{}: no head.weight; pass --classes", wpath.display()))?
+                }
+            };
+            let mut m = model::build(&preset, classes, h, 0, &dev)?;
+            weights::load(m.as_mut(), &wpath, false)?;
+            let o = m.forward(&x.to_dtype(candle_core::DType::F32)?)?;
+            let map = std::collections::HashMap::from([("logits".to_string(), o.logits), ("embedding".to_string(), o.embedding)]);
+            candle_core::safetensors::save(&map, &out).with_context(|| format!("writing {}", out.display()))?;
+            println!("{}", out.display());
+            Ok(())
+        }
+    }
+}
+
+/// 6391528 → "6,391,528".
+pub fn group_digits(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}

@@ -1,0 +1,9 @@
+//! Evaluation: classification metrics (the seed paper's Tables 4–6: top-1 accuracy, macro
+//! precision, recall and F1, per-class figures, confusion matrix) and embedding retrieval
+//! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose).
+
+pub mod metrics;
+pub mod retrieval;
+
+pub use metrics::Classification;
+pub use retrieval::Retrieval;

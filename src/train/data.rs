@@ -1,0 +1,204 @@
+//! Training data: a simgap dataset folder (its `manifest.jsonl`, folder format) or an
+//! ImageFolder tree (`DIR/<class>/*.png|jpg`, optionally under `train/`, `val/`, `test/`),
+//! decoded and augmented on a background thread while the model computes.
+//!
+//! Every random choice (epoch order, crop, flip) comes from a generator seeded with
+//! (seed, epoch, index), so an epoch's batches are the same on a resumed run.
+
+use crate::model::ModelError;
+use candle_core::{Device, Tensor};
+use image::imageops::FilterType;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+
+/// ImageNet normalisation (mean, std per RGB channel).
+pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet standard deviations.
+pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// One labelled image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// The image file.
+    pub path: PathBuf,
+    /// Class index in [`ImageSet::classes`].
+    pub label: usize,
+    /// `train`, `val` or `test`.
+    pub split: String,
+}
+
+/// A labelled image collection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageSet {
+    /// Class names, by index.
+    pub classes: Vec<String>,
+    /// The images.
+    pub samples: Vec<Sample>,
+}
+
+fn is_image(p: &Path) -> bool {
+    p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+}
+
+fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir).map_err(|e| ModelError::Config(format!("{}: {e}", dir.display())))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+    out.sort();
+    Ok(out)
+}
+
+impl ImageSet {
+    /// Opens `dir`: a simgap dataset (has `manifest.jsonl`) or an ImageFolder tree.
+    pub fn open(dir: &Path) -> Result<Self, ModelError> {
+        if dir.join("manifest.jsonl").exists() {
+            return Self::from_manifest(dir);
+        }
+        let split_dirs: Vec<(String, PathBuf)> = ["train", "val", "test"].iter().map(|s| (s.to_string(), dir.join(s))).filter(|(_, p)| p.is_dir()).collect();
+        let roots = if split_dirs.is_empty() { vec![("train".to_string(), dir.to_path_buf())] } else { split_dirs };
+        let mut classes: Vec<String> = Vec::new();
+        for (_, root) in &roots {
+            for c in sorted_dirs(root)? {
+                let name = c.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                if !classes.contains(&name) {
+                    classes.push(name);
+                }
+            }
+        }
+        classes.sort();
+        let mut samples = Vec::new();
+        for (split, root) in &roots {
+            for c in sorted_dirs(root)? {
+                let name = c.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let label = classes.iter().position(|k| *k == name).expect("class listed");
+                let mut files: Vec<PathBuf> = std::fs::read_dir(&c).map_err(|e| ModelError::Config(format!("{}: {e}", c.display())))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| is_image(p)).collect();
+                files.sort();
+                samples.extend(files.into_iter().map(|path| Sample { path, label, split: split.clone() }));
+            }
+        }
+        if samples.is_empty() {
+            return Err(ModelError::Config(format!("{}: no images (expected a simgap dataset with manifest.jsonl, or CLASS/*.png folders)", dir.display())));
+        }
+        Ok(ImageSet { classes, samples })
+    }
+
+    fn from_manifest(dir: &Path) -> Result<Self, ModelError> {
+        let path = dir.join("manifest.jsonl");
+        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
+        let mut classes: Vec<(usize, String)> = Vec::new();
+        let mut samples = Vec::new();
+        for (n, line) in text.lines().enumerate() {
+            let r: serde_json::Value = serde_json::from_str(line).map_err(|e| ModelError::Config(format!("{}:{}: {e}", path.display(), n + 1)))?;
+            let field = |k: &str| r.get(k).ok_or_else(|| ModelError::Config(format!("{}:{}: no `{k}`", path.display(), n + 1)));
+            let class = field("class")?.as_str().unwrap_or_default().to_string();
+            let index = field("class_index")?.as_u64().unwrap_or(0) as usize;
+            let rgb = r["files"]["rgb"].clone();
+            if rgb.get("tar").and_then(|t| t.as_str()).is_some() {
+                return Err(ModelError::Config(format!("{}: webdataset shards are for other trainers; render with --format folder to train here", dir.display())));
+            }
+            let file = rgb["path"].as_str().ok_or_else(|| ModelError::Config(format!("{}:{}: no files.rgb.path", path.display(), n + 1)))?;
+            if !classes.iter().any(|(i, _)| *i == index) {
+                classes.push((index, class));
+            }
+            samples.push(Sample { path: dir.join(file), label: index, split: field("split")?.as_str().unwrap_or("train").to_string() });
+        }
+        classes.sort();
+        let names: Vec<String> = classes.iter().map(|(_, c)| c.clone()).collect();
+        if classes.iter().enumerate().any(|(i, (k, _))| i != *k) {
+            return Err(ModelError::Config(format!("{}: class indices are not 0..{}", path.display(), names.len())));
+        }
+        Ok(ImageSet { classes: names, samples })
+    }
+
+    /// The samples of `split`.
+    pub fn split(&self, split: &str) -> Vec<Sample> {
+        self.samples.iter().filter(|s| s.split == split).cloned().collect()
+    }
+}
+
+/// Augmentation of training images.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Augment {
+    /// Random-resized-crop area range (fraction of the image); `None`: whole image.
+    pub crop_scale: Option<(f32, f32)>,
+    /// Horizontal flips (they swap left and right: off for left/right pose classes).
+    pub flip: bool,
+}
+
+/// Decodes `path` and turns it into a normalised (3, size, size) tensor's values,
+/// cropping and flipping with `rng` when `augment` is given.
+pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
+    let img = image::ImageReader::open(path).map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?.with_guessed_format().map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?.decode().map_err(|e| ModelError::Config(format!("{}: cannot decode image: {e}", path.display())))?.to_rgb8();
+    let (w, h) = img.dimensions();
+    let mut view = img;
+    if let Some(a) = augment {
+        if let Some((lo, hi)) = a.crop_scale {
+            let area = rng.random_range(lo..=hi) * (w * h) as f32;
+            let ratio = (rng.random_range((3.0f32 / 4.0).ln()..=(4.0f32 / 3.0).ln())).exp();
+            let cw = ((area * ratio).sqrt().round() as u32).clamp(1, w);
+            let ch = ((area / ratio).sqrt().round() as u32).clamp(1, h);
+            let (x0, y0) = (rng.random_range(0..=w - cw), rng.random_range(0..=h - ch));
+            view = image::imageops::crop_imm(&view, x0, y0, cw, ch).to_image();
+        }
+        if a.flip && rng.random::<bool>() {
+            view = image::imageops::flip_horizontal(&view);
+        }
+    }
+    let resized = image::imageops::resize(&view, size, size, FilterType::Triangle);
+    let n = (size * size) as usize;
+    let mut out = vec![0f32; 3 * n];
+    for (i, p) in resized.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * n + i] = (p[c] as f32 / 255.0 - MEAN[c]) / STD[c];
+        }
+    }
+    Ok(out)
+}
+
+fn mix(a: u64, b: u64) -> u64 {
+    let mut z = a ^ b.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The order of an epoch's samples: a Fisher–Yates shuffle seeded by (seed, epoch).
+pub fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = Pcg64::seed_from_u64(mix(seed, epoch));
+    for i in (1..n).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    order
+}
+
+/// A batch: images (B, 3, S, S) and labels (B).
+pub type Batch = (Tensor, Tensor);
+
+/// Streams the batches of one pass over `samples` from a background thread (two batches
+/// ahead). With `shuffle`, the order is [`epoch_order`]; augmentation draws come from
+/// (seed, epoch, position).
+pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Augment>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
+    let (tx, rx) = mpsc::sync_channel(2);
+    std::thread::spawn(move || {
+        let order = if shuffle { epoch_order(samples.len(), seed, epoch) } else { (0..samples.len()).collect() };
+        for (b, chunk) in order.chunks(batch.max(1)).enumerate() {
+            let result = (|| -> Result<Batch, ModelError> {
+                let mut data = Vec::with_capacity(chunk.len() * 3 * (size * size) as usize);
+                let mut labels = Vec::with_capacity(chunk.len());
+                for (k, &i) in chunk.iter().enumerate() {
+                    let mut rng = Pcg64::seed_from_u64(mix(mix(seed, epoch), (b * batch + k) as u64));
+                    data.extend(load_image(&samples[i].path, size, augment, &mut rng)?);
+                    labels.push(samples[i].label as u32);
+                }
+                let n = labels.len();
+                Ok((Tensor::from_vec(data, (n, 3, size as usize, size as usize), &Device::Cpu)?, Tensor::from_vec(labels, n, &Device::Cpu)?))
+            })();
+            let stop = result.is_err();
+            if tx.send(result).is_err() || stop {
+                return;
+            }
+        }
+    });
+    rx
+}

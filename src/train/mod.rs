@@ -1,0 +1,254 @@
+//! Training and fine-tuning: the loop (AdamW groups, warm-up + cosine schedule, gradient
+//! clipping, label smoothing, background data loading), a checkpoint every epoch that a
+//! resumed run continues from bit for bit, per-epoch metrics, and the best-on-validation
+//! weights. Fine-tuning freezes the lower layers: frozen parameters get no gradient and no
+//! optimiser state.
+
+pub mod data;
+pub mod optim;
+
+use crate::model::{self, ImageModel, ModelError};
+use candle_core::{Device, Tensor, D};
+use data::{Augment, ImageSet};
+use optim::{AdamW, AdamWConfig};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Everything that decides a training run (saved as `RUN/recipe.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recipe {
+    /// Model preset.
+    pub model: String,
+    /// Class names, by index (the head's outputs).
+    pub classes: Vec<String>,
+    /// Input side.
+    pub size: usize,
+    /// Epochs.
+    pub epochs: u64,
+    /// Batch size.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Final learning rate of the cosine.
+    pub min_lr: f64,
+    /// Warm-up epochs.
+    pub warmup_epochs: u64,
+    /// AdamW settings.
+    pub adamw: AdamWConfig,
+    /// Gradient-norm clip.
+    pub clip: Option<f64>,
+    /// Label smoothing.
+    pub label_smoothing: f64,
+    /// Augmentation.
+    pub augment: Augment,
+    /// Seed of initialisation, order and augmentation.
+    pub seed: u64,
+    /// Training data folder.
+    pub data: PathBuf,
+    /// Name prefixes of frozen parameters (fine-tuning).
+    pub frozen: Vec<String>,
+    /// Weights the run started from (fine-tuning).
+    pub init: Option<PathBuf>,
+}
+
+impl Recipe {
+    /// The seed paper's defaults: AdamW, lr 1e-3, cosine, 150 epochs, batch 16,
+    /// random-resized crop and horizontal flip.
+    pub fn paper(model: &str, classes: Vec<String>, size: usize, data: PathBuf) -> Self {
+        Recipe {
+            model: model.to_string(),
+            classes,
+            size,
+            epochs: 150,
+            batch: 16,
+            lr: 1e-3,
+            min_lr: 1e-6,
+            warmup_epochs: 5,
+            adamw: AdamWConfig::default(),
+            clip: Some(1.0),
+            label_smoothing: 0.0,
+            augment: Augment { crop_scale: Some((0.6, 1.0)), flip: true },
+            seed: 0,
+            data,
+            frozen: Vec::new(),
+            init: None,
+        }
+    }
+}
+
+/// One line of `RUN/metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    /// Epoch, from 1.
+    pub epoch: u64,
+    /// Mean training loss.
+    pub train_loss: f64,
+    /// Training accuracy (on augmented batches).
+    pub train_acc: f64,
+    /// Validation accuracy (None without a validation split).
+    pub val_acc: Option<f64>,
+    /// Learning rate at the epoch's last step.
+    pub lr: f64,
+    /// Training images per second.
+    pub images_per_s: f64,
+}
+
+/// The checkpoint record (`RUN/checkpoint/state.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    /// Epochs completed.
+    pub epoch: u64,
+    /// Optimiser steps taken.
+    pub step: u64,
+    /// Best validation accuracy so far and its epoch.
+    pub best: Option<(f64, u64)>,
+}
+
+/// Label-smoothed cross-entropy from log-softmax (differentiable).
+pub fn loss(logits: &Tensor, labels: &Tensor, smoothing: f64) -> Result<Tensor, ModelError> {
+    let classes = logits.dim(D::Minus1)?;
+    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let onehot = candle_nn::encoding::one_hot(labels.clone(), classes, 1f32, 0f32)?;
+    let target = ((onehot * (1.0 - smoothing))? + smoothing / classes as f64)?;
+    Ok((logp * target)?.sum(D::Minus1)?.mean_all()?.neg()?)
+}
+
+/// Accuracy of `model` on `samples` (no augmentation).
+pub fn accuracy(model: &dyn ImageModel, samples: Vec<data::Sample>, batch: usize) -> Result<f64, ModelError> {
+    let n = samples.len();
+    if n == 0 {
+        return Ok(0.0);
+    }
+    let mut correct = 0usize;
+    for b in data::batches(samples, batch, model.input_size() as u32, None, false, 0, 0) {
+        let (x, y) = b?;
+        let pred = model.forward(&x)?.logits.argmax(D::Minus1)?;
+        correct += pred.eq(&y)?.to_dtype(candle_core::DType::F32)?.sum_all()?.to_scalar::<f32>()? as usize;
+    }
+    Ok(correct as f64 / n as f64)
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> ModelError {
+    ModelError::Config(format!("{}: {e}", path.display()))
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), ModelError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| io(path, e))?;
+    crate::render::frame::write_atomic(path, |f| f.write_all(text.as_bytes())).map_err(|e| io(path, e))
+}
+
+/// Reads `RUN/recipe.json`.
+pub fn read_recipe(run: &Path) -> Result<Recipe, ModelError> {
+    let path = run.join("recipe.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).map_err(|e| io(&path, e))?).map_err(|e| io(&path, e))
+}
+
+/// Builds the recipe's model with its initial weights (and frozen prefixes).
+pub fn build_model(recipe: &Recipe, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
+    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, recipe.seed, device)?;
+    if let Some(init) = &recipe.init {
+        model::weights::load(m.as_mut(), init, true)?;
+    }
+    m.params_mut().freeze(&recipe.frozen);
+    Ok(m)
+}
+
+/// Trains `recipe` into `run`. With `resume`, continues from the last checkpoint (the
+/// recipe must be the one the run was started with). `progress(epoch, done, total)` is
+/// called after every batch; `on_epoch` after every epoch.
+pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut(u64, usize, usize), mut on_epoch: impl FnMut(&EpochMetrics)) -> Result<State, ModelError> {
+    let device = Device::Cpu;
+    let set = ImageSet::open(&recipe.data)?;
+    if set.classes != recipe.classes {
+        return Err(ModelError::Config(format!("{}: classes {:?} differ from the recipe's {:?}", recipe.data.display(), set.classes, recipe.classes)));
+    }
+    let (train_set, val_set) = (set.split("train"), set.split("val"));
+    if train_set.is_empty() {
+        return Err(ModelError::Config(format!("{}: no training images", recipe.data.display())));
+    }
+    std::fs::create_dir_all(run).map_err(|e| io(run, e))?;
+    let ckpt = run.join("checkpoint");
+    let mut m = build_model(recipe, &device)?;
+    let mut opt = AdamW::new(m.params().trainable(), recipe.adamw)?;
+    let mut state = State { epoch: 0, step: 0, best: None };
+    if resume && ckpt.join("state.json").exists() {
+        let saved = read_recipe(run)?;
+        if saved != *recipe {
+            return Err(ModelError::Config(format!("{}: --resume with a different recipe (see recipe.json)", run.display())));
+        }
+        let sp = ckpt.join("state.json");
+        state = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| io(&sp, e))?).map_err(|e| io(&sp, e))?;
+        model::weights::load(m.as_mut(), &ckpt.join("weights.safetensors"), false)?;
+        opt.load(&ckpt.join("optimizer.safetensors"), state.step)?;
+    } else {
+        if run.join("recipe.json").exists() && !resume {
+            return Err(ModelError::Config(format!("{} already holds a run; pass --resume or choose another --out", run.display())));
+        }
+        write_json(&run.join("recipe.json"), recipe)?;
+        let _ = std::fs::remove_file(run.join("metrics.jsonl"));
+    }
+    // Keep only the metrics of completed epochs (a killed run may have written one more).
+    let metrics_path = run.join("metrics.jsonl");
+    let kept: Vec<String> = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter(|l| serde_json::from_str::<EpochMetrics>(l).is_ok_and(|e| e.epoch <= state.epoch)).map(str::to_string).collect();
+    std::fs::write(&metrics_path, kept.iter().map(|l| format!("{l}\n")).collect::<String>()).map_err(|e| io(&metrics_path, e))?;
+    let steps_per_epoch = train_set.len().div_ceil(recipe.batch) as u64;
+    let total = steps_per_epoch * recipe.epochs;
+    let warmup = steps_per_epoch * recipe.warmup_epochs;
+    for epoch in state.epoch + 1..=recipe.epochs {
+        let started = std::time::Instant::now();
+        m.set_training(true);
+        let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
+        for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
+            let (x, y) = b?;
+            let out = m.forward(&x)?;
+            let l = loss(&out.logits, &y, recipe.label_smoothing)?;
+            let grads = l.backward()?;
+            lr = optim::cosine_lr(state.step, total, warmup, recipe.lr, recipe.min_lr);
+            opt.step(&grads, lr, recipe.clip)?;
+            state.step += 1;
+            let n = y.dim(0)?;
+            loss_sum += f64::from(l.to_scalar::<f32>()?) * n as f64;
+            correct += out.logits.argmax(D::Minus1)?.eq(&y)?.to_dtype(candle_core::DType::F32)?.sum_all()?.to_scalar::<f32>()? as usize;
+            seen += n;
+            progress(epoch, i + 1, steps_per_epoch as usize);
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        m.set_training(false);
+        let val_acc = if val_set.is_empty() { None } else { Some(accuracy(m.as_ref(), val_set.clone(), recipe.batch)?) };
+        let metrics = EpochMetrics { epoch, train_loss: loss_sum / seen as f64, train_acc: correct as f64 / seen as f64, val_acc, lr, images_per_s: seen as f64 / seconds };
+        state.epoch = epoch;
+        let score = val_acc.unwrap_or(metrics.train_acc);
+        if state.best.is_none_or(|(b, _)| score > b) {
+            state.best = Some((score, epoch));
+            m.params().save(&run.join("best.safetensors"))?;
+        }
+        // The checkpoint: weights, optimiser moments, then the state record last (the
+        // record names a complete checkpoint; a kill before it leaves the previous one).
+        std::fs::create_dir_all(&ckpt).map_err(|e| io(&ckpt, e))?;
+        m.params().save(&ckpt.join("weights.safetensors"))?;
+        let tmp = ckpt.join("optimizer.safetensors.tmp");
+        opt.save(&tmp)?;
+        std::fs::rename(&tmp, ckpt.join("optimizer.safetensors")).map_err(|e| io(&ckpt, e))?;
+        write_json(&ckpt.join("state.json"), &state)?;
+        let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
+        writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
+        on_epoch(&metrics);
+    }
+    m.params().save(&run.join("last.safetensors"))?;
+    Ok(state)
+}
+
+/// The recipe of fine-tuning `from` (a finished run) on `data`: the same model, its best
+/// weights as the start, the patch embedding and the first `freeze` blocks/stages frozen
+/// (or the given name prefixes), a new head when the classes differ.
+pub fn finetune_recipe(from: &Path, data: &Path, freeze: &str, epochs: u64, lr: f64) -> Result<Recipe, ModelError> {
+    let base = read_recipe(from)?;
+    let set = ImageSet::open(data)?;
+    let model = model::build(&base.model, set.classes.len(), base.size, base.seed, &Device::Cpu)?;
+    let frozen = match freeze.parse::<usize>() {
+        Ok(n) => model.freeze_prefixes(n),
+        Err(_) => freeze.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+    };
+    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), ..base })
+}

@@ -1,0 +1,121 @@
+//! Training: a micro ViL learns the corridor's orientation classes from a rendered set;
+//! a killed run resumes bit for bit; fine-tuning leaves frozen layers bit-identical.
+
+use simgap::model::Params;
+use simgap::train::{self, data::ImageSet, Recipe};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// Renders the corridor's `orientations` pose set once (5 classes) at `size`².
+fn rendered(per_class: u32, size: u32) -> PathBuf {
+    static DIRS: OnceLock<std::sync::Mutex<std::collections::HashMap<(u32, u32), PathBuf>>> = OnceLock::new();
+    let dirs = DIRS.get_or_init(Default::default);
+    let mut map = dirs.lock().unwrap();
+    map.entry((per_class, size))
+        .or_insert_with(|| {
+            let dir = std::env::temp_dir().join(format!("simgap-train-test-{}-{per_class}-{size}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+            let out = Command::new(env!("CARGO_BIN_EXE_simgap"))
+                .args(["render", scene.to_str().unwrap(), "--poses", "orientations", "--per-class", &per_class.to_string(), "--size", &format!("{size}x{size}"), "--seed", "3", "--out"])
+                .arg(&dir)
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            dir
+        })
+        .clone()
+}
+
+fn recipe(data: &Path, size: usize, epochs: u64) -> Recipe {
+    let set = ImageSet::open(data).unwrap();
+    let mut r = Recipe::paper("vil-micro", set.classes, size, data.to_path_buf());
+    r.epochs = epochs;
+    r.warmup_epochs = 1;
+    r.lr = 2e-3;
+    r.augment.flip = false; // flips would swap left and right orientations
+    r.seed = 1;
+    r
+}
+
+#[test]
+fn a_micro_vil_learns_orientations_well_above_chance() {
+    let data = rendered(40, 64);
+    let run = tempfile::tempdir().unwrap();
+    let r = recipe(&data, 64, 14);
+    let state = train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    assert_eq!(state.epoch, 14);
+    let set = ImageSet::open(&data).unwrap();
+    let mut held_out = set.split("val");
+    held_out.extend(set.split("test"));
+    assert!(held_out.len() >= 15, "held-out split too small: {}", held_out.len());
+    let mut m = train::build_model(&r, &candle_core::Device::Cpu).unwrap();
+    simgap::model::weights::load(m.as_mut(), &run.path().join("best.safetensors"), false).unwrap();
+    let acc = train::accuracy(m.as_ref(), held_out.clone(), 16).unwrap();
+    // Five classes: chance is 0.2. Measured here: about 0.7.
+    assert!(acc >= 0.45, "held-out accuracy {acc:.3} on {} images", held_out.len());
+    let lines = std::fs::read_to_string(run.path().join("metrics.jsonl")).unwrap();
+    let metrics: Vec<train::EpochMetrics> = lines.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(metrics.len(), 14);
+    assert!(metrics.last().unwrap().train_loss < metrics[0].train_loss, "training loss must fall");
+    assert!(metrics[0].lr > metrics.last().unwrap().lr, "cosine decay");
+}
+
+fn bytes(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn a_killed_run_resumes_bit_for_bit() {
+    let data = rendered(8, 32);
+    let r = recipe(&data, 32, 3);
+    let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    // Stop in the middle of epoch 2 (a panic unwinds like a kill after epoch 1's checkpoint).
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train::train(&r, killed.path(), false, |epoch, done, _| assert!(!(epoch == 2 && done == 1), "killed"), |_| {}).unwrap();
+    }));
+    assert!(outcome.is_err());
+    let state: train::State = serde_json::from_str(&std::fs::read_to_string(killed.path().join("checkpoint/state.json")).unwrap()).unwrap();
+    assert_eq!(state.epoch, 1);
+    assert!(train::train(&r, killed.path(), false, |_, _, _| {}, |_| {}).is_err(), "a run folder is not reused without --resume");
+    train::train(&r, killed.path(), true, |_, _, _| {}, |_| {}).unwrap();
+    assert!(bytes(&straight.path().join("last.safetensors")) == bytes(&killed.path().join("last.safetensors")), "resumed weights must be bit-identical");
+    assert!(bytes(&straight.path().join("checkpoint/optimizer.safetensors")) == bytes(&killed.path().join("checkpoint/optimizer.safetensors")));
+    let strip = |p: &Path| std::fs::read_to_string(p.join("metrics.jsonl")).unwrap().lines().map(|l| {
+        let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+        v.as_object_mut().unwrap().remove("images_per_s");
+        v
+    }).collect::<Vec<_>>();
+    assert_eq!(strip(straight.path()), strip(killed.path()));
+}
+
+#[test]
+fn fine_tuning_leaves_frozen_layers_bit_identical() {
+    let data = rendered(8, 32);
+    let base = tempfile::tempdir().unwrap();
+    train::train(&recipe(&data, 32, 1), base.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    let mut ft = train::finetune_recipe(base.path(), &data, "1", 2, 5e-3).unwrap();
+    ft.warmup_epochs = 0;
+    assert!(ft.frozen.contains(&"blocks.0.".to_string()) && ft.frozen.contains(&"patch_embed.".to_string()));
+    let tuned = tempfile::tempdir().unwrap();
+    train::train(&ft, tuned.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    let before = Params::read_safetensors(&base.path().join("best.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let after = Params::read_safetensors(&tuned.path().join("last.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let optimizer = Params::read_safetensors(&tuned.path().join("checkpoint/optimizer.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let (mut frozen, mut changed) = (0, 0);
+    for (name, t) in &before {
+        let same = t.flatten_all().unwrap().to_vec1::<f32>().unwrap() == after[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        if ft.frozen.iter().any(|p| name.starts_with(p.as_str())) {
+            assert!(same, "frozen {name} changed");
+            assert!(!optimizer.contains_key(&format!("m.{name}")), "frozen {name} has optimiser state");
+            frozen += 1;
+        } else if same {
+            panic!("trainable {name} did not change");
+        } else {
+            changed += 1;
+        }
+    }
+    assert!(frozen > 10 && changed > 10, "{frozen} frozen, {changed} changed");
+}
