@@ -12,22 +12,42 @@ const MASKED: f64 = -1e30;
 /// The stabilised parallel mLSTM: for every query t, h_t = Σ_s C_ts / (n_t + 1e-6) · v_s
 /// with C_ts = (q_t·k_s/√DH)·exp(log D_ts − m_t), log D_ts = F_t − F_s + ĩ_s (s ≤ t),
 /// m_t = max_s log D_ts, n_t = max(|Σ_s C_ts|, exp(−m_t)), F_t = Σ_{r≤t} log σ(f̃_r).
+///
+/// Computed with fewer S×S tensors than the formula suggests: with a_s = ĩ_s − F_s,
+/// log D_ts − m_t = a_s − M_t where M_t = max_{s≤t} a_s (a prefix maximum, O(S)), and
+/// m_t = F_t + M_t. M_t is computed without a gradient: it is a common factor of row t of
+/// C and of exp(−m_t), so it cancels in h (up to the 1e-6) whichever branch of n is
+/// taken; F_t keeps its gradient, as it survives in the exp(−m_t) branch. The division by n is
+/// applied after the product with v (per row, not per S×S entry).
 pub fn parallel(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tensor) -> Result<Tensor> {
-    let (_, _, s, dh) = q.dims4()?;
+    let (b, nh, s, dh) = q.dims4()?;
     let dev = q.device();
     let tri = lower_ones(s, dev)?; // tri[t, r] = 1 for r ≤ t
-    // F (B, NH, S): cumulative log forget gates, as a matmul with the triangle.
     let logf = log_sigmoid(fgate)?;
-    let f_cum = logf.broadcast_matmul(&tri.t()?)?;
-    // log D (B, NH, S, S) = F_t − F_s + ĩ_s, masked above the diagonal.
-    let mask = tri.affine(-MASKED, MASKED)?; // 0 where s ≤ t, MASKED elsewhere
-    let log_d = f_cum.unsqueeze(D::Minus1)?.broadcast_sub(&f_cum.unsqueeze(2)?)?.broadcast_add(&igate.unsqueeze(2)?)?.broadcast_add(&mask)?;
-    let m = log_d.max_keepdim(D::Minus1)?; // (B, NH, S, 1)
-    let decay = log_d.broadcast_sub(&m)?.exp()?;
-    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
+    let f_cum = logf.broadcast_matmul(&tri.t()?)?; // F (B, NH, S)
+    let a = (igate - &f_cum)?; // a_s = ĩ_s − F_s
+    let prefix_max = {
+        let values = a.detach().flatten_all()?.to_vec1::<f32>()?;
+        let mut out = Vec::with_capacity(values.len());
+        for row in values.chunks(s) {
+            let mut m = f32::NEG_INFINITY;
+            out.extend(row.iter().map(|v| {
+                m = m.max(*v);
+                m
+            }));
+        }
+        Tensor::from_vec(out, (b, nh, s), dev)?
+    };
+    let m = (&f_cum + &prefix_max)?; // m_t = F_t + M_t
+    // exp(a_s − M_t) for s ≤ t (always ≤ 1), zero above the diagonal. The exponent is
+    // clamped to [−60, 0]: e^−60 ≈ 9e−27 is far below anything that matters, and it keeps
+    // denormal floats out of the product with v (measured: denormals made that matmul
+    // 15× slower); above the diagonal the clamp prevents inf · 0.
+    let decay = (a.unsqueeze(2)?.broadcast_sub(&prefix_max.unsqueeze(D::Minus1)?)?.clamp(-60f32, 0f32)?.exp()?.broadcast_mul(&tri))?;
+    let scores = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
     let c = (scores * decay)?;
-    let n = c.sum_keepdim(D::Minus1)?.abs()?.maximum(&m.neg()?.exp()?)?;
-    c.broadcast_div(&(n + 1e-6)?)?.matmul(v)
+    let n = c.sum_keepdim(D::Minus1)?.abs()?.maximum(&m.neg()?.exp()?.unsqueeze(D::Minus1)?)?;
+    c.matmul(v)?.broadcast_div(&(n + 1e-6)?)
 }
 
 /// The recurrent mLSTM, one step at a time (tests compare it with [`parallel`]).

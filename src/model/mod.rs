@@ -55,6 +55,20 @@ pub trait ImageModel: Send + Sync {
     fn set_training(&mut self, _training: bool) {}
 }
 
+/// Tunes glibc's allocator for tensor work: large blocks stay in the heap instead of being
+/// `mmap`ed and returned on every free, whose fresh pages the kernel must zero (measured:
+/// ViL-T inference 3.3 → 5.4 images/s; see BENCHMARKS.md). Call once, early, from the
+/// binary; a no-op elsewhere than Linux/glibc.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before heavy allocation.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 /// The model presets: `vil-t`, `vil-s`, `vil-b`, `vil-micro`, `vit-tiny`, `vit-micro`,
 /// `resnet18`, `resnet-micro`.
 pub const PRESETS: [&str; 8] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro"];

@@ -131,8 +131,10 @@ impl Vil {
         let b = self.params.get(&format!("{prefix}.bias"))?;
         let (bsz, n, inner) = x.dims3()?;
         let nb = inner / QKV_BLOCK;
-        let xs = x.reshape((bsz * n, nb, 1, QKV_BLOCK))?;
-        let y = xs.broadcast_mul(&w.unsqueeze(0)?)?.sum(D::Minus1)?; // (BN, nb, 4)
+        // One batched matmul over the blocks: (nb, BN, 4) × (nb, 4, 4)ᵀ. (A broadcast
+        // multiply-and-sum builds a (BN, nb, 4, 4) temporary and measured 3× slower.)
+        let xs = x.reshape((bsz * n, nb, QKV_BLOCK))?.transpose(0, 1)?.contiguous()?;
+        let y = xs.matmul(&w.transpose(1, 2)?.contiguous()?)?.transpose(0, 1)?.contiguous()?; // (BN, nb, 4)
         Ok(y.reshape((bsz, n, inner))?.broadcast_add(&b)?)
     }
 

@@ -1,0 +1,113 @@
+//! Training and inference speed of the models at 224², batch 16, on the CPU: images/s,
+//! achieved FLOP/s as a ratio to candle's matmul FLOP/s measured in the same run, the
+//! share of ViL's time spent in the mLSTM cell, and peak memory per model (each model is
+//! measured in its own child process so peaks do not mix).
+//!
+//! `cargo bench --bench model` (figures recorded in BENCHMARKS.md). `SIMGAP_BENCH_MODELS`
+//! (comma-separated presets) limits the models.
+
+use candle_core::{Device, Tensor, D};
+use simgap::model::{self, mlstm};
+use simgap::train::optim::{AdamW, AdamWConfig};
+use std::time::Instant;
+
+const BATCH: usize = 16;
+const SIZE: usize = 224;
+
+/// Forward multiply-accumulates per 224² image (published figures; FLOPs = 2 × MACs):
+/// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G.
+fn gmacs(preset: &str) -> f64 {
+    match preset {
+        "vil-t" => 1.5,
+        "vit-tiny" => 1.26,
+        "resnet18" => 1.82,
+        _ => f64::NAN,
+    }
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status").ok().and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())).unwrap_or(0.0) / 1024.0
+}
+
+fn matmul_gflops() -> f64 {
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let _ = a.matmul(&b).unwrap();
+    let reps = 10;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(a.matmul(&b).unwrap());
+    }
+    2.0 * 1024f64.powi(3) * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+fn one(preset: &str) {
+    let dev = Device::Cpu;
+    let mut m = model::build(preset, 1000, SIZE, 0, &dev).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (BATCH, 3, SIZE, SIZE), &dev).unwrap();
+    let y = Tensor::from_vec((0..BATCH as u32).collect::<Vec<_>>(), BATCH, &dev).unwrap();
+    let before = peak_rss_mib();
+    // Inference.
+    let _ = m.forward(&x).unwrap();
+    let reps = 2;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(m.forward(&x).unwrap().logits.sum_all().unwrap().to_scalar::<f32>().unwrap());
+    }
+    let infer = (reps * BATCH) as f64 / t.elapsed().as_secs_f64();
+    // Training: forward, backward, AdamW step.
+    m.set_training(true);
+    let mut opt = AdamW::new(m.params().trainable(), AdamWConfig::default()).unwrap();
+    let step = |m: &dyn model::ImageModel, opt: &mut AdamW| {
+        let out = m.forward(&x).unwrap();
+        let loss = candle_nn::loss::cross_entropy(&out.logits, &y).unwrap();
+        let grads = loss.backward().unwrap();
+        opt.step(&grads, 1e-4, Some(1.0)).unwrap();
+    };
+    step(m.as_ref(), &mut opt);
+    let t = Instant::now();
+    for _ in 0..reps {
+        step(m.as_ref(), &mut opt);
+    }
+    let train = (reps * BATCH) as f64 / t.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let mm = matmul_gflops();
+    let flops = 2.0 * gmacs(preset) * 1e9;
+    println!(
+        "{{\"model\":\"{preset}\",\"params\":{},\"infer_img_s\":{infer:.2},\"train_img_s\":{train:.2},\"infer_gflops\":{:.1},\"train_gflops\":{:.1},\"matmul_gflops\":{mm:.1},\"peak_rss_mib\":{peak:.0},\"rss_before_mib\":{before:.0}}}",
+        m.params().count(),
+        infer * flops / 1e9,
+        train * 3.0 * flops / 1e9
+    );
+    if preset == "vil-t" {
+        // The mLSTM cell alone at ViL-T's shapes: 24 sub-blocks of (B, 4 heads, 196, 96).
+        let q = Tensor::randn(0f32, 1.0, (BATCH, 4, 196, 96), &dev).unwrap();
+        let g = Tensor::randn(0f32, 1.0, (BATCH, 4, 196), &dev).unwrap();
+        let _ = mlstm::parallel(&q, &q, &q, &g, &g).unwrap();
+        let t = Instant::now();
+        for _ in 0..24 {
+            std::hint::black_box(mlstm::parallel(&q, &q, &q, &g, &g).unwrap().sum(D::Minus1).unwrap());
+        }
+        let cell = t.elapsed().as_secs_f64();
+        let forward = BATCH as f64 / infer;
+        println!("{{\"model\":\"vil-t\",\"mlstm_cell_s_per_forward\":{cell:.3},\"forward_s\":{forward:.3},\"mlstm_share\":{:.3}}}", cell / forward);
+    }
+}
+
+fn main() {
+    model::tune_allocator();
+    if let Ok(preset) = std::env::var("SIMGAP_BENCH_ONE") {
+        one(&preset);
+        return;
+    }
+    let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18".into());
+    println!("batch {BATCH}, {SIZE}², 1000 classes, CPU ({} threads)", std::thread::available_parallelism().map_or(1, |n| n.get()));
+    for preset in models.split(',') {
+        let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+        if !out.status.success() {
+            eprintln!("{preset}: {}", String::from_utf8_lossy(&out.stderr));
+        }
+    }
+}
