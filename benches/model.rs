@@ -15,12 +15,13 @@ const BATCH: usize = 16;
 const SIZE: usize = 224;
 
 /// Forward multiply-accumulates per 224² image (published figures; FLOPs = 2 × MACs):
-/// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G.
+/// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G, ConvNeXt V2-Atto 0.55 G.
 fn gmacs(preset: &str) -> f64 {
     match preset {
         "vil-t" => 1.5,
         "vit-tiny" => 1.26,
         "resnet18" => 1.82,
+        "convnext-atto" => 0.55,
         _ => f64::NAN,
     }
 }
@@ -101,7 +102,7 @@ fn main() {
         one(&preset);
         return;
     }
-    let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18".into());
+    let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18,convnext-atto".into());
     println!("batch {BATCH}, {SIZE}², 1000 classes, CPU ({} threads)", std::thread::available_parallelism().map_or(1, |n| n.get()));
     for preset in models.split(',') {
         let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();

@@ -20,6 +20,7 @@ fn parameter_counts_are_exact() {
         ("vil-s", 192, 23_378_728),
         ("vit-tiny", 224, 5_717_416),
         ("resnet18", 224, 11_689_512),
+        ("convnext-atto", 224, 3_708_400),
     ] {
         let m = model::build(preset, 1000, size, 0, &Device::Cpu).unwrap();
         assert_eq!(m.params().count(), want, "{preset} at {size}²");
@@ -43,7 +44,7 @@ fn loss(m: &dyn ImageModel, x: &Tensor, labels: &Tensor) -> Tensor {
 
 #[test]
 fn every_trainable_tensor_of_every_model_gets_a_gradient() {
-    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32)] {
+    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32)] {
         let mut m = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
         m.set_training(true);
         let x = input(4, size, 2);
@@ -154,7 +155,7 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
 
 #[test]
 fn forward_shapes_and_embeddings() {
-    for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64)] {
+    for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64), ("convnext-micro", 64, 64)] {
         let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();
         let out = m.forward(&input(3, size, 1)).unwrap();
         assert_eq!(out.logits.dims(), [3, 5], "{preset}");

@@ -4,7 +4,7 @@ use crate::eval::Classification;
 use crate::model::{self, ImageModel};
 use crate::train::{self, data::ImageSet, Recipe};
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, D};
+use candle_core::D;
 use clap::Args;
 use std::path::{Path, PathBuf};
 
@@ -159,7 +159,7 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
 /// Runs `simgap eval`.
 pub fn eval(a: EvalArgs) -> Result<()> {
     let recipe = train::read_recipe(&a.run)?;
-    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, 0, &Device::Cpu)?;
+    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, 0, &model::device())?;
     let weights = a.run.join(format!("{}.safetensors", a.weights));
     model::weights::load(m.as_mut(), &weights, false)?;
     let set = ImageSet::open(&a.data)?;
@@ -193,7 +193,7 @@ pub fn predict(m: &dyn ImageModel, samples: &[train::data::Sample]) -> Result<(V
     let (mut truth, mut predicted, mut embeddings) = (Vec::new(), Vec::new(), Vec::new());
     for b in train::data::batches(samples.to_vec(), 16, m.input_size() as u32, None, false, 0, 0) {
         let (x, y) = b?;
-        let out = m.forward(&x)?;
+        let out = m.forward(&x.to_device(m.params().device())?)?;
         truth.extend(y.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
         predicted.extend(out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
         embeddings.extend(out.embedding.to_vec2::<f32>()?);

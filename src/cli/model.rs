@@ -11,7 +11,7 @@ use std::path::PathBuf;
 pub enum ModelAction {
     /// Parameter count of a preset, with a per-module breakdown.
     Info {
-        /// Preset: vil-t, vil-s, vil-b, vil-micro, vit-tiny, vit-micro, resnet18, resnet-micro.
+        /// Preset: vil-t, vil-s, vil-b, vil-micro, vit-tiny, vit-micro, resnet18, resnet-micro, convnext-atto, convnext-micro.
         preset: String,
         /// Output classes.
         #[arg(long, default_value_t = 1000)]

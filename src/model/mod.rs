@@ -1,7 +1,8 @@
 //! Image models in candle behind one interface: Vision-LSTM ([`vil`]) and the baselines
-//! the seed paper compares it with ([`vit`], [`resnet`]). Every model returns logits and
+//! the seed paper compares it with ([`vit`], [`resnet`], [`convnext`]). Every model returns logits and
 //! a pooled embedding (for retrieval); parameters carry official checkpoint names.
 
+pub mod convnext;
 pub mod mlstm;
 pub mod ops;
 pub mod params;
@@ -55,6 +56,16 @@ pub trait ImageModel: Send + Sync {
     fn set_training(&mut self, _training: bool) {}
 }
 
+/// The device to train and evaluate on: the first CUDA GPU when built with the `cuda`
+/// feature and one is present, the CPU otherwise.
+pub fn device() -> Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = Device::cuda_if_available(0) {
+        return d;
+    }
+    Device::Cpu
+}
+
 /// Tunes glibc's allocator for tensor work: large blocks stay in the heap instead of being
 /// `mmap`ed and returned on every free, whose fresh pages the kernel must zero (measured:
 /// ViL-T inference 3.3 → 5.4 images/s; see BENCHMARKS.md). Call once, early, from the
@@ -70,8 +81,8 @@ pub fn tune_allocator() {
 }
 
 /// The model presets: `vil-t`, `vil-s`, `vil-b`, `vil-micro`, `vit-tiny`, `vit-micro`,
-/// `resnet18`, `resnet-micro`.
-pub const PRESETS: [&str; 8] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro"];
+/// `resnet18`, `resnet-micro`, `convnext-atto`, `convnext-micro`.
+pub const PRESETS: [&str; 10] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro", "convnext-atto", "convnext-micro"];
 
 /// Builds a preset for `classes` outputs at `size`² input, initialised from `seed`.
 pub fn build(preset: &str, classes: usize, size: usize, seed: u64, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
@@ -83,6 +94,9 @@ pub fn build(preset: &str, classes: usize, size: usize, seed: u64, device: &Devi
     }
     if let Some(c) = resnet::ResNetConfig::preset(preset, classes, size) {
         return Ok(Box::new(resnet::ResNet::new(c, seed, device)?));
+    }
+    if let Some(c) = convnext::ConvNextConfig::preset(preset, classes, size) {
+        return Ok(Box::new(convnext::ConvNext::new(c, seed, device)?));
     }
     Err(ModelError::Config(format!("unknown model `{preset}` (presets: {})", PRESETS.join(", "))))
 }

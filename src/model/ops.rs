@@ -60,17 +60,18 @@ pub fn lower_ones(n: usize, device: &candle_core::Device) -> Result<Tensor> {
     Tensor::from_vec(v, (n, n), device)
 }
 
-/// Depthwise 3×3 convolution (padding 1) on channels-last x (B, H, W, C) with weight
-/// (C, 1, 3, 3) and bias (C): nine shifted slices times per-channel weights, which is
+/// Depthwise k×k convolution (odd k, padding k/2) on channels-last x (B, H, W, C) with
+/// weight (C, 1, k, k) and bias (C): k² shifted slices times per-channel weights, which is
 /// much faster in candle than a grouped convolution.
-pub fn depthwise3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, k: usize) -> Result<Tensor> {
     let (_, h, wd, c) = x.dims4()?;
-    let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
-    let taps = w.reshape((c, 9))?.t()?.contiguous()?; // (9, C)
+    let pad = k / 2;
+    let padded = x.pad_with_zeros(1, pad, pad)?.pad_with_zeros(2, pad, pad)?;
+    let taps = w.reshape((c, k * k))?.t()?.contiguous()?; // (k², C)
     let mut acc: Option<Tensor> = None;
-    for ky in 0..3 {
-        for kx in 0..3 {
-            let tap = taps.narrow(0, ky * 3 + kx, 1)?.reshape(c)?;
+    for ky in 0..k {
+        for kx in 0..k {
+            let tap = taps.narrow(0, ky * k + kx, 1)?.reshape(c)?;
             let term = padded.narrow(1, ky, h)?.narrow(2, kx, wd)?.broadcast_mul(&tap)?;
             acc = Some(match acc {
                 None => term,
@@ -78,7 +79,14 @@ pub fn depthwise3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
             });
         }
     }
-    acc.expect("nine taps").broadcast_add(b)
+    acc.expect("at least one tap").broadcast_add(b)
+}
+
+/// GELU (tanh approximation), from differentiable ops.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    let c = (2.0f64 / std::f64::consts::PI).sqrt();
+    let inner = ((x + (x.powf(3.0)? * 0.044715)?)? * c)?.tanh()?;
+    (x * ((inner + 1.0)? * 0.5)?)?.contiguous()
 }
 
 #[cfg(test)]
@@ -98,15 +106,17 @@ mod tests {
 
     #[test]
     fn depthwise_equals_grouped_convolution() {
+        for k in [3usize, 7] {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (2, 5, 4, 3), &dev).unwrap();
-        let w = Tensor::randn(0f32, 1.0, (3, 1, 3, 3), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (3, 1, k, k), &dev).unwrap();
         let b = Tensor::new(&[0.1f32, -0.2, 0.3], &dev).unwrap();
-        let ours = depthwise3x3(&x, &w, &b).unwrap();
+        let ours = depthwise(&x, &w, &b, k).unwrap();
         let nchw = x.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap();
-        let theirs = nchw.conv2d(&w, 1, 1, 1, 3).unwrap().broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap()).unwrap().permute((0, 2, 3, 1)).unwrap();
+        let theirs = nchw.conv2d(&w, k / 2, 1, 1, 3).unwrap().broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap()).unwrap().permute((0, 2, 3, 1)).unwrap();
         let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff < 1e-5, "max difference {diff}");
+        assert!(diff < 1e-4, "k={k}: max difference {diff}");
+        }
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! and head. Parameter names are the official checkpoint names.
 
 use super::mlstm;
-use super::ops::{depthwise3x3, flip, layer_norm, linear, normalize, silu};
+use super::ops::{depthwise, flip, layer_norm, linear, normalize, silu};
 use super::params::{Init, Params};
 use super::{ImageModel, ModelError, Output};
 use candle_core::{Device, Tensor, D};
@@ -149,7 +149,7 @@ impl Vil {
         let x_m = up.narrow(D::Minus1, 0, inner)?;
         let z = up.narrow(D::Minus1, inner, inner)?;
         let grid = x_m.reshape((bsz, g, g, inner))?;
-        let x_c = silu(&depthwise3x3(&grid, &p("conv.weight")?, &p("conv.bias")?)?)?.reshape((bsz, n, inner))?;
+        let x_c = silu(&depthwise(&grid, &p("conv.weight")?, &p("conv.bias")?, 3)?)?.reshape((bsz, n, inner))?;
         let q = self.headwise(&x_c, &format!("{prefix}.layer.q_proj"))?;
         let k = self.headwise(&x_c, &format!("{prefix}.layer.k_proj"))?;
         let v = self.headwise(&x_m, &format!("{prefix}.layer.v_proj"))?;

@@ -3,7 +3,7 @@
 //! token to the head. LayerNorm and softmax are written from differentiable ops.
 //! Parameter names follow timm's `vit_tiny_patch16_224`.
 
-use super::ops::{layer_norm, linear};
+use super::ops::{gelu, layer_norm, linear};
 use super::params::{Init, Params};
 use super::vil::patchify;
 use super::{ImageModel, ModelError, Output};
@@ -87,13 +87,6 @@ impl Vit {
     fn lin(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
         Ok(linear(x, &self.params.get(&format!("{prefix}.weight"))?, Some(&self.params.get(&format!("{prefix}.bias"))?))?)
     }
-}
-
-/// GELU (tanh approximation), from differentiable ops.
-fn gelu(x: &Tensor) -> candle_core::Result<Tensor> {
-    let c = (2.0f64 / std::f64::consts::PI).sqrt();
-    let inner = ((x + (x.powf(3.0)? * 0.044715)?)? * c)?.tanh()?;
-    (x * ((inner + 1.0)? * 0.5)?)?.contiguous()
 }
 
 impl ImageModel for Vit {

@@ -123,6 +123,8 @@ pub fn accuracy(model: &dyn ImageModel, samples: Vec<data::Sample>, batch: usize
     let mut correct = 0usize;
     for b in data::batches(samples, batch, model.input_size() as u32, None, false, 0, 0) {
         let (x, y) = b?;
+        let device = model.params().device();
+        let (x, y) = (x.to_device(device)?, y.to_device(device)?);
         let pred = model.forward(&x)?.logits.argmax(D::Minus1)?;
         correct += pred.eq(&y)?.to_dtype(candle_core::DType::F32)?.sum_all()?.to_scalar::<f32>()? as usize;
     }
@@ -158,7 +160,7 @@ pub fn build_model(recipe: &Recipe, device: &Device) -> Result<Box<dyn ImageMode
 /// recipe must be the one the run was started with). `progress(epoch, done, total)` is
 /// called after every batch; `on_epoch` after every epoch.
 pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut(u64, usize, usize), mut on_epoch: impl FnMut(&EpochMetrics)) -> Result<State, ModelError> {
-    let device = Device::Cpu;
+    let device = model::device();
     let set = ImageSet::open(&recipe.data)?;
     if set.classes != recipe.classes {
         return Err(ModelError::Config(format!("{}: classes {:?} differ from the recipe's {:?}", recipe.data.display(), set.classes, recipe.classes)));
@@ -201,6 +203,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
         for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
             let (x, y) = b?;
+            let (x, y) = (x.to_device(&device)?, y.to_device(&device)?);
             let out = m.forward(&x)?;
             let l = loss(&out.logits, &y, recipe.label_smoothing)?;
             let grads = l.backward()?;
