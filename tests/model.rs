@@ -84,7 +84,7 @@ fn vil_gradient_matches_finite_differences() {
         let analytic = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()[index];
         let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let h = 1e-2f32;
-        let mut at = |delta: f32| {
+        let at = |delta: f32| {
             let mut v = base.clone();
             v[index] += delta;
             var.set(&Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap()).unwrap();

@@ -1,10 +1,9 @@
 //! `simgap train`, `simgap finetune` and `simgap eval`.
 
 use crate::eval::Classification;
-use crate::model::{self, ImageModel};
+use crate::model;
 use crate::train::{self, data::ImageSet, Recipe};
 use anyhow::{bail, Context, Result};
-use candle_core::D;
 use clap::Args;
 use std::path::{Path, PathBuf};
 
@@ -143,7 +142,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     r.label_smoothing = a.label_smoothing;
     r.augment.flip = !a.no_flip;
     r.seed = a.seed;
-    if a.batch == 0 || a.epochs == 0 || !(a.lr > 0.0) {
+    if a.batch == 0 || a.epochs == 0 || a.lr.is_nan() || a.lr <= 0.0 {
         bail!("--batch, --epochs and --lr must be positive");
     }
     run_training(&r, &a.out, a.resume)
@@ -172,7 +171,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         let name = &set.classes[s.label];
         s.label = recipe.classes.iter().position(|c| c == name).with_context(|| format!("class `{name}` of {} is not one of the run's classes", a.data.display()))?;
     }
-    let (truth, predicted, embeddings) = predict(m.as_ref(), &samples)?;
+    let crate::eval::Predictions { truth, predicted, embeddings } = crate::eval::predict(m.as_ref(), &samples)?;
     let metrics = Classification::of(&recipe.classes, &truth, &predicted);
     let json = serde_json::json!({"run": a.run, "weights": weights, "data": a.data, "split": a.split, "classification": metrics});
     std::fs::write(&a.out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", a.out.display()))?;
@@ -186,17 +185,4 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     println!("{}: top-1 {:.4}, macro P {:.4} R {:.4} F1 {:.4} on {} images", a.out.display(), metrics.top1, metrics.macro_precision, metrics.macro_recall, metrics.macro_f1, metrics.samples);
     Ok(())
-}
-
-/// Labels, predictions and pooled embeddings of `samples`.
-pub fn predict(m: &dyn ImageModel, samples: &[train::data::Sample]) -> Result<(Vec<usize>, Vec<usize>, Vec<Vec<f32>>)> {
-    let (mut truth, mut predicted, mut embeddings) = (Vec::new(), Vec::new(), Vec::new());
-    for b in train::data::batches(samples.to_vec(), 16, m.input_size() as u32, None, false, 0, 0) {
-        let (x, y) = b?;
-        let out = m.forward(&x.to_device(m.params().device())?)?;
-        truth.extend(y.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
-        predicted.extend(out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
-        embeddings.extend(out.embedding.to_vec2::<f32>()?);
-    }
-    Ok((truth, predicted, embeddings))
 }

@@ -3,7 +3,9 @@
 //! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose).
 
 pub mod metrics;
+pub mod predict;
 pub mod retrieval;
 
 pub use metrics::Classification;
+pub use predict::{predict, Predictions};
 pub use retrieval::Retrieval;

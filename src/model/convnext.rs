@@ -104,7 +104,7 @@ impl ConvNext {
 fn grn(x: &Tensor, gamma: &Tensor, beta: &Tensor) -> candle_core::Result<Tensor> {
     let g = x.sqr()?.sum_keepdim(1)?.sum_keepdim(2)?.sqrt()?; // (B, 1, 1, C)
     let n = g.broadcast_div(&(g.mean_keepdim(D::Minus1)? + 1e-6)?)?;
-    (x.broadcast_mul(&n)?.broadcast_mul(gamma)?.broadcast_add(beta)? + x)
+    x.broadcast_mul(&n)?.broadcast_mul(gamma)?.broadcast_add(beta)? + x
 }
 
 impl ImageModel for ConvNext {

@@ -160,7 +160,7 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
     use exr::prelude::*;
     let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let layer = image.layer_data.first().ok_or_else(|| format!("{}: no layer", path.display()))?;
-    let channel = layer.channel_data.list.iter().find(|c| c.name == Text::from("Z")).ok_or_else(|| format!("{}: no Z channel", path.display()))?;
+    let channel = layer.channel_data.list.iter().find(|c| c.name.eq("Z")).ok_or_else(|| format!("{}: no Z channel", path.display()))?;
     let values: Vec<f32> = channel.sample_data.values_as_f32().collect();
     Ok((layer.size.width() as u32, layer.size.height() as u32, values))
 }

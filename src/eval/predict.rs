@@ -1,0 +1,29 @@
+//! Running a model over labelled images: true labels, predictions and pooled embeddings.
+
+use crate::model::{ImageModel, ModelError};
+use crate::train::data::{batches, Sample};
+use candle_core::D;
+
+/// What a model says about a list of images, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Predictions {
+    /// True class indices.
+    pub truth: Vec<usize>,
+    /// Predicted class indices (arg-max of the logits).
+    pub predicted: Vec<usize>,
+    /// Pooled embeddings, one per image.
+    pub embeddings: Vec<Vec<f32>>,
+}
+
+/// Runs `model` over `samples` (no augmentation, batches of 16).
+pub fn predict(model: &dyn ImageModel, samples: &[Sample]) -> Result<Predictions, ModelError> {
+    let mut p = Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new() };
+    for b in batches(samples.to_vec(), 16, model.input_size() as u32, None, false, 0, 0) {
+        let (x, y) = b?;
+        let out = model.forward(&x.to_device(model.params().device())?)?;
+        p.truth.extend(y.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
+        p.predicted.extend(out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
+        p.embeddings.extend(out.embedding.to_vec2::<f32>()?);
+    }
+    Ok(p)
+}
