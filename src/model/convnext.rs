@@ -134,17 +134,7 @@ impl ImageModel for ConvNext {
         Ok(Output { logits, embedding })
     }
 
-    fn params(&self) -> &Params {
-        &self.params
-    }
-
-    fn params_mut(&mut self) -> &mut Params {
-        &mut self.params
-    }
-
-    fn input_size(&self) -> usize {
-        self.config.size
-    }
+    super::model_accessors!();
 
     fn name(&self) -> String {
         format!("convnext-v2(dims {:?}, depths {:?}, {}², {} classes)", self.config.dims, self.config.depths, self.config.size, self.config.classes)

@@ -37,6 +37,25 @@ pub struct Output {
     pub embedding: Tensor,
 }
 
+/// The `params`, `params_mut` and `input_size` methods of a model struct with `params`
+/// and `config.size` fields.
+macro_rules! model_accessors {
+    () => {
+        fn params(&self) -> &$crate::model::Params {
+            &self.params
+        }
+
+        fn params_mut(&mut self) -> &mut $crate::model::Params {
+            &mut self.params
+        }
+
+        fn input_size(&self) -> usize {
+            self.config.size
+        }
+    };
+}
+pub(crate) use model_accessors;
+
 /// A trainable image model.
 pub trait ImageModel: Send + Sync {
     /// Images (B, 3, S, S), normalised, to logits and embeddings.

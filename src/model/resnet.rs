@@ -161,17 +161,7 @@ impl ImageModel for ResNet {
         Ok(Output { logits, embedding })
     }
 
-    fn params(&self) -> &Params {
-        &self.params
-    }
-
-    fn params_mut(&mut self) -> &mut Params {
-        &mut self.params
-    }
-
-    fn input_size(&self) -> usize {
-        self.config.size
-    }
+    super::model_accessors!();
 
     fn name(&self) -> String {
         format!("resnet(widths {:?}, blocks {:?}, {}², {} classes)", self.config.widths, self.config.blocks, self.config.size, self.config.classes)

@@ -201,17 +201,7 @@ impl ImageModel for Vil {
         Ok(Output { logits, embedding })
     }
 
-    fn params(&self) -> &Params {
-        &self.params
-    }
-
-    fn params_mut(&mut self) -> &mut Params {
-        &mut self.params
-    }
-
-    fn input_size(&self) -> usize {
-        self.config.size
-    }
+    super::model_accessors!();
 
     fn name(&self) -> String {
         format!("vil(dim {}, {} pairs, patch {}, {}², {} classes)", self.config.dim, self.config.depth, self.config.patch, self.config.size, self.config.classes)

@@ -118,17 +118,7 @@ impl ImageModel for Vit {
         Ok(Output { logits, embedding })
     }
 
-    fn params(&self) -> &Params {
-        &self.params
-    }
-
-    fn params_mut(&mut self) -> &mut Params {
-        &mut self.params
-    }
-
-    fn input_size(&self) -> usize {
-        self.config.size
-    }
+    super::model_accessors!();
 
     fn name(&self) -> String {
         format!("vit(dim {}, {} blocks, {} heads, patch {}, {}², {} classes)", self.config.dim, self.config.depth, self.config.heads, self.config.patch, self.config.size, self.config.classes)
