@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use simgap::model::{self, ImageModel};
+use std::process::Command;
 
 fn input(b: usize, size: usize, seed: u64) -> Tensor {
     use rand::{Rng, SeedableRng};
@@ -97,21 +98,10 @@ fn vil_gradient_matches_finite_differences() {
     }
 }
 
-#[test]
-fn saved_weights_reload_to_identical_logits_and_official_names_load() {
-    let dir = tempfile::tempdir().unwrap();
-    let a = model::build("vil-micro", 4, 32, 5, &Device::Cpu).unwrap();
-    let x = input(2, 32, 6);
-    let path = dir.path().join("w.safetensors");
-    a.params().save(&path).unwrap();
-    let mut b = model::build("vil-micro", 4, 32, 99, &Device::Cpu).unwrap();
-    model::weights::load(b.as_mut(), &path, false).unwrap();
-    let (la, lb) = (a.forward(&x).unwrap().logits, b.forward(&x).unwrap().logits);
-    assert_eq!(la.to_vec2::<f32>().unwrap(), lb.to_vec2::<f32>().unwrap(), "logits must be bit-identical");
-
-    // The same weights under the raw training names of the official release.
-    let raw: std::collections::HashMap<String, Tensor> = a
-        .params()
+/// A model's parameters under the raw training-checkpoint names of the official ViL
+/// release (the inverse of `weights::official_name`).
+fn raw_training_names(m: &dyn ImageModel) -> Vec<(String, Tensor)> {
+    m.params()
         .all()
         .iter()
         .map(|(n, v)| {
@@ -135,7 +125,49 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
             }
             (raw, v.as_tensor().clone())
         })
-        .collect();
+                .collect()
+}
+
+#[test]
+fn official_pytorch_checkpoints_load() {
+    let have_python = Command::new("python3").arg("--version").output().is_ok_and(|o| o.status.success());
+    assert!(have_python, "python3 is needed to write a PyTorch-format checkpoint (no torch required)");
+    let dir = tempfile::tempdir().unwrap();
+    let a = model::build("vil-micro", 4, 32, 5, &Device::Cpu).unwrap();
+    // Dump name, shape and little-endian f32 data; the script zips it like torch.save.
+    let mut dump = Vec::new();
+    for (name, t) in raw_training_names(a.as_ref()) {
+        let shape: Vec<String> = t.dims().iter().map(|d| d.to_string()).collect();
+        dump.extend(format!("{name}\t{}\n", shape.join(",")).bytes());
+        for v in t.flatten_all().unwrap().to_vec1::<f32>().unwrap() {
+            dump.extend(v.to_le_bytes());
+        }
+    }
+    std::fs::write(dir.path().join("dump.bin"), dump).unwrap();
+    let pth = dir.path().join("vil.pth");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/assets/make_pth.py");
+    let out = Command::new("python3").arg(script).arg(dir.path().join("dump.bin")).arg(&pth).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut b = model::build("vil-micro", 4, 32, 11, &Device::Cpu).unwrap();
+    model::weights::load(b.as_mut(), &pth, false).unwrap();
+    let x = input(2, 32, 6);
+    assert_eq!(a.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), b.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap());
+}
+
+#[test]
+fn saved_weights_reload_to_identical_logits_and_official_names_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = model::build("vil-micro", 4, 32, 5, &Device::Cpu).unwrap();
+    let x = input(2, 32, 6);
+    let path = dir.path().join("w.safetensors");
+    a.params().save(&path).unwrap();
+    let mut b = model::build("vil-micro", 4, 32, 99, &Device::Cpu).unwrap();
+    model::weights::load(b.as_mut(), &path, false).unwrap();
+    let (la, lb) = (a.forward(&x).unwrap().logits, b.forward(&x).unwrap().logits);
+    assert_eq!(la.to_vec2::<f32>().unwrap(), lb.to_vec2::<f32>().unwrap(), "logits must be bit-identical");
+
+    // The same weights under the raw training names of the official release.
+    let raw: std::collections::HashMap<String, Tensor> = raw_training_names(a.as_ref()).into_iter().collect();
     assert!(raw.keys().any(|k| k.contains(".xlstm.conv1d.")));
     let raw_path = dir.path().join("raw.safetensors");
     candle_core::safetensors::save(&raw, &raw_path).unwrap();
