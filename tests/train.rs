@@ -119,3 +119,30 @@ fn fine_tuning_leaves_frozen_layers_bit_identical() {
     }
     assert!(frozen > 10 && changed > 10, "{frozen} frozen, {changed} changed");
 }
+
+#[test]
+fn eval_writes_classification_and_retrieval_figures() {
+    let data = rendered(8, 32);
+    let run = tempfile::tempdir().unwrap();
+    train::train(&recipe(&data, 32, 1), run.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    let out = run.path().join("eval.json");
+    let status = Command::new(env!("CARGO_BIN_EXE_simgap"))
+        .args(["eval", "--run", run.path().to_str().unwrap(), "--data", data.to_str().unwrap(), "--split", "all", "--references", data.to_str().unwrap(), "--reference-split", "all", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let c = &v["classification"];
+    assert_eq!(c["samples"], 40);
+    let confusion: Vec<Vec<u64>> = serde_json::from_value(c["confusion"].clone()).unwrap();
+    assert_eq!(confusion.len(), 5);
+    assert_eq!(confusion.iter().flatten().sum::<u64>(), 40);
+    let diagonal: u64 = (0..5).map(|i| confusion[i][i]).sum();
+    assert!((c["top1"].as_f64().unwrap() - diagonal as f64 / 40.0).abs() < 1e-12, "top-1 is the confusion diagonal");
+    let r = &v["retrieval"]["figures"];
+    let recall: Vec<f64> = serde_json::from_value(r["recall_at"].clone()).unwrap();
+    assert!(recall[0] <= recall[1] && recall[1] <= recall[2] && recall[2] <= 1.0);
+    // Querying the references themselves: each image's nearest reference is itself.
+    assert_eq!(recall[0], 1.0);
+    assert!(r["median_position_error_m"].as_f64().unwrap() < 1e-6);
+}

@@ -102,6 +102,14 @@ pub struct EvalArgs {
     /// Also write the pooled embedding of every image as JSON lines (for retrieval).
     #[arg(long)]
     pub embeddings: Option<PathBuf>,
+    /// Retrieval: the reference images (a dataset folder); each evaluated image takes the
+    /// pose of its most similar reference (cosine similarity of embeddings). A reference
+    /// of the same class is a correct match.
+    #[arg(long)]
+    pub references: Option<PathBuf>,
+    /// Split of the references (`all` for every image).
+    #[arg(long, default_value = "train")]
+    pub reference_split: String,
 }
 
 fn bar(len: u64) -> indicatif::ProgressBar {
@@ -173,7 +181,21 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     let crate::eval::Predictions { truth, predicted, embeddings } = crate::eval::predict(m.as_ref(), &samples)?;
     let metrics = Classification::of(&recipe.classes, &truth, &predicted);
-    let json = serde_json::json!({"run": a.run, "weights": weights, "data": a.data, "split": a.split, "classification": metrics});
+    let mut json = serde_json::json!({"run": a.run, "weights": weights, "data": a.data, "split": a.split, "classification": metrics});
+    if let Some(refs_dir) = &a.references {
+        let refs_set = ImageSet::open(refs_dir)?;
+        let refs = if a.reference_split == "all" { refs_set.samples.clone() } else { refs_set.split(&a.reference_split) };
+        if refs.is_empty() {
+            bail!("{}: no reference images in split `{}`", refs_dir.display(), a.reference_split);
+        }
+        let ref_pred = crate::eval::predict(m.as_ref(), &refs)?;
+        let ref_class: Vec<&String> = refs.iter().map(|r| &refs_set.classes[r.label]).collect();
+        let query_class: Vec<&String> = samples.iter().map(|s| &recipe.classes[s.label]).collect();
+        let poses: Option<(Vec<_>, Vec<_>)> = samples.iter().map(|s| s.pose).collect::<Option<Vec<_>>>().zip(refs.iter().map(|r| r.pose).collect::<Option<Vec<_>>>());
+        let retrieval = crate::eval::Retrieval::of(&embeddings, &ref_pred.embeddings, |q, r| query_class[q] == ref_class[r], poses.as_ref().map(|(q, r)| (q.as_slice(), r.as_slice())));
+        println!("retrieval: Recall@1 {:.4}, @5 {:.4}, @10 {:.4}{}", retrieval.recall_at[0], retrieval.recall_at[1], retrieval.recall_at[2], retrieval.median_position_error_m.map_or(String::new(), |e| format!("; median position error {e:.2} m, orientation {:.1}°", retrieval.median_orientation_error_deg.unwrap_or(f64::NAN))));
+        json["retrieval"] = serde_json::json!({"references": refs_dir, "reference_split": a.reference_split, "figures": retrieval});
+    }
     std::fs::write(&a.out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", a.out.display()))?;
     if let Some(path) = &a.embeddings {
         let mut text = String::new();

@@ -4,8 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Cosine similarity of two vectors (0 when either is zero).
-pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
+/// Cosine similarity of two vectors (0 when either is zero), in f64: rounding to f32
+/// would tie near-duplicates with an image's own embedding.
+pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
     let (mut dot, mut na, mut nb) = (0f64, 0f64, 0f64);
     for (x, y) in a.iter().zip(b) {
         dot += f64::from(*x) * f64::from(*y);
@@ -15,13 +16,13 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
     if na == 0.0 || nb == 0.0 {
         0.0
     } else {
-        (dot / (na.sqrt() * nb.sqrt())) as f32
+        dot / (na.sqrt() * nb.sqrt())
     }
 }
 
 /// References ranked by similarity to `query`, most similar first (ties by index).
 pub fn rank(query: &[f32], references: &[Vec<f32>]) -> Vec<usize> {
-    let sims: Vec<f32> = references.iter().map(|r| cosine(query, r)).collect();
+    let sims: Vec<f64> = references.iter().map(|r| cosine(query, r)).collect();
     let mut order: Vec<usize> = (0..references.len()).collect();
     order.sort_by(|&a, &b| sims[b].total_cmp(&sims[a]).then(a.cmp(&b)));
     order

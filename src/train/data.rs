@@ -27,6 +27,8 @@ pub struct Sample {
     pub label: usize,
     /// `train`, `val` or `test`.
     pub split: String,
+    /// Camera position (m) and rotation quaternion (x, y, z, w), when the dataset records it.
+    pub pose: Option<([f32; 3], [f32; 4])>,
 }
 
 /// A labelled image collection.
@@ -73,7 +75,7 @@ impl ImageSet {
                 let label = classes.iter().position(|k| *k == name).expect("class listed");
                 let mut files: Vec<PathBuf> = std::fs::read_dir(&c).map_err(|e| ModelError::Config(format!("{}: {e}", c.display())))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| is_image(p)).collect();
                 files.sort();
-                samples.extend(files.into_iter().map(|path| Sample { path, label, split: split.clone() }));
+                samples.extend(files.into_iter().map(|path| Sample { path, label, split: split.clone(), pose: None }));
             }
         }
         if samples.is_empty() {
@@ -100,7 +102,12 @@ impl ImageSet {
             if !classes.iter().any(|(i, _)| *i == index) {
                 classes.push((index, class));
             }
-            samples.push(Sample { path: dir.join(file), label: index, split: field("split")?.as_str().unwrap_or("train").to_string() });
+            let floats = |v: &serde_json::Value| -> Option<Vec<f32>> { v.as_array()?.iter().map(|x| x.as_f64().map(|f| f as f32)).collect() };
+            let pose = match (floats(&r["pose"]["position"]), floats(&r["pose"]["quaternion_xyzw"])) {
+                (Some(p), Some(q)) if p.len() == 3 && q.len() == 4 => Some(([p[0], p[1], p[2]], [q[0], q[1], q[2], q[3]])),
+                _ => None,
+            };
+            samples.push(Sample { path: dir.join(file), label: index, split: field("split")?.as_str().unwrap_or("train").to_string(), pose });
         }
         classes.sort();
         let names: Vec<String> = classes.iter().map(|(_, c)| c.clone()).collect();
