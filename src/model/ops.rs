@@ -12,6 +12,13 @@ pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result
     centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(gamma)?.broadcast_add(beta)
 }
 
+/// Softmax over the last dimension, exp(x − max) / Σ exp(x − max), from basic ops.
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    let shifted = x.broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?;
+    let e = shifted.exp()?;
+    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+}
+
 /// Normalisation over the last dimension without an affine part.
 pub fn normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
@@ -93,6 +100,17 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn softmax_rows_sum_to_one_and_match_the_definition() {
+        let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [1000.0, 1000.0, 0.0]], &Device::Cpu).unwrap();
+        let y = softmax(&x).unwrap().to_vec2::<f32>().unwrap();
+        let z: f32 = [1.0f32, 2.0, 3.0].iter().map(|v| v.exp()).sum();
+        for (k, v) in [1.0f32, 2.0, 3.0].iter().enumerate() {
+            assert!((y[0][k] - v.exp() / z).abs() < 1e-6);
+        }
+        assert!((y[1][0] - 0.5).abs() < 1e-6 && y[1][2] < 1e-30, "stable for large inputs: {:?}", y[1]);
+    }
 
     #[test]
     fn log_sigmoid_matches_the_definition() {

@@ -1,13 +1,14 @@
 //! ViT (Dosovitskiy et al.): patch embedding, class token, learnable position embedding,
 //! pre-norm transformer blocks (multi-head self-attention, GELU MLP), final norm, class
-//! token to the head. LayerNorm and softmax are written from differentiable ops.
+//! token to the head. LayerNorm and softmax are written by hand from differentiable ops
+//! (candle's fused versions have no gradient).
 //! Parameter names follow timm's `vit_tiny_patch16_224`.
 
-use super::ops::{gelu, layer_norm, linear};
+use super::ops::{gelu, layer_norm, linear, softmax};
 use super::params::{Init, Params};
 use super::vil::patchify;
 use super::{ImageModel, ModelError, Output};
-use candle_core::{Device, Tensor, D};
+use candle_core::{Device, Tensor};
 use serde::Serialize;
 
 /// A ViT configuration.
@@ -107,7 +108,7 @@ impl ImageModel for Vit {
             let pre = |s: &str| format!("blocks.{i}.{s}");
             let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?.reshape((b, n, 3, c.heads, hd))?.permute((2, 0, 3, 1, 4))?;
             let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-            let att = candle_nn::ops::softmax(&(q.matmul(&k.t()?)? / (hd as f64).sqrt())?, D::Minus1)?;
+            let att = softmax(&(q.matmul(&k.t()?)? / (hd as f64).sqrt())?)?;
             let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
             x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
             let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
