@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # simgap's two entry points on a fresh Debian 12 machine with the Rust toolchain:
-#   ./simgap.sh demo   render the default scene's preview set and write its report
+#   ./simgap.sh demo   run the default experiment (render, train, real-photo evaluation,
+#                      fine-tuning) and write its report; also the scene's previews
 #   ./simgap.sh test   run the test suite
 # Both install the Vulkan CPU driver (Mesa lavapipe) with apt when no Vulkan driver is
 # installed, then build in release mode (the renderer and the models are far too slow
@@ -50,9 +51,10 @@ case "${1:-}" in
         cargo build --release --locked
         ./target/release/simgap adapters
         ./target/release/simgap previews scenes/office_corridor.toml --out out/demo
-        rm -rf out/demo/trainset
-        ./target/release/simgap render scenes/office_corridor.toml --per-class 5 --with depth,masks --out out/demo/trainset
-        echo "report: out/demo/index.html (also report.md, report.json); training set: out/demo/trainset"
+        # The main job: render the corridor twin, train, measure on the real corridor photos
+        # (../shared/realdata/corridor when present), fine-tune, report (a few minutes).
+        ./target/release/simgap workbench experiments/default.toml --out out/corridor-default
+        echo "reports: out/corridor-default/report.html (report.md, metrics.json); previews: out/demo/index.html"
         ;;
     test)
         ensure_vulkan

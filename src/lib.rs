@@ -10,3 +10,4 @@ pub mod render;
 pub mod scene;
 pub mod train;
 pub mod eval;
+pub mod workbench;

@@ -70,6 +70,18 @@ pub enum Command {
     Finetune(learn::FinetuneArgs),
     /// Classification metrics (and embeddings) of a run on a dataset split.
     Eval(learn::EvalArgs),
+    /// Run an experiment end to end: render, train, evaluate on synthetic and real data,
+    /// fine-tune on real fractions, report; cached per stage.
+    Workbench {
+        /// The experiment file (`experiments/*.toml`).
+        experiment: PathBuf,
+        /// Output folder (default `out/<experiment name>`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Rerun every stage, ignoring the cache.
+        #[arg(long)]
+        force: bool,
+    },
     /// Regenerate the procedural textures shipped in `textures/`.
     Textures {
         /// Output folder.
@@ -178,6 +190,18 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => learn::train(args),
         Command::Finetune(args) => learn::finetune(args),
         Command::Eval(args) => learn::eval(args),
+        Command::Workbench { experiment, out, force } => {
+            let exp = crate::workbench::experiment::Experiment::load(&experiment)?;
+            let out = out.unwrap_or_else(|| PathBuf::from("out").join(&exp.experiment.name));
+            let started = std::time::Instant::now();
+            let results = crate::workbench::run(&exp, &out, force, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
+            println!("{}", crate::workbench::report::markdown(&results));
+            println!("report: {}", out.join("report.html").display());
+            if let Some((name, v, min, _)) = results.gates.iter().find(|g| !g.3) {
+                bail!("gate failed: {name} = {v:.3} < {min:.3}");
+            }
+            Ok(())
+        }
         Command::Textures { out } => {
             scene::texgen::write_all(&out).with_context(|| format!("writing textures to {}", out.display()))?;
             println!("wrote {} textures to {}", scene::texgen::NAMES.len(), out.display());

@@ -10,6 +10,7 @@ pub mod manifest;
 pub mod merge;
 pub mod poses;
 pub mod randomize;
+pub mod real;
 pub mod rng;
 pub mod run;
 pub mod sensor;

@@ -5,7 +5,8 @@
 pub mod metrics;
 pub mod predict;
 pub mod retrieval;
+pub mod vpr;
 
 pub use metrics::Classification;
-pub use predict::{predict, Predictions};
+pub use predict::{embed, predict, Predictions};
 pub use retrieval::Retrieval;

@@ -1,0 +1,125 @@
+//! Visual place recognition figures from a query × reference similarity matrix: Recall@N,
+//! VPR-Bench's AUC-PR and standard average precision; and a training-free baseline (sum
+//! of absolute differences of downsampled, normalised pixels, as in SeqSLAM).
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Place-recognition figures over a query set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VprFigures {
+    /// Queries evaluated.
+    pub queries: usize,
+    /// Recall@1, @5, @10: a true match among the N most similar references.
+    pub recall_at: [f64; 3],
+    /// VPR-Bench's AUC-PR: each query's best match only, ranked by its similarity; recall
+    /// divided by the number of correct best matches; trapezoid rule over the curve.
+    pub auc_pr: f64,
+    /// Average precision of the same ranking: mean of precision at each correct best match.
+    pub average_precision: f64,
+    /// The precision–recall points of the AUC-PR curve, in ranking order.
+    pub pr_curve: Vec<(f64, f64)>,
+}
+
+/// Computes the figures; `similarity[q][r]` is higher for more similar pairs and
+/// `matches[q]` lists the references that are correct for query q.
+pub fn figures(similarity: &[Vec<f64>], matches: &[Vec<usize>]) -> VprFigures {
+    let n = similarity.len();
+    let mut hits = [0usize; 3];
+    let mut best: Vec<(f64, bool)> = Vec::with_capacity(n);
+    for (q, row) in similarity.iter().enumerate() {
+        let mut order: Vec<usize> = (0..row.len()).collect();
+        order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+        for (slot, k) in [1usize, 5, 10].iter().enumerate() {
+            if order.iter().take(*k).any(|r| matches[q].contains(r)) {
+                hits[slot] += 1;
+            }
+        }
+        if let Some(&top) = order.first() {
+            best.push((row[top], matches[q].contains(&top)));
+        }
+    }
+    best.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let correct = best.iter().filter(|b| b.1).count();
+    let (mut tp, mut curve, mut ap) = (0usize, Vec::with_capacity(best.len()), 0f64);
+    for (k, (_, ok)) in best.iter().enumerate() {
+        if *ok {
+            tp += 1;
+            ap += tp as f64 / (k + 1) as f64;
+        }
+        let recall = if correct > 0 { tp as f64 / correct as f64 } else { 0.0 };
+        curve.push((recall, tp as f64 / (k + 1) as f64));
+    }
+    let auc = curve.windows(2).map(|w| (w[1].0 - w[0].0) * (w[0].1 + w[1].1) / 2.0).sum();
+    VprFigures { queries: n, recall_at: hits.map(|h| h as f64 / n.max(1) as f64), auc_pr: auc, average_precision: if correct > 0 { ap / correct as f64 } else { 0.0 }, pr_curve: curve }
+}
+
+/// The SAD descriptor of an image: grey, resized to `w × h`, normalised to zero mean and
+/// unit variance.
+pub fn sad_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
+    let img = image::ImageReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?.with_guessed_format().map_err(|e| format!("{}: {e}", path.display()))?.decode().map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    let small = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
+    let v: Vec<f32> = small.pixels().map(|p| p[0] as f32).collect();
+    let mean = v.iter().sum::<f32>() / v.len() as f32;
+    let std = (v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32).sqrt().max(1e-6);
+    Ok(v.iter().map(|x| (x - mean) / std).collect())
+}
+
+/// Similarity of two SAD descriptors: minus the mean absolute difference.
+pub fn sad_similarity(a: &[f32], b: &[f32]) -> f64 {
+    -(a.iter().zip(b).map(|(x, y)| f64::from((x - y).abs())).sum::<f64>() / a.len().max(1) as f64)
+}
+
+/// A published result on the VPR-Bench corridor set (R@1, AUC-PR), for the report.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Published {
+    /// Method.
+    pub method: &'static str,
+    /// Recall@1.
+    pub recall_at_1: f64,
+    /// VPR-Bench AUC-PR.
+    pub auc_pr: f64,
+}
+
+/// VPR-Bench (Zaffar et al., IJCV 2021) figures on the corridor dataset, recomputed from
+/// its released match files (as listed in issue #5).
+pub const CORRIDOR_PUBLISHED: [Published; 10] = [
+    Published { method: "HybridNet", recall_at_1: 0.901, auc_pr: 0.937 },
+    Published { method: "AMOSNet", recall_at_1: 0.847, auc_pr: 0.954 },
+    Published { method: "DenseVLAD", recall_at_1: 0.703, auc_pr: 0.892 },
+    Published { method: "AlexNet-conv3", recall_at_1: 0.685, auc_pr: 0.806 },
+    Published { method: "NetVLAD", recall_at_1: 0.676, auc_pr: 0.822 },
+    Published { method: "CoHOG", recall_at_1: 0.622, auc_pr: 0.687 },
+    Published { method: "AP-GeM", recall_at_1: 0.532, auc_pr: 0.855 },
+    Published { method: "HOG", recall_at_1: 0.477, auc_pr: 0.697 },
+    Published { method: "RegionVLAD", recall_at_1: 0.432, auc_pr: 0.686 },
+    Published { method: "CALC", recall_at_1: 0.324, auc_pr: 0.788 },
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recall_auc_and_ap_by_hand() {
+        // Four queries, three references. Best matches: q0 → r0 (0.9, correct), q1 → r2
+        // (0.8, wrong), q2 → r1 (0.7, correct), q3 → r2 (0.6, correct).
+        let sim = vec![vec![0.9, 0.1, 0.2], vec![0.3, 0.5, 0.8], vec![0.1, 0.7, 0.2], vec![0.0, 0.1, 0.6]];
+        let matches = vec![vec![0], vec![1], vec![1], vec![2]];
+        let f = figures(&sim, &matches);
+        assert_eq!(f.recall_at[0], 0.75);
+        assert_eq!(f.recall_at[1], 1.0, "q1's match is second");
+        // Ranked best matches: ✓ ✗ ✓ ✓; 3 correct. Points (1/3, 1), (1/3, 1/2), (2/3, 2/3), (1, 3/4).
+        assert!((f.auc_pr - 31.0 / 72.0).abs() < 1e-12, "{}", f.auc_pr);
+        assert!((f.average_precision - 29.0 / 36.0).abs() < 1e-12, "{}", f.average_precision);
+        assert_eq!(f.pr_curve.len(), 4);
+    }
+
+    #[test]
+    fn sad_prefers_the_same_image() {
+        let a: Vec<f32> = (0..64).map(|i| (i as f32).sin()).collect();
+        let b: Vec<f32> = (0..64).map(|i| (i as f32 * 1.7).cos()).collect();
+        assert!(sad_similarity(&a, &a) > sad_similarity(&a, &b));
+        assert_eq!(sad_similarity(&a, &a), 0.0);
+    }
+}

@@ -1,0 +1,153 @@
+//! Experiment files (`experiments/*.toml`): what to render, how to train, which real data
+//! to measure on, how to fine-tune, and the CI gates. Paths are relative to the file.
+
+use super::WorkbenchError;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A whole experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    /// `[experiment]`.
+    pub experiment: Header,
+    /// `[render]`.
+    pub render: Render,
+    /// `[train]`.
+    pub train: TrainSettings,
+    /// `[real]`: the real place-recognition walks (optional).
+    pub real: Option<Real>,
+    /// `[finetune]`.
+    #[serde(default)]
+    pub finetune: Finetune,
+    /// `[gates]`: minimum figures CI checks.
+    #[serde(default)]
+    pub gates: Gates,
+}
+
+/// `[experiment]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Header {
+    /// Name shown in the report.
+    pub name: String,
+}
+
+/// `[render]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Render {
+    /// Scene file.
+    pub scene: PathBuf,
+    /// Pose set name (its classes are the places).
+    pub pose_set: String,
+    /// Randomisation profile name, or `none`.
+    pub profile: Option<String>,
+    /// Frames per class.
+    pub per_class: u64,
+    /// Image size `[w, h]` (default: the pose set camera's).
+    pub size: Option<[u32; 2]>,
+    /// Dataset seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// `[train]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSettings {
+    /// Model preset.
+    pub model: String,
+    /// Input side.
+    pub size: usize,
+    /// Epochs.
+    pub epochs: u64,
+    /// Batch size.
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    /// Peak learning rate.
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// Warm-up epochs.
+    #[serde(default = "default_warmup")]
+    pub warmup_epochs: u64,
+    /// Horizontal flips (off for left/right-sensitive classes).
+    #[serde(default)]
+    pub flip: bool,
+    /// Seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_batch() -> usize {
+    16
+}
+fn default_lr() -> f64 {
+    1e-3
+}
+fn default_warmup() -> u64 {
+    1
+}
+
+/// `[real]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Real {
+    /// The place-recognition folder (`ref/`, `query/`, `ground_truth.csv`).
+    pub data: PathBuf,
+    /// Place classes the walks are cut into by frame index (must equal the pose set's).
+    pub places: usize,
+    /// Skip undecodable images (reported) instead of failing.
+    #[serde(default)]
+    pub skip_corrupt: bool,
+}
+
+/// `[finetune]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Finetune {
+    /// Fractions of the reference walk to fine-tune on.
+    pub fractions: Vec<f64>,
+    /// Frozen lower blocks/stages (besides the patch embedding).
+    pub freeze: usize,
+    /// Epochs.
+    pub epochs: u64,
+    /// Learning rate.
+    pub lr: f64,
+}
+
+impl Default for Finetune {
+    fn default() -> Self {
+        Finetune { fractions: vec![0.1, 0.2], freeze: 1, epochs: 5, lr: 5e-4 }
+    }
+}
+
+/// `[gates]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gates {
+    /// Minimum synthetic test top-1.
+    pub synthetic_top1: Option<f64>,
+    /// Minimum real Recall@1 before fine-tuning.
+    pub real_recall_at_1: Option<f64>,
+    /// Minimum real Recall@1 after fine-tuning on the largest fraction.
+    pub real_recall_at_1_after: Option<f64>,
+}
+
+impl Experiment {
+    /// Reads an experiment file, resolving its paths relative to it.
+    pub fn load(path: &Path) -> Result<Self, WorkbenchError> {
+        let text = std::fs::read_to_string(path).map_err(|e| WorkbenchError::Experiment(format!("{}: cannot read: {e}", path.display())))?;
+        let lines = crate::scene::error::LineIndex::new(&text);
+        let mut exp: Experiment = toml::from_str(&text).map_err(|e| WorkbenchError::Experiment(format!("{}:{}: {}", path.display(), lines.line(e.span().map_or(0, |s| s.start)), e.message().trim())))?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        exp.render.scene = base.join(&exp.render.scene);
+        if let Some(r) = &mut exp.real {
+            r.data = base.join(&r.data);
+        }
+        if exp.finetune.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) {
+            return Err(WorkbenchError::Experiment(format!("{}: finetune.fractions must lie in (0, 1]", path.display())));
+        }
+        Ok(exp)
+    }
+}

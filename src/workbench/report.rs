@@ -1,0 +1,121 @@
+//! The workbench report: `metrics.json` (every figure), `report.md` (the tables, for CI
+//! logs) and `report.html` (one self-contained file: the tables and an SVG training curve).
+
+use super::{Results, WorkbenchError};
+use crate::eval::vpr::CORRIDOR_PUBLISHED;
+use std::path::Path;
+
+fn pct(v: f64) -> String {
+    format!("{:.1} %", 100.0 * v)
+}
+
+/// The Markdown report.
+pub fn markdown(r: &Results) -> String {
+    let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
+    let c = &r.synthetic_test;
+    md += &format!("## Synthetic test split\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples);
+    if let Some(b) = &r.before {
+        md += "## Place retrieval on the real corridor (query walk vs reference walk, tolerance ±2 frames)\n\n| method | R@1 | R@5 | R@10 | AUC-PR (VPR-Bench) | AP | measured here |\n|---|---:|---:|---:|---:|---:|---|\n";
+        let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
+        md += &row("this model, renders only (before)", &b.vpr);
+        for (fraction, a) in &r.after {
+            md += &row(&format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), &a.vpr);
+        }
+        if let Some(s) = &r.sad_baseline {
+            md += &row("SAD of 32×24 pixels (training-free)", s);
+        }
+        for p in CORRIDOR_PUBLISHED {
+            md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
+        }
+        md += "\n## Place classification on the real walks (classes by frame index ranges)\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n";
+        let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
+        md += &crow("renders only (before)", b);
+        for (fraction, a) in &r.after {
+            md += &crow(&format!("fine-tuned on {:.0} % of ref (after)", fraction * 100.0), a);
+        }
+        md.push('\n');
+    }
+    if !r.training.is_empty() {
+        md += "## Training\n\n| epoch | loss | train acc | val acc | lr |\n|---:|---:|---:|---:|---:|\n";
+        for e in &r.training {
+            md += &format!("| {} | {:.4} | {} | {} | {:.2e} |\n", e.epoch, e.train_loss, pct(e.train_acc), e.val_acc.map_or("-".into(), pct), e.lr);
+        }
+        md.push('\n');
+    }
+    if !r.gates.is_empty() {
+        md += "## Gates\n\n| gate | value | minimum | |\n|---|---:|---:|---|\n";
+        for (name, v, min, ok) in &r.gates {
+            md += &format!("| {name} | {v:.3} | {min:.3} | {} |\n", if *ok { "pass" } else { "**FAIL**" });
+        }
+    }
+    md
+}
+
+/// An SVG line chart of training loss and accuracy per epoch.
+fn curves_svg(r: &Results) -> String {
+    let (w, h, pad) = (480.0, 220.0, 30.0);
+    let n = r.training.len().max(2) as f64;
+    let max_loss = r.training.iter().map(|e| e.train_loss).fold(1e-9, f64::max);
+    let x = |i: usize| pad + (w - 2.0 * pad) * i as f64 / (n - 1.0);
+    let y = |v: f64| h - pad - (h - 2.0 * pad) * v;
+    let line = |f: &dyn Fn(&crate::train::EpochMetrics) -> Option<f64>, color: &str| {
+        let pts: Vec<String> = r.training.iter().enumerate().filter_map(|(i, e)| f(e).map(|v| format!("{:.1},{:.1}", x(i), y(v)))).collect();
+        format!("<polyline fill=\"none\" stroke=\"{color}\" stroke-width=\"2\" points=\"{}\"/>", pts.join(" "))
+    };
+    format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" role=\"img\" aria-label=\"training curves\"><rect width=\"100%\" height=\"100%\" fill=\"white\" stroke=\"#ccc\"/>{}{}{}<text x=\"{pad}\" y=\"18\" font-size=\"12\">loss (÷{max_loss:.2}, blue), train acc (green), val acc (orange) per epoch</text></svg>",
+        line(&|e| Some(e.train_loss / max_loss), "#1f77b4"),
+        line(&|e| Some(e.train_acc), "#2ca02c"),
+        line(&|e| e.val_acc, "#ff7f0e")
+    )
+}
+
+/// The self-contained HTML report.
+pub fn html(r: &Results) -> String {
+    let md = markdown(r);
+    let mut body = String::new();
+    let mut in_table = false;
+    for line in md.lines() {
+        if let Some(t) = line.strip_prefix("## ") {
+            body += &format!("<h2>{}</h2>", escape(t));
+        } else if let Some(t) = line.strip_prefix("# ") {
+            body += &format!("<h1>{}</h1>", escape(t));
+        } else if line.starts_with('|') {
+            if line.contains("---") {
+                continue;
+            }
+            if !in_table {
+                body += "<table>";
+                in_table = true;
+            }
+            let cells: Vec<String> = line.trim_matches('|').split('|').map(|c| format!("<td>{}</td>", escape(c.trim()).replace("**", ""))).collect();
+            body += &format!("<tr>{}</tr>", cells.join(""));
+        } else {
+            if in_table {
+                body += "</table>";
+                in_table = false;
+            }
+            if !line.trim().is_empty() {
+                body += &format!("<p>{}</p>", escape(line));
+            }
+        }
+    }
+    if in_table {
+        body += "</table>";
+    }
+    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}</style></head><body>{body}<h2>Training curves</h2>{}</body></html>", escape(&r.experiment), curves_svg(r))
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+/// Writes `metrics.json`, `report.md` and `report.html` into `dir` (atomically).
+pub fn write(dir: &Path, r: &Results) -> Result<(), WorkbenchError> {
+    let json = serde_json::to_string_pretty(r).map_err(|e| super::io(dir, e))?;
+    for (name, text) in [("metrics.json", json), ("report.md", markdown(r)), ("report.html", html(r))] {
+        let path = dir.join(name);
+        crate::render::frame::write_atomic(&path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| super::io(&path, e))?;
+    }
+    Ok(())
+}

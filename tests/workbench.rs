@@ -1,0 +1,120 @@
+//! The workbench end to end on tiny inputs: every stage runs and is cached, a changed
+//! setting reruns only its dependants, the report holds every table, real data without
+//! the layout or with corrupt files is handled as the experiment says.
+
+use simgap::workbench::{self, experiment::Experiment};
+use std::path::Path;
+
+/// A fake place-recognition set: two 24-frame walks of flat colour frames (place k has
+/// its own colour, so the walks are learnable), and the ±2-frame ground truth.
+fn fake_walks(dir: &Path) {
+    for walk in ["ref", "query"] {
+        std::fs::create_dir_all(dir.join(walk)).unwrap();
+        for i in 0..24u32 {
+            let place = i / 2;
+            let img = image::RgbImage::from_fn(40, 30, |x, _| image::Rgb([(place * 20) as u8, (x * 6) as u8, 255 - (place * 20) as u8]));
+            img.save(dir.join(walk).join(format!("{i:07}.jpg"))).unwrap();
+        }
+    }
+    let mut gt = String::from("query,ref_matches\n");
+    for q in 0..24i32 {
+        let refs: Vec<String> = (q - 2..=q + 2).filter(|r| (0..24).contains(r)).map(|r| format!("ref/{r:07}.jpg")).collect();
+        gt += &format!("query/{q:07}.jpg,{}\n", refs.join(" "));
+    }
+    std::fs::write(dir.join("ground_truth.csv"), gt).unwrap();
+}
+
+fn experiment(dir: &Path, real: &str, ft_epochs: u64) -> Experiment {
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+    let text = format!(
+        r#"
+[experiment]
+name = "tiny"
+[render]
+scene = "{}"
+pose_set = "places"
+profile = "none"
+per_class = 3
+size = [48, 36]
+[train]
+model = "vil-micro"
+size = 32
+epochs = 1
+[real]
+data = "{real}"
+places = 12
+[finetune]
+fractions = [0.5]
+freeze = 1
+epochs = {ft_epochs}
+lr = 1e-3
+[gates]
+synthetic_top1 = 0.0
+"#,
+        scene.display()
+    );
+    let path = dir.join("exp.toml");
+    std::fs::write(&path, text).unwrap();
+    Experiment::load(&path).unwrap()
+}
+
+#[test]
+fn stages_run_cache_and_rerun_only_what_changed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    let out = tmp.path().join("out");
+    let mut log = Vec::new();
+    let r = workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, false, |l| log.push(l)).unwrap();
+    assert!(log.iter().any(|l| l == "render: running") && log.iter().any(|l| l == "train: running"), "{log:?}");
+    assert!(r.target.starts_with("real photographs"));
+    let before = r.before.as_ref().expect("real figures before fine-tuning");
+    assert_eq!(before.vpr.queries, 24);
+    assert_eq!(before.classification.samples, 48, "every ref and query frame");
+    assert_eq!(r.after.len(), 1);
+    assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
+    let sad = r.sad_baseline.as_ref().unwrap();
+    assert!(sad.recall_at[0] > 0.9, "flat colours per place: SAD finds the place ({})", sad.recall_at[0]);
+    for name in ["metrics.json", "report.md", "report.html"] {
+        assert!(out.join(name).is_file(), "{name}");
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Training", "## Gates"] {
+        assert!(md.contains(table), "report.md lacks {table}");
+    }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<svg") && html.contains("<table>") && !html.contains("**"));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(json["config_hash"].as_str().unwrap().len() == 64);
+
+    // The same experiment again: everything cached.
+    let mut log = Vec::new();
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, false, |l| log.push(l)).unwrap();
+    assert!(log.iter().filter(|l| l.contains(": running")).count() == 0, "{log:?}");
+    // A fine-tuning setting changed: only fine-tuning reruns.
+    let mut log = Vec::new();
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, false, |l| log.push(l)).unwrap();
+    let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
+    assert_eq!(ran.len(), 1, "{log:?}");
+    assert!(ran[0].starts_with("fine-tune"));
+}
+
+#[test]
+fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let r = workbench::run(&experiment(tmp.path(), "/nonexistent/realdata", 1), &out, false, |_| {}).unwrap();
+    assert!(r.before.is_none() && r.after.is_empty());
+    assert!(r.target.contains("no real data"), "{}", r.target);
+    assert!(std::fs::read_to_string(out.join("report.md")).unwrap().contains("no real data"));
+
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    std::fs::write(real.join("query/0000005.jpg"), b"not a jpeg").unwrap();
+    let err = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Fail).unwrap_err().to_string();
+    assert!(err.contains("0000005.jpg"), "{err}");
+    let set = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Skip).unwrap();
+    assert_eq!(set.skipped.len(), 1);
+    assert_eq!(set.queries.len(), 23);
+    assert_eq!(set.matches.len(), 23);
+}
