@@ -43,6 +43,10 @@ epochs = 1
 [real]
 data = "{real}"
 places = 12
+[held_out]
+profile = "held_out"
+per_class = 1
+seed = 7
 [finetune]
 fractions = [0.5]
 freeze = 1
@@ -73,13 +77,15 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(before.classification.samples, 48, "every ref and query frame");
     assert_eq!(r.after.len(), 1);
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
+    assert!(r.domain_gap.is_some(), "gap between renders and the real frames");
+    assert!(r.held_out.is_none(), "real data present: no held-out synthetic target");
     let sad = r.sad_baseline.as_ref().unwrap();
     assert!(sad.recall_at[0] > 0.9, "flat colours per place: SAD finds the place ({})", sad.recall_at[0]);
     for name in ["metrics.json", "report.md", "report.html"] {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Training", "## Gates"] {
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
@@ -105,8 +111,12 @@ fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
     let out = tmp.path().join("out");
     let r = workbench::run(&experiment(tmp.path(), "/nonexistent/realdata", 1), &out, false, |_| {}).unwrap();
     assert!(r.before.is_none() && r.after.is_empty());
-    assert!(r.target.contains("no real data"), "{}", r.target);
-    assert!(std::fs::read_to_string(out.join("report.md")).unwrap().contains("no real data"));
+    assert!(r.target.contains("no real data") && r.target.contains("held-out synthetic domain"), "{}", r.target);
+    assert_eq!(r.held_out.as_ref().unwrap().samples, 12, "one frame per place of the held-out domain");
+    let gap = r.domain_gap.as_ref().unwrap();
+    assert!(gap.frechet.is_finite() && gap.frechet >= -1e-6 && (0.0..=1.0).contains(&gap.domain_accuracy));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("no real data") && md.contains("## Held-out synthetic domain") && md.contains("## Domain gap"));
 
     let real = tmp.path().join("real");
     fake_walks(&real);

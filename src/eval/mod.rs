@@ -2,6 +2,7 @@
 //! precision, recall and F1, per-class figures, confusion matrix) and embedding retrieval
 //! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose).
 
+pub mod gap;
 pub mod metrics;
 pub mod predict;
 pub mod retrieval;

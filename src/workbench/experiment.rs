@@ -17,6 +17,8 @@ pub struct Experiment {
     pub train: TrainSettings,
     /// `[real]`: the real place-recognition walks (optional).
     pub real: Option<Real>,
+    /// `[held_out]`: the synthetic target domain measured when the real data is absent.
+    pub held_out: Option<HeldOut>,
     /// `[finetune]`.
     #[serde(default)]
     pub finetune: Finetune,
@@ -100,6 +102,19 @@ pub struct Real {
     /// Skip undecodable images (reported) instead of failing.
     #[serde(default)]
     pub skip_corrupt: bool,
+}
+
+/// `[held_out]`: renders of the same pose set under another profile and seed, the
+/// target when no real photos are available (a synthetic-to-synthetic gap).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeldOut {
+    /// Randomisation profile of the target domain.
+    pub profile: String,
+    /// Frames per class.
+    pub per_class: u64,
+    /// Dataset seed (differs from the training set's).
+    pub seed: u64,
 }
 
 /// `[finetune]`.

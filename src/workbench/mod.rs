@@ -10,6 +10,7 @@ pub mod report;
 
 use crate::dataset::real::{OnCorrupt, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
+use crate::eval::gap::{self, GapFigures};
 use crate::eval::vpr::{self, VprFigures};
 use crate::eval::{self as evaluation, Classification};
 use crate::model::{self, ImageModel};
@@ -109,6 +110,11 @@ pub struct Results {
     pub sad_baseline: Option<VprFigures>,
     /// After fine-tuning on each fraction of the reference walk: (fraction, figures).
     pub after: Vec<(f64, RealFigures)>,
+    /// Domain gap in the trained model's embedding space between the synthetic test split
+    /// and the target (real frames, or the held-out synthetic domain).
+    pub domain_gap: Option<GapFigures>,
+    /// Classification on the held-out synthetic domain (when there is no real data).
+    pub held_out: Option<Classification>,
     /// Gate results: (name, value, minimum, passed).
     pub gates: Vec<(String, f64, f64, bool)>,
     /// Model parameter count.
@@ -153,6 +159,22 @@ fn git_revision() -> Option<String> {
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
+/// Renders the experiment's pose set with `profile`, `per_class` and `seed` into `out`.
+fn render_set(exp: &Experiment, profile: Option<&str>, per_class: u64, seed: u64, out: &Path) -> Result<(), WorkbenchError> {
+    let scene_text = std::fs::read_to_string(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?;
+    let scene = crate::scene::load(&exp.render.scene)?;
+    let cfg = config::load(&exp.render.scene)?;
+    let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.render.pose_set), "pose set", &exp.render.scene)?.clone();
+    let set = set.with_per_class(per_class).map_err(WorkbenchError::Experiment)?;
+    let profile = match profile {
+        None | Some("none") => None,
+        Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", &exp.render.scene)?.clone()),
+    };
+    let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed, size: exp.render.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: out.to_path_buf() };
+    dataset::render(job, |_, _| {})?;
+    Ok(())
+}
+
 /// Runs the experiment into `out`; `force` reruns every stage; `log` receives progress lines.
 pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
@@ -160,20 +182,7 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
     // Stage 1: render.
     let render_hash = hash_of(&serde_json::json!({"render": settings["render"], "scene": dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?)}));
     let render_dir = out.join("render");
-    stage(&render_dir, &render_hash, force, &mut log, "render", |dir| {
-        let scene_text = std::fs::read_to_string(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?;
-        let scene = crate::scene::load(&exp.render.scene)?;
-        let cfg = config::load(&exp.render.scene)?;
-        let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.render.pose_set), "pose set", &exp.render.scene)?.clone();
-        let set = set.with_per_class(exp.render.per_class).map_err(WorkbenchError::Experiment)?;
-        let profile = match exp.render.profile.as_deref() {
-            None | Some("none") => None,
-            Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", &exp.render.scene)?.clone()),
-        };
-        let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed: exp.render.seed, size: exp.render.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: dir.join("data") };
-        dataset::render(job, |_, _| {})?;
-        Ok(())
-    })?;
+    stage(&render_dir, &render_hash, force, &mut log, "render", |dir| render_set(exp, exp.render.profile.as_deref(), exp.render.per_class, exp.render.seed, &dir.join("data")))?;
     let data = render_dir.join("data");
     let set = train::data::ImageSet::open(&data)?;
     // Stage 2: train.
@@ -195,11 +204,9 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
     let run_dir = train_dir.join("run");
     let mut m = train::build_model(&recipe, &model::device())?;
     model::weights::load(m.as_mut(), &run_dir.join("best.safetensors"), false)?;
-    let synthetic_test = {
-        let test = set.split("test");
-        let p = evaluation::predict(m.as_ref(), &test)?;
-        Classification::of(&set.classes, &p.truth, &p.predicted)
-    };
+    let synthetic_test_samples = set.split("test");
+    let synthetic_pred = evaluation::predict(m.as_ref(), &synthetic_test_samples)?;
+    let synthetic_test = Classification::of(&set.classes, &synthetic_pred.truth, &synthetic_pred.predicted);
     let training: Vec<train::EpochMetrics> = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
     let mut results = Results {
         experiment: exp.experiment.name.clone(),
@@ -211,6 +218,8 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
         before: None,
         sad_baseline: None,
         after: Vec::new(),
+        domain_gap: None,
+        held_out: None,
         gates: Vec::new(),
         parameters: m.params().count(),
     };
@@ -218,7 +227,20 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
     let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data));
     match real {
         None => {
-            results.target = format!("no real data found ({}); figures are synthetic only", exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string()));
+            let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
+            match &exp.held_out {
+                None => results.target = format!("no real data found ({missing}); figures are synthetic only"),
+                Some(h) => {
+                    results.target = format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed);
+                    let dir = out.join("held-out");
+                    let hash = hash_of(&serde_json::json!({"render": settings["render"], "held_out": settings["held_out"], "scene": render_hash}));
+                    stage(&dir, &hash, force, &mut log, "render held-out domain", |d| render_set(exp, Some(&h.profile), h.per_class, h.seed, &d.join("data")))?;
+                    let target = train::data::ImageSet::open(&dir.join("data"))?;
+                    let p = evaluation::predict(m.as_ref(), &target.samples)?;
+                    results.held_out = Some(Classification::of(&set.classes, &p.truth, &p.predicted));
+                    results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &p.embeddings));
+                }
+            }
             log(results.target.clone());
         }
         Some(r) => {
@@ -232,6 +254,8 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
             let all: Vec<(PathBuf, usize)> = places.references.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.references.len()))).chain(places.queries.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.queries.len())))).collect();
             log("evaluate on real (before)".into());
             results.before = Some(real_figures(m.as_ref(), &places, classes, &all, "every ref and query frame")?);
+            let real_embeddings = evaluation::embed(m.as_ref(), &all.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>())?;
+            results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &real_embeddings));
             let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| vpr::sad_descriptor(p, 32, 24).map_err(|e| WorkbenchError::Experiment(e))).collect::<Result<Vec<_>, _>>();
             let (dq, dr) = (descriptors(&places.queries)?, descriptors(&places.references)?);
             let sim: Vec<Vec<f64>> = dq.iter().map(|a| dr.iter().map(|b| vpr::sad_similarity(a, b)).collect()).collect();

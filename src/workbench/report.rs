@@ -35,6 +35,12 @@ pub fn markdown(r: &Results) -> String {
         }
         md.push('\n');
     }
+    if let Some(h) = &r.held_out {
+        md += &format!("## Held-out synthetic domain\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(h.top1), pct(h.macro_precision), pct(h.macro_recall), pct(h.macro_f1), h.samples);
+    }
+    if let Some(g) = &r.domain_gap {
+        md += &format!("## Domain gap (embedding space, synthetic test split vs target)\n\n| Fréchet distance | KID (MMD², cubic kernel) | domain classifier accuracy | proxy A-distance |\n|---:|---:|---:|---:|\n| {:.3} | {:.4} | {} | {:.3} |\n\n", g.frechet, g.kid, pct(g.domain_accuracy), g.proxy_a_distance);
+    }
     if !r.training.is_empty() {
         md += "## Training\n\n| epoch | loss | train acc | val acc | lr |\n|---:|---:|---:|---:|---:|\n";
         for e in &r.training {
