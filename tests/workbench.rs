@@ -93,6 +93,13 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert!(json["config_hash"].as_str().unwrap().len() == 64);
 
+    // `simgap report --compare` of a result with itself: nothing moved.
+    let cmp = std::process::Command::new(env!("CARGO_BIN_EXE_simgap")).args(["report", "--compare"]).arg(out.join("metrics.json")).arg(out.join("metrics.json")).output().unwrap();
+    assert!(cmp.status.success(), "{}", String::from_utf8_lossy(&cmp.stderr));
+    let table = String::from_utf8_lossy(&cmp.stdout);
+    assert!(table.contains("| real Recall@1 (before) |") && table.contains("+0.0000"), "{table}");
+    assert!(!table.lines().skip(2).any(|l| !l.trim().is_empty() && !l.contains("+0.0000")), "{table}");
+
     // The same experiment again: everything cached.
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, false, |l| log.push(l)).unwrap();

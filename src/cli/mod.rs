@@ -82,6 +82,12 @@ pub enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Compare two workbench results: `simgap report --compare OLD.json NEW.json`.
+    Report {
+        /// The two metrics.json files, old then new.
+        #[arg(long, num_args = 2, required = true, value_names = ["OLD", "NEW"])]
+        compare: Vec<PathBuf>,
+    },
     /// Regenerate the procedural textures shipped in `textures/`.
     Textures {
         /// Output folder.
@@ -190,6 +196,12 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => learn::train(args),
         Command::Finetune(args) => learn::finetune(args),
         Command::Eval(args) => learn::eval(args),
+        Command::Report { compare } => {
+            let read = |p: &PathBuf| -> Result<crate::workbench::Results> { serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a workbench metrics.json", p.display())) };
+            let (old, new) = (read(&compare[0])?, read(&compare[1])?);
+            println!("{}", crate::workbench::report::compare(&old, &new));
+            Ok(())
+        }
         Command::Workbench { experiment, out, force } => {
             let exp = crate::workbench::experiment::Experiment::load(&experiment)?;
             let out = out.unwrap_or_else(|| PathBuf::from("out").join(&exp.experiment.name));

@@ -125,3 +125,44 @@ pub fn write(dir: &Path, r: &Results) -> Result<(), WorkbenchError> {
     }
     Ok(())
 }
+
+/// The headline figures of a result, by name, for comparisons.
+pub fn headline(r: &Results) -> Vec<(String, f64)> {
+    let mut out = vec![("synthetic test top-1".to_string(), r.synthetic_test.top1), ("synthetic test macro F1".to_string(), r.synthetic_test.macro_f1)];
+    if let Some(b) = &r.before {
+        out.push(("real Recall@1 (before)".into(), b.vpr.recall_at[0]));
+        out.push(("real AUC-PR (before)".into(), b.vpr.auc_pr));
+        out.push(("real classification top-1 (before)".into(), b.classification.top1));
+    }
+    for (f, a) in &r.after {
+        out.push((format!("real Recall@1 (after {:.0} %)", f * 100.0), a.vpr.recall_at[0]));
+        out.push((format!("real classification top-1 (after {:.0} %)", f * 100.0), a.classification.top1));
+    }
+    if let Some(h) = &r.held_out {
+        out.push(("held-out synthetic top-1".into(), h.top1));
+    }
+    if let Some(g) = &r.domain_gap {
+        out.push(("domain gap: Fréchet".into(), g.frechet));
+        out.push(("domain gap: proxy A-distance".into(), g.proxy_a_distance));
+    }
+    out
+}
+
+/// A Markdown table of what moved between two results (figures present in either).
+pub fn compare(old: &Results, new: &Results) -> String {
+    let (a, b) = (headline(old), headline(new));
+    let mut names: Vec<String> = a.iter().map(|(n, _)| n.clone()).collect();
+    names.extend(b.iter().map(|(n, _)| n.clone()).filter(|n| !a.iter().any(|(m, _)| m == n)));
+    let get = |v: &[(String, f64)], n: &str| v.iter().find(|(m, _)| m == n).map(|(_, x)| *x);
+    let mut md = format!("| figure | {} | {} | change |\n|---|---:|---:|---:|\n", old.experiment, new.experiment);
+    for n in names {
+        let (x, y) = (get(&a, &n), get(&b, &n));
+        let f = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));
+        let delta = match (x, y) {
+            (Some(x), Some(y)) => format!("{:+.4}", y - x),
+            _ => "new / gone".into(),
+        };
+        md += &format!("| {n} | {} | {} | {delta} |\n", f(x), f(y));
+    }
+    md
+}
