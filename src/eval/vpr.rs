@@ -70,6 +70,46 @@ pub fn sad_similarity(a: &[f32], b: &[f32]) -> f64 {
     -(a.iter().zip(b).map(|(x, y)| f64::from((x - y).abs())).sum::<f64>() / a.len().max(1) as f64)
 }
 
+/// The HOG descriptor of an image (Dalal & Triggs): grey, resized to `w × h`, 8×8-pixel
+/// cells with 9 unsigned orientation bins (magnitude-weighted, linearly interpolated),
+/// 2×2-cell blocks with stride one cell, L2-Hys normalised (clip 0.2). Compare with
+/// [`crate::eval::retrieval::cosine`].
+pub fn hog_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
+    let img = image::ImageReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?.with_guessed_format().map_err(|e| format!("{}: {e}", path.display()))?.decode().map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    let g = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
+    let (w, h) = (w as usize, h as usize);
+    let px = |x: usize, y: usize| f32::from(g.get_pixel(x as u32, y as u32)[0]) / 255.0;
+    let (cw, ch) = (w / 8, h / 8);
+    let mut cells = vec![[0f32; 9]; cw * ch];
+    for y in 0..ch * 8 {
+        for x in 0..cw * 8 {
+            let gx = px((x + 1).min(w - 1), y) - px(x.saturating_sub(1), y);
+            let gy = px(x, (y + 1).min(h - 1)) - px(x, y.saturating_sub(1));
+            let mag = (gx * gx + gy * gy).sqrt();
+            let angle = gy.atan2(gx).to_degrees().rem_euclid(180.0);
+            let pos = angle / 20.0 - 0.5;
+            let b0 = pos.floor();
+            let t = pos - b0;
+            let cell = &mut cells[(y / 8) * cw + x / 8];
+            cell[(b0 as i32).rem_euclid(9) as usize] += mag * (1.0 - t);
+            cell[((b0 as i32) + 1).rem_euclid(9) as usize] += mag * t;
+        }
+    }
+    let mut out = Vec::new();
+    for by in 0..ch.saturating_sub(1) {
+        for bx in 0..cw.saturating_sub(1) {
+            let mut block: Vec<f32> = [(0, 0), (1, 0), (0, 1), (1, 1)].iter().flat_map(|(dx, dy)| cells[(by + dy) * cw + bx + dx]).collect();
+            for _ in 0..2 {
+                let norm = (block.iter().map(|v| v * v).sum::<f32>() + 1e-6).sqrt();
+                block.iter_mut().for_each(|v| *v = (*v / norm).min(0.2));
+            }
+            let norm = (block.iter().map(|v| v * v).sum::<f32>() + 1e-6).sqrt();
+            out.extend(block.iter().map(|v| v / norm));
+        }
+    }
+    Ok(out)
+}
+
 /// A published result on the VPR-Bench corridor set (R@1, AUC-PR), for the report.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Published {
@@ -113,6 +153,19 @@ mod tests {
         assert!((f.auc_pr - 31.0 / 72.0).abs() < 1e-12, "{}", f.auc_pr);
         assert!((f.average_precision - 29.0 / 36.0).abs() < 1e-12, "{}", f.average_precision);
         assert_eq!(f.pr_curve.len(), 4);
+    }
+
+    #[test]
+    fn hog_sees_edge_orientation() {
+        let dir = tempfile::tempdir().unwrap();
+        let stripes = |vertical: bool| image::GrayImage::from_fn(32, 32, |x, y| image::Luma([if ((if vertical { x } else { y }) / 4) % 2 == 0 { 220 } else { 30 }]));
+        let (v, hz) = (dir.path().join("v.png"), dir.path().join("h.png"));
+        stripes(true).save(&v).unwrap();
+        stripes(false).save(&hz).unwrap();
+        let (dv, dh) = (hog_descriptor(&v, 32, 32).unwrap(), hog_descriptor(&hz, 32, 32).unwrap());
+        assert_eq!(dv.len(), 3 * 3 * 36, "3×3 blocks of 2×2 cells × 9 bins");
+        let cos = crate::eval::retrieval::cosine(&dv, &dh);
+        assert!(crate::eval::retrieval::cosine(&dv, &dv) > 0.999 && cos < 0.5, "vertical vs horizontal stripes: cosine {cos}");
     }
 
     #[test]

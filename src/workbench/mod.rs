@@ -108,6 +108,8 @@ pub struct Results {
     pub before: Option<RealFigures>,
     /// Training-free baseline on the same walks (SAD of downsampled pixels).
     pub sad_baseline: Option<VprFigures>,
+    /// Training-free baseline on the same walks (HOG, cosine similarity).
+    pub hog_baseline: Option<VprFigures>,
     /// After fine-tuning on each fraction of the reference walk: (fraction, figures).
     pub after: Vec<(f64, RealFigures)>,
     /// Domain gap in the trained model's embedding space between the synthetic test split
@@ -217,6 +219,7 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
         training,
         before: None,
         sad_baseline: None,
+        hog_baseline: None,
         after: Vec::new(),
         domain_gap: None,
         held_out: None,
@@ -256,10 +259,14 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
             results.before = Some(real_figures(m.as_ref(), &places, classes, &all, "every ref and query frame")?);
             let real_embeddings = evaluation::embed(m.as_ref(), &all.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>())?;
             results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &real_embeddings));
-            let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| vpr::sad_descriptor(p, 32, 24).map_err(|e| WorkbenchError::Experiment(e))).collect::<Result<Vec<_>, _>>();
+            let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| vpr::sad_descriptor(p, 32, 24).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
             let (dq, dr) = (descriptors(&places.queries)?, descriptors(&places.references)?);
             let sim: Vec<Vec<f64>> = dq.iter().map(|a| dr.iter().map(|b| vpr::sad_similarity(a, b)).collect()).collect();
             results.sad_baseline = Some(vpr::figures(&sim, &places.matches));
+            let hog = |paths: &[PathBuf]| paths.iter().map(|p| vpr::hog_descriptor(p, 64, 48).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
+            let (hq, hr) = (hog(&places.queries)?, hog(&places.references)?);
+            let sim: Vec<Vec<f64>> = hq.iter().map(|a| hr.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+            results.hog_baseline = Some(vpr::figures(&sim, &places.matches));
             let queries: Vec<(PathBuf, usize)> = places.queries.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.queries.len()))).collect();
             for &fraction in &exp.finetune.fractions {
                 let step = (1.0 / fraction).round().max(1.0) as usize;

@@ -24,6 +24,9 @@ pub fn markdown(r: &Results) -> String {
         if let Some(s) = &r.sad_baseline {
             md += &row("SAD of 32×24 pixels (training-free)", s);
         }
+        if let Some(h) = &r.hog_baseline {
+            md += &row("HOG of 64×48 pixels, cosine (training-free)", h);
+        }
         for p in CORRIDOR_PUBLISHED {
             md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
         }
