@@ -89,7 +89,9 @@ fn stages_run_cache_and_rerun_only_what_changed() {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
-    assert!(html.contains("<svg") && html.contains("<table>") && !html.contains("**"));
+    assert!(html.contains("<table>") && !html.contains("**"));
+    assert_eq!(html.matches("<svg").count(), 4, "training, precision-recall and two confusion matrices");
+    assert!(!html.contains("plot unavailable"), "every plot is drawn");
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert!(json["config_hash"].as_str().unwrap().len() == 64);
 

@@ -6,6 +6,7 @@
 //! its inputs (and of the stages it depends on), so a rerun redoes only what changed.
 
 pub mod experiment;
+pub mod plots;
 pub mod report;
 
 use crate::dataset::real::{OnCorrupt, PlaceSet};

@@ -60,23 +60,41 @@ pub fn markdown(r: &Results) -> String {
     md
 }
 
-/// An SVG line chart of training loss and accuracy per epoch.
-fn curves_svg(r: &Results) -> String {
-    let (w, h, pad) = (480.0, 220.0, 30.0);
-    let n = r.training.len().max(2) as f64;
-    let max_loss = r.training.iter().map(|e| e.train_loss).fold(1e-9, f64::max);
-    let x = |i: usize| pad + (w - 2.0 * pad) * i as f64 / (n - 1.0);
-    let y = |v: f64| h - pad - (h - 2.0 * pad) * v;
-    let line = |f: &dyn Fn(&crate::train::EpochMetrics) -> Option<f64>, color: &str| {
-        let pts: Vec<String> = r.training.iter().enumerate().filter_map(|(i, e)| f(e).map(|v| format!("{:.1},{:.1}", x(i), y(v)))).collect();
-        format!("<polyline fill=\"none\" stroke=\"{color}\" stroke-width=\"2\" points=\"{}\"/>", pts.join(" "))
+/// The report's figures as SVG: training curves, precision–recall curves, confusion
+/// matrices. A plot that cannot be drawn says why in its place.
+fn figures_html(r: &Results) -> String {
+    use super::plots;
+    let mut out = String::new();
+    let mut put = |title: &str, svg: Result<String, String>| {
+        out += &format!("<h3>{}</h3>", escape(title));
+        out += &svg.unwrap_or_else(|e| format!("<p>plot unavailable: {}</p>", escape(&e)));
     };
-    format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" role=\"img\" aria-label=\"training curves\"><rect width=\"100%\" height=\"100%\" fill=\"white\" stroke=\"#ccc\"/>{}{}{}<text x=\"{pad}\" y=\"18\" font-size=\"12\">loss (÷{max_loss:.2}, blue), train acc (green), val acc (orange) per epoch</text></svg>",
-        line(&|e| Some(e.train_loss / max_loss), "#1f77b4"),
-        line(&|e| Some(e.train_acc), "#2ca02c"),
-        line(&|e| e.val_acc, "#ff7f0e")
-    )
+    if !r.training.is_empty() {
+        let n = r.training.len() as f64;
+        let max_loss = r.training.iter().map(|e| e.train_loss).fold(1e-9, f64::max);
+        let s = vec![
+            ("train loss".to_string(), 0, r.training.iter().map(|e| (e.epoch as f64, e.train_loss)).collect()),
+            ("train accuracy".to_string(), 2, r.training.iter().map(|e| (e.epoch as f64, e.train_acc)).collect()),
+            ("val accuracy".to_string(), 1, r.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect()),
+        ];
+        put("Training: loss and accuracy per epoch", plots::lines("training", "epoch", "loss / accuracy", (1.0, n.max(2.0)), max_loss.max(1.0) * 1.05, &s));
+    }
+    if let Some(b) = &r.before {
+        let mut s = vec![("renders only".to_string(), 0, b.vpr.pr_curve.clone())];
+        for (k, (f, a)) in r.after.iter().enumerate() {
+            s.push((format!("fine-tuned {:.0} %", f * 100.0), 1 + k, a.vpr.pr_curve.clone()));
+        }
+        if let Some(sad) = &r.sad_baseline {
+            s.push(("SAD".into(), 4, sad.pr_curve.clone()));
+        }
+        if let Some(hog) = &r.hog_baseline {
+            s.push(("HOG".into(), 5, hog.pr_curve.clone()));
+        }
+        put("Precision–recall of the best match per query (VPR-Bench)", plots::lines("precision-recall", "recall", "precision", (0.0, 1.0), 1.02, &s));
+        put("Confusion matrix: real frames, renders only", plots::confusion("real, before", &b.classification.confusion));
+    }
+    put("Confusion matrix: synthetic test split", plots::confusion("synthetic test", &r.synthetic_test.confusion));
+    out
 }
 
 /// The self-contained HTML report.
@@ -112,7 +130,7 @@ pub fn html(r: &Results) -> String {
     if in_table {
         body += "</table>";
     }
-    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}</style></head><body>{body}<h2>Training curves</h2>{}</body></html>", escape(&r.experiment), curves_svg(r))
+    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}</style></head><body>{body}<h2>Figures</h2>{}</body></html>", escape(&r.experiment), figures_html(r))
 }
 
 fn escape(s: &str) -> String {
