@@ -68,7 +68,9 @@ fn vil_gradient_matches_finite_differences() {
     let labels = Tensor::new(&[2u32, 0], &Device::Cpu).unwrap();
     // A larger head so the loss is sensitive to every layer.
     let head = m.params().all()["head.weight"].clone();
-    head.set(&Tensor::randn(0f32, 0.5, head.dims(), &Device::Cpu).unwrap()).unwrap();
+    let values = input(1, 16, 77).flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let n: usize = head.dims().iter().product();
+    head.set(&Tensor::from_vec(values[..n].to_vec(), head.dims(), &Device::Cpu).unwrap()).unwrap(); // uniform(−1, 1), seeded
     let grads = loss(m.as_ref(), &x, &labels).backward().unwrap();
     let names = [
         ("blocks.0.rowwise_from_top_left.layer.q_proj.weight", 5),

@@ -85,18 +85,35 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// Seeded normal values (candle's `randn` is not seedable on the CPU).
+    fn normal(shape: &[usize], std: f32, mean: f32, seed: u64) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| {
+            let (u1, u2): (f32, f32) = (rng.random_range(f32::EPSILON..1.0), rng.random());
+            mean + std * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+        }).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn parallel_equals_recurrent_step_by_step() {
-        let dev = Device::Cpu;
         let (b, nh, s, dh) = (2, 4, 13, 8);
-        let q = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (b, nh, s, dh), &dev).unwrap();
-        let i = Tensor::randn(0f32, 2.0, (b, nh, s), &dev).unwrap();
-        let f = (Tensor::randn(0f32, 2.0, (b, nh, s), &dev).unwrap() + 2.0).unwrap();
-        let p = parallel(&q, &k, &v, &i, &f).unwrap();
-        let r = recurrent(&q, &k, &v, &i, &f).unwrap();
-        let diff = (p - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff <= 1e-4, "max |parallel − recurrent| = {diff}");
+        let mut worst = 0f32;
+        for seed in 0..40 {
+            let q = normal(&[b, nh, s, dh], 1.0, 0.0, 5 * seed);
+            let k = normal(&[b, nh, s, dh], 1.0, 0.0, 5 * seed + 1);
+            let v = normal(&[b, nh, s, dh], 1.0, 0.0, 5 * seed + 2);
+            let i = normal(&[b, nh, s], 2.0, 0.0, 5 * seed + 3);
+            let f = normal(&[b, nh, s], 2.0, 2.0, 5 * seed + 4);
+            let p = parallel(&q, &k, &v, &i, &f).unwrap();
+            let r = recurrent(&q, &k, &v, &i, &f).unwrap();
+            // Relative to the output's scale: h can be large where n is small.
+            let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+            let diff = (p - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() / scale;
+            worst = worst.max(diff);
+        }
+        assert!(worst <= 1e-4, "max |parallel − recurrent| / max(|h|, 1) = {worst} over 40 seeds");
     }
 }
