@@ -137,3 +137,22 @@ fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
     assert_eq!(set.queries.len(), 23);
     assert_eq!(set.matches.len(), 23);
 }
+
+#[test]
+fn every_shipped_experiment_file_loads() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let exp = Experiment::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert!(exp.render.scene.is_file(), "{}: scene {} missing", p.display(), exp.render.scene.display());
+            n += 1;
+        }
+    }
+    assert!(n >= 3, "default, ci-corridor and paper-scale");
+    let bad = tempfile::tempdir().unwrap();
+    std::fs::write(bad.path().join("x.toml"), "[experiment]\nname = \"x\"\nspeed = 1\n").unwrap();
+    let err = Experiment::load(&bad.path().join("x.toml")).unwrap_err().to_string();
+    assert!(err.contains("x.toml:3") && err.contains("speed"), "{err}");
+}
