@@ -54,6 +54,8 @@ epochs = {ft_epochs}
 lr = 1e-3
 [gates]
 synthetic_top1 = 0.0
+[compare]
+models = ["resnet-micro"]
 "#,
         scene.display()
     );
@@ -79,13 +81,16 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
     assert!(r.domain_gap.is_some(), "gap between renders and the real frames");
     assert!(r.held_out.is_none(), "real data present: no held-out synthetic target");
+    assert_eq!(r.comparison.len(), 2, "the main model and resnet-micro");
+    assert_eq!(r.comparison[1].model, "resnet-micro");
+    assert!(r.comparison.iter().all(|c| c.real.is_some() && c.parameters > 0));
     let sad = r.sad_baseline.as_ref().unwrap();
     assert!(sad.recall_at[0] > 0.9, "flat colours per place: SAD finds the place ({})", sad.recall_at[0]);
     for name in ["metrics.json", "report.md", "report.html"] {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Model comparison", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

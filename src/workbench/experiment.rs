@@ -25,6 +25,17 @@ pub struct Experiment {
     /// `[gates]`: minimum figures CI checks.
     #[serde(default)]
     pub gates: Gates,
+    /// `[compare]`: other models trained on the same renders for the comparison table.
+    #[serde(default)]
+    pub compare: Compare,
+}
+
+/// `[compare]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Compare {
+    /// Model presets trained with the `[train]` recipe besides the main one.
+    pub models: Vec<String>,
 }
 
 /// `[experiment]`.

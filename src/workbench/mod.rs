@@ -90,6 +90,23 @@ pub struct RealFigures {
     pub classified: String,
 }
 
+/// One model of the comparison table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ComparisonRow {
+    /// Model preset.
+    pub model: String,
+    /// Parameters.
+    pub parameters: usize,
+    /// Synthetic test-split classification.
+    pub synthetic: Classification,
+    /// Real classification of every frame (renders only), when real data is present.
+    pub real: Option<Classification>,
+    /// Real Recall@1 (renders only), when real data is present.
+    pub real_recall_at_1: Option<f64>,
+    /// Mean training images per second.
+    pub train_images_per_s: f64,
+}
+
 /// Everything the report shows (`DIR/metrics.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Results {
@@ -118,6 +135,8 @@ pub struct Results {
     pub domain_gap: Option<GapFigures>,
     /// Classification on the held-out synthetic domain (when there is no real data).
     pub held_out: Option<Classification>,
+    /// The model comparison (the main model first): the seed paper's Tables 4–5 on this data.
+    pub comparison: Vec<ComparisonRow>,
     /// Gate results: (name, value, minimum, passed).
     pub gates: Vec<(String, f64, f64, bool)>,
     /// Model parameter count.
@@ -224,9 +243,38 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
         after: Vec::new(),
         domain_gap: None,
         held_out: None,
+        comparison: Vec::new(),
         gates: Vec::new(),
         parameters: m.params().count(),
     };
+    // The comparison: the main model, then each `[compare]` model on the same renders.
+    let real_walks = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)).map(|r| PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })).transpose()?;
+    let mut models: Vec<(String, Box<dyn ImageModel>, Vec<train::EpochMetrics>)> = vec![(exp.train.model.clone(), train::build_model(&recipe, &model::device())?, results.training.clone())];
+    model::weights::load(models[0].1.as_mut(), &run_dir.join("best.safetensors"), false)?;
+    for other in &exp.compare.models {
+        let r2 = Recipe { model: other.clone(), ..recipe.clone() };
+        let dir = out.join(format!("train-{other}"));
+        let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": r2}));
+        stage(&dir, &hash, force, &mut log, &format!("train {other}"), |d| train::train(&r2, &d.join("run"), false, |_, _, _| {}, |_| {}).map(|_| ()).map_err(Into::into))?;
+        let mut m2 = train::build_model(&r2, &model::device())?;
+        model::weights::load(m2.as_mut(), &dir.join("run/best.safetensors"), false)?;
+        let curves = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        models.push((other.clone(), m2, curves));
+    }
+    for (name, mm, curves) in &models {
+        let p = evaluation::predict(mm.as_ref(), &synthetic_test_samples)?;
+        let (real, recall) = match (&real_walks, exp.real.as_ref()) {
+            (Some(places), Some(r)) => {
+                let frames: Vec<(PathBuf, usize)> = places.references.iter().enumerate().map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.references.len(), r.places))).chain(places.queries.iter().enumerate().map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.queries.len(), r.places)))).collect();
+                let f = real_figures(mm.as_ref(), places, &set.classes, &frames, "every ref and query frame")?;
+                (Some(f.classification), Some(f.vpr.recall_at[0]))
+            }
+            _ => (None, None),
+        };
+        let speed = if curves.is_empty() { 0.0 } else { curves.iter().map(|e| e.images_per_s).sum::<f64>() / curves.len() as f64 };
+        results.comparison.push(ComparisonRow { model: name.clone(), parameters: mm.params().count(), synthetic: Classification::of(&set.classes, &p.truth, &p.predicted), real, real_recall_at_1: recall, train_images_per_s: speed });
+    }
+    drop(models);
     // Stages 3–5 need the real walks.
     let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data));
     match real {

@@ -38,6 +38,14 @@ pub fn markdown(r: &Results) -> String {
         }
         md.push('\n');
     }
+    if r.comparison.len() > 1 {
+        md += "## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | real top-1 | real F1 | real R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|\n";
+        for c in &r.comparison {
+            let real = |f: fn(&crate::eval::Classification) -> f64| c.real.as_ref().map_or("–".to_string(), |x| pct(f(x)));
+            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), real(|x| x.top1), real(|x| x.macro_f1), c.real_recall_at_1.map_or("–".into(), |v| format!("{v:.3}")));
+        }
+        md.push('\n');
+    }
     if let Some(h) = &r.held_out {
         md += &format!("## Held-out synthetic domain\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(h.top1), pct(h.macro_precision), pct(h.macro_recall), pct(h.macro_f1), h.samples);
     }
