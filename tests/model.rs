@@ -188,6 +188,20 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
 }
 
 #[test]
+fn every_model_round_trips_through_safetensors() {
+    let dir = tempfile::tempdir().unwrap();
+    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32)] {
+        let a = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
+        let path = dir.path().join(format!("{preset}.safetensors"));
+        a.params().save(&path).unwrap();
+        let mut b = model::build(preset, 3, size, 2, &Device::Cpu).unwrap();
+        model::weights::load(b.as_mut(), &path, false).unwrap_or_else(|e| panic!("{preset}: {e}"));
+        let x = input(2, size, 3);
+        assert_eq!(a.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), b.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), "{preset}");
+    }
+}
+
+#[test]
 fn forward_shapes_and_embeddings() {
     for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64), ("convnext-micro", 64, 64)] {
         let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();

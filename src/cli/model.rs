@@ -82,7 +82,7 @@ pub fn run(action: ModelAction) -> Result<()> {
                 Some(c) => c,
                 None => {
                     let w = weights::read(&wpath, &dev)?;
-                    w.get("head.weight").or_else(|| w.get("fc.weight")).map(|t| t.dim(0)).transpose()?.with_context(|| format!("{}: no head.weight; pass --classes", wpath.display()))?
+                    w.get("head.weight").or_else(|| w.get("head.1.weight")).or_else(|| w.get("fc.weight")).map(|t| t.dim(0)).transpose()?.with_context(|| format!("{}: no head.weight; pass --classes", wpath.display()))?
                 }
             };
             let mut m = model::build(&preset, classes, h, 0, &dev)?;

@@ -36,7 +36,7 @@ pub fn official_name(raw: &str) -> String {
 }
 
 /// Reads a weights file: `.safetensors`, or a PyTorch `.pth`/`.th`/`.pt` (its
-/// `state_dict` when there is one). Names are renamed with [`official_name`].
+/// `state_dict` when there is one), with the names as stored.
 pub fn read(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>, ModelError> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     let raw: Vec<(String, Tensor)> = match ext {
@@ -51,14 +51,7 @@ pub fn read(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>, Mo
         }
         _ => return Err(ModelError::Weights(format!("{}: unknown weights format (expected .safetensors, .pth, .th or .pt)", path.display()))),
     };
-    let mut out = BTreeMap::new();
-    for (name, t) in raw {
-        let renamed = official_name(&name);
-        if out.insert(renamed.clone(), t).is_some() {
-            return Err(ModelError::Weights(format!("{}: two tensors map to `{renamed}`", path.display())));
-        }
-    }
-    Ok(out)
+    Ok(raw.into_iter().collect())
 }
 
 /// Bilinear resize (align_corners = false) of a position embedding (1, gh, gw, dim) to
@@ -92,9 +85,16 @@ pub fn resize_pos_embed(t: &Tensor, nh: usize, nw: usize) -> Result<Tensor, Mode
 /// embedding of another grid is interpolated either way. Returns the names skipped.
 pub fn load(model: &mut dyn ImageModel, path: &Path, partial: bool) -> Result<Vec<String>, ModelError> {
     let device = model.params().device().clone();
-    let mut tensors = read(path, &device)?;
-    let mut skipped = Vec::new();
     let shapes: BTreeMap<String, Vec<usize>> = model.params().all().iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect();
+    // Names the model does not know are tried as raw ViL training names.
+    let mut tensors = BTreeMap::new();
+    for (name, t) in read(path, &device)? {
+        let name = if shapes.contains_key(&name) { name } else { official_name(&name) };
+        if tensors.insert(name.clone(), t).is_some() {
+            return Err(ModelError::Weights(format!("{}: two tensors map to `{name}`", path.display())));
+        }
+    }
+    let mut skipped = Vec::new();
     for (name, t) in tensors.iter_mut() {
         let Some(want) = shapes.get(name) else { continue };
         if name == "pos_embed.embed" && t.dims() != want.as_slice() && t.rank() == 4 && want.len() == 4 && t.dim(3)? == want[3] {
