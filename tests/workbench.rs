@@ -137,6 +137,12 @@ fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
     std::fs::write(real.join("query/0000005.jpg"), b"not a jpeg").unwrap();
     let err = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Fail).unwrap_err().to_string();
     assert!(err.contains("0000005.jpg"), "{err}");
+    let import = |extra: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_simgap")).arg("import").arg(&real).args(extra).output().unwrap();
+    let failed = import(&[]);
+    assert!(!failed.status.success() && String::from_utf8_lossy(&failed.stderr).contains("0000005.jpg"));
+    let skipped = import(&["--skip-corrupt"]);
+    let text = String::from_utf8_lossy(&skipped.stdout);
+    assert!(skipped.status.success() && text.contains("24 reference frames, 23 query frames") && text.contains("skipped (cannot decode)"), "{text}");
     let set = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Skip).unwrap();
     assert_eq!(set.skipped.len(), 1);
     assert_eq!(set.queries.len(), 23);

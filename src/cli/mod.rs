@@ -82,6 +82,15 @@ pub enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Check a real-data folder (place-recognition walks, ImageFolder tree or `path,class`
+    /// CSV) and summarise it; images are read in place, nothing is copied.
+    Import {
+        /// The folder (or CSV file).
+        data: PathBuf,
+        /// Leave out undecodable images (listed) instead of failing.
+        #[arg(long)]
+        skip_corrupt: bool,
+    },
     /// Compare two workbench results: `simgap report --compare OLD.json NEW.json`.
     Report {
         /// The two metrics.json files, old then new.
@@ -196,6 +205,25 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => learn::train(args),
         Command::Finetune(args) => learn::finetune(args),
         Command::Eval(args) => learn::eval(args),
+        Command::Import { data, skip_corrupt } => {
+            use crate::dataset::real::{LabelledSet, OnCorrupt, PlaceSet};
+            let policy = if skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail };
+            if PlaceSet::detect(&data) {
+                let p = PlaceSet::open(&data, policy)?;
+                let with_matches = p.matches.iter().filter(|m| !m.is_empty()).count();
+                println!("{}: place-recognition layout: {} reference frames, {} query frames ({} with ground-truth matches)", data.display(), p.references.len(), p.queries.len(), with_matches);
+                for s in &p.skipped {
+                    println!("  skipped (cannot decode): {}", s.display());
+                }
+            } else {
+                let l = LabelledSet::open(&data, policy)?;
+                println!("{}: {} images in {} classes ({})", data.display(), l.images.len(), l.classes.len(), l.classes.join(", "));
+                for s in &l.skipped {
+                    println!("  skipped (cannot decode): {}", s.display());
+                }
+            }
+            Ok(())
+        }
         Command::Report { compare } => {
             let read = |p: &PathBuf| -> Result<crate::workbench::Results> { serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a workbench metrics.json", p.display())) };
             let (old, new) = (read(&compare[0])?, read(&compare[1])?);
