@@ -9,5 +9,5 @@ pub mod retrieval;
 pub mod vpr;
 
 pub use metrics::Classification;
-pub use predict::{embed, predict, Predictions};
+pub use predict::{predict, Predictions};
 pub use retrieval::Retrieval;

@@ -27,10 +27,3 @@ pub fn predict(model: &dyn ImageModel, samples: &[Sample]) -> Result<Predictions
     }
     Ok(p)
 }
-
-/// Pooled embeddings of unlabelled images (same preprocessing as evaluation: resize to
-/// the model's input, ImageNet normalisation).
-pub fn embed(model: &dyn ImageModel, paths: &[std::path::PathBuf]) -> Result<Vec<Vec<f32>>, ModelError> {
-    let samples: Vec<Sample> = paths.iter().map(|p| Sample { path: p.clone(), label: 0, split: String::new(), pose: None }).collect();
-    Ok(predict(model, &samples)?.embeddings)
-}

@@ -143,21 +143,25 @@ pub struct Results {
     pub parameters: usize,
 }
 
-/// Embeds `paths` and returns the cosine-similarity matrix of queries × references.
-fn similarity(m: &dyn ImageModel, queries: &[PathBuf], references: &[PathBuf]) -> Result<Vec<Vec<f64>>, WorkbenchError> {
-    let q = evaluation::embed(m, queries)?;
-    let r = evaluation::embed(m, references)?;
-    Ok(q.iter().map(|a| r.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect())
-}
-
-/// Evaluates `m` on the walks: VPR figures of the queries, and place classification of
-/// `frames` (paths with their true place index).
-fn real_figures(m: &dyn ImageModel, places: &PlaceSet, classes: &[String], frames: &[(PathBuf, usize)], classified: &str) -> Result<RealFigures, WorkbenchError> {
-    let sim = similarity(m, &places.queries, &places.references)?;
-    let vpr = vpr::figures(&sim, &places.matches);
-    let samples: Vec<train::data::Sample> = frames.iter().map(|(p, c)| train::data::Sample { path: p.clone(), label: *c, split: "test".into(), pose: None }).collect();
+/// Evaluates `m` on both walks in one pass over their frames (references, then queries;
+/// frame i of an n-frame walk is place ⌊places·i/n⌋): VPR figures of the queries against
+/// the references from the pooled embeddings, and place classification of every frame or,
+/// with `queries_only`, of the query walk. Also returns the embeddings of every frame.
+fn real_figures(m: &dyn ImageModel, places: &PlaceSet, classes: &[String], n_places: usize, queries_only: bool) -> Result<(RealFigures, Vec<Vec<f32>>), WorkbenchError> {
+    let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| train::data::Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), n_places), split: "test".into(), pose: None }).collect::<Vec<_>>();
+    let mut samples = walk(&places.references);
+    samples.extend(walk(&places.queries));
     let p = evaluation::predict(m, &samples)?;
-    Ok(RealFigures { vpr, classification: Classification::of(classes, &p.truth, &p.predicted), classified: classified.to_string() })
+    let nr = places.references.len();
+    let (refs, queries) = p.embeddings.split_at(nr);
+    let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+    let start = if queries_only { nr } else { 0 };
+    let figures = RealFigures {
+        vpr: vpr::figures(&sim, &places.matches),
+        classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
+        classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
+    };
+    Ok((figures, p.embeddings))
 }
 
 /// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
@@ -247,10 +251,16 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
         gates: Vec::new(),
         parameters: m.params().count(),
     };
+    // The real walks, read (and every image decoded) once.
+    let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data));
+    let places = real.map(|r| PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })).transpose()?;
+    if let Some(r) = real {
+        if set.classes.len() != r.places {
+            return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {}", set.classes.len(), r.places)));
+        }
+    }
     // The comparison: the main model, then each `[compare]` model on the same renders.
-    let real_walks = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)).map(|r| PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })).transpose()?;
-    let mut models: Vec<(String, Box<dyn ImageModel>, Vec<train::EpochMetrics>)> = vec![(exp.train.model.clone(), train::build_model(&recipe, &model::device())?, results.training.clone())];
-    model::weights::load(models[0].1.as_mut(), &run_dir.join("best.safetensors"), false)?;
+    let mut models: Vec<(String, Box<dyn ImageModel>, Vec<train::EpochMetrics>)> = vec![(exp.train.model.clone(), m, results.training.clone())];
     for other in &exp.compare.models {
         let r2 = Recipe { model: other.clone(), ..recipe.clone() };
         let dir = out.join(format!("train-{other}"));
@@ -261,52 +271,36 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
         let curves = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
         models.push((other.clone(), m2, curves));
     }
-    for (name, mm, curves) in &models {
-        let p = evaluation::predict(mm.as_ref(), &synthetic_test_samples)?;
-        let (real, recall) = match (&real_walks, exp.real.as_ref()) {
+    // The main model's real figures ("before") and frame embeddings (for the domain gap).
+    let mut main_real: Option<(RealFigures, Vec<Vec<f32>>)> = None;
+    for (k, (name, mm, curves)) in models.iter().enumerate() {
+        let synthetic = if k == 0 { results.synthetic_test.clone() } else {
+            let p = evaluation::predict(mm.as_ref(), &synthetic_test_samples)?;
+            Classification::of(&set.classes, &p.truth, &p.predicted)
+        };
+        let figures = match (&places, real) {
             (Some(places), Some(r)) => {
-                let frames: Vec<(PathBuf, usize)> = places.references.iter().enumerate().map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.references.len(), r.places))).chain(places.queries.iter().enumerate().map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.queries.len(), r.places)))).collect();
-                let f = real_figures(mm.as_ref(), places, &set.classes, &frames, "every ref and query frame")?;
-                (Some(f.classification), Some(f.vpr.recall_at[0]))
+                if k == 0 {
+                    log("evaluate on real (before)".into());
+                }
+                Some(real_figures(mm.as_ref(), places, &set.classes, r.places, false)?)
             }
-            _ => (None, None),
+            _ => None,
         };
         let speed = if curves.is_empty() { 0.0 } else { curves.iter().map(|e| e.images_per_s).sum::<f64>() / curves.len() as f64 };
-        results.comparison.push(ComparisonRow { model: name.clone(), parameters: mm.params().count(), synthetic: Classification::of(&set.classes, &p.truth, &p.predicted), real, real_recall_at_1: recall, train_images_per_s: speed });
+        results.comparison.push(ComparisonRow { model: name.clone(), parameters: mm.params().count(), synthetic, real: figures.as_ref().map(|f| f.0.classification.clone()), real_recall_at_1: figures.as_ref().map(|f| f.0.vpr.recall_at[0]), train_images_per_s: speed });
+        if k == 0 {
+            main_real = figures;
+        }
     }
+    let m = models.swap_remove(0).1;
     drop(models);
     // Stages 3–5 need the real walks.
-    let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data));
-    match real {
-        None => {
-            let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
-            match &exp.held_out {
-                None => results.target = format!("no real data found ({missing}); figures are synthetic only"),
-                Some(h) => {
-                    results.target = format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed);
-                    let dir = out.join("held-out");
-                    let hash = hash_of(&serde_json::json!({"render": settings["render"], "held_out": settings["held_out"], "scene": render_hash}));
-                    stage(&dir, &hash, force, &mut log, "render held-out domain", |d| render_set(exp, Some(&h.profile), h.per_class, h.seed, &d.join("data")))?;
-                    let target = train::data::ImageSet::open(&dir.join("data"))?;
-                    let p = evaluation::predict(m.as_ref(), &target.samples)?;
-                    results.held_out = Some(Classification::of(&set.classes, &p.truth, &p.predicted));
-                    results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &p.embeddings));
-                }
-            }
-            log(results.target.clone());
-        }
-        Some(r) => {
+    match (real, places, main_real) {
+        (Some(r), Some(places), Some((before, real_embeddings))) => {
             results.target = format!("real photographs: {}", r.data.display());
-            let places = PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
             let classes = &set.classes;
-            if classes.len() != r.places {
-                return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {}", classes.len(), r.places)));
-            }
-            let label = |i: usize, n: usize| PlaceSet::place_of(i, n, r.places);
-            let all: Vec<(PathBuf, usize)> = places.references.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.references.len()))).chain(places.queries.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.queries.len())))).collect();
-            log("evaluate on real (before)".into());
-            results.before = Some(real_figures(m.as_ref(), &places, classes, &all, "every ref and query frame")?);
-            let real_embeddings = evaluation::embed(m.as_ref(), &all.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>())?;
+            results.before = Some(before);
             results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &real_embeddings));
             let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| vpr::sad_descriptor(p, 32, 24).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
             let (dq, dr) = (descriptors(&places.queries)?, descriptors(&places.references)?);
@@ -316,10 +310,9 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
             let (hq, hr) = (hog(&places.queries)?, hog(&places.references)?);
             let sim: Vec<Vec<f64>> = hq.iter().map(|a| hr.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
             results.hog_baseline = Some(vpr::figures(&sim, &places.matches));
-            let queries: Vec<(PathBuf, usize)> = places.queries.iter().enumerate().map(|(i, p)| (p.clone(), label(i, places.queries.len()))).collect();
             for &fraction in &exp.finetune.fractions {
                 let step = (1.0 / fraction).round().max(1.0) as usize;
-                let chosen: Vec<(PathBuf, usize)> = places.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), label(i, places.references.len()))).collect();
+                let chosen: Vec<(PathBuf, usize)> = places.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.references.len(), r.places))).collect();
                 let ft_dir = out.join(format!("finetune-{:02}", (fraction * 100.0).round() as u32));
                 let ft_hash = hash_of(&serde_json::json!({"train": train_hash, "finetune": settings["finetune"], "fraction": fraction, "real": settings["real"]}));
                 stage(&ft_dir, &ft_hash, force, &mut log, &format!("fine-tune on {:.0} % of ref", fraction * 100.0), |dir| {
@@ -337,8 +330,25 @@ pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String
                 let mut tuned = train::build_model(&ft_recipe, &model::device())?;
                 model::weights::load(tuned.as_mut(), &ft_dir.join("run/last.safetensors"), false)?;
                 log(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
-                results.after.push((fraction, real_figures(tuned.as_ref(), &places, classes, &queries, "query walk (held out)")?));
+                results.after.push((fraction, real_figures(tuned.as_ref(), &places, classes, r.places, true)?.0));
             }
+        }
+        _ => {
+            let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
+            match &exp.held_out {
+                None => results.target = format!("no real data found ({missing}); figures are synthetic only"),
+                Some(h) => {
+                    results.target = format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed);
+                    let dir = out.join("held-out");
+                    let hash = hash_of(&serde_json::json!({"render": settings["render"], "held_out": settings["held_out"], "scene": render_hash}));
+                    stage(&dir, &hash, force, &mut log, "render held-out domain", |d| render_set(exp, Some(&h.profile), h.per_class, h.seed, &d.join("data")))?;
+                    let target = train::data::ImageSet::open(&dir.join("data"))?;
+                    let p = evaluation::predict(m.as_ref(), &target.samples)?;
+                    results.held_out = Some(Classification::of(&set.classes, &p.truth, &p.predicted));
+                    results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &p.embeddings));
+                }
+            }
+            log(results.target.clone());
         }
     }
     // Gates.
