@@ -2,7 +2,7 @@
 //! exactly once, files linked (or copied) into place, one sorted manifest.
 
 use super::manifest::{self, Record};
-use super::run::{write_manifest, write_summary};
+use super::run::{write_atomic_text, write_manifest, write_summary};
 use super::writer::tar_name;
 use super::DatasetError;
 use std::collections::BTreeMap;
@@ -80,7 +80,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<manifest::Counts, DatasetEr
         }
         merged.push(r);
     }
-    std::fs::write(out.join(manifest::RUN), &config_text).map_err(|e| DatasetError::io(&out.join(manifest::RUN), e))?;
+    write_atomic_text(&out.join(manifest::RUN), &config_text)?;
     let summary: manifest::Summary = serde_json::from_str(&std::fs::read_to_string(dirs[0].join(manifest::SUMMARY)).map_err(|e| DatasetError::io(&dirs[0].join(manifest::SUMMARY), e))?).map_err(|e| DatasetError::Output(format!("{}: {e}", dirs[0].join(manifest::SUMMARY).display())))?;
     write_manifest(out, &merged)?;
     write_summary(out, manifest::Counts::of(&merged), summary.config, summary.split_rule, dirs.len() as u32)

@@ -70,6 +70,9 @@ impl PlaceSet {
                 matches[qi].push(ref_index(r).ok_or_else(|| bad(format!("reference `{r}` is not in ref/")))?);
             }
         }
+        if references.is_empty() || queries.is_empty() {
+            return Err(DatasetError::Output(format!("{}: ref/ and query/ must both hold images", dir.display())));
+        }
         let mut skipped = Vec::new();
         for p in references.iter().chain(&queries) {
             if let Err(e) = check_image(p) {
@@ -86,9 +89,6 @@ impl PlaceSet {
             let keep_q: Vec<usize> = (0..queries.len()).filter(|i| !skipped.contains(&queries[*i])).collect();
             let new_matches = keep_q.iter().map(|q| matches[*q].iter().filter_map(|r| remap(*r)).collect()).collect();
             return Ok(PlaceSet { root: dir.to_path_buf(), references: keep_refs.iter().map(|i| references[*i].clone()).collect(), queries: keep_q.iter().map(|i| queries[*i].clone()).collect(), matches: new_matches, skipped });
-        }
-        if references.is_empty() || queries.is_empty() {
-            return Err(DatasetError::Output(format!("{}: ref/ and query/ must both hold images", dir.display())));
         }
         Ok(PlaceSet { root: dir.to_path_buf(), references, queries, matches, skipped })
     }

@@ -7,7 +7,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
 /// SplitMix64's finaliser: a bijective 64-bit mix.
-fn mix(mut z: u64) -> u64 {
+pub fn mix(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -26,6 +26,14 @@ pub fn frame_seed(seed: u64, index: u64) -> u64 {
 /// The generator of one concern (`salt`) of frame `index`.
 pub fn stream(seed: u64, index: u64, salt: &str) -> Pcg64 {
     Pcg64::seed_from_u64(mix(frame_seed(seed, index) ^ fnv(salt)))
+}
+
+/// A standard normal draw (Box–Muller) from `rng`.
+pub fn standard_normal(rng: &mut Pcg64) -> f32 {
+    use rand::Rng;
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// A uniform number in [0, 1) from `(seed, key)`.

@@ -267,7 +267,8 @@ fn prepare_dir(dir: &Path, config: &serde_json::Value, resume: bool) -> Result<V
     Ok(kept)
 }
 
-fn write_atomic_text(path: &Path, text: &str) -> Result<(), DatasetError> {
+/// Writes `text` to `path` atomically, as a dataset error naming the file.
+pub(super) fn write_atomic_text(path: &Path, text: &str) -> Result<(), DatasetError> {
     crate::render::frame::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| DatasetError::io(path, e))
 }
 

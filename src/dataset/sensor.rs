@@ -88,13 +88,6 @@ struct SensorDef {
 }
 
 
-/// A standard normal draw (Box–Muller).
-fn normal(rng: &mut Pcg64) -> f32 {
-    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
-    let u2: f32 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-}
-
 impl SensorModel {
     /// Reads `[randomization.sensor]`; `None` when `enabled = false`.
     pub fn from_table(src: &Source, table: &toml::Table, sp: &Range<usize>, field: &str) -> Result<Option<Self>, SceneError> {
@@ -266,7 +259,7 @@ pub fn apply(params: &SensorParams, width: u32, height: u32, rgb: &mut [u8]) -> 
                 *value *= v;
                 if noisy {
                     let var = params.shot_noise * value.max(0.0) + params.read_noise * params.read_noise;
-                    *value += var.sqrt() * normal(&mut rng);
+                    *value += var.sqrt() * super::rng::standard_normal(&mut rng);
                 }
             }
         }

@@ -87,13 +87,10 @@ mod tests {
 
     /// Seeded normal values (candle's `randn` is not seedable on the CPU).
     fn normal(shape: &[usize], std: f32, mean: f32, seed: u64) -> Tensor {
-        use rand::{Rng, SeedableRng};
+        use rand::SeedableRng;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
         let n: usize = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| {
-            let (u1, u2): (f32, f32) = (rng.random_range(f32::EPSILON..1.0), rng.random());
-            mean + std * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-        }).collect();
+        let v: Vec<f32> = (0..n).map(|_| mean + std * crate::dataset::rng::standard_normal(&mut rng)).collect();
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
 

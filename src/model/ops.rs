@@ -6,10 +6,7 @@ use candle_core::{Result, Tensor, D};
 
 /// LayerNorm over the last dimension: (x − mean) / √(var + eps) · gamma + beta.
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(gamma)?.broadcast_add(beta)
+    normalize(x, eps)?.broadcast_mul(gamma)?.broadcast_add(beta)
 }
 
 /// Softmax over the last dimension, exp(x − max) / Σ exp(x − max), from basic ops.

@@ -34,12 +34,6 @@ pub struct Params {
     device: Device,
 }
 
-fn normal(rng: &mut Pcg64) -> f32 {
-    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
-    let u2: f32 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-}
-
 /// Non-trainable state kept with the parameters: BatchNorm running statistics.
 pub fn is_buffer(name: &str) -> bool {
     name.ends_with(".running_mean") || name.ends_with(".running_var")
@@ -63,10 +57,10 @@ impl Params {
         let values: Vec<f32> = match init {
             Init::Zeros => vec![0.0; n],
             Init::Ones => vec![1.0; n],
-            Init::Normal(s) => (0..n).map(|_| normal(&mut self.rng) * s).collect(),
+            Init::Normal(s) => (0..n).map(|_| crate::dataset::rng::standard_normal(&mut self.rng) * s).collect(),
             Init::TruncNormal(s) => (0..n)
                 .map(|_| loop {
-                    let v = normal(&mut self.rng);
+                    let v = crate::dataset::rng::standard_normal(&mut self.rng);
                     if v.abs() <= 2.0 {
                         break v * s;
                     }

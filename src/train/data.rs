@@ -162,11 +162,9 @@ pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pc
     Ok(out)
 }
 
+/// One seed from two: SplitMix64's finaliser of `a ⊕ b·φ`.
 fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    crate::dataset::rng::mix(a ^ b.wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 
 /// The order of an epoch's samples: a Fisher–Yates shuffle seeded by (seed, epoch).
