@@ -2,7 +2,7 @@
 //! setting reruns only its dependants, the report holds every table, real data without
 //! the layout or with corrupt files is handled as the experiment says.
 
-use simgap::workbench::{self, experiment::Experiment};
+use simgap::workbench::{self, experiment::Experiment, Stage};
 use std::path::Path;
 
 /// A fake place-recognition set: two 24-frame walks of flat colour frames (place k has
@@ -56,6 +56,9 @@ lr = 1e-3
 synthetic_top1 = 0.0
 [compare]
 models = ["resnet-micro"]
+[ablation]
+factors = ["fisheye"]
+lens_camera = "pinhole"
 "#,
         scene.display()
     );
@@ -71,7 +74,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     fake_walks(&real);
     let out = tmp.path().join("out");
     let mut log = Vec::new();
-    let r = workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, false, |l| log.push(l)).unwrap();
+    let r = workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, None, |l| log.push(l)).unwrap();
     assert!(log.iter().any(|l| l == "render: running") && log.iter().any(|l| l == "train: running"), "{log:?}");
     assert!(r.target.starts_with("real photographs"));
     let before = r.before.as_ref().expect("real figures before fine-tuning");
@@ -83,19 +86,34 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(r.held_out.is_none(), "real data present: no held-out synthetic target");
     assert_eq!(r.comparison.len(), 2, "the main model and resnet-micro");
     assert_eq!(r.comparison[1].model, "resnet-micro");
-    assert!(r.comparison.iter().all(|c| c.real.is_some() && c.parameters > 0));
+    assert!(r.comparison.iter().all(|c| c.target.is_some() && c.target_recall_at_1.is_some() && c.parameters > 0 && !c.training.is_empty()));
+    assert_eq!(r.ablation.len(), 1);
+    assert_eq!(r.ablation[0].without.as_deref(), Some("fisheye"));
+    assert!(log.iter().any(|l| l == "render without fisheye: running"), "{log:?}");
+    let pinhole = std::fs::read_to_string(out.join("render-no-fisheye/data/manifest.jsonl")).unwrap();
+    assert!(pinhole.lines().all(|l| l.contains("\"model\":\"pinhole\"")), "the ablation renders through the pinhole");
+    // The sample grid: one synthetic test image and one query frame per place that has one.
+    let real_cells: Vec<_> = r.samples.iter().filter(|s| s.domain == "real").collect();
+    assert_eq!(real_cells.len(), 12, "a real frame per place");
+    assert!(real_cells.iter().all(|s| s.path.starts_with(&real)), "real samples are read where they lie");
+    let synthetic_cells = r.samples.iter().filter(|s| s.domain == "synthetic").count();
+    assert!(synthetic_cells >= 1 && synthetic_cells <= 12);
+    // The scatter: every synthetic test embedding and every real frame.
+    assert_eq!(r.scatter.iter().filter(|p| p.domain == "real").count(), 48);
+    assert_eq!(r.scatter.len(), 48 + r.synthetic_test.samples);
     let sad = r.sad_baseline.as_ref().unwrap();
     assert!(sad.recall_at[0] > 0.9, "flat colours per place: SAD finds the place ({})", sad.recall_at[0]);
     for name in ["metrics.json", "report.md", "report.html"] {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Model comparison", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<table>") && !html.contains("**"));
-    assert_eq!(html.matches("<svg").count(), 4, "training, precision-recall and two confusion matrices");
+    assert_eq!(html.matches("<svg").count(), 7, "training of both models, the ablation curves, precision-recall, two confusion matrices and the scatter");
+    assert_eq!(html.matches("<img src=\"data:image/png;base64,").count(), r.samples.len(), "every sample is an inline thumbnail");
     assert!(!html.contains("plot unavailable"), "every plot is drawn");
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert!(json["config_hash"].as_str().unwrap().len() == 64);
@@ -109,21 +127,26 @@ fn stages_run_cache_and_rerun_only_what_changed() {
 
     // The same experiment again: everything cached.
     let mut log = Vec::new();
-    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, false, |l| log.push(l)).unwrap();
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, None, |l| log.push(l)).unwrap();
     assert!(log.iter().filter(|l| l.contains(": running")).count() == 0, "{log:?}");
     // A fine-tuning setting changed: only fine-tuning reruns.
     let mut log = Vec::new();
-    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, false, |l| log.push(l)).unwrap();
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, None, |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
     assert_eq!(ran.len(), 1, "{log:?}");
     assert!(ran[0].starts_with("fine-tune"));
+    // `--from ablation`: the ablation and every later stage rerun, nothing before it.
+    let mut log = Vec::new();
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, Some(Stage::Ablation), |l| log.push(l)).unwrap();
+    let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
+    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "fine-tune on 50 % of ref: running"], "{log:?}");
 }
 
 #[test]
 fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
-    let r = workbench::run(&experiment(tmp.path(), "/nonexistent/realdata", 1), &out, false, |_| {}).unwrap();
+    let r = workbench::run(&experiment(tmp.path(), "/nonexistent/realdata", 1), &out, None, |_| {}).unwrap();
     assert!(r.before.is_none() && r.after.is_empty());
     assert!(r.target.contains("no real data") && r.target.contains("held-out synthetic domain"), "{}", r.target);
     assert_eq!(r.held_out.as_ref().unwrap().samples, 12, "one frame per place of the held-out domain");

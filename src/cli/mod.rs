@@ -78,9 +78,13 @@ pub enum Command {
         /// Output folder (default `out/<experiment name>`).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Rerun every stage, ignoring the cache.
+        /// Rerun every stage, ignoring the cache (the same as `--from render`).
         #[arg(long)]
         force: bool,
+        /// Rerun this stage and every later one even when cached: render, train, compare,
+        /// ablation, held-out, finetune.
+        #[arg(long, value_name = "STAGE", conflicts_with = "force")]
+        from: Option<crate::workbench::Stage>,
     },
     /// Check a real-data folder (place-recognition walks, ImageFolder tree or `path,class`
     /// CSV) and summarise it; images are read in place, nothing is copied.
@@ -230,11 +234,11 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("{}", crate::workbench::report::compare(&old, &new));
             Ok(())
         }
-        Command::Workbench { experiment, out, force } => {
+        Command::Workbench { experiment, out, force, from } => {
             let exp = crate::workbench::experiment::Experiment::load(&experiment)?;
             let out = out.unwrap_or_else(|| PathBuf::from("out").join(&exp.experiment.name));
             let started = std::time::Instant::now();
-            let results = crate::workbench::run(&exp, &out, force, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
+            let results = crate::workbench::run(&exp, &out, if force { Some(crate::workbench::Stage::Render) } else { from }, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
             println!("{}", crate::workbench::report::markdown(&results));
             println!("report: {}", out.join("report.html").display());
             if let Some((name, v, min, _)) = results.gates.iter().find(|g| !g.3) {

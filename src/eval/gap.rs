@@ -178,9 +178,43 @@ pub fn figures(a: &[Vec<f32>], b: &[Vec<f32>]) -> GapFigures {
     GapFigures { frechet: frechet(a, b), kid: kid(a, b), domain_accuracy: acc, proxy_a_distance: (2.0 * (1.0 - 2.0 * (1.0 - acc))).max(0.0) }
 }
 
+/// Projects `x` onto its two principal components (the covariance's top eigenvectors),
+/// centred on the mean: the coordinates of an embedding scatter plot. Each axis's sign is
+/// fixed so that its largest-magnitude loading is positive (the plot does not flip
+/// between runs).
+pub fn principal_2d(x: &[Vec<f32>]) -> Vec<[f64; 2]> {
+    let (mu, cov) = mean_cov(x);
+    let (w, v) = symmetric_eigen(&cov);
+    let mut order: Vec<usize> = (0..w.len()).collect();
+    order.sort_by(|a, b| w[*b].total_cmp(&w[*a]));
+    let axis = |k: usize| -> Vec<f64> {
+        let Some(&c) = order.get(k) else { return vec![0.0; mu.len()] };
+        let col: Vec<f64> = v.iter().map(|row| row[c]).collect();
+        let big = col.iter().copied().fold(0.0f64, |m, a| if a.abs() > m.abs() { a } else { m });
+        col.into_iter().map(|a| if big < 0.0 { -a } else { a }).collect()
+    };
+    let (a0, a1) = (axis(0), axis(1));
+    let project = |p: &[f32], a: &[f64]| p.iter().zip(&mu).zip(a).map(|((p, m), a)| (f64::from(*p) - m) * a).sum::<f64>();
+    x.iter().map(|p| [project(p, &a0), project(p, &a1)]).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn principal_axes_follow_the_spread() {
+        // Points along (1, 1) with a small spread along (1, −1), offset by (5, 5): the first
+        // coordinate is the position along (1, 1)/√2, the second along (1, −1)/√2.
+        let x: Vec<Vec<f32>> = [(-2.0f32, 0.1f32), (-1.0, -0.1), (0.0, 0.1), (1.0, -0.1), (2.0, 0.0)].iter().map(|(t, s)| vec![5.0 + t + s, 5.0 + t - s]).collect();
+        let p = principal_2d(&x);
+        let r2 = std::f64::consts::SQRT_2;
+        for (q, (t, s)) in p.iter().zip([(-2.0f64, 0.1f64), (-1.0, -0.1), (0.0, 0.1), (1.0, -0.1), (2.0, 0.0)]) {
+            // The mean of the s offsets is 0 and of t is 0, so the coordinates are t·√2 and ±s·√2.
+            assert!((q[0] - t * r2).abs() < 1e-5, "{q:?}");
+            assert!((q[1].abs() - (s * r2).abs()).abs() < 1e-5, "{q:?}");
+        }
+    }
 
     #[test]
     fn frechet_in_one_dimension_is_mean_and_std_difference() {

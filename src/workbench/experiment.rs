@@ -28,6 +28,55 @@ pub struct Experiment {
     /// `[compare]`: other models trained on the same renders for the comparison table.
     #[serde(default)]
     pub compare: Compare,
+    /// `[ablation]`: the experiment again with each randomisation factor off in turn.
+    #[serde(default)]
+    pub ablation: Ablation,
+}
+
+/// A randomisation factor the ablation switches off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Factor {
+    /// Lighting presets, lamp and ambient draws (the scene's own lights stay).
+    Lighting,
+    /// Material colour, roughness, texture and UV draws.
+    Materials,
+    /// Distractor objects.
+    Distractors,
+    /// The sensor model (exposure, white balance, blur, noise, JPEG).
+    Sensor,
+    /// Fog, wet floors and rain.
+    Weather,
+    /// Camera pose jitter.
+    CameraJitter,
+    /// The fisheye lens: renders through `[ablation] lens_camera` (a pinhole) instead.
+    Fisheye,
+}
+
+impl Factor {
+    /// The name used in experiment files and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Factor::Lighting => "lighting",
+            Factor::Materials => "materials",
+            Factor::Distractors => "distractors",
+            Factor::Sensor => "sensor",
+            Factor::Weather => "weather",
+            Factor::CameraJitter => "camera_jitter",
+            Factor::Fisheye => "fisheye",
+        }
+    }
+}
+
+/// `[ablation]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ablation {
+    /// Factors switched off one at a time; each gives a render set and a model trained with
+    /// the `[train]` recipe, measured like the main model.
+    pub factors: Vec<Factor>,
+    /// The scene camera used when `fisheye` is off (required then).
+    pub lens_camera: Option<String>,
 }
 
 /// `[compare]`.
@@ -170,6 +219,9 @@ impl Experiment {
         exp.render.scene = base.join(&exp.render.scene);
         if let Some(r) = &mut exp.real {
             r.data = base.join(&r.data);
+        }
+        if exp.ablation.factors.contains(&Factor::Fisheye) && exp.ablation.lens_camera.is_none() {
+            return Err(WorkbenchError::Experiment(format!("{}: ablation factor `fisheye` needs ablation.lens_camera (the scene camera to render through instead)", path.display())));
         }
         if exp.finetune.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) {
             return Err(WorkbenchError::Experiment(format!("{}: finetune.fractions must lie in (0, 1]", path.display())));

@@ -8,6 +8,7 @@
 pub mod experiment;
 pub mod plots;
 pub mod report;
+mod target;
 
 use crate::dataset::real::{OnCorrupt, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
@@ -15,8 +16,10 @@ use crate::eval::gap::{self, GapFigures};
 use crate::eval::vpr::{self, VprFigures};
 use crate::eval::{self as evaluation, Classification};
 use crate::model::{self, ImageModel};
+use crate::train::data::{ImageSet, Sample};
 use crate::train::{self, Recipe};
-use experiment::Experiment;
+use experiment::{Experiment, Factor};
+use target::{Measured, Target};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -49,29 +52,52 @@ fn io(path: &Path, e: impl std::fmt::Display) -> WorkbenchError {
     WorkbenchError::Io { path: path.to_path_buf(), message: e.to_string() }
 }
 
+/// The workbench's stages in pipeline order; `--from STAGE` reruns that stage and every
+/// later one even when cached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Stage {
+    /// Rendering the training set.
+    Render,
+    /// Training the main model.
+    Train,
+    /// Training the `[compare]` models.
+    Compare,
+    /// Rendering and training the `[ablation]` variants.
+    Ablation,
+    /// Rendering the held-out synthetic domain (no real data).
+    HeldOut,
+    /// Fine-tuning on the real reference walk.
+    Finetune,
+}
+
+impl Stage {
+    /// Every stage, in order.
+    pub const ALL: [Stage; 6] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::HeldOut, Stage::Finetune];
+
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Render => "render",
+            Stage::Train => "train",
+            Stage::Compare => "compare",
+            Stage::Ablation => "ablation",
+            Stage::HeldOut => "held-out",
+            Stage::Finetune => "finetune",
+        }
+    }
+}
+
+impl std::str::FromStr for Stage {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Stage::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| format!("unknown stage `{s}` (stages: {})", Stage::ALL.map(Stage::name).join(", ")))
+    }
+}
+
 /// One stage's record (`DIR/<stage>/stage.json`): the hash of its inputs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct StageRecord {
     hash: String,
-}
-
-/// Runs `work` into `dir` unless `dir/stage.json` records the same input hash.
-/// Returns whether the stage ran.
-fn stage(dir: &Path, hash: &str, force: bool, log: &mut dyn FnMut(String), name: &str, work: impl FnOnce(&Path) -> Result<(), WorkbenchError>) -> Result<bool, WorkbenchError> {
-    let record = dir.join("stage.json");
-    let cached = std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<StageRecord>(&t).ok()).is_some_and(|r| r.hash == hash);
-    if cached && !force {
-        log(format!("{name}: cached ({})", &hash[..12]));
-        return Ok(false);
-    }
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| io(dir, e))?;
-    }
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
-    log(format!("{name}: running"));
-    work(dir)?;
-    std::fs::write(&record, serde_json::to_string(&StageRecord { hash: hash.to_string() }).expect("serialisable")).map_err(|e| io(&record, e))?;
-    Ok(true)
 }
 
 /// SHA-256 of a JSON value's text.
@@ -90,21 +116,51 @@ pub struct RealFigures {
     pub classified: String,
 }
 
-/// One model of the comparison table.
+/// One trained model of the comparison or the ablation table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ComparisonRow {
+pub struct ModelRow {
     /// Model preset.
     pub model: String,
+    /// The randomisation factor switched off for its training set (ablation rows).
+    #[serde(default)]
+    pub without: Option<String>,
     /// Parameters.
     pub parameters: usize,
-    /// Synthetic test-split classification.
+    /// Classification of the main synthetic test split.
     pub synthetic: Classification,
-    /// Real classification of every frame (renders only), when real data is present.
-    pub real: Option<Classification>,
-    /// Real Recall@1 (renders only), when real data is present.
-    pub real_recall_at_1: Option<f64>,
+    /// Classification of the target (every real frame, or the held-out synthetic domain).
+    #[serde(alias = "real")]
+    pub target: Option<Classification>,
+    /// Real Recall@1 (renders only), when the target is the real walks.
+    #[serde(alias = "real_recall_at_1")]
+    pub target_recall_at_1: Option<f64>,
     /// Mean training images per second.
     pub train_images_per_s: f64,
+    /// Training curves (per epoch).
+    #[serde(default)]
+    pub training: Vec<train::EpochMetrics>,
+}
+
+/// One image of the report's grid of synthetic and target samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SampleView {
+    /// `synthetic`, `real` or `held-out synthetic`.
+    pub domain: String,
+    /// The image, where it lies (real photos are never copied).
+    pub path: PathBuf,
+    /// True class.
+    pub truth: String,
+    /// The main model's prediction (before fine-tuning).
+    pub predicted: String,
+}
+
+/// One embedding in the report's scatter plot: its first two principal components.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScatterPoint {
+    /// `synthetic`, `real` or `held-out synthetic`.
+    pub domain: String,
+    /// Coordinates along the first two principal axes of both domains together.
+    pub pc: [f64; 2],
 }
 
 /// Everything the report shows (`DIR/metrics.json`).
@@ -116,12 +172,13 @@ pub struct Results {
     pub config_hash: String,
     /// Git revision of the simgap checkout, when known.
     pub git_revision: Option<String>,
+    /// Seeds of the training set, the main model and the held-out domain.
+    #[serde(default)]
+    pub seeds: Vec<(String, u64)>,
     /// What the "real" target was: the real corridor photos, or a held-out synthetic domain.
     pub target: String,
     /// Synthetic test-split classification.
     pub synthetic_test: Classification,
-    /// Training curves (per epoch).
-    pub training: Vec<train::EpochMetrics>,
     /// Real-data figures before fine-tuning.
     pub before: Option<RealFigures>,
     /// Training-free baseline on the same walks (SAD of downsampled pixels).
@@ -135,33 +192,30 @@ pub struct Results {
     pub domain_gap: Option<GapFigures>,
     /// Classification on the held-out synthetic domain (when there is no real data).
     pub held_out: Option<Classification>,
-    /// The model comparison (the main model first): the seed paper's Tables 4–5 on this data.
-    pub comparison: Vec<ComparisonRow>,
+    /// The model comparison, the main model first (its curves are the training curves):
+    /// the seed paper's Tables 4–5 on this data.
+    pub comparison: Vec<ModelRow>,
+    /// The main model retrained with each randomisation factor off in turn.
+    #[serde(default)]
+    pub ablation: Vec<ModelRow>,
+    /// One synthetic test image and one target image per class, with predictions.
+    #[serde(default)]
+    pub samples: Vec<SampleView>,
+    /// The main model's embeddings of the synthetic test split and the target, projected
+    /// on their first two principal components.
+    #[serde(default)]
+    pub scatter: Vec<ScatterPoint>,
     /// Gate results: (name, value, minimum, passed).
     pub gates: Vec<(String, f64, f64, bool)>,
     /// Model parameter count.
     pub parameters: usize,
 }
 
-/// Evaluates `m` on both walks in one pass over their frames (references, then queries;
-/// frame i of an n-frame walk is place ⌊places·i/n⌋): VPR figures of the queries against
-/// the references from the pooled embeddings, and place classification of every frame or,
-/// with `queries_only`, of the query walk. Also returns the embeddings of every frame.
-fn real_figures(m: &dyn ImageModel, places: &PlaceSet, classes: &[String], n_places: usize, queries_only: bool) -> Result<(RealFigures, Vec<Vec<f32>>), WorkbenchError> {
-    let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| train::data::Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), n_places), split: "test".into(), pose: None }).collect::<Vec<_>>();
-    let mut samples = walk(&places.references);
-    samples.extend(walk(&places.queries));
-    let p = evaluation::predict(m, &samples)?;
-    let nr = places.references.len();
-    let (refs, queries) = p.embeddings.split_at(nr);
-    let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
-    let start = if queries_only { nr } else { 0 };
-    let figures = RealFigures {
-        vpr: vpr::figures(&sim, &places.matches),
-        classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
-        classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
-    };
-    Ok((figures, p.embeddings))
+impl Results {
+    /// The main model's training curves.
+    pub fn training(&self) -> &[train::EpochMetrics] {
+        self.comparison.first().map_or(&[], |r| &r.training)
+    }
 }
 
 /// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
@@ -185,171 +239,276 @@ fn git_revision() -> Option<String> {
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
-/// Renders the experiment's pose set with `profile`, `per_class` and `seed` into `out`.
-fn render_set(exp: &Experiment, profile: Option<&str>, per_class: u64, seed: u64, out: &Path) -> Result<(), WorkbenchError> {
+/// Which variant of the experiment's pose set to render (hashed into the stage's key).
+#[derive(Debug, Clone, Serialize)]
+struct RenderSpec<'a> {
+    /// Randomisation profile (`None` or `none`: no randomisation).
+    profile: Option<&'a str>,
+    /// Frames per class.
+    per_class: u64,
+    /// Dataset seed.
+    seed: u64,
+    /// The factor switched off (ablation).
+    without: Option<Factor>,
+    /// The camera rendered through instead of the pose set's (fisheye ablation).
+    camera: Option<&'a str>,
+}
+
+/// A model trained (or found cached) by the workbench.
+struct Trained {
+    /// The network with its best weights loaded.
+    model: Box<dyn ImageModel>,
+    /// Its training curves.
+    curves: Vec<train::EpochMetrics>,
+    /// Hash of its stage's inputs (fine-tuning stages depend on it).
+    hash: String,
+    /// Its run folder.
+    run_dir: PathBuf,
+}
+
+/// The running experiment: where it writes, what it forces, where progress goes.
+struct Workbench<'a> {
+    exp: &'a Experiment,
+    out: &'a Path,
+    from: Option<Stage>,
+    log: &'a mut dyn FnMut(String),
+    /// SHA-256 of the scene file.
+    scene_hash: String,
+    /// The experiment's resolved settings.
+    settings: serde_json::Value,
+}
+
+impl Workbench<'_> {
+    /// Runs `work` into `out/<dir>` unless its `stage.json` records the same input hash
+    /// (and `--from` does not force `kind`). Returns whether the stage ran.
+    fn stage(&mut self, dir: &str, label: &str, kind: Stage, hash: &str, work: impl FnOnce(&Path, &mut dyn FnMut(String)) -> Result<(), WorkbenchError>) -> Result<bool, WorkbenchError> {
+        let dir = self.out.join(dir);
+        let record = dir.join("stage.json");
+        let cached = std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<StageRecord>(&t).ok()).is_some_and(|r| r.hash == hash);
+        if cached && !self.from.is_some_and(|f| f <= kind) {
+            (self.log)(format!("{label}: cached ({})", &hash[..12]));
+            return Ok(false);
+        }
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        }
+        std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        (self.log)(format!("{label}: running"));
+        work(&dir, self.log)?;
+        std::fs::write(&record, serde_json::to_string(&StageRecord { hash: hash.to_string() }).expect("serialisable")).map_err(|e| io(&record, e))?;
+        Ok(true)
+    }
+
+    /// Renders a variant of the pose set into `out/<dir>/data`; returns the set and its hash.
+    fn render(&mut self, dir: &str, label: &str, kind: Stage, spec: &RenderSpec) -> Result<(ImageSet, String), WorkbenchError> {
+        let hash = hash_of(&serde_json::json!({"render": self.settings["render"], "scene": self.scene_hash, "spec": spec}));
+        let exp = self.exp;
+        self.stage(dir, label, kind, &hash, |d, _| render_set(exp, spec, &d.join("data")))?;
+        Ok((ImageSet::open(&self.out.join(dir).join("data"))?, hash))
+    }
+
+    /// Trains `recipe` into `out/<dir>/run` (epochs logged as they finish) and loads its
+    /// best weights.
+    fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str) -> Result<Trained, WorkbenchError> {
+        let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
+        self.stage(dir, label, kind, &hash, |d, log| {
+            let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
+            train::train(recipe, &d.join("run"), false, |_, _, _| {}, progress)?;
+            Ok(())
+        })?;
+        let run_dir = self.out.join(dir).join("run");
+        let mut model = train::build_model(recipe, &model::device())?;
+        model::weights::load(model.as_mut(), &run_dir.join("best.safetensors"), false)?;
+        let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        Ok(Trained { model, curves, hash, run_dir })
+    }
+
+    /// The target: the real walks when `[real]` names a place-recognition folder that
+    /// exists, else the held-out synthetic domain when `[held_out]` is set.
+    fn target(&mut self) -> Result<(Target, String), WorkbenchError> {
+        let exp = self.exp;
+        if let Some(r) = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)) {
+            let walks = PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
+            return Ok((Target::Walks { walks, places: r.places }, format!("real photographs: {}", r.data.display())));
+        }
+        let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
+        let Some(h) = &exp.held_out else {
+            return Ok((Target::Absent, format!("no real data found ({missing}); figures are synthetic only")));
+        };
+        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: None };
+        let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
+        Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
+    }
+
+    /// Fine-tunes the main model on each `[finetune]` fraction of the reference walk (every
+    /// k-th frame) and measures it on the query walk ("after").
+    fn finetune(&mut self, main: &Trained, target: &Target, classes: &[String]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
+        let Target::Walks { walks, places } = target else { return Ok(Vec::new()) };
+        let mut after = Vec::new();
+        for &fraction in &self.exp.finetune.fractions {
+            let step = (1.0 / fraction).round().max(1.0) as usize;
+            let chosen: Vec<(PathBuf, usize)> = walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect();
+            let dir = format!("finetune-{:02}", (fraction * 100.0).round() as u32);
+            let hash = hash_of(&serde_json::json!({"train": main.hash, "finetune": self.settings["finetune"], "fraction": fraction, "real": self.settings["real"]}));
+            let ft = &self.exp.finetune;
+            let label = format!("fine-tune on {:.0} % of ref", fraction * 100.0);
+            self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
+                link_folder(&d.join("real"), &chosen, classes)?;
+                let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
+                recipe.warmup_epochs = 0;
+                // ImageFolder classes are those present; keep the run's full class list.
+                if recipe.classes != *classes {
+                    return Err(WorkbenchError::Experiment(format!("fine-tuning frames cover {} of {} places; raise the fraction", recipe.classes.len(), classes.len())));
+                }
+                train::train(&recipe, &d.join("run"), false, |_, _, _| {}, |_| {})?;
+                Ok(())
+            })?;
+            let run = self.out.join(&dir).join("run");
+            let mut tuned = train::build_model(&train::read_recipe(&run)?, &model::device())?;
+            model::weights::load(tuned.as_mut(), &run.join("last.safetensors"), false)?;
+            (self.log)(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
+            after.push((fraction, target.measure(tuned.as_ref(), classes, true)?.walks.expect("walks give VPR figures")));
+        }
+        Ok(after)
+    }
+}
+
+/// Renders the experiment's pose set as `spec` says into `out`.
+fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), WorkbenchError> {
     let scene_text = std::fs::read_to_string(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?;
     let scene = crate::scene::load(&exp.render.scene)?;
     let cfg = config::load(&exp.render.scene)?;
-    let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.render.pose_set), "pose set", &exp.render.scene)?.clone();
-    let set = set.with_per_class(per_class).map_err(WorkbenchError::Experiment)?;
-    let profile = match profile {
+    let mut set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.render.pose_set), "pose set", &exp.render.scene)?.clone().with_per_class(spec.per_class).map_err(WorkbenchError::Experiment)?;
+    let mut profile = match spec.profile {
         None | Some("none") => None,
         Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", &exp.render.scene)?.clone()),
     };
-    let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed, size: exp.render.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: out.to_path_buf() };
+    if let Some(camera) = spec.camera {
+        set.camera = Some(camera.to_string());
+    }
+    if let (Some(p), Some(factor)) = (&mut profile, spec.without) {
+        match factor {
+            Factor::Lighting => p.lighting = None,
+            Factor::Materials => p.materials = None,
+            Factor::Distractors => p.distractors = None,
+            Factor::Sensor => p.sensor = None,
+            Factor::Weather => p.weather = None,
+            Factor::CameraJitter => p.camera = None,
+            Factor::Fisheye => {}
+        }
+    }
+    let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed: spec.seed, size: exp.render.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: out.to_path_buf() };
     dataset::render(job, |_, _| {})?;
     Ok(())
 }
 
-/// Runs the experiment into `out`; `force` reruns every stage; `log` receives progress lines.
-pub fn run(exp: &Experiment, out: &Path, force: bool, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
+/// The table row of a trained model and its figures on the target.
+fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samples: &[Sample], classes: &[String], target: &Target) -> Result<(ModelRow, Measured), WorkbenchError> {
+    let p = evaluation::predict(trained.model.as_ref(), synthetic_samples)?;
+    let measured = target.measure(trained.model.as_ref(), classes, false)?;
+    let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
+    let row = ModelRow {
+        model: name.to_string(),
+        without: without.map(|f| f.name().to_string()),
+        parameters: trained.model.params().count(),
+        synthetic: Classification::of(classes, &p.truth, &p.predicted),
+        target: measured.classification.clone(),
+        target_recall_at_1: measured.walks.as_ref().map(|w| w.vpr.recall_at[0]),
+        train_images_per_s: speed,
+        training: trained.curves.clone(),
+    };
+    Ok((row, measured))
+}
+
+/// The training-free SAD and HOG baselines on the walks.
+fn baselines(walks: &PlaceSet) -> Result<(VprFigures, VprFigures), WorkbenchError> {
+    let descriptors = |paths: &[PathBuf], f: &dyn Fn(&Path) -> Result<Vec<f32>, String>| paths.iter().map(|p| f(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
+    let sad = |p: &Path| vpr::sad_descriptor(p, 32, 24);
+    let (dq, dr) = (descriptors(&walks.queries, &sad)?, descriptors(&walks.references, &sad)?);
+    let sim: Vec<Vec<f64>> = dq.iter().map(|a| dr.iter().map(|b| vpr::sad_similarity(a, b)).collect()).collect();
+    let sad_figures = vpr::figures(&sim, &walks.matches);
+    let hog = |p: &Path| vpr::hog_descriptor(p, 64, 48);
+    let (hq, hr) = (descriptors(&walks.queries, &hog)?, descriptors(&walks.references, &hog)?);
+    let sim: Vec<Vec<f64>> = hq.iter().map(|a| hr.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+    Ok((sad_figures, vpr::figures(&sim, &walks.matches)))
+}
+
+/// Runs the experiment into `out`; `from` reruns that stage and every later one even when
+/// cached; `log` receives progress lines.
+pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
-    // Stage 1: render.
-    let render_hash = hash_of(&serde_json::json!({"render": settings["render"], "scene": dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?)}));
-    let render_dir = out.join("render");
-    stage(&render_dir, &render_hash, force, &mut log, "render", |dir| render_set(exp, exp.render.profile.as_deref(), exp.render.per_class, exp.render.seed, &dir.join("data")))?;
-    let data = render_dir.join("data");
-    let set = train::data::ImageSet::open(&data)?;
-    // Stage 2: train.
-    let mut recipe = Recipe::paper(&exp.train.model, set.classes.clone(), exp.train.size, data.clone());
+    let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
+    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone() };
+    // Render and train the main model.
+    let main_spec = RenderSpec { profile: exp.render.profile.as_deref(), per_class: exp.render.per_class, seed: exp.render.seed, without: None, camera: None };
+    let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
+    let classes = set.classes.clone();
+    let mut recipe = Recipe::paper(&exp.train.model, classes.clone(), exp.train.size, out.join("render/data"));
     recipe.epochs = exp.train.epochs;
     recipe.batch = exp.train.batch;
     recipe.lr = exp.train.lr;
     recipe.warmup_epochs = exp.train.warmup_epochs.min(exp.train.epochs);
     recipe.augment.flip = exp.train.flip;
     recipe.seed = exp.train.seed;
-    let train_hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
-    let train_dir = out.join("train");
-    let mut epochs = Vec::new();
-    stage(&train_dir, &train_hash, force, &mut log, "train", |dir| {
-        train::train(&recipe, &dir.join("run"), false, |_, _, _| {}, |m| epochs.push(format!("  epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}")))))?;
-        Ok(())
-    })?;
-    epochs.into_iter().for_each(&mut log);
-    let run_dir = train_dir.join("run");
-    let mut m = train::build_model(&recipe, &model::device())?;
-    model::weights::load(m.as_mut(), &run_dir.join("best.safetensors"), false)?;
-    let synthetic_test_samples = set.split("test");
-    let synthetic_pred = evaluation::predict(m.as_ref(), &synthetic_test_samples)?;
-    let synthetic_test = Classification::of(&set.classes, &synthetic_pred.truth, &synthetic_pred.predicted);
-    let training: Vec<train::EpochMetrics> = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
+    let synthetic_samples = set.split("test");
+    // The target, read (and every image decoded) once.
+    let (target, description) = wb.target()?;
+    if let (Target::Walks { places, .. }, true) = (&target, classes.len() != exp.real.as_ref().map_or(0, |r| r.places)) {
+        return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {places}", classes.len())));
+    }
+    (wb.log)(format!("target: {description}"));
+    let (main_row, main_measured) = row_of(&exp.train.model, None, &main, &synthetic_samples, &classes, &target)?;
+    let synthetic_pred = evaluation::predict(main.model.as_ref(), &synthetic_samples)?;
     let mut results = Results {
         experiment: exp.experiment.name.clone(),
         config_hash: hash_of(&settings),
         git_revision: git_revision(),
-        target: String::new(),
-        synthetic_test,
-        training,
-        before: None,
+        seeds: vec![("training set".into(), exp.render.seed), ("model".into(), exp.train.seed)].into_iter().chain(exp.held_out.as_ref().map(|h| ("held-out domain".to_string(), h.seed))).collect(),
+        target: description,
+        synthetic_test: main_row.synthetic.clone(),
+        before: main_measured.walks.clone(),
         sad_baseline: None,
         hog_baseline: None,
         after: Vec::new(),
         domain_gap: None,
-        held_out: None,
-        comparison: Vec::new(),
+        held_out: matches!(target, Target::Renders(_)).then(|| main_measured.classification.clone()).flatten(),
+        comparison: vec![main_row],
+        ablation: Vec::new(),
+        samples: target::grid(&synthetic_samples, &synthetic_pred.truth, &synthetic_pred.predicted, &classes, "synthetic").into_iter().chain(main_measured.grid(&classes, target.domain())).collect(),
+        scatter: Vec::new(),
         gates: Vec::new(),
-        parameters: m.params().count(),
+        parameters: main.model.params().count(),
     };
-    // The real walks, read (and every image decoded) once.
-    let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data));
-    let places = real.map(|r| PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })).transpose()?;
-    if let Some(r) = real {
-        if set.classes.len() != r.places {
-            return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {}", set.classes.len(), r.places)));
-        }
+    if !main_measured.predictions.embeddings.is_empty() {
+        let target_embeddings = &main_measured.predictions.embeddings;
+        results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, target_embeddings));
+        let both: Vec<Vec<f32>> = synthetic_pred.embeddings.iter().chain(target_embeddings).cloned().collect();
+        let n = synthetic_pred.embeddings.len();
+        results.scatter = gap::principal_2d(&both).into_iter().enumerate().map(|(i, pc)| ScatterPoint { domain: if i < n { "synthetic" } else { target.domain() }.to_string(), pc }).collect();
     }
-    // The comparison: the main model, then each `[compare]` model on the same renders.
-    let mut models: Vec<(String, Box<dyn ImageModel>, Vec<train::EpochMetrics>)> = vec![(exp.train.model.clone(), m, results.training.clone())];
+    // The comparison: each `[compare]` model on the same renders with the same recipe.
     for other in &exp.compare.models {
-        let r2 = Recipe { model: other.clone(), ..recipe.clone() };
-        let dir = out.join(format!("train-{other}"));
-        let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": r2}));
-        stage(&dir, &hash, force, &mut log, &format!("train {other}"), |d| train::train(&r2, &d.join("run"), false, |_, _, _| {}, |_| {}).map(|_| ()).map_err(Into::into))?;
-        let mut m2 = train::build_model(&r2, &model::device())?;
-        model::weights::load(m2.as_mut(), &dir.join("run/best.safetensors"), false)?;
-        let curves = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-        models.push((other.clone(), m2, curves));
+        let r = Recipe { model: other.clone(), ..recipe.clone() };
+        let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash)?;
+        results.comparison.push(row_of(other, None, &trained, &synthetic_samples, &classes, &target)?.0);
     }
-    // The main model's real figures ("before") and frame embeddings (for the domain gap).
-    let mut main_real: Option<(RealFigures, Vec<Vec<f32>>)> = None;
-    for (k, (name, mm, curves)) in models.iter().enumerate() {
-        let synthetic = if k == 0 { results.synthetic_test.clone() } else {
-            let p = evaluation::predict(mm.as_ref(), &synthetic_test_samples)?;
-            Classification::of(&set.classes, &p.truth, &p.predicted)
-        };
-        let figures = match (&places, real) {
-            (Some(places), Some(r)) => {
-                if k == 0 {
-                    log("evaluate on real (before)".into());
-                }
-                Some(real_figures(mm.as_ref(), places, &set.classes, r.places, false)?)
-            }
-            _ => None,
-        };
-        let speed = if curves.is_empty() { 0.0 } else { curves.iter().map(|e| e.images_per_s).sum::<f64>() / curves.len() as f64 };
-        results.comparison.push(ComparisonRow { model: name.clone(), parameters: mm.params().count(), synthetic, real: figures.as_ref().map(|f| f.0.classification.clone()), real_recall_at_1: figures.as_ref().map(|f| f.0.vpr.recall_at[0]), train_images_per_s: speed });
-        if k == 0 {
-            main_real = figures;
-        }
+    // The ablation: the main recipe on renders with one factor off.
+    for &factor in &exp.ablation.factors {
+        let spec = RenderSpec { without: Some(factor), camera: (factor == Factor::Fisheye).then_some(exp.ablation.lens_camera.as_deref()).flatten(), ..main_spec.clone() };
+        let name = factor.name();
+        let (_, hash) = wb.render(&format!("render-no-{name}"), &format!("render without {name}"), Stage::Ablation, &spec)?;
+        let r = Recipe { data: out.join(format!("render-no-{name}/data")), ..recipe.clone() };
+        let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash)?;
+        results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &synthetic_samples, &classes, &target)?.0);
     }
-    let m = models.swap_remove(0).1;
-    drop(models);
-    // Stages 3–5 need the real walks.
-    match (real, places, main_real) {
-        (Some(r), Some(places), Some((before, real_embeddings))) => {
-            results.target = format!("real photographs: {}", r.data.display());
-            let classes = &set.classes;
-            results.before = Some(before);
-            results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &real_embeddings));
-            let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| vpr::sad_descriptor(p, 32, 24).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
-            let (dq, dr) = (descriptors(&places.queries)?, descriptors(&places.references)?);
-            let sim: Vec<Vec<f64>> = dq.iter().map(|a| dr.iter().map(|b| vpr::sad_similarity(a, b)).collect()).collect();
-            results.sad_baseline = Some(vpr::figures(&sim, &places.matches));
-            let hog = |paths: &[PathBuf]| paths.iter().map(|p| vpr::hog_descriptor(p, 64, 48).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
-            let (hq, hr) = (hog(&places.queries)?, hog(&places.references)?);
-            let sim: Vec<Vec<f64>> = hq.iter().map(|a| hr.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
-            results.hog_baseline = Some(vpr::figures(&sim, &places.matches));
-            for &fraction in &exp.finetune.fractions {
-                let step = (1.0 / fraction).round().max(1.0) as usize;
-                let chosen: Vec<(PathBuf, usize)> = places.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, places.references.len(), r.places))).collect();
-                let ft_dir = out.join(format!("finetune-{:02}", (fraction * 100.0).round() as u32));
-                let ft_hash = hash_of(&serde_json::json!({"train": train_hash, "finetune": settings["finetune"], "fraction": fraction, "real": settings["real"]}));
-                stage(&ft_dir, &ft_hash, force, &mut log, &format!("fine-tune on {:.0} % of ref", fraction * 100.0), |dir| {
-                    link_folder(&dir.join("real"), &chosen, classes)?;
-                    let mut ft = train::finetune_recipe(&run_dir, &dir.join("real"), &exp.finetune.freeze.to_string(), exp.finetune.epochs, exp.finetune.lr)?;
-                    ft.warmup_epochs = 0;
-                    // ImageFolder classes are those present; keep the run's full class list.
-                    if ft.classes != *classes {
-                        return Err(WorkbenchError::Experiment(format!("fine-tuning frames cover {} of {} places; raise the fraction", ft.classes.len(), classes.len())));
-                    }
-                    train::train(&ft, &dir.join("run"), false, |_, _, _| {}, |_| {})?;
-                    Ok(())
-                })?;
-                let ft_recipe = train::read_recipe(&ft_dir.join("run"))?;
-                let mut tuned = train::build_model(&ft_recipe, &model::device())?;
-                model::weights::load(tuned.as_mut(), &ft_dir.join("run/last.safetensors"), false)?;
-                log(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
-                results.after.push((fraction, real_figures(tuned.as_ref(), &places, classes, r.places, true)?.0));
-            }
-        }
-        _ => {
-            let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
-            match &exp.held_out {
-                None => results.target = format!("no real data found ({missing}); figures are synthetic only"),
-                Some(h) => {
-                    results.target = format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed);
-                    let dir = out.join("held-out");
-                    let hash = hash_of(&serde_json::json!({"render": settings["render"], "held_out": settings["held_out"], "scene": render_hash}));
-                    stage(&dir, &hash, force, &mut log, "render held-out domain", |d| render_set(exp, Some(&h.profile), h.per_class, h.seed, &d.join("data")))?;
-                    let target = train::data::ImageSet::open(&dir.join("data"))?;
-                    let p = evaluation::predict(m.as_ref(), &target.samples)?;
-                    results.held_out = Some(Classification::of(&set.classes, &p.truth, &p.predicted));
-                    results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, &p.embeddings));
-                }
-            }
-            log(results.target.clone());
-        }
+    // The real walks: training-free baselines and fine-tuning.
+    if let Target::Walks { walks, .. } = &target {
+        let (sad, hog) = baselines(walks)?;
+        results.sad_baseline = Some(sad);
+        results.hog_baseline = Some(hog);
+        results.after = wb.finetune(&main, &target, &classes)?;
     }
     // Gates.
     let g = &exp.gates;

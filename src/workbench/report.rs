@@ -1,7 +1,9 @@
 //! The workbench report: `metrics.json` (every figure), `report.md` (the tables, for CI
-//! logs) and `report.html` (one self-contained file: the tables and an SVG training curve).
+//! logs) and `report.html` (one self-contained file: the tables, SVG plots of training
+//! curves, precision–recall curves, confusion matrices and the embedding scatter, and a
+//! grid of synthetic and target samples with their predictions as inline thumbnails).
 
-use super::{Results, WorkbenchError};
+use super::{ModelRow, Results, WorkbenchError};
 use crate::eval::vpr::CORRIDOR_PUBLISHED;
 use std::path::Path;
 
@@ -38,13 +40,25 @@ pub fn markdown(r: &Results) -> String {
         }
         md.push('\n');
     }
+    let target = if r.before.is_some() { "real" } else { "target" };
+    let cell = |c: &ModelRow, f: fn(&crate::eval::Classification) -> f64| c.target.as_ref().map_or("–".to_string(), |x| pct(f(x)));
+    let r1 = |c: &ModelRow| c.target_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
     if r.comparison.len() > 1 {
-        md += "## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | real top-1 | real F1 | real R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|\n";
+        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} F1 | {target} R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
-            let real = |f: fn(&crate::eval::Classification) -> f64| c.real.as_ref().map_or("–".to_string(), |x| pct(f(x)));
-            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), real(|x| x.top1), real(|x| x.macro_f1), c.real_recall_at_1.map_or("–".into(), |v| format!("{v:.3}")));
+            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_f1), r1(c));
         }
         md.push('\n');
+    }
+    if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
+        md += &format!("## Ablation: each randomisation factor off in turn ({}, same recipe; change against all factors on)\n\n| training renders | synthetic top-1 | {target} top-1 | change | {target} F1 | {target} R@1 | change |\n|---|---:|---:|---:|---:|---:|---:|\n", main.model);
+        let delta = |a: Option<f64>, b: Option<f64>| a.zip(b).map_or("–".to_string(), |(a, b)| format!("{:+.1} pt", 100.0 * (a - b)));
+        let base_top1 = main.target.as_ref().map(|t| t.top1);
+        md += &format!("| all factors on | {} | {} | | {} | {} | |\n", pct(main.synthetic.top1), cell(main, |x| x.top1), cell(main, |x| x.macro_f1), r1(main));
+        for a in &r.ablation {
+            md += &format!("| without {} | {} | {} | {} | {} | {} | {} |\n", a.without.as_deref().unwrap_or("?"), pct(a.synthetic.top1), cell(a, |x| x.top1), delta(a.target.as_ref().map(|t| t.top1), base_top1), cell(a, |x| x.macro_f1), r1(a), delta(a.target_recall_at_1, main.target_recall_at_1));
+        }
+        md += "\nA factor whose removal lowers the target figures helps the transfer; differences of a few points are within the run-to-run spread of a small experiment.\n\n";
     }
     if let Some(h) = &r.held_out {
         md += &format!("## Held-out synthetic domain\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(h.top1), pct(h.macro_precision), pct(h.macro_recall), pct(h.macro_f1), h.samples);
@@ -52,9 +66,9 @@ pub fn markdown(r: &Results) -> String {
     if let Some(g) = &r.domain_gap {
         md += &format!("## Domain gap (embedding space, synthetic test split vs target)\n\n| Fréchet distance | KID (MMD², cubic kernel) | domain classifier accuracy | proxy A-distance |\n|---:|---:|---:|---:|\n| {:.3} | {:.4} | {} | {:.3} |\n\n", g.frechet, g.kid, pct(g.domain_accuracy), g.proxy_a_distance);
     }
-    if !r.training.is_empty() {
+    if !r.training().is_empty() {
         md += "## Training\n\n| epoch | loss | train acc | val acc | lr |\n|---:|---:|---:|---:|---:|\n";
-        for e in &r.training {
+        for e in r.training() {
             md += &format!("| {} | {:.4} | {} | {} | {:.2e} |\n", e.epoch, e.train_loss, pct(e.train_acc), e.val_acc.map_or("-".into(), pct), e.lr);
         }
         md.push('\n');
@@ -77,15 +91,25 @@ fn figures_html(r: &Results) -> String {
         out += &format!("<h3>{}</h3>", escape(title));
         out += &svg.unwrap_or_else(|e| format!("<p>plot unavailable: {}</p>", escape(&e)));
     };
-    if !r.training.is_empty() {
-        let n = r.training.len() as f64;
-        let max_loss = r.training.iter().map(|e| e.train_loss).fold(1e-9, f64::max);
+    for c in &r.comparison {
+        if c.training.is_empty() {
+            continue;
+        }
+        let n = c.training.len() as f64;
+        let max_loss = c.training.iter().map(|e| e.train_loss).fold(1e-9, f64::max);
         let s = vec![
-            ("train loss".to_string(), 0, r.training.iter().map(|e| (e.epoch as f64, e.train_loss)).collect()),
-            ("train accuracy".to_string(), 2, r.training.iter().map(|e| (e.epoch as f64, e.train_acc)).collect()),
-            ("val accuracy".to_string(), 1, r.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect()),
+            ("train loss".to_string(), 0, c.training.iter().map(|e| (e.epoch as f64, e.train_loss)).collect()),
+            ("train accuracy".to_string(), 2, c.training.iter().map(|e| (e.epoch as f64, e.train_acc)).collect()),
+            ("val accuracy".to_string(), 1, c.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect()),
         ];
-        put("Training: loss and accuracy per epoch", plots::lines("training", "epoch", "loss / accuracy", (1.0, n.max(2.0)), max_loss.max(1.0) * 1.05, &s));
+        put(&format!("Training of {}: loss and accuracy per epoch", c.model), plots::lines(&c.model, "epoch", "loss / accuracy", (1.0, n.max(2.0)), max_loss.max(1.0) * 1.05, &s));
+    }
+    if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
+        let val = |c: &ModelRow| c.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect::<Vec<_>>();
+        let mut s = vec![("all factors".to_string(), 0, val(main))];
+        s.extend(r.ablation.iter().enumerate().map(|(k, a)| (format!("without {}", a.without.as_deref().unwrap_or("?")), k + 1, val(a))));
+        let n = s.iter().flat_map(|x| x.2.iter().map(|p| p.0)).fold(2.0, f64::max);
+        put("Ablation: validation accuracy per epoch", plots::lines("ablation", "epoch", "val accuracy", (1.0, n), 1.02, &s));
     }
     if let Some(b) = &r.before {
         let mut s = vec![("renders only".to_string(), 0, b.vpr.pr_curve.clone())];
@@ -102,7 +126,46 @@ fn figures_html(r: &Results) -> String {
         put("Confusion matrix: real frames, renders only", plots::confusion("real, before", &b.classification.confusion));
     }
     put("Confusion matrix: synthetic test split", plots::confusion("synthetic test", &r.synthetic_test.confusion));
+    if !r.scatter.is_empty() {
+        let mut domains: Vec<&str> = r.scatter.iter().map(|p| p.domain.as_str()).collect();
+        domains.dedup();
+        let groups: Vec<plots::Series> = domains.iter().enumerate().map(|(k, d)| (d.to_string(), k, r.scatter.iter().filter(|p| p.domain == *d).map(|p| (p.pc[0], p.pc[1])).collect())).collect();
+        put("Embeddings of the synthetic test split and the target (first two principal components)", plots::scatter("embedding PCA", "PC 1", "PC 2", &groups));
+    }
     out
+}
+
+/// A PNG thumbnail (at most 120 pixels wide) of `path` as a data URI.
+fn thumbnail(path: &Path) -> Result<String, String> {
+    use base64::Engine;
+    let img = image::open(path).map_err(|e| e.to_string())?.thumbnail(120, 120);
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| e.to_string())?;
+    Ok(format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(png)))
+}
+
+/// The grid of samples: a row per domain, a cell per class with the image, its true class
+/// and the main model's prediction (green when right, red when wrong).
+fn samples_html(r: &Results) -> String {
+    if r.samples.is_empty() {
+        return String::new();
+    }
+    let mut out = String::from("<h3>Samples with the main model's predictions (before fine-tuning)</h3><table class=\"grid\">");
+    let mut domains: Vec<&str> = r.samples.iter().map(|s| s.domain.as_str()).collect();
+    domains.dedup();
+    for d in domains {
+        out += &format!("<tr><td>{}</td>", escape(d));
+        for s in r.samples.iter().filter(|s| s.domain == d) {
+            let img = match thumbnail(&s.path) {
+                Ok(uri) => format!("<img src=\"{uri}\" alt=\"{}\">", escape(&s.path.display().to_string())),
+                Err(e) => format!("<span>{}: {}</span>", escape(&s.path.display().to_string()), escape(&e)),
+            };
+            let colour = if s.truth == s.predicted { "#2c2" } else { "#d22" };
+            out += &format!("<td>{img}<br>true {}<br><span style=\"color:{colour}\">predicted {}</span></td>", escape(&s.truth), escape(&s.predicted));
+        }
+        out += "</tr>";
+    }
+    out + "</table>"
 }
 
 /// The self-contained HTML report.
@@ -138,7 +201,7 @@ pub fn html(r: &Results) -> String {
     if in_table {
         body += "</table>";
     }
-    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}</style></head><body>{body}<h2>Figures</h2>{}</body></html>", escape(&r.experiment), figures_html(r))
+    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}table.grid td{{font-size:80%;text-align:center;font-weight:normal;background:none}}</style></head><body>{body}<h2>Figures</h2>{}{}</body></html>", escape(&r.experiment), figures_html(r), samples_html(r))
 }
 
 fn escape(s: &str) -> String {

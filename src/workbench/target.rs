@@ -1,0 +1,101 @@
+//! What the workbench measures its models on besides the synthetic test split: the real
+//! place-recognition walks, or, when they are absent, a held-out synthetic domain (the
+//! same pose set under another profile and seed).
+
+use super::{RealFigures, SampleView, WorkbenchError};
+use crate::dataset::real::PlaceSet;
+use crate::eval::vpr;
+use crate::eval::{self as evaluation, Classification, Predictions};
+use crate::model::ImageModel;
+use crate::train::data::{ImageSet, Sample};
+use std::path::PathBuf;
+
+/// The target domain.
+pub(super) enum Target {
+    /// The real walks, cut into `places` classes by frame index.
+    Walks {
+        /// Reference and query walks with their ground truth.
+        walks: PlaceSet,
+        /// Place classes (frame i of an n-frame walk is place ⌊places·i/n⌋).
+        places: usize,
+    },
+    /// Renders of a held-out synthetic domain.
+    Renders(ImageSet),
+    /// Nothing to measure on.
+    Absent,
+}
+
+/// One model's figures on the target.
+pub(super) struct Measured {
+    /// Retrieval and classification on the walks (walks only).
+    pub walks: Option<RealFigures>,
+    /// Classification of the evaluated target images (none when the target is absent).
+    pub classification: Option<Classification>,
+    /// The evaluated images, in order.
+    pub samples: Vec<Sample>,
+    /// What the model said about them (embeddings for the domain gap).
+    pub predictions: Predictions,
+    /// Index of the first image the classification counts (the query walk for "after").
+    pub first_classified: usize,
+}
+
+impl Measured {
+    /// One sample per class for the report's grid: the middle one of the class's
+    /// classified images, labelled with `domain`.
+    pub fn grid(&self, classes: &[String], domain: &str) -> Vec<SampleView> {
+        grid(&self.samples[self.first_classified..], &self.predictions.truth[self.first_classified..], &self.predictions.predicted[self.first_classified..], classes, domain)
+    }
+}
+
+/// One sample per class (the middle one of that class's samples, in order), with its
+/// true and predicted class names.
+pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], classes: &[String], domain: &str) -> Vec<SampleView> {
+    (0..classes.len())
+        .filter_map(|c| {
+            let of_class: Vec<usize> = (0..truth.len()).filter(|&i| truth[i] == c).collect();
+            let &i = of_class.get(of_class.len() / 2)?;
+            Some(SampleView { domain: domain.to_string(), path: samples[i].path.clone(), truth: classes[truth[i]].clone(), predicted: classes[predicted[i]].clone() })
+        })
+        .collect()
+}
+
+impl Target {
+    /// Runs `m` over the target in one pass. On the walks (references, then queries) it
+    /// gives the VPR figures of the queries against the references from the pooled
+    /// embeddings, and the place classification of every frame or, with `queries_only`,
+    /// of the query walk.
+    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool) -> Result<Measured, WorkbenchError> {
+        match self {
+            Target::Walks { walks, places } => {
+                let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), *places), split: "test".into(), pose: None }).collect::<Vec<_>>();
+                let mut samples = walk(&walks.references);
+                samples.extend(walk(&walks.queries));
+                let p = evaluation::predict(m, &samples)?;
+                let nr = walks.references.len();
+                let (refs, queries) = p.embeddings.split_at(nr);
+                let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+                let start = if queries_only { nr } else { 0 };
+                let figures = RealFigures {
+                    vpr: vpr::figures(&sim, &walks.matches),
+                    classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
+                    classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
+                };
+                Ok(Measured { classification: Some(figures.classification.clone()), walks: Some(figures), samples, predictions: p, first_classified: start })
+            }
+            Target::Renders(set) => {
+                let p = evaluation::predict(m, &set.samples)?;
+                Ok(Measured { walks: None, classification: Some(Classification::of(classes, &p.truth, &p.predicted)), samples: set.samples.clone(), predictions: p, first_classified: 0 })
+            }
+            Target::Absent => Ok(Measured { walks: None, classification: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new() }, first_classified: 0 }),
+        }
+    }
+
+    /// The label of the target in the report's sample grid and scatter plot.
+    pub fn domain(&self) -> &'static str {
+        match self {
+            Target::Walks { .. } => "real",
+            Target::Renders(_) => "held-out synthetic",
+            Target::Absent => "none",
+        }
+    }
+}
