@@ -42,6 +42,19 @@ ensure_webdataset() {
     fi
 }
 
+# The report test opens report.html in headless Chromium (Debian's `chromium` package).
+ensure_chromium() {
+    if ! command -v chromium >/dev/null; then
+        echo "simgap: installing chromium (the report's browser test)" >&2
+        local sudo=""
+        if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+        $sudo apt-get update -q
+        DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q chromium
+    fi
+    # With the browser installed, the report test must run (not skip).
+    export SIMGAP_REQUIRE_BROWSER=1
+}
+
 # The Vulkan loader complains when this is unset (harmless, but noisy).
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-${TMPDIR:-/tmp}}"
 
@@ -59,6 +72,7 @@ case "${1:-}" in
     test)
         ensure_vulkan
         ensure_webdataset
+        ensure_chromium
         cargo test --release --locked
         ;;
     *)

@@ -24,6 +24,23 @@ fn fake_walks(dir: &Path) {
     std::fs::write(dir.join("ground_truth.csv"), gt).unwrap();
 }
 
+/// A labelled real set as a CSV with poses: 24 flat-colour photos, two per place, posed
+/// at the place's stretch of the corridor (x, y, z, yaw, pitch, roll).
+fn fake_labelled(dir: &Path) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir.join("img")).unwrap();
+    let mut csv = String::from("path,class,x,y,z,yaw,pitch,roll\n");
+    for i in 0..24u32 {
+        let place = i / 2;
+        let img = image::RgbImage::from_fn(40, 30, |x, _| image::Rgb([(place * 20) as u8, (x * 6) as u8, 255 - (place * 20) as u8]));
+        img.save(dir.join(format!("img/{i:03}.png"))).unwrap();
+        let z = -0.6 - (place as f32 + 0.5) * 38.8 / 12.0;
+        csv += &format!("img/{i:03}.png,place{place:03},0.1,1.1,{z},0,0,0\n");
+    }
+    let path = dir.join("labels.csv");
+    std::fs::write(&path, csv).unwrap();
+    path
+}
+
 fn experiment(dir: &Path, real: &str, ft_epochs: u64) -> Experiment {
     let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
     let text = format!(
@@ -78,7 +95,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(log.iter().any(|l| l == "render: running") && log.iter().any(|l| l == "train: running"), "{log:?}");
     assert!(r.target.starts_with("real photographs"));
     let before = r.before.as_ref().expect("real figures before fine-tuning");
-    assert_eq!(before.vpr.queries, 24);
+    assert_eq!(before.vpr.as_ref().unwrap().queries, 24);
     assert_eq!(before.classification.samples, 48, "every ref and query frame");
     assert_eq!(r.after.len(), 1);
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
@@ -189,4 +206,93 @@ fn every_shipped_experiment_file_loads() {
     std::fs::write(bad.path().join("x.toml"), "[experiment]\nname = \"x\"\nspeed = 1\n").unwrap();
     let err = Experiment::load(&bad.path().join("x.toml")).unwrap_err().to_string();
     assert!(err.contains("x.toml:3") && err.contains("speed"), "{err}");
+}
+
+/// Headless Chromium, when installed (`SIMGAP_REQUIRE_BROWSER=1`, set by `simgap.sh test`
+/// after installing it, makes its absence a failure).
+fn chromium() -> Option<std::path::PathBuf> {
+    let found = std::env::var_os("SIMGAP_CHROMIUM").map(std::path::PathBuf::from).or_else(|| ["/usr/bin/chromium", "/usr/bin/chromium-browser"].iter().map(std::path::PathBuf::from).find(|p| p.is_file()));
+    if found.is_none() {
+        assert!(std::env::var_os("SIMGAP_REQUIRE_BROWSER").is_none(), "SIMGAP_REQUIRE_BROWSER is set but no chromium was found");
+        eprintln!("skipping: chromium is not installed (./simgap.sh test installs it)");
+    }
+    found
+}
+
+/// Opens `page` in headless Chromium at 1100 × `height` pixels, screenshots it into `png`,
+/// and returns the browser's console lines (errors, failed loads, uncaught exceptions).
+fn open_in_chromium(browser: &Path, page: &Path, png: &Path, height: u32) -> Vec<String> {
+    let profile = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(browser)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars", "--enable-logging=stderr", "--v=0"])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg(format!("--window-size=1100,{height}"))
+        .arg(format!("--screenshot={}", png.display()))
+        .arg(format!("file://{}", page.display()))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "chromium failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.contains(":CONSOLE")).map(str::to_string).collect()
+}
+
+#[test]
+fn report_html_loads_in_headless_chromium_and_shows_its_plots() {
+    let Some(browser) = chromium() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    let out = tmp.path().join("out");
+    workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, None, |_| {}).unwrap();
+    let shot = tmp.path().join("report.png");
+    let console = open_in_chromium(&browser, &out.join("report.html"), &shot, 9000);
+    assert!(console.is_empty(), "console messages: {console:?}");
+    let img = image::open(&shot).unwrap().to_rgb8();
+    // The plots' line and point colours (plotters' first series colours) are on screen,
+    // and the confusion matrices' blue shades.
+    let count = |want: [u8; 3]| img.pixels().filter(|p| p.0.iter().zip(want).all(|(a, b)| a.abs_diff(b) <= 12)).count();
+    let (blue, orange, green) = (count([31, 119, 180]), count([255, 127, 14]), count([44, 160, 44]));
+    assert!(blue > 50 && orange > 50 && green > 30, "plot colours on screen: blue {blue}, orange {orange}, green {green}");
+    let dark_cells = img.pixels().filter(|p| p.0[2] == 255 && p.0[0] < 80 && p.0[1] < 160).count();
+    assert!(dark_cells > 1000, "confusion-matrix cells on screen ({dark_cells})");
+
+    // Self-contained: nothing is loaded from elsewhere (Chromium does not report a missing
+    // file:// image on the console, so this is checked in the text).
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.matches("src=\"").count() == html.matches("src=\"data:image/png;base64,").count() && !html.contains("href="), "external resources in report.html");
+    // The console check itself can fail: a page with a script error is caught.
+    let broken = tmp.path().join("broken.html");
+    std::fs::write(&broken, html.replace("</body>", "<script>undefined_function()</script></body>")).unwrap();
+    let console = open_in_chromium(&browser, &broken, &shot, 800);
+    assert!(console.iter().any(|l| l.contains("undefined_function")), "{console:?}");
+}
+
+#[test]
+fn labelled_real_photos_with_poses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = fake_labelled(&tmp.path().join("real"));
+    let out = tmp.path().join("out");
+    let mut log = Vec::new();
+    let r = workbench::run(&experiment(tmp.path(), csv.to_str().unwrap(), 1), &out, None, |l| log.push(l)).unwrap();
+    assert!(r.target.starts_with("real photographs (labelled)"), "{}", r.target);
+    let before = r.before.as_ref().unwrap();
+    assert!(before.vpr.is_none(), "no walks: no place retrieval");
+    assert_eq!(before.classification.samples, 24);
+    // Fine-tuning on every 2nd photo of each place, tested on the other 12.
+    assert_eq!(r.after.len(), 1);
+    assert_eq!(r.after[0].1.classification.samples, 12);
+    assert!(log.iter().any(|l| l == "fine-tune on 50 % of the real photos: running"), "{log:?}");
+    // Every photo is posed: each takes the pose of its nearest training render.
+    let p = r.pose_retrieval.as_ref().expect("pose retrieval");
+    assert_eq!(p.queries, 24);
+    let e = p.median_position_error_m.unwrap();
+    assert!(e.is_finite() && e < 40.0, "{e}");
+    assert!(p.median_orientation_error_deg.unwrap() < 90.0, "renders face down the corridor, like the photos");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Pose retrieval") && md.contains("## Place classification on the real photos") && !md.contains("## Place retrieval"), "{md}");
+
+    // A class the pose set does not have is named.
+    let text = std::fs::read_to_string(&csv).unwrap().replace("place011", "kitchen");
+    std::fs::write(&csv, text).unwrap();
+    let err = workbench::run(&experiment(tmp.path(), csv.to_str().unwrap(), 1), &out, None, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("kitchen") && err.contains("labels.csv"), "{err}");
 }

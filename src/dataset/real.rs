@@ -1,10 +1,13 @@
 //! Real photographs for evaluation, read where they are (never copied): the
 //! place-recognition layout of `../shared/realdata/corridor` (`ref/` and `query/` walks,
 //! `ground_truth.csv` with the matching reference frames of each query), an ImageFolder
-//! tree (a folder per class), or a CSV of `path,class`. Every image is checked to decode;
-//! unreadable ones are reported by name and either skipped or fail the import.
+//! tree (a folder per class), or a CSV of `path,class[,x,y,z,yaw,pitch,roll]` (the camera
+//! pose in the scene's frame, metres and degrees, optional). Every image is checked to
+//! decode; unreadable ones are reported by name and either skipped or fail the import.
 
 use super::DatasetError;
+use crate::scene::Pose;
+use glam::Vec3;
 use std::path::{Path, PathBuf};
 
 /// What to do with an image that does not decode.
@@ -100,48 +103,78 @@ impl PlaceSet {
     }
 }
 
-/// A labelled real set from an ImageFolder tree or a `path,class` CSV.
+/// One labelled real photograph.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealImage {
+    /// The image file, where it lies.
+    pub path: PathBuf,
+    /// Class index in [`LabelledSet::classes`].
+    pub class: usize,
+    /// The camera pose (CSV only, when given).
+    pub pose: Option<Pose>,
+}
+
+/// A labelled real set from an ImageFolder tree or a CSV file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LabelledSet {
     /// Class names (sorted).
     pub classes: Vec<String>,
-    /// (image, class index).
-    pub images: Vec<(PathBuf, usize)>,
+    /// The readable images.
+    pub images: Vec<RealImage>,
     /// Files left out because they did not decode.
     pub skipped: Vec<PathBuf>,
 }
 
+/// Parses one CSV row `path,class[,x,y,z,yaw,pitch,roll]` (paths relative to `base`).
+fn csv_row(line: &str, base: &Path) -> Result<(PathBuf, String, Option<Pose>), String> {
+    let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+    let (Some(p), Some(c)) = (cells.first().filter(|p| !p.is_empty()), cells.get(1).filter(|c| !c.is_empty())) else {
+        return Err("expected `path,class[,x,y,z,yaw,pitch,roll]`".into());
+    };
+    let pose = match cells.len() {
+        2 => None,
+        8 => {
+            let v = cells[2..].iter().zip(["x", "y", "z", "yaw", "pitch", "roll"]).map(|(c, name)| c.parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| format!("{name} `{c}` is not a number"))).collect::<Result<Vec<f32>, String>>()?;
+            Some(Pose::from_ypr_deg(Vec3::new(v[0], v[1], v[2]), v[3], v[4], v[5]))
+        }
+        n => return Err(format!("{n} columns: expected 2 (path,class) or 8 (path,class,x,y,z,yaw,pitch,roll)")),
+    };
+    Ok((base.join(p), c.to_string(), pose))
+}
+
 impl LabelledSet {
-    /// Reads an ImageFolder tree (`DIR/<class>/*`) or a CSV file (`path,class`, paths
-    /// relative to the CSV).
+    /// Whether `path` is one of the labelled layouts: a CSV file, or a folder with class
+    /// subfolders.
+    pub fn detect(path: &Path) -> bool {
+        path.is_file() || std::fs::read_dir(path).is_ok_and(|mut d| d.any(|e| e.is_ok_and(|e| e.path().is_dir())))
+    }
+
+    /// Reads an ImageFolder tree (`DIR/<class>/*`) or a CSV file (a header line, then
+    /// `path,class` or `path,class,x,y,z,yaw,pitch,roll` rows, paths relative to the CSV).
     pub fn open(path: &Path, on_corrupt: OnCorrupt) -> Result<Self, DatasetError> {
-        let mut pairs: Vec<(PathBuf, String)> = Vec::new();
+        let mut rows: Vec<(PathBuf, String, Option<Pose>)> = Vec::new();
         if path.is_file() {
             let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
             let base = path.parent().unwrap_or(Path::new(""));
             for (n, line) in text.lines().enumerate().skip(1).filter(|(_, l)| !l.trim().is_empty()) {
-                let mut cells = line.split(',').map(str::trim);
-                let (Some(p), Some(c)) = (cells.next(), cells.next()) else {
-                    return Err(DatasetError::Output(format!("{}:{}: expected `path,class`", path.display(), n + 1)));
-                };
-                pairs.push((base.join(p), c.to_string()));
+                rows.push(csv_row(line, base).map_err(|m| DatasetError::Output(format!("{}:{}: {m}", path.display(), n + 1)))?);
             }
         } else {
             let mut dirs: Vec<PathBuf> = std::fs::read_dir(path).map_err(|e| DatasetError::io(path, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
             dirs.sort();
             for d in dirs {
                 let class = d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                pairs.extend(sorted_images(&d)?.into_iter().map(|p| (p, class.clone())));
+                rows.extend(sorted_images(&d)?.into_iter().map(|p| (p, class.clone(), None)));
             }
         }
-        let mut classes: Vec<String> = pairs.iter().map(|(_, c)| c.clone()).collect();
+        let mut classes: Vec<String> = rows.iter().map(|r| r.1.clone()).collect();
         classes.sort();
         classes.dedup();
         let mut images = Vec::new();
         let mut skipped = Vec::new();
-        for (p, c) in pairs {
+        for (p, c, pose) in rows {
             match check_image(&p) {
-                Ok(()) => images.push((p, classes.iter().position(|k| *k == c).expect("class listed"))),
+                Ok(()) => images.push(RealImage { path: p, class: classes.iter().position(|k| *k == c).expect("class listed"), pose }),
                 Err(e) if on_corrupt == OnCorrupt::Fail => return Err(DatasetError::Output(format!("{}: cannot decode image: {e}", p.display()))),
                 Err(_) => skipped.push(p),
             }
@@ -150,5 +183,26 @@ impl LabelledSet {
             return Err(DatasetError::Output(format!("{}: no readable images", path.display())));
         }
         Ok(LabelledSet { classes, images, skipped })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_rows_with_and_without_poses() {
+        let base = Path::new("/data");
+        let (p, c, pose) = csv_row("a/1.jpg, place003", base).unwrap();
+        assert_eq!((p, c.as_str(), pose), (PathBuf::from("/data/a/1.jpg"), "place003", None));
+        let (_, _, pose) = csv_row("1.jpg,place003,1.5,1.1,-4,90,0,0", base).unwrap();
+        let pose = pose.unwrap();
+        assert_eq!(pose.position, Vec3::new(1.5, 1.1, -4.0));
+        // Yaw 90° looks down −X.
+        assert!((pose.rotation * Vec3::NEG_Z - Vec3::NEG_X).length() < 1e-6);
+        for (row, says) in [("1.jpg", "expected `path,class"), ("1.jpg,c,1,2,3", "5 columns"), ("1.jpg,c,1,2,x,0,0,0", "z `x` is not a number")] {
+            let e = csv_row(row, base).unwrap_err();
+            assert!(e.contains(says), "{row}: {e}");
+        }
     }
 }

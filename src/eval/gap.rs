@@ -206,11 +206,11 @@ mod tests {
     fn principal_axes_follow_the_spread() {
         // Points along (1, 1) with a small spread along (1, −1), offset by (5, 5): the first
         // coordinate is the position along (1, 1)/√2, the second along (1, −1)/√2.
-        let x: Vec<Vec<f32>> = [(-2.0f32, 0.1f32), (-1.0, -0.1), (0.0, 0.1), (1.0, -0.1), (2.0, 0.0)].iter().map(|(t, s)| vec![5.0 + t + s, 5.0 + t - s]).collect();
+        let x: Vec<Vec<f32>> = [(-2.0f32, 0.1f32), (-1.0, -0.1), (0.0, 0.0), (1.0, -0.1), (2.0, 0.1)].iter().map(|(t, s)| vec![5.0 + t + s, 5.0 + t - s]).collect();
         let p = principal_2d(&x);
         let r2 = std::f64::consts::SQRT_2;
-        for (q, (t, s)) in p.iter().zip([(-2.0f64, 0.1f64), (-1.0, -0.1), (0.0, 0.1), (1.0, -0.1), (2.0, 0.0)]) {
-            // The mean of the s offsets is 0 and of t is 0, so the coordinates are t·√2 and ±s·√2.
+        for (q, (t, s)) in p.iter().zip([(-2.0f64, 0.1f64), (-1.0, -0.1), (0.0, 0.0), (1.0, -0.1), (2.0, 0.1)]) {
+            // t and s have zero mean and are uncorrelated, so the coordinates are t·√2 and ±s·√2.
             assert!((q[0] - t * r2).abs() < 1e-5, "{q:?}");
             assert!((q[1].abs() - (s * r2).abs()).abs() < 1e-5, "{q:?}");
         }

@@ -15,7 +15,7 @@ pub struct Experiment {
     pub render: Render,
     /// `[train]`.
     pub train: TrainSettings,
-    /// `[real]`: the real place-recognition walks (optional).
+    /// `[real]`: the real photos (optional).
     pub real: Option<Real>,
     /// `[held_out]`: the synthetic target domain measured when the real data is absent.
     pub held_out: Option<HeldOut>,
@@ -155,10 +155,13 @@ fn default_warmup() -> u64 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Real {
-    /// The place-recognition folder (`ref/`, `query/`, `ground_truth.csv`).
+    /// The real photos: a place-recognition folder (`ref/`, `query/`,
+    /// `ground_truth.csv`), an ImageFolder tree (a folder per class, named as the pose
+    /// set's classes), or a `path,class[,x,y,z,yaw,pitch,roll]` CSV file.
     pub data: PathBuf,
-    /// Place classes the walks are cut into by frame index (must equal the pose set's).
-    pub places: usize,
+    /// Place classes the walks are cut into by frame index (must equal the pose set's;
+    /// default: the pose set's count). Not used by labelled layouts.
+    pub places: Option<usize>,
     /// Skip undecodable images (reported) instead of failing.
     #[serde(default)]
     pub skip_corrupt: bool,
@@ -207,6 +210,8 @@ pub struct Gates {
     pub real_recall_at_1: Option<f64>,
     /// Minimum real Recall@1 after fine-tuning on the largest fraction.
     pub real_recall_at_1_after: Option<f64>,
+    /// Minimum real classification top-1 before fine-tuning.
+    pub real_top1: Option<f64>,
 }
 
 impl Experiment {

@@ -10,7 +10,7 @@ pub mod plots;
 pub mod report;
 mod target;
 
-use crate::dataset::real::{OnCorrupt, PlaceSet};
+use crate::dataset::real::{LabelledSet, OnCorrupt, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
 use crate::eval::gap::{self, GapFigures};
 use crate::eval::vpr::{self, VprFigures};
@@ -105,11 +105,11 @@ fn hash_of(v: &serde_json::Value) -> String {
     dataset::manifest::sha256_hex(v.to_string().as_bytes())
 }
 
-/// Figures of one evaluation of the model on the real walks.
+/// Figures of one evaluation of the model on the real photos.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RealFigures {
-    /// Place retrieval on the query walk against the reference walk.
-    pub vpr: VprFigures,
+    /// Place retrieval on the query walk against the reference walk (walks only).
+    pub vpr: Option<VprFigures>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -192,6 +192,11 @@ pub struct Results {
     pub domain_gap: Option<GapFigures>,
     /// Classification on the held-out synthetic domain (when there is no real data).
     pub held_out: Option<Classification>,
+    /// Pose retrieval of posed real photos (a CSV with poses) among the training renders:
+    /// each photo takes the pose of its nearest render in the main model's embedding space;
+    /// a retrieval is correct when the render shows the photo's class.
+    #[serde(default)]
+    pub pose_retrieval: Option<crate::eval::Retrieval>,
     /// The model comparison, the main model first (its curves are the training curves):
     /// the seed paper's Tables 4–5 on this data.
     pub comparison: Vec<ModelRow>,
@@ -219,8 +224,13 @@ impl Results {
 }
 
 /// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
-/// are): `dir/<class>/<name>`.
+/// are): `dir/<class>/<name>`, with a folder for every class (empty ones too, so the
+/// fine-tuned head keeps every training class).
 fn link_folder(dir: &Path, frames: &[(PathBuf, usize)], classes: &[String]) -> Result<(), WorkbenchError> {
+    for class in classes {
+        let class_dir = dir.join(class);
+        std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
+    }
     for (p, c) in frames {
         let class_dir = dir.join(&classes[*c]);
         std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
@@ -323,13 +333,29 @@ impl Workbench<'_> {
         Ok(Trained { model, curves, hash, run_dir })
     }
 
-    /// The target: the real walks when `[real]` names a place-recognition folder that
-    /// exists, else the held-out synthetic domain when `[held_out]` is set.
-    fn target(&mut self) -> Result<(Target, String), WorkbenchError> {
+    /// The target: the real photos when `[real]` names a folder or CSV that exists (walks
+    /// or a labelled set), else the held-out synthetic domain when `[held_out]` is set.
+    fn target(&mut self, classes: &[String]) -> Result<(Target, String), WorkbenchError> {
         let exp = self.exp;
         if let Some(r) = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)) {
             let walks = PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
-            return Ok((Target::Walks { walks, places: r.places }, format!("real photographs: {}", r.data.display())));
+            let places = r.places.unwrap_or(classes.len());
+            if places != classes.len() {
+                return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {places}", classes.len())));
+            }
+            return Ok((Target::Walks { walks, places }, format!("real photographs (place-recognition walks): {}", r.data.display())));
+        }
+        if let Some(r) = exp.real.as_ref().filter(|r| r.data.exists()) {
+            if !LabelledSet::detect(&r.data) {
+                return Err(WorkbenchError::Experiment(format!("{}: neither a place-recognition folder (ref/, query/, ground_truth.csv), an ImageFolder tree nor a CSV file", r.data.display())));
+            }
+            let set = LabelledSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
+            let unknown: Vec<&String> = set.classes.iter().filter(|c| !classes.contains(c)).collect();
+            if !unknown.is_empty() {
+                return Err(WorkbenchError::Experiment(format!("{}: classes {unknown:?} are not classes of pose set `{}`", r.data.display(), exp.render.pose_set)));
+            }
+            let samples = set.images.iter().map(|i| Sample { path: i.path.clone(), label: classes.iter().position(|c| *c == set.classes[i.class]).expect("checked"), split: "real".into(), pose: i.pose.map(|p| (p.position.to_array(), p.rotation.to_array())) }).collect();
+            return Ok((Target::Labelled(samples), format!("real photographs (labelled): {}", r.data.display())));
         }
         let missing = exp.real.as_ref().map_or("none configured".into(), |r| r.data.display().to_string());
         let Some(h) = &exp.held_out else {
@@ -340,25 +366,41 @@ impl Workbench<'_> {
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
 
-    /// Fine-tunes the main model on each `[finetune]` fraction of the reference walk (every
-    /// k-th frame) and measures it on the query walk ("after").
+    /// Fine-tunes the main model on each `[finetune]` fraction of the real photos, with the
+    /// lower layers frozen, and measures it on what it did not see ("after"): on the walks,
+    /// every k-th reference frame trains and the query walk tests; on a labelled set,
+    /// every k-th photo of each class trains and the others test.
     fn finetune(&mut self, main: &Trained, target: &Target, classes: &[String]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
-        let Target::Walks { walks, places } = target else { return Ok(Vec::new()) };
         let mut after = Vec::new();
         for &fraction in &self.exp.finetune.fractions {
             let step = (1.0 / fraction).round().max(1.0) as usize;
-            let chosen: Vec<(PathBuf, usize)> = walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect();
+            let (chosen, rest, of): (Vec<(PathBuf, usize)>, Vec<Sample>, &str) = match target {
+                Target::Walks { walks, places } => (walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect(), Vec::new(), "ref"),
+                Target::Labelled(samples) => {
+                    let mut seen = vec![0usize; classes.len()];
+                    let (mut chosen, mut rest) = (Vec::new(), Vec::new());
+                    for s in samples {
+                        if seen[s.label] % step == 0 {
+                            chosen.push((s.path.clone(), s.label));
+                        } else {
+                            rest.push(s.clone());
+                        }
+                        seen[s.label] += 1;
+                    }
+                    (chosen, rest, "the real photos")
+                }
+                Target::Renders(_) | Target::Absent => return Ok(after),
+            };
             let dir = format!("finetune-{:02}", (fraction * 100.0).round() as u32);
             let hash = hash_of(&serde_json::json!({"train": main.hash, "finetune": self.settings["finetune"], "fraction": fraction, "real": self.settings["real"]}));
             let ft = &self.exp.finetune;
-            let label = format!("fine-tune on {:.0} % of ref", fraction * 100.0);
+            let label = format!("fine-tune on {:.0} % of {of}", fraction * 100.0);
             self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
                 link_folder(&d.join("real"), &chosen, classes)?;
                 let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
                 recipe.warmup_epochs = 0;
-                // ImageFolder classes are those present; keep the run's full class list.
                 if recipe.classes != *classes {
-                    return Err(WorkbenchError::Experiment(format!("fine-tuning frames cover {} of {} places; raise the fraction", recipe.classes.len(), classes.len())));
+                    return Err(WorkbenchError::Experiment(format!("{}: the fine-tuning folder's classes differ from the training classes", d.display())));
                 }
                 train::train(&recipe, &d.join("run"), false, |_, _, _| {}, |_| {})?;
                 Ok(())
@@ -367,7 +409,11 @@ impl Workbench<'_> {
             let mut tuned = train::build_model(&train::read_recipe(&run)?, &model::device())?;
             model::weights::load(tuned.as_mut(), &run.join("last.safetensors"), false)?;
             (self.log)(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
-            after.push((fraction, target.measure(tuned.as_ref(), classes, true)?.walks.expect("walks give VPR figures")));
+            let measured = match target {
+                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
+                _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
+            };
+            after.push((fraction, measured.walks.expect("real targets give real figures")));
         }
         Ok(after)
     }
@@ -413,7 +459,7 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
         parameters: trained.model.params().count(),
         synthetic: Classification::of(classes, &p.truth, &p.predicted),
         target: measured.classification.clone(),
-        target_recall_at_1: measured.walks.as_ref().map(|w| w.vpr.recall_at[0]),
+        target_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr.as_ref()).map(|v| v.recall_at[0]),
         train_images_per_s: speed,
         training: trained.curves.clone(),
     };
@@ -454,10 +500,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
     let synthetic_samples = set.split("test");
     // The target, read (and every image decoded) once.
-    let (target, description) = wb.target()?;
-    if let (Target::Walks { places, .. }, true) = (&target, classes.len() != exp.real.as_ref().map_or(0, |r| r.places)) {
-        return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {places}", classes.len())));
-    }
+    let (target, description) = wb.target(&classes)?;
     (wb.log)(format!("target: {description}"));
     let (main_row, main_measured) = row_of(&exp.train.model, None, &main, &synthetic_samples, &classes, &target)?;
     let synthetic_pred = evaluation::predict(main.model.as_ref(), &synthetic_samples)?;
@@ -473,6 +516,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         hog_baseline: None,
         after: Vec::new(),
         domain_gap: None,
+        pose_retrieval: None,
         held_out: matches!(target, Target::Renders(_)).then(|| main_measured.classification.clone()).flatten(),
         comparison: vec![main_row],
         ablation: Vec::new(),
@@ -503,13 +547,24 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash)?;
         results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &synthetic_samples, &classes, &target)?.0);
     }
-    // The real walks: training-free baselines and fine-tuning.
+    // The real walks: training-free baselines.
     if let Target::Walks { walks, .. } = &target {
         let (sad, hog) = baselines(walks)?;
         results.sad_baseline = Some(sad);
         results.hog_baseline = Some(hog);
-        results.after = wb.finetune(&main, &target, &classes)?;
     }
+    // Posed real photos: the pose of the nearest training render.
+    if let Target::Labelled(samples) = &target {
+        let posed: Vec<usize> = (0..samples.len()).filter(|&i| samples[i].pose.is_some()).collect();
+        if !posed.is_empty() {
+            let renders: Vec<Sample> = set.split("train").into_iter().filter(|s| s.pose.is_some()).collect();
+            let refs = evaluation::predict(main.model.as_ref(), &renders)?;
+            let queries: Vec<Vec<f32>> = posed.iter().map(|&i| main_measured.predictions.embeddings[i].clone()).collect();
+            let (qp, rp): (Vec<_>, Vec<_>) = (posed.iter().filter_map(|&i| samples[i].pose).collect(), renders.iter().filter_map(|s| s.pose).collect());
+            results.pose_retrieval = Some(crate::eval::Retrieval::of(&queries, &refs.embeddings, |q, r| samples[posed[q]].label == renders[r].label, Some((&qp, &rp))));
+        }
+    }
+    results.after = wb.finetune(&main, &target, &classes)?;
     // Gates.
     let g = &exp.gates;
     let mut gate = |name: &str, value: Option<f64>, min: Option<f64>| {
@@ -518,8 +573,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         }
     };
     gate("synthetic test top-1", Some(results.synthetic_test.top1), g.synthetic_top1);
-    gate("real Recall@1 before fine-tuning", results.before.as_ref().map(|b| b.vpr.recall_at[0]), g.real_recall_at_1);
-    gate("real Recall@1 after fine-tuning (largest fraction)", results.after.last().map(|a| a.1.vpr.recall_at[0]), g.real_recall_at_1_after);
+    gate("real Recall@1 before fine-tuning", results.before.as_ref().and_then(|b| b.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1);
+    gate("real Recall@1 after fine-tuning (largest fraction)", results.after.last().and_then(|a| a.1.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1_after);
+    gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     report::write(out, &results)?;
     Ok(results)
 }

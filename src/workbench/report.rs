@@ -16,27 +16,33 @@ pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
     let c = &r.synthetic_test;
     md += &format!("## Synthetic test split\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples);
+    let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
-        md += "## Place retrieval on the real corridor (query walk vs reference walk, tolerance ±2 frames)\n\n| method | R@1 | R@5 | R@10 | AUC-PR (VPR-Bench) | AP | measured here |\n|---|---:|---:|---:|---:|---:|---|\n";
-        let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
-        md += &row("this model, renders only (before)", &b.vpr);
-        for (fraction, a) in &r.after {
-            md += &row(&format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), &a.vpr);
+        if let Some(v) = &b.vpr {
+            md += "## Place retrieval on the real corridor (query walk vs reference walk, tolerance ±2 frames)\n\n| method | R@1 | R@5 | R@10 | AUC-PR (VPR-Bench) | AP | measured here |\n|---|---:|---:|---:|---:|---:|---|\n";
+            let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
+            md += &row("this model, renders only (before)", v);
+            for (fraction, a) in &r.after {
+                if let Some(v) = &a.vpr {
+                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), v);
+                }
+            }
+            if let Some(s) = &r.sad_baseline {
+                md += &row("SAD of 32×24 pixels (training-free)", s);
+            }
+            if let Some(h) = &r.hog_baseline {
+                md += &row("HOG of 64×48 pixels, cosine (training-free)", h);
+            }
+            for p in CORRIDOR_PUBLISHED {
+                md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
+            }
+            md.push('\n');
         }
-        if let Some(s) = &r.sad_baseline {
-            md += &row("SAD of 32×24 pixels (training-free)", s);
-        }
-        if let Some(h) = &r.hog_baseline {
-            md += &row("HOG of 64×48 pixels, cosine (training-free)", h);
-        }
-        for p in CORRIDOR_PUBLISHED {
-            md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
-        }
-        md += "\n## Place classification on the real walks (classes by frame index ranges)\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n";
+        md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { " (classes by frame index ranges along the walks)" } else { "" });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
         md += &crow("renders only (before)", b);
         for (fraction, a) in &r.after {
-            md += &crow(&format!("fine-tuned on {:.0} % of ref (after)", fraction * 100.0), a);
+            md += &crow(&format!("fine-tuned on {:.0} % of {of} (after)", fraction * 100.0), a);
         }
         md.push('\n');
     }
@@ -59,6 +65,10 @@ pub fn markdown(r: &Results) -> String {
             md += &format!("| without {} | {} | {} | {} | {} | {} | {} |\n", a.without.as_deref().unwrap_or("?"), pct(a.synthetic.top1), cell(a, |x| x.top1), delta(a.target.as_ref().map(|t| t.top1), base_top1), cell(a, |x| x.macro_f1), r1(a), delta(a.target_recall_at_1, main.target_recall_at_1));
         }
         md += "\nA factor whose removal lowers the target figures helps the transfer; differences of a few points are within the run-to-run spread of a small experiment.\n\n";
+    }
+    if let Some(p) = &r.pose_retrieval {
+        let m = |v: Option<f64>, unit: &str| v.map_or("–".to_string(), |v| format!("{v:.2} {unit}"));
+        md += &format!("## Pose retrieval of the posed real photos among the training renders (nearest render's pose)\n\n| photos | same-class R@1 | R@5 | R@10 | median position error | median orientation error |\n|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n\n", p.queries, p.recall_at[0], p.recall_at[1], p.recall_at[2], m(p.median_position_error_m, "m"), m(p.median_orientation_error_deg, "°"));
     }
     if let Some(h) = &r.held_out {
         md += &format!("## Held-out synthetic domain\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(h.top1), pct(h.macro_precision), pct(h.macro_recall), pct(h.macro_f1), h.samples);
@@ -111,10 +121,12 @@ fn figures_html(r: &Results) -> String {
         let n = s.iter().flat_map(|x| x.2.iter().map(|p| p.0)).fold(2.0, f64::max);
         put("Ablation: validation accuracy per epoch", plots::lines("ablation", "epoch", "val accuracy", (1.0, n), 1.02, &s));
     }
-    if let Some(b) = &r.before {
-        let mut s = vec![("renders only".to_string(), 0, b.vpr.pr_curve.clone())];
+    if let Some(v) = r.before.as_ref().and_then(|b| b.vpr.as_ref()) {
+        let mut s = vec![("renders only".to_string(), 0, v.pr_curve.clone())];
         for (k, (f, a)) in r.after.iter().enumerate() {
-            s.push((format!("fine-tuned {:.0} %", f * 100.0), 1 + k, a.vpr.pr_curve.clone()));
+            if let Some(v) = &a.vpr {
+                s.push((format!("fine-tuned {:.0} %", f * 100.0), 1 + k, v.pr_curve.clone()));
+            }
         }
         if let Some(sad) = &r.sad_baseline {
             s.push(("SAD".into(), 4, sad.pr_curve.clone()));
@@ -123,6 +135,8 @@ fn figures_html(r: &Results) -> String {
             s.push(("HOG".into(), 5, hog.pr_curve.clone()));
         }
         put("Precision–recall of the best match per query (VPR-Bench)", plots::lines("precision-recall", "recall", "precision", (0.0, 1.0), 1.02, &s));
+    }
+    if let Some(b) = &r.before {
         put("Confusion matrix: real frames, renders only", plots::confusion("real, before", &b.classification.confusion));
     }
     put("Confusion matrix: synthetic test split", plots::confusion("synthetic test", &r.synthetic_test.confusion));
@@ -144,28 +158,28 @@ fn thumbnail(path: &Path) -> Result<String, String> {
     Ok(format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(png)))
 }
 
-/// The grid of samples: a row per domain, a cell per class with the image, its true class
+/// The grid of samples: a block per domain, a figure per class with the image, its true class
 /// and the main model's prediction (green when right, red when wrong).
 fn samples_html(r: &Results) -> String {
     if r.samples.is_empty() {
         return String::new();
     }
-    let mut out = String::from("<h3>Samples with the main model's predictions (before fine-tuning)</h3><table class=\"grid\">");
+    let mut out = String::from("<h3>Samples with the main model's predictions (before fine-tuning)</h3>");
     let mut domains: Vec<&str> = r.samples.iter().map(|s| s.domain.as_str()).collect();
     domains.dedup();
     for d in domains {
-        out += &format!("<tr><td>{}</td>", escape(d));
+        out += &format!("<h4>{}</h4><div class=\"grid\">", escape(d));
         for s in r.samples.iter().filter(|s| s.domain == d) {
             let img = match thumbnail(&s.path) {
                 Ok(uri) => format!("<img src=\"{uri}\" alt=\"{}\">", escape(&s.path.display().to_string())),
                 Err(e) => format!("<span>{}: {}</span>", escape(&s.path.display().to_string()), escape(&e)),
             };
             let colour = if s.truth == s.predicted { "#2c2" } else { "#d22" };
-            out += &format!("<td>{img}<br>true {}<br><span style=\"color:{colour}\">predicted {}</span></td>", escape(&s.truth), escape(&s.predicted));
+            out += &format!("<figure>{img}<figcaption>true {}<br><span style=\"color:{colour}\">predicted {}</span></figcaption></figure>", escape(&s.truth), escape(&s.predicted));
         }
-        out += "</tr>";
+        out += "</div>";
     }
-    out + "</table>"
+    out
 }
 
 /// The self-contained HTML report.
@@ -201,7 +215,7 @@ pub fn html(r: &Results) -> String {
     if in_table {
         body += "</table>";
     }
-    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}table.grid td{{font-size:80%;text-align:center;font-weight:normal;background:none}}</style></head><body>{body}<h2>Figures</h2>{}{}</body></html>", escape(&r.experiment), figures_html(r), samples_html(r))
+    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}div.grid{{display:flex;flex-wrap:wrap;gap:.5em}}figure{{margin:0;font-size:80%;text-align:center}}</style></head><body>{body}<h2>Figures</h2>{}{}</body></html>", escape(&r.experiment), figures_html(r), samples_html(r))
 }
 
 fn escape(s: &str) -> String {
@@ -222,12 +236,19 @@ pub fn write(dir: &Path, r: &Results) -> Result<(), WorkbenchError> {
 pub fn headline(r: &Results) -> Vec<(String, f64)> {
     let mut out = vec![("synthetic test top-1".to_string(), r.synthetic_test.top1), ("synthetic test macro F1".to_string(), r.synthetic_test.macro_f1)];
     if let Some(b) = &r.before {
-        out.push(("real Recall@1 (before)".into(), b.vpr.recall_at[0]));
-        out.push(("real AUC-PR (before)".into(), b.vpr.auc_pr));
+        if let Some(v) = &b.vpr {
+            out.push(("real Recall@1 (before)".into(), v.recall_at[0]));
+            out.push(("real AUC-PR (before)".into(), v.auc_pr));
+        }
         out.push(("real classification top-1 (before)".into(), b.classification.top1));
     }
+    if let Some(p) = &r.pose_retrieval {
+        out.extend(p.median_position_error_m.map(|v| ("real pose retrieval: median position error (m)".to_string(), v)));
+    }
     for (f, a) in &r.after {
-        out.push((format!("real Recall@1 (after {:.0} %)", f * 100.0), a.vpr.recall_at[0]));
+        if let Some(v) = &a.vpr {
+            out.push((format!("real Recall@1 (after {:.0} %)", f * 100.0), v.recall_at[0]));
+        }
         out.push((format!("real classification top-1 (after {:.0} %)", f * 100.0), a.classification.top1));
     }
     if let Some(h) = &r.held_out {

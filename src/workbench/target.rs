@@ -1,6 +1,7 @@
 //! What the workbench measures its models on besides the synthetic test split: the real
-//! place-recognition walks, or, when they are absent, a held-out synthetic domain (the
-//! same pose set under another profile and seed).
+//! place-recognition walks, a labelled set of real photos (ImageFolder or CSV), or, when
+//! there are no real photos, a held-out synthetic domain (the same pose set under another
+//! profile and seed).
 
 use super::{RealFigures, SampleView, WorkbenchError};
 use crate::dataset::real::PlaceSet;
@@ -19,6 +20,9 @@ pub(super) enum Target {
         /// Place classes (frame i of an n-frame walk is place ⌊places·i/n⌋).
         places: usize,
     },
+    /// Labelled real photos, labels in the training set's class indices (and camera poses
+    /// where the CSV gives them).
+    Labelled(Vec<Sample>),
     /// Renders of a held-out synthetic domain.
     Renders(ImageSet),
     /// Nothing to measure on.
@@ -27,7 +31,7 @@ pub(super) enum Target {
 
 /// One model's figures on the target.
 pub(super) struct Measured {
-    /// Retrieval and classification on the walks (walks only).
+    /// Retrieval and classification on the walks, or classification of labelled photos.
     pub walks: Option<RealFigures>,
     /// Classification of the evaluated target images (none when the target is absent).
     pub classification: Option<Classification>,
@@ -59,6 +63,15 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
         .collect()
 }
 
+/// Classification of `samples` (every one) by `m`; `real` photos also give
+/// [`RealFigures`] (without retrieval).
+pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
+    let p = evaluation::predict(m, samples)?;
+    let classification = Classification::of(classes, &p.truth, &p.predicted);
+    let walks = real.then(|| RealFigures { vpr: None, classification: classification.clone(), classified: format!("{} labelled real images", samples.len()) });
+    Ok(Measured { walks, classification: Some(classification), samples: samples.to_vec(), predictions: p, first_classified: 0 })
+}
+
 impl Target {
     /// Runs `m` over the target in one pass. On the walks (references, then queries) it
     /// gives the VPR figures of the queries against the references from the pooled
@@ -76,16 +89,14 @@ impl Target {
                 let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
                 let start = if queries_only { nr } else { 0 };
                 let figures = RealFigures {
-                    vpr: vpr::figures(&sim, &walks.matches),
+                    vpr: Some(vpr::figures(&sim, &walks.matches)),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };
                 Ok(Measured { classification: Some(figures.classification.clone()), walks: Some(figures), samples, predictions: p, first_classified: start })
             }
-            Target::Renders(set) => {
-                let p = evaluation::predict(m, &set.samples)?;
-                Ok(Measured { walks: None, classification: Some(Classification::of(classes, &p.truth, &p.predicted)), samples: set.samples.clone(), predictions: p, first_classified: 0 })
-            }
+            Target::Labelled(samples) => classify(m, samples, classes, true),
+            Target::Renders(set) => classify(m, &set.samples, classes, false),
             Target::Absent => Ok(Measured { walks: None, classification: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new() }, first_classified: 0 }),
         }
     }
@@ -93,7 +104,7 @@ impl Target {
     /// The label of the target in the report's sample grid and scatter plot.
     pub fn domain(&self) -> &'static str {
         match self {
-            Target::Walks { .. } => "real",
+            Target::Walks { .. } | Target::Labelled(_) => "real",
             Target::Renders(_) => "held-out synthetic",
             Target::Absent => "none",
         }
