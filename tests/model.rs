@@ -209,6 +209,24 @@ fn forward_shapes_and_embeddings() {
         assert_eq!(out.logits.dims(), [3, 5], "{preset}");
         assert_eq!(out.embedding.dims(), [3, features], "{preset}");
         assert_eq!(out.logits.dtype(), DType::F32);
+        let (b, _, rows, cols) = out.features.dims4().unwrap();
+        assert!(b == 3 && rows > 0 && rows == cols, "{preset}: features {:?}", out.features.dims());
+        let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let close = |a: &[f32], e: &[f32]| a.len() == e.len() && a.iter().zip(e).all(|(x, y)| (x - y).abs() < 1e-4);
+        match preset {
+            // ResNet's embedding is the spatial mean of its last feature map.
+            "resnet-micro" => assert!(close(&flat(&out.features.mean(3).unwrap().mean(2).unwrap()), &flat(&out.embedding)), "{preset}"),
+            // ViL's is the layer-normed concatenation of the first and last patch tokens, in
+            // row-major order on the grid.
+            "vil-micro" => {
+                let token = |r: usize, c: usize| out.features.narrow(2, r, 1).unwrap().narrow(3, c, 1).unwrap().squeeze(3).unwrap().squeeze(2).unwrap();
+                let pooled = candle_core::Tensor::cat(&[token(0, 0), token(rows - 1, cols - 1)], 1).unwrap();
+                let p = m.params();
+                let want = simgap::model::ops::layer_norm(&pooled, &p.get("legacy_norm.weight").unwrap(), &p.get("legacy_norm.bias").unwrap(), 1e-5).unwrap();
+                assert!(close(&flat(&want), &flat(&out.embedding)), "{preset}");
+            }
+            _ => {}
+        }
     }
     assert!(model::build("vil-micro", 5, 30, 0, &Device::Cpu).is_err(), "30 is not a multiple of the patch");
     assert!(model::build("nope", 5, 32, 0, &Device::Cpu).is_err());

@@ -96,6 +96,9 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(r.target.starts_with("real photographs"));
     let before = r.before.as_ref().expect("real figures before fine-tuning");
     assert_eq!(before.vpr.as_ref().unwrap().queries, 24);
+    assert_eq!(before.vpr_grid.as_ref().unwrap().queries, 24, "grid descriptors are measured too");
+    let control = r.untrained.as_ref().expect("the untrained control");
+    assert!(control.vpr.is_some() && control.vpr_grid.is_some());
     assert_eq!(before.classification.samples, 48, "every ref and query frame");
     assert_eq!(r.after.len(), 1);
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
@@ -124,7 +127,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "## Place classification", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

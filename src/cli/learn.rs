@@ -179,7 +179,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         let name = &set.classes[s.label];
         s.label = recipe.classes.iter().position(|c| c == name).with_context(|| format!("class `{name}` of {} is not one of the run's classes", a.data.display()))?;
     }
-    let crate::eval::Predictions { truth, predicted, embeddings } = crate::eval::predict(m.as_ref(), &samples)?;
+    let crate::eval::Predictions { truth, predicted, embeddings, .. } = crate::eval::predict(m.as_ref(), &samples)?;
     let metrics = Classification::of(&recipe.classes, &truth, &predicted);
     let mut json = serde_json::json!({"run": a.run, "weights": weights, "data": a.data, "split": a.split, "classification": metrics});
     if let Some(refs_dir) = &a.references {

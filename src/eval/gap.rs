@@ -20,6 +20,8 @@ pub struct GapFigures {
 
 type Matrix = Vec<Vec<f64>>;
 
+// Index loops read as the matrix formulas they implement.
+#[allow(clippy::needless_range_loop)]
 fn mean_cov(x: &[Vec<f32>]) -> (Vec<f64>, Matrix) {
     let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
     let mut mu = vec![0f64; d];
@@ -46,6 +48,7 @@ fn mean_cov(x: &[Vec<f32>]) -> (Vec<f64>, Matrix) {
 }
 
 /// Eigenvalues and eigenvectors (columns) of a symmetric matrix (cyclic Jacobi).
+#[allow(clippy::needless_range_loop)]
 pub fn symmetric_eigen(m: &Matrix) -> (Vec<f64>, Matrix) {
     let n = m.len();
     let mut a = m.clone();

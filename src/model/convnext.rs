@@ -131,7 +131,7 @@ impl ImageModel for ConvNext {
         let pooled = x.mean(2)?.mean(1)?;
         let embedding = self.ln(&pooled, "norm")?;
         let logits = linear(&embedding, &self.params.get("head.weight")?, Some(&self.params.get("head.bias")?))?;
-        Ok(Output { logits, embedding })
+        Ok(Output { logits, embedding, features: x.permute((0, 3, 1, 2))? })
     }
 
     super::model_accessors!();

@@ -35,6 +35,10 @@ pub struct Output {
     pub logits: Tensor,
     /// The pooled features before the head (B, features), for retrieval.
     pub embedding: Tensor,
+    /// The last spatial feature map (B, channels, rows, columns): a ViT's or ViL's final
+    /// patch tokens on their grid, a CNN's last stage. Place retrieval pools it into a
+    /// coarse grid that keeps where things are in the view.
+    pub features: Tensor,
 }
 
 /// The `params`, `params_mut` and `input_size` methods of a model struct with `params`

@@ -158,7 +158,7 @@ impl ImageModel for ResNet {
         }
         let embedding = x.mean(3)?.mean(2)?;
         let logits = linear(&embedding, &self.params.get("fc.weight")?, Some(&self.params.get("fc.bias")?))?;
-        Ok(Output { logits, embedding })
+        Ok(Output { logits, embedding, features: x })
     }
 
     super::model_accessors!();

@@ -198,7 +198,8 @@ impl ImageModel for Vil {
         let pooled = Tensor::cat(&[x.narrow(1, 0, 1)?.squeeze(1)?, x.narrow(1, n - 1, 1)?.squeeze(1)?], D::Minus1)?;
         let embedding = layer_norm(&pooled, &self.params.get("legacy_norm.weight")?, &self.params.get("legacy_norm.bias")?, EPS_DEFAULT)?;
         let logits = linear(&embedding, &self.params.get("head.weight")?, Some(&self.params.get("head.bias")?))?;
-        Ok(Output { logits, embedding })
+        let features = x.transpose(1, 2)?.reshape((b, c.dim, c.grid(), c.grid()))?;
+        Ok(Output { logits, embedding, features })
     }
 
     super::model_accessors!();

@@ -114,9 +114,12 @@ impl ImageModel for Vit {
             let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
             x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;
         }
-        let embedding = self.norm(&x, "norm")?.narrow(1, 0, 1)?.squeeze(1)?;
+        let x = self.norm(&x, "norm")?;
+        let embedding = x.narrow(1, 0, 1)?.squeeze(1)?;
         let logits = self.lin(&embedding, "head")?;
-        Ok(Output { logits, embedding })
+        let g = c.size / c.patch;
+        let features = x.narrow(1, 1, n - 1)?.transpose(1, 2)?.reshape((b, d, g, g))?;
+        Ok(Output { logits, embedding, features })
     }
 
     super::model_accessors!();

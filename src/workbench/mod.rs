@@ -108,8 +108,12 @@ fn hash_of(v: &serde_json::Value) -> String {
 /// Figures of one evaluation of the model on the real photos.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RealFigures {
-    /// Place retrieval on the query walk against the reference walk (walks only).
+    /// Place retrieval on the query walk against the reference walk with the pooled
+    /// embeddings (walks only).
     pub vpr: Option<VprFigures>,
+    /// The same with the grid descriptors of the last feature map (walks only).
+    #[serde(default)]
+    pub vpr_grid: Option<VprFigures>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -181,6 +185,10 @@ pub struct Results {
     pub synthetic_test: Classification,
     /// Real-data figures before fine-tuning.
     pub before: Option<RealFigures>,
+    /// The control: the main network with its random initial weights (no training), on
+    /// the same walks: what training on renders adds.
+    #[serde(default)]
+    pub untrained: Option<RealFigures>,
     /// Training-free baseline on the same walks (SAD of downsampled pixels).
     pub sad_baseline: Option<VprFigures>,
     /// Training-free baseline on the same walks (HOG, cosine similarity).
@@ -512,6 +520,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         target: description,
         synthetic_test: main_row.synthetic.clone(),
         before: main_measured.walks.clone(),
+        untrained: None,
         sad_baseline: None,
         hog_baseline: None,
         after: Vec::new(),
@@ -547,8 +556,10 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash)?;
         results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &synthetic_samples, &classes, &target)?.0);
     }
-    // The real walks: training-free baselines.
+    // The real walks: the untrained control and training-free baselines.
     if let Target::Walks { walks, .. } = &target {
+        let untrained = train::build_model(&recipe, &model::device())?;
+        results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
         let (sad, hog) = baselines(walks)?;
         results.sad_baseline = Some(sad);
         results.hog_baseline = Some(hog);

@@ -21,10 +21,23 @@ pub fn markdown(r: &Results) -> String {
         if let Some(v) = &b.vpr {
             md += "## Place retrieval on the real corridor (query walk vs reference walk, tolerance ±2 frames)\n\n| method | R@1 | R@5 | R@10 | AUC-PR (VPR-Bench) | AP | measured here |\n|---|---:|---:|---:|---:|---:|---|\n";
             let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
-            md += &row("this model, renders only (before)", v);
+            md += &row("this model, renders only (before), pooled embedding", v);
+            if let Some(g) = &b.vpr_grid {
+                md += &row("this model, renders only (before), 4×4 feature grid", g);
+            }
             for (fraction, a) in &r.after {
                 if let Some(v) = &a.vpr {
-                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), v);
+                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref, pooled embedding", fraction * 100.0), v);
+                }
+                if let Some(g) = &a.vpr_grid {
+                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref, 4×4 feature grid", fraction * 100.0), g);
+                }
+            }
+            if let Some(u) = &r.untrained {
+                for (name, v) in [("pooled embedding", &u.vpr), ("4×4 feature grid", &u.vpr_grid)] {
+                    if let Some(v) = v {
+                        md += &row(&format!("the same network untrained (random weights), {name}"), v);
+                    }
                 }
             }
             if let Some(s) = &r.sad_baseline {

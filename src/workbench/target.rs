@@ -68,7 +68,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let walks = real.then(|| RealFigures { vpr: None, classification: classification.clone(), classified: format!("{} labelled real images", samples.len()) });
+    let walks = real.then(|| RealFigures { vpr: None, vpr_grid: None, classification: classification.clone(), classified: format!("{} labelled real images", samples.len()) });
     Ok(Measured { walks, classification: Some(classification), samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -85,11 +85,15 @@ impl Target {
                 samples.extend(walk(&walks.queries));
                 let p = evaluation::predict(m, &samples)?;
                 let nr = walks.references.len();
-                let (refs, queries) = p.embeddings.split_at(nr);
-                let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+                let retrieval = |descriptors: &[Vec<f32>]| {
+                    let (refs, queries) = descriptors.split_at(nr);
+                    let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
+                    vpr::figures(&sim, &walks.matches)
+                };
                 let start = if queries_only { nr } else { 0 };
                 let figures = RealFigures {
-                    vpr: Some(vpr::figures(&sim, &walks.matches)),
+                    vpr: Some(retrieval(&p.embeddings)),
+                    vpr_grid: Some(retrieval(&p.grids)),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };
@@ -97,7 +101,7 @@ impl Target {
             }
             Target::Labelled(samples) => classify(m, samples, classes, true),
             Target::Renders(set) => classify(m, &set.samples, classes, false),
-            Target::Absent => Ok(Measured { walks: None, classification: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new() }, first_classified: 0 }),
+            Target::Absent => Ok(Measured { walks: None, classification: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new(), grids: Vec::new() }, first_classified: 0 }),
         }
     }
 
