@@ -117,7 +117,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(real_cells.len(), 12, "a real frame per place");
     assert!(real_cells.iter().all(|s| s.path.starts_with(&real)), "real samples are read where they lie");
     let synthetic_cells = r.samples.iter().filter(|s| s.domain == "synthetic").count();
-    assert!(synthetic_cells >= 1 && synthetic_cells <= 12);
+    assert!((1..=12).contains(&synthetic_cells));
     // The scatter: every synthetic test embedding and every real frame.
     assert_eq!(r.scatter.iter().filter(|p| p.domain == "real").count(), 48);
     assert_eq!(r.scatter.len(), 48 + r.synthetic_test.samples);

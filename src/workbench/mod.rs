@@ -303,7 +303,7 @@ impl Workbench<'_> {
         let dir = self.out.join(dir);
         let record = dir.join("stage.json");
         let cached = std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<StageRecord>(&t).ok()).is_some_and(|r| r.hash == hash);
-        if cached && !self.from.is_some_and(|f| f <= kind) {
+        if cached && self.from.is_none_or(|f| f > kind) {
             (self.log)(format!("{label}: cached ({})", &hash[..12]));
             return Ok(false);
         }
