@@ -58,6 +58,30 @@ pub struct CorridorDef {
     pub sign_material: Option<String>,
     pub extinguisher_material: Option<String>,
     pub shutter_material: Option<String>,
+    /// Items at given places along the main corridor (`[[corridor.items]]`), placed before
+    /// the spaced ones, which fill the gaps: how a twin follows a real floor plan.
+    #[serde(default)]
+    pub items: Vec<ItemDef>,
+}
+
+/// One item at a given place along the main corridor: a door, a window, a locker row or
+/// a wall panel on the left or right wall, between `from` and `to` metres from the start.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ItemDef {
+    /// `door`, `window`, `lockers` or `panel`.
+    pub kind: String,
+    /// `left` or `right` (walking from the start).
+    pub side: String,
+    /// Distance from the corridor's start of the item's near edge (m).
+    pub from: Num,
+    /// Distance of its far edge (m).
+    pub to: Num,
+    /// Height (m): of the opening, the locker row or the panel (defaults: the corridor's
+    /// door or window height, 1.8, 2.2).
+    pub height: Option<Num>,
+    /// Height of its bottom above the floor (m; defaults: 0, the window sill, 0, 0.05).
+    pub base: Option<Num>,
 }
 
 fn num(n: Option<Num>, default: f32) -> f32 {
@@ -165,6 +189,54 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
         }
     }
     let (dw, dh) = (num(def.door_width, 0.9), num(def.door_height, 2.1).min(h - 0.1));
+    let (ww, wh, sill) = (num(def.window_width, 1.5), num(def.window_height, 1.2), num(def.window_sill, 0.9));
+    for (k, item) in def.items.iter().enumerate() {
+        let field = format!("items[{k}]");
+        let (d0, d1) = (item.from.0, item.to.0);
+        let x = match item.side.as_str() {
+            "left" => -hw,
+            "right" => hw,
+            other => return Err(err(&format!("{field}.side"), format!("`{other}` is not left or right"))),
+        };
+        // The furnished run holding both ends of the item on that wall.
+        let along = |run: &Run, d: f32| -> Option<f32> {
+            let q = p(x, -d);
+            let s = (q - run.from).dot((run.to - run.from).normalize());
+            ((run.at(s) - q).length() < 1e-3 && (-1e-3..=run.len() + 1e-3).contains(&s)).then_some(s)
+        };
+        let found = runs.iter().position(|r| r.furnished && along(r, d0).is_some() && along(r, d1).is_some());
+        let Some(i) = found.filter(|_| d1 > d0) else {
+            return Err(err(&format!("{field}.from"), format!("{d0}–{d1} m on the {} wall is not one stretch of wall (does it cross the branch or leave the {len} m corridor?)", item.side)));
+        };
+        let (s0, s1) = (along(&runs[i], d0).expect("found"), along(&runs[i], d1).expect("found"));
+        let (a, bb) = (s0.min(s1), s0.max(s1));
+        let run = &mut runs[i];
+        if !run.free(a, bb) {
+            return Err(err(&format!("{field}.from"), format!("{d0}–{d1} m on the {} wall overlaps another item or a wall end", item.side)));
+        }
+        run.taken.push((a, bb));
+        let centre = run.at((a + bb) / 2.0);
+        match item.kind.as_str() {
+            "door" | "window" => {
+                let (kind, height, base, fill) = if item.kind == "door" { (OpeningKind::Door, num(item.height, dh), num(item.base, 0.0), door_m) } else { (OpeningKind::Window, num(item.height, wh), num(item.base, sill), glass_m) };
+                if base + height > h - 0.05 {
+                    return Err(err(&format!("{field}.height"), format!("base {base} + height {height} exceeds the corridor height {h}")));
+                }
+                run.openings.push(Opening { kind, offset: a + t / 2.0, width: bb - a, height, sill: base, fill: Some(fill) });
+            }
+            "lockers" => {
+                let m = mat("locker_material", &def.locker_material, "locker")?;
+                let pos = centre + run.inward() * (t / 2.0 + 0.25);
+                fixtures.push((SemanticClass::Locker, Shape::Box(Vec3::new(bb - a, num(item.height, 1.8), 0.5)), face(run, pos, num(item.base, 0.0)), m));
+            }
+            "panel" => {
+                let m = mat("panel_material", &def.panel_material, "panel")?;
+                let pos = centre + run.inward() * (t / 2.0 + 0.01);
+                fixtures.push((SemanticClass::Fixture, Shape::Box(Vec3::new(bb - a, num(item.height, 2.2), 0.02)), face(run, pos, num(item.base, 0.05)), m));
+            }
+            other => return Err(err(&format!("{field}.kind"), format!("unknown item kind `{other}` (door, window, lockers or panel)"))),
+        }
+    }
     let sign_m = mat("sign_material", &def.sign_material, "sign")?;
     if let Some(spacing) = def.door_spacing.map(|n| n.0).filter(|s| *s > 0.0) {
         for (k, run) in runs.iter_mut().filter(|r| r.furnished).enumerate() {
@@ -182,7 +254,6 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
             }
         }
     }
-    let (ww, wh, sill) = (num(def.window_width, 1.5), num(def.window_height, 1.2), num(def.window_sill, 0.9));
     if let Some(spacing) = def.window_spacing.map(|n| n.0).filter(|s| *s > 0.0) {
         if sill + wh > h - 0.05 {
             return Err(err("window_height", format!("window sill {sill} + height {wh} exceeds the corridor height {h}")));
@@ -321,4 +392,64 @@ fn face(run: &Run, pos: Vec2, y: f32) -> Mat4 {
     let n = run.inward();
     let yaw = n.x.atan2(n.y);
     Mat4::from_translation(Vec3::new(pos.x, y, pos.y)) * Mat4::from_rotation_y(yaw)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::scene::{load_str, SemanticClass};
+    use std::path::Path;
+
+    fn scene(items: &str) -> Result<crate::scene::Scene, String> {
+        let materials = ["plaster", "carpet", "ceiling", "door", "glass", "locker", "panel", "sign"].map(|m| format!("[[materials]]\nname = \"{m}\"\n")).concat();
+        let text = format!("[scene]\nname = \"t\"\n{materials}[[cameras]]\nname = \"c\"\nmodel = \"pinhole\"\nresolution = [32, 32]\nhfov_deg = 90\nposition = [0, 1, -1]\n[[corridor]]\nshape = \"T\"\nlength = 20\nwidth = 2\nbranch_at = 10\n{items}");
+        load_str(&text, Path::new("t.toml")).map_err(|e| e.to_string())
+    }
+
+    fn item(kind: &str, side: &str, from: f32, to: f32) -> String {
+        format!("[[corridor.items]]\nkind = \"{kind}\"\nside = \"{side}\"\nfrom = {from}\nto = {to}\n")
+    }
+
+    /// The x and z extent of every vertex of the elements of `class`.
+    fn extent(s: &crate::scene::Scene, class: SemanticClass) -> Vec<(f32, f32, f32, f32)> {
+        s.elements.iter().filter(|e| e.class == class).map(|e| {
+            let ps: Vec<glam::Vec3> = e.surfaces.iter().flat_map(|(_, m)| m.positions.iter().copied()).collect();
+            let f = |g: fn(&glam::Vec3) -> f32| ps.iter().map(g).fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+            let ((x0, x1), (z0, z1)) = (f(|p| p.x), f(|p| p.z));
+            (x0, x1, z0, z1)
+        }).collect()
+    }
+
+    #[test]
+    fn items_stand_where_they_are_placed() {
+        // A door on the left 2–3 m from the start, lockers on the right 13–16 m (past the
+        // branch, on the far right run), a window on the right 4–6 m.
+        let s = scene(&[item("door", "left", 2.0, 3.0), item("lockers", "right", 13.0, 16.0), item("window", "right", 4.0, 6.0)].concat()).unwrap();
+        let doors = extent(&s, SemanticClass::Door);
+        assert_eq!(doors.len(), 1);
+        let (x0, x1, z0, z1) = doors[0];
+        assert!(x1 < -0.9 && x0 > -1.3, "on the left wall (x = −1): {:?}", doors[0]);
+        assert!((z0 + 3.0).abs() < 0.05 && (z1 + 2.0).abs() < 0.05, "from 2 to 3 m along −Z: {:?}", doors[0]);
+        let lockers = extent(&s, SemanticClass::Locker);
+        assert_eq!(lockers.len(), 1);
+        let (x0, x1, z0, z1) = lockers[0];
+        assert!(x0 > 0.3 && x1 < 1.0, "against the right wall, in the corridor: {:?}", lockers[0]);
+        assert!((z0 + 16.0).abs() < 0.05 && (z1 + 13.0).abs() < 0.05, "{:?}", lockers[0]);
+        let windows = extent(&s, SemanticClass::Window);
+        assert_eq!(windows.len(), 1);
+        assert!((windows[0].2 + 6.0).abs() < 0.05 && (windows[0].3 + 4.0).abs() < 0.05, "{:?}", windows[0]);
+    }
+
+    #[test]
+    fn misplaced_items_are_named() {
+        for (items, says) in [
+            (item("door", "right", 9.0, 10.5), "items[0].from"),                        // crosses the branch opening
+            ([item("panel", "left", 2.0, 4.0), item("door", "left", 3.5, 4.5)].concat(), "overlaps"),
+            (item("door", "up", 2.0, 3.0), "`up` is not left or right"),
+            (item("sofa", "left", 2.0, 3.0), "unknown item kind `sofa`"),
+            (item("door", "left", 3.0, 2.0), "is not one stretch of wall"),
+        ] {
+            let e = scene(&items).unwrap_err();
+            assert!(e.contains(says) && e.contains("t.toml"), "{says}: {e}");
+        }
+    }
 }
