@@ -27,12 +27,16 @@ pub const GRID_CELLS: usize = 4;
 /// it keeps where in the view things are, as SAD and HOG do.
 pub fn grid_descriptor(features: &Tensor, cells: usize) -> candle_core::Result<Tensor> {
     let (_, _, h, w) = features.dims4()?;
-    let edge = |k: usize, n: usize| (k * n / cells).min(n - 1);
+    // Band k of n: [⌊k·n/cells⌋, ⌊(k+1)·n/cells⌋), at least one row or column wide.
+    let band = |k: usize, n: usize| {
+        let a = (k * n / cells).min(n - 1);
+        (a, ((k + 1) * n / cells).clamp(a + 1, n))
+    };
     let mut parts = Vec::with_capacity(cells * cells);
     for i in 0..cells {
-        let (r0, r1) = (edge(i, h), edge(i + 1, h).max(edge(i, h) + 1));
+        let (r0, r1) = band(i, h);
         for j in 0..cells {
-            let (c0, c1) = (edge(j, w), edge(j + 1, w).max(edge(j, w) + 1));
+            let (c0, c1) = band(j, w);
             let cell = features.narrow(2, r0, r1 - r0)?.narrow(3, c0, c1 - c0)?.mean(3)?.mean(2)?;
             let norm = (cell.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-12)?;
             parts.push(cell.broadcast_div(&norm)?);
