@@ -146,3 +146,32 @@ fn eval_writes_classification_and_retrieval_figures() {
     assert_eq!(recall[0], 1.0);
     assert!(r["median_position_error_m"].as_f64().unwrap() < 1e-6);
 }
+
+#[test]
+fn the_contrastive_term_joins_the_loss_and_needs_poses() {
+    let data = rendered(8, 32);
+    let first_loss = |metric: Option<train::metric::MetricLoss>| {
+        let run = tempfile::tempdir().unwrap();
+        let mut r = recipe(&data, 32, 1);
+        r.metric = metric;
+        train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap();
+        let line = std::fs::read_to_string(run.path().join("metrics.jsonl")).unwrap();
+        serde_json::from_str::<train::EpochMetrics>(line.lines().next().unwrap()).unwrap().train_loss
+    };
+    let plain = first_loss(None);
+    let with = first_loss(Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 5.0 }));
+    // Same seed, same batches: the difference is the (positive) contrastive term.
+    assert!(with > plain + 0.1, "classification {plain}, with the contrastive term {with}");
+
+    // An ImageFolder has no poses: the term cannot be used, and the error says why.
+    let folder = tempfile::tempdir().unwrap();
+    for c in ["a", "b"] {
+        std::fs::create_dir_all(folder.path().join(c)).unwrap();
+        image::RgbImage::new(8, 8).save(folder.path().join(c).join("0.png")).unwrap();
+    }
+    let mut r = recipe(folder.path(), 32, 1);
+    r.metric = Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 1.0 });
+    let run = tempfile::tempdir().unwrap();
+    let err = train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("needs a pose"), "{err}");
+}

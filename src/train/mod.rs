@@ -5,6 +5,7 @@
 //! optimiser state.
 
 pub mod data;
+pub mod metric;
 pub mod optim;
 
 use crate::model::{self, ImageModel, ModelError};
@@ -50,6 +51,10 @@ pub struct Recipe {
     pub frozen: Vec<String>,
     /// Weights the run started from (fine-tuning).
     pub init: Option<PathBuf>,
+    /// A pose-supervised contrastive term on the pooled embedding (needs poses in the
+    /// training manifest).
+    #[serde(default)]
+    pub metric: Option<metric::MetricLoss>,
 }
 
 impl Recipe {
@@ -73,6 +78,7 @@ impl Recipe {
             data,
             frozen: Vec::new(),
             init: None,
+            metric: None,
         }
     }
 }
@@ -197,15 +203,26 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     let steps_per_epoch = train_set.len().div_ceil(recipe.batch) as u64;
     let total = steps_per_epoch * recipe.epochs;
     let warmup = steps_per_epoch * recipe.warmup_epochs;
+    if recipe.metric.is_some() && train_set.iter().any(|s| s.pose.is_none()) {
+        return Err(ModelError::Config(format!("{}: the contrastive term needs a pose for every training image (a simgap manifest)", recipe.data.display())));
+    }
     for epoch in state.epoch + 1..=recipe.epochs {
         let started = std::time::Instant::now();
+        let order = data::epoch_order(train_set.len(), recipe.seed, epoch);
         m.set_training(true);
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
         for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
             let (x, y) = b?;
             let (x, y) = (x.to_device(&device)?, y.to_device(&device)?);
             let out = m.forward(&x)?;
-            let l = loss(&out.logits, &y, recipe.label_smoothing)?;
+            let mut l = loss(&out.logits, &y, recipe.label_smoothing)?;
+            if let Some(mc) = &recipe.metric {
+                // The batch's images in loader order (batches() follows epoch_order).
+                let positions: Vec<[f32; 3]> = order.chunks(recipe.batch.max(1)).nth(i).unwrap_or_default().iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
+                if let Some(c) = metric::contrastive(&out.embedding, &positions, mc)? {
+                    l = (l + (c * mc.weight)?)?;
+                }
+            }
             let grads = l.backward()?;
             lr = optim::cosine_lr(state.step, total, warmup, recipe.lr, recipe.min_lr);
             opt.step(&grads, lr, recipe.clip)?;
@@ -253,5 +270,5 @@ pub fn finetune_recipe(from: &Path, data: &Path, freeze: &str, epochs: u64, lr: 
         Ok(n) => model.freeze_prefixes(n),
         Err(_) => freeze.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
     };
-    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), ..base })
+    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), metric: None, ..base })
 }

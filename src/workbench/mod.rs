@@ -505,6 +505,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     recipe.warmup_epochs = exp.train.warmup_epochs.min(exp.train.epochs);
     recipe.augment.flip = exp.train.flip;
     recipe.seed = exp.train.seed;
+    recipe.metric = exp.train.metric;
     let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
     let synthetic_samples = set.split("test");
     // The target, read (and every image decoded) once.
