@@ -127,7 +127,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
@@ -190,6 +190,38 @@ fn missing_real_data_is_stated_and_corrupt_frames_are_named() {
     assert_eq!(set.skipped.len(), 1);
     assert_eq!(set.queries.len(), 23);
     assert_eq!(set.matches.len(), 23);
+}
+
+#[test]
+fn import_reads_imagefolder_and_csv_layouts_and_names_corrupt_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = fake_labelled(&tmp.path().join("real"));
+    let import = |what: &Path, extra: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_simgap")).arg("import").arg(what).args(extra).output().unwrap();
+    let ok = import(&csv, &[]);
+    let text = String::from_utf8_lossy(&ok.stdout);
+    assert!(ok.status.success() && text.contains("24 images in 12 classes") && text.contains("24 with camera poses"), "{text}");
+    // An ImageFolder tree: a folder per class, no poses.
+    let folder = tmp.path().join("folder");
+    for (i, class) in ["place000", "place001"].iter().enumerate() {
+        std::fs::create_dir_all(folder.join(class)).unwrap();
+        for k in 0..3 {
+            image::RgbImage::from_pixel(8, 8, image::Rgb([i as u8 * 100, k * 50, 0])).save(folder.join(class).join(format!("{k}.png"))).unwrap();
+        }
+    }
+    let ok = import(&folder, &[]);
+    let text = String::from_utf8_lossy(&ok.stdout);
+    assert!(ok.status.success() && text.contains("6 images in 2 classes (place000, place001), 0 with camera poses"), "{text}");
+    // A corrupt file fails the import by name, or is skipped and listed.
+    for bad in [tmp.path().join("real/img/007.png"), folder.join("place001/2.png")] {
+        std::fs::write(&bad, b"not a png").unwrap();
+    }
+    for (what, name, left) in [(&csv, "007.png", "23 images"), (&folder, "2.png", "5 images")] {
+        let failed = import(what, &[]);
+        assert!(!failed.status.success() && String::from_utf8_lossy(&failed.stderr).contains(name), "{}", String::from_utf8_lossy(&failed.stderr));
+        let skipped = import(what, &["--skip-corrupt"]);
+        let text = String::from_utf8_lossy(&skipped.stdout);
+        assert!(skipped.status.success() && text.contains(left) && text.contains("skipped (cannot decode)") && text.contains(name), "{text}");
+    }
 }
 
 #[test]

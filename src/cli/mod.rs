@@ -221,7 +221,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
             } else {
                 let l = LabelledSet::open(&data, policy)?;
-                println!("{}: {} images in {} classes ({})", data.display(), l.images.len(), l.classes.len(), l.classes.join(", "));
+                let posed = l.images.iter().filter(|i| i.pose.is_some()).count();
+                println!("{}: {} images in {} classes ({}), {posed} with camera poses", data.display(), l.images.len(), l.classes.len(), l.classes.join(", "));
                 for s in &l.skipped {
                     println!("  skipped (cannot decode): {}", s.display());
                 }

@@ -51,7 +51,7 @@ pub fn markdown(r: &Results) -> String {
             }
             md.push('\n');
         }
-        md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { " (classes by frame index ranges along the walks)" } else { "" });
+        md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
         md += &crow("renders only (before)", b);
         for (fraction, a) in &r.after {
@@ -63,9 +63,9 @@ pub fn markdown(r: &Results) -> String {
     let cell = |c: &ModelRow, f: fn(&crate::eval::Classification) -> f64| c.target.as_ref().map_or("–".to_string(), |x| pct(f(x)));
     let r1 = |c: &ModelRow| c.target_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
     if r.comparison.len() > 1 {
-        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} F1 | {target} R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
+        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
-            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_f1), r1(c));
+            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c));
         }
         md.push('\n');
     }
