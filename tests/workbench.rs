@@ -57,6 +57,7 @@ size = [48, 36]
 model = "vil-micro"
 size = 32
 epochs = 1
+spread_seeds = [5]
 [real]
 data = "{real}"
 places = 12
@@ -107,6 +108,13 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(r.comparison.len(), 2, "the main model and resnet-micro");
     assert_eq!(r.comparison[1].model, "resnet-micro");
     assert!(r.comparison.iter().all(|c| c.target.is_some() && c.target_recall_at_1.is_some() && c.parameters > 0 && !c.training.is_empty()));
+    // The spread: the main recipe again with seed 5, and mean ± sd over both runs.
+    assert_eq!(r.spread.len(), 1);
+    assert_eq!(r.spread[0].seed, Some(5));
+    assert!(r.spread[0].target_grid_recall_at_1.is_some());
+    let (a, b) = (r.comparison[0].synthetic.top1, r.spread[0].synthetic.top1);
+    let (mean, sd) = ((a + b) / 2.0, (a - b).abs() / std::f64::consts::SQRT_2);
+    let md_spread = format!("| mean ± sd | {mean:.3} ± {sd:.3} |");
     assert_eq!(r.ablation.len(), 1);
     assert_eq!(r.ablation[0].without.as_deref(), Some("fisheye"));
     assert!(log.iter().any(|l| l == "render without fisheye: running"), "{log:?}");
@@ -127,7 +135,8 @@ fn stages_run_cache_and_rerun_only_what_changed() {
         assert!(out.join(name).is_file(), "{name}");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for table in ["## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    assert!(md.contains(&md_spread), "{md_spread} in\n{md}");
+    for table in ["## Run-to-run spread", "## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

@@ -139,6 +139,10 @@ pub struct TrainSettings {
     /// Seed.
     #[serde(default)]
     pub seed: u64,
+    /// Other seeds to retrain the main recipe with, for the report's run-to-run spread
+    /// (stage `compare`).
+    #[serde(default)]
+    pub spread_seeds: Vec<u64>,
     /// A pose-supervised contrastive term on the pooled embedding
     /// (`metric = { weight = 1.0, temperature = 0.1, radius_m = 1.5 }`).
     #[serde(default)]

@@ -60,7 +60,7 @@ pub enum Stage {
     Render,
     /// Training the main model.
     Train,
-    /// Training the `[compare]` models.
+    /// Training the `[compare]` models and the `spread_seeds` reruns.
     Compare,
     /// Rendering and training the `[ablation]` variants.
     Ablation,
@@ -135,9 +135,16 @@ pub struct ModelRow {
     /// Classification of the target (every real frame, or the held-out synthetic domain).
     #[serde(alias = "real")]
     pub target: Option<Classification>,
-    /// Real Recall@1 (renders only), when the target is the real walks.
+    /// Real Recall@1 (renders only) with the pooled embedding, when the target is the
+    /// real walks.
     #[serde(alias = "real_recall_at_1")]
     pub target_recall_at_1: Option<f64>,
+    /// The same with the 4×4 grid descriptor.
+    #[serde(default)]
+    pub target_grid_recall_at_1: Option<f64>,
+    /// The training seed, when it differs from the main recipe's (spread rows).
+    #[serde(default)]
+    pub seed: Option<u64>,
     /// Mean training images per second.
     pub train_images_per_s: f64,
     /// Training curves (per epoch).
@@ -211,6 +218,10 @@ pub struct Results {
     /// The main model retrained with each randomisation factor off in turn.
     #[serde(default)]
     pub ablation: Vec<ModelRow>,
+    /// The main recipe retrained with the `[train] spread_seeds`: the run-to-run spread
+    /// that any difference in the other tables should be read against.
+    #[serde(default)]
+    pub spread: Vec<ModelRow>,
     /// One synthetic test image and one target image per class, with predictions.
     #[serde(default)]
     pub samples: Vec<SampleView>,
@@ -468,6 +479,8 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
         synthetic: Classification::of(classes, &p.truth, &p.predicted),
         target: measured.classification.clone(),
         target_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr.as_ref()).map(|v| v.recall_at[0]),
+        target_grid_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_grid.as_ref()).map(|v| v.recall_at[0]),
+        seed: None,
         train_images_per_s: speed,
         training: trained.curves.clone(),
     };
@@ -530,6 +543,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         held_out: matches!(target, Target::Renders(_)).then(|| main_measured.classification.clone()).flatten(),
         comparison: vec![main_row],
         ablation: Vec::new(),
+        spread: Vec::new(),
         samples: target::grid(&synthetic_samples, &synthetic_pred.truth, &synthetic_pred.predicted, &classes, "synthetic").into_iter().chain(main_measured.grid(&classes, target.domain())).collect(),
         scatter: Vec::new(),
         gates: Vec::new(),
@@ -547,6 +561,14 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let r = Recipe { model: other.clone(), ..recipe.clone() };
         let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash)?;
         results.comparison.push(row_of(other, None, &trained, &synthetic_samples, &classes, &target)?.0);
+    }
+    // The spread: the main recipe with other seeds (initialisation, order, augmentation).
+    for &seed in &exp.train.spread_seeds {
+        let r = Recipe { seed, ..recipe.clone() };
+        let trained = wb.train(&format!("train-seed-{seed}"), &format!("train seed {seed}"), Stage::Compare, &r, &render_hash)?;
+        let mut row = row_of(&exp.train.model, None, &trained, &synthetic_samples, &classes, &target)?.0;
+        row.seed = Some(seed);
+        results.spread.push(row);
     }
     // The ablation: the main recipe on renders with one factor off.
     for &factor in &exp.ablation.factors {

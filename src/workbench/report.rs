@@ -62,12 +62,30 @@ pub fn markdown(r: &Results) -> String {
     let target = if r.before.is_some() { "real" } else { "target" };
     let cell = |c: &ModelRow, f: fn(&crate::eval::Classification) -> f64| c.target.as_ref().map_or("–".to_string(), |x| pct(f(x)));
     let r1 = |c: &ModelRow| c.target_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
+    let g1 = |c: &ModelRow| c.target_grid_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
     if r.comparison.len() > 1 {
-        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
-            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c));
+            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c), g1(c));
         }
         md.push('\n');
+    }
+    if let (false, Some(main)) = (r.spread.is_empty(), r.comparison.first()) {
+        md += &format!("## Run-to-run spread ({}, the same recipe and renders, other seeds)\n\n| seed | synthetic top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid |\n|---|---:|---:|---:|---:|\n", main.model);
+        let rows: Vec<&ModelRow> = std::iter::once(main).chain(&r.spread).collect();
+        for c in &rows {
+            md += &format!("| {} | {} | {} | {} | {} |\n", c.seed.map_or("main".to_string(), |s| s.to_string()), pct(c.synthetic.top1), cell(c, |x| x.top1), r1(c), g1(c));
+        }
+        let spread = |f: &dyn Fn(&ModelRow) -> Option<f64>| {
+            let v: Vec<f64> = rows.iter().filter_map(|c| f(c)).collect();
+            if v.len() < 2 {
+                return "–".to_string();
+            }
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt();
+            format!("{mean:.3} ± {sd:.3}")
+        };
+        md += &format!("| mean ± sd | {} | {} | {} | {} |\n\n", spread(&|c| Some(c.synthetic.top1)), spread(&|c| c.target.as_ref().map(|t| t.top1)), spread(&|c| c.target_recall_at_1), spread(&|c| c.target_grid_recall_at_1));
     }
     if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
         md += &format!("## Ablation: each randomisation factor off in turn ({}, same recipe; change against all factors on)\n\n| training renders | synthetic top-1 | {target} top-1 | change | {target} F1 | {target} R@1 | change |\n|---|---:|---:|---:|---:|---:|---:|\n", main.model);
