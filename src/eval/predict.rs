@@ -38,8 +38,7 @@ pub fn grid_descriptor(features: &Tensor, cells: usize) -> candle_core::Result<T
         for j in 0..cells {
             let (c0, c1) = band(j, w);
             let cell = features.narrow(2, r0, r1 - r0)?.narrow(3, c0, c1 - c0)?.mean(3)?.mean(2)?;
-            let norm = (cell.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-12)?;
-            parts.push(cell.broadcast_div(&norm)?);
+            parts.push(crate::model::ops::unit_rows(&cell)?);
         }
     }
     Tensor::cat(&parts, 1)

@@ -16,6 +16,12 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
     e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
 }
 
+/// Each row of a (B, D) tensor scaled to unit Euclidean length (zero rows stay zero):
+/// the cosine-similarity form of embeddings and descriptors.
+pub fn unit_rows(x: &Tensor) -> Result<Tensor> {
+    x.broadcast_div(&(x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()? + 1e-12)?)
+}
+
 /// Normalisation over the last dimension without an affine part.
 pub fn normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;

@@ -204,18 +204,16 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
             let s = (q - run.from).dot((run.to - run.from).normalize());
             ((run.at(s) - q).length() < 1e-3 && (-1e-3..=run.len() + 1e-3).contains(&s)).then_some(s)
         };
-        let found = runs.iter().position(|r| r.furnished && along(r, d0).is_some() && along(r, d1).is_some());
-        let Some(i) = found.filter(|_| d1 > d0) else {
+        let found = runs.iter().enumerate().filter(|(_, r)| r.furnished).find_map(|(i, r)| Some((i, along(r, d0)?, along(r, d1)?)));
+        let Some((i, s0, s1)) = found.filter(|_| d1 > d0) else {
             return Err(err(&format!("{field}.from"), format!("{d0}–{d1} m on the {} wall is not one stretch of wall (does it cross the branch or leave the {len} m corridor?)", item.side)));
         };
-        let (s0, s1) = (along(&runs[i], d0).expect("found"), along(&runs[i], d1).expect("found"));
         let (a, bb) = (s0.min(s1), s0.max(s1));
         let run = &mut runs[i];
         if !run.free(a, bb) {
             return Err(err(&format!("{field}.from"), format!("{d0}–{d1} m on the {} wall overlaps another item or a wall end", item.side)));
         }
         run.taken.push((a, bb));
-        let centre = run.at((a + bb) / 2.0);
         match item.kind.as_str() {
             "door" | "window" => {
                 let (kind, height, base, fill) = if item.kind == "door" { (OpeningKind::Door, num(item.height, dh), num(item.base, 0.0), door_m) } else { (OpeningKind::Window, num(item.height, wh), num(item.base, sill), glass_m) };
@@ -226,13 +224,11 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
             }
             "lockers" => {
                 let m = mat("locker_material", &def.locker_material, "locker")?;
-                let pos = centre + run.inward() * (t / 2.0 + 0.25);
-                fixtures.push((SemanticClass::Locker, Shape::Box(Vec3::new(bb - a, num(item.height, 1.8), 0.5)), face(run, pos, num(item.base, 0.0)), m));
+                fixtures.push((SemanticClass::Locker, Shape::Box(Vec3::new(bb - a, num(item.height, 1.8), LOCKER_DEPTH)), against(run, (a + bb) / 2.0, t, LOCKER_DEPTH, num(item.base, 0.0)), m));
             }
             "panel" => {
                 let m = mat("panel_material", &def.panel_material, "panel")?;
-                let pos = centre + run.inward() * (t / 2.0 + 0.01);
-                fixtures.push((SemanticClass::Fixture, Shape::Box(Vec3::new(bb - a, num(item.height, 2.2), 0.02)), face(run, pos, num(item.base, 0.05)), m));
+                fixtures.push((SemanticClass::Fixture, Shape::Box(Vec3::new(bb - a, num(item.height, 2.2), PANEL_DEPTH)), against(run, (a + bb) / 2.0, t, PANEL_DEPTH, num(item.base, 0.05)), m));
             }
             other => return Err(err(&format!("{field}.kind"), format!("unknown item kind `{other}` (door, window, lockers or panel)"))),
         }
@@ -288,9 +284,7 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
     if !lockers.is_empty() {
         let m = mat("locker_material", &def.locker_material, "locker")?;
         for (i, s) in lockers {
-            let run = &runs[i];
-            let pos = run.at(s) + run.inward() * (t / 2.0 + 0.25);
-            fixtures.push((SemanticClass::Locker, Shape::Box(Vec3::new(1.2, 1.8, 0.5)), face(run, pos, 0.0), m));
+            fixtures.push((SemanticClass::Locker, Shape::Box(Vec3::new(1.2, 1.8, LOCKER_DEPTH)), against(&runs[i], s, t, LOCKER_DEPTH, 0.0), m));
         }
     }
     let mut panels = Vec::new();
@@ -298,9 +292,7 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
     if !panels.is_empty() {
         let m = mat("panel_material", &def.panel_material, "panel")?;
         for (i, s) in panels {
-            let run = &runs[i];
-            let pos = run.at(s) + run.inward() * (t / 2.0 + 0.01);
-            fixtures.push((SemanticClass::Fixture, Shape::Box(Vec3::new(1.0, 1.1, 0.02)), face(run, pos, 0.1), m));
+            fixtures.push((SemanticClass::Fixture, Shape::Box(Vec3::new(1.0, 1.1, PANEL_DEPTH)), against(&runs[i], s, t, PANEL_DEPTH, 0.1), m));
         }
     }
     let mut extinguishers = Vec::new();
@@ -384,6 +376,17 @@ pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str
         built.fixtures.push((format!("{name}.{}[{k}]", class.name()), Fixture { class, shape, transform: world * local, material }));
     }
     Ok(built)
+}
+
+/// Depth of a locker row (m).
+const LOCKER_DEPTH: f32 = 0.5;
+/// Depth of a wall panel (m).
+const PANEL_DEPTH: f32 = 0.02;
+
+/// The transform of a box `depth` deep standing against `run` (a wall `t` thick) at
+/// distance `s` along it, its bottom at height `base`, facing into the corridor.
+fn against(run: &Run, s: f32, t: f32, depth: f32, base: f32) -> Mat4 {
+    face(run, run.at(s) + run.inward() * (t / 2.0 + depth / 2.0), base)
 }
 
 /// A local transform placing an object at plan position `pos`, height `y`, with its

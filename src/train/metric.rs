@@ -51,7 +51,7 @@ pub fn contrastive(embedding: &Tensor, positions: &[[f32; 3]], m: &MetricLoss) -
         return Ok(None);
     }
     let device = embedding.device();
-    let unit = embedding.broadcast_div(&(embedding.sqr()?.sum_keepdim(D::Minus1)?.sqrt()? + 1e-12)?)?;
+    let unit = crate::model::ops::unit_rows(embedding)?;
     let sim = (unit.matmul(&unit.t()?)? / m.temperature)?;
     // The anchor itself is not a candidate: a large negative on the diagonal.
     let eye: Vec<f32> = (0..n * n).map(|k| if k / n == k % n { -1e4 } else { 0.0 }).collect();

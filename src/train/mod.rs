@@ -208,7 +208,8 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     }
     for epoch in state.epoch + 1..=recipe.epochs {
         let started = std::time::Instant::now();
-        let order = data::epoch_order(train_set.len(), recipe.seed, epoch);
+        // The epoch's sample order (batches() follows it), for the contrastive term's poses.
+        let order = recipe.metric.map(|_| data::epoch_order(train_set.len(), recipe.seed, epoch));
         m.set_training(true);
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
         for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
@@ -216,9 +217,9 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             let (x, y) = (x.to_device(&device)?, y.to_device(&device)?);
             let out = m.forward(&x)?;
             let mut l = loss(&out.logits, &y, recipe.label_smoothing)?;
-            if let Some(mc) = &recipe.metric {
-                // The batch's images in loader order (batches() follows epoch_order).
-                let positions: Vec<[f32; 3]> = order.chunks(recipe.batch.max(1)).nth(i).unwrap_or_default().iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
+            if let (Some(mc), Some(order)) = (&recipe.metric, &order) {
+                let start = i * recipe.batch.max(1);
+                let positions: Vec<[f32; 3]> = order[start..(start + recipe.batch.max(1)).min(order.len())].iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
                 if let Some(c) = metric::contrastive(&out.embedding, &positions, mc)? {
                     l = (l + (c * mc.weight)?)?;
                 }

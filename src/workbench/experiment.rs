@@ -175,6 +175,13 @@ pub struct Real {
     pub skip_corrupt: bool,
 }
 
+impl Real {
+    /// What to do with a photo that does not decode (`skip_corrupt`).
+    pub fn on_corrupt(&self) -> crate::dataset::real::OnCorrupt {
+        if self.skip_corrupt { crate::dataset::real::OnCorrupt::Skip } else { crate::dataset::real::OnCorrupt::Fail }
+    }
+}
+
 /// `[held_out]`: renders of the same pose set under another profile and seed, the
 /// target when no real photos are available (a synthetic-to-synthetic gap).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

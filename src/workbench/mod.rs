@@ -10,11 +10,11 @@ pub mod plots;
 pub mod report;
 mod target;
 
-use crate::dataset::real::{LabelledSet, OnCorrupt, PlaceSet};
+use crate::dataset::real::{LabelledSet, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
 use crate::eval::gap::{self, GapFigures};
 use crate::eval::vpr::{self, VprFigures};
-use crate::eval::{self as evaluation, Classification};
+use crate::eval::{self as evaluation, Classification, Predictions};
 use crate::model::{self, ImageModel};
 use crate::train::data::{ImageSet, Sample};
 use crate::train::{self, Recipe};
@@ -252,7 +252,6 @@ fn link_folder(dir: &Path, frames: &[(PathBuf, usize)], classes: &[String]) -> R
     }
     for (p, c) in frames {
         let class_dir = dir.join(&classes[*c]);
-        std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
         let target = std::fs::canonicalize(p).map_err(|e| io(p, e))?;
         let link = class_dir.join(p.file_name().unwrap_or_default());
         #[cfg(unix)]
@@ -357,7 +356,7 @@ impl Workbench<'_> {
     fn target(&mut self, classes: &[String]) -> Result<(Target, String), WorkbenchError> {
         let exp = self.exp;
         if let Some(r) = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)) {
-            let walks = PlaceSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
+            let walks = PlaceSet::open(&r.data, r.on_corrupt())?;
             let places = r.places.unwrap_or(classes.len());
             if places != classes.len() {
                 return Err(WorkbenchError::Experiment(format!("the pose set has {} classes but [real] places = {places}", classes.len())));
@@ -368,7 +367,7 @@ impl Workbench<'_> {
             if !LabelledSet::detect(&r.data) {
                 return Err(WorkbenchError::Experiment(format!("{}: neither a place-recognition folder (ref/, query/, ground_truth.csv), an ImageFolder tree nor a CSV file", r.data.display())));
             }
-            let set = LabelledSet::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?;
+            let set = LabelledSet::open(&r.data, r.on_corrupt())?;
             let unknown: Vec<&String> = set.classes.iter().filter(|c| !classes.contains(c)).collect();
             if !unknown.is_empty() {
                 return Err(WorkbenchError::Experiment(format!("{}: classes {unknown:?} are not classes of pose set `{}`", r.data.display(), exp.render.pose_set)));
@@ -467,8 +466,9 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
     Ok(())
 }
 
-/// The table row of a trained model and its figures on the target.
-fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samples: &[Sample], classes: &[String], target: &Target) -> Result<(ModelRow, Measured), WorkbenchError> {
+/// The table row of a trained model, with what it predicted on the synthetic test split
+/// and its figures on the target.
+fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samples: &[Sample], classes: &[String], target: &Target) -> Result<(ModelRow, Predictions, Measured), WorkbenchError> {
     let p = evaluation::predict(trained.model.as_ref(), synthetic_samples)?;
     let measured = target.measure(trained.model.as_ref(), classes, false)?;
     let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
@@ -484,7 +484,7 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
         train_images_per_s: speed,
         training: trained.curves.clone(),
     };
-    Ok((row, measured))
+    Ok((row, p, measured))
 }
 
 /// The training-free SAD and HOG baselines on the walks.
@@ -524,8 +524,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     // The target, read (and every image decoded) once.
     let (target, description) = wb.target(&classes)?;
     (wb.log)(format!("target: {description}"));
-    let (main_row, main_measured) = row_of(&exp.train.model, None, &main, &synthetic_samples, &classes, &target)?;
-    let synthetic_pred = evaluation::predict(main.model.as_ref(), &synthetic_samples)?;
+    let (main_row, synthetic_pred, main_measured) = row_of(&exp.train.model, None, &main, &synthetic_samples, &classes, &target)?;
     let mut results = Results {
         experiment: exp.experiment.name.clone(),
         config_hash: hash_of(&settings),

@@ -11,11 +11,15 @@ fn pct(v: f64) -> String {
     format!("{:.1} %", 100.0 * v)
 }
 
+/// A section with one row of classification figures.
+fn classification_table(title: &str, c: &crate::eval::Classification) -> String {
+    format!("## {title}\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples)
+}
+
 /// The Markdown report.
 pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
-    let c = &r.synthetic_test;
-    md += &format!("## Synthetic test split\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples);
+    md += &classification_table("Synthetic test split", &r.synthetic_test);
     let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
         if let Some(v) = &b.vpr {
@@ -61,8 +65,9 @@ pub fn markdown(r: &Results) -> String {
     }
     let target = if r.before.is_some() { "real" } else { "target" };
     let cell = |c: &ModelRow, f: fn(&crate::eval::Classification) -> f64| c.target.as_ref().map_or("–".to_string(), |x| pct(f(x)));
-    let r1 = |c: &ModelRow| c.target_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
-    let g1 = |c: &ModelRow| c.target_grid_recall_at_1.map_or("–".to_string(), |v| format!("{v:.3}"));
+    let recall = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+    let r1 = |c: &ModelRow| recall(c.target_recall_at_1);
+    let g1 = |c: &ModelRow| recall(c.target_grid_recall_at_1);
     if r.comparison.len() > 1 {
         md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
@@ -102,7 +107,7 @@ pub fn markdown(r: &Results) -> String {
         md += &format!("## Pose retrieval of the posed real photos among the training renders (nearest render's pose)\n\n| photos | same-class R@1 | R@5 | R@10 | median position error | median orientation error |\n|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n\n", p.queries, p.recall_at[0], p.recall_at[1], p.recall_at[2], m(p.median_position_error_m, "m"), m(p.median_orientation_error_deg, "°"));
     }
     if let Some(h) = &r.held_out {
-        md += &format!("## Held-out synthetic domain\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(h.top1), pct(h.macro_precision), pct(h.macro_recall), pct(h.macro_f1), h.samples);
+        md += &classification_table("Held-out synthetic domain", h);
     }
     if let Some(g) = &r.domain_gap {
         md += &format!("## Domain gap (embedding space, synthetic test split vs target)\n\n| Fréchet distance | KID (MMD², cubic kernel) | domain classifier accuracy | proxy A-distance |\n|---:|---:|---:|---:|\n| {:.3} | {:.4} | {} | {:.3} |\n\n", g.frechet, g.kid, pct(g.domain_accuracy), g.proxy_a_distance);

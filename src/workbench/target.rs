@@ -74,8 +74,8 @@ pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String
 
 impl Target {
     /// Runs `m` over the target in one pass. On the walks (references, then queries) it
-    /// gives the VPR figures of the queries against the references from the pooled
-    /// embeddings, and the place classification of every frame or, with `queries_only`,
+    /// gives the VPR figures of the queries against the references, from the pooled
+    /// embeddings and from the grid descriptors, and the place classification of every frame or, with `queries_only`,
     /// of the query walk.
     pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool) -> Result<Measured, WorkbenchError> {
         match self {
