@@ -10,6 +10,7 @@ use super::collide::Collider;
 use super::config::{span, RangeDef, Source, Span};
 use super::rng::{stream, unit_hash};
 use super::DatasetError;
+use super::table::{PoseColumns, Table, TableError};
 use crate::scene::error::SceneError;
 use crate::scene::Pose;
 use glam::{Vec2, Vec3};
@@ -753,52 +754,30 @@ pub fn heading_deg(d: Vec2) -> f32 {
 }
 
 
-/// Reads a CSV pose file: a header naming `x,y,z` and either `qx,qy,qz,qw` or
-/// `yaw,pitch,roll` (degrees), with optional `class` and `clip` columns.
+/// Reads a CSV pose file ([`super::table`]): a header naming the pose columns (`x,y,z`
+/// and either `qx,qy,qz,qw` or `yaw,pitch,roll` in degrees), with optional `class` and
+/// `clip` columns.
 pub fn read_csv(path: &std::path::Path, default_class: &str) -> Result<Vec<ExplicitPose>, SceneError> {
     let text = std::fs::read_to_string(path).map_err(|e| SceneError::file(path, format!("cannot read pose file: {e}")))?;
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let (_, header) = lines.next().ok_or_else(|| SceneError::file(path, "empty pose file (expected a header line)"))?;
-    let cols: Vec<String> = header.split(',').map(|c| c.trim().to_lowercase()).collect();
-    let col = |name: &str| cols.iter().position(|c| c == name);
-    let at = |line: usize, message: String| SceneError { file: path.to_path_buf(), line: Some(line + 1), field: None, message };
-    let xyz = [col("x"), col("y"), col("z")];
-    let quat = [col("qx"), col("qy"), col("qz"), col("qw")];
-    let ypr = [col("yaw"), col("pitch"), col("roll")];
-    if xyz.iter().any(Option::is_none) || (quat.iter().any(Option::is_none) && ypr.iter().any(Option::is_none)) {
-        return Err(at(0, "header must name x,y,z and either qx,qy,qz,qw or yaw,pitch,roll".into()));
-    }
+    let at = |e: TableError| SceneError { file: path.to_path_buf(), line: Some(e.line), field: None, message: e.message };
+    let table = Table::parse(&text).map_err(at)?;
+    let columns = PoseColumns::find(&table).map_err(at)?.ok_or_else(|| at(TableError { line: 1, message: "header must name x,y,z and either qx,qy,qz,qw or yaw,pitch,roll".into() }))?;
+    let (class_col, clip_col) = (table.column("class"), table.column("clip"));
     let mut rows = Vec::new();
-    for (n, line) in lines {
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-        if cells.len() != cols.len() {
-            return Err(at(n, format!("{} values, the header has {}", cells.len(), cols.len())));
-        }
-        let num = |i: Option<usize>| -> Result<f32, SceneError> {
-            let i = i.expect("column checked");
-            cells[i].parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| at(n, format!("column `{}`: `{}` is not a finite number", cols[i], cells[i])))
-        };
-        let position = Vec3::new(num(xyz[0])?, num(xyz[1])?, num(xyz[2])?);
-        let pose = if quat.iter().all(Option::is_some) {
-            let q = glam::Quat::from_xyzw(num(quat[0])?, num(quat[1])?, num(quat[2])?, num(quat[3])?);
-            if (q.length() - 1.0).abs() > 1e-2 {
-                return Err(at(n, format!("quaternion has length {:.4}, expected 1", q.length())));
-            }
-            Pose { position, rotation: q.normalize() }
-        } else {
-            Pose::from_ypr_deg(position, num(ypr[0])?, num(ypr[1])?, num(ypr[2])?)
-        };
-        let class = col("class").map_or(default_class.to_string(), |i| cells[i].to_string());
+    for row in table.rows() {
+        let bad = |message: String| at(TableError { line: row.line, message });
+        let pose = columns.read(&table, row).map_err(at)?;
+        let class = class_col.map_or(default_class, |i| row.cell(i)).to_string();
         if class.is_empty() || class.contains(['/', '\\', '.']) {
-            return Err(at(n, format!("class `{class}` must be non-empty and contain no `/`, `\\` or `.`")));
+            return Err(bad(format!("class `{class}` must be non-empty and contain no `/`, `\\` or `.`")));
         }
-        let clip = match col("clip") {
-            Some(i) => Some(cells[i].parse::<u64>().map_err(|_| at(n, format!("clip `{}` is not a whole number", cells[i])))?),
+        let clip = match clip_col {
+            Some(i) => Some(row.cell(i).parse::<u64>().map_err(|_| bad(format!("clip `{}` is not a whole number", row.cell(i))))?),
             None => None,
         };
         rows.push(ExplicitPose { class, clip, pose });
         if rows.len() as u64 > MAX_FRAMES {
-            return Err(at(n, format!("more than {MAX_FRAMES} rows")));
+            return Err(bad(format!("more than {MAX_FRAMES} rows")));
         }
     }
     if rows.is_empty() {

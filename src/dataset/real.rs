@@ -1,13 +1,14 @@
 //! Real photographs for evaluation, read where they are (never copied): the
 //! place-recognition layout of `../shared/realdata/corridor` (`ref/` and `query/` walks,
 //! `ground_truth.csv` with the matching reference frames of each query), an ImageFolder
-//! tree (a folder per class), or a CSV of `path,class[,x,y,z,yaw,pitch,roll]` (the camera
-//! pose in the scene's frame, metres and degrees, optional). Every image is checked to
+//! tree (a folder per class), or a CSV whose header names `path`, `class` and optionally
+//! the camera pose in the scene's frame ([`super::table`]: `x,y,z` in metres and
+//! `yaw,pitch,roll` in degrees or `qx,qy,qz,qw`). Every image is checked to
 //! decode; unreadable ones are reported by name and either skipped or fail the import.
 
 use super::DatasetError;
 use crate::scene::Pose;
-use glam::Vec3;
+use super::table::{PoseColumns, Table, TableError};
 use std::path::{Path, PathBuf};
 
 /// What to do with an image that does not decode.
@@ -36,16 +37,24 @@ pub struct PlaceSet {
     pub skipped: Vec<PathBuf>,
 }
 
-/// Checks that `path` decodes as an image.
-pub fn check_image(path: &Path) -> Result<(), String> {
-    image::ImageReader::open(path).map_err(|e| e.to_string())?.with_guessed_format().map_err(|e| e.to_string())?.decode().map(|_| ()).map_err(|e| e.to_string())
+/// Decodes the image at `path` (format from its content, not its name); the error names
+/// the file and what went wrong.
+pub fn decode_image(path: &Path) -> Result<image::DynamicImage, String> {
+    let fail = |e: &dyn std::fmt::Display| format!("{}: cannot decode image: {e}", path.display());
+    image::ImageReader::open(path).map_err(|e| fail(&e))?.with_guessed_format().map_err(|e| fail(&e))?.decode().map_err(|e| fail(&e))
+}
+
+/// Whether `path` names an image this build can decode, judged by its extension: every
+/// format whose `image` crate feature is enabled (PNG, JPEG, BMP, TIFF, WebP, GIF, PNM).
+pub fn is_image(path: &Path) -> bool {
+    image::ImageFormat::from_path(path).is_ok_and(|f| f.reading_enabled())
 }
 
 fn sorted_images(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| DatasetError::io(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png" | "bmp" | "tif" | "tiff" | "webp")))
+        .filter(|p| is_image(p))
         .collect();
     out.sort();
     Ok(out)
@@ -78,9 +87,9 @@ impl PlaceSet {
         }
         let mut skipped = Vec::new();
         for p in references.iter().chain(&queries) {
-            if let Err(e) = check_image(p) {
+            if let Err(e) = decode_image(p) {
                 match on_corrupt {
-                    OnCorrupt::Fail => return Err(DatasetError::Output(format!("{}: cannot decode image: {e}", p.display()))),
+                    OnCorrupt::Fail => return Err(DatasetError::Output(e)),
                     OnCorrupt::Skip => skipped.push(p.clone()),
                 }
             }
@@ -125,21 +134,24 @@ pub struct LabelledSet {
     pub skipped: Vec<PathBuf>,
 }
 
-/// Parses one CSV row `path,class[,x,y,z,yaw,pitch,roll]` (paths relative to `base`).
-fn csv_row(line: &str, base: &Path) -> Result<(PathBuf, String, Option<Pose>), String> {
-    let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-    let (Some(p), Some(c)) = (cells.first().filter(|p| !p.is_empty()), cells.get(1).filter(|c| !c.is_empty())) else {
-        return Err("expected `path,class[,x,y,z,yaw,pitch,roll]`".into());
-    };
-    let pose = match cells.len() {
-        2 => None,
-        8 => {
-            let v = cells[2..].iter().zip(["x", "y", "z", "yaw", "pitch", "roll"]).map(|(c, name)| c.parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| format!("{name} `{c}` is not a number"))).collect::<Result<Vec<f32>, String>>()?;
-            Some(Pose::from_ypr_deg(Vec3::new(v[0], v[1], v[2]), v[3], v[4], v[5]))
-        }
-        n => return Err(format!("{n} columns: expected 2 (path,class) or 8 (path,class,x,y,z,yaw,pitch,roll)")),
-    };
-    Ok((base.join(p), c.to_string(), pose))
+/// Reads a labelled CSV ([`super::table`]): `path` and `class` columns (paths relative
+/// to `base`) and optionally the pose columns (`x,y,z` and `yaw,pitch,roll` or
+/// `qx,qy,qz,qw`).
+fn csv_rows(text: &str, base: &Path) -> Result<Vec<(PathBuf, String, Option<Pose>)>, TableError> {
+    let table = Table::parse(text)?;
+    let (path, class) = (table.require("path")?, table.require("class")?);
+    let poses = PoseColumns::find(&table)?;
+    table
+        .rows()
+        .iter()
+        .map(|row| {
+            let (p, c) = (row.cell(path), row.cell(class));
+            if p.is_empty() || c.is_empty() {
+                return Err(TableError { line: row.line, message: "`path` and `class` must not be empty".into() });
+            }
+            Ok((base.join(p), c.to_string(), poses.map(|cols| cols.read(&table, row)).transpose()?))
+        })
+        .collect()
 }
 
 impl LabelledSet {
@@ -149,16 +161,13 @@ impl LabelledSet {
         path.is_file() || std::fs::read_dir(path).is_ok_and(|mut d| d.any(|e| e.is_ok_and(|e| e.path().is_dir())))
     }
 
-    /// Reads an ImageFolder tree (`DIR/<class>/*`) or a CSV file (a header line, then
-    /// `path,class` or `path,class,x,y,z,yaw,pitch,roll` rows, paths relative to the CSV).
+    /// Reads an ImageFolder tree (`DIR/<class>/*`) or a CSV file (a header naming `path`,
+    /// `class` and optionally the pose columns; paths relative to the CSV).
     pub fn open(path: &Path, on_corrupt: OnCorrupt) -> Result<Self, DatasetError> {
         let mut rows: Vec<(PathBuf, String, Option<Pose>)> = Vec::new();
         if path.is_file() {
             let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-            let base = path.parent().unwrap_or(Path::new(""));
-            for (n, line) in text.lines().enumerate().skip(1).filter(|(_, l)| !l.trim().is_empty()) {
-                rows.push(csv_row(line, base).map_err(|m| DatasetError::Output(format!("{}:{}: {m}", path.display(), n + 1)))?);
-            }
+            rows = csv_rows(&text, path.parent().unwrap_or(Path::new(""))).map_err(|e| DatasetError::Output(format!("{}:{}: {}", path.display(), e.line, e.message)))?;
         } else {
             let mut dirs: Vec<PathBuf> = std::fs::read_dir(path).map_err(|e| DatasetError::io(path, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
             dirs.sort();
@@ -173,9 +182,9 @@ impl LabelledSet {
         let mut images = Vec::new();
         let mut skipped = Vec::new();
         for (p, c, pose) in rows {
-            match check_image(&p) {
-                Ok(()) => images.push(RealImage { path: p, class: classes.iter().position(|k| *k == c).expect("class listed"), pose }),
-                Err(e) if on_corrupt == OnCorrupt::Fail => return Err(DatasetError::Output(format!("{}: cannot decode image: {e}", p.display()))),
+            match decode_image(&p) {
+                Ok(_) => images.push(RealImage { path: p, class: classes.iter().position(|k| *k == c).expect("class listed"), pose }),
+                Err(e) if on_corrupt == OnCorrupt::Fail => return Err(DatasetError::Output(e)),
                 Err(_) => skipped.push(p),
             }
         }
@@ -189,20 +198,44 @@ impl LabelledSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glam::Vec3;
 
     #[test]
     fn csv_rows_with_and_without_poses() {
         let base = Path::new("/data");
-        let (p, c, pose) = csv_row("a/1.jpg, place003", base).unwrap();
-        assert_eq!((p, c.as_str(), pose), (PathBuf::from("/data/a/1.jpg"), "place003", None));
-        let (_, _, pose) = csv_row("1.jpg,place003,1.5,1.1,-4,90,0,0", base).unwrap();
-        let pose = pose.unwrap();
+        let rows = csv_rows("path,class\na/1.jpg, place003\n", base).unwrap();
+        assert_eq!(rows, vec![(PathBuf::from("/data/a/1.jpg"), "place003".to_string(), None)]);
+        let rows = csv_rows("class,path,x,y,z,yaw,pitch,roll\nplace003,1.jpg,1.5,1.1,-4,90,0,0\n", base).unwrap();
+        let pose = rows[0].2.unwrap();
         assert_eq!(pose.position, Vec3::new(1.5, 1.1, -4.0));
         // Yaw 90° looks down −X.
         assert!((pose.rotation * Vec3::NEG_Z - Vec3::NEG_X).length() < 1e-6);
-        for (row, says) in [("1.jpg", "expected `path,class"), ("1.jpg,c,1,2,3", "5 columns"), ("1.jpg,c,1,2,x,0,0,0", "z `x` is not a number")] {
-            let e = csv_row(row, base).unwrap_err();
-            assert!(e.contains(says), "{row}: {e}");
+        for (text, line, says) in [
+            ("path\n1.jpg\n", 1, "`class` column"),
+            ("path,class\n1.jpg,c\n2.jpg,\n", 3, "must not be empty"),
+            ("path,class,x,y,z\n1.jpg,c,1,2,3\n", 1, "pose columns"),
+            ("path,class,x,y,z,yaw,pitch,roll\n1.jpg,c,1,2,x,0,0,0\n", 2, "column `z`: `x` is not a finite number"),
+        ] {
+            let e = csv_rows(text, base).unwrap_err();
+            assert!(e.line == line && e.message.contains(says), "{text}: {e:?}");
         }
+    }
+
+    #[test]
+    fn every_enabled_format_is_listed_and_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let class = dir.path().join("hall");
+        std::fs::create_dir(&class).unwrap();
+        let img = image::RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 30, y as u8 * 40, 90]));
+        for ext in ["png", "jpg", "bmp", "tif", "webp", "gif", "ppm"] {
+            img.save(class.join(format!("a.{ext}"))).unwrap();
+        }
+        std::fs::write(class.join("notes.txt"), "not an image").unwrap();
+        std::fs::write(class.join("broken.png"), "not a png").unwrap();
+        let set = LabelledSet::open(dir.path(), OnCorrupt::Skip).unwrap();
+        assert_eq!(set.images.len(), 7, "{:?}", set.images);
+        assert_eq!(set.skipped, vec![class.join("broken.png")]);
+        let e = LabelledSet::open(dir.path(), OnCorrupt::Fail).unwrap_err().to_string();
+        assert!(e.contains("broken.png") && e.contains("cannot decode image"), "{e}");
     }
 }

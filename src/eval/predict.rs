@@ -48,9 +48,9 @@ pub fn grid_descriptor(features: &Tensor, cells: usize) -> candle_core::Result<T
 pub fn predict(model: &dyn ImageModel, samples: &[Sample]) -> Result<Predictions, ModelError> {
     let mut p = Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new(), grids: Vec::new() };
     for b in batches(samples.to_vec(), 16, model.input_size() as u32, None, false, 0, 0) {
-        let (x, y) = b?;
-        let out = model.forward(&x.to_device(model.params().device())?)?;
-        p.truth.extend(y.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
+        let b = b?;
+        let out = model.forward(&b.images.to_device(model.params().device())?)?;
+        p.truth.extend(b.labels.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
         p.predicted.extend(out.logits.argmax(D::Minus1)?.to_vec1::<u32>()?.into_iter().map(|v| v as usize));
         p.embeddings.extend(out.embedding.to_vec2::<f32>()?);
         p.grids.extend(grid_descriptor(&out.features, GRID_CELLS)?.to_vec2::<f32>()?);

@@ -57,7 +57,7 @@ pub fn figures(similarity: &[Vec<f64>], matches: &[Vec<usize>]) -> VprFigures {
 /// The SAD descriptor of an image: grey, resized to `w × h`, normalised to zero mean and
 /// unit variance.
 pub fn sad_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
-    let img = image::ImageReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?.with_guessed_format().map_err(|e| format!("{}: {e}", path.display()))?.decode().map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    let img = crate::dataset::real::decode_image(path)?.to_luma8();
     let small = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
     let v: Vec<f32> = small.pixels().map(|p| p[0] as f32).collect();
     let mean = v.iter().sum::<f32>() / v.len() as f32;
@@ -75,7 +75,7 @@ pub fn sad_similarity(a: &[f32], b: &[f32]) -> f64 {
 /// 2×2-cell blocks with stride one cell, L2-Hys normalised (clip 0.2). Compare with
 /// [`crate::eval::retrieval::cosine`].
 pub fn hog_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
-    let img = image::ImageReader::open(path).map_err(|e| format!("{}: {e}", path.display()))?.with_guessed_format().map_err(|e| format!("{}: {e}", path.display()))?.decode().map_err(|e| format!("{}: {e}", path.display()))?.to_luma8();
+    let img = crate::dataset::real::decode_image(path)?.to_luma8();
     let g = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
     let (w, h) = (w as usize, h as usize);
     let px = |x: usize, y: usize| f32::from(g.get_pixel(x as u32, y as u32)[0]) / 255.0;

@@ -5,6 +5,7 @@
 //! Every random choice (epoch order, crop, flip) comes from a generator seeded with
 //! (seed, epoch, index), so an epoch's batches are the same on a resumed run.
 
+use crate::dataset::real::{decode_image, is_image};
 use crate::model::ModelError;
 use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
@@ -38,10 +39,6 @@ pub struct ImageSet {
     pub classes: Vec<String>,
     /// The images.
     pub samples: Vec<Sample>,
-}
-
-fn is_image(p: &Path) -> bool {
-    p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
 }
 
 fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
@@ -135,7 +132,7 @@ pub struct Augment {
 /// Decodes `path` and turns it into a normalised (3, size, size) tensor's values,
 /// cropping and flipping with `rng` when `augment` is given.
 pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
-    let img = image::ImageReader::open(path).map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?.with_guessed_format().map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?.decode().map_err(|e| ModelError::Config(format!("{}: cannot decode image: {e}", path.display())))?.to_rgb8();
+    let img = decode_image(path).map_err(ModelError::Config)?.to_rgb8();
     let (w, h) = img.dimensions();
     let mut view = img;
     if let Some(a) = augment {
@@ -168,7 +165,7 @@ fn mix(a: u64, b: u64) -> u64 {
 }
 
 /// The order of an epoch's samples: a Fisher–Yates shuffle seeded by (seed, epoch).
-pub fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
+fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
     let mut order: Vec<usize> = (0..n).collect();
     let mut rng = Pcg64::seed_from_u64(mix(seed, epoch));
     for i in (1..n).rev() {
@@ -177,11 +174,18 @@ pub fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
     order
 }
 
-/// A batch: images (B, 3, S, S) and labels (B).
-pub type Batch = (Tensor, Tensor);
+/// One batch of a pass over a sample list.
+pub struct Batch {
+    /// Images (B, 3, S, S), normalised.
+    pub images: Tensor,
+    /// Class labels (B), u32.
+    pub labels: Tensor,
+    /// Which samples of the list the batch holds, in batch order.
+    pub indices: Vec<usize>,
+}
 
 /// Streams the batches of one pass over `samples` from a background thread (two batches
-/// ahead). With `shuffle`, the order is [`epoch_order`]; augmentation draws come from
+/// ahead). With `shuffle`, the order is a shuffle seeded by (seed, epoch); augmentation draws come from
 /// (seed, epoch, position).
 pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Augment>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
     let (tx, rx) = mpsc::sync_channel(2);
@@ -197,7 +201,7 @@ pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Au
                     labels.push(samples[i].label as u32);
                 }
                 let n = labels.len();
-                Ok((Tensor::from_vec(data, (n, 3, size as usize, size as usize), &Device::Cpu)?, Tensor::from_vec(labels, n, &Device::Cpu)?))
+                Ok(Batch { images: Tensor::from_vec(data, (n, 3, size as usize, size as usize), &Device::Cpu)?, labels: Tensor::from_vec(labels, n, &Device::Cpu)?, indices: chunk.to_vec() })
             })();
             let stop = result.is_err();
             if tx.send(result).is_err() || stop {

@@ -128,8 +128,9 @@ pub fn accuracy(model: &dyn ImageModel, samples: Vec<data::Sample>, batch: usize
     }
     let mut correct = 0usize;
     for b in data::batches(samples, batch, model.input_size() as u32, None, false, 0, 0) {
-        let (x, y) = b?;
+        let b = b?;
         let device = model.params().device();
+        let (x, y) = (b.images, b.labels);
         let (x, y) = (x.to_device(device)?, y.to_device(device)?);
         let pred = model.forward(&x)?.logits.argmax(D::Minus1)?;
         correct += pred.eq(&y)?.to_dtype(candle_core::DType::F32)?.sum_all()?.to_scalar::<f32>()? as usize;
@@ -208,18 +209,15 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     }
     for epoch in state.epoch + 1..=recipe.epochs {
         let started = std::time::Instant::now();
-        // The epoch's sample order (batches() follows it), for the contrastive term's poses.
-        let order = recipe.metric.map(|_| data::epoch_order(train_set.len(), recipe.seed, epoch));
         m.set_training(true);
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
         for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
-            let (x, y) = b?;
-            let (x, y) = (x.to_device(&device)?, y.to_device(&device)?);
+            let b = b?;
+            let (x, y) = (b.images.to_device(&device)?, b.labels.to_device(&device)?);
             let out = m.forward(&x)?;
             let mut l = loss(&out.logits, &y, recipe.label_smoothing)?;
-            if let (Some(mc), Some(order)) = (&recipe.metric, &order) {
-                let start = i * recipe.batch.max(1);
-                let positions: Vec<[f32; 3]> = order[start..(start + recipe.batch.max(1)).min(order.len())].iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
+            if let Some(mc) = &recipe.metric {
+                let positions: Vec<[f32; 3]> = b.indices.iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
                 if let Some(c) = metric::contrastive(&out.embedding, &positions, mc)? {
                     l = (l + (c * mc.weight)?)?;
                 }

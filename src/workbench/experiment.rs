@@ -165,7 +165,8 @@ fn default_warmup() -> u64 {
 pub struct Real {
     /// The real photos: a place-recognition folder (`ref/`, `query/`,
     /// `ground_truth.csv`), an ImageFolder tree (a folder per class, named as the pose
-    /// set's classes), or a `path,class[,x,y,z,yaw,pitch,roll]` CSV file.
+    /// set's classes), or a CSV file with `path` and `class` columns and optionally a
+    /// camera pose (`x,y,z` and `yaw,pitch,roll` or `qx,qy,qz,qw`).
     pub data: PathBuf,
     /// Place classes the walks are cut into by frame index (must equal the pose set's;
     /// default: the pose set's count). Not used by labelled layouts.

@@ -188,7 +188,7 @@ fn figures_html(r: &Results) -> String {
 /// A PNG thumbnail (at most 120 pixels wide) of `path` as a data URI.
 fn thumbnail(path: &Path) -> Result<String, String> {
     use base64::Engine;
-    let img = image::open(path).map_err(|e| e.to_string())?.thumbnail(120, 120);
+    let img = crate::dataset::real::decode_image(path)?.thumbnail(120, 120);
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| e.to_string())?;
     Ok(format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(png)))

@@ -33,8 +33,8 @@ pub(super) enum Target {
 pub(super) struct Measured {
     /// Retrieval and classification on the walks, or classification of labelled photos.
     pub walks: Option<RealFigures>,
-    /// Classification of the evaluated target images (none when the target is absent).
-    pub classification: Option<Classification>,
+    /// Classification of held-out renders (the target when there are no real photos).
+    pub held_out: Option<Classification>,
     /// The evaluated images, in order.
     pub samples: Vec<Sample>,
     /// What the model said about them (embeddings for the domain gap).
@@ -44,6 +44,12 @@ pub(super) struct Measured {
 }
 
 impl Measured {
+    /// Classification of the evaluated target images, real or held-out renders (none
+    /// when the target is absent).
+    pub fn classification(&self) -> Option<&Classification> {
+        self.walks.as_ref().map(|w| &w.classification).or(self.held_out.as_ref())
+    }
+
     /// One sample per class for the report's grid: the middle one of the class's
     /// classified images, labelled with `domain`.
     pub fn grid(&self, classes: &[String], domain: &str) -> Vec<SampleView> {
@@ -68,8 +74,8 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let walks = real.then(|| RealFigures { vpr: None, vpr_grid: None, classification: classification.clone(), classified: format!("{} labelled real images", samples.len()) });
-    Ok(Measured { walks, classification: Some(classification), samples: samples.to_vec(), predictions: p, first_classified: 0 })
+    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
+    Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
 impl Target {
@@ -97,11 +103,11 @@ impl Target {
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };
-                Ok(Measured { classification: Some(figures.classification.clone()), walks: Some(figures), samples, predictions: p, first_classified: start })
+                Ok(Measured { walks: Some(figures), held_out: None, samples, predictions: p, first_classified: start })
             }
             Target::Labelled(samples) => classify(m, samples, classes, true),
             Target::Renders(set) => classify(m, &set.samples, classes, false),
-            Target::Absent => Ok(Measured { walks: None, classification: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new(), grids: Vec::new() }, first_classified: 0 }),
+            Target::Absent => Ok(Measured { walks: None, held_out: None, samples: Vec::new(), predictions: Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new(), grids: Vec::new() }, first_classified: 0 }),
         }
     }
 
