@@ -98,8 +98,10 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let before = r.before.as_ref().expect("real figures before fine-tuning");
     assert_eq!(before.vpr.as_ref().unwrap().queries, 24);
     assert_eq!(before.vpr_grid.as_ref().unwrap().queries, 24, "grid descriptors are measured too");
+    assert_eq!(before.vpr_grid_centred.as_ref().unwrap().queries, 24, "and centred per walk");
     let control = r.untrained.as_ref().expect("the untrained control");
-    assert!(control.vpr.is_some() && control.vpr_grid.is_some());
+    assert!(control.vpr.is_some() && control.vpr_grid.is_some() && control.vpr_grid_centred.is_some());
+    assert!(r.centred_baselines.as_ref().is_some_and(|c| c.iter().all(|f| f.queries == 24)), "SAD and HOG centred per walk");
     assert_eq!(before.classification.samples, 48, "every ref and query frame");
     assert_eq!(r.after.len(), 1);
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
@@ -136,7 +138,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains(&md_spread), "{md_spread} in\n{md}");
-    for table in ["## Run-to-run spread", "## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Run-to-run spread", "## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

@@ -54,6 +54,24 @@ pub fn figures(similarity: &[Vec<f64>], matches: &[Vec<usize>]) -> VprFigures {
     VprFigures { queries: n, recall_at: hits.map(|h| h as f64 / n.max(1) as f64), auc_pr: auc, average_precision: if correct > 0 { ap / correct as f64 } else { 0.0 }, pr_curve: curve }
 }
 
+/// The figures of `queries` against `references` compared by `similarity` (higher is
+/// more alike).
+pub fn match_walks(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn(&[f32], &[f32]) -> f64, matches: &[Vec<usize>]) -> VprFigures {
+    let sim: Vec<Vec<f64>> = queries.iter().map(|q| references.iter().map(|r| similarity(q, r)).collect()).collect();
+    figures(&sim, matches)
+}
+
+/// The descriptors less their mean. Matching each walk's centred descriptors removes what
+/// every frame of that walk shares (the corridor itself, and a walk-wide difference such
+/// as the camera's sideways offset), leaving what tells places apart. It needs no labels
+/// but uses the whole walk at once, so the report gives it beside the single-image rows.
+pub fn centred(descriptors: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let Some(first) = descriptors.first() else { return Vec::new() };
+    let n = descriptors.len() as f32;
+    let mean: Vec<f32> = (0..first.len()).map(|j| descriptors.iter().map(|d| d[j]).sum::<f32>() / n).collect();
+    descriptors.iter().map(|d| d.iter().zip(&mean).map(|(v, m)| v - m).collect()).collect()
+}
+
 /// The SAD descriptor of an image: grey, resized to `w × h`, normalised to zero mean and
 /// unit variance.
 pub fn sad_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
@@ -153,6 +171,21 @@ mod tests {
         assert!((f.auc_pr - 31.0 / 72.0).abs() < 1e-12, "{}", f.auc_pr);
         assert!((f.average_precision - 29.0 / 36.0).abs() < 1e-12, "{}", f.average_precision);
         assert_eq!(f.pr_curve.len(), 4);
+    }
+
+    #[test]
+    fn centring_removes_what_a_walk_shares() {
+        assert_eq!(centred(&[vec![1.0, 4.0], vec![3.0, 0.0]]), vec![vec![-1.0, 2.0], vec![1.0, -2.0]]);
+        assert!(centred(&[]).is_empty());
+        // Two places; the query walk carries an offset towards the second that makes raw
+        // cosine send the first query there (cosines 0.32 and 0.95).
+        let refs = vec![vec![1.0, 0.0], vec![0.0, 1.0]];
+        let queries = vec![vec![1.0, 3.0], vec![0.0, 4.0]];
+        let matches = vec![vec![0], vec![1]];
+        let cos = crate::eval::retrieval::cosine;
+        assert_eq!(match_walks(&queries, &refs, cos, &matches).recall_at[0], 0.5);
+        // Centred, the offset is gone: refs and queries are both ±(0.5, −0.5).
+        assert_eq!(match_walks(&centred(&queries), &centred(&refs), cos, &matches).recall_at[0], 1.0);
     }
 
     #[test]

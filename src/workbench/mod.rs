@@ -114,6 +114,9 @@ pub struct RealFigures {
     /// The same with the grid descriptors of the last feature map (walks only).
     #[serde(default)]
     pub vpr_grid: Option<VprFigures>,
+    /// The grid descriptors centred per walk ([`vpr::centred`]; walks only).
+    #[serde(default)]
+    pub vpr_grid_centred: Option<VprFigures>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -142,6 +145,9 @@ pub struct ModelRow {
     /// The same with the 4×4 grid descriptor.
     #[serde(default)]
     pub target_grid_recall_at_1: Option<f64>,
+    /// The same with the 4×4 grid descriptor centred per walk.
+    #[serde(default)]
+    pub target_grid_centred_recall_at_1: Option<f64>,
     /// The training seed, when it differs from the main recipe's (spread rows).
     #[serde(default)]
     pub seed: Option<u64>,
@@ -200,6 +206,9 @@ pub struct Results {
     pub sad_baseline: Option<VprFigures>,
     /// Training-free baseline on the same walks (HOG, cosine similarity).
     pub hog_baseline: Option<VprFigures>,
+    /// The SAD and HOG baselines with their descriptors centred per walk.
+    #[serde(default)]
+    pub centred_baselines: Option<[VprFigures; 2]>,
     /// After fine-tuning on each fraction of the reference walk: (fraction, figures).
     pub after: Vec<(f64, RealFigures)>,
     /// Domain gap in the trained model's embedding space between the synthetic test split
@@ -480,6 +489,7 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
         target: measured.classification().cloned(),
         target_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr.as_ref()).map(|v| v.recall_at[0]),
         target_grid_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_grid.as_ref()).map(|v| v.recall_at[0]),
+        target_grid_centred_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_grid_centred.as_ref()).map(|v| v.recall_at[0]),
         seed: None,
         train_images_per_s: speed,
         training: trained.curves.clone(),
@@ -487,17 +497,15 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
     Ok((row, p, measured))
 }
 
-/// The training-free SAD and HOG baselines on the walks.
-fn baselines(walks: &PlaceSet) -> Result<(VprFigures, VprFigures), WorkbenchError> {
-    let descriptors = |paths: &[PathBuf], f: &dyn Fn(&Path) -> Result<Vec<f32>, String>| paths.iter().map(|p| f(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
-    let sad = |p: &Path| vpr::sad_descriptor(p, 32, 24);
-    let (dq, dr) = (descriptors(&walks.queries, &sad)?, descriptors(&walks.references, &sad)?);
-    let sim: Vec<Vec<f64>> = dq.iter().map(|a| dr.iter().map(|b| vpr::sad_similarity(a, b)).collect()).collect();
-    let sad_figures = vpr::figures(&sim, &walks.matches);
-    let hog = |p: &Path| vpr::hog_descriptor(p, 64, 48);
-    let (hq, hr) = (descriptors(&walks.queries, &hog)?, descriptors(&walks.references, &hog)?);
-    let sim: Vec<Vec<f64>> = hq.iter().map(|a| hr.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
-    Ok((sad_figures, vpr::figures(&sim, &walks.matches)))
+/// The training-free baselines on the walks, SAD then HOG, each as it is and centred per
+/// walk.
+fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 2]; 2], WorkbenchError> {
+    let both = |describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity: fn(&[f32], &[f32]) -> f64| -> Result<[VprFigures; 2], WorkbenchError> {
+        let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| describe(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
+        let (q, r) = (descriptors(&walks.queries)?, descriptors(&walks.references)?);
+        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks(&vpr::centred(&q), &vpr::centred(&r), similarity, &walks.matches)])
+    };
+    Ok([both(&|p| vpr::sad_descriptor(p, 32, 24), vpr::sad_similarity)?, both(&|p| vpr::hog_descriptor(p, 64, 48), evaluation::retrieval::cosine)?])
 }
 
 /// Runs the experiment into `out`; `from` reruns that stage and every later one even when
@@ -536,6 +544,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         untrained: None,
         sad_baseline: None,
         hog_baseline: None,
+        centred_baselines: None,
         after: Vec::new(),
         domain_gap: None,
         pose_retrieval: None,
@@ -582,9 +591,10 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     if let Target::Walks { walks, .. } = &target {
         let untrained = train::build_model(&recipe, &model::device())?;
         results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
-        let (sad, hog) = baselines(walks)?;
+        let [[sad, sad_centred], [hog, hog_centred]] = baselines(walks)?;
         results.sad_baseline = Some(sad);
         results.hog_baseline = Some(hog);
+        results.centred_baselines = Some([sad_centred, hog_centred]);
     }
     // Posed real photos: the pose of the nearest training render.
     if let Target::Labelled(samples) = &target {

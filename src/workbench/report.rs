@@ -22,38 +22,29 @@ pub fn markdown(r: &Results) -> String {
     md += &classification_table("Synthetic test split", &r.synthetic_test);
     let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
-        if let Some(v) = &b.vpr {
+        if b.vpr.is_some() {
             md += "## Place retrieval on the real corridor (query walk vs reference walk, tolerance ±2 frames)\n\n| method | R@1 | R@5 | R@10 | AUC-PR (VPR-Bench) | AP | measured here |\n|---|---:|---:|---:|---:|---:|---|\n";
             let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
-            md += &row("this model, renders only (before), pooled embedding", v);
-            if let Some(g) = &b.vpr_grid {
-                md += &row("this model, renders only (before), 4×4 feature grid", g);
-            }
-            for (fraction, a) in &r.after {
-                if let Some(v) = &a.vpr {
-                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref, pooled embedding", fraction * 100.0), v);
-                }
-                if let Some(g) = &a.vpr_grid {
-                    md += &row(&format!("this model, fine-tuned on {:.0} % of ref, 4×4 feature grid", fraction * 100.0), g);
-                }
-            }
-            if let Some(u) = &r.untrained {
-                for (name, v) in [("pooled embedding", &u.vpr), ("4×4 feature grid", &u.vpr_grid)] {
+            let mut runs = vec![("this model, renders only (before)".to_string(), b)];
+            runs.extend(r.after.iter().map(|(fraction, a)| (format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), a)));
+            runs.extend(r.untrained.iter().map(|u| ("the same network untrained (random weights)".to_string(), u)));
+            for (run, f) in runs {
+                for (descriptor, v) in [("pooled embedding", &f.vpr), ("4×4 feature grid", &f.vpr_grid), ("4×4 feature grid, centred per walk", &f.vpr_grid_centred)] {
                     if let Some(v) = v {
-                        md += &row(&format!("the same network untrained (random weights), {name}"), v);
+                        md += &row(&format!("{run}, {descriptor}"), v);
                     }
                 }
             }
-            if let Some(s) = &r.sad_baseline {
-                md += &row("SAD of 32×24 pixels (training-free)", s);
-            }
-            if let Some(h) = &r.hog_baseline {
-                md += &row("HOG of 64×48 pixels, cosine (training-free)", h);
+            let centred = r.centred_baselines.as_ref();
+            for (name, v) in [("SAD of 32×24 pixels (training-free)", r.sad_baseline.as_ref()), ("SAD of 32×24 pixels, centred per walk (training-free)", centred.map(|c| &c[0])), ("HOG of 64×48 pixels, cosine (training-free)", r.hog_baseline.as_ref()), ("HOG of 64×48 pixels, cosine, centred per walk (training-free)", centred.map(|c| &c[1]))] {
+                if let Some(v) = v {
+                    md += &row(name, v);
+                }
             }
             for p in CORRIDOR_PUBLISHED {
                 md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
             }
-            md.push('\n');
+            md += "\nRows centred per walk subtract each walk's mean descriptor before matching: no labels, but the whole walk at once (the published rows match single images).\n\n";
         }
         md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
@@ -68,18 +59,19 @@ pub fn markdown(r: &Results) -> String {
     let recall = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
     let r1 = |c: &ModelRow| recall(c.target_recall_at_1);
     let g1 = |c: &ModelRow| recall(c.target_grid_recall_at_1);
+    let c1 = |c: &ModelRow| recall(c.target_grid_centred_recall_at_1);
     if r.comparison.len() > 1 {
-        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
-            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c), g1(c));
+            md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c), g1(c), c1(c));
         }
         md.push('\n');
     }
     if let (false, Some(main)) = (r.spread.is_empty(), r.comparison.first()) {
-        md += &format!("## Run-to-run spread ({}, the same recipe and renders, other seeds)\n\n| seed | synthetic top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid |\n|---|---:|---:|---:|---:|\n", main.model);
+        md += &format!("## Run-to-run spread ({}, the same recipe and renders, other seeds)\n\n| seed | synthetic top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred |\n|---|---:|---:|---:|---:|---:|\n", main.model);
         let rows: Vec<&ModelRow> = std::iter::once(main).chain(&r.spread).collect();
         for c in &rows {
-            md += &format!("| {} | {} | {} | {} | {} |\n", c.seed.map_or("main".to_string(), |s| s.to_string()), pct(c.synthetic.top1), cell(c, |x| x.top1), r1(c), g1(c));
+            md += &format!("| {} | {} | {} | {} | {} | {} |\n", c.seed.map_or("main".to_string(), |s| s.to_string()), pct(c.synthetic.top1), cell(c, |x| x.top1), r1(c), g1(c), c1(c));
         }
         let spread = |f: &dyn Fn(&ModelRow) -> Option<f64>| {
             let v: Vec<f64> = rows.iter().filter_map(|c| f(c)).collect();
@@ -90,7 +82,7 @@ pub fn markdown(r: &Results) -> String {
             let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt();
             format!("{mean:.3} ± {sd:.3}")
         };
-        md += &format!("| mean ± sd | {} | {} | {} | {} |\n\n", spread(&|c| Some(c.synthetic.top1)), spread(&|c| c.target.as_ref().map(|t| t.top1)), spread(&|c| c.target_recall_at_1), spread(&|c| c.target_grid_recall_at_1));
+        md += &format!("| mean ± sd | {} | {} | {} | {} | {} |\n\n", spread(&|c| Some(c.synthetic.top1)), spread(&|c| c.target.as_ref().map(|t| t.top1)), spread(&|c| c.target_recall_at_1), spread(&|c| c.target_grid_recall_at_1), spread(&|c| c.target_grid_centred_recall_at_1));
     }
     if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
         md += &format!("## Ablation: each randomisation factor off in turn ({}, same recipe; change against all factors on)\n\n| training renders | synthetic top-1 | {target} top-1 | change | {target} F1 | {target} R@1 | change |\n|---|---:|---:|---:|---:|---:|---:|\n", main.model);
@@ -275,6 +267,12 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
         if let Some(v) = &b.vpr {
             out.push(("real Recall@1 (before)".into(), v.recall_at[0]));
             out.push(("real AUC-PR (before)".into(), v.auc_pr));
+        }
+        if let Some(v) = &b.vpr_grid {
+            out.push(("real Recall@1, 4×4 grid (before)".into(), v.recall_at[0]));
+        }
+        if let Some(v) = &b.vpr_grid_centred {
+            out.push(("real Recall@1, 4×4 grid centred per walk (before)".into(), v.recall_at[0]));
         }
         out.push(("real classification top-1 (before)".into(), b.classification.top1));
     }

@@ -74,7 +74,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, vpr_grid_centred: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -91,15 +91,16 @@ impl Target {
                 samples.extend(walk(&walks.queries));
                 let p = evaluation::predict(m, &samples)?;
                 let nr = walks.references.len();
+                let (grid_refs, grid_queries) = p.grids.split_at(nr);
                 let retrieval = |descriptors: &[Vec<f32>]| {
                     let (refs, queries) = descriptors.split_at(nr);
-                    let sim: Vec<Vec<f64>> = queries.iter().map(|a| refs.iter().map(|b| evaluation::retrieval::cosine(a, b)).collect()).collect();
-                    vpr::figures(&sim, &walks.matches)
+                    vpr::match_walks(queries, refs, evaluation::retrieval::cosine, &walks.matches)
                 };
                 let start = if queries_only { nr } else { 0 };
                 let figures = RealFigures {
                     vpr: Some(retrieval(&p.embeddings)),
                     vpr_grid: Some(retrieval(&p.grids)),
+                    vpr_grid_centred: Some(vpr::match_walks(&vpr::centred(grid_queries), &vpr::centred(grid_refs), evaluation::retrieval::cosine, &walks.matches)),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };
