@@ -159,9 +159,12 @@ fn the_contrastive_term_joins_the_loss_and_needs_poses() {
         serde_json::from_str::<train::EpochMetrics>(line.lines().next().unwrap()).unwrap().train_loss
     };
     let plain = first_loss(None);
-    let with = first_loss(Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 5.0 }));
+    let with = first_loss(Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 5.0, on: train::metric::Descriptor::Embedding }));
     // Same seed, same batches: the difference is the (positive) contrastive term.
     assert!(with > plain + 0.1, "classification {plain}, with the contrastive term {with}");
+    // On the grid descriptor instead: another term, also added.
+    let on_grid = first_loss(Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 5.0, on: train::metric::Descriptor::Grid }));
+    assert!(on_grid > plain + 0.1 && (on_grid - with).abs() > 1e-4, "classification {plain}, pooled term {with}, grid term {on_grid}");
 
     // An ImageFolder has no poses: the term cannot be used, and the error says why.
     let folder = tempfile::tempdir().unwrap();
@@ -170,7 +173,7 @@ fn the_contrastive_term_joins_the_loss_and_needs_poses() {
         image::RgbImage::new(8, 8).save(folder.path().join(c).join("0.png")).unwrap();
     }
     let mut r = recipe(folder.path(), 32, 1);
-    r.metric = Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 1.0 });
+    r.metric = Some(train::metric::MetricLoss { weight: 1.0, temperature: 0.1, radius_m: 1.0, on: train::metric::Descriptor::Grid });
     let run = tempfile::tempdir().unwrap();
     let err = train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap_err().to_string();
     assert!(err.contains("needs a pose"), "{err}");

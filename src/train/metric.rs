@@ -1,4 +1,5 @@
-//! A pose-supervised contrastive loss on the pooled embedding: renders taken within
+//! A pose-supervised contrastive loss on the pooled embedding or on the grid descriptor of
+//! the last feature map (`on`): renders taken within
 //! `radius_m` of each other (in the ground plane) are positives, every other render of the
 //! batch a negative. It teaches what place retrieval needs and renders can supply: the same
 //! spot under other lighting, materials, distractors, sensor noise and small offsets and
@@ -23,6 +24,31 @@ pub struct MetricLoss {
     pub temperature: f64,
     /// Renders closer than this in the ground plane (x, z) are positives (m).
     pub radius_m: f32,
+    /// Which descriptor the term shapes (default the pooled embedding).
+    #[serde(default)]
+    pub on: Descriptor,
+}
+
+/// A descriptor of an image that the contrastive term can shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Descriptor {
+    /// The pooled embedding (what classification and pooled retrieval use).
+    #[default]
+    Embedding,
+    /// The 4×4 grid descriptor of the last feature map ([`crate::model::ops::grid_descriptor`]),
+    /// which place retrieval on the walks also uses.
+    Grid,
+}
+
+impl Descriptor {
+    /// The descriptor of a forward pass's output.
+    pub fn of(self, out: &crate::model::Output) -> Result<Tensor, ModelError> {
+        Ok(match self {
+            Descriptor::Embedding => out.embedding.clone(),
+            Descriptor::Grid => crate::model::ops::grid_descriptor(&out.features, crate::model::ops::GRID_CELLS)?,
+        })
+    }
 }
 
 /// The positive mask (1 where j ≠ i lies within `radius_m` of i in x and z).
@@ -74,7 +100,7 @@ mod tests {
         assert_eq!(positives(&positions, 1.0), vec![0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         // Unit embeddings at 0°, 90° and 180°: s01 = 0, s02 = −1, s12 = 0.
         let e = Var::from_vec(vec![1.0f32, 0.0, 0.0, 1.0, -1.0, 0.0], (3, 2), &Device::Cpu).unwrap();
-        let m = MetricLoss { weight: 1.0, temperature: 0.5, radius_m: 1.0 };
+        let m = MetricLoss { weight: 1.0, temperature: 0.5, radius_m: 1.0, on: Descriptor::Embedding };
         let l = contrastive(e.as_tensor(), &positions, &m).unwrap().unwrap();
         // Anchor 0: −log(e^0 / (e^0 + e^−2)); anchor 1: −log(e^0 / (e^0 + e^0)) = log 2.
         let want = ((1.0 + (-2.0f64).exp()).ln() + 2f64.ln()) / 2.0;

@@ -218,7 +218,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             let mut l = loss(&out.logits, &y, recipe.label_smoothing)?;
             if let Some(mc) = &recipe.metric {
                 let positions: Vec<[f32; 3]> = b.indices.iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
-                if let Some(c) = metric::contrastive(&out.embedding, &positions, mc)? {
+                if let Some(c) = metric::contrastive(&mc.on.of(&out)?, &positions, mc)? {
                     l = (l + (c * mc.weight)?)?;
                 }
             }

@@ -143,8 +143,9 @@ pub struct TrainSettings {
     /// (stage `compare`).
     #[serde(default)]
     pub spread_seeds: Vec<u64>,
-    /// A pose-supervised contrastive term on the pooled embedding
-    /// (`metric = { weight = 1.0, temperature = 0.1, radius_m = 1.5 }`).
+    /// A pose-supervised contrastive term on the pooled embedding or the grid descriptor
+    /// (`metric = { weight = 1.0, temperature = 0.1, radius_m = 1.5, on = "grid" }`; `on`
+    /// defaults to `"embedding"`).
     #[serde(default)]
     pub metric: Option<crate::train::metric::MetricLoss>,
 }
