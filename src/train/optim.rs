@@ -92,7 +92,9 @@ impl AdamW {
         let (bc1, bc2) = (1.0 - beta1.powi(self.step as i32), 1.0 - beta2.powi(self.step as i32));
         for s in &mut self.slots {
             let Some(g) = grads.get(s.var.as_tensor()) else { continue };
-            let g = (g * scale)?;
+            // Detached: a gradient that still records how it was computed (ResNet's do)
+            // would chain every step's graph into the moments, growing memory each step.
+            let g = (g.detach() * scale)?;
             s.m = ((&s.m * beta1)? + (&g * (1.0 - beta1))?)?;
             s.v = ((&s.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let update = ((&s.m / bc1)? / ((&s.v / bc2)?.sqrt()? + eps)?)?;
@@ -142,6 +144,29 @@ pub fn cosine_lr(step: u64, total: u64, warmup: u64, lr: f64, min_lr: f64) -> f6
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn moments_keep_no_graph_between_steps() {
+        // ResNet's gradients record how they were computed; moments built from them
+        // without a detach chained every step's graph (memory grew ~19 MB per step).
+        let mut m = crate::model::build("resnet-micro", 3, 32, 1, &Device::Cpu).unwrap();
+        m.set_training(true);
+        let mut opt = AdamW::new(m.params().trainable(), AdamWConfig::default()).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 32, 32), &Device::Cpu).unwrap();
+        for _ in 0..2 {
+            let grads = m.forward(&x).unwrap().logits.sum_all().unwrap().backward().unwrap();
+            opt.step(&grads, 1e-3, Some(1.0)).unwrap();
+        }
+        // A moment that kept its graph would pass gradients back to the variables.
+        let vars: Vec<Var> = opt.slots.iter().map(|s| s.var.clone()).collect();
+        let tracked: Vec<&str> = opt
+            .slots
+            .iter()
+            .filter(|s| [&s.m, &s.v].iter().any(|t| t.sum_all().and_then(|x| x.backward()).is_ok_and(|g| vars.iter().any(|v| g.get(v.as_tensor()).is_some()))))
+            .map(|s| s.name.as_str())
+            .collect();
+        assert!(tracked.is_empty(), "moments that keep a graph: {tracked:?}");
+    }
 
     #[test]
     fn schedule_warms_up_then_follows_a_cosine() {
