@@ -1,4 +1,5 @@
-//! Running a model over labelled images: true labels, predictions and pooled embeddings.
+//! Running a model over labelled images: true labels, predictions, pooled embeddings and
+//! grid descriptors.
 
 use crate::model::ops::{grid_descriptor, GRID_CELLS};
 use crate::model::{ImageModel, ModelError};

@@ -61,6 +61,11 @@ pub fn match_walks(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn
     figures(&sim, matches)
 }
 
+/// [`match_walks`] with each walk's descriptors [`centred`] first.
+pub fn match_walks_centred(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn(&[f32], &[f32]) -> f64, matches: &[Vec<usize>]) -> VprFigures {
+    match_walks(&centred(queries), &centred(references), similarity, matches)
+}
+
 /// The descriptors less their mean. Matching each walk's centred descriptors removes what
 /// every frame of that walk shares (the corridor itself, and a walk-wide difference such
 /// as the camera's sideways offset), leaving what tells places apart. It needs no labels
@@ -185,7 +190,7 @@ mod tests {
         let cos = crate::eval::retrieval::cosine;
         assert_eq!(match_walks(&queries, &refs, cos, &matches).recall_at[0], 0.5);
         // Centred, the offset is gone: refs and queries are both ±(0.5, −0.5).
-        assert_eq!(match_walks(&centred(&queries), &centred(&refs), cos, &matches).recall_at[0], 1.0);
+        assert_eq!(match_walks_centred(&queries, &refs, cos, &matches).recall_at[0], 1.0);
     }
 
     #[test]

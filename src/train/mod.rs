@@ -51,8 +51,8 @@ pub struct Recipe {
     pub frozen: Vec<String>,
     /// Weights the run started from (fine-tuning).
     pub init: Option<PathBuf>,
-    /// A pose-supervised contrastive term on the pooled embedding (needs poses in the
-    /// training manifest).
+    /// A pose-supervised contrastive term on the pooled embedding or the grid descriptor
+    /// (needs poses in the training manifest).
     #[serde(default)]
     pub metric: Option<metric::MetricLoss>,
 }

@@ -480,6 +480,7 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
 fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samples: &[Sample], classes: &[String], target: &Target) -> Result<(ModelRow, Predictions, Measured), WorkbenchError> {
     let p = evaluation::predict(trained.model.as_ref(), synthetic_samples)?;
     let measured = target.measure(trained.model.as_ref(), classes, false)?;
+    let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
     let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
     let row = ModelRow {
         model: name.to_string(),
@@ -487,9 +488,9 @@ fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samp
         parameters: trained.model.params().count(),
         synthetic: Classification::of(classes, &p.truth, &p.predicted),
         target: measured.classification().cloned(),
-        target_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr.as_ref()).map(|v| v.recall_at[0]),
-        target_grid_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_grid.as_ref()).map(|v| v.recall_at[0]),
-        target_grid_centred_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_grid_centred.as_ref()).map(|v| v.recall_at[0]),
+        target_recall_at_1: recall_at_1(|w| &w.vpr),
+        target_grid_recall_at_1: recall_at_1(|w| &w.vpr_grid),
+        target_grid_centred_recall_at_1: recall_at_1(|w| &w.vpr_grid_centred),
         seed: None,
         train_images_per_s: speed,
         training: trained.curves.clone(),
@@ -503,7 +504,7 @@ fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 2]; 2], WorkbenchError> {
     let both = |describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity: fn(&[f32], &[f32]) -> f64| -> Result<[VprFigures; 2], WorkbenchError> {
         let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| describe(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
         let (q, r) = (descriptors(&walks.queries)?, descriptors(&walks.references)?);
-        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks(&vpr::centred(&q), &vpr::centred(&r), similarity, &walks.matches)])
+        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks_centred(&q, &r, similarity, &walks.matches)])
     };
     Ok([both(&|p| vpr::sad_descriptor(p, 32, 24), vpr::sad_similarity)?, both(&|p| vpr::hog_descriptor(p, 64, 48), evaluation::retrieval::cosine)?])
 }

@@ -91,16 +91,17 @@ impl Target {
                 samples.extend(walk(&walks.queries));
                 let p = evaluation::predict(m, &samples)?;
                 let nr = walks.references.len();
-                let (grid_refs, grid_queries) = p.grids.split_at(nr);
-                let retrieval = |descriptors: &[Vec<f32>]| {
+                // Queries against references, as they are or centred per walk.
+                let retrieval = |descriptors: &[Vec<f32>], centre: bool| {
                     let (refs, queries) = descriptors.split_at(nr);
-                    vpr::match_walks(queries, refs, evaluation::retrieval::cosine, &walks.matches)
+                    let compare = if centre { vpr::match_walks_centred } else { vpr::match_walks };
+                    compare(queries, refs, evaluation::retrieval::cosine, &walks.matches)
                 };
                 let start = if queries_only { nr } else { 0 };
                 let figures = RealFigures {
-                    vpr: Some(retrieval(&p.embeddings)),
-                    vpr_grid: Some(retrieval(&p.grids)),
-                    vpr_grid_centred: Some(vpr::match_walks(&vpr::centred(grid_queries), &vpr::centred(grid_refs), evaluation::retrieval::cosine, &walks.matches)),
+                    vpr: Some(retrieval(&p.embeddings, false)),
+                    vpr_grid: Some(retrieval(&p.grids, false)),
+                    vpr_grid_centred: Some(retrieval(&p.grids, true)),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };
