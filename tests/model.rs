@@ -101,7 +101,7 @@ fn vil_gradient_matches_finite_differences() {
 }
 
 /// A model's parameters under the raw training-checkpoint names of the official ViL
-/// release (the inverse of `weights::official_name`).
+/// release (the inverse of `checkpoint::vil_released_name`).
 fn raw_training_names(m: &dyn ImageModel) -> Vec<(String, Tensor)> {
     m.params()
         .all()
@@ -151,7 +151,7 @@ fn official_pytorch_checkpoints_load() {
     let out = Command::new("python3").arg(script).arg(dir.path().join("dump.bin")).arg(&pth).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut b = model::build("vil-micro", 4, 32, 11, &Device::Cpu).unwrap();
-    model::weights::load(b.as_mut(), &pth, false).unwrap();
+    model::weights::load(b.as_mut(), &pth, model::weights::HeadFit::Exact).unwrap();
     let x = input(2, 32, 6);
     assert_eq!(a.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), b.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap());
 }
@@ -164,7 +164,7 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
     let path = dir.path().join("w.safetensors");
     a.params().save(&path).unwrap();
     let mut b = model::build("vil-micro", 4, 32, 99, &Device::Cpu).unwrap();
-    model::weights::load(b.as_mut(), &path, false).unwrap();
+    model::weights::load(b.as_mut(), &path, model::weights::HeadFit::Exact).unwrap();
     let (la, lb) = (a.forward(&x).unwrap().logits, b.forward(&x).unwrap().logits);
     assert_eq!(la.to_vec2::<f32>().unwrap(), lb.to_vec2::<f32>().unwrap(), "logits must be bit-identical");
 
@@ -174,16 +174,18 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
     let raw_path = dir.path().join("raw.safetensors");
     candle_core::safetensors::save(&raw, &raw_path).unwrap();
     let mut c = model::build("vil-micro", 4, 32, 7, &Device::Cpu).unwrap();
-    model::weights::load(c.as_mut(), &raw_path, false).unwrap();
+    model::weights::load(c.as_mut(), &raw_path, model::weights::HeadFit::Exact).unwrap();
     assert_eq!(c.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), la.to_vec2::<f32>().unwrap());
 
-    // Another resolution: the position embedding is interpolated; another head is skipped.
+    // Another resolution: the position embedding is interpolated; another head is
+    // re-initialised when asked to.
     let mut d = model::build("vil-micro", 7, 48, 8, &Device::Cpu).unwrap();
-    let skipped = model::weights::load(d.as_mut(), &path, true).unwrap();
-    assert_eq!(skipped, ["head.bias", "head.weight"]);
+    let loaded = model::weights::load(d.as_mut(), &path, model::weights::HeadFit::Reinitialise).unwrap();
+    assert_eq!(loaded.new_head.map(|h| (h.from, h.to)), Some((Some(4), 7)));
+    assert_eq!(loaded.resized, [("pos_embed.embed".to_string(), vec![1, 4, 4, 32])]);
     assert_eq!(d.forward(&input(1, 48, 9)).unwrap().logits.dims(), [1, 7]);
-    // Without `partial`, a mismatched head is an error naming the tensor.
-    let err = model::weights::load(d.as_mut(), &path, false).unwrap_err().to_string();
+    // With `HeadFit::Exact`, a mismatched head is an error naming the tensor.
+    let err = model::weights::load(d.as_mut(), &path, model::weights::HeadFit::Exact).unwrap_err().to_string();
     assert!(err.contains("head"), "{err}");
 }
 
@@ -195,7 +197,7 @@ fn every_model_round_trips_through_safetensors() {
         let path = dir.path().join(format!("{preset}.safetensors"));
         a.params().save(&path).unwrap();
         let mut b = model::build(preset, 3, size, 2, &Device::Cpu).unwrap();
-        model::weights::load(b.as_mut(), &path, false).unwrap_or_else(|e| panic!("{preset}: {e}"));
+        model::weights::load(b.as_mut(), &path, model::weights::HeadFit::Exact).unwrap_or_else(|e| panic!("{preset}: {e}"));
         let x = input(2, size, 3);
         assert_eq!(a.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), b.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap(), "{preset}");
     }

@@ -50,8 +50,7 @@ fn a_micro_vil_learns_orientations_well_above_chance() {
     let mut held_out = set.split("val");
     held_out.extend(set.split("test"));
     assert!(held_out.len() >= 15, "held-out split too small: {}", held_out.len());
-    let mut m = train::build_model(&r, &candle_core::Device::Cpu).unwrap();
-    simgap::model::weights::load(m.as_mut(), &run.path().join("best.safetensors"), false).unwrap();
+    let (_, m) = train::load_run(run.path(), "best", &candle_core::Device::Cpu).unwrap();
     let acc = train::accuracy(m.as_ref(), held_out.clone(), 16).unwrap();
     // Five classes: chance is 0.2. Measured here: about 0.7.
     assert!(acc >= 0.45, "held-out accuracy {acc:.3} on {} images", held_out.len());
@@ -118,6 +117,32 @@ fn fine_tuning_leaves_frozen_layers_bit_identical() {
         }
     }
     assert!(frozen > 10 && changed > 10, "{frozen} frozen, {changed} changed");
+}
+
+#[test]
+fn train_init_starts_from_a_checkpoint_with_a_new_head() {
+    let data = rendered(8, 32);
+    let dir = tempfile::tempdir().unwrap();
+    // Pretrained for 3 classes; the data has 5.
+    let pretrained = simgap::model::build("vil-micro", 3, 32, 8, &candle_core::Device::Cpu).unwrap();
+    let ckpt = dir.path().join("pre.safetensors");
+    pretrained.params().save(&ckpt).unwrap();
+    let run = dir.path().join("run");
+    let out = Command::new(env!("CARGO_BIN_EXE_simgap"))
+        .args(["train", "--data", data.to_str().unwrap(), "--model", "vil-micro", "--size", "32", "--epochs", "1", "--lr", "1e-20", "--warmup", "0", "--init", ckpt.to_str().unwrap(), "--out", run.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("initialised from") && stdout.contains("head `head` has 3 classes, the model 5: head re-initialised"), "{stdout}");
+    let record = train::InitRecord::read(&run).unwrap().unwrap();
+    assert_eq!((record.path, record.new_head), (ckpt.clone(), Some((Some(3), 5))));
+    assert_eq!(train::read_recipe(&run).unwrap().init, Some(ckpt));
+    // With a vanishing learning rate the body is the checkpoint's.
+    let (_, m) = train::load_run(&run, "last", &candle_core::Device::Cpu).unwrap();
+    let name = "blocks.1.rowwise_from_bot_right.layer.proj_up.weight";
+    let diff = (m.params().all()[name].as_tensor() - pretrained.params().all()[name].as_tensor()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff < 1e-6, "{name} differs by {diff}");
 }
 
 #[test]

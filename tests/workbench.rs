@@ -342,3 +342,45 @@ fn labelled_real_photos_with_poses() {
     let err = workbench::run(&experiment(tmp.path(), csv.to_str().unwrap(), 1), &out, None, |_| {}).unwrap_err().to_string();
     assert!(err.contains("kitchen") && err.contains("labels.csv"), "{err}");
 }
+
+#[test]
+fn main_model_starts_from_a_pretrained_checkpoint_and_the_report_says_so() {
+    use candle_core::{Device, Tensor};
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    // An "ImageNet" checkpoint as timm writes it: 1000 classes, BatchNorm's weightless
+    // counters beside the statistics.
+    let pretrained = simgap::model::build("resnet-micro", 1000, 32, 42, &Device::Cpu).unwrap();
+    let mut tensors: std::collections::HashMap<String, Tensor> = pretrained.params().all().iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
+    for n in pretrained.params().all().keys().filter(|n| n.ends_with(".running_mean")) {
+        tensors.insert(n.replace("running_mean", "num_batches_tracked"), Tensor::new(10i64, &Device::Cpu).unwrap());
+    }
+    let ckpt = tmp.path().join("resnet-micro-in1k.safetensors");
+    candle_core::safetensors::save(&tensors, &ckpt).unwrap();
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+    // A learning rate so small that the trained weights are the checkpoint's.
+    let text = format!(
+        "[experiment]\nname = \"pretrained\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 2\nsize = [48, 36]\n[train]\nmodel = \"resnet-micro\"\nsize = 32\nepochs = 1\nlr = 1e-20\ninit = \"resnet-micro-in1k.safetensors\"\n[real]\ndata = \"{}\"\nplaces = 12\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n",
+        scene.display(),
+        real.display()
+    );
+    let path = tmp.path().join("exp.toml");
+    std::fs::write(&path, text).unwrap();
+    let exp = Experiment::load(&path).unwrap();
+    let out = tmp.path().join("out");
+    let r = workbench::run(&exp, &out, None, |_| {}).unwrap();
+    let init = r.init.as_deref().expect("the results name the initial weights");
+    assert!(init.contains("resnet-micro-in1k.safetensors") && init.contains("head `fc` has 1000 classes, the model 12: head re-initialised") && init.contains("buffers without weights ignored"), "{init}");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains(&format!("Initialised from: {init}.")), "{md}");
+    assert!(md.contains("the same network untrained (its initial weights)"), "the control is the pretrained network");
+    let best = simgap::model::weights::read(&out.join("train/run/best.safetensors"), &Device::Cpu).unwrap();
+    let diff = (&best["layer2.0.conv1.weight"] - pretrained.params().all()["layer2.0.conv1.weight"].as_tensor()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff < 1e-6, "training started from the checkpoint (max difference {diff})");
+    assert_eq!(best["fc.weight"].dims(), [12, 64]);
+    // A missing checkpoint is named before anything runs.
+    std::fs::remove_file(&ckpt).unwrap();
+    let err = workbench::run(&Experiment::load(&path).unwrap(), &tmp.path().join("out2"), None, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("train.init") && err.contains("resnet-micro-in1k.safetensors") && !tmp.path().join("out2").exists(), "{err}");
+}

@@ -52,6 +52,11 @@ pub struct TrainArgs {
     /// Continue the run in OUT from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start from these weights instead of random ones: a pretrained checkpoint from timm,
+    /// torchvision, the official ConvNeXt V2 or Vision-LSTM releases, or simgap
+    /// (.safetensors, .pth, .pt); a head for other classes is re-initialised.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 /// `simgap finetune` flags.
@@ -133,6 +138,9 @@ fn run_training(recipe: &Recipe, out: &Path, resume: bool) -> Result<()> {
     )
     .with_context(|| format!("training into {}", out.display()))?;
     pb.finish_and_clear();
+    if let Some(init) = train::InitRecord::read(out)? {
+        println!("initialised from {}", init.summary);
+    }
     println!("{}: {} epochs; best {} at epoch {}", out.display(), state.epoch, state.best.map_or("-".into(), |b| format!("{:.3}", b.0)), state.best.map_or(0, |b| b.1));
     Ok(())
 }
@@ -150,6 +158,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     r.label_smoothing = a.label_smoothing;
     r.augment.flip = !a.no_flip;
     r.seed = a.seed;
+    r.init = a.init;
     if a.batch == 0 || a.epochs == 0 || a.lr.is_nan() || a.lr <= 0.0 {
         bail!("--batch, --epochs and --lr must be positive");
     }
@@ -165,10 +174,8 @@ pub fn finetune(a: FinetuneArgs) -> Result<()> {
 
 /// Runs `simgap eval`.
 pub fn eval(a: EvalArgs) -> Result<()> {
-    let recipe = train::read_recipe(&a.run)?;
-    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, 0, &model::device())?;
+    let (recipe, m) = train::load_run(&a.run, &a.weights, &model::device())?;
     let weights = a.run.join(format!("{}.safetensors", a.weights));
-    model::weights::load(m.as_mut(), &weights, false)?;
     let set = ImageSet::open(&a.data)?;
     let mut samples = if a.split == "all" { set.samples.clone() } else { set.split(&a.split) };
     if samples.is_empty() {

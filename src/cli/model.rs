@@ -1,5 +1,6 @@
-//! `simgap model info` and `simgap model forward`.
+//! `simgap model info`, `simgap model forward` and `simgap model convert`.
 
+use crate::model::checkpoint::Family;
 use crate::model::{self, weights};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
@@ -34,6 +35,25 @@ pub enum ModelAction {
         #[arg(long)]
         out: PathBuf,
         /// Classes (default: read from the weights' head).
+        #[arg(long)]
+        classes: Option<usize>,
+    },
+    /// Rewrites a checkpoint (timm, torchvision, official ConvNeXt V2 or ViL release, .pth
+    /// or .safetensors) under simgap's parameter names as one safetensors file.
+    Convert {
+        /// The checkpoint.
+        input: PathBuf,
+        /// Output `.safetensors`.
+        #[arg(long)]
+        to: PathBuf,
+        /// Also check that it loads into this preset, and write the preset's complete
+        /// parameter set (BatchNorm statistics included).
+        #[arg(long)]
+        preset: Option<String>,
+        /// Input side for `--preset` (a position embedding is interpolated to it).
+        #[arg(long, default_value_t = 224)]
+        size: usize,
+        /// Classes for `--preset` (default: the checkpoint head's).
         #[arg(long)]
         classes: Option<usize>,
     },
@@ -78,22 +98,56 @@ pub fn run(action: ModelAction) -> Result<()> {
             if c != 3 || h != w {
                 bail!("{}: input must be (B, 3, S, S), got {:?}", input.display(), x.dims());
             }
-            let classes = match classes {
-                Some(c) => c,
-                None => {
-                    let w = weights::read(&wpath, &dev)?;
-                    w.get("head.weight").or_else(|| w.get("head.1.weight")).or_else(|| w.get("fc.weight")).map(|t| t.dim(0)).transpose()?.with_context(|| format!("{}: no head.weight; pass --classes", wpath.display()))?
-                }
-            };
-            let mut m = model::build(&preset, classes, h, 0, &dev)?;
-            weights::load(m.as_mut(), &wpath, false)?;
+            let checkpoint = weights::read_canonical(&wpath, &dev)?;
+            let mut m = preset_for(&preset, &checkpoint, classes, h, &wpath)?;
+            weights::assign(m.as_mut(), checkpoint, &wpath, weights::HeadFit::Exact)?;
             let o = m.forward(&x.to_dtype(candle_core::DType::F32)?)?;
             let map = std::collections::HashMap::from([("logits".to_string(), o.logits), ("embedding".to_string(), o.embedding)]);
             candle_core::safetensors::save(&map, &out).with_context(|| format!("writing {}", out.display()))?;
             println!("{}", out.display());
             Ok(())
         }
+        ModelAction::Convert { input, to, preset, size, classes } => {
+            if to.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+                bail!("{}: the output must be a .safetensors file", to.display());
+            }
+            let dev = Device::Cpu;
+            let checkpoint = weights::read_canonical(&input, &dev)?;
+            let family = checkpoint.family.map_or("an unrecognised model".to_string(), |f| f.to_string());
+            println!("{}: {} tensors, {}, {family}{}", input.display(), checkpoint.tensors.len(), checkpoint.naming, checkpoint.classes().map_or(String::new(), |c| format!(", head for {c} classes")));
+            match preset {
+                Some(preset) => {
+                    let mut m = preset_for(&preset, &checkpoint, classes, size, &input)?;
+                    let loaded = weights::assign(m.as_mut(), checkpoint, &input, weights::HeadFit::Exact)?;
+                    println!("loads into {}: {loaded}", m.name());
+                    m.params().save(&to)?;
+                }
+                None => {
+                    let map = checkpoint.tensors.into_iter().map(|(n, t)| Ok((n, t.to_dtype(candle_core::DType::F32)?))).collect::<Result<std::collections::HashMap<_, _>>>()?;
+                    let tmp = to.with_extension("safetensors.tmp");
+                    candle_core::safetensors::save(&map, &tmp).with_context(|| format!("writing {}", to.display()))?;
+                    std::fs::rename(&tmp, &to).with_context(|| format!("writing {}", to.display()))?;
+                }
+            }
+            println!("{}", to.display());
+            Ok(())
+        }
     }
+}
+
+/// Builds `preset` for `checkpoint` (read from `path`): refuses a checkpoint of another
+/// model family, and takes the class count from its head unless `classes` is given.
+fn preset_for(preset: &str, checkpoint: &weights::Canonical, classes: Option<usize>, size: usize, path: &std::path::Path) -> Result<Box<dyn model::ImageModel>> {
+    if let (Some(want), Some(have)) = (Family::of_preset(preset), checkpoint.family) {
+        if want != have {
+            bail!("{}: the checkpoint holds {have} (by its names), not {want} like `{preset}`", path.display());
+        }
+    }
+    let classes = match classes.or(checkpoint.classes()) {
+        Some(c) => c,
+        None => bail!("{}: the checkpoint has no classification head (`head.weight` or `fc.weight`); pass --classes", path.display()),
+    };
+    Ok(model::build(preset, classes, size, 0, &Device::Cpu)?)
 }
 
 /// 6391528 → "6,391,528".

@@ -2,6 +2,7 @@
 //! the seed paper compares it with ([`vit`], [`resnet`], [`convnext`]). Every model returns logits and
 //! a pooled embedding (for retrieval); parameters carry official checkpoint names.
 
+pub mod checkpoint;
 pub mod convnext;
 pub mod mlstm;
 pub mod ops;
@@ -72,6 +73,11 @@ pub trait ImageModel: Send + Sync {
     fn input_size(&self) -> usize;
     /// A one-line description.
     fn name(&self) -> String;
+    /// Name prefix of the classification head's parameters (`head.`, ResNet's `fc.`): what
+    /// is re-initialised when a checkpoint was trained for other classes.
+    fn head_prefix(&self) -> &'static str {
+        "head."
+    }
     /// Name prefixes of the lower feature-extraction layers: the stem and the first
     /// `layers` stages/blocks (what fine-tuning freezes).
     fn freeze_prefixes(&self, layers: usize) -> Vec<String>;

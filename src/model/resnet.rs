@@ -167,6 +167,10 @@ impl ImageModel for ResNet {
         format!("resnet(widths {:?}, blocks {:?}, {}², {} classes)", self.config.widths, self.config.blocks, self.config.size, self.config.classes)
     }
 
+    fn head_prefix(&self) -> &'static str {
+        "fc."
+    }
+
     fn freeze_prefixes(&self, layers: usize) -> Vec<String> {
         let mut out = vec!["conv1.".to_string(), "bn1.".to_string()];
         out.extend((0..layers.min(4)).map(|i| format!("layer{}.", i + 1)));

@@ -8,6 +8,7 @@ pub mod data;
 pub mod metric;
 pub mod optim;
 
+use crate::model::weights::{HeadFit, Loaded};
 use crate::model::{self, ImageModel, ModelError};
 use candle_core::{Device, Tensor, D};
 use data::{Augment, ImageSet};
@@ -49,7 +50,9 @@ pub struct Recipe {
     pub data: PathBuf,
     /// Name prefixes of frozen parameters (fine-tuning).
     pub frozen: Vec<String>,
-    /// Weights the run started from (fine-tuning).
+    /// Weights the run started from: a pretrained checkpoint (`simgap train --init`,
+    /// `[train] init`; any format `model::weights` reads) or, when fine-tuning, the run's
+    /// best weights. A head for other classes is re-initialised from `seed`.
     pub init: Option<PathBuf>,
     /// A pose-supervised contrastive term on the pooled embedding or the grid descriptor
     /// (needs poses in the training manifest).
@@ -153,14 +156,49 @@ pub fn read_recipe(run: &Path) -> Result<Recipe, ModelError> {
     serde_json::from_str(&std::fs::read_to_string(&path).map_err(|e| io(&path, e))?).map_err(|e| io(&path, e))
 }
 
-/// Builds the recipe's model with its initial weights (and frozen prefixes).
-pub fn build_model(recipe: &Recipe, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
+/// Builds the recipe's model with its initial weights (and frozen prefixes); returns what
+/// loading `init` did, if the recipe has one.
+pub fn build_model(recipe: &Recipe, device: &Device) -> Result<(Box<dyn ImageModel>, Option<Loaded>), ModelError> {
     let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, recipe.seed, device)?;
-    if let Some(init) = &recipe.init {
-        model::weights::load(m.as_mut(), init, true)?;
-    }
+    let loaded = match &recipe.init {
+        Some(init) => Some(model::weights::load(m.as_mut(), init, HeadFit::Reinitialise)?),
+        None => None,
+    };
     m.params_mut().freeze(&recipe.frozen);
-    Ok(m)
+    Ok((m, loaded))
+}
+
+/// The model of the finished run in `run` with its `weights` (`best` or `last`), and the
+/// run's recipe.
+pub fn load_run(run: &Path, weights: &str, device: &Device) -> Result<(Recipe, Box<dyn ImageModel>), ModelError> {
+    let recipe = read_recipe(run)?;
+    let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, recipe.seed, device)?;
+    model::weights::load(m.as_mut(), &run.join(format!("{weights}.safetensors")), HeadFit::Exact)?;
+    Ok((recipe, m))
+}
+
+/// `RUN/init.json`: what the run's model was initialised from (written when the recipe
+/// has `init`), for the log and the workbench report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InitRecord {
+    /// One line: the file, its naming, buffers ignored, resized embeddings, new head.
+    pub summary: String,
+    /// The file loaded.
+    pub path: PathBuf,
+    /// Set when the checkpoint's head did not fit and the model's was kept: (checkpoint
+    /// classes, None when it had no head; model classes).
+    pub new_head: Option<(Option<usize>, usize)>,
+}
+
+impl InitRecord {
+    /// Reads `RUN/init.json`; None when the run started from random weights.
+    pub fn read(run: &Path) -> Result<Option<InitRecord>, ModelError> {
+        let path = run.join("init.json");
+        if !path.exists() {
+            return Ok(None);
+        }
+        serde_json::from_str(&std::fs::read_to_string(&path).map_err(|e| io(&path, e))?).map(Some).map_err(|e| io(&path, e))
+    }
 }
 
 /// Trains `recipe` into `run`. With `resume`, continues from the last checkpoint (the
@@ -178,7 +216,10 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     }
     std::fs::create_dir_all(run).map_err(|e| io(run, e))?;
     let ckpt = run.join("checkpoint");
-    let mut m = build_model(recipe, &device)?;
+    let (mut m, loaded) = build_model(recipe, &device)?;
+    if let Some(l) = &loaded {
+        tracing::info!("initialised from {l}");
+    }
     let mut opt = AdamW::new(m.params().trainable(), recipe.adamw)?;
     let mut state = State { epoch: 0, step: 0, best: None };
     if resume && ckpt.join("state.json").exists() {
@@ -188,7 +229,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         }
         let sp = ckpt.join("state.json");
         state = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| io(&sp, e))?).map_err(|e| io(&sp, e))?;
-        model::weights::load(m.as_mut(), &ckpt.join("weights.safetensors"), false)?;
+        model::weights::load(m.as_mut(), &ckpt.join("weights.safetensors"), HeadFit::Exact)?;
         opt.load(&ckpt.join("optimizer.safetensors"), state.step)?;
     } else {
         if run.join("recipe.json").exists() && !resume {
@@ -196,6 +237,12 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         }
         write_json(&run.join("recipe.json"), recipe)?;
         let _ = std::fs::remove_file(run.join("metrics.jsonl"));
+        match &loaded {
+            Some(l) => write_json(&run.join("init.json"), &InitRecord { summary: l.to_string(), path: l.path.clone(), new_head: l.new_head.as_ref().map(|h| (h.from, h.to)) })?,
+            None => {
+                let _ = std::fs::remove_file(run.join("init.json"));
+            }
+        }
     }
     // Keep only the metrics of completed epochs (a killed run may have written one more).
     let metrics_path = run.join("metrics.jsonl");

@@ -148,6 +148,11 @@ pub struct TrainSettings {
     /// defaults to `"embedding"`).
     #[serde(default)]
     pub metric: Option<crate::train::metric::MetricLoss>,
+    /// Pretrained weights the main model starts from instead of random ones (any checkpoint
+    /// `simgap model convert` reads; a head for other classes is re-initialised). The
+    /// `[compare]` models start from random weights.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 fn default_batch() -> usize {
@@ -241,6 +246,9 @@ impl Experiment {
         exp.render.scene = base.join(&exp.render.scene);
         if let Some(r) = &mut exp.real {
             r.data = base.join(&r.data);
+        }
+        if let Some(init) = &mut exp.train.init {
+            *init = base.join(&*init);
         }
         if exp.ablation.factors.contains(&Factor::Fisheye) && exp.ablation.lens_camera.is_none() {
             return Err(WorkbenchError::Experiment(format!("{}: ablation factor `fisheye` needs ablation.lens_camera (the scene camera to render through instead)", path.display())));

@@ -242,6 +242,9 @@ pub struct Results {
     pub gates: Vec<(String, f64, f64, bool)>,
     /// Model parameter count.
     pub parameters: usize,
+    /// What the main model was initialised from (`[train] init`); None: random weights.
+    #[serde(default)]
+    pub init: Option<String>,
 }
 
 impl Results {
@@ -347,15 +350,19 @@ impl Workbench<'_> {
     /// Trains `recipe` into `out/<dir>/run` (epochs logged as they finish) and loads its
     /// best weights.
     fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str) -> Result<Trained, WorkbenchError> {
-        let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
+        // The weights a recipe starts from count by content, not only by path.
+        let init = match &recipe.init {
+            Some(p) => Some(dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| io(p, e))?)),
+            None => None,
+        };
+        let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe, "init": init}));
         self.stage(dir, label, kind, &hash, |d, log| {
             let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
             train::train(recipe, &d.join("run"), false, |_, _, _| {}, progress)?;
             Ok(())
         })?;
         let run_dir = self.out.join(dir).join("run");
-        let mut model = train::build_model(recipe, &model::device())?;
-        model::weights::load(model.as_mut(), &run_dir.join("best.safetensors"), false)?;
+        let (_, model) = train::load_run(&run_dir, "best", &model::device())?;
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
         Ok(Trained { model, curves, hash, run_dir })
     }
@@ -433,8 +440,7 @@ impl Workbench<'_> {
                 Ok(())
             })?;
             let run = self.out.join(&dir).join("run");
-            let mut tuned = train::build_model(&train::read_recipe(&run)?, &model::device())?;
-            model::weights::load(tuned.as_mut(), &run.join("last.safetensors"), false)?;
+            let (_, tuned) = train::load_run(&run, "last", &model::device())?;
             (self.log)(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
             let measured = match target {
                 Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
@@ -512,6 +518,9 @@ fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 2]; 2], WorkbenchError> {
 /// Runs the experiment into `out`; `from` reruns that stage and every later one even when
 /// cached; `log` receives progress lines.
 pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
+    if let Some(init) = exp.train.init.as_ref().filter(|p| !p.is_file()) {
+        return Err(WorkbenchError::Experiment(format!("train.init: {} does not exist (download the checkpoint first; see the experiment file)", init.display())));
+    }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
@@ -528,6 +537,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     recipe.augment.flip = exp.train.flip;
     recipe.seed = exp.train.seed;
     recipe.metric = exp.train.metric;
+    recipe.init = exp.train.init.clone();
     let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
     let synthetic_samples = set.split("test");
     // The target, read (and every image decoded) once.
@@ -557,6 +567,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         scatter: Vec::new(),
         gates: Vec::new(),
         parameters: main.model.params().count(),
+        init: train::InitRecord::read(&main.run_dir)?.map(|i| i.summary),
     };
     if !main_measured.predictions.embeddings.is_empty() {
         let target_embeddings = &main_measured.predictions.embeddings;
@@ -567,7 +578,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     }
     // The comparison: each `[compare]` model on the same renders with the same recipe.
     for other in &exp.compare.models {
-        let r = Recipe { model: other.clone(), ..recipe.clone() };
+        let r = Recipe { model: other.clone(), init: None, ..recipe.clone() };
         let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash)?;
         results.comparison.push(row_of(other, None, &trained, &synthetic_samples, &classes, &target)?.0);
     }
@@ -590,7 +601,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     }
     // The real walks: the untrained control and training-free baselines.
     if let Target::Walks { walks, .. } = &target {
-        let untrained = train::build_model(&recipe, &model::device())?;
+        let (untrained, _) = train::build_model(&recipe, &model::device())?;
         results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
         let [[sad, sad_centred], [hog, hog_centred]] = baselines(walks)?;
         results.sad_baseline = Some(sad);

@@ -19,6 +19,7 @@ fn classification_table(title: &str, c: &crate::eval::Classification) -> String 
 /// The Markdown report.
 pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
+    md += &format!("Initialised from: {}.\n\n", r.init.as_deref().unwrap_or("random weights (seeded)"));
     md += &classification_table("Synthetic test split", &r.synthetic_test);
     let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
@@ -27,7 +28,7 @@ pub fn markdown(r: &Results) -> String {
             let row = |name: &str, f: &crate::eval::vpr::VprFigures| format!("| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | yes |\n", f.recall_at[0], f.recall_at[1], f.recall_at[2], f.auc_pr, f.average_precision);
             let mut runs = vec![("this model, renders only (before)".to_string(), b)];
             runs.extend(r.after.iter().map(|(fraction, a)| (format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), a)));
-            runs.extend(r.untrained.iter().map(|u| ("the same network untrained (random weights)".to_string(), u)));
+            runs.extend(r.untrained.iter().map(|u| (format!("the same network untrained ({})", if r.init.is_some() { "its initial weights" } else { "random weights" }), u)));
             for (run, f) in runs {
                 for (descriptor, v) in [("pooled embedding", &f.vpr), ("4×4 feature grid", &f.vpr_grid), ("4×4 feature grid, centred per walk", &f.vpr_grid_centred)] {
                     if let Some(v) = v {
