@@ -16,10 +16,33 @@ fn classification_table(title: &str, c: &crate::eval::Classification) -> String 
     format!("## {title}\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples)
 }
 
+/// The opening block on the real walks: the renders-only model's single-image Recall@1
+/// (the better of its pooled and grid descriptors) against its untrained control, raw
+/// pixels (SAD) and the best published row, one line each; empty without real walks.
+fn headline_block(r: &Results) -> String {
+    let Some(b) = r.before.as_ref().filter(|b| b.vpr.is_some()) else { return String::new() };
+    let at1 = |f: &Option<crate::eval::vpr::VprFigures>| f.as_ref().map(|v| v.recall_at[0]);
+    let best = |f: &super::RealFigures| [at1(&f.vpr), at1(&f.vpr_grid)].into_iter().flatten().fold(f64::NAN, f64::max);
+    let model = best(b);
+    let line = |what: &str, other: f64| format!("- against {what}: {model:.3} vs {other:.3} ({:+.3})\n", model - other);
+    let mut md = format!("## Headline: renders only, single-image Recall@1 on the real walk\n\nThis model, trained on renders only: {model:.3} (pooled {}, 4×4 grid {}).\n", at1(&b.vpr).map_or("–".into(), |v| format!("{v:.3}")), at1(&b.vpr_grid).map_or("–".into(), |v| format!("{v:.3}")));
+    if let Some(u) = &r.untrained {
+        md += &line(if r.init.is_some() { "the same network at its initial weights" } else { "the same network untrained" }, best(u));
+    }
+    if let Some(sad) = &r.sad_baseline {
+        md += &line("raw pixels (SAD of 32×24)", sad.recall_at[0]);
+    }
+    if let Some(p) = CORRIDOR_PUBLISHED.iter().max_by(|a, b| a.recall_at_1.total_cmp(&b.recall_at_1)) {
+        md += &line(&format!("the best published row ({})", p.method), p.recall_at_1);
+    }
+    md + "\n"
+}
+
 /// The Markdown report.
 pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
     md += &format!("Initialised from: {}.\n\n", r.init.as_deref().unwrap_or("random weights (seeded)"));
+    md += &headline_block(r);
     md += &classification_table("Synthetic test split", &r.synthetic_test);
     let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
