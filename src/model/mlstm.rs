@@ -40,10 +40,13 @@ pub fn parallel(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tens
     };
     let m = (&f_cum + &prefix_max)?; // m_t = F_t + M_t
     // exp(a_s − M_t) for s ≤ t (always ≤ 1), zero above the diagonal. The exponent is
-    // clamped to [−60, 0]: e^−60 ≈ 9e−27 is far below anything that matters, and it keeps
+    // clamped to [−60, 1]: e^−60 ≈ 9e−27 is far below anything that matters, and it keeps
     // denormal floats out of the product with v (measured: denormals made that matmul
-    // 15× slower); above the diagonal the clamp prevents inf · 0.
-    let decay = (a.unsqueeze(2)?.broadcast_sub(&prefix_max.unsqueeze(D::Minus1)?)?.clamp(-60f32, 0f32)?.exp()?.broadcast_mul(&tri))?;
+    // 15× slower); above the diagonal the clamp prevents inf · 0. The upper bound is 1, not
+    // 0: on and below the diagonal the exponent is ≤ 0, and is exactly 0 where s is the
+    // prefix maximum, where a bound of 0 would tie and candle's `minimum` would halve the
+    // gradient (measured: ∂ĩ off by up to 50 %, against finite differences).
+    let decay = (a.unsqueeze(2)?.broadcast_sub(&prefix_max.unsqueeze(D::Minus1)?)?.clamp(-60f32, 1f32)?.exp()?.broadcast_mul(&tri))?;
     let scores = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
     let c = (scores * decay)?;
     let n = c.sum_keepdim(D::Minus1)?.abs()?.maximum(&m.neg()?.exp()?.unsqueeze(D::Minus1)?)?;
@@ -81,12 +84,12 @@ pub fn recurrent(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Ten
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
     /// Seeded normal values (candle's `randn` is not seedable on the CPU).
-    fn normal(shape: &[usize], std: f32, mean: f32, seed: u64) -> Tensor {
+    pub(crate) fn normal(shape: &[usize], std: f32, mean: f32, seed: u64) -> Tensor {
         use rand::SeedableRng;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
         let n: usize = shape.iter().product();
