@@ -3,6 +3,7 @@
 //! a pooled embedding (for retrieval); parameters carry official checkpoint names.
 
 pub mod convnext;
+pub mod fused;
 pub mod mlstm;
 pub mod ops;
 pub mod params;

@@ -1,0 +1,736 @@
+//! The mLSTM cell as one fused op: the chunkwise form of the stabilised parallel mLSTM of
+//! [`crate::model::mlstm::parallel`], with a hand-written backward.
+//!
+//! **What.** Per head, with F_t = Σ_{r≤t} log σ(f̃_r), a_s = ĩ_s − F_s, the prefix maximum
+//! M_t = max_{s≤t} a_s and m_t = F_t + M_t (the parallel form's stabiliser):
+//! h_t = Σ_{s≤t} C_ts v_s / (n_t + 1e-6), C_ts = (q_t·k_s/√DH)·e^{a_s − M_t},
+//! n_t = max(|Σ_s C_ts|, e^{−m_t}) — exactly the function `mlstm::parallel` computes.
+//!
+//! **Chunkwise form** (Beck et al., NX-AI `mlstm-kernels` 2.0.6, native PyTorch version in
+//! `mlstm_kernels/torch/chunkwise/native/fw.py` and `bw.py`): the tokens are cut into chunks
+//! of L; within a chunk the parallel form over its L×L pairs, and every token before the
+//! chunk through the recurrent state C⁽ᶜ⁾ = Σ_{s<c₀} e^{a_s − μ_c} k_s v_sᵀ (DH × DH),
+//! n⁽ᶜ⁾ = Σ_{s<c₀} e^{a_s − μ_c} k_s, stabilised by μ_c = M_{c₀−1}: row t of chunk c gains
+//! e^{μ_c − M_t}·q_tᵀC⁽ᶜ⁾/√DH in its numerator and e^{μ_c − M_t}·q_t·n⁽ᶜ⁾/√DH in Σ_s C_ts.
+//! Unlike `mlstm-kernels`, which stabilises with a running maximum of its own, the
+//! stabiliser is the parallel form's m_t (a prefix maximum, O(S)), so the normaliser
+//! max(|·|, e^{−m_t}) + 1e-6 is the same function; every exponent is ≤ 0. The gate sums
+//! are kept in f64 (F_t reaches −10³ for closed forget gates, where f32 would put errors
+//! of 10⁻⁴ into a_s − M_t).
+//!
+//! **Backward.** The graph keeps q, k, v, the gates, h, each row's Σ_s C_ts and the states at
+//! the chunk starts (ViL-T, batch 16: 0.2 MB per head and sub-block); the chunk's S×S
+//! pieces are recomputed. Like `mlstm::parallel` (which detaches it) M_t is held constant;
+//! F_t keeps its gradient through e^{−m_t}. With dnum_t = ∂h_t/(n_t + ε),
+//! dn_t = −∂h_t·h_t/(n_t + ε) going to |Σ C| or to e^{−m_t} (ties split in half and
+//! sign(0) = +1, as candle's `maximum` and `abs` do), G_ts = dnum_t·v_s + dden_t and
+//! D_ts = e^{a_s − M_t}: ∂q_t = Σ_s G_ts D_ts k_s/√DH, ∂k_s = Σ_t G_ts D_ts q_t/√DH,
+//! ∂v_s = Σ_t C_ts dnum_t, ∂ĩ_s = k_s·∂k_s (= Σ_t G_ts C_ts),
+//! ∂F_t = −∂ĩ_t + [e^{−m_t} branch]·e^{−m_t}(∂h_t·h_t)/(n_t + ε), and
+//! ∂f̃_r = σ(−f̃_r)·Σ_{t≥r} ∂F_t. The terms between chunks go forward through C⁽ᶜ⁾, n⁽ᶜ⁾ and
+//! backward through dC̄⁽ᶜ⁾ = Σ_{t≥c₀} e^{μ_c − M_t} q_t dnum_tᵀ/√DH and dn̄⁽ᶜ⁾ (the same with
+//! dden_t), `mlstm-kernels`' `recurrent_bw_dC` plus the normaliser's gradient, which it drops.
+//!
+//! **Layout.** The op reads ViL's own layout — q, k, v concatenated per token, (B, S, 3, NH, DH),
+//! gates (B, S, 2, NH) — and writes h as (B, S, NH, DH), so no head transposes are copied;
+//! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`.
+
+use crate::model::mlstm;
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor};
+use rayon::prelude::*;
+use std::sync::OnceLock;
+
+/// The default chunk length: 64 tokens (the `mlstm-kernels` default; ViL-T's 196 tokens
+/// make 4 chunks).
+pub const CHUNK: usize = 64;
+
+/// The normaliser's ε, as in `mlstm::parallel`.
+const EPS: f64 = 1e-6;
+
+/// Decay exponents below this count as e^x = 0: e^−60 ≈ 9e−27 matters nowhere, and denormal
+/// floats slow every product (`mlstm::parallel` clamps at −60 for the same reason).
+const FLUSH: f32 = -60.0;
+
+/// The mLSTM cell over q, k, v (B, NH, S, DH) and gate pre-activations ĩ, f̃ (B, NH, S), in
+/// chunks of `chunk` tokens: the same function as [`mlstm::parallel`] (to f32 rounding),
+/// h (B, NH, S, DH), with a fused CPU kernel and backward. Packs its inputs (one copy) for
+/// [`chunkwise_packed`].
+pub fn chunkwise(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tensor, chunk: usize) -> Result<Tensor> {
+    let qkv = Tensor::stack(&[q.transpose(1, 2)?, k.transpose(1, 2)?, v.transpose(1, 2)?], 2)?;
+    let gates = Tensor::stack(&[igate.transpose(1, 2)?, fgate.transpose(1, 2)?], 2)?;
+    chunkwise_packed(&qkv, &gates, chunk)?.transpose(1, 2)
+}
+
+/// The mLSTM cell on packed inputs: qkv (B, S, 3, NH, DH) holds q, k, v of each token (ViL's
+/// concatenation [q, k, v] reshaped), gates (B, S, 2, NH) holds ĩ then f̃; returns h
+/// (B, S, NH, DH). f32 on the CPU runs the fused op; other devices fall back to
+/// [`mlstm::parallel`] built from candle's kernels.
+pub fn chunkwise_packed(qkv: &Tensor, gates: &Tensor, chunk: usize) -> Result<Tensor> {
+    let (b, s, parts, nh, dh) = qkv.dims5()?;
+    let (gb, gs, gparts, gnh) = gates.dims4()?;
+    if parts != 3 || gparts != 2 || (gb, gs, gnh) != (b, s, nh) || chunk == 0 {
+        bail!("mlstm chunkwise: qkv {:?} must be (B, S, 3, NH, DH), gates {:?} (B, S, 2, NH), chunk {chunk} ≥ 1", qkv.dims(), gates.dims());
+    }
+    if !qkv.device().is_cpu() {
+        let part = |t: &Tensor, i: usize| t.narrow(2, i, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous();
+        return mlstm::parallel(&part(qkv, 0)?, &part(qkv, 1)?, &part(qkv, 2)?, &part(gates, 0)?, &part(gates, 1)?)?.transpose(1, 2);
+    }
+    let op = Chunkwise { dims: Dims { b, s, nh, dh, chunk }, saved: OnceLock::new() };
+    qkv.contiguous()?.apply_op2(&gates.contiguous()?, op)
+}
+
+/// The shapes of one call.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    s: usize,
+    nh: usize,
+    dh: usize,
+    chunk: usize,
+}
+
+impl Dims {
+    fn heads(&self) -> usize {
+        self.b * self.nh
+    }
+
+    fn chunks(&self) -> usize {
+        self.s.div_ceil(self.chunk)
+    }
+
+    /// Token range [c₀, c₁) of chunk c.
+    fn range(&self, c: usize) -> (usize, usize) {
+        (c * self.chunk, ((c + 1) * self.chunk).min(self.s))
+    }
+
+    /// Floats of one saved state: C (DH × DH), then n (DH).
+    fn state(&self) -> usize {
+        self.dh * (self.dh + 1)
+    }
+
+    /// Where row t of `part` of head `head` starts in a packed (B, S, parts, NH, width) tensor.
+    fn offset(&self, parts: usize, width: usize, head: usize, t: usize, part: usize) -> usize {
+        let (b, h) = (head / self.nh, head % self.nh);
+        (((b * self.s + t) * parts + part) * self.nh + h) * width
+    }
+
+    /// One head's rows (S, width) of `part`, gathered from a packed tensor.
+    fn gather(&self, src: &[f32], parts: usize, width: usize, head: usize, part: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.s * width);
+        for t in 0..self.s {
+            let o = self.offset(parts, width, head, t, part);
+            out.extend_from_slice(&src[o..o + width]);
+        }
+        out
+    }
+
+    /// Writes every head's rows (`rows(head, part)`, (S, width) each) into a packed tensor,
+    /// one batch element per thread.
+    fn scatter<'a>(&self, out: &mut [f32], parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) {
+        let slab = self.s * parts * self.nh * width;
+        if slab == 0 {
+            return;
+        }
+        out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
+            for h in 0..self.nh {
+                let head = b * self.nh + h;
+                for part in 0..parts {
+                    let src = rows(head, part);
+                    for t in 0..self.s {
+                        let at = self.offset(parts, width, h, t, part);
+                        o[at..at + width].copy_from_slice(&src[t * width..(t + 1) * width]);
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// A strided f32 matrix: element (i, j) is `data[i·rs + j·cs]`.
+#[derive(Clone, Copy)]
+struct View<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// The row-major `rows` × `cols` matrix at the start of `data`.
+    fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        View { data, rows, cols, rs: cols, cs: 1 }
+    }
+
+    /// The transpose (no copy).
+    fn t(self) -> Self {
+        View { rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs, ..self }
+    }
+
+    fn fits(&self) -> bool {
+        self.rows == 0 || self.cols == 0 || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs (dst is not read when
+/// keep = 0), single-threaded through the `gemm` crate: the threads are the heads.
+fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    assert!(rhs.rows == k && lhs.fits() && rhs.fits() && dst.len() >= m * n, "matmul shapes");
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`
+    // and every element it writes inside `dst`, which (a unique borrow) aliases neither.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            keep != 0.0,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            keep,
+            scale,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// e^x for a decay exponent x ≤ 0, flushed to 0 below [`FLUSH`].
+fn decay(x: f64) -> f32 {
+    let x = x as f32;
+    if x < FLUSH {
+        0.0
+    } else {
+        x.exp()
+    }
+}
+
+/// dst row i = w(i) · src row i (rows of `width`, as many as dst holds).
+fn scale_rows(dst: &mut [f32], src: &[f32], width: usize, w: impl Fn(usize) -> f32) {
+    for (i, (d, s)) in dst.chunks_exact_mut(width).zip(src.chunks_exact(width)).enumerate() {
+        let wi = w(i);
+        d.iter_mut().zip(s).for_each(|(d, s)| *d = wi * s);
+    }
+}
+
+/// Rows [c₀, c₁) of a (S, width) matrix.
+fn rows(m: &[f32], width: usize, (c0, c1): (usize, usize)) -> &[f32] {
+    &m[c0 * width..c1 * width]
+}
+
+/// One head's inputs as contiguous (S, DH) rows, and its gate terms in f64.
+struct Head {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    fgate: Vec<f32>,
+    /// a_s = ĩ_s − F_s.
+    a: Vec<f64>,
+    /// M_t = max_{s≤t} a_s.
+    prefix: Vec<f64>,
+    /// −m_t = −F_t − M_t.
+    neg_m: Vec<f64>,
+}
+
+impl Head {
+    fn gather(d: &Dims, qkv: &[f32], gates: &[f32], head: usize) -> Self {
+        let igate = d.gather(gates, 2, 1, head, 0);
+        let fgate = d.gather(gates, 2, 1, head, 1);
+        let (mut a, mut prefix, mut neg_m) = (Vec::with_capacity(d.s), Vec::with_capacity(d.s), Vec::with_capacity(d.s));
+        let (mut f_cum, mut max) = (0f64, f64::NEG_INFINITY);
+        for (i, f) in igate.iter().zip(&fgate) {
+            let f = *f as f64;
+            f_cum += f.min(0.0) - (-f.abs()).exp().ln_1p(); // log σ(f̃), stable
+            let at = *i as f64 - f_cum;
+            max = max.max(at);
+            a.push(at);
+            prefix.push(max);
+            neg_m.push(-f_cum - max);
+        }
+        Head { q: d.gather(qkv, 3, d.dh, head, 0), k: d.gather(qkv, 3, d.dh, head, 1), v: d.gather(qkv, 3, d.dh, head, 2), fgate, a, prefix, neg_m }
+    }
+
+    /// The chunk's decay matrix from token c₀ (l × l): D_ij = e^{a_{c₀+j} − M_{c₀+i}} for
+    /// j ≤ i, 0 above the diagonal.
+    fn decay_matrix(&self, out: &mut [f32], c0: usize, l: usize) {
+        for (i, row) in out.chunks_exact_mut(l).enumerate() {
+            let m = self.prefix[c0 + i];
+            for (j, x) in row.iter_mut().enumerate() {
+                *x = if j <= i { decay(self.a[c0 + j] - m) } else { 0.0 };
+            }
+        }
+    }
+
+    /// Row t's n_t + ε = max(|Σ_s C_ts|, e^{−m_t}) + 1e-6, with the share of the normaliser's
+    /// gradient that goes to |Σ C| (1, 0, or ½ on a tie, as candle's `maximum`). In f64:
+    /// e^{−m_t} overflows f32 when every input gate is very negative.
+    fn norm(&self, t: usize, den: f32) -> (f64, f64) {
+        let (abs, bound) = ((den as f64).abs(), self.neg_m[t].exp());
+        let to_den = if abs > bound {
+            1.0
+        } else if abs < bound {
+            0.0
+        } else {
+            0.5
+        };
+        (abs.max(bound) + EPS, to_den)
+    }
+}
+
+/// What the backward pass needs of one head's forward pass besides inputs and output.
+struct Saved {
+    /// Σ_s C_ts per row (signed), (S).
+    den: Vec<f32>,
+    /// C⁽ᶜ⁾ then n⁽ᶜ⁾ at the start of each chunk c ≥ 1.
+    states: Vec<f32>,
+}
+
+/// One head's forward pass: h (S, DH) and what the backward pass keeps.
+fn forward_head(d: &Dims, x: &Head) -> (Vec<f32>, Saved) {
+    let (dh, lmax, chunks) = (d.dh, d.chunk.min(d.s), d.chunks());
+    let tau = (1.0 / (dh as f64).sqrt()) as f32;
+    let mut h = vec![0f32; d.s * dh];
+    let mut den = vec![0f32; d.s];
+    let mut states = Vec::with_capacity(chunks.saturating_sub(1) * d.state());
+    let (mut c_state, mut n_state) = (vec![0f32; dh * dh], vec![0f32; dh]);
+    let (mut cm, mut dm, mut scaled) = (vec![0f32; lmax * lmax], vec![0f32; lmax * lmax], vec![0f32; lmax * dh]);
+    for c in 0..chunks {
+        let r = d.range(c);
+        let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
+        let (q, k, v) = (rows(&x.q, dh, r), rows(&x.k, dh, r), rows(&x.v, dh, r));
+        let (cm, dm, scaled) = (&mut cm[..l * l], &mut dm[..l * l], &mut scaled[..l * dh]);
+        // In the chunk: C = (Q Kᵀ/√DH) ∘ D, numerator C V, Σ_s C_ts.
+        matmul(cm, 0.0, tau, View::new(q, l, dh), View::new(k, l, dh).t());
+        x.decay_matrix(dm, c0, l);
+        cm.iter_mut().zip(dm.iter()).for_each(|(c, w)| *c *= w);
+        let hc = &mut h[c0 * dh..c1 * dh];
+        matmul(hc, 0.0, 1.0, View::new(cm, l, l), View::new(v, l, dh));
+        let dc = &mut den[c0..c1];
+        for (s, row) in dc.iter_mut().zip(cm.chunks_exact(l)) {
+            *s = row.iter().sum();
+        }
+        if c > 0 {
+            // Before the chunk, through the state: row i gains e^{μ_c − M_i}·q_iᵀ[C | n]/√DH.
+            let mu = x.prefix[c0 - 1];
+            scale_rows(scaled, q, dh, |i| decay(mu - x.prefix[c0 + i]));
+            matmul(hc, 1.0, tau, View::new(scaled, l, dh), View::new(&c_state, dh, dh));
+            for (s, row) in dc.iter_mut().zip(scaled.chunks_exact(dh)) {
+                *s += tau * dot(row, &n_state);
+            }
+        }
+        for (i, row) in hc.chunks_exact_mut(dh).enumerate() {
+            let inv = (1.0 / x.norm(c0 + i, dc[i]).0) as f32;
+            row.iter_mut().for_each(|v| *v *= inv);
+        }
+        if c + 1 < chunks {
+            // The state at the next chunk's start, stabilised by μ_{c+1} = M_{c₁−1}.
+            let mu_next = x.prefix[c1 - 1];
+            let carry = if c > 0 { decay(x.prefix[c0 - 1] - mu_next) } else { 0.0 };
+            scale_rows(scaled, k, dh, |j| decay(x.a[c0 + j] - mu_next));
+            matmul(&mut c_state, carry, 1.0, View::new(scaled, l, dh).t(), View::new(v, l, dh));
+            for (e, n) in n_state.iter_mut().enumerate() {
+                *n = carry * *n + scaled.chunks_exact(dh).map(|row| row[e]).sum::<f32>();
+            }
+            states.extend_from_slice(&c_state);
+            states.extend_from_slice(&n_state);
+        }
+    }
+    (h, Saved { den, states })
+}
+
+/// One head's gradients: ∂q, ∂k, ∂v (S, DH), ∂ĩ, ∂f̃ (S).
+struct Grads {
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+    di: Vec<f32>,
+    df: Vec<f32>,
+}
+
+/// One head's backward pass from its output h, the output's gradient `dh` (both (S, DH)) and
+/// what the forward pass saved.
+fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -> Grads {
+    let (dh, lmax, chunks) = (d.dh, d.chunk.min(d.s), d.chunks());
+    let tau = (1.0 / (dh as f64).sqrt()) as f32;
+    let (mut dq, mut dk, mut dv) = (vec![0f32; d.s * dh], vec![0f32; d.s * dh], vec![0f32; d.s * dh]);
+    let mut dfc = vec![0f64; d.s]; // ∂F_t
+    let (mut dc_bar, mut dn_bar) = (vec![0f32; dh * dh], vec![0f32; dh]);
+    let (mut dnum, mut dden) = (vec![0f32; lmax * dh], vec![0f32; lmax]);
+    let (mut sm, mut gm, mut dm) = (vec![0f32; lmax * lmax], vec![0f32; lmax * lmax], vec![0f32; lmax * lmax]);
+    let (mut tmp, mut scaled) = (vec![0f32; lmax * dh], vec![0f32; lmax * dh]);
+    for c in (0..chunks).rev() {
+        let r = d.range(c);
+        let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
+        let (q, k, v) = (rows(&x.q, dh, r), rows(&x.k, dh, r), rows(&x.v, dh, r));
+        let (dnum, dden) = (&mut dnum[..l * dh], &mut dden[..l]);
+        let (sm, gm, dm) = (&mut sm[..l * l], &mut gm[..l * l], &mut dm[..l * l]);
+        let (tmp, scaled) = (&mut tmp[..l * dh], &mut scaled[..l * dh]);
+        // Per row: dnum = ∂h/(n + ε); dn = −∂h·h/(n + ε) to Σ C (times its sign) or to e^{−m}.
+        for i in 0..l {
+            let t = c0 + i;
+            let (n, to_den) = x.norm(t, saved.den[t]);
+            let g = &dh_out[t * dh..(t + 1) * dh];
+            scale_rows(&mut dnum[i * dh..(i + 1) * dh], g, dh, |_| (1.0 / n) as f32);
+            let gh = dot(g, &h[t * dh..(t + 1) * dh]) as f64;
+            let sign = if saved.den[t] >= 0.0 { 1.0 } else { -1.0 };
+            dden[i] = (-gh / n * to_den * sign) as f32;
+            if to_den < 1.0 {
+                // ∂e^{−m_t}/∂F_t = −e^{−m_t}, and e^{−m_t}/(n_t + ε) = 1/(1 + ε·e^{m_t}) here.
+                dfc[t] += (1.0 - to_den) * gh / (1.0 + EPS * (-x.neg_m[t]).exp());
+            }
+        }
+        // In the chunk: C = S ∘ D, dS = (dnum Vᵀ + dden) ∘ D.
+        matmul(sm, 0.0, tau, View::new(q, l, dh), View::new(k, l, dh).t());
+        matmul(gm, 0.0, 1.0, View::new(dnum, l, dh), View::new(v, l, dh).t());
+        x.decay_matrix(dm, c0, l);
+        for (i, ((s, g), dd)) in sm.chunks_exact_mut(l).zip(gm.chunks_exact_mut(l)).zip(dm.chunks_exact(l)).enumerate() {
+            for ((s, g), dd) in s.iter_mut().zip(g.iter_mut()).zip(dd) {
+                *s *= dd;
+                *g = (*g + dden[i]) * dd;
+            }
+        }
+        let r_dh = c0 * dh..c1 * dh;
+        matmul(&mut dq[r_dh.clone()], 0.0, tau, View::new(gm, l, l), View::new(k, l, dh));
+        matmul(&mut dk[r_dh.clone()], 0.0, tau, View::new(gm, l, l).t(), View::new(q, l, dh));
+        matmul(&mut dv[r_dh.clone()], 0.0, 1.0, View::new(sm, l, l).t(), View::new(dnum, l, dh));
+        if c + 1 < chunks {
+            // The tokens after the chunk, through dC̄, dn̄ at its end.
+            let mu_next = x.prefix[c1 - 1];
+            let w = |j: usize| decay(x.a[c0 + j] - mu_next);
+            matmul(tmp, 0.0, 1.0, View::new(v, l, dh), View::new(&dc_bar, dh, dh).t());
+            for (j, (o, t)) in dk[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                let wj = w(j);
+                o.iter_mut().zip(t).zip(&dn_bar).for_each(|((o, t), n)| *o += wj * (t + n));
+            }
+            matmul(tmp, 0.0, 1.0, View::new(k, l, dh), View::new(&dc_bar, dh, dh));
+            for (j, (o, t)) in dv[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                let wj = w(j);
+                o.iter_mut().zip(t).for_each(|(o, t)| *o += wj * t);
+            }
+        }
+        if c > 0 {
+            // The tokens before the chunk, through C⁽ᶜ⁾, n⁽ᶜ⁾; then dC̄, dn̄ move to its start.
+            let (c_prev, n_prev) = saved.states[(c - 1) * d.state()..c * d.state()].split_at(dh * dh);
+            let mu = x.prefix[c0 - 1];
+            let w = |i: usize| tau * decay(mu - x.prefix[c0 + i]);
+            matmul(tmp, 0.0, 1.0, View::new(dnum, l, dh), View::new(c_prev, dh, dh).t());
+            for (i, (o, t)) in dq[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                let wi = w(i);
+                o.iter_mut().zip(t).zip(n_prev).for_each(|((o, t), n)| *o += wi * (t + dden[i] * n));
+            }
+            let carry = if c + 1 < chunks { decay(mu - x.prefix[c1 - 1]) } else { 0.0 };
+            scale_rows(scaled, q, dh, w);
+            matmul(&mut dc_bar, carry, 1.0, View::new(scaled, l, dh).t(), View::new(dnum, l, dh));
+            for (e, n) in dn_bar.iter_mut().enumerate() {
+                *n = carry * *n + scaled.chunks_exact(dh).zip(dden.iter()).map(|(row, g)| row[e] * g).sum::<f32>();
+            }
+        }
+    }
+    // Gates: ∂ĩ_s = k_s·∂k_s, ∂F_s −= ∂ĩ_s, ∂f̃_r = σ(−f̃_r)·Σ_{t≥r} ∂F_t.
+    let di: Vec<f32> = x.k.chunks_exact(dh).zip(dk.chunks_exact(dh)).map(|(k, g)| dot(k, g)).collect();
+    let mut df = vec![0f32; d.s];
+    let mut acc = 0f64;
+    for t in (0..d.s).rev() {
+        acc += dfc[t] - di[t] as f64;
+        df[t] = (acc / (1.0 + (x.fgate[t] as f64).exp())) as f32;
+    }
+    Grads { dq, dk, dv, di, df }
+}
+
+/// The values of a contiguous f32 CPU storage.
+fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
+        None => bail!("mlstm chunkwise: the op needs contiguous inputs"),
+    }
+}
+
+/// Runs `f` on the values of a contiguous f32 CPU tensor.
+fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(cpu) => f(values(cpu, layout)?),
+        _ => bail!("mlstm chunkwise: the fused op runs on the CPU"),
+    }
+}
+
+/// The fused op over (qkv (B, S, 3, NH, DH), gates (B, S, 2, NH)) → h (B, S, NH, DH). The
+/// forward pass leaves what the backward pass needs in `saved` (one op per call).
+struct Chunkwise {
+    dims: Dims,
+    saved: OnceLock<Vec<Saved>>,
+}
+
+impl CustomOp2 for Chunkwise {
+    fn name(&self) -> &'static str {
+        "mlstm-chunkwise"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = self.dims;
+        let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
+        let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::gather(&d, qkv, gates, head))).unzip();
+        let mut out = vec![0f32; d.b * d.s * d.nh * d.dh];
+        d.scatter(&mut out, 1, d.dh, |head, _| &h[head][..]);
+        // A second forward pass through the same op cannot happen (one op per call).
+        let _ = self.saved.set(saved);
+        Ok((CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, gates: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = self.dims;
+        let Some(saved) = self.saved.get() else { bail!("mlstm chunkwise: backward before forward") };
+        let grad = grad.contiguous()?;
+        let grads: Vec<Grads> = with_values(qkv, |qkv| {
+            with_values(gates, |gates| {
+                with_values(res, |h| {
+                    with_values(&grad, |g| {
+                        Ok((0..d.heads())
+                            .into_par_iter()
+                            .map(|head| backward_head(&d, &Head::gather(&d, qkv, gates, head), &d.gather(h, 1, d.dh, head, 0), &d.gather(g, 1, d.dh, head, 0), &saved[head]))
+                            .collect())
+                    })
+                })
+            })
+        })?;
+        let mut dqkv = vec![0f32; qkv.elem_count()];
+        d.scatter(&mut dqkv, 3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
+        let mut dgates = vec![0f32; gates.elem_count()];
+        d.scatter(&mut dgates, 2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
+        Ok((Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?), Some(Tensor::from_vec(dgates, gates.shape(), gates.device())?)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::mlstm::tests::normal;
+    use candle_core::{Device, Var};
+
+    /// A test shape, its chunk length and the gates' (mean, std): ĩ, then f̃.
+    #[derive(Debug, Clone, Copy)]
+    struct Case {
+        b: usize,
+        nh: usize,
+        s: usize,
+        dh: usize,
+        chunk: usize,
+        i: (f32, f32),
+        f: (f32, f32),
+    }
+
+    const fn case(b: usize, nh: usize, s: usize, dh: usize, chunk: usize) -> Case {
+        Case { b, nh, s, dh, chunk, i: (0.0, 2.0), f: (2.0, 2.0) }
+    }
+
+    /// Shapes with S a multiple of the chunk, not a multiple, S < chunk, chunk = 1, S = 1.
+    const SHAPES: [Case; 6] = [case(2, 3, 13, 8, 4), case(1, 2, 37, 16, 64), case(2, 2, 20, 8, 1), case(1, 4, 70, 12, 16), case(2, 2, 64, 8, 16), case(1, 1, 1, 4, 3)];
+
+    /// Gate regimes: moderate, closed forget gates (F_t down to −10²), large and very
+    /// negative input gates (the e^{−m_t} branch of the normaliser).
+    const GATES: [((f32, f32), (f32, f32)); 4] = [((0.0, 2.0), (2.0, 2.0)), ((0.0, 2.0), (-4.0, 3.0)), ((6.0, 3.0), (1.0, 2.0)), ((-8.0, 3.0), (3.0, 2.0))];
+
+    fn cases() -> impl Iterator<Item = Case> {
+        SHAPES.into_iter().flat_map(|c| GATES.into_iter().map(move |(i, f)| Case { i, f, ..c }))
+    }
+
+    /// q, k, v, ĩ, f̃ of a case.
+    fn inputs(c: &Case, seed: u64) -> [Tensor; 5] {
+        let (qkv, g) = ([c.b, c.nh, c.s, c.dh], [c.b, c.nh, c.s]);
+        [normal(&qkv, 1.0, 0.0, 7 * seed), normal(&qkv, 1.0, 0.0, 7 * seed + 1), normal(&qkv, 1.0, 0.0, 7 * seed + 2), normal(&g, c.i.1, c.i.0, 7 * seed + 3), normal(&g, c.f.1, c.f.0, 7 * seed + 4)]
+    }
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// max |a − b| / max(max |b|, floor).
+    fn rel(a: &Tensor, b: &Tensor, floor: f32) -> f32 {
+        max_abs(&(a - b).unwrap()) / max_abs(b).max(floor)
+    }
+
+    #[test]
+    fn forward_equals_parallel_and_recurrent() {
+        for (n, c) in cases().enumerate() {
+            let [q, k, v, i, f] = inputs(&c, n as u64);
+            let fused = chunkwise(&q, &k, &v, &i, &f, c.chunk).unwrap();
+            assert_eq!(fused.dims(), q.dims());
+            let parallel = mlstm::parallel(&q, &k, &v, &i, &f).unwrap();
+            let recurrent = mlstm::recurrent(&q, &k, &v, &i, &f).unwrap();
+            // Relative to the output's scale, as mlstm's own test: h is large where n is small.
+            let x64: Vec<Vec<f64>> = [&q, &k, &v, &i, &f].iter().map(|t| to_f64(t)).collect();
+            let exact = Tensor::from_vec(reference(&c, &x64, &prefix_maxima(&c, &x64)).0.into_iter().map(|v| v as f32).collect::<Vec<f32>>(), q.dims(), &Device::Cpu).unwrap();
+            // Relative to the output's scale, as mlstm's own test: h is large where n is small.
+            let e = rel(&fused, &exact, 1.0);
+            assert!(e <= 1e-4, "{c:?}: vs the f64 reference {e:e}");
+            // Within 1e-4 of both f32 forms, unless that form is itself further from the f64
+            // values (large input gates, where |Σ C| nearly cancels in some rows: parallel and
+            // recurrent differ by up to 2e-4 there).
+            for (name, other) in [("parallel", &parallel), ("recurrent", &recurrent)] {
+                let (e, own) = (rel(&fused, other, 1.0), rel(other, &exact, 1.0));
+                assert!(e <= 1e-4f32.max(2.0 * own), "{c:?}: vs {name} {e:e} ({name} vs the f64 reference {own:e})");
+            }
+        }
+    }
+
+    /// The gradients of Σ h ∘ w for q, k, v, ĩ, f̃ through `cell`.
+    fn gradients(cell: impl Fn(&[Tensor]) -> Tensor, x: &[Tensor], w: &Tensor) -> Vec<Tensor> {
+        let vars: Vec<Var> = x.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let grads = (cell(&ts) * w).unwrap().sum_all().unwrap().backward().unwrap();
+        ts.iter().map(|t| grads.get(t).expect("a gradient for every input").clone()).collect()
+    }
+
+    fn fused_cell(chunk: usize) -> impl Fn(&[Tensor]) -> Tensor {
+        move |x| chunkwise(&x[0], &x[1], &x[2], &x[3], &x[4], chunk).unwrap()
+    }
+
+    fn unfused_cell(x: &[Tensor]) -> Tensor {
+        mlstm::parallel(&x[0], &x[1], &x[2], &x[3], &x[4]).unwrap()
+    }
+
+    const NAMES: [&str; 5] = ["q", "k", "v", "ĩ", "f̃"];
+
+    /// Against the unfused op in the regimes where f32 rounding stays small; with large input
+    /// gates, gradients reach 10⁵ where |Σ C| nearly cancels and the two f32 ops differ by
+    /// up to 1e-3: there both are checked against finite differences in f64 (the fused op
+    /// is the closer one).
+    #[test]
+    fn gradients_equal_the_unfused_ones() {
+        for (n, c) in cases().filter(|c| c.i.0 <= 0.0).enumerate() {
+            let x = inputs(&c, 100 + n as u64);
+            let w = normal(&[c.b, c.nh, c.s, c.dh], 1.0, 0.0, 999 + n as u64);
+            let fused = gradients(fused_cell(c.chunk), &x, &w);
+            let unfused = gradients(unfused_cell, &x, &w);
+            for ((name, a), b) in NAMES.iter().zip(&fused).zip(&unfused) {
+                let e = rel(a, b, 1e-2);
+                assert!(e <= 1e-4, "{c:?} ∂{name}: relative difference {e:e} (max |∂| {})", max_abs(b));
+            }
+        }
+    }
+
+    #[test]
+    fn backward_reaches_every_input() {
+        let c = case(2, 2, 11, 4, 4);
+        let x = inputs(&c, 5);
+        let w = normal(&[c.b, c.nh, c.s, c.dh], 1.0, 0.0, 6);
+        for (name, g) in NAMES.iter().zip(gradients(fused_cell(c.chunk), &x, &w)) {
+            assert_eq!(g.dims(), x[NAMES.iter().position(|n| n == name).unwrap()].dims());
+            assert!(max_abs(&g) > 1e-3, "∂{name} is zero");
+        }
+    }
+
+    /// The stabilised parallel form in f64 from its definition, per head, with the prefix
+    /// maxima M_t given (held constant, as both ops hold them). Returns h and how many rows
+    /// took e^{−m_t} as their normaliser.
+    fn reference(c: &Case, x: &[Vec<f64>], held: &[f64]) -> (Vec<f64>, usize) {
+        let (s, dh) = (c.s, c.dh);
+        let mut h = vec![0f64; x[0].len()];
+        let mut bound_rows = 0;
+        for head in 0..c.b * c.nh {
+            let row = |m: &[f64], t: usize| m[(head * s + t) * dh..(head * s + t + 1) * dh].to_vec();
+            let g = |m: &[f64], t: usize| m[head * s + t];
+            let f_cum: Vec<f64> = (0..s).scan(0.0, |acc, t| {
+                *acc += -(-g(&x[4], t)).exp().ln_1p();
+                Some(*acc)
+            }).collect();
+            for t in 0..s {
+                let mt = g(held, t);
+                let (mut num, mut den) = (vec![0f64; dh], 0f64);
+                for (u, fu) in f_cum.iter().enumerate().take(t + 1) {
+                    let score: f64 = row(&x[0], t).iter().zip(row(&x[1], u)).map(|(a, b)| a * b).sum::<f64>() / (dh as f64).sqrt();
+                    let cts = score * (g(&x[3], u) - fu - mt).exp();
+                    num.iter_mut().zip(row(&x[2], u)).for_each(|(n, v)| *n += cts * v);
+                    den += cts;
+                }
+                let bound = (-(f_cum[t] + mt)).exp();
+                bound_rows += usize::from(bound > den.abs());
+                let n = den.abs().max(bound) + EPS;
+                h[(head * s + t) * dh..(head * s + t + 1) * dh].iter_mut().zip(num).for_each(|(o, v)| *o = v / n);
+            }
+        }
+        (h, bound_rows)
+    }
+
+    /// M_t of every head (B·NH·S) from ĩ, f̃ in f64.
+    fn prefix_maxima(c: &Case, x: &[Vec<f64>]) -> Vec<f64> {
+        let mut out = Vec::with_capacity(x[3].len());
+        for head in 0..c.b * c.nh {
+            let (mut f_cum, mut m) = (0f64, f64::NEG_INFINITY);
+            for t in 0..c.s {
+                f_cum += -(-x[4][head * c.s + t]).exp().ln_1p();
+                m = m.max(x[3][head * c.s + t] - f_cum);
+                out.push(m);
+            }
+        }
+        out
+    }
+
+    fn to_f64(t: &Tensor) -> Vec<f64> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f64::from).collect()
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_in_f64() {
+        // Moderate, negative (the e^{−m_t} branch) and large input gates.
+        let regimes = [((0.0, 1.5), (1.0, 2.0)), ((-3.0, 2.0), (1.0, 2.0)), ((6.0, 3.0), (1.0, 2.0))];
+        // Small shapes, every element; and ViL-like conditions at S = 70, 24 elements per input.
+        let small = [(case(1, 2, 9, 4, 4), false), (case(2, 1, 7, 3, 1), false), (case(1, 1, 5, 4, 8), false), (case(1, 4, 70, 12, 16), true)];
+        let mut bound_rows = [0, 0, 0];
+        for (n, (c, sampled)) in small.into_iter().flat_map(|(c, s)| regimes.into_iter().map(move |(i, f)| (Case { i, f, ..c }, s))).enumerate() {
+            let x = inputs(&c, 300 + n as u64);
+            let w = normal(&[c.b, c.nh, c.s, c.dh], 1.0, 0.0, 400 + n as u64);
+            let (x64, w64): (Vec<Vec<f64>>, Vec<f64>) = (x.iter().map(to_f64).collect(), to_f64(&w));
+            let held = prefix_maxima(&c, &x64);
+            let loss = |x: &[Vec<f64>]| reference(&c, x, &held).0.iter().zip(&w64).map(|(h, w)| h * w).sum::<f64>();
+            bound_rows[n % 3] += reference(&c, &x64, &held).1;
+            let fused: Vec<Vec<f64>> = gradients(fused_cell(c.chunk), &x, &w).iter().map(to_f64).collect();
+            let unfused: Vec<Vec<f64>> = gradients(unfused_cell, &x, &w).iter().map(to_f64).collect();
+            for (input, name) in NAMES.iter().enumerate() {
+                let len = x64[input].len();
+                // Sampled: the 12 largest gradients (where |Σ C| is small and rounding grows), and 12 spread out.
+                let elements: Vec<usize> = if sampled {
+                    let mut by_size: Vec<usize> = (0..len).collect();
+                    by_size.sort_by(|a, b| unfused[input][*b].abs().total_cmp(&unfused[input][*a].abs()));
+                    by_size.into_iter().take(12).chain((0..12).map(|j| j * len / 12)).collect()
+                } else {
+                    (0..len).collect()
+                };
+                let step = 1e-6;
+                let numeric: Vec<f64> = elements
+                    .iter()
+                    .map(|&e| {
+                        let mut xp = x64.clone();
+                        xp[input][e] += step;
+                        let up = loss(&xp);
+                        xp[input][e] -= 2.0 * step;
+                        (up - loss(&xp)) / (2.0 * step)
+                    })
+                    .collect();
+                let scale = numeric.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
+                for (which, g) in [("fused", &fused[input]), ("unfused", &unfused[input])] {
+                    let worst = elements.iter().zip(&numeric).fold(0f64, |m, (&e, b)| m.max((g[e] - b).abs())) / scale;
+                    assert!(worst <= 1e-4, "{c:?} ∂{name} ({which}): max |analytic − numeric| / max |numeric| = {worst:e}");
+                }
+            }
+        }
+        // Both branches of the normaliser were exercised (rows normalised by e^{−m_t}, per regime).
+        assert!(bound_rows[1] > 100 && bound_rows[0] < 200, "rows normalised by e^(−m): {bound_rows:?}");
+    }
+}
