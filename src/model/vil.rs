@@ -3,7 +3,7 @@
 //! the ViL layer around an mLSTM cell, final norm, bilateral concat pooling, legacy norm
 //! and head. Parameter names are the official checkpoint names.
 
-use super::mlstm;
+use super::fused;
 use super::ops::{depthwise, flip, layer_norm, linear, normalize, silu};
 use super::params::{Init, Params};
 use super::{ImageModel, ModelError, Output};
@@ -155,11 +155,14 @@ impl Vil {
         let v = self.headwise(&x_m, &format!("{prefix}.layer.v_proj"))?;
         let gates_in = Tensor::cat(&[&q, &k, &v], D::Minus1)?;
         let cell = |s: &str| self.params.get(&format!("{prefix}.layer.mlstm_cell.{s}"));
-        let ig = linear(&gates_in, &cell("igate.weight")?, Some(&cell("igate.bias")?))?.transpose(1, 2)?.contiguous()?; // (B, NH, N)
-        let fg = linear(&gates_in, &cell("fgate.weight")?, Some(&cell("fgate.bias")?))?.transpose(1, 2)?.contiguous()?;
-        let heads = |t: &Tensor| -> candle_core::Result<Tensor> { t.reshape((bsz, n, HEADS, inner / HEADS))?.transpose(1, 2)?.contiguous() };
-        let hcell = mlstm::parallel(&heads(&q)?, &heads(&k)?, &heads(&v)?, &ig, &fg)?; // (B, NH, N, DH)
-        let normed = normalize(&hcell, EPS_DEFAULT)?.transpose(1, 2)?.reshape((bsz, n, inner))?;
+        // Both gates in one projection: (B, N, 2·NH), ĩ then f̃ per head.
+        let gate_w = Tensor::cat(&[cell("igate.weight")?, cell("fgate.weight")?], 0)?;
+        let gate_b = Tensor::cat(&[cell("igate.bias")?, cell("fgate.bias")?], 0)?;
+        let gates = linear(&gates_in, &gate_w, Some(&gate_b))?.reshape((bsz, n, 2, HEADS))?;
+        // The fused cell reads [q, k, v] per token as it is, (B, N, 3, NH, DH): no head transposes.
+        let qkv = gates_in.reshape((bsz, n, 3, HEADS, inner / HEADS))?;
+        let hcell = fused::mlstm::chunkwise_packed(&qkv, &gates, fused::mlstm::CHUNK)?; // (B, N, NH, DH)
+        let normed = normalize(&hcell, EPS_DEFAULT)?.reshape((bsz, n, inner))?;
         let gamma = (cell("outnorm.weight")? + 1.0)?;
         let normed = normed.broadcast_mul(&gamma)?.broadcast_add(&cell("outnorm.bias")?)?;
         let h = (normed + x_c.broadcast_mul(&p("learnable_skip")?)?)?;

@@ -72,11 +72,18 @@ pub fn chunkwise_packed(qkv: &Tensor, gates: &Tensor, chunk: usize) -> Result<Te
         bail!("mlstm chunkwise: qkv {:?} must be (B, S, 3, NH, DH), gates {:?} (B, S, 2, NH), chunk {chunk} ≥ 1", qkv.dims(), gates.dims());
     }
     if !qkv.device().is_cpu() {
-        let part = |t: &Tensor, i: usize| t.narrow(2, i, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous();
-        return mlstm::parallel(&part(qkv, 0)?, &part(qkv, 1)?, &part(qkv, 2)?, &part(gates, 0)?, &part(gates, 1)?)?.transpose(1, 2);
+        return unfused_packed(qkv, gates);
     }
     let op = Chunkwise { dims: Dims { b, s, nh, dh, chunk }, saved: OnceLock::new() };
     qkv.contiguous()?.apply_op2(&gates.contiguous()?, op)
+}
+
+/// The same cell on the same packed layout, composed from candle's ops: the heads copied
+/// out to (B, NH, S, DH) for [`mlstm::parallel`] (what ViL did before the fused op). The
+/// path off the CPU, and the benchmark's baseline.
+pub fn unfused_packed(qkv: &Tensor, gates: &Tensor) -> Result<Tensor> {
+    let part = |t: &Tensor, i: usize| t.narrow(2, i, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous();
+    mlstm::parallel(&part(qkv, 0)?, &part(qkv, 1)?, &part(qkv, 2)?, &part(gates, 0)?, &part(gates, 1)?)?.transpose(1, 2)
 }
 
 /// The shapes of one call.
