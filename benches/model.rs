@@ -1,13 +1,14 @@
 //! Training and inference speed of the models at 224², batch 16, on the CPU: images/s,
-//! achieved FLOP/s as a ratio to candle's matmul FLOP/s measured in the same run, the
-//! share of ViL's time spent in the mLSTM cell, and peak memory per model (each model is
-//! measured in its own child process so peaks do not mix).
+//! achieved FLOP/s as a ratio to candle's matmul FLOP/s measured in the same run, the time
+//! of ViL's mLSTM cell (unfused and fused, forward and forward + backward) and its share of
+//! a forward pass, and peak memory per model (each model is measured in its own child
+//! process so peaks do not mix).
 //!
 //! `cargo bench --bench model` (figures recorded in BENCHMARKS.md). `SIMGAP_BENCH_MODELS`
 //! (comma-separated presets) limits the models.
 
-use candle_core::{Device, Tensor, D};
-use simgap::model::{self, mlstm};
+use candle_core::{Device, Tensor, Var};
+use simgap::model::{self, fused};
 use simgap::train::optim::{AdamW, AdamWConfig};
 use std::time::Instant;
 
@@ -82,17 +83,39 @@ fn one(preset: &str) {
         train * 3.0 * flops / 1e9
     );
     if preset == "vil-t" {
-        // The mLSTM cell alone at ViL-T's shapes: 24 sub-blocks of (B, 4 heads, 196, 96).
-        let q = Tensor::randn(0f32, 1.0, (BATCH, 4, 196, 96), &dev).unwrap();
-        let g = Tensor::randn(0f32, 1.0, (BATCH, 4, 196), &dev).unwrap();
-        let _ = mlstm::parallel(&q, &q, &q, &g, &g).unwrap();
-        let t = Instant::now();
-        for _ in 0..24 {
-            std::hint::black_box(mlstm::parallel(&q, &q, &q, &g, &g).unwrap().sum(D::Minus1).unwrap());
-        }
-        let cell = t.elapsed().as_secs_f64();
+        // The mLSTM cell alone at ViL-T's shapes, 24 sub-blocks of 196 tokens, 4 heads of 96,
+        // on ViL's packed [q, k, v] layout: forward, and forward + backward, unfused (heads
+        // copied out for `mlstm::parallel`) and fused, timed one after the other here.
+        let qkv = Var::from_tensor(&Tensor::randn(0f32, 1.0, (BATCH, 196, 3, 4, 96), &dev).unwrap()).unwrap();
+        let gates = Var::from_tensor(&Tensor::randn(0f32, 1.0, (BATCH, 196, 2, 4), &dev).unwrap()).unwrap();
+        let (qkv, gates) = (qkv.as_tensor(), gates.as_tensor());
+        let time = |fused: bool, backward: bool| {
+            let run = || {
+                let h = if fused { fused::mlstm::chunkwise_packed(qkv, gates, fused::mlstm::CHUNK) } else { fused::mlstm::unfused_packed(qkv, gates) };
+                let total = h.unwrap().sum_all().unwrap();
+                if backward {
+                    std::hint::black_box(total.backward().unwrap());
+                } else {
+                    std::hint::black_box(total.to_scalar::<f32>().unwrap());
+                }
+            };
+            run();
+            let t = Instant::now();
+            for _ in 0..24 {
+                run();
+            }
+            t.elapsed().as_secs_f64()
+        };
+        let (cell, fused_cell) = (time(false, false), time(true, false));
+        let (cell_train, fused_train) = (time(false, true), time(true, true));
         let forward = BATCH as f64 / infer;
-        println!("{{\"model\":\"vil-t\",\"mlstm_cell_s_per_forward\":{cell:.3},\"forward_s\":{forward:.3},\"mlstm_share\":{:.3}}}", cell / forward);
+        println!(
+            "{{\"model\":\"vil-t\",\"mlstm_cell_s_per_forward\":{cell:.3},\"fused_cell_s_per_forward\":{fused_cell:.3},\"fused_forward_speedup\":{:.2},\"mlstm_cell_s_per_train\":{cell_train:.3},\"fused_cell_s_per_train\":{fused_train:.3},\"fused_train_speedup\":{:.2},\"forward_s\":{forward:.3},\"mlstm_share\":{:.3},\"fused_share\":{:.3}}}",
+            cell / fused_cell,
+            cell_train / fused_train,
+            cell / forward,
+            fused_cell / forward
+        );
     }
 }
 
