@@ -19,11 +19,12 @@
 //! of 10⁻⁴ into a_s − M_t).
 //!
 //! **Backward.** The graph keeps q, k, v, the gates, h, each row's Σ_s C_ts and the states at
-//! the chunk starts (ViL-T, batch 16: 0.2 MB per head and sub-block); the chunk's S×S
-//! pieces are recomputed. Like `mlstm::parallel` (which detaches it) M_t is held constant;
+//! the chunk starts (ViL-T: 0.11 MB per head, 7 MB per sub-block at batch 16; the unfused
+//! graph's S×S tensors took ~0.3 GB per sub-block: training peak 14.3 → 7.1 GiB); the
+//! chunks' L×L pieces are recomputed. Like `mlstm::parallel` (which detaches it) M_t is held constant;
 //! F_t keeps its gradient through e^{−m_t}. With dnum_t = ∂h_t/(n_t + ε),
-//! dn_t = −∂h_t·h_t/(n_t + ε) going to |Σ C| or to e^{−m_t} (ties split in half and
-//! sign(0) = +1, as candle's `maximum` and `abs` do), G_ts = dnum_t·v_s + dden_t and
+//! dn_t = −∂h_t·h_t/(n_t + ε) going to |Σ C| (dden_t = sign(Σ_s C_ts)·dn_t) or to e^{−m_t}
+//! (ties split in half and sign(0) = +1, as candle's `maximum` and `abs` do), G_ts = dnum_t·v_s + dden_t and
 //! D_ts = e^{a_s − M_t}: ∂q_t = Σ_s G_ts D_ts k_s/√DH, ∂k_s = Σ_t G_ts D_ts q_t/√DH,
 //! ∂v_s = Σ_t C_ts dnum_t, ∂ĩ_s = k_s·∂k_s (= Σ_t G_ts C_ts),
 //! ∂F_t = −∂ĩ_t + [e^{−m_t} branch]·e^{−m_t}(∂h_t·h_t)/(n_t + ε), and
@@ -53,8 +54,9 @@ const FLUSH: f32 = -60.0;
 
 /// The mLSTM cell over q, k, v (B, NH, S, DH) and gate pre-activations ĩ, f̃ (B, NH, S), in
 /// chunks of `chunk` tokens: the same function as [`mlstm::parallel`] (to f32 rounding),
-/// h (B, NH, S, DH), with a fused CPU kernel and backward. Packs its inputs (one copy) for
-/// [`chunkwise_packed`].
+/// h (B, NH, S, DH), with a fused CPU kernel and backward. Copies its inputs into the packed
+/// layout of [`chunkwise_packed`] (measured at ViL-T's shapes: the copies take longer than
+/// the op's forward, 52 vs 20 ms a call), so callers that can produce that layout use it.
 pub fn chunkwise(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Tensor, chunk: usize) -> Result<Tensor> {
     let qkv = Tensor::stack(&[q.transpose(1, 2)?, k.transpose(1, 2)?, v.transpose(1, 2)?], 2)?;
     let gates = Tensor::stack(&[igate.transpose(1, 2)?, fgate.transpose(1, 2)?], 2)?;
