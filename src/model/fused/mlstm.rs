@@ -20,7 +20,7 @@
 //!
 //! **Backward.** The graph keeps q, k, v, the gates, h, each row's Σ_s C_ts and the states at
 //! the chunk starts (ViL-T: 0.11 MB per head, 7 MB per sub-block at batch 16; the unfused
-//! graph's S×S tensors took ~0.3 GB per sub-block: training peak 14.3 → 7.1 GiB); the
+//! graph's S×S tensors took ~0.3 GB per sub-block: training peak 14.0 → 6.9 GiB); the
 //! chunks' L×L pieces are recomputed. Like `mlstm::parallel` (which detaches it) M_t is held constant;
 //! F_t keeps its gradient through e^{−m_t}. With dnum_t = ∂h_t/(n_t + ε),
 //! dn_t = −∂h_t·h_t/(n_t + ε) going to |Σ C| (dden_t = sign(Σ_s C_ts)·dn_t) or to e^{−m_t}
