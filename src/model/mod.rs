@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod convnext;
+pub mod fused;
 pub mod mlstm;
 pub mod ops;
 pub mod params;
