@@ -14,6 +14,7 @@ pub mod real;
 pub mod rng;
 pub mod run;
 pub mod sensor;
+pub mod sensor_fit;
 pub mod table;
 pub mod writer;
 
