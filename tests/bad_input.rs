@@ -149,3 +149,38 @@ fn truncated_or_hostile_files_do_not_panic() {
         }
     }
 }
+
+#[test]
+fn sensor_fit_refuses_empty_folders_and_corrupt_images_and_writes_nothing() {
+    let t = TempScene::new("");
+    let (frames, out, report) = (t.file("frames"), t.file("profile.toml"), t.file("report"));
+    std::fs::create_dir_all(frames.join("walk")).unwrap();
+    let fit = || Command::new(env!("CARGO_BIN_EXE_simgap")).args(["sensor", "fit"]).arg(&frames).arg("--out").arg(&out).arg("--report").arg(&report).output().unwrap();
+    let run = fit();
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("no images found"), "stderr: {}", String::from_utf8_lossy(&run.stderr));
+    for i in 0..4u32 {
+        let img = image::RgbImage::from_fn(48, 32, |x, y| image::Rgb([(x * 5 + i * 20) as u8, (y * 7) as u8, if (x / 8 + y / 8) % 2 == 0 { 40 } else { 200 }]));
+        img.save(frames.join("walk").join(format!("{i:03}.jpg"))).unwrap();
+    }
+    std::fs::write(frames.join("walk").join("broken.jpg"), b"\xFF\xD8 not really a jpeg").unwrap();
+    let run = fit();
+    assert!(!run.status.success());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(stderr.contains("broken.jpg") && stderr.contains("cannot decode image"), "stderr: {stderr}");
+    assert!(!out.exists() && !report.exists(), "output written on failure");
+    // Without the corrupt file the fit succeeds and the profile reads back as one.
+    std::fs::remove_file(frames.join("walk").join("broken.jpg")).unwrap();
+    let run = fit();
+    assert!(run.status.success(), "stderr: {}", String::from_utf8_lossy(&run.stderr));
+    let config = simgap::dataset::config::load(&out).unwrap();
+    let sensor = config.profiles[0].sensor.as_ref().expect("a sensor table");
+    assert_eq!((sensor.jpeg, sensor.jpeg_quality), (1.0, simgap::dataset::config::Span(75.0, 75.0)), "the image crate's default quality");
+    assert!(report.join("report.md").is_file() && report.join("report.json").is_file() && report.join("spectrum.svg").is_file());
+    // The frames themselves as the renders: the report compares before and after the fit.
+    let run = Command::new(env!("CARGO_BIN_EXE_simgap")).args(["sensor", "fit"]).arg(&frames).arg("--out").arg(&out).arg("--report").arg(&report).arg("--renders").arg(&frames).output().unwrap();
+    assert!(run.status.success(), "stderr: {}", String::from_utf8_lossy(&run.stderr));
+    assert!(std::fs::read_to_string(report.join("report.md")).unwrap().contains("| renders + fit |"));
+    let leftovers: Vec<_> = std::fs::read_dir(t.dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}

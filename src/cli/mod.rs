@@ -4,6 +4,7 @@ mod dataset;
 mod learn;
 mod model;
 mod preview;
+mod sensor;
 
 use crate::render;
 use crate::scene::{self, Pose, Scene};
@@ -94,6 +95,13 @@ pub enum Command {
         /// Leave out undecodable images (listed) instead of failing.
         #[arg(long)]
         skip_corrupt: bool,
+    },
+    /// Sensor-model commands: `simgap sensor fit DIR --out profile.toml` fits the sensor
+    /// model to real frames.
+    Sensor {
+        /// What to do.
+        #[command(subcommand)]
+        action: sensor::SensorAction,
     },
     /// Compare two workbench results: `simgap report --compare OLD.json NEW.json`.
     Report {
@@ -229,6 +237,7 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Sensor { action } => sensor::run(action),
         Command::Report { compare } => {
             let read = |p: &PathBuf| -> Result<crate::workbench::Results> { serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a workbench metrics.json", p.display())) };
             let (old, new) = (read(&compare[0])?, read(&compare[1])?);

@@ -1,12 +1,13 @@
 //! The lens: the fisheye image circle and vignetting.
 //!
-//! Circle: the per-pixel maximum over frames of the sRGB-encoded luminance is split into
-//! "always dark" and "lit at some time" by Otsu's threshold; the midpoints between lit
-//! pixels and their dark 4-neighbours are the circle's edge, fitted by least squares
-//! (Kåsa: x² + y² + Dx + Ey + F = 0), refitted once without points more than 3 px off.
-//! It counts as a circle only when the dark side is much darker (lit mean > 2 × dark
-//! mean), covers 1–70 % of the frame, and the circle separates the two sides (≥ 90 % of
-//! each on its side). The ring level is the median of the mean frame outside it.
+//! Circle: the per-pixel median over frames (at most [`MEDIAN_FRAMES`], evenly spaced)
+//! of the sRGB-encoded luminance — robust to reflections that light the ring now and then
+//! — is split into dark and lit by Otsu's threshold; the midpoints between lit pixels and
+//! their dark 4-neighbours are the circle's edge, fitted by least squares (Kåsa:
+//! x² + y² + Dx + Ey + F = 0), refitted without points more than 6, then 3 px off. It counts as a
+//! circle only when the dark side is much darker (lit mean > 2 × dark mean + 8 codes),
+//! covers 1–70 % of the frame, and the circle separates the two sides (≥ 90 % of each on
+//! its side). The ring level is the median frame's median outside the circle.
 //!
 //! Vignetting: each frame is divided by its mean luminance (inside the circle), the
 //! frames are averaged, and `a · (1 − k ρ²)` is fitted by least squares, with ρ the
@@ -16,6 +17,9 @@
 use super::Frame;
 use crate::scene::color::linear_to_srgb;
 use serde::Serialize;
+
+/// Most frames the median frame is taken over.
+pub const MEDIAN_FRAMES: usize = 64;
 
 /// Pixels this far inside the fitted circle's edge are left out of every statistic.
 pub const EDGE_MARGIN_PX: f32 = 2.0;
@@ -27,7 +31,7 @@ pub struct Circle {
     pub centre: [f32; 2],
     /// Radius in pixels.
     pub radius: f32,
-    /// Median sRGB-encoded luminance of the mean frame outside the circle (0–1).
+    /// Median sRGB-encoded luminance of the median frame outside the circle (0–1).
     pub ring_level: f32,
     /// Edge points fitted.
     pub edge_points: usize,
@@ -98,23 +102,23 @@ fn kasa(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
 /// Finds the fisheye image circle of `frames` (all one size), if they have one.
 pub fn find_circle(frames: &[Frame]) -> Option<Circle> {
     let (w, h) = (frames.first()?.width, frames[0].height);
-    let mut max = vec![0u8; w * h];
-    let mut mean = vec![0.0f32; w * h];
-    for f in frames {
-        for (i, l) in f.luminance().iter().enumerate() {
-            let code = (linear_to_srgb(l.clamp(0.0, 1.0)) * 255.0).round() as u8;
-            max[i] = max[i].max(code);
-            mean[i] += code as f32 / 255.0 / frames.len() as f32;
-        }
-    }
+    let step = frames.len().div_ceil(MEDIAN_FRAMES);
+    let codes: Vec<Vec<u8>> = frames.iter().step_by(step).map(|f| f.luminance().iter().map(|l| (linear_to_srgb(l.clamp(0.0, 1.0)) * 255.0).round() as u8).collect()).collect();
+    let median: Vec<u8> = (0..w * h)
+        .map(|i| {
+            let mut v: Vec<u8> = codes.iter().map(|c| c[i]).collect();
+            v.sort_unstable();
+            v[v.len() / 2]
+        })
+        .collect();
     let mut hist = [0u64; 256];
-    for m in &max {
+    for m in &median {
         hist[*m as usize] += 1;
     }
     let t = otsu(&hist) as u8;
-    let dark: Vec<bool> = max.iter().map(|m| *m < t).collect();
+    let dark: Vec<bool> = median.iter().map(|m| *m < t).collect();
     let n_dark = dark.iter().filter(|d| **d).count();
-    let class_mean = |want: bool| max.iter().zip(&dark).filter(|(_, d)| **d == want).map(|(m, _)| *m as f64).sum::<f64>() / dark.iter().filter(|d| **d == want).count().max(1) as f64;
+    let class_mean = |want: bool| median.iter().zip(&dark).filter(|(_, d)| **d == want).map(|(m, _)| *m as f64).sum::<f64>() / dark.iter().filter(|d| **d == want).count().max(1) as f64;
     let frac = n_dark as f64 / (w * h) as f64;
     if !(0.01..=0.7).contains(&frac) || class_mean(false) < 2.0 * class_mean(true) + 8.0 {
         return None;
@@ -133,8 +137,10 @@ pub fn find_circle(frames: &[Frame]) -> Option<Circle> {
         }
     }
     let (mut c, mut r) = kasa(&points)?;
-    points.retain(|p| (((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).sqrt() - r).abs() <= 3.0);
-    (c, r) = kasa(&points)?;
+    for tolerance in [6.0, 3.0] {
+        points.retain(|p| (((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).sqrt() - r).abs() <= tolerance);
+        (c, r) = kasa(&points)?;
+    }
     let circle = Circle { centre: [c[0] as f32, c[1] as f32], radius: r as f32, ring_level: 0.0, edge_points: points.len() };
     let (mut agree, mut outside) = ([0usize; 2], Vec::new());
     for y in 0..h {
@@ -142,7 +148,7 @@ pub fn find_circle(frames: &[Frame]) -> Option<Circle> {
             let out = circle.distance(x, y) > circle.radius;
             agree[usize::from(dark[y * w + x])] += usize::from(out == dark[y * w + x]);
             if circle.distance(x, y) > circle.radius + EDGE_MARGIN_PX {
-                outside.push(mean[y * w + x]);
+                outside.push(median[y * w + x] as f32 / 255.0);
             }
         }
     }

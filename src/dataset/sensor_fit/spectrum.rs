@@ -81,7 +81,7 @@ impl Distribution {
         let (w, h) = (frames[0].width, frames[0].height);
         let n = w.min(h).min(MAX_CROP) & !1;
         let step = frames.len().div_ceil(SPECTRUM_FRAMES);
-        let mut power = vec![0.0f64; RINGS];
+        let mut power = [0.0f64; RINGS];
         let used = frames.iter().step_by(step).count();
         for f in frames.iter().step_by(step) {
             for (p, v) in power.iter_mut().zip(radial_power(&f.luminance(), w, h, n)) {
