@@ -152,7 +152,7 @@ pub fn measure(frames: &[Frame]) -> Result<Measured, String> {
         circle,
         tone: tone::Tone::measure(frames, &mask),
         white_balance: tone::WhiteBalance::measure(frames, &mask),
-        sharpness: blur::Sharpness::measure(frames, &mask)?,
+        sharpness: blur::Sharpness::measure(frames, &mask, &noise)?,
         vignetting: lens::Vignetting::measure(frames, &mask),
         jpeg: jpeg::QualityRange::of(frames),
         spectrum: spectrum::Distribution::measure(frames, &mask),
@@ -185,11 +185,14 @@ impl Param {
 pub struct Fitted {
     /// What the exposure, white balance, defocus and vignetting are relative to.
     pub reference: String,
-    /// Exposure shift (EV): spread = standard deviation of the per-frame shifts.
+    /// Exposure shift (EV): spread = standard deviation of the per-frame shifts, less (in
+    /// quadrature) the reference's, which is the part scene content gives.
     pub exposure_ev: Param,
-    /// Red and blue gains: spread = standard deviation of the per-frame gains.
+    /// Red and blue gains: spread = standard deviation of the per-frame gains, less (in
+    /// quadrature, relative) the reference's.
     pub white_balance: [Param; 2],
-    /// Defocus σ (px), in quadrature over the reference's edge σ.
+    /// Defocus σ (px), in quadrature over the reference's edge σ: spread = half the
+    /// interquartile range of the per-frame edge σ.
     pub defocus_px: Param,
     /// Corner light loss.
     pub vignetting: Param,
@@ -222,8 +225,13 @@ impl Fitted {
             Some(r) => (r.tone.geometric_mean_luminance, r.white_balance.gains, r.sharpness.sigma_px, r.vignetting.corner_loss),
             None => (MID_GREY, [1.0, 1.0], SHARP_EDGE_SIGMA_PX, 0.0),
         };
+        // Frame-to-frame spread beyond what the reference's own content gives (in quadrature).
+        let extra = |real: f32, reference: Option<f32>| (real * real - reference.unwrap_or(0.0).powi(2)).max(0.0).sqrt();
         let ev = tone::ev_shift(real.tone.geometric_mean_luminance, ref_luma);
-        let wb = |c: usize| Param::new(real.white_balance.gains[c] / ref_wb[c].max(1e-6), real.white_balance.spread[c] / ref_wb[c].max(1e-6), 0.1, 10.0);
+        let wb = |c: usize| {
+            let spread = extra(real.white_balance.spread[c], reference.map(|r| r.white_balance.spread[c] * real.white_balance.gains[c] / r.white_balance.gains[c].max(1e-6)));
+            Param::new(real.white_balance.gains[c] / ref_wb[c].max(1e-6), spread / ref_wb[c].max(1e-6), 0.1, 10.0)
+        };
         let quad = |s: f32| (s * s - ref_sigma * ref_sigma).max(0.0).sqrt();
         let s = real.sharpness.sigma_px;
         let defocus = quad(s);
@@ -235,7 +243,7 @@ impl Fitted {
                 Some(r) => format!("{} rendered frames ({}×{})", r.frames, r.size.0, r.size.1),
                 None => format!("an ideal camera (mean luminance {MID_GREY}, gray world, edge σ {SHARP_EDGE_SIGMA_PX} px, no vignetting)"),
             },
-            exposure_ev: Param::new(ev, real.tone.ev_spread, -10.0, 10.0),
+            exposure_ev: Param::new(ev, extra(real.tone.ev_spread, reference.map(|r| r.tone.ev_spread)), -10.0, 10.0),
             white_balance: [wb(0), wb(1)],
             defocus_px: Param::new(defocus, defocus_spread, 0.0, 20.0),
             vignetting: Param::new(vig, POOLED_SPREAD * vig, 0.0, 1.0),
@@ -360,15 +368,27 @@ mod tests {
 
     #[test]
     fn fitted_profile_parses_back_and_centres_on_the_fit() {
-        let clean = testing::frames(12, 96, 72, |_, _| {});
-        let params = SensorParams { exposure_ev: -0.5, white_balance: [1.2, 0.85], shot_noise: 0.002, read_noise: 0.004, ..SensorParams::identity() };
-        let real = testing::frames(12, 96, 72, |i, rgb| apply(&SensorParams { noise_seed: i as u64, ..params.clone() }, 96, 72, rgb).unwrap());
+        let (w, h) = (96, 72);
+        let clean = testing::frames(24, w, h, |_, _| {});
+        // Every estimated effect at once, as a camera would stack them.
+        let params = SensorParams { exposure_ev: -0.5, white_balance: [1.2, 0.85], defocus_px: 1.2, vignetting: 0.3, shot_noise: 0.002, read_noise: 0.01, ..SensorParams::identity() };
+        let real = testing::frames(24, w, h, |i, rgb| apply(&SensorParams { noise_seed: i as u64, ..params.clone() }, w as u32, h as u32, rgb).unwrap());
         let fit = Fitted::new(&measure(&real).unwrap(), Some(&measure(&clean).unwrap()));
         let model = fit.model().unwrap();
-        assert!(model.exposure_ev.contains(fit.exposure_ev.value) && (fit.exposure_ev.value + 0.5).abs() < 0.15, "{:?}", fit.exposure_ev);
-        assert!(model.white_balance.contains(fit.white_balance[0].value) && model.white_balance.contains(fit.white_balance[1].value));
-        assert!(model.shot_noise.contains(fit.shot_noise.value) && model.read_noise.contains(fit.read_noise.value));
-        assert_eq!(model.jpeg, 0.0);
+        let near = |p: &Param, want: f32, tol: f32| (p.value - want).abs() <= tol && p.range.contains(p.value);
+        // Exposure includes the luminance the gains add (red and blue weigh 0.21 and 0.07).
+        let wb_ev = tone::ev_shift(0.2126 * 1.2 + 0.7152 + 0.0722 * 0.85, 1.0);
+        // Vignetting darkens the mean too: ∫ (1 − k ρ²) over the frame ≈ 1 − k/3.
+        let vig_ev = tone::ev_shift(1.0 - 0.3 / 3.0, 1.0);
+        assert!(near(&fit.exposure_ev, -0.5 + wb_ev + vig_ev, 0.1), "{:?}", fit.exposure_ev);
+        assert!(near(&fit.white_balance[0], 1.2, 0.05) && near(&fit.white_balance[1], 0.85, 0.04), "{:?}", fit.white_balance);
+        // Noise adds edge energy, so defocus reads low with noise on.
+        assert!(near(&fit.defocus_px, 1.2, 0.35), "{:?}", fit.defocus_px);
+        assert!(near(&fit.vignetting, 0.3, 0.06), "{:?}", fit.vignetting);
+        assert!(near(&fit.shot_noise, 0.002, 0.0006) && near(&fit.read_noise, 0.01, 0.003), "{:?} {:?}", fit.shot_noise, fit.read_noise);
+        assert!(model.exposure_ev.contains(fit.exposure_ev.value) && model.white_balance.contains(fit.white_balance[0].value) && model.white_balance.contains(fit.white_balance[1].value));
+        assert!(model.shot_noise.contains(fit.shot_noise.value) && model.read_noise.contains(fit.read_noise.value) && model.defocus_px.contains(fit.defocus_px.value));
+        assert_eq!((model.jpeg, fit.jpeg_quality.is_none()), (0.0, true));
         let text = fit.to_toml("fitted", "test frames");
         assert!(text.contains("[randomization.sensor]") && text.contains("No fisheye image circle"), "{text}");
     }

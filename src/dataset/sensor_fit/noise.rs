@@ -105,7 +105,7 @@ fn white_noise_ratio() -> f32 {
 }
 
 /// Variance of 8-bit sRGB quantisation at linear level `mean` (step²/12).
-fn quantisation_variance(mean: f32) -> f32 {
+pub fn quantisation_variance(mean: f32) -> f32 {
     let code = (linear_to_srgb(mean.clamp(0.0, 1.0)) * 255.0).round();
     let step = srgb_to_linear(((code + 0.5) / 255.0).min(1.0)) - srgb_to_linear(((code - 0.5) / 255.0).max(0.0));
     step * step / 12.0
