@@ -268,7 +268,7 @@ impl Fitted {
         let mut t = format!("# Sensor profile fitted by `simgap sensor fit` to {source}.\n# Relative to {}.\n# Each range is the fitted value ± its spread (see docs/dataset.md).\n", self.reference);
         t += &format!("# White balance fitted: red {} and blue {}; the schema draws both from one range.\n", fmt(red.value), fmt(blue.value));
         match &self.circle {
-            Some(c) => t += &format!("# Fisheye image circle: centre ({}, {}) px, radius {} px, ring level {} (sRGB): set the scene camera's circle_px.\n", fmt(c.centre[0]), fmt(c.centre[1]), fmt(c.radius), fmt(c.ring_level)),
+            Some(c) => t += &format!("# Fisheye image circle: centre ({}, {}) px, radius {} px, ring level {} (sRGB); a fisheye scene camera's circle_px is its diameter, {}.\n", fmt(c.centre[0]), fmt(c.centre[1]), fmt(c.radius), fmt(c.ring_level), fmt(2.0 * c.radius)),
             None => t += "# No fisheye image circle found.\n",
         }
         t += "# Not estimated (left at 0): motion_px, chromatic_px.\n";
