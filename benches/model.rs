@@ -5,7 +5,10 @@
 //! process so peaks do not mix).
 //!
 //! `cargo bench --bench model` (figures recorded in BENCHMARKS.md). `SIMGAP_BENCH_MODELS`
-//! (comma-separated presets) limits the models.
+//! (comma-separated presets) limits the models. Where python3 has torch, timm and einops,
+//! each model's PyTorch peer (`benches/peers/torch_models.py`: the official VisionLSTM2
+//! from ../shared/ref/vision-lstm, timm's ViT-Tiny, ResNet-18 and ConvNeXt V2-Atto) runs in
+//! its own process right after it, and the simgap / PyTorch ratios are printed.
 
 use candle_core::{Device, Tensor, Var};
 use simgap::model::{self, fused};
@@ -14,6 +17,9 @@ use std::time::Instant;
 
 const BATCH: usize = 16;
 const SIZE: usize = 224;
+/// Timed passes and training steps per model (after one warm-up each), here and in the
+/// PyTorch peers.
+const REPS: usize = 2;
 
 /// Forward multiply-accumulates per 224² image (published figures; FLOPs = 2 × MACs):
 /// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G, ConvNeXt V2-Atto 0.55 G.
@@ -52,7 +58,7 @@ fn one(preset: &str) {
     let before = peak_rss_mib();
     // Inference.
     let _ = m.forward(&x).unwrap();
-    let reps = 2;
+    let reps = REPS;
     let t = Instant::now();
     for _ in 0..reps {
         std::hint::black_box(m.forward(&x).unwrap().logits.sum_all().unwrap().to_scalar::<f32>().unwrap());
@@ -127,11 +133,50 @@ fn main() {
     }
     let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18,convnext-atto".into());
     println!("batch {BATCH}, {SIZE}², 1000 classes, CPU ({} threads)", std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let peers = have_torch();
+    if !peers {
+        println!("PyTorch peers skipped: python3 with torch, timm and einops not found (pip install torch timm einops)");
+    }
     for preset in models.split(',') {
         let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();
-        print!("{}", String::from_utf8_lossy(&out.stdout));
+        let ours = String::from_utf8_lossy(&out.stdout).to_string();
+        print!("{ours}");
         if !out.status.success() {
             eprintln!("{preset}: {}", String::from_utf8_lossy(&out.stderr));
+            continue;
+        }
+        if peers {
+            peer(preset, &ours);
         }
     }
+}
+
+/// Whether the PyTorch peers can run (`benches/peers/torch_models.py`).
+fn have_torch() -> bool {
+    std::process::Command::new("python3").args(["-c", "import torch, timm, einops"]).output().is_ok_and(|o| o.status.success())
+}
+
+/// Times the PyTorch peer of `preset` in its own process right after simgap's run
+/// (`ours`: that run's JSON line) and prints its line and simgap / PyTorch ratios.
+fn peer(preset: &str, ours: &str) {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let out = std::process::Command::new("python3")
+        .arg(format!("{root}/benches/peers/torch_models.py"))
+        .args([preset, &BATCH.to_string(), &SIZE.to_string(), &REPS.to_string()])
+        .env("PYTHONPATH", format!("{root}/../shared/ref/vision-lstm"))
+        .env("OMP_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    print!("{text}");
+    if !out.status.success() {
+        eprintln!("{preset} (PyTorch): {}", String::from_utf8_lossy(&out.stderr));
+        return;
+    }
+    let field = |line: &str, key: &str| line.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).find(|v| v.get(key).is_some()).and_then(|v| v[key].as_f64());
+    let ratio = |key: &str| match (field(ours, key), field(&text, key)) {
+        (Some(a), Some(b)) if b > 0.0 => format!("{:.2}", a / b),
+        _ => "null".into(),
+    };
+    println!("{{\"model\":\"{preset}\",\"simgap_over_pytorch\":{{\"infer\":{},\"train\":{},\"peak_rss\":{}}}}}", ratio("infer_img_s"), ratio("train_img_s"), ratio("peak_rss_mib"));
 }
