@@ -124,9 +124,7 @@ pub fn run(action: ModelAction) -> Result<()> {
                 }
                 None => {
                     let map = checkpoint.tensors.into_iter().map(|(n, t)| Ok((n, t.to_dtype(candle_core::DType::F32)?))).collect::<Result<std::collections::HashMap<_, _>>>()?;
-                    let tmp = to.with_extension("safetensors.tmp");
-                    candle_core::safetensors::save(&map, &tmp).with_context(|| format!("writing {}", to.display()))?;
-                    std::fs::rename(&tmp, &to).with_context(|| format!("writing {}", to.display()))?;
+                    model::params::save_safetensors(&map, &to)?;
                 }
             }
             println!("{}", to.display());

@@ -39,6 +39,14 @@ pub fn is_buffer(name: &str) -> bool {
     name.ends_with(".running_mean") || name.ends_with(".running_var")
 }
 
+/// Writes `tensors` to the safetensors file `path` atomically (a temporary name, then a
+/// rename), so a killed run never leaves a truncated weights file.
+pub fn save_safetensors(tensors: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<(), ModelError> {
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(tensors, &tmp).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+}
+
 impl Params {
     /// An empty set whose initial values are drawn from `seed`.
     pub fn new(seed: u64, device: &Device) -> Self {
@@ -144,9 +152,7 @@ impl Params {
     /// Writes every parameter to a safetensors file (atomically).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let map: std::collections::HashMap<String, Tensor> = self.vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&map, &tmp).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
-        std::fs::rename(&tmp, path).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+        save_safetensors(&map, path)
     }
 
     /// Reads a safetensors file into a name → tensor map.

@@ -293,9 +293,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         // record names a complete checkpoint; a kill before it leaves the previous one).
         std::fs::create_dir_all(&ckpt).map_err(|e| io(&ckpt, e))?;
         m.params().save(&ckpt.join("weights.safetensors"))?;
-        let tmp = ckpt.join("optimizer.safetensors.tmp");
-        opt.save(&tmp)?;
-        std::fs::rename(&tmp, ckpt.join("optimizer.safetensors")).map_err(|e| io(&ckpt, e))?;
+        opt.save(&ckpt.join("optimizer.safetensors"))?;
         write_json(&ckpt.join("state.json"), &state)?;
         let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
         writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;

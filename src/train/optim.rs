@@ -107,15 +107,15 @@ impl AdamW {
         Ok(norm)
     }
 
-    /// Saves the moments (`m.NAME`, `v.NAME`) as safetensors; the step count is kept by
-    /// the caller's checkpoint record.
+    /// Saves the moments (`m.NAME`, `v.NAME`) as safetensors, atomically; the step count
+    /// is kept by the caller's checkpoint record.
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let mut map = HashMap::new();
         for s in &self.slots {
             map.insert(format!("m.{}", s.name), s.m.clone());
             map.insert(format!("v.{}", s.name), s.v.clone());
         }
-        candle_core::safetensors::save(&map, path).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+        crate::model::params::save_safetensors(&map, path)
     }
 
     /// Restores moments saved by [`AdamW::save`] and the step count.

@@ -316,6 +316,8 @@ struct Workbench<'a> {
     scene_hash: String,
     /// The experiment's resolved settings.
     settings: serde_json::Value,
+    /// SHA-256 of `[train] init`, the checkpoint the main recipe starts from.
+    init_hash: Option<String>,
 }
 
 impl Workbench<'_> {
@@ -350,11 +352,9 @@ impl Workbench<'_> {
     /// Trains `recipe` into `out/<dir>/run` (epochs logged as they finish) and loads its
     /// best weights.
     fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str) -> Result<Trained, WorkbenchError> {
-        // The weights a recipe starts from count by content, not only by path.
-        let init = match &recipe.init {
-            Some(p) => Some(dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| io(p, e))?)),
-            None => None,
-        };
+        // The weights a recipe starts from count by content, not only by path (a recipe
+        // starts from `[train] init` or from random weights).
+        let init = recipe.init.as_ref().and(self.init_hash.as_ref());
         let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe, "init": init}));
         self.stage(dir, label, kind, &hash, |d, log| {
             let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
@@ -518,13 +518,14 @@ fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 2]; 2], WorkbenchError> {
 /// Runs the experiment into `out`; `from` reruns that stage and every later one even when
 /// cached; `log` receives progress lines.
 pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
-    if let Some(init) = exp.train.init.as_ref().filter(|p| !p.is_file()) {
-        return Err(WorkbenchError::Experiment(format!("train.init: {} does not exist (download the checkpoint first; see the experiment file)", init.display())));
-    }
+    let init_hash = match &exp.train.init {
+        Some(p) => Some(dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| WorkbenchError::Experiment(format!("train.init: {}: {e} (download the checkpoint first; see the experiment file)", p.display())))?)),
+        None => None,
+    };
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
-    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone() };
+    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone(), init_hash };
     // Render and train the main model.
     let main_spec = RenderSpec { profile: exp.render.profile.as_deref(), per_class: exp.render.per_class, seed: exp.render.seed, without: None, camera: None };
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
