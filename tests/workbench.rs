@@ -77,6 +77,13 @@ models = ["resnet-micro"]
 [ablation]
 factors = ["fisheye"]
 lens_camera = "pinhole"
+[test_renders]
+per_class = 1
+seed = 11
+[[levers]]
+name = "More renders"
+render = {{ per_class = 4 }}
+train = {{ crop = [1, 1] }}
 "#,
         scene.display()
     );
@@ -120,6 +127,23 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(r.ablation.len(), 1);
     assert_eq!(r.ablation[0].without.as_deref(), Some("fisheye"));
     assert!(log.iter().any(|l| l == "render without fisheye: running"), "{log:?}");
+    // The test renders: every class at a new seed, measured for every model.
+    let fresh = r.test_renders.as_ref().expect("test renders");
+    assert_eq!(fresh.samples, 12, "one frame of each of the 12 places");
+    assert!(r.comparison.iter().chain(&r.spread).chain(&r.ablation).all(|c| c.test_renders_top1.is_some() && c.domain_gap.is_some()), "every row: test renders and its own domain gap");
+    assert_eq!(r.comparison[0].test_renders_top1, Some(fresh.top1));
+    // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
+    assert_eq!(r.levers.len(), 1);
+    let lever = &r.levers[0];
+    assert_eq!(lever.changes, "render.per_class = 4; train.crop = [1, 1]");
+    assert_eq!(lever.runs.iter().map(|c| c.seed).collect::<Vec<_>>(), [Some(0), Some(5)]);
+    assert_eq!(std::fs::read_to_string(out.join("render-lever-more-renders/data/manifest.jsonl")).unwrap().lines().count(), 48);
+    let recipe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train-lever-more-renders-seed-5/run/recipe.json")).unwrap()).unwrap();
+    assert!(recipe["augment"]["crop_scale"].is_null() && recipe["seed"] == 5, "{recipe}");
+    let main_recipe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train/run/recipe.json")).unwrap()).unwrap();
+    assert_eq!(main_recipe["augment"]["crop_scale"], serde_json::json!([0.6, 1.0]), "the main recipe keeps the paper's crop");
+    let (a, b) = (lever.runs[0].synthetic.top1, lever.runs[1].synthetic.top1);
+    let md_lever = format!("| More renders | render.per_class = 4; train.crop = [1, 1] | {:.3} ± {:.3} |", (a + b) / 2.0, (a - b).abs() / std::f64::consts::SQRT_2);
     let pinhole = std::fs::read_to_string(out.join("render-no-fisheye/data/manifest.jsonl")).unwrap();
     assert!(pinhole.lines().all(|l| l.contains("\"model\":\"pinhole\"")), "the ablation renders through the pinhole");
     // The sample grid: one synthetic test image and one query frame per place that has one.
@@ -138,17 +162,18 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains(&md_spread), "{md_spread} in\n{md}");
+    assert!(md.contains(&md_lever), "{md_lever} in\n{md}");
     // The headline: the better single-image descriptor against the control, SAD and HybridNet.
     let best = before.vpr.as_ref().unwrap().recall_at[0].max(before.vpr_grid.as_ref().unwrap().recall_at[0]);
     let sad_line = format!("- against raw pixels (SAD of 32×24): {best:.3} vs {:.3} ({:+.3})", sad.recall_at[0], best - sad.recall_at[0]);
     assert!(md.contains(&sad_line) && md.contains(&format!("- against the best published row (HybridNet): {best:.3} vs 0.901")), "{sad_line} in\n{md}");
     assert!(md.find("## Headline").unwrap() < md.find("## Synthetic test split").unwrap(), "the report opens with the headline");
-    for table in ["## Run-to-run spread", "## Synthetic test split", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<table>") && !html.contains("**"));
-    assert_eq!(html.matches("<svg").count(), 7, "training of both models, the ablation curves, precision-recall, two confusion matrices and the scatter");
+    assert_eq!(html.matches("<svg").count(), 8, "training of both models, the ablation and lever curves, precision-recall, two confusion matrices and the scatter");
     assert_eq!(html.matches("<img src=\"data:image/png;base64,").count(), r.samples.len(), "every sample is an inline thumbnail");
     assert!(!html.contains("plot unavailable"), "every plot is drawn");
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
@@ -175,7 +200,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, Some(Stage::Ablation), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
-    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "fine-tune on 50 % of ref: running"], "{log:?}");
+    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "render lever More renders: running", "train lever More renders seed 0: running", "train lever More renders seed 5: running", "fine-tune on 50 % of ref: running"], "{log:?}");
 }
 
 #[test]
@@ -257,6 +282,24 @@ fn every_shipped_experiment_file_loads() {
     std::fs::write(bad.path().join("x.toml"), "[experiment]\nname = \"x\"\nspeed = 1\n").unwrap();
     let err = Experiment::load(&bad.path().join("x.toml")).unwrap_err().to_string();
     assert!(err.contains("x.toml:3") && err.contains("speed"), "{err}");
+    // Levers and crops are checked when the file loads, naming the file and the lever.
+    let default = std::fs::read_to_string(dir.join("default.toml")).unwrap().replace("../", &format!("{}/", dir.parent().unwrap().display()));
+    for (extra, expect) in [
+        ("[[levers]]\nname = \"a\"\ntrain = { speed = 2 }\n", "lever `a`: train: unknown field `speed`"),
+        ("[[levers]]\nname = \"b\"\ntrain = { epochs = \"many\" }\n", "lever `b`: train:"),
+        ("[[levers]]\nname = \"c\"\nrender = { seed = 4 }\n", "lever `c`: `seed` cannot change in a lever"),
+        ("[[levers]]\nname = \"d\"\ntrain = { crop = [0.9, 0.5] }\n", "lever `d`: train: crop = [0.9, 0.5]: needs 0 < lo ≤ hi ≤ 1"),
+        ("[[levers]]\nname = \"e f\"\n[[levers]]\nname = \"e-f\"\n", "two levers named like `e-f`"),
+        ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
+    ] {
+        std::fs::write(bad.path().join("y.toml"), format!("{default}\n{extra}")).unwrap();
+        let err = Experiment::load(&bad.path().join("y.toml")).unwrap_err().to_string();
+        assert!(err.contains("y.toml") && err.contains(expect), "{expect}: {err}");
+    }
+    let crop = default.replacen("flip = false", "flip = false\ncrop = [0, 1]", 1);
+    std::fs::write(bad.path().join("z.toml"), crop).unwrap();
+    let err = Experiment::load(&bad.path().join("z.toml")).unwrap_err().to_string();
+    assert!(err.contains("z.toml: [train] crop = [0, 1]: needs 0 < lo"), "{err}");
 }
 
 /// Headless Chromium, when installed (`SIMGAP_REQUIRE_BROWSER=1`, set by `simgap.sh test`

@@ -43,6 +43,9 @@ pub struct TrainArgs {
     /// No horizontal flips (they swap left and right pose classes).
     #[arg(long)]
     pub no_flip: bool,
+    /// Random-resized-crop area range `LO,HI` (fractions of the image; `1,1`: no crop).
+    #[arg(long, value_delimiter = ',', default_values_t = [0.6f32, 1.0])]
+    pub crop: Vec<f32>,
     /// Seed (initialisation, order, augmentation).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -157,6 +160,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
     r.clip = (a.clip > 0.0).then_some(a.clip);
     r.label_smoothing = a.label_smoothing;
     r.augment.flip = !a.no_flip;
+    let [lo, hi] = a.crop[..] else { bail!("--crop takes two numbers, LO,HI (got {:?})", a.crop) };
+    r.augment.crop_scale = train::data::Augment::crop_of([lo, hi]).map_err(|e| anyhow::anyhow!("--crop: {e}"))?;
     r.seed = a.seed;
     r.init = a.init;
     if a.batch == 0 || a.epochs == 0 || a.lr.is_nan() || a.lr <= 0.0 {

@@ -129,6 +129,18 @@ pub struct Augment {
     pub flip: bool,
 }
 
+impl Augment {
+    /// The crop setting of an experiment or command line, `[lo, hi]` (fractions of the
+    /// image area): `[1, 1]` switches cropping off; otherwise `0 < lo ≤ hi ≤ 1`.
+    pub fn crop_of(range: [f32; 2]) -> Result<Option<(f32, f32)>, String> {
+        let [lo, hi] = range;
+        if !(lo > 0.0 && lo <= hi && hi <= 1.0) {
+            return Err(format!("crop = [{lo}, {hi}]: needs 0 < lo ≤ hi ≤ 1 (fractions of the image area; [1, 1] switches cropping off)"));
+        }
+        Ok((lo < 1.0).then_some((lo, hi)))
+    }
+}
+
 /// Decodes `path` and turns it into a normalised (3, size, size) tensor's values,
 /// cropping and flipping with `rng` when `augment` is given.
 pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
@@ -210,4 +222,18 @@ pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Au
         }
     });
     rx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Augment;
+
+    #[test]
+    fn crop_ranges_are_checked_and_one_one_switches_cropping_off() {
+        assert_eq!(Augment::crop_of([0.6, 1.0]), Ok(Some((0.6, 1.0))));
+        assert_eq!(Augment::crop_of([1.0, 1.0]), Ok(None));
+        for bad in [[0.0, 1.0], [0.8, 0.5], [0.5, 1.2], [f32::NAN, 1.0]] {
+            assert!(Augment::crop_of(bad).unwrap_err().contains("needs 0 < lo ≤ hi ≤ 1"), "{bad:?}");
+        }
+    }
 }

@@ -31,6 +31,81 @@ pub struct Experiment {
     /// `[ablation]`: the experiment again with each randomisation factor off in turn.
     #[serde(default)]
     pub ablation: Ablation,
+    /// `[test_renders]`: a second synthetic test set, rendered with a new seed.
+    #[serde(default)]
+    pub test_renders: Option<TestRenders>,
+    /// `[[levers]]`: recipe variants, each trained with every seed of the main recipe and
+    /// measured like it: one row each of the report's lever table.
+    #[serde(default)]
+    pub levers: Vec<Lever>,
+}
+
+/// `[test_renders]`: the experiment's pose set rendered again with the training profile
+/// and a new seed, so with new poses, lighting, materials and sensor draws. The render's
+/// own test split holds unseen 1 m cells of positions but few frames and not every class;
+/// this set has `per_class` frames of every class.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestRenders {
+    /// Frames per class.
+    pub per_class: u64,
+    /// Dataset seed (must differ from the training set's).
+    pub seed: u64,
+}
+
+/// One `[[levers]]` entry: a change of the `[render]` and `[train]` settings, given as
+/// the keys that differ (`render = { per_class = 200 }`, `train = { crop = [1, 1] }`).
+/// Its own render (when `render` changes anything) and one model per seed of the main
+/// recipe (`[train] seed` and `spread_seeds`), so that each row reads as mean ± sd.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Lever {
+    /// Row name in the report; also names its stage folders.
+    pub name: String,
+    /// `[render]` keys to change: `profile`, `per_class`, `size` (not `seed`: the same
+    /// seed keeps the same 1 m cells of positions in the test split for every row).
+    #[serde(default)]
+    pub render: toml::Table,
+    /// `[train]` keys to change (any but `seed`, `spread_seeds` and `init`).
+    #[serde(default)]
+    pub train: toml::Table,
+}
+
+impl Lever {
+    /// The lever's `[render]` and `[train]` settings: the experiment's with its keys
+    /// replaced. Unknown keys and wrong types are errors naming the lever.
+    pub fn apply(&self, render: &Render, train: &TrainSettings) -> Result<(Render, TrainSettings), String> {
+        for (table, fixed) in [(&self.render, &["scene", "pose_set", "seed"][..]), (&self.train, &["seed", "spread_seeds", "init"][..])] {
+            if let Some(k) = table.keys().find(|k| fixed.contains(&k.as_str())) {
+                return Err(format!("lever `{}`: `{k}` cannot change in a lever", self.name));
+            }
+        }
+        fn merged<T: Serialize + serde::de::DeserializeOwned>(base: &T, changes: &toml::Table, lever: &str, section: &str) -> Result<T, String> {
+            let mut table = toml::Table::try_from(base).map_err(|e| format!("lever `{lever}`: {e}"))?;
+            table.extend(changes.clone());
+            table.try_into().map_err(|e: toml::de::Error| format!("lever `{lever}`: {section}: {}", e.message().trim()))
+        }
+        let mut r = merged(render, &self.render, &self.name, "render")?;
+        r.scene = render.scene.clone();
+        let mut t = merged(train, &self.train, &self.name, "train")?;
+        t.init = train.init.clone();
+        if let Some(c) = t.crop {
+            crate::train::data::Augment::crop_of(c).map_err(|e| format!("lever `{}`: train: {e}", self.name))?;
+        }
+        Ok((r, t))
+    }
+
+    /// The changes as one line (`render.per_class = 200; train.crop = [1.0, 1.0]`).
+    pub fn changes(&self) -> String {
+        let part = |section: &str, t: &toml::Table| t.iter().map(|(k, v)| format!("{section}.{k} = {v}")).collect::<Vec<_>>();
+        let all: Vec<String> = part("render", &self.render).into_iter().chain(part("train", &self.train)).collect();
+        if all.is_empty() { "none (the main recipe)".into() } else { all.join("; ") }
+    }
+
+    /// The lever's folder-name part: lower-case letters and digits, others as `-`.
+    pub fn slug(&self) -> String {
+        self.name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
+    }
 }
 
 /// A randomisation factor the ablation switches off.
@@ -136,6 +211,10 @@ pub struct TrainSettings {
     /// Horizontal flips (off for left/right-sensitive classes).
     #[serde(default)]
     pub flip: bool,
+    /// Random-resized-crop area range `[lo, hi]` (fractions of the image area; `[1, 1]`:
+    /// no cropping). Default: the seed paper's `[0.6, 1.0]`.
+    #[serde(default)]
+    pub crop: Option<[f32; 2]>,
     /// Seed.
     #[serde(default)]
     pub seed: u64,
@@ -255,6 +334,19 @@ impl Experiment {
         }
         if exp.finetune.fractions.iter().any(|f| !(*f > 0.0 && *f <= 1.0)) {
             return Err(WorkbenchError::Experiment(format!("{}: finetune.fractions must lie in (0, 1]", path.display())));
+        }
+        if let Some(c) = exp.train.crop {
+            crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
+        }
+        let mut slugs = std::collections::HashSet::new();
+        for lever in &exp.levers {
+            lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            if !slugs.insert(lever.slug()) {
+                return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
+            }
+        }
+        if exp.test_renders.as_ref().is_some_and(|t| t.seed == exp.render.seed || t.per_class == 0) {
+            return Err(WorkbenchError::Experiment(format!("{}: [test_renders] needs per_class > 0 and a seed other than [render] seed {}", path.display(), exp.render.seed)));
         }
         Ok(exp)
     }

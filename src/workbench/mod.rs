@@ -6,20 +6,25 @@
 //! its inputs (and of the stages it depends on), so a rerun redoes only what changed.
 
 pub mod experiment;
+mod levers;
 pub mod plots;
 pub mod report;
+mod rows;
 mod target;
 
 use crate::dataset::real::{LabelledSet, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
 use crate::eval::gap::{self, GapFigures};
 use crate::eval::vpr::{self, VprFigures};
-use crate::eval::{self as evaluation, Classification, Predictions};
+use crate::eval::{self as evaluation, Classification};
 use crate::model::{self, ImageModel};
 use crate::train::data::{ImageSet, Sample};
 use crate::train::{self, Recipe};
-use experiment::{Experiment, Factor};
-use target::{Measured, Target};
+use experiment::{Experiment, Factor, TrainSettings};
+pub use levers::LeverRow;
+pub use rows::ModelRow;
+use rows::{row_of, EvalSet};
+use target::Target;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -64,6 +69,8 @@ pub enum Stage {
     Compare,
     /// Rendering and training the `[ablation]` variants.
     Ablation,
+    /// Rendering and training the `[[levers]]`.
+    Levers,
     /// Rendering the held-out synthetic domain (no real data).
     HeldOut,
     /// Fine-tuning on the real reference walk.
@@ -72,7 +79,7 @@ pub enum Stage {
 
 impl Stage {
     /// Every stage, in order.
-    pub const ALL: [Stage; 6] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::HeldOut, Stage::Finetune];
+    pub const ALL: [Stage; 7] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::Levers, Stage::HeldOut, Stage::Finetune];
 
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
@@ -81,6 +88,7 @@ impl Stage {
             Stage::Train => "train",
             Stage::Compare => "compare",
             Stage::Ablation => "ablation",
+            Stage::Levers => "levers",
             Stage::HeldOut => "held-out",
             Stage::Finetune => "finetune",
         }
@@ -121,41 +129,6 @@ pub struct RealFigures {
     pub classification: Classification,
     /// Which frames were classified.
     pub classified: String,
-}
-
-/// One trained model of the comparison or the ablation table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelRow {
-    /// Model preset.
-    pub model: String,
-    /// The randomisation factor switched off for its training set (ablation rows).
-    #[serde(default)]
-    pub without: Option<String>,
-    /// Parameters.
-    pub parameters: usize,
-    /// Classification of the main synthetic test split.
-    pub synthetic: Classification,
-    /// Classification of the target (every real frame, or the held-out synthetic domain).
-    #[serde(alias = "real")]
-    pub target: Option<Classification>,
-    /// Real Recall@1 (renders only) with the pooled embedding, when the target is the
-    /// real walks.
-    #[serde(alias = "real_recall_at_1")]
-    pub target_recall_at_1: Option<f64>,
-    /// The same with the 4×4 grid descriptor.
-    #[serde(default)]
-    pub target_grid_recall_at_1: Option<f64>,
-    /// The same with the 4×4 grid descriptor centred per walk.
-    #[serde(default)]
-    pub target_grid_centred_recall_at_1: Option<f64>,
-    /// The training seed, when it differs from the main recipe's (spread rows).
-    #[serde(default)]
-    pub seed: Option<u64>,
-    /// Mean training images per second.
-    pub train_images_per_s: f64,
-    /// Training curves (per epoch).
-    #[serde(default)]
-    pub training: Vec<train::EpochMetrics>,
 }
 
 /// One image of the report's grid of synthetic and target samples.
@@ -216,6 +189,9 @@ pub struct Results {
     pub domain_gap: Option<GapFigures>,
     /// Classification on the held-out synthetic domain (when there is no real data).
     pub held_out: Option<Classification>,
+    /// The main model's classification of the `[test_renders]` (a new render seed).
+    #[serde(default)]
+    pub test_renders: Option<Classification>,
     /// Pose retrieval of posed real photos (a CSV with poses) among the training renders:
     /// each photo takes the pose of its nearest render in the main model's embedding space;
     /// a retrieval is correct when the render shows the photo's class.
@@ -231,6 +207,9 @@ pub struct Results {
     /// that any difference in the other tables should be read against.
     #[serde(default)]
     pub spread: Vec<ModelRow>,
+    /// The `[[levers]]`: each recipe variant over the main recipe's seeds.
+    #[serde(default)]
+    pub levers: Vec<LeverRow>,
     /// One synthetic test image and one target image per class, with predictions.
     #[serde(default)]
     pub samples: Vec<SampleView>,
@@ -292,6 +271,32 @@ struct RenderSpec<'a> {
     without: Option<Factor>,
     /// The camera rendered through instead of the pose set's (fisheye ablation).
     camera: Option<&'a str>,
+    /// Image size `[w, h]` (None: the camera's).
+    size: Option<[u32; 2]>,
+}
+
+impl<'a> RenderSpec<'a> {
+    /// The `[render]` settings as they are.
+    fn of(render: &'a experiment::Render) -> Self {
+        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: None, size: render.size }
+    }
+}
+
+/// The training recipe of `[train]` settings on the renders in `data`.
+fn recipe_of(t: &TrainSettings, classes: &[String], data: PathBuf) -> Result<Recipe, WorkbenchError> {
+    let mut recipe = Recipe::paper(&t.model, classes.to_vec(), t.size, data);
+    recipe.epochs = t.epochs;
+    recipe.batch = t.batch;
+    recipe.lr = t.lr;
+    recipe.warmup_epochs = t.warmup_epochs.min(t.epochs);
+    recipe.augment.flip = t.flip;
+    if let Some(c) = t.crop {
+        recipe.augment.crop_scale = train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("[train] {e}")))?;
+    }
+    recipe.seed = t.seed;
+    recipe.metric = t.metric;
+    recipe.init = t.init.clone();
+    Ok(recipe)
 }
 
 /// A model trained (or found cached) by the workbench.
@@ -395,7 +400,7 @@ impl Workbench<'_> {
         let Some(h) = &exp.held_out else {
             return Ok((Target::Absent, format!("no real data found ({missing}); figures are synthetic only")));
         };
-        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: None };
+        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: None, size: exp.render.size };
         let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
@@ -476,32 +481,9 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
             Factor::Fisheye => {}
         }
     }
-    let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed: spec.seed, size: exp.render.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: out.to_path_buf() };
+    let job = Job { scene, scene_text: &scene_text, pose_set: set, profile, seed: spec.seed, size: spec.size.map(|[w, h]| (w, h)), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: out.to_path_buf() };
     dataset::render(job, |_, _| {})?;
     Ok(())
-}
-
-/// The table row of a trained model, with what it predicted on the synthetic test split
-/// and its figures on the target.
-fn row_of(name: &str, without: Option<Factor>, trained: &Trained, synthetic_samples: &[Sample], classes: &[String], target: &Target) -> Result<(ModelRow, Predictions, Measured), WorkbenchError> {
-    let p = evaluation::predict(trained.model.as_ref(), synthetic_samples)?;
-    let measured = target.measure(trained.model.as_ref(), classes, false)?;
-    let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
-    let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
-    let row = ModelRow {
-        model: name.to_string(),
-        without: without.map(|f| f.name().to_string()),
-        parameters: trained.model.params().count(),
-        synthetic: Classification::of(classes, &p.truth, &p.predicted),
-        target: measured.classification().cloned(),
-        target_recall_at_1: recall_at_1(|w| &w.vpr),
-        target_grid_recall_at_1: recall_at_1(|w| &w.vpr_grid),
-        target_grid_centred_recall_at_1: recall_at_1(|w| &w.vpr_grid_centred),
-        seed: None,
-        train_images_per_s: speed,
-        training: trained.curves.clone(),
-    };
-    Ok((row, p, measured))
 }
 
 /// The training-free baselines on the walks, SAD then HOG, each as it is and centred per
@@ -527,29 +509,29 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
     let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone(), init_hash };
     // Render and train the main model.
-    let main_spec = RenderSpec { profile: exp.render.profile.as_deref(), per_class: exp.render.per_class, seed: exp.render.seed, without: None, camera: None };
+    let main_spec = RenderSpec::of(&exp.render);
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
     let classes = set.classes.clone();
-    let mut recipe = Recipe::paper(&exp.train.model, classes.clone(), exp.train.size, out.join("render/data"));
-    recipe.epochs = exp.train.epochs;
-    recipe.batch = exp.train.batch;
-    recipe.lr = exp.train.lr;
-    recipe.warmup_epochs = exp.train.warmup_epochs.min(exp.train.epochs);
-    recipe.augment.flip = exp.train.flip;
-    recipe.seed = exp.train.seed;
-    recipe.metric = exp.train.metric;
-    recipe.init = exp.train.init.clone();
+    let recipe = recipe_of(&exp.train, &classes, out.join("render/data"))?;
     let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
     let synthetic_samples = set.split("test");
+    let test_renders = match &exp.test_renders {
+        Some(t) => {
+            let spec = RenderSpec { per_class: t.per_class, seed: t.seed, ..main_spec.clone() };
+            wb.render("render-test", "render test renders", Stage::Render, &spec)?.0.samples
+        }
+        None => Vec::new(),
+    };
     // The target, read (and every image decoded) once.
     let (target, description) = wb.target(&classes)?;
     (wb.log)(format!("target: {description}"));
-    let (main_row, synthetic_pred, main_measured) = row_of(&exp.train.model, None, &main, &synthetic_samples, &classes, &target)?;
+    let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, classes: &classes, target: &target };
+    let (main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
     let mut results = Results {
         experiment: exp.experiment.name.clone(),
         config_hash: hash_of(&settings),
         git_revision: git_revision(),
-        seeds: vec![("training set".into(), exp.render.seed), ("model".into(), exp.train.seed)].into_iter().chain(exp.held_out.as_ref().map(|h| ("held-out domain".to_string(), h.seed))).collect(),
+        seeds: vec![("training set".into(), exp.render.seed), ("model".into(), exp.train.seed)].into_iter().chain(exp.held_out.as_ref().map(|h| ("held-out domain".to_string(), h.seed))).chain(exp.test_renders.as_ref().map(|t| ("test renders".to_string(), t.seed))).collect(),
         target: description,
         synthetic_test: main_row.synthetic.clone(),
         before: main_measured.walks.clone(),
@@ -561,9 +543,11 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         domain_gap: None,
         pose_retrieval: None,
         held_out: main_measured.held_out.clone(),
+        test_renders: main_test_renders,
         comparison: vec![main_row],
         ablation: Vec::new(),
         spread: Vec::new(),
+        levers: Vec::new(),
         samples: target::grid(&synthetic_samples, &synthetic_pred.truth, &synthetic_pred.predicted, &classes, "synthetic").into_iter().chain(main_measured.grid(&classes, target.domain())).collect(),
         scatter: Vec::new(),
         gates: Vec::new(),
@@ -581,13 +565,13 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     for other in &exp.compare.models {
         let r = Recipe { model: other.clone(), init: None, ..recipe.clone() };
         let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash)?;
-        results.comparison.push(row_of(other, None, &trained, &synthetic_samples, &classes, &target)?.0);
+        results.comparison.push(row_of(other, None, &trained, &on)?.0);
     }
     // The spread: the main recipe with other seeds (initialisation, order, augmentation).
     for &seed in &exp.train.spread_seeds {
         let r = Recipe { seed, ..recipe.clone() };
         let trained = wb.train(&format!("train-seed-{seed}"), &format!("train seed {seed}"), Stage::Compare, &r, &render_hash)?;
-        let mut row = row_of(&exp.train.model, None, &trained, &synthetic_samples, &classes, &target)?.0;
+        let mut row = row_of(&exp.train.model, None, &trained, &on)?.0;
         row.seed = Some(seed);
         results.spread.push(row);
     }
@@ -598,8 +582,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let (_, hash) = wb.render(&format!("render-no-{name}"), &format!("render without {name}"), Stage::Ablation, &spec)?;
         let r = Recipe { data: out.join(format!("render-no-{name}/data")), ..recipe.clone() };
         let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash)?;
-        results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &synthetic_samples, &classes, &target)?.0);
+        results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &on)?.0);
     }
+    results.levers = wb.levers(&recipe, &render_hash, &on)?;
     // The real walks: the untrained control and training-free baselines.
     if let Target::Walks { walks, .. } = &target {
         let (untrained, _) = train::build_model(&recipe, &model::device())?;

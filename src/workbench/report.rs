@@ -11,6 +11,54 @@ fn pct(v: f64) -> String {
     format!("{:.1} %", 100.0 * v)
 }
 
+/// `mean ± sd` (sample standard deviation) of the values, `–` for fewer than one, the
+/// value alone for one.
+fn mean_sd(v: &[f64]) -> String {
+    match v.len() {
+        0 => "–".to_string(),
+        1 => format!("{:.3}", v[0]),
+        n => {
+            let mean = v.iter().sum::<f64>() / n as f64;
+            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
+            format!("{mean:.3} ± {sd:.3}")
+        }
+    }
+}
+
+/// The levers table: the main recipe (its main and spread runs) and each lever, every
+/// figure as mean ± sd over the seeds.
+fn levers_table(r: &Results, target: &str) -> String {
+    let Some(main) = r.comparison.first() else { return String::new() };
+    if r.levers.is_empty() {
+        return String::new();
+    }
+    let seeds = 1 + r.spread.len();
+    let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
+
+| lever | changes | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | domain classifier | FD | KID | train img/s |
+|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+", if seeds == 1 { "" } else { "s" });
+    let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
+    let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
+    for (name, changes, runs) in rows {
+        let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
+        md += &format!(
+            "| {name} | {changes} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            col(&|c| Some(c.synthetic.top1)),
+            col(&|c| c.test_renders_top1),
+            col(&|c| c.target.as_ref().map(|t| t.top1)),
+            col(&|c| c.target_recall_at_1),
+            col(&|c| c.target_grid_recall_at_1),
+            col(&|c| c.target_grid_centred_recall_at_1),
+            col(&|c| c.domain_gap.as_ref().map(|g| g.domain_accuracy)),
+            col(&|c| c.domain_gap.as_ref().map(|g| g.frechet)),
+            col(&|c| c.domain_gap.as_ref().map(|g| g.kid)),
+            col(&|c| Some(c.train_images_per_s)),
+        );
+    }
+    md + "\nEvery row trains with the same seeds; the synthetic test split is the main render's (unseen 1 m cells of positions), the test renders a new render seed. A lever whose figures move by less than their sd has not been shown to help.\n\n"
+}
+
 /// A section with one row of classification figures.
 fn classification_table(title: &str, c: &crate::eval::Classification) -> String {
     format!("## {title}\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples)
@@ -43,7 +91,10 @@ pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
     md += &format!("Initialised from: {}.\n\n", r.init.as_deref().unwrap_or("random weights (seeded)"));
     md += &headline_block(r);
-    md += &classification_table("Synthetic test split", &r.synthetic_test);
+    md += &classification_table("Synthetic test split (unseen 1 m cells of the training render)", &r.synthetic_test);
+    if let Some(t) = &r.test_renders {
+        md += &classification_table("Test renders (the training profile, a new render seed)", t);
+    }
     let of = if r.before.as_ref().is_some_and(|b| b.vpr.is_some()) { "ref" } else { "the real photos" };
     if let Some(b) = &r.before {
         if b.vpr.is_some() {
@@ -97,15 +148,7 @@ pub fn markdown(r: &Results) -> String {
         for c in &rows {
             md += &format!("| {} | {} | {} | {} | {} | {} |\n", c.seed.map_or("main".to_string(), |s| s.to_string()), pct(c.synthetic.top1), cell(c, |x| x.top1), r1(c), g1(c), c1(c));
         }
-        let spread = |f: &dyn Fn(&ModelRow) -> Option<f64>| {
-            let v: Vec<f64> = rows.iter().filter_map(|c| f(c)).collect();
-            if v.len() < 2 {
-                return "–".to_string();
-            }
-            let mean = v.iter().sum::<f64>() / v.len() as f64;
-            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt();
-            format!("{mean:.3} ± {sd:.3}")
-        };
+        let spread = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&rows.iter().filter_map(|c| f(c)).collect::<Vec<_>>());
         md += &format!("| mean ± sd | {} | {} | {} | {} | {} |\n\n", spread(&|c| Some(c.synthetic.top1)), spread(&|c| c.target.as_ref().map(|t| t.top1)), spread(&|c| c.target_recall_at_1), spread(&|c| c.target_grid_recall_at_1), spread(&|c| c.target_grid_centred_recall_at_1));
     }
     if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
@@ -118,6 +161,7 @@ pub fn markdown(r: &Results) -> String {
         }
         md += "\nA factor whose removal lowers the target figures helps the transfer; differences of a few points are within the run-to-run spread of a small experiment.\n\n";
     }
+    md += &levers_table(r, target);
     if let Some(p) = &r.pose_retrieval {
         let m = |v: Option<f64>, unit: &str| v.map_or("–".to_string(), |v| format!("{v:.2} {unit}"));
         md += &format!("## Pose retrieval of the posed real photos among the training renders (nearest render's pose)\n\n| photos | same-class R@1 | R@5 | R@10 | median position error | median orientation error |\n|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n\n", p.queries, p.recall_at[0], p.recall_at[1], p.recall_at[2], m(p.median_position_error_m, "m"), m(p.median_orientation_error_deg, "°"));
@@ -166,12 +210,20 @@ fn figures_html(r: &Results) -> String {
         ];
         put(&format!("Training of {}: loss and accuracy per epoch", c.model), plots::lines(&c.model, "epoch", "loss / accuracy", (1.0, n.max(2.0)), max_loss.max(1.0) * 1.05, &s));
     }
-    if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
-        let val = |c: &ModelRow| c.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect::<Vec<_>>();
-        let mut s = vec![("all factors".to_string(), 0, val(main))];
-        s.extend(r.ablation.iter().enumerate().map(|(k, a)| (format!("without {}", a.without.as_deref().unwrap_or("?")), k + 1, val(a))));
+    // Validation accuracy per epoch of runs that differ in one thing (the first seed of
+    // each lever).
+    let val_curves = |runs: Vec<(String, &ModelRow)>| {
+        let s: Vec<plots::Series> = runs.into_iter().enumerate().map(|(k, (name, c))| (name, k, c.training.iter().filter_map(|e| e.val_acc.map(|v| (e.epoch as f64, v))).collect())).collect();
         let n = s.iter().flat_map(|x| x.2.iter().map(|p| p.0)).fold(2.0, f64::max);
+        (s, n)
+    };
+    if let (false, Some(main)) = (r.ablation.is_empty(), r.comparison.first()) {
+        let (s, n) = val_curves(std::iter::once(("all factors".to_string(), main)).chain(r.ablation.iter().map(|a| (format!("without {}", a.without.as_deref().unwrap_or("?")), a))).collect());
         put("Ablation: validation accuracy per epoch", plots::lines("ablation", "epoch", "val accuracy", (1.0, n), 1.02, &s));
+    }
+    if let (false, Some(main)) = (r.levers.is_empty(), r.comparison.first()) {
+        let (s, n) = val_curves(std::iter::once(("main recipe".to_string(), main)).chain(r.levers.iter().filter_map(|l| l.runs.first().map(|c| (l.name.clone(), c)))).collect());
+        put("Levers: validation accuracy per epoch (first seed)", plots::lines("levers", "epoch", "val accuracy", (1.0, n), 1.02, &s));
     }
     if let Some(v) = r.before.as_ref().and_then(|b| b.vpr.as_ref()) {
         let mut s = vec![("renders only".to_string(), 0, v.pr_curve.clone())];
@@ -336,4 +388,17 @@ pub fn compare(old: &Results, new: &Results) -> String {
         md += &format!("| {n} | {} | {} | {delta} |\n", f(x), f(y));
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mean_sd;
+
+    #[test]
+    fn mean_and_sample_standard_deviation() {
+        // Mean 2, sample variance ((1 + 0 + 1) / 2) = 1.
+        assert_eq!(mean_sd(&[1.0, 2.0, 3.0]), "2.000 ± 1.000");
+        assert_eq!(mean_sd(&[0.25]), "0.250");
+        assert_eq!(mean_sd(&[]), "–");
+    }
 }

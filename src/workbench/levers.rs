@@ -1,0 +1,50 @@
+//! The `[[levers]]` of an experiment: variants of the render and training recipe, each
+//! trained with every seed of the main recipe and measured like the main model, so that
+//! the report can show what each change does as mean ± sd beside the main recipe's spread.
+
+use super::{recipe_of, row_of, EvalSet, ModelRow, RenderSpec, Stage, Workbench, WorkbenchError};
+use crate::train::Recipe;
+use serde::{Deserialize, Serialize};
+
+/// One lever's row: what it changes and its model for each seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LeverRow {
+    /// The lever's name.
+    pub name: String,
+    /// What it changes, one line (`render.per_class = 200; train.crop = [1.0, 1.0]`).
+    pub changes: String,
+    /// One model per seed of the main recipe, in order (`seed` set on each).
+    pub runs: Vec<ModelRow>,
+}
+
+impl Workbench<'_> {
+    /// Renders (when the lever changes `[render]`) and trains every lever with every seed
+    /// of `main` (its `seed`, then `[train] spread_seeds`), measured on `on`.
+    /// `main_render_hash` is the main render's stage hash (levers that render nothing
+    /// train on it).
+    pub(super) fn levers(&mut self, main: &Recipe, main_render_hash: &str, on: &EvalSet) -> Result<Vec<LeverRow>, WorkbenchError> {
+        let exp = self.exp;
+        let mut rows = Vec::new();
+        for lever in &exp.levers {
+            let (render, train) = lever.apply(&exp.render, &exp.train).map_err(WorkbenchError::Experiment)?;
+            let slug = lever.slug();
+            let (data, render_hash) = if render == exp.render {
+                (self.out.join("render/data"), main_render_hash.to_string())
+            } else {
+                let dir = format!("render-lever-{slug}");
+                let (_, hash) = self.render(&dir, &format!("render lever {}", lever.name), Stage::Levers, &RenderSpec::of(&render))?;
+                (self.out.join(dir).join("data"), hash)
+            };
+            let mut runs = Vec::new();
+            for seed in std::iter::once(main.seed).chain(exp.train.spread_seeds.iter().copied()) {
+                let recipe = Recipe { seed, ..recipe_of(&train, &main.classes, data.clone())? };
+                let trained = self.train(&format!("train-lever-{slug}-seed-{seed}"), &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash)?;
+                let mut row = row_of(&train.model, None, &trained, on)?.0;
+                row.seed = Some(seed);
+                runs.push(row);
+            }
+            rows.push(LeverRow { name: lever.name.clone(), changes: lever.changes(), runs });
+        }
+        Ok(rows)
+    }
+}

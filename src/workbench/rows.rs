@@ -1,0 +1,97 @@
+//! One trained model's row of the workbench tables ([`ModelRow`]) and how it is
+//! measured: on the synthetic test split, the test renders and the target.
+
+use super::target::{Measured, Target};
+use super::{train, Factor, RealFigures, Trained, WorkbenchError};
+use crate::eval::vpr::VprFigures;
+use crate::eval::gap::{self, GapFigures};
+use crate::eval::{self as evaluation, Classification, Predictions};
+use crate::train::data::Sample;
+use serde::{Deserialize, Serialize};
+
+/// One trained model of the comparison or the ablation table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRow {
+    /// Model preset.
+    pub model: String,
+    /// The randomisation factor switched off for its training set (ablation rows).
+    #[serde(default)]
+    pub without: Option<String>,
+    /// Parameters.
+    pub parameters: usize,
+    /// Classification of the main synthetic test split.
+    pub synthetic: Classification,
+    /// Classification of the target (every real frame, or the held-out synthetic domain).
+    #[serde(alias = "real")]
+    pub target: Option<Classification>,
+    /// Real Recall@1 (renders only) with the pooled embedding, when the target is the
+    /// real walks.
+    #[serde(alias = "real_recall_at_1")]
+    pub target_recall_at_1: Option<f64>,
+    /// The same with the 4×4 grid descriptor.
+    #[serde(default)]
+    pub target_grid_recall_at_1: Option<f64>,
+    /// The same with the 4×4 grid descriptor centred per walk.
+    #[serde(default)]
+    pub target_grid_centred_recall_at_1: Option<f64>,
+    /// The training seed, when it differs from the main recipe's (spread rows).
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// Mean training images per second.
+    pub train_images_per_s: f64,
+    /// Top-1 on the `[test_renders]` (a new render seed), when configured.
+    #[serde(default)]
+    pub test_renders_top1: Option<f64>,
+    /// The domain gap between the synthetic test split and the target in this model's
+    /// embedding space.
+    #[serde(default)]
+    pub domain_gap: Option<GapFigures>,
+    /// Training curves (per epoch).
+    #[serde(default)]
+    pub training: Vec<train::EpochMetrics>,
+}
+
+/// What every trained model is measured on.
+pub(super) struct EvalSet<'a> {
+    /// The main render's synthetic test split.
+    pub(super) synthetic: &'a [Sample],
+    /// The `[test_renders]` (empty without them).
+    pub(super) test_renders: &'a [Sample],
+    /// The class names.
+    pub(super) classes: &'a [String],
+    /// The target.
+    pub(super) target: &'a Target,
+}
+
+/// The table row of a trained model, with what it predicted on the synthetic test split
+/// and its figures on the target.
+pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on: &EvalSet) -> Result<(ModelRow, Predictions, Measured, Option<Classification>), WorkbenchError> {
+    let (classes, target) = (on.classes, on.target);
+    let p = evaluation::predict(trained.model.as_ref(), on.synthetic)?;
+    let measured = target.measure(trained.model.as_ref(), classes, false)?;
+    let test_renders = if on.test_renders.is_empty() {
+        None
+    } else {
+        let t = evaluation::predict(trained.model.as_ref(), on.test_renders)?;
+        Some(Classification::of(classes, &t.truth, &t.predicted))
+    };
+    let domain_gap = (!measured.predictions.embeddings.is_empty() && !p.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
+    let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
+    let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
+    let row = ModelRow {
+        model: name.to_string(),
+        without: without.map(|f| f.name().to_string()),
+        parameters: trained.model.params().count(),
+        synthetic: Classification::of(classes, &p.truth, &p.predicted),
+        target: measured.classification().cloned(),
+        target_recall_at_1: recall_at_1(|w| &w.vpr),
+        target_grid_recall_at_1: recall_at_1(|w| &w.vpr_grid),
+        target_grid_centred_recall_at_1: recall_at_1(|w| &w.vpr_grid_centred),
+        seed: None,
+        train_images_per_s: speed,
+        test_renders_top1: test_renders.as_ref().map(|c| c.top1),
+        domain_gap,
+        training: trained.curves.clone(),
+    };
+    Ok((row, p, measured, test_renders))
+}
