@@ -233,3 +233,49 @@ fn forward_shapes_and_embeddings() {
     assert!(model::build("vil-micro", 5, 30, 0, &Device::Cpu).is_err(), "30 is not a multiple of the patch");
     assert!(model::build("nope", 5, 32, 0, &Device::Cpu).is_err());
 }
+
+#[test]
+fn non_square_inputs_keep_their_aspect() {
+    use simgap::model::InputSize;
+    let rect = |b: usize, w: usize, h: usize| {
+        let v: Vec<f32> = (0..b * 3 * w * h).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect();
+        Tensor::from_vec(v, (b, 3, h, w), &Device::Cpu).unwrap()
+    };
+    // (preset, width, height, feature rows, feature columns): patch 8 for ViL and ViT, a
+    // 1/32 stride for the CNNs.
+    for (preset, w, h, rows, cols) in [("vil-micro", 48, 32, 4, 6), ("vit-micro", 48, 32, 4, 6), ("resnet-micro", 96, 64, 2, 3), ("convnext-micro", 96, 64, 2, 3)] {
+        let size = InputSize { width: w, height: h };
+        let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();
+        assert_eq!(m.input_size(), size);
+        let out = m.forward(&rect(2, w, h)).unwrap();
+        assert_eq!(out.logits.dims(), [2, 5], "{preset}");
+        let (_, _, r, c) = out.features.dims4().unwrap();
+        assert_eq!((r, c), (rows, cols), "{preset}: the feature map keeps the image's aspect");
+        let err = m.forward(&rect(1, h, w)).err().map(|e| e.to_string()).unwrap_or_default();
+        if preset.starts_with("vi") {
+            assert!(err.contains(&format!("{h}")) && err.contains(&format!("{w}")), "{preset}: a transposed image is refused, naming the size: {err}");
+        }
+    }
+    // ViL's position embedding is one vector per patch: rows × columns.
+    let m = model::build("vil-micro", 5, InputSize { width: 48, height: 32 }, 0, &Device::Cpu).unwrap();
+    assert_eq!(m.params().get("pos_embed.embed").unwrap().dims(), [1, 4, 6, 32]);
+    assert!(model::build("vil-micro", 5, InputSize { width: 48, height: 36 }, 0, &Device::Cpu).is_err(), "36 is not a multiple of the patch");
+}
+
+#[test]
+fn input_sizes_parse_and_serialise_as_a_side_or_width_height() {
+    use simgap::model::InputSize;
+    assert_eq!("64".parse::<InputSize>(), Ok(InputSize::square(64)));
+    assert_eq!("96x72".parse::<InputSize>(), Ok(InputSize { width: 96, height: 72 }));
+    for bad in ["0", "96x", "x72", "96x0", "big"] {
+        assert!(bad.parse::<InputSize>().is_err(), "{bad}");
+    }
+    // A square is a number, as run records have always held it; a rectangle [w, h].
+    assert_eq!(serde_json::to_string(&InputSize::square(64)).unwrap(), "64");
+    assert_eq!(serde_json::to_string(&InputSize { width: 96, height: 72 }).unwrap(), "[96,72]");
+    assert_eq!(serde_json::from_str::<InputSize>("64").unwrap(), InputSize::square(64));
+    assert_eq!(serde_json::from_str::<InputSize>("[96, 72]").unwrap(), InputSize { width: 96, height: 72 });
+    assert!(serde_json::from_str::<InputSize>("[0, 72]").is_err() && serde_json::from_str::<InputSize>("\"64\"").is_err());
+    assert_eq!(InputSize { width: 96, height: 72 }.to_string(), "96×72");
+    assert_eq!(InputSize::square(64).to_string(), "64²");
+}

@@ -25,9 +25,9 @@ pub struct TrainArgs {
     /// Peak learning rate (AdamW, cosine annealing).
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
-    /// Input image side.
-    #[arg(long, default_value_t = 224)]
-    pub size: usize,
+    /// Input image size: a side (`224`) or width×height (`96x72`, the camera's aspect).
+    #[arg(long, default_value = "224")]
+    pub size: model::InputSize,
     /// Warm-up epochs.
     #[arg(long, default_value_t = 5)]
     pub warmup: u64,

@@ -6,7 +6,7 @@
 
 use super::ops::{depthwise, gelu, layer_norm, linear};
 use super::params::{Init, Params};
-use super::{ImageModel, ModelError, Output};
+use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor, D};
 use serde::Serialize;
 
@@ -17,18 +17,18 @@ pub struct ConvNextConfig {
     pub dims: [usize; 4],
     /// Blocks per stage.
     pub depths: [usize; 4],
-    /// Image side.
-    pub size: usize,
+    /// Input image size.
+    pub input: InputSize,
     /// Classes.
     pub classes: usize,
 }
 
 impl ConvNextConfig {
     /// `convnext-atto` or `convnext-micro` (dims 8–64, one block per stage).
-    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+    pub fn preset(name: &str, classes: usize, input: InputSize) -> Option<Self> {
         match name {
-            "convnext-atto" => Some(ConvNextConfig { dims: [40, 80, 160, 320], depths: [2, 2, 6, 2], size, classes }),
-            "convnext-micro" => Some(ConvNextConfig { dims: [8, 16, 32, 64], depths: [1, 1, 1, 1], size, classes }),
+            "convnext-atto" => Some(ConvNextConfig { dims: [40, 80, 160, 320], depths: [2, 2, 6, 2], input, classes }),
+            "convnext-micro" => Some(ConvNextConfig { dims: [8, 16, 32, 64], depths: [1, 1, 1, 1], input, classes }),
             _ => None,
         }
     }
@@ -47,8 +47,8 @@ const EPS: f64 = 1e-6;
 impl ConvNext {
     /// A freshly initialised model (truncated normal 0.02 weights, zero biases).
     pub fn new(config: ConvNextConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.size % 32 != 0 || config.classes == 0 {
-            return Err(ModelError::Config(format!("ConvNeXt needs an image side that is a multiple of 32 (got {}) and a class", config.size)));
+        if config.input.width % 32 != 0 || config.input.height % 32 != 0 || config.classes == 0 {
+            return Err(ModelError::Config(format!("ConvNeXt needs image sides that are multiples of 32 (got {}) and a class", config.input)));
         }
         let mut p = Params::new(seed, device);
         let d = config.dims;
@@ -137,7 +137,7 @@ impl ImageModel for ConvNext {
     super::model_accessors!();
 
     fn name(&self) -> String {
-        format!("convnext-v2(dims {:?}, depths {:?}, {}², {} classes)", self.config.dims, self.config.depths, self.config.size, self.config.classes)
+        format!("convnext-v2(dims {:?}, depths {:?}, {}, {} classes)", self.config.dims, self.config.depths, self.config.input, self.config.classes)
     }
 
     fn freeze_prefixes(&self, layers: usize) -> Vec<String> {

@@ -43,8 +43,87 @@ pub struct Output {
     pub features: Tensor,
 }
 
+/// A model's input image size in pixels. Written `64` (a square) or `[96, 72]` / `96x72`
+/// (width, height), so that inputs can keep a camera's aspect ratio (the corridor
+/// camera's 160×120) instead of being squashed into a square.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct InputSize {
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+}
+
+impl InputSize {
+    /// A square input of side `side`.
+    pub const fn square(side: usize) -> Self {
+        InputSize { width: side, height: side }
+    }
+
+    /// Whether width and height are equal.
+    pub fn is_square(self) -> bool {
+        self.width == self.height
+    }
+
+    /// Pixels per channel.
+    pub fn pixels(self) -> usize {
+        self.width * self.height
+    }
+}
+
+impl From<usize> for InputSize {
+    fn from(side: usize) -> Self {
+        InputSize::square(side)
+    }
+}
+
+impl std::fmt::Display for InputSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.is_square() { write!(f, "{}²", self.width) } else { write!(f, "{}×{}", self.width, self.height) }
+    }
+}
+
+impl std::str::FromStr for InputSize {
+    type Err = String;
+    /// `64` or `96x72` (width × height).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let num = |t: &str| t.trim().parse::<usize>().ok().filter(|v| *v > 0);
+        let parsed = match s.split_once(['x', '×']) {
+            Some((w, h)) => num(w).zip(num(h)).map(|(width, height)| InputSize { width, height }),
+            None => num(s).map(InputSize::square),
+        };
+        parsed.ok_or_else(|| format!("`{s}` is not an input size (a side like `64`, or width×height like `96x72`)"))
+    }
+}
+
+impl serde::Serialize for InputSize {
+    /// A square as its side (as run records always were), else `[width, height]`.
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        if self.is_square() { s.serialize_u64(self.width as u64) } else { [self.width, self.height].serialize(s) }
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for InputSize {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum Form {
+            Side(usize),
+            WidthHeight([usize; 2]),
+        }
+        let size = match Form::deserialize(d).map_err(|_| serde::de::Error::custom("an input size is a side (64) or [width, height] ([96, 72])"))? {
+            Form::Side(side) => InputSize::square(side),
+            Form::WidthHeight([width, height]) => InputSize { width, height },
+        };
+        if size.width == 0 || size.height == 0 {
+            return Err(serde::de::Error::custom("an input size must be positive"));
+        }
+        Ok(size)
+    }
+}
+
 /// The `params`, `params_mut` and `input_size` methods of a model struct with `params`
-/// and `config.size` fields.
+/// and `config.input` fields.
 macro_rules! model_accessors {
     () => {
         fn params(&self) -> &$crate::model::Params {
@@ -55,8 +134,8 @@ macro_rules! model_accessors {
             &mut self.params
         }
 
-        fn input_size(&self) -> usize {
-            self.config.size
+        fn input_size(&self) -> $crate::model::InputSize {
+            self.config.input
         }
     };
 }
@@ -64,14 +143,14 @@ pub(crate) use model_accessors;
 
 /// A trainable image model.
 pub trait ImageModel: Send + Sync {
-    /// Images (B, 3, S, S), normalised, to logits and embeddings.
+    /// Images (B, 3, height, width), normalised, to logits and embeddings.
     fn forward(&self, images: &Tensor) -> Result<Output, ModelError>;
     /// The parameters.
     fn params(&self) -> &Params;
     /// The parameters, for loading and freezing.
     fn params_mut(&mut self) -> &mut Params;
-    /// Input image side.
-    fn input_size(&self) -> usize;
+    /// Input image size.
+    fn input_size(&self) -> InputSize;
     /// A one-line description.
     fn name(&self) -> String;
     /// Name prefix of the classification head's parameters (`head.`, ResNet's `fc.`): what
@@ -114,8 +193,10 @@ pub fn tune_allocator() {
 /// `resnet18`, `resnet-micro`, `convnext-atto`, `convnext-micro`.
 pub const PRESETS: [&str; 10] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro", "convnext-atto", "convnext-micro"];
 
-/// Builds a preset for `classes` outputs at `size`² input, initialised from `seed`.
-pub fn build(preset: &str, classes: usize, size: usize, seed: u64, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
+/// Builds a preset for `classes` outputs at `size` input (a side or a [`InputSize`]),
+/// initialised from `seed`.
+pub fn build(preset: &str, classes: usize, size: impl Into<InputSize>, seed: u64, device: &Device) -> Result<Box<dyn ImageModel>, ModelError> {
+    let size = size.into();
     if let Some(c) = vil::VilConfig::preset(preset, classes, size) {
         return Ok(Box::new(vil::Vil::new(c, seed, device)?));
     }

@@ -5,7 +5,7 @@
 
 use super::ops::linear;
 use super::params::{Init, Params};
-use super::{ImageModel, ModelError, Output};
+use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,18 +17,18 @@ pub struct ResNetConfig {
     pub widths: [usize; 4],
     /// Basic blocks per stage.
     pub blocks: [usize; 4],
-    /// Image side.
-    pub size: usize,
+    /// Input image size.
+    pub input: InputSize,
     /// Classes.
     pub classes: usize,
 }
 
 impl ResNetConfig {
     /// `resnet18` or `resnet-micro` (widths 8–64, one block per stage).
-    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+    pub fn preset(name: &str, classes: usize, input: InputSize) -> Option<Self> {
         match name {
-            "resnet18" => Some(ResNetConfig { widths: [64, 128, 256, 512], blocks: [2, 2, 2, 2], size, classes }),
-            "resnet-micro" => Some(ResNetConfig { widths: [8, 16, 32, 64], blocks: [1, 1, 1, 1], size, classes }),
+            "resnet18" => Some(ResNetConfig { widths: [64, 128, 256, 512], blocks: [2, 2, 2, 2], input, classes }),
+            "resnet-micro" => Some(ResNetConfig { widths: [8, 16, 32, 64], blocks: [1, 1, 1, 1], input, classes }),
             _ => None,
         }
     }
@@ -63,8 +63,8 @@ fn bn(p: &mut Params, name: &str, c: usize, zero_gamma: bool) -> Result<(), Mode
 impl ResNet {
     /// A freshly initialised model.
     pub fn new(config: ResNetConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.size < 32 || config.classes == 0 {
-            return Err(ModelError::Config(format!("ResNet needs images of at least 32² (got {}) and a class", config.size)));
+        if config.input.width.min(config.input.height) < 32 || config.classes == 0 {
+            return Err(ModelError::Config(format!("ResNet needs images of at least 32² (got {}) and a class", config.input)));
         }
         let mut p = Params::new(seed, device);
         let w = config.widths;
@@ -164,7 +164,7 @@ impl ImageModel for ResNet {
     super::model_accessors!();
 
     fn name(&self) -> String {
-        format!("resnet(widths {:?}, blocks {:?}, {}², {} classes)", self.config.widths, self.config.blocks, self.config.size, self.config.classes)
+        format!("resnet(widths {:?}, blocks {:?}, {}, {} classes)", self.config.widths, self.config.blocks, self.config.input, self.config.classes)
     }
 
     fn head_prefix(&self) -> &'static str {

@@ -6,7 +6,7 @@
 use super::fused;
 use super::ops::{depthwise, flip, layer_norm, linear, normalize, silu};
 use super::params::{Init, Params};
-use super::{ImageModel, ModelError, Output};
+use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor, D};
 use serde::Serialize;
 
@@ -28,8 +28,8 @@ pub struct VilConfig {
     pub depth: usize,
     /// Patch side (pixels).
     pub patch: usize,
-    /// Image side (pixels, square).
-    pub size: usize,
+    /// Input image size (pixels; each side a multiple of `patch`).
+    pub input: InputSize,
     /// Output classes.
     pub classes: usize,
 }
@@ -37,7 +37,7 @@ pub struct VilConfig {
 impl VilConfig {
     /// A preset by name: `vil-t`, `vil-s`, `vil-b` (patch 16) or `vil-micro` (dim 32,
     /// 2 pairs, patch 8: for tests on the CPU).
-    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+    pub fn preset(name: &str, classes: usize, input: InputSize) -> Option<Self> {
         let (dim, depth, patch) = match name {
             "vil-t" => (192, 12, 16),
             "vil-s" => (384, 12, 16),
@@ -45,7 +45,7 @@ impl VilConfig {
             "vil-micro" => (32, 2, 8),
             _ => return None,
         };
-        Some(VilConfig { dim, depth, patch, size, classes })
+        Some(VilConfig { dim, depth, patch, input, classes })
     }
 
     /// Inner width of the ViL layer (2 · dim).
@@ -53,9 +53,9 @@ impl VilConfig {
         2 * self.dim
     }
 
-    /// Tokens per side.
-    pub fn grid(&self) -> usize {
-        self.size / self.patch
+    /// Patch rows and columns.
+    pub fn grid(&self) -> (usize, usize) {
+        (self.input.height / self.patch, self.input.width / self.patch)
     }
 }
 
@@ -74,17 +74,18 @@ fn sub_block_names(i: usize) -> [String; 2] {
 impl Vil {
     /// A freshly initialised model (the official initialisation; values from `seed`).
     pub fn new(config: VilConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.size % config.patch != 0 || config.size < config.patch {
-            return Err(ModelError::Config(format!("image size {} is not a multiple of the patch size {}", config.size, config.patch)));
+        let InputSize { width, height } = config.input;
+        if width % config.patch != 0 || height % config.patch != 0 || width.min(height) < config.patch {
+            return Err(ModelError::Config(format!("image size {} is not a multiple of the patch size {}", config.input, config.patch)));
         }
         if config.inner() % (HEADS * QKV_BLOCK) != 0 || config.classes == 0 {
             return Err(ModelError::Config(format!("dim {} must be a multiple of 8, and classes at least 1", config.dim)));
         }
         let mut p = Params::new(seed, device);
-        let (dim, inner, g, pp) = (config.dim, config.inner(), config.grid(), config.patch);
+        let (dim, inner, (gh, gw), pp) = (config.dim, config.inner(), config.grid(), config.patch);
         p.make("patch_embed.proj.weight", &[dim, 3, pp, pp], Init::Uniform(1.0 / ((3 * pp * pp) as f32).sqrt()))?;
         p.make("patch_embed.proj.bias", &[dim], Init::Zeros)?;
-        p.make("pos_embed.embed", &[1, g, g, dim], Init::TruncNormal(0.02))?;
+        p.make("pos_embed.embed", &[1, gh, gw, dim], Init::TruncNormal(0.02))?;
         let up_std = (2.0 / (5.0 * dim as f32)).sqrt();
         for i in 0..config.depth {
             for b in sub_block_names(i) {
@@ -142,13 +143,13 @@ impl Vil {
     fn sub_block(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
         let c = &self.config;
         let (bsz, n, _) = x.dims3()?;
-        let (inner, g) = (c.inner(), c.grid());
+        let (inner, (gh, gw)) = (c.inner(), c.grid());
         let p = |s: &str| self.params.get(&format!("{prefix}.layer.{s}"));
         let h = self.residual_norm(x, &format!("{prefix}.norm"), EPS)?;
         let up = linear(&h, &p("proj_up.weight")?, Some(&p("proj_up.bias")?))?;
         let x_m = up.narrow(D::Minus1, 0, inner)?;
         let z = up.narrow(D::Minus1, inner, inner)?;
-        let grid = x_m.reshape((bsz, g, g, inner))?;
+        let grid = x_m.reshape((bsz, gh, gw, inner))?;
         let x_c = silu(&depthwise(&grid, &p("conv.weight")?, &p("conv.bias")?, 3)?)?.reshape((bsz, n, inner))?;
         let q = self.headwise(&x_c, &format!("{prefix}.layer.q_proj"))?;
         let k = self.headwise(&x_c, &format!("{prefix}.layer.k_proj"))?;
@@ -184,13 +185,14 @@ impl ImageModel for Vil {
     fn forward(&self, images: &Tensor) -> Result<Output, ModelError> {
         let c = &self.config;
         let (b, ch, h, w) = images.dims4()?;
-        if ch != 3 || h != c.size || w != c.size {
-            return Err(ModelError::Config(format!("ViL expects (B, 3, {s}, {s}) images, got ({b}, {ch}, {h}, {w})", s = c.size)));
+        if ch != 3 || h != c.input.height || w != c.input.width {
+            return Err(ModelError::Config(format!("ViL expects (B, 3, {}, {}) images, got ({b}, {ch}, {h}, {w})", c.input.height, c.input.width)));
         }
         let pw = self.params.get("patch_embed.proj.weight")?;
         let patches = patchify(images, c.patch)?;
         let mut x = linear(&patches, &pw.reshape((c.dim, 3 * c.patch * c.patch))?, Some(&self.params.get("patch_embed.proj.bias")?))?;
-        let n = c.grid() * c.grid();
+        let (gh, gw) = c.grid();
+        let n = gh * gw;
         x = x.broadcast_add(&self.params.get("pos_embed.embed")?.reshape((1, n, c.dim))?)?;
         for i in 0..c.depth {
             let [fwd, bwd] = sub_block_names(i);
@@ -201,14 +203,14 @@ impl ImageModel for Vil {
         let pooled = Tensor::cat(&[x.narrow(1, 0, 1)?.squeeze(1)?, x.narrow(1, n - 1, 1)?.squeeze(1)?], D::Minus1)?;
         let embedding = layer_norm(&pooled, &self.params.get("legacy_norm.weight")?, &self.params.get("legacy_norm.bias")?, EPS_DEFAULT)?;
         let logits = linear(&embedding, &self.params.get("head.weight")?, Some(&self.params.get("head.bias")?))?;
-        let features = x.transpose(1, 2)?.reshape((b, c.dim, c.grid(), c.grid()))?;
+        let features = x.transpose(1, 2)?.reshape((b, c.dim, gh, gw))?;
         Ok(Output { logits, embedding, features })
     }
 
     super::model_accessors!();
 
     fn name(&self) -> String {
-        format!("vil(dim {}, {} pairs, patch {}, {}², {} classes)", self.config.dim, self.config.depth, self.config.patch, self.config.size, self.config.classes)
+        format!("vil(dim {}, {} pairs, patch {}, {}, {} classes)", self.config.dim, self.config.depth, self.config.patch, self.config.input, self.config.classes)
     }
 
     fn freeze_prefixes(&self, layers: usize) -> Vec<String> {

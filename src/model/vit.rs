@@ -7,7 +7,7 @@
 use super::ops::{gelu, layer_norm, linear, softmax};
 use super::params::{Init, Params};
 use super::vil::patchify;
-use super::{ImageModel, ModelError, Output};
+use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
@@ -22,21 +22,21 @@ pub struct VitConfig {
     pub heads: usize,
     /// Patch side.
     pub patch: usize,
-    /// Image side.
-    pub size: usize,
+    /// Input image size.
+    pub input: InputSize,
     /// Classes.
     pub classes: usize,
 }
 
 impl VitConfig {
     /// `vit-tiny` (192, 12 blocks, 3 heads, patch 16) or `vit-micro` (32, 2, 2, patch 8).
-    pub fn preset(name: &str, classes: usize, size: usize) -> Option<Self> {
+    pub fn preset(name: &str, classes: usize, input: InputSize) -> Option<Self> {
         let (dim, depth, heads, patch) = match name {
             "vit-tiny" => (192, 12, 3, 16),
             "vit-micro" => (32, 2, 2, 8),
             _ => return None,
         };
-        Some(VitConfig { dim, depth, heads, patch, size, classes })
+        Some(VitConfig { dim, depth, heads, patch, input, classes })
     }
 }
 
@@ -53,12 +53,12 @@ const EPS: f64 = 1e-6;
 impl Vit {
     /// A freshly initialised model.
     pub fn new(config: VitConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.size % config.patch != 0 || config.dim % config.heads != 0 || config.classes == 0 {
-            return Err(ModelError::Config(format!("ViT: size {} must be a multiple of patch {}, dim {} of heads {}", config.size, config.patch, config.dim, config.heads)));
+        if config.input.width % config.patch != 0 || config.input.height % config.patch != 0 || config.dim % config.heads != 0 || config.classes == 0 {
+            return Err(ModelError::Config(format!("ViT: size {} must be a multiple of patch {}, dim {} of heads {}", config.input, config.patch, config.dim, config.heads)));
         }
         let mut p = Params::new(seed, device);
         let (d, pp) = (config.dim, config.patch);
-        let n = (config.size / pp).pow(2);
+        let n = config.input.pixels() / (pp * pp);
         p.make("patch_embed.proj.weight", &[d, 3, pp, pp], Init::Uniform(1.0 / ((3 * pp * pp) as f32).sqrt()))?;
         p.make("patch_embed.proj.bias", &[d], Init::Zeros)?;
         p.make("cls_token", &[1, 1, d], Init::TruncNormal(0.02))?;
@@ -94,8 +94,8 @@ impl ImageModel for Vit {
     fn forward(&self, images: &Tensor) -> Result<Output, ModelError> {
         let c = &self.config;
         let (b, _, h, w) = images.dims4()?;
-        if h != c.size || w != c.size {
-            return Err(ModelError::Config(format!("ViT expects {s}×{s} images, got {h}×{w}", s = c.size)));
+        if h != c.input.height || w != c.input.width {
+            return Err(ModelError::Config(format!("ViT expects {} images, got {w}×{h}", c.input)));
         }
         let d = c.dim;
         let pw = self.params.get("patch_embed.proj.weight")?.reshape((d, 3 * c.patch * c.patch))?;
@@ -117,15 +117,14 @@ impl ImageModel for Vit {
         let x = self.norm(&x, "norm")?;
         let embedding = x.narrow(1, 0, 1)?.squeeze(1)?;
         let logits = self.lin(&embedding, "head")?;
-        let g = c.size / c.patch;
-        let features = x.narrow(1, 1, n - 1)?.transpose(1, 2)?.reshape((b, d, g, g))?;
+        let features = x.narrow(1, 1, n - 1)?.transpose(1, 2)?.reshape((b, d, c.input.height / c.patch, c.input.width / c.patch))?;
         Ok(Output { logits, embedding, features })
     }
 
     super::model_accessors!();
 
     fn name(&self) -> String {
-        format!("vit(dim {}, {} blocks, {} heads, patch {}, {}², {} classes)", self.config.dim, self.config.depth, self.config.heads, self.config.patch, self.config.size, self.config.classes)
+        format!("vit(dim {}, {} blocks, {} heads, patch {}, {}, {} classes)", self.config.dim, self.config.depth, self.config.heads, self.config.patch, self.config.input, self.config.classes)
     }
 
     fn freeze_prefixes(&self, layers: usize) -> Vec<String> {

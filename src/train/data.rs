@@ -6,7 +6,7 @@
 //! (seed, epoch, index), so an epoch's batches are the same on a resumed run.
 
 use crate::dataset::real::{decode_image, is_image};
-use crate::model::ModelError;
+use crate::model::{InputSize, ModelError};
 use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
 use rand::{Rng, SeedableRng};
@@ -141,9 +141,9 @@ impl Augment {
     }
 }
 
-/// Decodes `path` and turns it into a normalised (3, size, size) tensor's values,
+/// Decodes `path` and turns it into a normalised (3, height, width) tensor's values,
 /// cropping and flipping with `rng` when `augment` is given.
-pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
+pub fn load_image(path: &Path, size: InputSize, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
     let img = decode_image(path).map_err(ModelError::Config)?.to_rgb8();
     let (w, h) = img.dimensions();
     let mut view = img;
@@ -160,8 +160,8 @@ pub fn load_image(path: &Path, size: u32, augment: Option<Augment>, rng: &mut Pc
             view = image::imageops::flip_horizontal(&view);
         }
     }
-    let resized = image::imageops::resize(&view, size, size, FilterType::Triangle);
-    let n = (size * size) as usize;
+    let resized = image::imageops::resize(&view, size.width as u32, size.height as u32, FilterType::Triangle);
+    let n = size.pixels();
     let mut out = vec![0f32; 3 * n];
     for (i, p) in resized.pixels().enumerate() {
         for c in 0..3 {
@@ -199,13 +199,13 @@ pub struct Batch {
 /// Streams the batches of one pass over `samples` from a background thread (two batches
 /// ahead). With `shuffle`, the order is a shuffle seeded by (seed, epoch); augmentation draws come from
 /// (seed, epoch, position).
-pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Augment>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
+pub fn batches(samples: Vec<Sample>, batch: usize, size: InputSize, augment: Option<Augment>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
     let (tx, rx) = mpsc::sync_channel(2);
     std::thread::spawn(move || {
         let order = if shuffle { epoch_order(samples.len(), seed, epoch) } else { (0..samples.len()).collect() };
         for (b, chunk) in order.chunks(batch.max(1)).enumerate() {
             let result = (|| -> Result<Batch, ModelError> {
-                let mut data = Vec::with_capacity(chunk.len() * 3 * (size * size) as usize);
+                let mut data = Vec::with_capacity(chunk.len() * 3 * size.pixels());
                 let mut labels = Vec::with_capacity(chunk.len());
                 for (k, &i) in chunk.iter().enumerate() {
                     let mut rng = Pcg64::seed_from_u64(mix(mix(seed, epoch), (b * batch + k) as u64));
@@ -213,7 +213,7 @@ pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Au
                     labels.push(samples[i].label as u32);
                 }
                 let n = labels.len();
-                Ok(Batch { images: Tensor::from_vec(data, (n, 3, size as usize, size as usize), &Device::Cpu)?, labels: Tensor::from_vec(labels, n, &Device::Cpu)?, indices: chunk.to_vec() })
+                Ok(Batch { images: Tensor::from_vec(data, (n, 3, size.height, size.width), &Device::Cpu)?, labels: Tensor::from_vec(labels, n, &Device::Cpu)?, indices: chunk.to_vec() })
             })();
             let stop = result.is_err();
             if tx.send(result).is_err() || stop {
@@ -226,7 +226,27 @@ pub fn batches(samples: Vec<Sample>, batch: usize, size: u32, augment: Option<Au
 
 #[cfg(test)]
 mod tests {
-    use super::Augment;
+    use super::{load_image, Augment, InputSize, MEAN, STD};
+    use rand::SeedableRng;
+
+    #[test]
+    fn images_are_resized_to_width_and_height_in_row_major_order() {
+        // 16×8: the left half red, the right half blue; loaded at 4×2.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("halves.png");
+        image::RgbImage::from_fn(16, 8, |x, _| if x < 8 { image::Rgb([255, 0, 0]) } else { image::Rgb([0, 0, 255]) }).save(&path).unwrap();
+        let v = load_image(&path, InputSize { width: 4, height: 2 }, None, &mut rand_pcg::Pcg64::seed_from_u64(0)).unwrap();
+        assert_eq!(v.len(), 3 * 4 * 2);
+        let norm = |c: usize, value: f32| (value - MEAN[c]) / STD[c];
+        // Channel-major, then rows, then columns: column 0 is pure red and column 3 pure
+        // blue in both rows; the filter blends the middle columns, more red on the left.
+        let (red, blue) = (|row: usize, col: usize| v[row * 4 + col], |row: usize, col: usize| v[2 * 8 + row * 4 + col]);
+        for row in 0..2 {
+            assert!((red(row, 0) - norm(0, 1.0)).abs() < 1e-5 && (blue(row, 0) - norm(2, 0.0)).abs() < 1e-5, "row {row}, column 0");
+            assert!((red(row, 3) - norm(0, 0.0)).abs() < 1e-5 && (blue(row, 3) - norm(2, 1.0)).abs() < 1e-5, "row {row}, column 3");
+            assert!(red(row, 1) > red(row, 2) && blue(row, 1) < blue(row, 2), "row {row}: the middle columns");
+        }
+    }
 
     #[test]
     fn crop_ranges_are_checked_and_one_one_switches_cropping_off() {

@@ -24,8 +24,8 @@ pub struct Recipe {
     pub model: String,
     /// Class names, by index (the head's outputs).
     pub classes: Vec<String>,
-    /// Input side.
-    pub size: usize,
+    /// Input image size (a side, or width × height).
+    pub size: model::InputSize,
     /// Epochs.
     pub epochs: u64,
     /// Batch size.
@@ -63,11 +63,11 @@ pub struct Recipe {
 impl Recipe {
     /// The seed paper's defaults: AdamW, lr 1e-3, cosine, 150 epochs, batch 16,
     /// random-resized crop and horizontal flip.
-    pub fn paper(model: &str, classes: Vec<String>, size: usize, data: PathBuf) -> Self {
+    pub fn paper(model: &str, classes: Vec<String>, size: impl Into<model::InputSize>, data: PathBuf) -> Self {
         Recipe {
             model: model.to_string(),
             classes,
-            size,
+            size: size.into(),
             epochs: 150,
             batch: 16,
             lr: 1e-3,
@@ -130,7 +130,7 @@ pub fn accuracy(model: &dyn ImageModel, samples: Vec<data::Sample>, batch: usize
         return Ok(0.0);
     }
     let mut correct = 0usize;
-    for b in data::batches(samples, batch, model.input_size() as u32, None, false, 0, 0) {
+    for b in data::batches(samples, batch, model.input_size(), None, false, 0, 0) {
         let b = b?;
         let device = model.params().device();
         let (x, y) = (b.images, b.labels);
@@ -258,7 +258,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         let started = std::time::Instant::now();
         m.set_training(true);
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
-        for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size as u32, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
+        for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
             let b = b?;
             let (x, y) = (b.images.to_device(&device)?, b.labels.to_device(&device)?);
             let out = m.forward(&x)?;

@@ -195,8 +195,9 @@ pub struct Render {
 pub struct TrainSettings {
     /// Model preset.
     pub model: String,
-    /// Input side.
-    pub size: usize,
+    /// Input image size: a side (`64`) or `[width, height]` (`[96, 72]`, the camera's
+    /// aspect instead of a squashed square).
+    pub size: crate::model::InputSize,
     /// Epochs.
     pub epochs: u64,
     /// Batch size.
@@ -211,6 +212,11 @@ pub struct TrainSettings {
     /// Horizontal flips (off for left/right-sensitive classes).
     #[serde(default)]
     pub flip: bool,
+    /// Which weights of each run are measured: `best` (highest validation accuracy, the
+    /// default) or `last` (the final epoch's; the validation split is a few 1 m cells of
+    /// positions, so its best epoch can be an early one).
+    #[serde(default)]
+    pub weights: Weights,
     /// Random-resized-crop area range `[lo, hi]` (fractions of the image area; `[1, 1]`:
     /// no cropping). Default: the seed paper's `[0.6, 1.0]`.
     #[serde(default)]
@@ -232,6 +238,27 @@ pub struct TrainSettings {
     /// `[compare]` models start from random weights.
     #[serde(default)]
     pub init: Option<PathBuf>,
+}
+
+/// `[train] weights`: which weights of a training run are measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Weights {
+    /// The epoch with the highest validation accuracy.
+    #[default]
+    Best,
+    /// The final epoch.
+    Last,
+}
+
+impl Weights {
+    /// The run file's stem (`best`, `last`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Weights::Best => "best",
+            Weights::Last => "last",
+        }
+    }
 }
 
 fn default_batch() -> usize {
@@ -313,6 +340,8 @@ pub struct Gates {
     pub real_recall_at_1_after: Option<f64>,
     /// Minimum real classification top-1 before fine-tuning.
     pub real_top1: Option<f64>,
+    /// Minimum top-1 on the `[test_renders]`.
+    pub test_renders_top1: Option<f64>,
 }
 
 impl Experiment {

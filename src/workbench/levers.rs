@@ -25,6 +25,9 @@ impl Workbench<'_> {
     pub(super) fn levers(&mut self, main: &Recipe, main_render_hash: &str, on: &EvalSet) -> Result<Vec<LeverRow>, WorkbenchError> {
         let exp = self.exp;
         let mut rows = Vec::new();
+        // Levers that differ only in which weights they measure share their runs: the
+        // first lever's folder for each (render, recipe) is cached and loaded again.
+        let mut folders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
         for lever in &exp.levers {
             let (render, train) = lever.apply(&exp.render, &exp.train).map_err(WorkbenchError::Experiment)?;
             let slug = lever.slug();
@@ -38,7 +41,9 @@ impl Workbench<'_> {
             let mut runs = Vec::new();
             for seed in std::iter::once(main.seed).chain(exp.train.spread_seeds.iter().copied()) {
                 let recipe = Recipe { seed, ..recipe_of(&train, &main.classes, data.clone())? };
-                let trained = self.train(&format!("train-lever-{slug}-seed-{seed}"), &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash)?;
+                let key = super::hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
+                let dir = folders.entry(key).or_insert_with(|| format!("train-lever-{slug}-seed-{seed}")).clone();
+                let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash, train.weights)?;
                 let mut row = row_of(&train.model, None, &trained, on)?.0;
                 row.seed = Some(seed);
                 runs.push(row);

@@ -356,7 +356,7 @@ impl Workbench<'_> {
 
     /// Trains `recipe` into `out/<dir>/run` (epochs logged as they finish) and loads its
     /// best weights.
-    fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str) -> Result<Trained, WorkbenchError> {
+    fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str, weights: experiment::Weights) -> Result<Trained, WorkbenchError> {
         // The weights a recipe starts from count by content, not only by path (a recipe
         // starts from `[train] init` or from random weights).
         let init = recipe.init.as_ref().and(self.init_hash.as_ref());
@@ -367,7 +367,7 @@ impl Workbench<'_> {
             Ok(())
         })?;
         let run_dir = self.out.join(dir).join("run");
-        let (_, model) = train::load_run(&run_dir, "best", &model::device())?;
+        let (_, model) = train::load_run(&run_dir, weights.name(), &model::device())?;
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
         Ok(Trained { model, curves, hash, run_dir })
     }
@@ -433,11 +433,13 @@ impl Workbench<'_> {
             let dir = format!("finetune-{:02}", (fraction * 100.0).round() as u32);
             let hash = hash_of(&serde_json::json!({"train": main.hash, "finetune": self.settings["finetune"], "fraction": fraction, "real": self.settings["real"]}));
             let ft = &self.exp.finetune;
+            let ft_weights = self.exp.train.weights;
             let label = format!("fine-tune on {:.0} % of {of}", fraction * 100.0);
             self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
                 link_folder(&d.join("real"), &chosen, classes)?;
                 let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
                 recipe.warmup_epochs = 0;
+                recipe.init = Some(main.run_dir.join(format!("{}.safetensors", ft_weights.name())));
                 if recipe.classes != *classes {
                     return Err(WorkbenchError::Experiment(format!("{}: the fine-tuning folder's classes differ from the training classes", d.display())));
                 }
@@ -513,7 +515,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
     let classes = set.classes.clone();
     let recipe = recipe_of(&exp.train, &classes, out.join("render/data"))?;
-    let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash)?;
+    let main = wb.train("train", "train", Stage::Train, &recipe, &render_hash, exp.train.weights)?;
     let synthetic_samples = set.split("test");
     let test_renders = match &exp.test_renders {
         Some(t) => {
@@ -564,13 +566,13 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     // The comparison: each `[compare]` model on the same renders with the same recipe.
     for other in &exp.compare.models {
         let r = Recipe { model: other.clone(), init: None, ..recipe.clone() };
-        let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash)?;
+        let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
         results.comparison.push(row_of(other, None, &trained, &on)?.0);
     }
     // The spread: the main recipe with other seeds (initialisation, order, augmentation).
     for &seed in &exp.train.spread_seeds {
         let r = Recipe { seed, ..recipe.clone() };
-        let trained = wb.train(&format!("train-seed-{seed}"), &format!("train seed {seed}"), Stage::Compare, &r, &render_hash)?;
+        let trained = wb.train(&format!("train-seed-{seed}"), &format!("train seed {seed}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
         let mut row = row_of(&exp.train.model, None, &trained, &on)?.0;
         row.seed = Some(seed);
         results.spread.push(row);
@@ -581,7 +583,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let name = factor.name();
         let (_, hash) = wb.render(&format!("render-no-{name}"), &format!("render without {name}"), Stage::Ablation, &spec)?;
         let r = Recipe { data: out.join(format!("render-no-{name}/data")), ..recipe.clone() };
-        let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash)?;
+        let trained = wb.train(&format!("train-no-{name}"), &format!("train without {name}"), Stage::Ablation, &r, &hash, exp.train.weights)?;
         results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &on)?.0);
     }
     results.levers = wb.levers(&recipe, &render_hash, &on)?;
@@ -617,6 +619,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real Recall@1 before fine-tuning", results.before.as_ref().and_then(|b| b.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1);
     gate("real Recall@1 after fine-tuning (largest fraction)", results.after.last().and_then(|a| a.1.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1_after);
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
+    gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     report::write(out, &results)?;
     Ok(results)
 }
