@@ -84,6 +84,10 @@ seed = 11
 name = "More renders"
 render = {{ per_class = 4 }}
 train = {{ crop = [1, 1] }}
+[[levers]]
+name = "More renders, last epoch"
+render = {{ per_class = 4 }}
+train = {{ crop = [1, 1], weights = "last" }}
 "#,
         scene.display()
     );
@@ -133,8 +137,12 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(r.comparison.iter().chain(&r.spread).chain(&r.ablation).all(|c| c.test_renders_top1.is_some() && c.domain_gap.is_some()), "every row: test renders and its own domain gap");
     assert_eq!(r.comparison[0].test_renders_top1, Some(fresh.top1));
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
-    assert_eq!(r.levers.len(), 1);
+    assert_eq!(r.levers.len(), 2);
     let lever = &r.levers[0];
+    // The second lever measures the same runs' last weights: no render or training of its own.
+    assert!(log.iter().any(|l| l.starts_with("train lever More renders, last epoch seed 5: cached")), "{log:?}");
+    assert!(!out.join("render-lever-more-renders--last-epoch").exists() && !out.join("train-lever-more-renders--last-epoch-seed-0").exists());
+    assert_eq!(r.levers[1].runs.len(), 2);
     assert_eq!(lever.changes, "render.per_class = 4; train.crop = [1, 1]");
     assert_eq!(lever.runs.iter().map(|c| c.seed).collect::<Vec<_>>(), [Some(0), Some(5)]);
     assert_eq!(std::fs::read_to_string(out.join("render-lever-more-renders/data/manifest.jsonl")).unwrap().lines().count(), 48);

@@ -28,14 +28,17 @@ impl Workbench<'_> {
         // Levers that differ only in which weights they measure share their runs: the
         // first lever's folder for each (render, recipe) is cached and loaded again.
         let mut folders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
+        let mut renders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
         for lever in &exp.levers {
             let (render, train) = lever.apply(&exp.render, &exp.train).map_err(WorkbenchError::Experiment)?;
             let slug = lever.slug();
             let (data, render_hash) = if render == exp.render {
                 (self.out.join("render/data"), main_render_hash.to_string())
             } else {
-                let dir = format!("render-lever-{slug}");
-                let (_, hash) = self.render(&dir, &format!("render lever {}", lever.name), Stage::Levers, &RenderSpec::of(&render))?;
+                // Levers with the same render settings share the first one's render.
+                let spec = RenderSpec::of(&render);
+                let dir = renders.entry(self.render_hash(&spec)).or_insert_with(|| format!("render-lever-{slug}")).clone();
+                let (_, hash) = self.render(&dir, &format!("render lever {}", lever.name), Stage::Levers, &spec)?;
                 (self.out.join(dir).join("data"), hash)
             };
             let mut runs = Vec::new();

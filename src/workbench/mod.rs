@@ -323,6 +323,8 @@ struct Workbench<'a> {
     settings: serde_json::Value,
     /// SHA-256 of `[train] init`, the checkpoint the main recipe starts from.
     init_hash: Option<String>,
+    /// Stage folders run so far in this run.
+    ran: std::collections::HashSet<PathBuf>,
 }
 
 impl Workbench<'_> {
@@ -332,7 +334,9 @@ impl Workbench<'_> {
         let dir = self.out.join(dir);
         let record = dir.join("stage.json");
         let cached = std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<StageRecord>(&t).ok()).is_some_and(|r| r.hash == hash);
-        if cached && self.from.is_none_or(|f| f > kind) {
+        // A stage that ran earlier in this run (levers sharing a render or a training) is
+        // not forced again by `--from`.
+        if cached && (self.from.is_none_or(|f| f > kind) || self.ran.contains(&dir)) {
             (self.log)(format!("{label}: cached ({})", &hash[..12]));
             return Ok(false);
         }
@@ -343,12 +347,18 @@ impl Workbench<'_> {
         (self.log)(format!("{label}: running"));
         work(&dir, self.log)?;
         std::fs::write(&record, serde_json::to_string(&StageRecord { hash: hash.to_string() }).expect("serialisable")).map_err(|e| io(&record, e))?;
+        self.ran.insert(dir);
         Ok(true)
+    }
+
+    /// The stage hash of a render: the `[render]` settings, the scene file and the variant.
+    fn render_hash(&self, spec: &RenderSpec) -> String {
+        hash_of(&serde_json::json!({"render": self.settings["render"], "scene": self.scene_hash, "spec": spec}))
     }
 
     /// Renders a variant of the pose set into `out/<dir>/data`; returns the set and its hash.
     fn render(&mut self, dir: &str, label: &str, kind: Stage, spec: &RenderSpec) -> Result<(ImageSet, String), WorkbenchError> {
-        let hash = hash_of(&serde_json::json!({"render": self.settings["render"], "scene": self.scene_hash, "spec": spec}));
+        let hash = self.render_hash(spec);
         let exp = self.exp;
         self.stage(dir, label, kind, &hash, |d, _| render_set(exp, spec, &d.join("data")))?;
         Ok((ImageSet::open(&self.out.join(dir).join("data"))?, hash))
@@ -509,7 +519,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
-    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone(), init_hash };
+    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone(), init_hash, ran: Default::default() };
     // Render and train the main model.
     let main_spec = RenderSpec::of(&exp.render);
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
