@@ -300,7 +300,13 @@ fn every_shipped_experiment_file_loads() {
         ("[[levers]]\nname = \"e f\"\n[[levers]]\nname = \"e-f\"\n", "two levers named like `e-f`"),
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
     ] {
-        std::fs::write(bad.path().join("y.toml"), format!("{default}\n{extra}")).unwrap();
+        // The default experiment has its own [test_renders]: replaced, not repeated.
+        let text = match extra.strip_prefix("[test_renders]\n") {
+            Some(_) => default.replacen("[test_renders]\nper_class = 30\nseed = 77\n", extra, 1),
+            None => format!("{default}\n{extra}"),
+        };
+        assert_ne!(text, default);
+        std::fs::write(bad.path().join("y.toml"), text).unwrap();
         let err = Experiment::load(&bad.path().join("y.toml")).unwrap_err().to_string();
         assert!(err.contains("y.toml") && err.contains(expect), "{expect}: {err}");
     }
