@@ -95,7 +95,7 @@ impl Lever {
         Ok((r, t))
     }
 
-    /// The changes as one line (`render.per_class = 200; train.crop = [1.0, 1.0]`).
+    /// The changes as one line (`render.per_class = 200; train.crop = [1, 1]`).
     pub fn changes(&self) -> String {
         let part = |section: &str, t: &toml::Table| t.iter().map(|(k, v)| format!("{section}.{k} = {v}")).collect::<Vec<_>>();
         let all: Vec<String> = part("render", &self.render).into_iter().chain(part("train", &self.train)).collect();

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 pub struct LeverRow {
     /// The lever's name.
     pub name: String,
-    /// What it changes, one line (`render.per_class = 200; train.crop = [1.0, 1.0]`).
+    /// What it changes, one line (`render.per_class = 200; train.crop = [1, 1]`).
     pub changes: String,
     /// One model per seed of the main recipe, in order (`seed` set on each).
     pub runs: Vec<ModelRow>,

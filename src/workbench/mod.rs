@@ -552,7 +552,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         hog_baseline: None,
         centred_baselines: None,
         after: Vec::new(),
-        domain_gap: None,
+        domain_gap: main_row.domain_gap.clone(),
         pose_retrieval: None,
         held_out: main_measured.held_out.clone(),
         test_renders: main_test_renders,
@@ -568,7 +568,6 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     };
     if !main_measured.predictions.embeddings.is_empty() {
         let target_embeddings = &main_measured.predictions.embeddings;
-        results.domain_gap = Some(gap::figures(&synthetic_pred.embeddings, target_embeddings));
         let both: Vec<Vec<f32>> = synthetic_pred.embeddings.iter().chain(target_embeddings).cloned().collect();
         let n = synthetic_pred.embeddings.len();
         results.scatter = gap::principal_2d(&both).into_iter().enumerate().map(|(i, pc)| ScatterPoint { domain: if i < n { "synthetic" } else { target.domain() }.to_string(), pc }).collect();

@@ -75,7 +75,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         let t = evaluation::predict(trained.model.as_ref(), on.test_renders)?;
         Some(Classification::of(classes, &t.truth, &t.predicted))
     };
-    let domain_gap = (!measured.predictions.embeddings.is_empty() && !p.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
+    let domain_gap = (!measured.predictions.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
     let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
     let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };
     let row = ModelRow {
