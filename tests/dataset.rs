@@ -142,8 +142,12 @@ pitch_deg = [-2, 2]
 roll_deg = [-1, 1]
 [randomization.distractors]
 count = [1, 3]
+shapes = ["box", "cylinder", "capsule", "person"]
 min_distance = 1.0
 max_distance = 6.0
+[randomization.occlusion]
+strength = [0.3, 0.9]
+radius_m = [0.2, 0.6]
 [randomization.weather]
 fog = 0.5
 fog_density = [0.02, 0.06]
@@ -161,6 +165,10 @@ shot_noise = [0, 0.01]
 read_noise = [0, 0.01]
 jpeg = 0.5
 jpeg_quality = [60, 90]
+tone_gamma = [0.8, 1.2]
+tone_contrast = [0, 0.5]
+bloom = [0, 0.7]
+bloom_radius_px = [2, 8]
 "#;
 
 const YARD: &str = r#"
@@ -275,6 +283,12 @@ fn every_randomisation_value_is_recorded_and_in_range() {
         within(&s["vignetting"], 0.0, 0.4, "vignetting");
         within(&s["shot_noise"], 0.0, 0.01, "shot noise");
         within(&s["read_noise"], 0.0, 0.01, "read noise");
+        within(&s["tone_gamma"], 0.8, 1.2, "tone gamma");
+        within(&s["tone_contrast"], 0.0, 0.5, "tone contrast");
+        within(&s["bloom"], 0.0, 0.7, "bloom");
+        within(&s["bloom_radius_px"], 2.0, 8.0, "bloom radius");
+        within(&d["occlusion"]["strength"], 0.3, 0.9, "occlusion strength");
+        within(&d["occlusion"]["radius_m"], 0.2, 0.6, "occlusion radius");
         assert_eq!(s["rain_streaks"], w["rain_streaks"]);
         if let Some(q) = s["jpeg_quality"].as_u64() {
             assert!((60..=90).contains(&q));
@@ -284,6 +298,8 @@ fn every_randomisation_value_is_recorded_and_in_range() {
         within(&r["pose_draws"]["distance"], 0.3, 4.0, "distance");
     }
     assert!(seen_presets.len() >= 2, "presets drawn: {seen_presets:?}");
+    let shapes: std::collections::HashSet<&str> = recs.iter().flat_map(|r| r["randomization"]["distractors"].as_array().unwrap().iter().map(|x| x["shape"].as_str().unwrap())).collect();
+    assert!(shapes.contains("person"), "shapes drawn: {shapes:?}");
     assert!(any_fog, "fog has probability 0.5 over 24 frames");
     // Distractors appear in the masks with the distractor class (19) and their instance ids.
     let with_distractors = recs.iter().find(|r| !r["randomization"]["distractors"].as_array().unwrap().is_empty()).unwrap();
@@ -546,4 +562,68 @@ fn a_full_disk_is_a_clear_error_and_leaves_only_complete_frames() {
     assert!(stderr.contains("No space left on device") && stderr.contains(dir.to_str().unwrap()), "{stderr}");
     assert!(leftovers.is_empty(), "half-written files left: {leftovers:?}");
     assert!(complete, "every manifest line must point at complete files");
+}
+
+/// Profiles of the closer-twin effects over a plain one, on the yard scene.
+const TWIN_PROFILES: &str = r#"
+[[randomization]]
+name = "plain"
+[randomization.camera]
+yaw_deg = [-1, 1]
+
+[[randomization]]
+name = "occluded"
+extends = "plain"
+[randomization.occlusion]
+strength = 1.0
+radius_m = 0.6
+
+[[randomization]]
+name = "tiled"
+extends = "plain"
+[[randomization.retexture]]
+material = "ground"
+texture = "ceiling_tiles.png"
+uv_scale = [0.8333, 0.8333]
+
+[[randomization]]
+name = "missing"
+extends = "plain"
+[[randomization.retexture]]
+material = "marble"
+texture = "ceiling_tiles.png"
+"#;
+
+#[test]
+fn twin_profiles_darken_creases_and_retexture_materials() {
+    let t = TempScene::new(YARD);
+    std::fs::write(t.file("twin.toml"), TWIN_PROFILES).unwrap();
+    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("textures/ceiling_tiles.png"), t.file("ceiling_tiles.png")).unwrap();
+    let render = |profile: &str| {
+        let dir = t.file(profile);
+        ok(&["render", t.path.to_str().unwrap(), "--profile", &format!("{}#{profile}", t.file("twin.toml").display()), "--out", &p(&dir)]);
+        let mut images: Vec<(String, Vec<u8>)> = records(&dir).iter().map(|r| (r["id"].to_string(), image::open(dir.join(r["files"]["rgb"]["path"].as_str().unwrap())).unwrap().into_rgb8().into_raw())).collect();
+        images.sort();
+        (images, records(&dir))
+    };
+    let (plain, plain_recs) = render("plain");
+    let (occluded, occluded_recs) = render("occluded");
+    // The same poses and draws; occlusion only darkens, and darkens the box's foot somewhere.
+    assert_eq!(plain_recs.iter().map(|r| r["pose"].clone()).collect::<Vec<_>>(), occluded_recs.iter().map(|r| r["pose"].clone()).collect::<Vec<_>>());
+    let (mut darker, mut total) = (0usize, 0usize);
+    for ((_, a), (_, b)) in plain.iter().zip(&occluded) {
+        assert!(a.iter().zip(b).all(|(x, y)| y <= x), "occlusion brightened a pixel");
+        darker += a.iter().zip(b).filter(|(x, y)| **y + 2 < **x).count();
+        total += a.len();
+    }
+    assert!(darker > 0 && darker < total / 4, "{darker} of {total} channel values darkened by more than 2 codes");
+    assert!(occluded_recs.iter().all(|r| r["randomization"]["occlusion"]["strength"] == 1.0));
+    // Retexturing the ground with ceiling tiles changes the ground's pixels.
+    let (tiled, _) = render("tiled");
+    let changed = plain.iter().zip(&tiled).filter(|((_, a), (_, b))| a != b).count();
+    assert_eq!(changed, plain.len(), "every frame sees the ground");
+    // A material the scene lacks is an error naming it, and writes no dataset.
+    let e = fails(&["render", t.path.to_str().unwrap(), "--profile", &format!("{}#missing", t.file("twin.toml").display()), "--out", &p(&t.file("missing"))]);
+    assert!(e.contains("marble") && e.contains("missing") && e.contains("ground, paint"), "{e}");
+    assert!(!t.file("missing").join("manifest.jsonl").exists());
 }

@@ -88,8 +88,10 @@ train = {{ crop = [1, 1] }}
 name = "More renders, last epoch"
 render = {{ per_class = 4 }}
 train = {{ crop = [1, 1], weights = "last" }}
-"#,
-        scene.display()
+{}"#,
+        scene.display(),
+        // With walks to adapt to, an FDA lever towards the unlabelled reference walk.
+        if Path::new(real).join("ref").is_dir() { "[[levers]]\nname = \"FDA\"\ntrain = { adapt = { method = \"fda\", beta = 0.1, target = \"real/ref\" } }\n" } else { "" }
     );
     let path = dir.join("exp.toml");
     std::fs::write(&path, text).unwrap();
@@ -137,7 +139,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(r.comparison.iter().chain(&r.spread).chain(&r.ablation).all(|c| c.test_renders_top1.is_some() && c.domain_gap.is_some()), "every row: test renders and its own domain gap");
     assert_eq!(r.comparison[0].test_renders_top1, Some(fresh.top1));
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
-    assert_eq!(r.levers.len(), 2);
+    assert_eq!(r.levers.len(), 3);
     let lever = &r.levers[0];
     // The second lever measures the same runs' last weights: no render or training of its own.
     assert!(log.iter().any(|l| l.starts_with("train lever More renders, last epoch seed 5: cached")), "{log:?}");
@@ -151,7 +153,17 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let main_recipe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train/run/recipe.json")).unwrap()).unwrap();
     assert_eq!(main_recipe["augment"]["crop_scale"], serde_json::json!([0.6, 1.0]), "the main recipe keeps the paper's crop");
     let (a, b) = (lever.runs[0].synthetic.top1, lever.runs[1].synthetic.top1);
-    let md_lever = format!("| More renders | render.per_class = 4; train.crop = [1, 1] | {:.3} ± {:.3} |", (a + b) / 2.0, (a - b).abs() / std::f64::consts::SQRT_2);
+    let md_lever = format!("| More renders | render.per_class = 4; train.crop = [1, 1] | none | {:.3} ± {:.3} |", (a + b) / 2.0, (a - b).abs() / std::f64::consts::SQRT_2);
+    // The adaptation lever: FDA towards the unlabelled reference walk (its path resolved
+    // against the experiment file), on the main render; the table says what it saw.
+    let fda = &r.levers[2];
+    assert!(fda.runs.iter().all(|c| c.real_data.as_deref() == Some("FDA to unlabelled real/ref")), "{:?}", fda.runs[0].real_data);
+    assert!(r.comparison.iter().chain(&r.levers[0].runs).all(|c| c.real_data.as_deref() == Some("none")));
+    let fda_recipe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train-lever-fda-seed-5/run/recipe.json")).unwrap()).unwrap();
+    assert_eq!(fda_recipe["adapt"]["target"].as_str().map(Path::new), Some(real.join("ref").as_path()), "{fda_recipe}");
+    assert_eq!(fda_recipe["adapt"]["method"], "fda");
+    assert!(!out.join("render-lever-fda").exists(), "an adaptation lever trains on the main render");
+    assert!(main_recipe.get("adapt").is_none(), "no adaptation: the recipe (and its hash) as before");
     let pinhole = std::fs::read_to_string(out.join("render-no-fisheye/data/manifest.jsonl")).unwrap();
     assert!(pinhole.lines().all(|l| l.contains("\"model\":\"pinhole\"")), "the ablation renders through the pinhole");
     // The sample grid: one synthetic test image and one query frame per place that has one.
@@ -171,6 +183,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains(&md_spread), "{md_spread} in\n{md}");
     assert!(md.contains(&md_lever), "{md_lever} in\n{md}");
+    assert!(md.contains("| FDA | train.adapt = {") && md.contains("| FDA to unlabelled real/ref |"), "{md}");
     // The headline: the better single-image descriptor against the control, SAD and HybridNet.
     let best = before.vpr.as_ref().unwrap().recall_at[0].max(before.vpr_grid.as_ref().unwrap().recall_at[0]);
     let sad_line = format!("- against raw pixels (SAD of 32×24): {best:.3} vs {:.3} ({:+.3})", sad.recall_at[0], best - sad.recall_at[0]);
@@ -208,7 +221,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, Some(Stage::Ablation), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
-    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "render lever More renders: running", "train lever More renders seed 0: running", "train lever More renders seed 5: running", "fine-tune on 50 % of ref: running"], "{log:?}");
+    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "render lever More renders: running", "train lever More renders seed 0: running", "train lever More renders seed 5: running", "train lever FDA seed 0: running", "train lever FDA seed 5: running", "fine-tune on 50 % of ref: running"], "{log:?}");
 }
 
 #[test]
@@ -298,6 +311,8 @@ fn every_shipped_experiment_file_loads() {
         ("[[levers]]\nname = \"c\"\nrender = { seed = 4 }\n", "lever `c`: `seed` cannot change in a lever"),
         ("[[levers]]\nname = \"d\"\ntrain = { crop = [0.9, 0.5] }\n", "lever `d`: train: crop = [0.9, 0.5]: needs 0 < lo ≤ hi ≤ 1"),
         ("[[levers]]\nname = \"e f\"\n[[levers]]\nname = \"e-f\"\n", "two levers named like `e-f`"),
+        ("[[levers]]\nname = \"g\"\ntrain = { adapt = { method = \"fda\", target = \"x\", beta = 0 } }\n", "lever `g`: train.adapt.beta = 0: needs 0 < β ≤ 0.5"),
+        ("[[levers]]\nname = \"h\"\ntrain = { adapt = { method = \"cyclegan\", target = \"x\" } }\n", "lever `h`: train: unknown variant `cyclegan`"),
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
     ] {
         // The default experiment has its own [test_renders]: replaced, not repeated.

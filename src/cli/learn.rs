@@ -60,6 +60,20 @@ pub struct TrainArgs {
     /// (.safetensors, .pth, .pt); a head for other classes is re-initialised.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Image-level domain adaptation of every training image towards unlabelled target
+    /// frames: `colour` (lαβ moments), `histogram` (per-channel matching) or `fda`
+    /// (Fourier low-frequency amplitude); needs --adapt-target.
+    #[arg(long, requires = "adapt_target")]
+    pub adapt: Option<train::adapt::Method>,
+    /// Folder of unlabelled target frames for --adapt (e.g. a real reference walk).
+    #[arg(long, requires = "adapt")]
+    pub adapt_target: Option<PathBuf>,
+    /// FDA band β (fraction of the shorter side).
+    #[arg(long, default_value_t = 0.01)]
+    pub adapt_beta: f32,
+    /// Probability that a training image is adapted.
+    #[arg(long, default_value_t = 1.0)]
+    pub adapt_probability: f32,
 }
 
 /// `simgap finetune` flags.
@@ -164,6 +178,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
     r.augment.crop_scale = train::data::Augment::crop_of([lo, hi]).map_err(|e| anyhow::anyhow!("--crop: {e}"))?;
     r.seed = a.seed;
     r.init = a.init;
+    if let (Some(method), Some(target)) = (a.adapt, a.adapt_target) {
+        let config = train::adapt::AdaptConfig { method, target, beta: a.adapt_beta, probability: a.adapt_probability, max_frames: train::adapt::DEFAULT_MAX_FRAMES };
+        config.validate().map_err(|e| anyhow::anyhow!("--adapt: {e}"))?;
+        r.adapt = Some(config);
+    }
     if a.batch == 0 || a.epochs == 0 || a.lr.is_nan() || a.lr <= 0.0 {
         bail!("--batch, --epochs and --lr must be positive");
     }

@@ -111,6 +111,10 @@ fn table(f: &Fitted) -> String {
         Some(q) => t += &row("jpeg_quality", q),
         None => t += "| jpeg_quality | not JPEG | |\n",
     }
+    match &f.tone {
+        Some([gamma, contrast]) => t += &(row("tone_gamma", gamma) + &row("tone_contrast", contrast)),
+        None => t += "| tone curve | not fitted (needs --renders) | |\n",
+    }
     match &f.circle {
         Some(c) => t += &format!("| image circle | centre ({:.1}, {:.1}), radius {:.1} px, ring {:.3} | |\n", c.centre[0], c.centre[1], c.radius, c.ring_level),
         None => t += "| image circle | none | |\n",

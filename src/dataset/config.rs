@@ -137,14 +137,44 @@ pub fn parse(text: &str, path: &Path) -> Result<DatasetConfig, SceneError> {
         }
         config.pose_sets.push(set);
     }
+    // Each profile's table after inheritance, for the profiles that extend it.
+    let mut resolved: Vec<toml::Table> = Vec::new();
     for (k, t) in tables.randomization.iter().enumerate() {
-        let profile = Profile::from_table(&src, t.get_ref(), &t.span(), &format!("randomization[{k}]"))?;
+        let field = format!("randomization[{k}]");
+        let table = inherit(&src, t.get_ref(), &t.span(), &field, &config.profiles, &resolved)?;
+        let profile = Profile::from_table(&src, &table, &t.span(), &field)?;
         if config.profiles.iter().any(|p| p.name == profile.name) {
-            return Err(src.err(&t.span(), &format!("randomization[{k}].name"), format!("a profile named `{}` already exists", profile.name)));
+            return Err(src.err(&t.span(), &format!("{field}.name"), format!("a profile named `{}` already exists", profile.name)));
         }
         config.profiles.push(profile);
+        resolved.push(table);
     }
     Ok(config)
+}
+
+/// A `[[randomization]]` table with `extends = "NAME"` resolved: the named earlier profile's
+/// factor tables, with this table's keys laid over them one level deep (a factor table
+/// given here changes the keys it names and keeps the parent's others; `enabled = false`
+/// switches the factor off). Profiles are resolved in file order, so a parent must come
+/// first, which also rules out cycles.
+fn inherit(src: &Source, table: &toml::Table, span: &Range<usize>, field: &str, earlier: &[Profile], resolved: &[toml::Table]) -> Result<toml::Table, SceneError> {
+    let Some(parent) = table.get("extends") else { return Ok(table.clone()) };
+    let at = src.key_span(span, "extends");
+    let name = parent.as_str().ok_or_else(|| src.err(&at, &format!("{field}.extends"), "must be the name of an earlier [[randomization]] profile"))?;
+    let Some(i) = earlier.iter().position(|p| p.name == name) else {
+        let have: Vec<&str> = earlier.iter().map(|p| p.name.as_str()).collect();
+        return Err(src.err(&at, &format!("{field}.extends"), format!("no earlier profile named `{name}` (earlier: {})", if have.is_empty() { "none".to_string() } else { have.join(", ") })));
+    };
+    let mut out = resolved[i].clone();
+    for (key, value) in table.iter().filter(|(k, _)| *k != "extends") {
+        match (out.get_mut(key), value) {
+            (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over.clone()),
+            _ => {
+                out.insert(key.clone(), value.clone());
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Validates a range: finite, `lo ≤ hi`, within `[min, max]`.
@@ -182,4 +212,57 @@ pub fn pick<'a, T>(items: &'a [T], name: impl Fn(&T) -> &str, wanted: Option<&st
 impl PoseSetKind {
     /// The `kind` names accepted in `[[pose_sets]]`.
     pub const KINDS: &'static str = "target, path, junction, walk, csv";
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PROFILES: &str = r#"
+[[randomization]]
+name = "base"
+[randomization.lighting]
+lamps_on = 0.5
+[randomization.sensor]
+exposure_ev = [-1, 1]
+vignetting = 0.2
+
+[[randomization]]
+name = "child"
+extends = "base"
+[randomization.sensor]
+exposure_ev = 0.5
+bloom = [0.5, 1]
+[randomization.weather]
+fog = 0.3
+
+[[randomization]]
+name = "grandchild"
+extends = "child"
+[randomization.lighting]
+enabled = false
+"#;
+
+    #[test]
+    fn a_profile_extends_an_earlier_one_key_by_key() {
+        let c = parse(PROFILES, Path::new("p.toml")).unwrap();
+        let [base, child, grand] = &c.profiles[..] else { panic!("three profiles") };
+        let (bs, cs) = (base.sensor.as_ref().unwrap(), child.sensor.as_ref().unwrap());
+        // Overridden, added and inherited keys of one factor table.
+        assert_eq!((cs.exposure_ev, cs.bloom, cs.vignetting), (Span::fixed(0.5), Span(0.5, 1.0), bs.vignetting));
+        assert_eq!(child.lighting.as_ref().unwrap().lamps_on, 0.5);
+        assert_eq!(child.weather.as_ref().unwrap().fog, 0.3);
+        assert!(base.weather.is_none() && base.sensor.as_ref().unwrap().bloom == Span::fixed(0.0));
+        // Two levels, and a factor switched off.
+        assert!(grand.lighting.is_none() && grand.sensor == child.sensor && grand.name == "grandchild");
+    }
+
+    #[test]
+    fn extending_a_missing_or_later_profile_is_an_error_naming_it() {
+        let bad = "[[randomization]]\nname = \"a\"\nextends = \"b\"\n\n[[randomization]]\nname = \"b\"\n";
+        let e = parse(bad, Path::new("p.toml")).unwrap_err().to_string();
+        assert!(e.contains("p.toml") && e.contains("randomization[0].extends") && e.contains("no earlier profile named `b`"), "{e}");
+        let e = parse("[[randomization]]\nname = \"a\"\nextends = 3\n", Path::new("p.toml")).unwrap_err().to_string();
+        assert!(e.contains("must be the name"), "{e}");
+    }
 }

@@ -8,6 +8,7 @@ pub mod collide;
 pub mod config;
 pub mod manifest;
 pub mod merge;
+pub mod occlusion;
 pub mod poses;
 pub mod randomize;
 pub mod real;

@@ -12,6 +12,7 @@
 use super::collide::Collider;
 use super::config::{span, Source, Span};
 use super::rng::stream;
+use super::occlusion::{OcclusionDraw, OcclusionRanges};
 use super::sensor::{SensorModel, SensorParams};
 use crate::render::Lighting;
 use crate::scene::color::kelvin_to_rgb;
@@ -45,6 +46,24 @@ pub struct Profile {
     pub weather: Option<WeatherRanges>,
     /// The sensor model.
     pub sensor: Option<SensorModel>,
+    /// Screen-space ambient occlusion ([`super::occlusion`]).
+    pub occlusion: Option<OcclusionRanges>,
+    /// Materials given another texture for every frame (`[[randomization.retexture]]`):
+    /// a twin change such as ceiling tiles, measured as a profile against the scene's own.
+    pub retexture: Vec<Retexture>,
+}
+
+/// `[[randomization.retexture]]`: the scene material `material` drawn with `texture` at
+/// `uv_scale` (repeats per metre) in every frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Retexture {
+    /// Name of a material of the scene.
+    pub material: String,
+    /// The texture file (relative to the profile's file when read; resolved here).
+    pub texture: std::path::PathBuf,
+    /// UV scale; default: the material's own.
+    pub uv_scale: Option<[f32; 2]>,
 }
 
 /// A lighting preset: sun and ambient ranges typical of a time of day.
@@ -135,6 +154,9 @@ pub enum Shape {
     Cylinder,
     /// A human-sized capsule (about 1.5–1.9 m tall).
     Capsule,
+    /// A standing person (1.55–1.95 m): legs, torso, arms, neck and head in human
+    /// proportions, one clothing colour.
+    Person,
 }
 
 /// `[randomization.distractors]`.
@@ -188,6 +210,9 @@ pub struct Draws {
     /// Sensor-model parameters, when the sensor model is on.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sensor: Option<SensorParams>,
+    /// Ambient occlusion, when on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub occlusion: Option<OcclusionDraw>,
 }
 
 /// Drawn lighting.
@@ -282,12 +307,17 @@ pub struct FrameSetup {
 #[serde(deny_unknown_fields)]
 struct ProfileDef {
     name: String,
+    /// Resolved by [`super::config`] before the profile is read.
+    #[serde(rename = "extends")]
+    _extends: Option<serde::de::IgnoredAny>,
     lighting: Option<toml::Table>,
     materials: Option<toml::Table>,
     camera: Option<toml::Table>,
     distractors: Option<toml::Table>,
     weather: Option<toml::Table>,
     sensor: Option<toml::Table>,
+    occlusion: Option<toml::Table>,
+    retexture: Option<Vec<Retexture>>,
 }
 
 #[derive(Deserialize)]
@@ -432,6 +462,15 @@ impl Profile {
         if let Some(t) = &d.sensor {
             p.sensor = SensorModel::from_table(src, t, sp, &format!("{field}.sensor"))?;
         }
+        for (k, r) in d.retexture.unwrap_or_default().into_iter().enumerate() {
+            if r.uv_scale.is_some_and(|s| s.iter().any(|v| !v.is_finite() || *v <= 0.0 || *v > 1e3)) {
+                return Err(src.err(sp, &format!("{field}.retexture[{k}].uv_scale"), "must be two numbers in (0, 1000]"));
+            }
+            p.retexture.push(Retexture { texture: src.resolve(&r.texture.to_string_lossy()), ..r });
+        }
+        if let Some(t) = &d.occlusion {
+            p.occlusion = OcclusionRanges::from_table(src, t, sp, &format!("{field}.occlusion"))?;
+        }
         Ok(p)
     }
 }
@@ -490,6 +529,17 @@ impl Randomizer {
             for path in &m.pool {
                 let t = crate::scene::texture::load(path)?;
                 scene.textures.push(t);
+            }
+        }
+        for r in &profile.retexture {
+            let Some(m) = scene.materials.iter().position(|m| m.name == r.material) else {
+                let have: Vec<&str> = scene.materials.iter().map(|m| m.name.as_str()).collect();
+                return Err(SceneError::file(&r.texture, format!("profile `{}` retextures material `{}`, which the scene does not have (have: {})", profile.name, r.material, have.join(", "))));
+            };
+            scene.textures.push(crate::scene::texture::load(&r.texture)?);
+            scene.materials[m].texture = Some(scene.textures.len() - 1);
+            if let Some([u, v]) = r.uv_scale {
+                scene.materials[m].uv_scale = Vec2::new(u, v);
             }
         }
         let distractor_material = scene.materials.len();
@@ -583,6 +633,9 @@ impl Randomizer {
         } else if let Some(w) = draws.weather.as_ref().filter(|w| w.rain_streaks > 0) {
             draws.sensor = Some(SensorParams { rain_streaks: w.rain_streaks, ..SensorParams::identity() });
         }
+        if let Some(o) = &self.profile.occlusion {
+            draws.occlusion = Some(o.draw(&mut stream(seed, index, "occlusion")));
+        }
         FrameSetup { lighting, materials, extras, pose, ev_offset, draws }
     }
 
@@ -659,6 +712,8 @@ impl Randomizer {
                 Shape::Box => Vec3::new(rng.random_range(0.2..1.0), rng.random_range(0.2..1.0), rng.random_range(0.2..1.0)),
                 Shape::Cylinder => Vec3::new(rng.random_range(0.1..0.4), rng.random_range(0.3..1.2), 0.0),
                 Shape::Capsule => Vec3::new(rng.random_range(0.18..0.28), rng.random_range(1.5..1.9), 0.0),
+                // Build (girth relative to an average build), height.
+                Shape::Person => Vec3::new(rng.random_range(0.85..1.2), rng.random_range(1.55..1.95), 0.0),
             };
             let yaw = rng.random_range(0.0..360.0f32);
             let color = shift_hsv(Vec3::new(0.6, 0.3, 0.2), rng.random_range(0.0..360.0), rng.random_range(0.3..1.3), rng.random_range(0.3..1.5));
@@ -691,6 +746,25 @@ impl Randomizer {
 }
 
 /// The mesh of a distractor standing at `foot`.
+/// A standing person `height` metres tall, facing −Z, feet at the origin; `build` scales
+/// widths and depths (1: average). Proportions as fractions of the height: legs to 0.47,
+/// torso 0.47–0.82 and 0.2 wide, arms beside it, head 0.86–1.0.
+fn person(build: f32, height: f32) -> Mesh {
+    let (h, b) = (height, build);
+    let part = |x0: f32, x1: f32, y0: f32, y1: f32, depth: f32| Mesh::cuboid(Vec3::new(x0 * h * b, y0 * h, -depth * h * b / 2.0), Vec3::new(x1 * h * b, y1 * h, depth * h * b / 2.0));
+    let mut m = part(-0.095, -0.01, 0.0, 0.47, 0.08);
+    for p in [part(0.01, 0.095, 0.0, 0.47, 0.08), part(-0.1, 0.1, 0.46, 0.82, 0.11), part(-0.15, -0.1, 0.45, 0.81, 0.06), part(0.1, 0.15, 0.45, 0.81, 0.06)] {
+        m.append(&p);
+    }
+    let mut neck = Mesh::cylinder(0.03 * h * b, 0.05 * h, 8);
+    neck.transform(Mat4::from_translation(Vec3::Y * 0.82 * h));
+    let mut head = Mesh::cylinder(0.05 * h, 0.14 * h, 12);
+    head.transform(Mat4::from_translation(Vec3::Y * 0.86 * h));
+    m.append(&neck);
+    m.append(&head);
+    m
+}
+
 fn distractor_mesh(shape: Shape, size: Vec3, foot: Vec3, yaw_deg: f32) -> Mesh {
     let mut mesh = match shape {
         Shape::Box => Mesh::box_on_floor(size),
@@ -704,6 +778,7 @@ fn distractor_mesh(shape: Shape, size: Vec3, foot: Vec3, yaw_deg: f32) -> Mesh {
             m.append(&head);
             m
         }
+        Shape::Person => person(size.x, size.y),
     };
     mesh.transform(Mat4::from_translation(foot + Vec3::Y * 0.002) * Mat4::from_rotation_y(yaw_deg.to_radians()));
     mesh
@@ -721,5 +796,20 @@ mod tests {
         assert!((red_to_green - Vec3::new(0.0, 0.8, 0.0)).abs().max_element() < 1e-5, "{red_to_green}");
         let darker = shift_hsv(Vec3::new(0.8, 0.4, 0.2), 0.0, 1.0, 0.5);
         assert!((darker - Vec3::new(0.4, 0.2, 0.1)).abs().max_element() < 1e-5, "{darker}");
+    }
+
+    #[test]
+    fn a_person_has_human_proportions_and_stands_on_its_foot_point() {
+        let foot = Vec3::new(2.0, 0.5, -3.0);
+        let m = distractor_mesh(Shape::Person, Vec3::new(1.0, 1.8, 0.0), foot, 90.0);
+        let (lo, hi) = m.bounds().unwrap();
+        assert!((lo.y - 0.502).abs() < 1e-4 && (hi.y - (0.502 + 1.8)).abs() < 1e-4, "{lo} {hi}");
+        // 0.3 h wide across the arms, 0.11 h deep; yawed 90°, the width lies along z.
+        let (dx, dz) = (hi.x - lo.x, hi.z - lo.z);
+        assert!((dz - 0.3 * 1.8).abs() < 0.01 && (dx - 0.11 * 1.8).abs() < 0.01, "{dx} × {dz}");
+        assert!(((lo.x + hi.x) / 2.0 - foot.x).abs() < 1e-3 && ((lo.z + hi.z) / 2.0 - foot.z).abs() < 1e-3);
+        // A broader build is wider but not taller.
+        let (blo, bhi) = distractor_mesh(Shape::Person, Vec3::new(1.2, 1.8, 0.0), Vec3::ZERO, 0.0).bounds().unwrap();
+        assert!(((bhi.x - blo.x) - 1.2 * 0.3 * 1.8).abs() < 0.01 && (bhi.y - blo.y - 1.8).abs() < 0.01);
     }
 }

@@ -195,7 +195,9 @@ fn worker(scene: &Scene, cfg: &RunConfig, adapter: Option<&str>, used: &std::syn
         *used.lock().unwrap_or_else(|p| p.into_inner()) = render::device::describe(&gpu.info);
         let mut renderer = Renderer::new(gpu, scene)?;
         renderer.set_msaa(cfg.msaa)?;
-        let outputs = Outputs { depth: cfg.extras.depth, normals: cfg.extras.normals, ids: cfg.extras.masks };
+        // Ambient occlusion is computed from depth and normals, rendered for it when asked.
+        let occluded = randomizer.profile().occlusion.is_some();
+        let outputs = Outputs { depth: cfg.extras.depth || occluded, normals: cfg.extras.normals || occluded, ids: cfg.extras.masks };
         loop {
             if stop.load(Ordering::Relaxed) {
                 return Ok(());
@@ -217,6 +219,12 @@ fn worker(scene: &Scene, cfg: &RunConfig, adapter: Option<&str>, used: &std::syn
                     Ok::<_, DatasetError>(planned[i].view)
                 },
                 |i, mut frame| {
+                    if let Some(o) = &planned[i].setup.draws.occlusion {
+                        let k = frame.camera.intrinsics;
+                        render::occlusion::apply(&mut frame, &k, o.strength, o.radius_m);
+                        frame.depth = frame.depth.filter(|_| cfg.extras.depth);
+                        frame.normals = frame.normals.filter(|_| cfg.extras.normals);
+                    }
                     if let Some(params) = &planned[i].setup.draws.sensor {
                         sensor::apply(params, frame.width, frame.height, &mut frame.rgb).map_err(DatasetError::Output)?;
                     }

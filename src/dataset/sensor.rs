@@ -1,7 +1,9 @@
 //! The sensor model, applied to a rendered RGB image in linear light, in the order a
-//! camera produces them: exposure and white balance, defocus blur, motion blur,
-//! chromatic aberration, rain streaks (weather), vignetting, shot + read noise, then
-//! 8-bit sRGB encoding and, optionally, a JPEG round trip. Labels (depth, ids) are not
+//! camera produces them: exposure and white balance, bloom (veiling glare around the
+//! highlights), defocus blur, motion blur, chromatic aberration, rain streaks (weather),
+//! vignetting, shot + read noise, then 8-bit sRGB encoding through the camera's tone curve
+//! (gamma and contrast, which clips highlights and crushes shadows) and, optionally, a JPEG
+//! round trip. Labels (depth, ids) are not
 //! touched: they describe the scene, not the sensor.
 
 use super::config::{span, Source, Span};
@@ -35,6 +37,25 @@ pub struct SensorModel {
     pub jpeg: f32,
     /// JPEG quality (1–100).
     pub jpeg_quality: Span,
+    /// Tone-curve gamma on the encoded value ([`tone_curve`]; 1 = none).
+    pub tone_gamma: Span,
+    /// Tone-curve contrast about mid-grey ([`tone_curve`]; 0 = none, > 0 clips).
+    pub tone_contrast: Span,
+    /// Bloom: fraction of the light above [`BLOOM_THRESHOLD`] spread around it (0 = none).
+    pub bloom: Span,
+    /// Bloom spread: Gaussian σ (pixels).
+    pub bloom_radius_px: Span,
+}
+
+/// Linear level above which light blooms (after exposure, before clipping).
+pub const BLOOM_THRESHOLD: f32 = 0.8;
+
+/// The camera's tone curve on an sRGB-encoded value `y` in [0, 1]: first `y^gamma`, then
+/// a linear contrast stretch about mid-grey, `0.5 + (1 + contrast)(y − 0.5)`, clipped to
+/// [0, 1] — a positive contrast blows out bright walls and light panels the way a small
+/// camera's curve does, which the renderer's filmic curve never does. Monotone in `y`.
+pub fn tone_curve(y: f32, gamma: f32, contrast: f32) -> f32 {
+    (0.5 + (1.0 + contrast) * (y.clamp(0.0, 1.0).powf(gamma) - 0.5)).clamp(0.0, 1.0)
 }
 
 /// The sensor parameters drawn for one frame.
@@ -62,12 +83,20 @@ pub struct SensorParams {
     pub rain_streaks: u32,
     /// Seed of the per-pixel noise and streak positions.
     pub noise_seed: u64,
+    /// Tone-curve gamma.
+    pub tone_gamma: f32,
+    /// Tone-curve contrast.
+    pub tone_contrast: f32,
+    /// Bloom strength.
+    pub bloom: f32,
+    /// Bloom σ (pixels).
+    pub bloom_radius_px: f32,
 }
 
 impl SensorParams {
     /// Parameters that change nothing.
     pub fn identity() -> Self {
-        SensorParams { exposure_ev: 0.0, white_balance: [1.0, 1.0], defocus_px: 0.0, motion: [0.0, 0.0], chromatic_px: 0.0, vignetting: 0.0, shot_noise: 0.0, read_noise: 0.0, jpeg_quality: None, rain_streaks: 0, noise_seed: 0 }
+        SensorParams { exposure_ev: 0.0, white_balance: [1.0, 1.0], defocus_px: 0.0, motion: [0.0, 0.0], chromatic_px: 0.0, vignetting: 0.0, shot_noise: 0.0, read_noise: 0.0, jpeg_quality: None, rain_streaks: 0, noise_seed: 0, tone_gamma: 1.0, tone_contrast: 0.0, bloom: 0.0, bloom_radius_px: 0.0 }
     }
 }
 
@@ -85,6 +114,10 @@ struct SensorDef {
     read_noise: Option<super::config::RangeDef>,
     jpeg: Option<f64>,
     jpeg_quality: Option<super::config::RangeDef>,
+    tone_gamma: Option<super::config::RangeDef>,
+    tone_contrast: Option<super::config::RangeDef>,
+    bloom: Option<super::config::RangeDef>,
+    bloom_radius_px: Option<super::config::RangeDef>,
 }
 
 
@@ -109,6 +142,10 @@ impl SensorModel {
             read_noise: span(src, sp, &f("read_noise"), d.read_noise, Span::fixed(0.0), 0.0, 1.0)?,
             jpeg,
             jpeg_quality: span(src, sp, &f("jpeg_quality"), d.jpeg_quality, Span(70.0, 95.0), 1.0, 100.0)?,
+            tone_gamma: span(src, sp, &f("tone_gamma"), d.tone_gamma, Span::fixed(1.0), 0.2, 5.0)?,
+            tone_contrast: span(src, sp, &f("tone_contrast"), d.tone_contrast, Span::fixed(0.0), -0.9, 4.0)?,
+            bloom: span(src, sp, &f("bloom"), d.bloom, Span::fixed(0.0), 0.0, 10.0)?,
+            bloom_radius_px: span(src, sp, &f("bloom_radius_px"), d.bloom_radius_px, Span::fixed(6.0), 0.5, 64.0)?,
         };
         Ok(d.enabled.unwrap_or(true).then_some(model))
     }
@@ -127,6 +164,11 @@ impl SensorModel {
             jpeg_quality: (rng.random::<f32>() < self.jpeg).then(|| self.jpeg_quality.sample(rng).round().clamp(1.0, 100.0) as u8),
             rain_streaks: 0,
             noise_seed: rng.random(),
+            // Drawn after the others, so profiles without them draw as before.
+            tone_gamma: self.tone_gamma.sample(rng),
+            tone_contrast: self.tone_contrast.sample(rng),
+            bloom: self.bloom.sample(rng),
+            bloom_radius_px: self.bloom_radius_px.sample(rng),
         }
     }
 }
@@ -178,6 +220,22 @@ impl Linear {
         }
     }
 
+    /// Veiling glare: the light of each channel above [`BLOOM_THRESHOLD`], blurred with a
+    /// Gaussian of σ `radius` and added back `strength` times, so highlights bleed into
+    /// their surroundings while an image without highlights is unchanged.
+    fn bloom(&mut self, strength: f32, radius: f32) {
+        let mut glare = Linear { w: self.w, h: self.h, px: self.px.iter().map(|p| p.map(|v| (v - BLOOM_THRESHOLD).max(0.0))).collect() };
+        if glare.px.iter().all(|p| p.iter().all(|v| *v == 0.0)) {
+            return;
+        }
+        glare.gaussian(radius);
+        for (p, g) in self.px.iter_mut().zip(&glare.px) {
+            for c in 0..3 {
+                p[c] += strength * g[c];
+            }
+        }
+    }
+
     /// Box blur along a line of `length` pixels at `angle_deg`.
     fn motion(&mut self, length: f32, angle_deg: f32) {
         let n = length.ceil().max(1.0) as usize + 1;
@@ -210,6 +268,9 @@ pub fn apply(params: &SensorParams, width: u32, height: u32, rgb: &mut [u8]) -> 
         for c in 0..3 {
             p[c] *= gains[c];
         }
+    }
+    if params.bloom > 0.0 && params.bloom_radius_px > 0.0 {
+        img.bloom(params.bloom, params.bloom_radius_px);
     }
     if params.defocus_px > 0.05 {
         img.gaussian(params.defocus_px);
@@ -264,9 +325,14 @@ pub fn apply(params: &SensorParams, width: u32, height: u32, rgb: &mut [u8]) -> 
             }
         }
     }
+    let toned = params.tone_gamma != 1.0 || params.tone_contrast != 0.0;
     for (out, p) in rgb.chunks_exact_mut(3).zip(&img.px) {
         for c in 0..3 {
-            out[c] = (linear_to_srgb(p[c].clamp(0.0, 1.0)) * 255.0).round() as u8;
+            let mut y = linear_to_srgb(p[c].clamp(0.0, 1.0));
+            if toned {
+                y = tone_curve(y, params.tone_gamma, params.tone_contrast);
+            }
+            out[c] = (y * 255.0).round() as u8;
         }
     }
     if let Some(q) = params.jpeg_quality {
@@ -313,6 +379,52 @@ mod tests {
         let before = img.clone();
         apply(&SensorParams::identity(), 64, 64, &mut img).unwrap();
         assert_eq!(img, before);
+    }
+
+    #[test]
+    fn tone_curve_by_hand() {
+        // y = 0.25: gamma 2 → 0.0625; contrast 1 → 0.5 + 2·(0.0625 − 0.5) = −0.375 → 0.
+        assert_eq!(tone_curve(0.25, 2.0, 1.0), 0.0);
+        // gamma 1, contrast 0.5: 0.6 → 0.5 + 1.5·0.1 = 0.65; 0.9 → 1.1 → clipped to 1.
+        assert!((tone_curve(0.6, 1.0, 0.5) - 0.65).abs() < 1e-6);
+        assert_eq!(tone_curve(0.9, 1.0, 0.5), 1.0);
+        assert!((tone_curve(0.5, 0.5, 0.0) - 0.5f32.sqrt()).abs() < 1e-6);
+        // Monotone, identity at (1, 0).
+        let ys: Vec<f32> = (0..=100).map(|i| i as f32 / 100.0).collect();
+        assert!(ys.windows(2).all(|w| tone_curve(w[0], 1.3, 0.4) <= tone_curve(w[1], 1.3, 0.4)));
+        assert!(ys.iter().all(|y| (tone_curve(*y, 1.0, 0.0) - y).abs() < 1e-6));
+    }
+
+    #[test]
+    fn contrast_clips_highlights_in_the_image() {
+        let ramp: Vec<u8> = (0..64 * 64).flat_map(|i| [(i % 64 * 4) as u8; 3]).collect();
+        let clipped = |img: &[u8]| img.iter().filter(|v| **v == 255).count();
+        let mut img = ramp.clone();
+        apply(&SensorParams { tone_contrast: 0.5, ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        // Codes ≥ 0.5 + 0.5/1.5 = 0.833 (212.5) clip: the 10 columns of codes 216..=252.
+        assert_eq!(clipped(&ramp), 0);
+        assert_eq!(clipped(&img), 10 * 64 * 3);
+        // Mid grey stays put.
+        assert_eq!(img[32 * 3], ramp[32 * 3]);
+    }
+
+    #[test]
+    fn bloom_spreads_highlights_and_leaves_dim_images_alone() {
+        let (w, h) = (64usize, 64usize);
+        let mut dim = flat(150);
+        apply(&SensorParams { bloom: 2.0, bloom_radius_px: 4.0, ..SensorParams::identity() }, 64, 64, &mut dim).unwrap();
+        assert_eq!(dim, flat(150), "nothing above the threshold: no glare");
+        // A white square on a dark wall: the wall next to it brightens, far away it does not.
+        let mut img: Vec<u8> = (0..w * h).flat_map(|i| {
+            let (x, y) = (i % w, i / w);
+            [if (28..36).contains(&x) && (28..36).contains(&y) { 255 } else { 40 }; 3]
+        }).collect();
+        let before = img.clone();
+        apply(&SensorParams { bloom: 1.0, bloom_radius_px: 3.0, ..SensorParams::identity() }, 64, 64, &mut img).unwrap();
+        let at = |im: &[u8], x: usize, y: usize| im[(y * w + x) * 3];
+        assert!(at(&img, 38, 32) > at(&before, 38, 32) + 10, "next to the light: {} -> {}", at(&before, 38, 32), at(&img, 38, 32));
+        assert_eq!(at(&img, 2, 2), at(&before, 2, 2), "far corner unchanged");
+        assert_eq!(at(&img, 32, 32), 255);
     }
 
     #[test]

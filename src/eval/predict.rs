@@ -23,7 +23,7 @@ pub struct Predictions {
 /// Runs `model` over `samples` (no augmentation, batches of 16).
 pub fn predict(model: &dyn ImageModel, samples: &[Sample]) -> Result<Predictions, ModelError> {
     let mut p = Predictions { truth: Vec::new(), predicted: Vec::new(), embeddings: Vec::new(), grids: Vec::new() };
-    for b in batches(samples.to_vec(), 16, model.input_size(), None, false, 0, 0) {
+    for b in batches(samples.to_vec(), 16, model.input_size(), None, None, false, 0, 0) {
         let b = b?;
         let out = model.forward(&b.images.to_device(model.params().device())?)?;
         p.truth.extend(b.labels.to_vec1::<u32>()?.into_iter().map(|v| v as usize));

@@ -6,6 +6,7 @@
 pub mod device;
 pub mod frame;
 pub mod lens;
+pub mod occlusion;
 pub mod gpu_scene;
 mod renderer;
 

@@ -12,7 +12,7 @@ use std::path::Path;
 pub const SIZE: u32 = 256;
 
 /// Names of the generated textures (file `textures/<name>.png`).
-pub const NAMES: [&str; 8] = ["carpet", "plaster", "wood", "brushed_metal", "asphalt", "concrete", "brick", "glass"];
+pub const NAMES: [&str; 9] = ["carpet", "plaster", "wood", "brushed_metal", "asphalt", "concrete", "brick", "glass", "ceiling_tiles"];
 
 /// Periodic value noise on a `cells`×`cells` lattice that wraps at the texture edge.
 struct Noise {
@@ -121,6 +121,20 @@ pub fn generate(name: &str) -> Option<RgbaImage> {
             "glass" => {
                 let t = 0.75 + 0.15 * c;
                 [0.55 * t, 0.70 * t, 0.75 * t]
+            }
+            "ceiling_tiles" => {
+                // 2 × 2 suspended-ceiling tiles (0.6 m each at uv_scale 1/1.2): mineral-fibre
+                // speckle, a shadowed bevel and a 3-pixel grey T-bar grid.
+                let (tu, tv) = ((u * 2.0).fract() * 128.0, (v * 2.0).fract() * 128.0);
+                let edge = tu.min(tv).min(128.0 - tu).min(128.0 - tv);
+                if edge < 1.5 {
+                    [0.62, 0.62, 0.63]
+                } else {
+                    let bevel = if edge < 4.0 { 0.82 } else { 1.0 };
+                    let pit = if g > 0.93 { -0.10 } else { 0.0 };
+                    let tone = (0.88 + 0.03 * (f - 0.5) + 0.02 * c + pit) * bevel;
+                    [tone, tone, tone * 0.99]
+                }
             }
             _ => unreachable!(),
         };

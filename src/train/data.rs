@@ -6,6 +6,7 @@
 //! (seed, epoch, index), so an epoch's batches are the same on a resumed run.
 
 use crate::dataset::real::{decode_image, is_image};
+use super::adapt::Adapter;
 use crate::model::{InputSize, ModelError};
 use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
@@ -144,6 +145,12 @@ impl Augment {
 /// Decodes `path` and turns it into a normalised (3, height, width) tensor's values,
 /// cropping and flipping with `rng` when `augment` is given.
 pub fn load_image(path: &Path, size: InputSize, augment: Option<Augment>, rng: &mut Pcg64) -> Result<Vec<f32>, ModelError> {
+    Ok(normalise(&load_rgb(path, size, augment, rng)?))
+}
+
+/// Decodes `path`, crops and flips it with `rng` when `augment` is given, and resizes it
+/// to `size`: the image a model sees, before normalisation.
+pub fn load_rgb(path: &Path, size: InputSize, augment: Option<Augment>, rng: &mut Pcg64) -> Result<image::RgbImage, ModelError> {
     let img = decode_image(path).map_err(ModelError::Config)?.to_rgb8();
     let (w, h) = img.dimensions();
     let mut view = img;
@@ -160,15 +167,19 @@ pub fn load_image(path: &Path, size: InputSize, augment: Option<Augment>, rng: &
             view = image::imageops::flip_horizontal(&view);
         }
     }
-    let resized = image::imageops::resize(&view, size.width as u32, size.height as u32, FilterType::Triangle);
-    let n = size.pixels();
+    Ok(image::imageops::resize(&view, size.width as u32, size.height as u32, FilterType::Triangle))
+}
+
+/// An image's values as a normalised (3, height, width) tensor's, channel-major.
+pub fn normalise(img: &image::RgbImage) -> Vec<f32> {
+    let n = (img.width() * img.height()) as usize;
     let mut out = vec![0f32; 3 * n];
-    for (i, p) in resized.pixels().enumerate() {
+    for (i, p) in img.pixels().enumerate() {
         for c in 0..3 {
             out[c * n + i] = (p[c] as f32 / 255.0 - MEAN[c]) / STD[c];
         }
     }
-    Ok(out)
+    out
 }
 
 /// One seed from two: SplitMix64's finaliser of `a ⊕ b·φ`.
@@ -197,9 +208,11 @@ pub struct Batch {
 }
 
 /// Streams the batches of one pass over `samples` from a background thread (two batches
-/// ahead). With `shuffle`, the order is a shuffle seeded by (seed, epoch); augmentation draws come from
-/// (seed, epoch, position).
-pub fn batches(samples: Vec<Sample>, batch: usize, size: InputSize, augment: Option<Augment>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
+/// ahead). With `shuffle`, the order is a shuffle seeded by (seed, epoch); augmentation
+/// and adaptation draws come from (seed, epoch, position). `adapter` moves each image
+/// towards the target domain after augmentation ([`super::adapt`]).
+#[allow(clippy::too_many_arguments)]
+pub fn batches(samples: Vec<Sample>, batch: usize, size: InputSize, augment: Option<Augment>, adapter: Option<Adapter>, shuffle: bool, seed: u64, epoch: u64) -> mpsc::Receiver<Result<Batch, ModelError>> {
     let (tx, rx) = mpsc::sync_channel(2);
     std::thread::spawn(move || {
         let order = if shuffle { epoch_order(samples.len(), seed, epoch) } else { (0..samples.len()).collect() };
@@ -209,7 +222,11 @@ pub fn batches(samples: Vec<Sample>, batch: usize, size: InputSize, augment: Opt
                 let mut labels = Vec::with_capacity(chunk.len());
                 for (k, &i) in chunk.iter().enumerate() {
                     let mut rng = Pcg64::seed_from_u64(mix(mix(seed, epoch), (b * batch + k) as u64));
-                    data.extend(load_image(&samples[i].path, size, augment, &mut rng)?);
+                    let mut img = load_rgb(&samples[i].path, size, augment, &mut rng)?;
+                    if let Some(a) = &adapter {
+                        a.apply(&mut img, &mut rng);
+                    }
+                    data.extend(normalise(&img));
                     labels.push(samples[i].label as u32);
                 }
                 let n = labels.len();

@@ -4,6 +4,7 @@
 //! weights. Fine-tuning freezes the lower layers: frozen parameters get no gradient and no
 //! optimiser state.
 
+pub mod adapt;
 pub mod data;
 pub mod metric;
 pub mod optim;
@@ -58,6 +59,10 @@ pub struct Recipe {
     /// (needs poses in the training manifest).
     #[serde(default)]
     pub metric: Option<metric::MetricLoss>,
+    /// Image-level domain adaptation of the training images towards unlabelled target
+    /// frames ([`adapt`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapt: Option<adapt::AdaptConfig>,
 }
 
 impl Recipe {
@@ -82,6 +87,7 @@ impl Recipe {
             frozen: Vec::new(),
             init: None,
             metric: None,
+            adapt: None,
         }
     }
 }
@@ -130,7 +136,7 @@ pub fn accuracy(model: &dyn ImageModel, samples: Vec<data::Sample>, batch: usize
         return Ok(0.0);
     }
     let mut correct = 0usize;
-    for b in data::batches(samples, batch, model.input_size(), None, false, 0, 0) {
+    for b in data::batches(samples, batch, model.input_size(), None, None, false, 0, 0) {
         let b = b?;
         let device = model.params().device();
         let (x, y) = (b.images, b.labels);
@@ -254,11 +260,12 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     if recipe.metric.is_some() && train_set.iter().any(|s| s.pose.is_none()) {
         return Err(ModelError::Config(format!("{}: the contrastive term needs a pose for every training image (a simgap manifest)", recipe.data.display())));
     }
+    let adapter = recipe.adapt.as_ref().map(|a| adapt::Adapter::build(a, recipe.size)).transpose()?;
     for epoch in state.epoch + 1..=recipe.epochs {
         let started = std::time::Instant::now();
         m.set_training(true);
         let (mut loss_sum, mut correct, mut seen, mut lr) = (0f64, 0usize, 0usize, recipe.lr);
-        for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size, Some(recipe.augment), true, recipe.seed, epoch).into_iter().enumerate() {
+        for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size, Some(recipe.augment), adapter.clone(), true, recipe.seed, epoch).into_iter().enumerate() {
             let b = b?;
             let (x, y) = (b.images.to_device(&device)?, b.labels.to_device(&device)?);
             let out = m.forward(&x)?;
@@ -314,5 +321,5 @@ pub fn finetune_recipe(from: &Path, data: &Path, freeze: &str, epochs: u64, lr: 
         Ok(n) => model.freeze_prefixes(n),
         Err(_) => freeze.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
     };
-    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), metric: None, ..base })
+    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), metric: None, adapt: None, ..base })
 }

@@ -62,7 +62,7 @@ pub struct TestRenders {
 pub struct Lever {
     /// Row name in the report; also names its stage folders.
     pub name: String,
-    /// `[render]` keys to change: `profile`, `per_class`, `size` (not `seed`: the same
+    /// `[render]` keys to change: `profile`, `per_class`, `size`, `camera` (not `seed`: the same
     /// seed keeps the same 1 m cells of positions in the test split for every row).
     #[serde(default)]
     pub render: toml::Table,
@@ -184,6 +184,10 @@ pub struct Render {
     pub per_class: u64,
     /// Image size `[w, h]` (default: the pose set camera's).
     pub size: Option<[u32; 2]>,
+    /// Scene camera to render through instead of the pose set's (same poses, another
+    /// lens: e.g. one with the image circle `simgap sensor fit` measured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
     /// Dataset seed.
     #[serde(default)]
     pub seed: u64,
@@ -238,6 +242,12 @@ pub struct TrainSettings {
     /// `[compare]` models start from random weights.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Image-level domain adaptation of the training images towards unlabelled real
+    /// frames (`adapt = { method = "fda", target = "../real/ref", beta = 0.01 }`; methods
+    /// `colour`, `histogram`, `fda`; the target folder relative to the experiment file and
+    /// never the query walk).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adapt: Option<crate::train::adapt::AdaptConfig>,
 }
 
 /// `[train] weights`: which weights of a training run are measured.
@@ -358,6 +368,18 @@ impl Experiment {
         if let Some(init) = &mut exp.train.init {
             *init = base.join(&*init);
         }
+        if let Some(a) = &mut exp.train.adapt {
+            a.target = base.join(&a.target);
+        }
+        // A lever's adaptation target is relative to the experiment file too.
+        for lever in &mut exp.levers {
+            if let Some(toml::Value::Table(a)) = lever.train.get_mut("adapt") {
+                if let Some(toml::Value::String(t)) = a.get("target") {
+                    let resolved = base.join(t).to_string_lossy().into_owned();
+                    a.insert("target".into(), toml::Value::String(resolved));
+                }
+            }
+        }
         if exp.ablation.factors.contains(&Factor::Fisheye) && exp.ablation.lens_camera.is_none() {
             return Err(WorkbenchError::Experiment(format!("{}: ablation factor `fisheye` needs ablation.lens_camera (the scene camera to render through instead)", path.display())));
         }
@@ -367,9 +389,15 @@ impl Experiment {
         if let Some(c) = exp.train.crop {
             crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
+        if let Some(a) = &exp.train.adapt {
+            a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
+        }
         let mut slugs = std::collections::HashSet::new();
         for lever in &exp.levers {
-            lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            let (_, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            if let Some(a) = &t.adapt {
+                a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: lever `{}`: train.{e}", path.display(), lever.name)))?;
+            }
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
             }

@@ -269,7 +269,8 @@ struct RenderSpec<'a> {
     seed: u64,
     /// The factor switched off (ablation).
     without: Option<Factor>,
-    /// The camera rendered through instead of the pose set's (fisheye ablation).
+    /// The camera rendered through instead of the pose set's (`[render] camera`, or the
+    /// fisheye ablation's pinhole).
     camera: Option<&'a str>,
     /// Image size `[w, h]` (None: the camera's).
     size: Option<[u32; 2]>,
@@ -278,7 +279,7 @@ struct RenderSpec<'a> {
 impl<'a> RenderSpec<'a> {
     /// The `[render]` settings as they are.
     fn of(render: &'a experiment::Render) -> Self {
-        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: None, size: render.size }
+        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: render.camera.as_deref(), size: render.size }
     }
 }
 
@@ -296,6 +297,7 @@ fn recipe_of(t: &TrainSettings, classes: &[String], data: PathBuf) -> Result<Rec
     recipe.seed = t.seed;
     recipe.metric = t.metric;
     recipe.init = t.init.clone();
+    recipe.adapt = t.adapt.clone();
     Ok(recipe)
 }
 
@@ -410,7 +412,7 @@ impl Workbench<'_> {
         let Some(h) = &exp.held_out else {
             return Ok((Target::Absent, format!("no real data found ({missing}); figures are synthetic only")));
         };
-        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: None, size: exp.render.size };
+        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: exp.render.camera.as_deref(), size: exp.render.size };
         let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
@@ -588,7 +590,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     }
     // The ablation: the main recipe on renders with one factor off.
     for &factor in &exp.ablation.factors {
-        let spec = RenderSpec { without: Some(factor), camera: (factor == Factor::Fisheye).then_some(exp.ablation.lens_camera.as_deref()).flatten(), ..main_spec.clone() };
+        let camera = if factor == Factor::Fisheye { exp.ablation.lens_camera.as_deref() } else { main_spec.camera };
+        let spec = RenderSpec { without: Some(factor), camera, ..main_spec.clone() };
         let name = factor.name();
         let (_, hash) = wb.render(&format!("render-no-{name}"), &format!("render without {name}"), Stage::Ablation, &spec)?;
         let r = Recipe { data: out.join(format!("render-no-{name}/data")), ..recipe.clone() };

@@ -35,15 +35,16 @@ fn levers_table(r: &Results, target: &str) -> String {
     let seeds = 1 + r.spread.len();
     let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
 
-| lever | changes | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | domain classifier | FD | KID | train img/s |
-|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | domain classifier | FD | KID | train img/s |
+|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 ", if seeds == 1 { "" } else { "s" });
     let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
     let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
     for (name, changes, runs) in rows {
         let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
+        let seen = runs.first().and_then(|c| c.real_data.clone()).unwrap_or_else(|| "–".into());
         md += &format!(
-            "| {name} | {changes} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             col(&|c| Some(c.synthetic.top1)),
             col(&|c| c.test_renders_top1),
             col(&|c| c.target.as_ref().map(|t| t.top1)),

@@ -49,6 +49,10 @@ pub struct ModelRow {
     /// Training curves (per epoch).
     #[serde(default)]
     pub training: Vec<train::EpochMetrics>,
+    /// What real data its training saw beside the renders (`none`, or the adaptation
+    /// method and its unlabelled frames); `None` in results written before it was kept.
+    #[serde(default)]
+    pub real_data: Option<String>,
 }
 
 /// What every trained model is measured on.
@@ -92,6 +96,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         test_renders_top1: test_renders.as_ref().map(|c| c.top1),
         domain_gap,
         training: trained.curves.clone(),
+        real_data: Some(train::read_recipe(&trained.run_dir).ok().and_then(|r| r.adapt).map_or_else(|| "none".to_string(), |a| a.seen())),
     };
     Ok((row, p, measured, test_renders))
 }

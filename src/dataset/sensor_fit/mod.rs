@@ -206,6 +206,10 @@ pub struct Fitted {
     pub jpeg_quality: Option<Param>,
     /// The fisheye image circle (for the scene camera's `circle_px`; not a sensor key).
     pub circle: Option<lens::Circle>,
+    /// Tone curve (gamma, contrast) carrying the reference's channel codes, after the
+    /// exposure shift, onto the real ones ([`tone::fit_curve`]); `None` without renders
+    /// to compare with (an ideal camera has no tone curve to measure against).
+    pub tone: Option<[Param; 2]>,
 }
 
 /// Edge σ (px) of a sharp, unblurred 8-bit image measured by [`blur::Sharpness`]: the
@@ -228,6 +232,7 @@ impl Fitted {
         // Frame-to-frame spread beyond what the reference's own content gives (in quadrature).
         let extra = |real: f32, reference: Option<f32>| (real * real - reference.unwrap_or(0.0).powi(2)).max(0.0).sqrt();
         let ev = tone::ev_shift(real.tone.geometric_mean_luminance, ref_luma);
+        let curve = reference.map(|r| tone::fit_curve(&real.tone, &r.tone, ev));
         let wb = |c: usize| {
             let spread = extra(real.white_balance.spread[c], reference.map(|r| r.white_balance.spread[c] * real.white_balance.gains[c] / r.white_balance.gains[c].max(1e-6)));
             Param::new(real.white_balance.gains[c] / ref_wb[c].max(1e-6), spread / ref_wb[c].max(1e-6), 0.1, 10.0)
@@ -255,6 +260,7 @@ impl Fitted {
                 Param::new(mid, (j.max - j.min) as f32 / 2.0, 1.0, 100.0)
             }),
             circle: real.circle,
+            tone: curve.map(|c| [Param::new(c.gamma, POOLED_SPREAD * (c.gamma - 1.0), 0.2, 5.0), Param::new(c.contrast, POOLED_SPREAD * c.contrast, -0.9, 4.0)]),
         }
     }
 
@@ -271,11 +277,17 @@ impl Fitted {
             Some(c) => t += &format!("# Fisheye image circle: centre ({}, {}) px, radius {} px, ring level {} (sRGB); a fisheye scene camera's circle_px is its diameter, {}.\n", fmt(c.centre[0]), fmt(c.centre[1]), fmt(c.radius), fmt(c.ring_level), fmt(2.0 * c.radius)),
             None => t += "# No fisheye image circle found.\n",
         }
-        t += "# Not estimated (left at 0): motion_px, chromatic_px.\n";
+        if self.tone.is_none() {
+            t += "# Tone curve not fitted: it needs renders to compare with (--renders).\n";
+        }
+        t += "# Not estimated (left at 0): motion_px, chromatic_px, bloom.\n";
         t += &format!("\n[[randomization]]\nname = {}\n\n[randomization.sensor]\n", toml::Value::String(name.to_string()));
         t += &format!("exposure_ev = {}\nwhite_balance = {}\ndefocus_px = {}\nvignetting = {}\nshot_noise = {}\nread_noise = {}\njpeg = {}\n", r(self.exposure_ev.range), r(wb), r(self.defocus_px.range), r(self.vignetting.range), r(self.shot_noise.range), r(self.read_noise.range), fmt(self.jpeg));
         if let Some(q) = &self.jpeg_quality {
             t += &format!("jpeg_quality = {}\n", r(q.range));
+        }
+        if let Some([gamma, contrast]) = &self.tone {
+            t += &format!("tone_gamma = {}\ntone_contrast = {}\n", r(gamma.range), r(contrast.range));
         }
         t
     }
