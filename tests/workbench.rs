@@ -189,6 +189,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let sad_line = format!("- against raw pixels (SAD of 32×24): {best:.3} vs {:.3} ({:+.3})", sad.recall_at[0], best - sad.recall_at[0]);
     assert!(md.contains(&sad_line) && md.contains(&format!("- against the best published row (HybridNet): {best:.3} vs 0.901")), "{sad_line} in\n{md}");
     assert!(md.find("## Headline").unwrap() < md.find("## Synthetic test split").unwrap(), "the report opens with the headline");
+    assert!(md.contains("## Headline: renders only, single-image Recall@1") && md.contains(&format!("This model, trained on renders only: {best:.3}")), "{md}");
     for table in ["## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }

@@ -166,6 +166,7 @@ fn inherit(src: &Source, table: &toml::Table, span: &Range<usize>, field: &str, 
         return Err(src.err(&at, &format!("{field}.extends"), format!("no earlier profile named `{name}` (earlier: {})", if have.is_empty() { "none".to_string() } else { have.join(", ") })));
     };
     let mut out = resolved[i].clone();
+    out.remove("extends");
     for (key, value) in table.iter().filter(|(k, _)| *k != "extends") {
         match (out.get_mut(key), value) {
             (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over.clone()),

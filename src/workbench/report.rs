@@ -65,8 +65,9 @@ fn classification_table(title: &str, c: &crate::eval::Classification) -> String 
     format!("## {title}\n\n| top-1 | macro P | macro R | macro F1 | images |\n|---:|---:|---:|---:|---:|\n| {} | {} | {} | {} | {} |\n\n", pct(c.top1), pct(c.macro_precision), pct(c.macro_recall), pct(c.macro_f1), c.samples)
 }
 
-/// The opening block on the real walks: the renders-only model's single-image Recall@1
-/// (the better of its pooled and grid descriptors) against its untrained control, raw
+/// The opening block on the real walks: the main model's single-image Recall@1 (trained on
+/// renders only, or with an adaptation to unlabelled real frames, which the block names;
+/// the better of its pooled and grid descriptors) against its untrained control, raw
 /// pixels (SAD) and the best published row, one line each; empty without real walks.
 fn headline_block(r: &Results) -> String {
     let Some(b) = r.before.as_ref().filter(|b| b.vpr.is_some()) else { return String::new() };
@@ -74,7 +75,13 @@ fn headline_block(r: &Results) -> String {
     let best = |f: &super::RealFigures| [at1(&f.vpr), at1(&f.vpr_grid)].into_iter().flatten().fold(f64::NAN, f64::max);
     let model = best(b);
     let line = |what: &str, other: f64| format!("- against {what}: {model:.3} vs {other:.3} ({:+.3})\n", model - other);
-    let mut md = format!("## Headline: renders only, single-image Recall@1 on the real walk\n\nThis model, trained on renders only: {model:.3} (pooled {}, 4×4 grid {}).\n", at1(&b.vpr).map_or("–".into(), |v| format!("{v:.3}")), at1(&b.vpr_grid).map_or("–".into(), |v| format!("{v:.3}")));
+    // A main model adapted towards unlabelled real frames did not learn from renders only.
+    let seen = r.comparison.first().and_then(|c| c.real_data.clone()).filter(|s| s != "none");
+    let (title, trained) = match &seen {
+        None => ("renders only".to_string(), "trained on renders only".to_string()),
+        Some(s) => ("renders and unlabelled real frames".to_string(), format!("trained on renders with {s}")),
+    };
+    let mut md = format!("## Headline: {title}, single-image Recall@1 on the real walk\n\nThis model, {trained}: {model:.3} (pooled {}, 4×4 grid {}).\n", at1(&b.vpr).map_or("–".into(), |v| format!("{v:.3}")), at1(&b.vpr_grid).map_or("–".into(), |v| format!("{v:.3}")));
     if let Some(u) = &r.untrained {
         md += &line(if r.init.is_some() { "the same network at its initial weights" } else { "the same network untrained" }, best(u));
     }
