@@ -155,7 +155,7 @@ pub fn encode_depth_exr(width: u32, height: u32, depth: &[f32]) -> std::io::Resu
     Ok(buf.into_inner())
 }
 
-/// Reads a depth EXR written by [`write_depth_exr`]: (width, height, values).
+/// Reads a depth EXR written by [`encode_depth_exr`]: (width, height, values).
 pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
     use exr::prelude::*;
     let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;

@@ -722,7 +722,7 @@ impl Renderer {
         out.ok_or_else(|| RenderError::Readback("no frame came back".into()))
     }
 
-    /// Renders `views` in order, keeping up to [`RING`] frames in flight, and hands each
+    /// Renders `views` in order, keeping up to three (`RING`) frames in flight, and hands each
     /// finished frame to `sink` with its index, in order. Pipelines, buffers and targets
     /// are reused across views (targets are rebuilt only when the camera model changes).
     pub fn render_batch<E: From<RenderError>>(&mut self, views: &[View], outputs: Outputs, sink: impl FnMut(usize, Frame) -> Result<(), E>) -> Result<(), E> {
