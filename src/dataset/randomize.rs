@@ -745,7 +745,6 @@ impl Randomizer {
     }
 }
 
-/// The mesh of a distractor standing at `foot`.
 /// A standing person `height` metres tall, facing −Z, feet at the origin; `build` scales
 /// widths and depths (1: average). Proportions as fractions of the height: legs to 0.47,
 /// torso 0.47–0.82 and 0.2 wide, arms beside it, head 0.86–1.0.
@@ -765,6 +764,7 @@ fn person(build: f32, height: f32) -> Mesh {
     m
 }
 
+/// The mesh of a distractor standing at `foot`.
 fn distractor_mesh(shape: Shape, size: Vec3, foot: Vec3, yaw_deg: f32) -> Mesh {
     let mut mesh = match shape {
         Shape::Box => Mesh::box_on_floor(size),

@@ -196,7 +196,8 @@ fn worker(scene: &Scene, cfg: &RunConfig, adapter: Option<&str>, used: &std::syn
         let mut renderer = Renderer::new(gpu, scene)?;
         renderer.set_msaa(cfg.msaa)?;
         // Ambient occlusion is computed from depth and normals, rendered for it when asked.
-        let occluded = randomizer.profile().occlusion.is_some();
+        let occluder = randomizer.profile().occlusion.is_some().then(|| render::occlusion::Occluder::new(&cfg.intrinsics));
+        let occluded = occluder.is_some();
         let outputs = Outputs { depth: cfg.extras.depth || occluded, normals: cfg.extras.normals || occluded, ids: cfg.extras.masks };
         loop {
             if stop.load(Ordering::Relaxed) {
@@ -219,9 +220,8 @@ fn worker(scene: &Scene, cfg: &RunConfig, adapter: Option<&str>, used: &std::syn
                     Ok::<_, DatasetError>(planned[i].view)
                 },
                 |i, mut frame| {
-                    if let Some(o) = &planned[i].setup.draws.occlusion {
-                        let k = frame.camera.intrinsics;
-                        render::occlusion::apply(&mut frame, &k, o.strength, o.radius_m);
+                    if let (Some(o), Some(occluder)) = (&planned[i].setup.draws.occlusion, &occluder) {
+                        occluder.apply(&mut frame, o.strength, o.radius_m);
                         frame.depth = frame.depth.filter(|_| cfg.extras.depth);
                         frame.normals = frame.normals.filter(|_| cfg.extras.normals);
                     }

@@ -2,8 +2,9 @@
 //! and normal outputs: creases where walls meet the floor and the ceiling, door reveals
 //! and the space under furniture receive less of the surrounding light, which the
 //! forward renderer's hemisphere ambient does not know. Works for every lens (the
-//! fisheye included) because it reconstructs camera-space points through
-//! [`Intrinsics::unproject`] rather than assuming a pinhole.
+//! fisheye included) because it reconstructs camera-space points along the lens's own
+//! per-pixel rays ([`RayTable`], from [`Intrinsics::unproject`]) rather than assuming a
+//! pinhole; an [`Occluder`] holds them, so a training-set run computes them once.
 //!
 //! Per pixel: the camera-space point P and normal N; samples Q on a disc of `radius_m`
 //! metres around P (in pixels, `radius_m · f / distance`), on a fixed spiral rotated per
@@ -14,9 +15,10 @@
 //! occlusion; the inside of a right-angled corner about half of the samples' worth.
 
 use super::frame::Frame;
-use crate::scene::color::{linear_to_srgb, srgb_to_linear};
+use super::lens::RayTable;
 use crate::scene::camera::Intrinsics;
-use glam::{Vec2, Vec3};
+use crate::scene::color::{linear_to_srgb, srgb_to_linear};
+use glam::{Vec2, Vec3, Vec4};
 
 /// Samples per pixel.
 pub const SAMPLES: usize = 16;
@@ -24,18 +26,60 @@ pub const SAMPLES: usize = 16;
 /// tessellated flat surfaces from darkening themselves.
 pub const BIAS: f32 = 0.15;
 
-/// The ambient occlusion of a frame as a factor in [0, 1] per pixel (1: unoccluded), from
-/// its depth and normals; `None` when the frame lacks either.
-pub fn occlusion(frame: &Frame, k: &Intrinsics, radius_m: f32) -> Option<Vec<f32>> {
-    let (depth, normals) = (frame.depth.as_ref()?, frame.normals.as_ref()?);
-    let (w, h) = (frame.width as usize, frame.height as usize);
-    let f = k.k_matrix()[0][0];
+/// Screen-space ambient occlusion for frames of one lens and image size: the lens's
+/// per-pixel rays and focal length, computed once.
+pub struct Occluder {
+    /// Unit camera-space ray per pixel (w = 0 outside the lens's image).
+    rays: Vec<Vec4>,
+    /// Focal length (pixels per unit tangent, or per radian for the fisheye).
+    focal: f32,
+    /// Image size the rays are for.
+    size: (u32, u32),
+}
+
+impl Occluder {
+    /// The occluder for frames taken through `k`.
+    pub fn new(k: &Intrinsics) -> Self {
+        Occluder { rays: RayTable::new(k).rays, focal: k.k_matrix()[0][0], size: (k.width, k.height) }
+    }
+
+    /// The ambient occlusion of a frame as a factor in [0, 1] per pixel (1: unoccluded),
+    /// from its depth and normals; `None` when the frame lacks either or is of another size.
+    pub fn occlusion(&self, frame: &Frame, radius_m: f32) -> Option<Vec<f32>> {
+        let (depth, normals) = (frame.depth.as_ref()?, frame.normals.as_ref()?);
+        if (frame.width, frame.height) != self.size {
+            return None;
+        }
+        Some(occlusion(depth, normals, &self.rays, self.focal, (frame.width as usize, frame.height as usize), radius_m))
+    }
+
+    /// Darkens `frame`'s RGB by its ambient occlusion ([`Self::occlusion`]) at `strength`
+    /// (0: no change, 1: the full occlusion), in linear light. Returns false, changing
+    /// nothing, when the frame has no depth or normals.
+    pub fn apply(&self, frame: &mut Frame, strength: f32, radius_m: f32) -> bool {
+        let Some(ao) = self.occlusion(frame, radius_m) else { return false };
+        for (px, a) in frame.rgb.chunks_exact_mut(3).zip(&ao) {
+            let scale = (1.0 - strength * (1.0 - a)).clamp(0.0, 1.0);
+            if scale < 1.0 {
+                for v in px {
+                    *v = (linear_to_srgb(srgb_to_linear(*v as f32 / 255.0) * scale) * 255.0).round() as u8;
+                }
+            }
+        }
+        true
+    }
+}
+
+/// The occlusion factor per pixel of a w × h frame from its depth (camera-space z) and
+/// encoded normals, along `rays`.
+fn occlusion(depth: &[f32], normals: &[u8], rays: &[Vec4], f: f32, (w, h): (usize, usize), radius_m: f32) -> Vec<f32> {
     // Camera-space points (glTF axes: the camera looks down −Z), None where nothing was hit.
-    let points: Vec<Option<Vec3>> = (0..w * h)
-        .map(|i| {
-            let z = depth[i];
-            let ray = k.unproject(Vec2::new((i % w) as f32 + 0.5, (i / w) as f32 + 0.5))?;
-            (z.is_finite() && -ray.z > 0.05).then(|| ray * (z / -ray.z))
+    let points: Vec<Option<Vec3>> = rays
+        .iter()
+        .zip(depth)
+        .map(|(r, z)| {
+            let ray = r.truncate();
+            (r.w > 0.0 && z.is_finite() && -ray.z > 0.05).then(|| ray * (z / -ray.z))
         })
         .collect();
     let spiral: Vec<Vec2> = (0..SAMPLES)
@@ -95,24 +139,9 @@ pub fn occlusion(frame: &Frame, k: &Intrinsics, radius_m: f32) -> Option<Vec<f32
             out[y * w + x] = 1.0 - s / n;
         }
     }
-    Some(out)
+    out
 }
 
-/// Darkens `frame`'s RGB by its ambient occlusion ([`occlusion`]) at `strength` (0: no
-/// change, 1: the full occlusion), in linear light. Returns false, changing nothing, when
-/// the frame has no depth or normals.
-pub fn apply(frame: &mut Frame, k: &Intrinsics, strength: f32, radius_m: f32) -> bool {
-    let Some(ao) = occlusion(frame, k, radius_m) else { return false };
-    for (px, a) in frame.rgb.chunks_exact_mut(3).zip(&ao) {
-        let scale = (1.0 - strength * (1.0 - a)).clamp(0.0, 1.0);
-        if scale < 1.0 {
-            for v in px {
-                *v = (linear_to_srgb(srgb_to_linear(*v as f32 / 255.0) * scale) * 255.0).round() as u8;
-            }
-        }
-    }
-    true
-}
 
 #[cfg(test)]
 mod tests {
@@ -139,8 +168,9 @@ mod tests {
     fn a_flat_wall_is_unoccluded_and_a_corner_is_darkened_near_its_crease() {
         let k = Intrinsics::pinhole_hfov(64, 48, 90.0);
         // A wall facing the camera 2 m away: z = 2 everywhere, normal +Z (towards the camera).
+        let occluder = Occluder::new(&k);
         let wall = frame(&k, |_| (2.0, Vec3::Z));
-        let ao = occlusion(&wall, &k, 0.5).unwrap();
+        let ao = occluder.occlusion(&wall, 0.5).unwrap();
         assert!(ao.iter().all(|a| *a > 0.999), "a flat wall occludes itself: min {}", ao.iter().cloned().fold(1.0, f32::min));
         // A concave corner: the wall x = 0.5 (normal −X) meets the back wall z = 2 at x = 0.5.
         let corner = frame(&k, |ray| {
@@ -154,7 +184,7 @@ mod tests {
                 (-p.z, Vec3::NEG_X)
             }
         });
-        let ao = occlusion(&corner, &k, 0.5).unwrap();
+        let ao = occluder.occlusion(&corner, 0.5).unwrap();
         // The crease projects to u = cx + fx·0.5/2 = 32 + 32·0.25 = 40.
         let row = 24 * 64;
         let near = ao[row + 39];
@@ -163,13 +193,13 @@ mod tests {
         assert!(far > 0.99, "1.3 m from the crease (beyond the 0.5 m radius): {far}");
         // Applied, only the pixels near the crease darken.
         let mut img = corner.clone();
-        assert!(apply(&mut img, &k, 1.0, 0.5));
+        assert!(occluder.apply(&mut img, 1.0, 0.5));
         assert!(img.rgb[(row + 39) * 3] < 173 && img.rgb[(row + 20) * 3] == 180, "{} {}", img.rgb[(row + 39) * 3], img.rgb[(row + 20) * 3]);
         // Strength 0 changes nothing; a frame without depth is left alone.
         let mut same = corner.clone();
-        apply(&mut same, &k, 0.0, 0.5);
+        occluder.apply(&mut same, 0.0, 0.5);
         assert_eq!(same.rgb, corner.rgb);
         let mut bare = Frame { depth: None, ..corner.clone() };
-        assert!(!apply(&mut bare, &k, 1.0, 0.5));
+        assert!(!occluder.apply(&mut bare, 1.0, 0.5));
     }
 }

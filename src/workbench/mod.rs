@@ -311,6 +311,8 @@ struct Trained {
     hash: String,
     /// Its run folder.
     run_dir: PathBuf,
+    /// What real data its training saw beside the renders (`none`, or its adaptation).
+    real_data: String,
 }
 
 /// The running experiment: where it writes, what it forces, where progress goes.
@@ -381,7 +383,8 @@ impl Workbench<'_> {
         let run_dir = self.out.join(dir).join("run");
         let (_, model) = train::load_run(&run_dir, weights.name(), &model::device())?;
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-        Ok(Trained { model, curves, hash, run_dir })
+        let real_data = recipe.adapt.as_ref().map_or_else(|| "none".to_string(), |a| a.seen());
+        Ok(Trained { model, curves, hash, run_dir, real_data })
     }
 
     /// The target: the real photos when `[real]` names a folder or CSV that exists (walks

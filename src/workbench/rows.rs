@@ -96,7 +96,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         test_renders_top1: test_renders.as_ref().map(|c| c.top1),
         domain_gap,
         training: trained.curves.clone(),
-        real_data: Some(train::read_recipe(&trained.run_dir).ok().and_then(|r| r.adapt).map_or_else(|| "none".to_string(), |a| a.seen())),
+        real_data: Some(trained.real_data.clone()),
     };
     Ok((row, p, measured, test_renders))
 }

@@ -66,21 +66,28 @@ impl Tone {
         }
         let (log_mean, ev_spread) = mean_std(&log_means);
         let total = n.max(1) as f64;
-        let cum: Vec<f64> = hist.iter().scan(0u64, |acc, h| { *acc += h; Some(*acc as f64 / total) }).collect();
-        let percentile = |p: f32| cum.iter().position(|c| *c * 100.0 >= p as f64).unwrap_or(255) as f32 / 255.0;
-        let code_total = codes.iter().sum::<u64>().max(1) as f64;
-        let code_cum: Vec<f64> = codes.iter().scan(0u64, |acc, h| { *acc += h; Some(*acc as f64 / code_total) }).collect();
-        let code_percentile = |p: f32| code_cum.iter().position(|c| *c * 100.0 >= p as f64).unwrap_or(255) as f32 / 255.0;
+        let cum = cumulative(&hist, total);
+        let code_cum = cumulative(&codes, codes.iter().sum::<u64>().max(1) as f64);
         Tone {
             mean_luminance: (sum / total) as f32,
             geometric_mean_luminance: log_mean.exp2(),
             ev_spread,
-            percentiles: PERCENTILES.iter().map(|p| (*p, percentile(*p))).collect(),
-            code_percentiles: CODE_PERCENTILES.iter().map(|p| (*p, code_percentile(*p))).collect(),
+            percentiles: PERCENTILES.iter().map(|p| (*p, percentile(&cum, *p))).collect(),
+            code_percentiles: CODE_PERCENTILES.iter().map(|p| (*p, percentile(&code_cum, *p))).collect(),
             cdf: CDF_CODES.iter().map(|c| (*c, cum[*c as usize] as f32)).collect(),
             clipped: (clipped as f64 / total) as f32,
         }
     }
+}
+
+/// The cumulative fractions of a 256-bin histogram of `total` values.
+fn cumulative(hist: &[u64; 256], total: f64) -> Vec<f64> {
+    hist.iter().scan(0u64, |acc, h| { *acc += h; Some(*acc as f64 / total) }).collect()
+}
+
+/// The code (as a fraction of 255) at which `cum` reaches percentile `p`.
+fn percentile(cum: &[f64], p: f32) -> f32 {
+    cum.iter().position(|c| *c * 100.0 >= p as f64).unwrap_or(255) as f32 / 255.0
 }
 
 /// Gray-world white balance: the red and blue channel sums over the green one, in linear
