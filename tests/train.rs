@@ -85,9 +85,92 @@ fn a_killed_run_resumes_bit_for_bit() {
     let strip = |p: &Path| std::fs::read_to_string(p.join("metrics.jsonl")).unwrap().lines().map(|l| {
         let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
         v.as_object_mut().unwrap().remove("images_per_s");
+        v.as_object_mut().unwrap().remove("seconds");
         v
     }).collect::<Vec<_>>();
     assert_eq!(strip(straight.path()), strip(killed.path()));
+}
+
+/// A folder of unlabelled "target" frames unlike the renders (warm gradients).
+fn target_folder() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for i in 0..6u32 {
+        image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([(120 + 3 * x + i * 10).min(255) as u8, (60 + 2 * y) as u8, (20 + i * 5) as u8])).save(dir.path().join(format!("{i}.png"))).unwrap();
+    }
+    dir
+}
+
+fn align(method: train::adapt::align::AlignMethod, target: &Path) -> Option<train::adapt::align::AlignConfig> {
+    Some(train::adapt::align::AlignConfig { method, target: target.to_path_buf(), weight: 1.0, on: train::metric::Descriptor::Embedding, max_frames: 64 })
+}
+
+#[test]
+fn feature_level_terms_join_the_loss_and_a_dann_run_resumes_bit_for_bit() {
+    use train::adapt::align::AlignMethod;
+    let data = rendered(8, 32);
+    let target = target_folder();
+    let first_loss = |method: Option<AlignMethod>| {
+        let run = tempfile::tempdir().unwrap();
+        let mut r = recipe(&data, 32, 1);
+        r.align = method.and_then(|m| align(m, target.path()));
+        train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap();
+        let line = std::fs::read_to_string(run.path().join("metrics.jsonl")).unwrap();
+        serde_json::from_str::<train::EpochMetrics>(line.lines().next().unwrap()).unwrap().train_loss
+    };
+    let plain = first_loss(None);
+    // Each term is positive (a covariance distance, a logistic loss near ln 2, an entropy
+    // near ln 5 for an untrained head), so the first epoch's loss rises by it.
+    for (method, least) in [(AlignMethod::Coral, 1e-6), (AlignMethod::Dann, 0.3), (AlignMethod::Entropy, 0.3)] {
+        let with = first_loss(Some(method));
+        assert!(with > plain + least, "{method:?}: classification {plain}, with the term {with}");
+    }
+    // DANN's classifier is checkpointed with the model: a killed run resumes bit for bit.
+    let mut r = recipe(&data, 32, 3);
+    r.align = align(AlignMethod::Dann, target.path());
+    let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train::train(&r, killed.path(), false, |epoch, done, _| assert!(!(epoch == 2 && done == 1), "killed"), |_| {}).unwrap();
+    }));
+    assert!(outcome.is_err());
+    assert!(killed.path().join("checkpoint/align.safetensors").exists());
+    train::train(&r, killed.path(), true, |_, _, _| {}, |_| {}).unwrap();
+    assert!(bytes(&straight.path().join("last.safetensors")) == bytes(&killed.path().join("last.safetensors")), "resumed weights must be bit-identical");
+    assert!(bytes(&straight.path().join("checkpoint/align.safetensors")) == bytes(&killed.path().join("checkpoint/align.safetensors")));
+    // A target folder without images is an error naming it.
+    let empty = tempfile::tempdir().unwrap();
+    r.align = align(AlignMethod::Coral, empty.path());
+    let err = train::train(&r, tempfile::tempdir().unwrap().path(), false, |_, _, _| {}, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("no images") && err.contains(&empty.path().display().to_string()), "{err}");
+}
+
+#[test]
+fn adabn_changes_only_the_batch_norm_statistics_of_a_trained_resnet() {
+    let data = rendered(8, 32);
+    let target = target_folder();
+    let run_with = |method: Option<train::adapt::align::AlignMethod>| {
+        let run = tempfile::tempdir().unwrap();
+        let mut r = recipe(&data, 32, 1);
+        r.model = "resnet-micro".into();
+        r.align = method.and_then(|m| align(m, target.path()));
+        train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap();
+        let tensors = |name: &str| Params::read_safetensors(&run.path().join(name), &candle_core::Device::Cpu).unwrap();
+        (tensors("best.safetensors"), tensors("last.safetensors"))
+    };
+    let (plain, _) = run_with(None);
+    let (adapted_best, adapted_last) = run_with(Some(train::adapt::align::AlignMethod::Adabn));
+    let same = |a: &candle_core::Tensor, b: &candle_core::Tensor| a.flatten_all().unwrap().to_vec1::<f32>().unwrap() == b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mut statistics = 0;
+    for (name, t) in &plain {
+        if simgap::model::params::is_buffer(name) {
+            statistics += 1;
+            assert!(!same(t, &adapted_best[name]), "{name}: re-estimated on the target");
+            assert!(same(&adapted_best[name], &adapted_last[name]), "{name}: best and last re-estimated alike");
+        } else {
+            assert!(same(t, &adapted_best[name]), "{name}: AdaBN trains nothing");
+        }
+    }
+    assert!(statistics >= 10, "{statistics}");
 }
 
 #[test]

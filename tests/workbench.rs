@@ -70,8 +70,10 @@ fractions = [0.5]
 freeze = 1
 epochs = {ft_epochs}
 lr = 1e-3
+every_seed = true
 [gates]
 synthetic_top1 = 0.0
+{}
 [compare]
 models = ["resnet-micro"]
 [ablation]
@@ -90,8 +92,9 @@ render = {{ per_class = 4 }}
 train = {{ crop = [1, 1], weights = "last" }}
 {}"#,
         scene.display(),
+        if Path::new(real).join("ref").is_dir() { "levers = { CORAL = 0.0 }" } else { "" },
         // With walks to adapt to, an FDA lever towards the unlabelled reference walk.
-        if Path::new(real).join("ref").is_dir() { "[[levers]]\nname = \"FDA\"\ntrain = { adapt = { method = \"fda\", beta = 0.1, target = \"real/ref\" } }\n" } else { "" }
+        if Path::new(real).join("ref").is_dir() { "[[levers]]\nname = \"FDA\"\ntrain = { adapt = { method = \"fda\", beta = 0.1, target = \"real/ref\" } }\n[[levers]]\nname = \"CORAL\"\ntrain = { align = { method = \"coral\", weight = 10.0, target = \"real/ref\" } }\n" } else { "" }
     );
     let path = dir.join("exp.toml");
     std::fs::write(&path, text).unwrap();
@@ -118,6 +121,10 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(before.classification.samples, 48, "every ref and query frame");
     assert_eq!(r.after.len(), 1);
     assert_eq!(r.after[0].1.classification.samples, 24, "the held-out query walk");
+    // `every_seed`: the spread seed's model is fine-tuned the same way, in its own folder.
+    assert_eq!(r.after_seeds.len(), 1);
+    assert_eq!((r.after_seeds[0].0, r.after_seeds[0].1.len()), (5, 1));
+    assert!(out.join("finetune-50-seed-5/run/last.safetensors").is_file());
     assert!(r.domain_gap.is_some(), "gap between renders and the real frames");
     assert!(r.held_out.is_none(), "real data present: no held-out synthetic target");
     assert_eq!(r.comparison.len(), 2, "the main model and resnet-micro");
@@ -139,7 +146,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(r.comparison.iter().chain(&r.spread).chain(&r.ablation).all(|c| c.test_renders_top1.is_some() && c.domain_gap.is_some()), "every row: test renders and its own domain gap");
     assert_eq!(r.comparison[0].test_renders_top1, Some(fresh.top1));
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
-    assert_eq!(r.levers.len(), 3);
+    assert_eq!(r.levers.len(), 4);
     let lever = &r.levers[0];
     // The second lever measures the same runs' last weights: no render or training of its own.
     assert!(log.iter().any(|l| l.starts_with("train lever More renders, last epoch seed 5: cached")), "{log:?}");
@@ -163,7 +170,21 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!(fda_recipe["adapt"]["target"].as_str().map(Path::new), Some(real.join("ref").as_path()), "{fda_recipe}");
     assert_eq!(fda_recipe["adapt"]["method"], "fda");
     assert!(!out.join("render-lever-fda").exists(), "an adaptation lever trains on the main render");
-    assert!(main_recipe.get("adapt").is_none(), "no adaptation: the recipe (and its hash) as before");
+    assert!(main_recipe.get("adapt").is_none() && main_recipe.get("align").is_none(), "no adaptation: the recipe (and its hash) as before");
+    // The feature-level lever: CORAL on a batch of reference frames at every step.
+    let coral = &r.levers[3];
+    assert!(coral.runs.iter().all(|c| c.real_data.as_deref() == Some("CORAL to unlabelled real/ref") && c.train_seconds > 0.0), "{:?}", coral.runs[0].real_data);
+    let coral_recipe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train-lever-coral-seed-0/run/recipe.json")).unwrap()).unwrap();
+    assert_eq!(coral_recipe["align"]["target"].as_str().map(Path::new), Some(real.join("ref").as_path()), "{coral_recipe}");
+    let gate = r.gates.iter().find(|g| g.0 == "lever `CORAL`: real Recall@1 grid, mean over seeds").expect("the lever gate");
+    let mean = coral.runs.iter().map(|c| c.target_grid_recall_at_1.unwrap()).sum::<f64>() / 2.0;
+    assert!((gate.1 - mean).abs() < 1e-12 && gate.3, "{gate:?}");
+    // Sequence matching, its own protocol, for every descriptor.
+    let [pooled, grid] = before.vpr_sequence.as_ref().expect("sequence figures");
+    assert!(pooled.queries == 24 && grid.queries == 24);
+    assert_eq!(r.comparison[0].target_grid_sequence_recall_at_1, Some(grid.recall_at[0]));
+    assert_eq!(r.comparison[0].target_grid_auc_pr, Some(before.vpr_grid.as_ref().unwrap().auc_pr));
+    assert!(r.sequence_baselines.as_ref().is_some_and(|b| b.iter().all(|f| f.queries == 24)) && control.vpr_sequence.is_some());
     let pinhole = std::fs::read_to_string(out.join("render-no-fisheye/data/manifest.jsonl")).unwrap();
     assert!(pinhole.lines().all(|l| l.contains("\"model\":\"pinhole\"")), "the ablation renders through the pinhole");
     // The sample grid: one synthetic test image and one query frame per place that has one.
@@ -190,7 +211,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(md.contains(&sad_line) && md.contains(&format!("- against the best published row (HybridNet): {best:.3} vs 0.901")), "{sad_line} in\n{md}");
     assert!(md.find("## Headline").unwrap() < md.find("## Synthetic test split").unwrap(), "the report opens with the headline");
     assert!(md.contains("## Headline: renders only, single-image Recall@1") && md.contains(&format!("This model, trained on renders only: {best:.3}")), "{md}");
-    for table in ["## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Fine-tuning over 2 seeds", "| 50 % of ref |", "## Sequence matching (own protocol", "| this model, renders only, 4×4 feature grid |", "HOG of 64×48 pixels, cosine (training-free) |", "AUC-PR grid", "R@1 grid, sequences", "training time", "| CORAL to unlabelled real/ref |", "## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
@@ -216,13 +237,27 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, None, |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
-    assert_eq!(ran.len(), 1, "{log:?}");
-    assert!(ran[0].starts_with("fine-tune"));
+    assert_eq!(ran.len(), 2, "the main model's and seed 5's: {log:?}");
+    assert!(ran.iter().all(|l| l.starts_with("fine-tune")));
     // `--from ablation`: the ablation and every later stage rerun, nothing before it.
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, Some(Stage::Ablation), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.contains(": running")).collect();
-    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "render lever More renders: running", "train lever More renders seed 0: running", "train lever More renders seed 5: running", "train lever FDA seed 0: running", "train lever FDA seed 5: running", "fine-tune on 50 % of ref: running"], "{log:?}");
+    assert_eq!(ran, ["render without fisheye: running", "train without fisheye: running", "render lever More renders: running", "train lever More renders seed 0: running", "train lever More renders seed 5: running", "train lever FDA seed 0: running", "train lever FDA seed 5: running", "train lever CORAL seed 0: running", "train lever CORAL seed 5: running", "fine-tune on 50 % of ref: running", "fine-tune on 50 % of ref, seed 5: running"], "{log:?}");
+}
+
+#[test]
+fn adaptation_may_not_see_the_query_walk() {
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    experiment(tmp.path(), real.to_str().unwrap(), 1);
+    let text = std::fs::read_to_string(tmp.path().join("exp.toml")).unwrap();
+    for (extra, key) in [("[[levers]]\nname = \"peek\"\ntrain = { adapt = { method = \"histogram\", target = \"real\" } }\n", "adapt"), ("[[levers]]\nname = \"peek\"\ntrain = { align = { method = \"coral\", target = \"real/query\" } }\n", "align")] {
+        std::fs::write(tmp.path().join("peek.toml"), format!("{text}{extra}")).unwrap();
+        let err = Experiment::load(&tmp.path().join("peek.toml")).unwrap_err().to_string();
+        assert!(err.contains("peek.toml") && err.contains(&format!("lever `peek`: train.{key}.target")) && err.contains("holds the real query walk"), "{err}");
+    }
 }
 
 #[test]
@@ -314,6 +349,8 @@ fn every_shipped_experiment_file_loads() {
         ("[[levers]]\nname = \"e f\"\n[[levers]]\nname = \"e-f\"\n", "two levers named like `e-f`"),
         ("[[levers]]\nname = \"g\"\ntrain = { adapt = { method = \"fda\", target = \"x\", beta = 0 } }\n", "lever `g`: train.adapt.beta = 0: needs 0 < β ≤ 0.5"),
         ("[[levers]]\nname = \"h\"\ntrain = { adapt = { method = \"cyclegan\", target = \"x\" } }\n", "lever `h`: train: unknown variant `cyclegan`"),
+        ("[[levers]]\nname = \"i\"\ntrain = { align = { method = \"coral\", target = \"x\", weight = -1.0 } }\n", "lever `i`: train.align.weight = -1: needs a finite weight ≥ 0"),
+        ("[[levers]]\nname = \"j\"\ntrain = { align = { method = \"mmd\", target = \"x\" } }\n", "lever `j`: train: unknown variant `mmd`"),
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
     ] {
         // The default experiment has its own [test_renders]: replaced, not repeated.

@@ -74,6 +74,18 @@ pub struct TrainArgs {
     /// Probability that a training image is adapted.
     #[arg(long, default_value_t = 1.0)]
     pub adapt_probability: f32,
+    /// Feature-level domain adaptation with unlabelled target frames: `coral`
+    /// (covariance alignment), `dann` (domain classifier behind gradient reversal),
+    /// `entropy` (confident target predictions) or `adabn` (batch-norm statistics of the
+    /// target, after training); needs --align-target.
+    #[arg(long, requires = "align_target")]
+    pub align: Option<train::adapt::align::AlignMethod>,
+    /// Folder of unlabelled target frames for --align (e.g. a real reference walk).
+    #[arg(long, requires = "align")]
+    pub align_target: Option<PathBuf>,
+    /// Weight of the --align term in the loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub align_weight: f64,
 }
 
 /// `simgap finetune` flags.
@@ -182,6 +194,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
         let config = train::adapt::AdaptConfig { method, target, beta: a.adapt_beta, probability: a.adapt_probability, max_frames: train::adapt::DEFAULT_MAX_FRAMES };
         config.validate().map_err(|e| anyhow::anyhow!("--adapt: {e}"))?;
         r.adapt = Some(config);
+    }
+    if let (Some(method), Some(target)) = (a.align, a.align_target) {
+        let config = train::adapt::align::AlignConfig { method, target, weight: a.align_weight, on: train::metric::Descriptor::Embedding, max_frames: train::adapt::DEFAULT_MAX_FRAMES };
+        config.validate().map_err(|e| anyhow::anyhow!("--align: {e}"))?;
+        r.align = Some(config);
     }
     if a.batch == 0 || a.epochs == 0 || a.lr.is_nan() || a.lr <= 0.0 {
         bail!("--batch, --epochs and --lr must be positive");

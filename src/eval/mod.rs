@@ -6,6 +6,7 @@ pub mod gap;
 pub mod metrics;
 pub mod predict;
 pub mod retrieval;
+pub mod sequence;
 pub mod vpr;
 
 pub use metrics::Classification;

@@ -54,11 +54,26 @@ pub fn figures(similarity: &[Vec<f64>], matches: &[Vec<usize>]) -> VprFigures {
     VprFigures { queries: n, recall_at: hits.map(|h| h as f64 / n.max(1) as f64), auc_pr: auc, average_precision: if correct > 0 { ap / correct as f64 } else { 0.0 }, pr_curve: curve }
 }
 
+/// A way of matching two walks' descriptors ([`match_walks`], [`match_walks_centred`],
+/// [`match_walks_sequence`]): queries, references, the similarity, the true matches.
+pub type WalkMatcher = fn(&[Vec<f32>], &[Vec<f32>], fn(&[f32], &[f32]) -> f64, &[Vec<usize>]) -> VprFigures;
+
 /// The figures of `queries` against `references` compared by `similarity` (higher is
 /// more alike).
 pub fn match_walks(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn(&[f32], &[f32]) -> f64, matches: &[Vec<usize>]) -> VprFigures {
-    let sim: Vec<Vec<f64>> = queries.iter().map(|q| references.iter().map(|r| similarity(q, r)).collect()).collect();
-    figures(&sim, matches)
+    figures(&similarity_matrix(queries, references, similarity), matches)
+}
+
+/// The query × reference matrix of `similarity`.
+pub fn similarity_matrix(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn(&[f32], &[f32]) -> f64) -> Vec<Vec<f64>> {
+    queries.iter().map(|q| references.iter().map(|r| similarity(q, r)).collect()).collect()
+}
+
+/// The figures of sequence matching ([`super::sequence`], default settings) of the walks:
+/// its own protocol, beside the single-image rows.
+pub fn match_walks_sequence(queries: &[Vec<f32>], references: &[Vec<f32>], similarity: fn(&[f32], &[f32]) -> f64, matches: &[Vec<usize>]) -> VprFigures {
+    let single = similarity_matrix(queries, references, similarity);
+    figures(&super::sequence::sequence_similarity(&single, &super::sequence::SequenceParams::default()), matches)
 }
 
 /// [`match_walks`] with each walk's descriptors [`centred`] first.

@@ -163,6 +163,13 @@ pub trait ImageModel: Send + Sync {
     fn freeze_prefixes(&self, layers: usize) -> Vec<String>;
     /// Switches train-time behaviour (batch statistics) on or off; most models have none.
     fn set_training(&mut self, _training: bool) {}
+    /// Replaces every batch-norm layer's running statistics by the average of its batch
+    /// means and unbiased variances over `batches` of images, each layer normalising with
+    /// the batch's own statistics meanwhile (AdaBN, [`crate::train::adapt::adabn`]).
+    /// Returns the number of layers re-estimated: 0 for models without batch norm.
+    fn reestimate_norms(&mut self, _batches: &[Tensor]) -> Result<usize, ModelError> {
+        Ok(0)
+    }
 }
 
 /// The device to train and evaluate on: the first CUDA GPU when built with the `cuda`

@@ -8,7 +8,9 @@ use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 
 /// A ResNet configuration.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -41,7 +43,14 @@ pub struct ResNet {
     /// Parameters and BatchNorm buffers (torchvision names).
     pub params: Params,
     training: AtomicBool,
+    /// While AdaBN re-estimates: per batch-norm layer, the sums of its batch means and
+    /// unbiased variances and the number of batches.
+    restat: Mutex<Option<BTreeMap<String, BatchSums>>>,
 }
+
+/// One batch-norm layer's sums while AdaBN re-estimates: batch means, unbiased batch
+/// variances, batches.
+type BatchSums = (Tensor, Tensor, usize);
 
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
@@ -87,7 +96,7 @@ impl ResNet {
         }
         p.make("fc.weight", &[config.classes, w[3]], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
         p.make("fc.bias", &[config.classes], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
-        Ok(ResNet { config, params: p, training: AtomicBool::new(false) })
+        Ok(ResNet { config, params: p, training: AtomicBool::new(false), restat: Mutex::new(None) })
     }
 
     fn bn(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
@@ -95,7 +104,17 @@ impl ResNet {
         let c = x.dim(1)?;
         let shape = (1, c, 1, 1);
         // Frozen layers (fine-tuning) keep their running statistics.
-        let (mean, var) = if self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight")) {
+        let mut restat = self.restat.lock().expect("statistics lock");
+        let (mean, var) = if let Some(acc) = restat.as_mut() {
+            // Re-estimation (AdaBN): batch statistics, summed per layer.
+            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.detach();
+            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.detach();
+            let n = (x.elem_count() / c) as f64;
+            let unbiased = (var.flatten_all()? * (n / (n - 1.0).max(1.0)))?;
+            let entry = acc.entry(name.to_string()).or_insert((mean.flatten_all()?.zeros_like()?, unbiased.zeros_like()?, 0));
+            *entry = ((&entry.0 + mean.flatten_all()?)?, (&entry.1 + unbiased)?, entry.2 + 1);
+            (mean, var)
+        } else if self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight")) {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let n = (x.elem_count() / c) as f64;
@@ -179,5 +198,17 @@ impl ImageModel for ResNet {
 
     fn set_training(&mut self, training: bool) {
         self.training.store(training, Ordering::Relaxed);
+    }
+
+    fn reestimate_norms(&mut self, batches: &[Tensor]) -> Result<usize, ModelError> {
+        *self.restat.lock().expect("statistics lock") = Some(BTreeMap::new());
+        let passes: Result<Vec<_>, _> = batches.iter().map(|b| self.forward(b)).collect();
+        let sums = self.restat.lock().expect("statistics lock").take().unwrap_or_default();
+        passes?;
+        for (name, (mean, var, n)) in &sums {
+            self.params.set(&format!("{name}.running_mean"), &(mean / *n as f64)?)?;
+            self.params.set(&format!("{name}.running_var"), &(var / *n as f64)?)?;
+        }
+        Ok(sums.len())
     }
 }

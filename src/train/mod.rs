@@ -63,9 +63,19 @@ pub struct Recipe {
     /// frames ([`adapt`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adapt: Option<adapt::AdaptConfig>,
+    /// Feature-level domain adaptation with unlabelled target frames ([`adapt::align`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align: Option<adapt::align::AlignConfig>,
 }
 
 impl Recipe {
+    /// What real data training saw beside the renders, for tables: `none`, or each
+    /// adaptation and its unlabelled frames.
+    pub fn real_data_seen(&self) -> String {
+        let seen: Vec<String> = self.adapt.iter().map(|a| a.seen()).chain(self.align.iter().map(|a| a.seen())).collect();
+        if seen.is_empty() { "none".to_string() } else { seen.join(" + ") }
+    }
+
     /// The seed paper's defaults: AdamW, lr 1e-3, cosine, 150 epochs, batch 16,
     /// random-resized crop and horizontal flip.
     pub fn paper(model: &str, classes: Vec<String>, size: impl Into<model::InputSize>, data: PathBuf) -> Self {
@@ -88,6 +98,7 @@ impl Recipe {
             init: None,
             metric: None,
             adapt: None,
+            align: None,
         }
     }
 }
@@ -107,6 +118,10 @@ pub struct EpochMetrics {
     pub lr: f64,
     /// Training images per second.
     pub images_per_s: f64,
+    /// Wall-clock seconds of the epoch's training steps (0 in runs written before it was
+    /// kept).
+    #[serde(default)]
+    pub seconds: f64,
 }
 
 /// The checkpoint record (`RUN/checkpoint/state.json`).
@@ -226,7 +241,13 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     if let Some(l) = &loaded {
         tracing::info!("initialised from {l}");
     }
-    let mut opt = AdamW::new(m.params().trainable(), recipe.adamw)?;
+    // A feature-level method reads its target frames; DANN's classifier trains beside the model.
+    let mut aligner = match &recipe.align {
+        Some(a) => Some(adapt::align::Aligner::build(a, recipe.size, adapt::align::descriptor_width(m.as_ref(), a.on)?, recipe.seed, &device)?),
+        None => None,
+    };
+    let own = aligner.as_ref().and_then(|a| a.method.params()).map(|p| p.trainable()).unwrap_or_default();
+    let mut opt = AdamW::new(m.params().trainable().into_iter().chain(own).collect(), recipe.adamw)?;
     let mut state = State { epoch: 0, step: 0, best: None };
     if resume && ckpt.join("state.json").exists() {
         let saved = read_recipe(run)?;
@@ -236,6 +257,10 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         let sp = ckpt.join("state.json");
         state = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| io(&sp, e))?).map_err(|e| io(&sp, e))?;
         model::weights::load(m.as_mut(), &ckpt.join("weights.safetensors"), HeadFit::Exact)?;
+        if let Some(p) = aligner.as_mut().and_then(|a| a.method.params_mut()) {
+            let path = ckpt.join("align.safetensors");
+            p.assign(&model::Params::read_safetensors(&path, &device)?, false, &path.display().to_string())?;
+        }
         opt.load(&ckpt.join("optimizer.safetensors"), state.step)?;
     } else {
         if run.join("recipe.json").exists() && !resume {
@@ -268,8 +293,22 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         for (i, b) in data::batches(train_set.clone(), recipe.batch, recipe.size, Some(recipe.augment), adapter.clone(), true, recipe.seed, epoch).into_iter().enumerate() {
             let b = b?;
             let (x, y) = (b.images.to_device(&device)?, b.labels.to_device(&device)?);
-            let out = m.forward(&x)?;
+            let n = y.dim(0)?;
+            // With a per-step feature-level method, a target batch goes through with the renders.
+            let step_aligner = aligner.as_ref().filter(|a| a.method.per_step());
+            let (out, target_out) = match step_aligner {
+                Some(a) => {
+                    let both = m.forward(&Tensor::cat(&[&x, &a.target_batch(n, epoch, state.step)?], 0)?)?;
+                    (adapt::align::narrow(&both, 0, n)?, Some(adapt::align::narrow(&both, n, n)?))
+                }
+                None => (m.forward(&x)?, None),
+            };
             let mut l = loss(&out.logits, &y, recipe.label_smoothing)?;
+            if let (Some(a), Some(t)) = (step_aligner, &target_out) {
+                if let Some(term) = a.loss(&out, t, state.step as f64 / total.max(1) as f64)? {
+                    l = (l + term)?;
+                }
+            }
             if let Some(mc) = &recipe.metric {
                 let positions: Vec<[f32; 3]> = b.indices.iter().filter_map(|&k| train_set[k].pose.map(|p| p.0)).collect();
                 if let Some(c) = metric::contrastive(&mc.on.of(&out)?, &positions, mc)? {
@@ -280,7 +319,6 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             lr = optim::cosine_lr(state.step, total, warmup, recipe.lr, recipe.min_lr);
             opt.step(&grads, lr, recipe.clip)?;
             state.step += 1;
-            let n = y.dim(0)?;
             loss_sum += f64::from(l.to_scalar::<f32>()?) * n as f64;
             correct += out.logits.argmax(D::Minus1)?.eq(&y)?.to_dtype(candle_core::DType::F32)?.sum_all()?.to_scalar::<f32>()? as usize;
             seen += n;
@@ -289,7 +327,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         let seconds = started.elapsed().as_secs_f64();
         m.set_training(false);
         let val_acc = if val_set.is_empty() { None } else { Some(accuracy(m.as_ref(), val_set.clone(), recipe.batch)?) };
-        let metrics = EpochMetrics { epoch, train_loss: loss_sum / seen as f64, train_acc: correct as f64 / seen as f64, val_acc, lr, images_per_s: seen as f64 / seconds };
+        let metrics = EpochMetrics { epoch, train_loss: loss_sum / seen as f64, train_acc: correct as f64 / seen as f64, val_acc, lr, images_per_s: seen as f64 / seconds, seconds };
         state.epoch = epoch;
         let score = val_acc.unwrap_or(metrics.train_acc);
         if state.best.is_none_or(|(b, _)| score > b) {
@@ -301,10 +339,24 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         std::fs::create_dir_all(&ckpt).map_err(|e| io(&ckpt, e))?;
         m.params().save(&ckpt.join("weights.safetensors"))?;
         opt.save(&ckpt.join("optimizer.safetensors"))?;
+        if let Some(a) = &aligner {
+            adapt::align::save(a, &ckpt.join("align.safetensors"))?;
+        }
         write_json(&ckpt.join("state.json"), &state)?;
         let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
         writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
         on_epoch(&metrics);
+    }
+    // A method that changes the trained model (AdaBN) changes both kept weights.
+    if let Some(a) = &aligner {
+        m.set_training(false);
+        if let Some(line) = a.method.finish(m.as_mut(), &a.frames, recipe.batch)? {
+            tracing::info!("{line}");
+            let (mut best, _) = build_model(recipe, &device)?;
+            model::weights::load(best.as_mut(), &run.join("best.safetensors"), HeadFit::Exact)?;
+            a.method.finish(best.as_mut(), &a.frames, recipe.batch)?;
+            best.params().save(&run.join("best.safetensors"))?;
+        }
     }
     m.params().save(&run.join("last.safetensors"))?;
     Ok(state)
@@ -321,5 +373,5 @@ pub fn finetune_recipe(from: &Path, data: &Path, freeze: &str, epochs: u64, lr: 
         Ok(n) => model.freeze_prefixes(n),
         Err(_) => freeze.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
     };
-    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), metric: None, adapt: None, ..base })
+    Ok(Recipe { classes: set.classes, data: data.to_path_buf(), epochs, lr, warmup_epochs: 0, frozen, init: Some(from.join("best.safetensors")), metric: None, adapt: None, align: None, ..base })
 }

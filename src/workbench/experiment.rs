@@ -248,6 +248,11 @@ pub struct TrainSettings {
     /// never the query walk).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adapt: Option<crate::train::adapt::AdaptConfig>,
+    /// Feature-level domain adaptation with unlabelled real frames (`align = { method =
+    /// "coral", target = "../real/ref", weight = 1.0 }`; methods `coral`, `dann`, `entropy`,
+    /// `adabn`; the target folder relative to the experiment file and never the query walk).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align: Option<crate::train::adapt::align::AlignConfig>,
 }
 
 /// `[train] weights`: which weights of a training run are measured.
@@ -330,11 +335,15 @@ pub struct Finetune {
     pub epochs: u64,
     /// Learning rate.
     pub lr: f64,
+    /// Fine-tune the `[train] spread_seeds` models too, so the fine-tuning rows have a
+    /// mean ± sd over the same seeds as every other row (default: the main model only).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub every_seed: bool,
 }
 
 impl Default for Finetune {
     fn default() -> Self {
-        Finetune { fractions: vec![0.1, 0.2], freeze: 1, epochs: 5, lr: 5e-4 }
+        Finetune { fractions: vec![0.1, 0.2], freeze: 1, epochs: 5, lr: 5e-4, every_seed: false }
     }
 }
 
@@ -352,6 +361,24 @@ pub struct Gates {
     pub real_top1: Option<f64>,
     /// Minimum top-1 on the `[test_renders]`.
     pub test_renders_top1: Option<f64>,
+    /// Minimum real Recall@1 with the grid descriptor of a `[[levers]]` row, the mean over
+    /// its seeds, by lever name (`levers = { "histogram matching" = 0.3 }`).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub levers: std::collections::BTreeMap<String, f64>,
+}
+
+/// Checks that no adaptation of `train` reads the real query walk: its target folder may
+/// be the reference walk or other unlabelled frames, never the query walk or a folder
+/// holding it (the query walk is what is measured).
+fn query_walk_unseen(exp: &Experiment, train: &TrainSettings, what: &str) -> Result<(), String> {
+    let Some(query) = exp.real.as_ref().map(|r| r.data.join("query")).and_then(|q| q.canonicalize().ok()) else { return Ok(()) };
+    let targets = train.adapt.iter().map(|a| ("adapt", &a.target)).chain(train.align.iter().map(|a| ("align", &a.target)));
+    for (key, target) in targets {
+        if target.canonicalize().is_ok_and(|t| query.starts_with(&t)) {
+            return Err(format!("{what} train.{key}.target {} holds the real query walk {}: adaptation may see the reference walk or other unlabelled frames, never the frames it is measured on", target.display(), query.display()));
+        }
+    }
+    Ok(())
 }
 
 impl Experiment {
@@ -371,12 +398,17 @@ impl Experiment {
         if let Some(a) = &mut exp.train.adapt {
             a.target = base.join(&a.target);
         }
-        // A lever's adaptation target is relative to the experiment file too.
+        if let Some(a) = &mut exp.train.align {
+            a.target = base.join(&a.target);
+        }
+        // A lever's adaptation targets are relative to the experiment file too.
         for lever in &mut exp.levers {
-            if let Some(toml::Value::Table(a)) = lever.train.get_mut("adapt") {
-                if let Some(toml::Value::String(t)) = a.get("target") {
-                    let resolved = base.join(t).to_string_lossy().into_owned();
-                    a.insert("target".into(), toml::Value::String(resolved));
+            for key in ["adapt", "align"] {
+                if let Some(toml::Value::Table(a)) = lever.train.get_mut(key) {
+                    if let Some(toml::Value::String(t)) = a.get("target") {
+                        let resolved = base.join(t).to_string_lossy().into_owned();
+                        a.insert("target".into(), toml::Value::String(resolved));
+                    }
                 }
             }
         }
@@ -392,15 +424,26 @@ impl Experiment {
         if let Some(a) = &exp.train.adapt {
             a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
+        if let Some(a) = &exp.train.align {
+            a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
+        }
+        query_walk_unseen(&exp, &exp.train, "[train]").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
         let mut slugs = std::collections::HashSet::new();
         for lever in &exp.levers {
             let (_, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            query_walk_unseen(&exp, &t, &format!("lever `{}`:", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
             if let Some(a) = &t.adapt {
+                a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: lever `{}`: train.{e}", path.display(), lever.name)))?;
+            }
+            if let Some(a) = &t.align {
                 a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: lever `{}`: train.{e}", path.display(), lever.name)))?;
             }
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
             }
+        }
+        if let Some(name) = exp.gates.levers.keys().find(|n| !exp.levers.iter().any(|l| &l.name == *n)) {
+            return Err(WorkbenchError::Experiment(format!("{}: gates.levers names `{name}`, which is not a lever of this experiment", path.display())));
         }
         if exp.test_renders.as_ref().is_some_and(|t| t.seed == exp.render.seed || t.per_class == 0) {
             return Err(WorkbenchError::Experiment(format!("{}: [test_renders] needs per_class > 0 and a seed other than [render] seed {}", path.display(), exp.render.seed)));

@@ -6,6 +6,7 @@
 //! its inputs (and of the stages it depends on), so a rerun redoes only what changed.
 
 pub mod experiment;
+mod finetune;
 mod levers;
 pub mod plots;
 pub mod report;
@@ -125,6 +126,10 @@ pub struct RealFigures {
     /// The grid descriptors centred per walk ([`vpr::centred`]; walks only).
     #[serde(default)]
     pub vpr_grid_centred: Option<VprFigures>,
+    /// Sequence matching ([`crate::eval::sequence`], its own protocol) of the pooled
+    /// embeddings and of the grid descriptors (walks only).
+    #[serde(default)]
+    pub vpr_sequence: Option<[VprFigures; 2]>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -182,8 +187,14 @@ pub struct Results {
     /// The SAD and HOG baselines with their descriptors centred per walk.
     #[serde(default)]
     pub centred_baselines: Option<[VprFigures; 2]>,
+    /// The SAD and HOG baselines with sequence matching ([`crate::eval::sequence`]).
+    #[serde(default)]
+    pub sequence_baselines: Option<[VprFigures; 2]>,
     /// After fine-tuning on each fraction of the reference walk: (fraction, figures).
     pub after: Vec<(f64, RealFigures)>,
+    /// The same for each spread seed's model (`[finetune] every_seed`): (seed, figures).
+    #[serde(default)]
+    pub after_seeds: Vec<(u64, Vec<(f64, RealFigures)>)>,
     /// Domain gap in the trained model's embedding space between the synthetic test split
     /// and the target (real frames, or the held-out synthetic domain).
     pub domain_gap: Option<GapFigures>,
@@ -233,26 +244,6 @@ impl Results {
     }
 }
 
-/// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
-/// are): `dir/<class>/<name>`, with a folder for every class (empty ones too, so the
-/// fine-tuned head keeps every training class).
-fn link_folder(dir: &Path, frames: &[(PathBuf, usize)], classes: &[String]) -> Result<(), WorkbenchError> {
-    for class in classes {
-        let class_dir = dir.join(class);
-        std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
-    }
-    for (p, c) in frames {
-        let class_dir = dir.join(&classes[*c]);
-        let target = std::fs::canonicalize(p).map_err(|e| io(p, e))?;
-        let link = class_dir.join(p.file_name().unwrap_or_default());
-        #[cfg(unix)]
-        std::os::unix::fs::symlink(&target, &link).map_err(|e| io(&link, e))?;
-        #[cfg(not(unix))]
-        std::fs::copy(&target, &link).map_err(|e| io(&link, e))?;
-    }
-    Ok(())
-}
-
 fn git_revision() -> Option<String> {
     let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).current_dir(env!("CARGO_MANIFEST_DIR")).output().ok()?;
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
@@ -298,6 +289,7 @@ fn recipe_of(t: &TrainSettings, classes: &[String], data: PathBuf) -> Result<Rec
     recipe.metric = t.metric;
     recipe.init = t.init.clone();
     recipe.adapt = t.adapt.clone();
+    recipe.align = t.align.clone();
     Ok(recipe)
 }
 
@@ -383,7 +375,7 @@ impl Workbench<'_> {
         let run_dir = self.out.join(dir).join("run");
         let (_, model) = train::load_run(&run_dir, weights.name(), &model::device())?;
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-        let real_data = recipe.adapt.as_ref().map_or_else(|| "none".to_string(), |a| a.seen());
+        let real_data = recipe.real_data_seen();
         Ok(Trained { model, curves, hash, run_dir, real_data })
     }
 
@@ -419,59 +411,6 @@ impl Workbench<'_> {
         let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
-
-    /// Fine-tunes the main model on each `[finetune]` fraction of the real photos, with the
-    /// lower layers frozen, and measures it on what it did not see ("after"): on the walks,
-    /// every k-th reference frame trains and the query walk tests; on a labelled set,
-    /// every k-th photo of each class trains and the others test.
-    fn finetune(&mut self, main: &Trained, target: &Target, classes: &[String]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
-        let mut after = Vec::new();
-        for &fraction in &self.exp.finetune.fractions {
-            let step = (1.0 / fraction).round().max(1.0) as usize;
-            let (chosen, rest, of): (Vec<(PathBuf, usize)>, Vec<Sample>, &str) = match target {
-                Target::Walks { walks, places } => (walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect(), Vec::new(), "ref"),
-                Target::Labelled(samples) => {
-                    let mut seen = vec![0usize; classes.len()];
-                    let (mut chosen, mut rest) = (Vec::new(), Vec::new());
-                    for s in samples {
-                        if seen[s.label] % step == 0 {
-                            chosen.push((s.path.clone(), s.label));
-                        } else {
-                            rest.push(s.clone());
-                        }
-                        seen[s.label] += 1;
-                    }
-                    (chosen, rest, "the real photos")
-                }
-                Target::Renders(_) | Target::Absent => return Ok(after),
-            };
-            let dir = format!("finetune-{:02}", (fraction * 100.0).round() as u32);
-            let hash = hash_of(&serde_json::json!({"train": main.hash, "finetune": self.settings["finetune"], "fraction": fraction, "real": self.settings["real"]}));
-            let ft = &self.exp.finetune;
-            let ft_weights = self.exp.train.weights;
-            let label = format!("fine-tune on {:.0} % of {of}", fraction * 100.0);
-            self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
-                link_folder(&d.join("real"), &chosen, classes)?;
-                let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
-                recipe.warmup_epochs = 0;
-                recipe.init = Some(main.run_dir.join(format!("{}.safetensors", ft_weights.name())));
-                if recipe.classes != *classes {
-                    return Err(WorkbenchError::Experiment(format!("{}: the fine-tuning folder's classes differ from the training classes", d.display())));
-                }
-                train::train(&recipe, &d.join("run"), false, |_, _, _| {}, |_| {})?;
-                Ok(())
-            })?;
-            let run = self.out.join(&dir).join("run");
-            let (_, tuned) = train::load_run(&run, "last", &model::device())?;
-            (self.log)(format!("evaluate after fine-tuning on {:.0} %", fraction * 100.0));
-            let measured = match target {
-                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
-                _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
-            };
-            after.push((fraction, measured.walks.expect("real targets give real figures")));
-        }
-        Ok(after)
-    }
 }
 
 /// Renders the experiment's pose set as `spec` says into `out`.
@@ -503,13 +442,13 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
     Ok(())
 }
 
-/// The training-free baselines on the walks, SAD then HOG, each as it is and centred per
-/// walk.
-fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 2]; 2], WorkbenchError> {
-    let both = |describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity: fn(&[f32], &[f32]) -> f64| -> Result<[VprFigures; 2], WorkbenchError> {
+/// The training-free baselines on the walks, SAD then HOG, each as it is, centred per
+/// walk, and with sequence matching.
+fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 3]; 2], WorkbenchError> {
+    let both = |describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity: fn(&[f32], &[f32]) -> f64| -> Result<[VprFigures; 3], WorkbenchError> {
         let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| describe(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
         let (q, r) = (descriptors(&walks.queries)?, descriptors(&walks.references)?);
-        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks_centred(&q, &r, similarity, &walks.matches)])
+        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks_centred(&q, &r, similarity, &walks.matches), vpr::match_walks_sequence(&q, &r, similarity, &walks.matches)])
     };
     Ok([both(&|p| vpr::sad_descriptor(p, 32, 24), vpr::sad_similarity)?, both(&|p| vpr::hog_descriptor(p, 64, 48), evaluation::retrieval::cosine)?])
 }
@@ -556,7 +495,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         sad_baseline: None,
         hog_baseline: None,
         centred_baselines: None,
+        sequence_baselines: None,
         after: Vec::new(),
+        after_seeds: Vec::new(),
         domain_gap: main_row.domain_gap.clone(),
         pose_retrieval: None,
         held_out: main_measured.held_out.clone(),
@@ -584,12 +525,17 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         results.comparison.push(row_of(other, None, &trained, &on)?.0);
     }
     // The spread: the main recipe with other seeds (initialisation, order, augmentation).
+    // Kept for fine-tuning when `[finetune] every_seed`.
+    let mut spread_models = Vec::new();
     for &seed in &exp.train.spread_seeds {
         let r = Recipe { seed, ..recipe.clone() };
         let trained = wb.train(&format!("train-seed-{seed}"), &format!("train seed {seed}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
         let mut row = row_of(&exp.train.model, None, &trained, &on)?.0;
         row.seed = Some(seed);
         results.spread.push(row);
+        if exp.finetune.every_seed {
+            spread_models.push((seed, trained));
+        }
     }
     // The ablation: the main recipe on renders with one factor off.
     for &factor in &exp.ablation.factors {
@@ -606,10 +552,11 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     if let Target::Walks { walks, .. } = &target {
         let (untrained, _) = train::build_model(&recipe, &model::device())?;
         results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
-        let [[sad, sad_centred], [hog, hog_centred]] = baselines(walks)?;
+        let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks)?;
         results.sad_baseline = Some(sad);
         results.hog_baseline = Some(hog);
         results.centred_baselines = Some([sad_centred, hog_centred]);
+        results.sequence_baselines = Some([sad_sequence, hog_sequence]);
     }
     // Posed real photos: the pose of the nearest training render.
     if let Target::Labelled(samples) = &target {
@@ -622,7 +569,11 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
             results.pose_retrieval = Some(crate::eval::Retrieval::of(&queries, &refs.embeddings, |q, r| samples[posed[q]].label == renders[r].label, Some((&qp, &rp))));
         }
     }
-    results.after = wb.finetune(&main, &target, &classes)?;
+    results.after = wb.finetune(&main, None, &target, &classes)?;
+    for (seed, trained) in &spread_models {
+        let after = wb.finetune(trained, Some(*seed), &target, &classes)?;
+        results.after_seeds.push((*seed, after));
+    }
     // Gates.
     let g = &exp.gates;
     let mut gate = |name: &str, value: Option<f64>, min: Option<f64>| {
@@ -635,6 +586,11 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real Recall@1 after fine-tuning (largest fraction)", results.after.last().and_then(|a| a.1.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1_after);
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
+    for (name, min) in &g.levers {
+        let values: Vec<f64> = results.levers.iter().filter(|l| &l.name == name).flat_map(|l| l.runs.iter().filter_map(|r| r.target_grid_recall_at_1)).collect();
+        let mean = (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64);
+        gate(&format!("lever `{name}`: real Recall@1 grid, mean over seeds"), mean, Some(*min));
+    }
     report::write(out, &results)?;
     Ok(results)
 }

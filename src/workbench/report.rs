@@ -25,6 +25,13 @@ fn mean_sd(v: &[f64]) -> String {
     }
 }
 
+/// [`mean_sd`] with no decimals (seconds).
+fn mean_sd0(v: &[f64]) -> String {
+    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt() } else { 0.0 };
+    if v.len() > 1 { format!("{mean:.0} ± {sd:.0}") } else { format!("{mean:.0}") }
+}
+
 /// The levers table: the main recipe (its main and spread runs) and each lever, every
 /// figure as mean ± sd over the seeds.
 fn levers_table(r: &Results, target: &str) -> String {
@@ -35,8 +42,8 @@ fn levers_table(r: &Results, target: &str) -> String {
     let seeds = 1 + r.spread.len();
     let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
 
-| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | domain classifier | FD | KID | train img/s |
-|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
+|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 ", if seeds == 1 { "" } else { "s" });
     let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
     let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
@@ -44,20 +51,23 @@ fn levers_table(r: &Results, target: &str) -> String {
         let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
         let seen = runs.first().and_then(|c| c.real_data.clone()).unwrap_or_else(|| "–".into());
         md += &format!(
-            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
             col(&|c| Some(c.synthetic.top1)),
             col(&|c| c.test_renders_top1),
             col(&|c| c.target.as_ref().map(|t| t.top1)),
             col(&|c| c.target_recall_at_1),
             col(&|c| c.target_grid_recall_at_1),
             col(&|c| c.target_grid_centred_recall_at_1),
+            col(&|c| c.target_grid_auc_pr),
+            col(&|c| c.target_grid_sequence_recall_at_1),
             col(&|c| c.domain_gap.as_ref().map(|g| g.domain_accuracy)),
             col(&|c| c.domain_gap.as_ref().map(|g| g.frechet)),
             col(&|c| c.domain_gap.as_ref().map(|g| g.kid)),
             col(&|c| Some(c.train_images_per_s)),
+            mean_sd0(&runs.iter().map(|c| c.train_seconds).collect::<Vec<_>>()),
         );
     }
-    md + "\nEvery row trains with the same seeds; the synthetic test split is the main render's (unseen 1 m cells of positions), the test renders a new render seed. A lever whose figures move by less than their sd has not been shown to help.\n\n"
+    md + &format!("\nEvery row trains with the same seeds; the synthetic test split is the main render's (unseen 1 m cells of positions), the test renders a new render seed. A lever whose figures move by less than their sd has not been shown to help. The sequence column is its own protocol (SeqSLAM-style matching of the last {} frames of each walk), not single-image retrieval; training time counts the training steps only.\n\n", crate::eval::sequence::SequenceParams::default().length)
 }
 
 /// A section with one row of classification figures.
@@ -94,6 +104,62 @@ fn headline_block(r: &Results) -> String {
     md + "\n"
 }
 
+/// Sequence matching on the walks, its own protocol: every descriptor (the model's pooled
+/// and grid descriptors before and after fine-tuning, the untrained control, SAD, HOG) with
+/// SeqSLAM-style matching, beside its single-image Recall@1.
+fn sequence_table(r: &Results) -> String {
+    let Some(b) = &r.before else { return String::new() };
+    let p = crate::eval::sequence::SequenceParams::default();
+    let contrast = if p.contrast_window == 0 { "no contrast normalisation".to_string() } else { format!("contrast over ±{} references", p.contrast_window) };
+    let mut md = format!("## Sequence matching (own protocol: SeqSLAM-style, the last {} frames of each walk, velocities {}–{}, {contrast})\n\n| descriptor | single-image R@1 | sequence R@1 | sequence R@5 | sequence AUC-PR |\n|---|---:|---:|---:|---:|\n", p.length, p.velocities.0, p.velocities.1);
+    let row = |name: &str, single: Option<&crate::eval::vpr::VprFigures>, seq: &crate::eval::vpr::VprFigures| format!("| {name} | {} | {:.3} | {:.3} | {:.3} |\n", single.map_or("–".into(), |v| format!("{:.3}", v.recall_at[0])), seq.recall_at[0], seq.recall_at[1], seq.auc_pr);
+    let mut runs = vec![("this model, renders only".to_string(), b)];
+    runs.extend(r.after.iter().map(|(fraction, a)| (format!("this model, fine-tuned on {:.0} % of ref", fraction * 100.0), a)));
+    runs.extend(r.untrained.iter().map(|u| ("the same network untrained".to_string(), u)));
+    let mut any = false;
+    for (run, f) in runs {
+        if let Some([pooled, grid]) = &f.vpr_sequence {
+            md += &row(&format!("{run}, pooled embedding"), f.vpr.as_ref(), pooled);
+            md += &row(&format!("{run}, 4×4 feature grid"), f.vpr_grid.as_ref(), grid);
+            any = true;
+        }
+    }
+    if let Some([sad, hog]) = &r.sequence_baselines {
+        md += &row("SAD of 32×24 pixels (training-free)", r.sad_baseline.as_ref(), sad);
+        md += &row("HOG of 64×48 pixels, cosine (training-free)", r.hog_baseline.as_ref(), hog);
+        any = true;
+    }
+    if !any {
+        return String::new();
+    }
+    md + "\nA query here is matched with the frames before it on its walk, assuming both walks run the same way: temporal context, not single-image recognition, so these rows are not comparable with the published ones.\n\n"
+}
+
+/// Fine-tuning of the main model and of each spread seed's (`[finetune] every_seed`):
+/// per fraction, mean ± sd over the seeds of the query walk's figures.
+fn finetune_seeds_table(r: &Results) -> String {
+    if r.after_seeds.is_empty() || r.after.is_empty() {
+        return String::new();
+    }
+    let seeds = 1 + r.after_seeds.len();
+    let mut md = format!("## Fine-tuning over {seeds} seeds (the main recipe's models, each fine-tuned the same way; mean ± sd)\n\n| labelled real frames | query top-1 | R@1 pooled | R@1 grid | R@1 grid centred | R@1 grid, sequences |\n|---|---:|---:|---:|---:|---:|\n");
+    let at1 = |v: &Option<crate::eval::vpr::VprFigures>| v.as_ref().map(|v| v.recall_at[0]);
+    for (k, (fraction, _)) in r.after.iter().enumerate() {
+        let runs: Vec<&super::RealFigures> = std::iter::once(&r.after[k].1).chain(r.after_seeds.iter().filter_map(|(_, a)| a.get(k).map(|x| &x.1))).collect();
+        let col = |f: &dyn Fn(&super::RealFigures) -> Option<f64>| mean_sd(&runs.iter().filter_map(|x| f(x)).collect::<Vec<_>>());
+        md += &format!(
+            "| {:.0} % of ref | {} | {} | {} | {} | {} |\n",
+            fraction * 100.0,
+            col(&|x| Some(x.classification.top1)),
+            col(&|x| at1(&x.vpr)),
+            col(&|x| at1(&x.vpr_grid)),
+            col(&|x| at1(&x.vpr_grid_centred)),
+            col(&|x| x.vpr_sequence.as_ref().map(|s| s[1].recall_at[0])),
+        );
+    }
+    md + "\nThe renders-only figures of the same seeds are the main recipe's row of the levers table (or the run-to-run spread table).\n\n"
+}
+
 /// The Markdown report.
 pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
@@ -128,6 +194,7 @@ pub fn markdown(r: &Results) -> String {
                 md += &format!("| {} (VPR-Bench, published) | {:.3} | | | {:.3} | | no |\n", p.method, p.recall_at_1, p.auc_pr);
             }
             md += "\nRows centred per walk subtract each walk's mean descriptor before matching: no labels, but the whole walk at once (the published rows match single images).\n\n";
+            md += &sequence_table(r);
         }
         md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
@@ -170,6 +237,7 @@ pub fn markdown(r: &Results) -> String {
         md += "\nA factor whose removal lowers the target figures helps the transfer; differences of a few points are within the run-to-run spread of a small experiment.\n\n";
     }
     md += &levers_table(r, target);
+    md += &finetune_seeds_table(r);
     if let Some(p) = &r.pose_retrieval {
         let m = |v: Option<f64>, unit: &str| v.map_or("–".to_string(), |v| format!("{v:.2} {unit}"));
         md += &format!("## Pose retrieval of the posed real photos among the training renders (nearest render's pose)\n\n| photos | same-class R@1 | R@5 | R@10 | median position error | median orientation error |\n|---:|---:|---:|---:|---:|---:|\n| {} | {:.3} | {:.3} | {:.3} | {} | {} |\n\n", p.queries, p.recall_at[0], p.recall_at[1], p.recall_at[2], m(p.median_position_error_m, "m"), m(p.median_orientation_error_deg, "°"));

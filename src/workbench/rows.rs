@@ -34,11 +34,20 @@ pub struct ModelRow {
     /// The same with the 4×4 grid descriptor centred per walk.
     #[serde(default)]
     pub target_grid_centred_recall_at_1: Option<f64>,
+    /// VPR-Bench AUC-PR of the grid descriptor on the walks.
+    #[serde(default)]
+    pub target_grid_auc_pr: Option<f64>,
+    /// Recall@1 of sequence matching ([`crate::eval::sequence`]) with the grid descriptor.
+    #[serde(default)]
+    pub target_grid_sequence_recall_at_1: Option<f64>,
     /// The training seed, when it differs from the main recipe's (spread rows).
     #[serde(default)]
     pub seed: Option<u64>,
     /// Mean training images per second.
     pub train_images_per_s: f64,
+    /// Seconds of training steps over all epochs (without evaluation and checkpoints).
+    #[serde(default)]
+    pub train_seconds: f64,
     /// Top-1 on the `[test_renders]` (a new render seed), when configured.
     #[serde(default)]
     pub test_renders_top1: Option<f64>,
@@ -91,8 +100,11 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         target_recall_at_1: recall_at_1(|w| &w.vpr),
         target_grid_recall_at_1: recall_at_1(|w| &w.vpr_grid),
         target_grid_centred_recall_at_1: recall_at_1(|w| &w.vpr_grid_centred),
+        target_grid_auc_pr: measured.walks.as_ref().and_then(|w| w.vpr_grid.as_ref()).map(|v| v.auc_pr),
+        target_grid_sequence_recall_at_1: measured.walks.as_ref().and_then(|w| w.vpr_sequence.as_ref()).map(|s| s[1].recall_at[0]),
         seed: None,
         train_images_per_s: speed,
+        train_seconds: trained.curves.iter().map(|e| e.seconds).sum(),
         test_renders_top1: test_renders.as_ref().map(|c| c.top1),
         domain_gap,
         training: trained.curves.clone(),

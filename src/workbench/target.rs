@@ -74,7 +74,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, vpr_grid_centred: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -92,16 +92,16 @@ impl Target {
                 let p = evaluation::predict(m, &samples)?;
                 let nr = walks.references.len();
                 // Queries against references, as they are or centred per walk.
-                let retrieval = |descriptors: &[Vec<f32>], centre: bool| {
+                let retrieval = |descriptors: &[Vec<f32>], compare: vpr::WalkMatcher| {
                     let (refs, queries) = descriptors.split_at(nr);
-                    let compare = if centre { vpr::match_walks_centred } else { vpr::match_walks };
                     compare(queries, refs, evaluation::retrieval::cosine, &walks.matches)
                 };
                 let start = if queries_only { nr } else { 0 };
                 let figures = RealFigures {
-                    vpr: Some(retrieval(&p.embeddings, false)),
-                    vpr_grid: Some(retrieval(&p.grids, false)),
-                    vpr_grid_centred: Some(retrieval(&p.grids, true)),
+                    vpr: Some(retrieval(&p.embeddings, vpr::match_walks)),
+                    vpr_grid: Some(retrieval(&p.grids, vpr::match_walks)),
+                    vpr_grid_centred: Some(retrieval(&p.grids, vpr::match_walks_centred)),
+                    vpr_sequence: Some([retrieval(&p.embeddings, vpr::match_walks_sequence), retrieval(&p.grids, vpr::match_walks_sequence)]),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
                 };

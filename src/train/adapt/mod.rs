@@ -12,8 +12,16 @@
 //! --adapt`); [`Adapter`] picks a random target frame per image (from the image's own
 //! augmentation generator, so an epoch is reproducible) and applies the method with
 //! probability `probability`. Evaluation never adapts.
+//!
+//! Feature-level methods (CORAL, DANN, entropy minimisation, AdaBN) work on the model's
+//! outputs instead, behind [`align::FeatureAligner`]; see [`align`].
 
+pub mod adabn;
+pub mod align;
 pub mod colour;
+pub mod coral;
+pub mod dann;
+pub mod entropy;
 pub mod fda;
 pub mod histogram;
 
@@ -101,13 +109,12 @@ impl AdaptConfig {
     /// What real data a run with this adaptation saw, for tables: the method and the
     /// target folder's last two path parts (`fda on unlabelled corridor/ref`).
     pub fn seen(&self) -> String {
-        let parts: Vec<String> = self.target.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
         let name = match self.method {
             Method::Colour => "colour transfer",
             Method::Histogram => "histogram matching",
             Method::Fda => "FDA",
         };
-        format!("{name} to unlabelled {}", parts.into_iter().rev().collect::<Vec<_>>().join("/"))
+        format!("{name} to unlabelled {}", last_parts(&self.target))
     }
 
     /// Checks the numbers (not the folder, which [`Adapter::build`] reads).
@@ -123,6 +130,12 @@ impl AdaptConfig {
         }
         Ok(())
     }
+}
+
+/// The last two parts of a path (`corridor/ref`), naming a target folder in tables.
+pub(crate) fn last_parts(path: &Path) -> String {
+    let parts: Vec<String> = path.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    parts.into_iter().rev().collect::<Vec<_>>().join("/")
 }
 
 /// A built adaptation: the method over its target frames, and how often it applies.

@@ -1,0 +1,87 @@
+//! The fine-tuning stage: a trained model fine-tuned on each `[finetune]` fraction of the
+//! real photos (labelled), with its lower layers frozen, and measured on what it did not
+//! see — the real-label rows every adaptation method reads against.
+
+use super::target::{self, Target};
+use super::{hash_of, io, train, RealFigures, Stage, Trained, Workbench, WorkbenchError};
+use crate::dataset::real::PlaceSet;
+use crate::model;
+use crate::train::data::Sample;
+use std::path::{Path, PathBuf};
+
+/// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
+/// are): `dir/<class>/<name>`, with a folder for every class (empty ones too, so the
+/// fine-tuned head keeps every training class).
+fn link_folder(dir: &Path, frames: &[(PathBuf, usize)], classes: &[String]) -> Result<(), WorkbenchError> {
+    for class in classes {
+        let class_dir = dir.join(class);
+        std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
+    }
+    for (p, c) in frames {
+        let class_dir = dir.join(&classes[*c]);
+        let target = std::fs::canonicalize(p).map_err(|e| io(p, e))?;
+        let link = class_dir.join(p.file_name().unwrap_or_default());
+        #[cfg(unix)]
+        std::os::unix::fs::symlink(&target, &link).map_err(|e| io(&link, e))?;
+        #[cfg(not(unix))]
+        std::fs::copy(&target, &link).map_err(|e| io(&link, e))?;
+    }
+    Ok(())
+}
+
+impl Workbench<'_> {
+    /// Fine-tunes the main model on each `[finetune]` fraction of the real photos, with the
+    /// lower layers frozen, and measures it on what it did not see ("after"): on the walks,
+    /// every k-th reference frame trains and the query walk tests; on a labelled set,
+    /// every k-th photo of each class trains and the others test. `seed` names a spread
+    /// run's model (its own folders, `finetune-NN-seed-S`); None is the main model.
+    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
+        let mut after = Vec::new();
+        for &fraction in &self.exp.finetune.fractions {
+            let step = (1.0 / fraction).round().max(1.0) as usize;
+            let (chosen, rest, of): (Vec<(PathBuf, usize)>, Vec<Sample>, &str) = match target {
+                Target::Walks { walks, places } => (walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect(), Vec::new(), "ref"),
+                Target::Labelled(samples) => {
+                    let mut seen = vec![0usize; classes.len()];
+                    let (mut chosen, mut rest) = (Vec::new(), Vec::new());
+                    for s in samples {
+                        if seen[s.label] % step == 0 {
+                            chosen.push((s.path.clone(), s.label));
+                        } else {
+                            rest.push(s.clone());
+                        }
+                        seen[s.label] += 1;
+                    }
+                    (chosen, rest, "the real photos")
+                }
+                Target::Renders(_) | Target::Absent => return Ok(after),
+            };
+            let tag = seed.map_or(String::new(), |s| format!("-seed-{s}"));
+            let dir = format!("finetune-{:02}{tag}", (fraction * 100.0).round() as u32);
+            let hash = hash_of(&serde_json::json!({"train": main.hash, "finetune": self.settings["finetune"], "fraction": fraction, "real": self.settings["real"]}));
+            let ft = &self.exp.finetune;
+            let ft_weights = self.exp.train.weights;
+            let label = format!("fine-tune on {:.0} % of {of}{}", fraction * 100.0, seed.map_or(String::new(), |s| format!(", seed {s}")));
+            self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
+                link_folder(&d.join("real"), &chosen, classes)?;
+                let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
+                recipe.warmup_epochs = 0;
+                recipe.init = Some(main.run_dir.join(format!("{}.safetensors", ft_weights.name())));
+                if recipe.classes != *classes {
+                    return Err(WorkbenchError::Experiment(format!("{}: the fine-tuning folder's classes differ from the training classes", d.display())));
+                }
+                train::train(&recipe, &d.join("run"), false, |_, _, _| {}, |_| {})?;
+                Ok(())
+            })?;
+            let run = self.out.join(&dir).join("run");
+            let (_, tuned) = train::load_run(&run, "last", &model::device())?;
+            (self.log)(format!("evaluate after {label}"));
+            let measured = match target {
+                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
+                _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
+            };
+            after.push((fraction, measured.walks.expect("real targets give real figures")));
+        }
+        Ok(after)
+    }
+}
