@@ -5,17 +5,29 @@
 //! junction trajectories (every approach arm and manoeuvre), walks along a polyline, and
 //! explicit poses from a CSV file. Random poses that would put the camera inside or too
 //! close to geometry are rejected and drawn again from the same generator.
+//!
+//! One file per kind as the kinds grow: `junction.rs` (routes, parsing and frames),
+//! `explicit.rs` (CSV poses), and `polyline.rs` (the plan geometry paths, walks and
+//! drives share); the target, path and walk kinds still live here.
 
 use super::collide::Collider;
 use super::config::{span, RangeDef, Source, Span};
 use super::rng::{stream, unit_hash};
 use super::DatasetError;
-use super::table::{PoseColumns, Table, TableError};
 use crate::scene::error::SceneError;
 use crate::scene::Pose;
 use glam::{Vec2, Vec3};
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
+
+mod explicit;
+mod junction;
+mod polyline;
+
+pub use explicit::{read_csv, ExplicitPose};
+pub use junction::{ClassBy, JunctionSpec, Route};
+pub use polyline::{heading_deg, length, point_at, right_of};
+use polyline::frames_along;
 
 /// Most frames one pose set may describe.
 pub const MAX_FRAMES: u64 = 100_000_000;
@@ -105,45 +117,6 @@ pub struct PathSpec {
     pub per_class: u64,
 }
 
-/// `kind = "junction"`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct JunctionSpec {
-    /// Plan centre `(x, z)`.
-    pub centre: Vec2,
-    /// Direction of each arm from the centre (degrees; 0 = north = −Z, 90 = east = +X).
-    pub arms_deg: Vec<f32>,
-    /// Distance from the centre where a drive starts and ends (m).
-    pub arm_length: f32,
-    /// Distance from the centre to the junction box edge, where turns start (m).
-    pub box_half: f32,
-    /// Distance of the driving line right of the road centre (m; right-hand traffic).
-    pub lane_offset: f32,
-    /// Metres between frames.
-    pub step: f32,
-    /// Camera height (m), drawn once per traversal.
-    pub height: Span,
-    /// Sideways offset of a traversal from the lane line (m), drawn once per traversal.
-    pub lateral: Span,
-    /// Traversals of each route.
-    pub traversals: u32,
-    /// How frames are labelled.
-    pub class_by: ClassBy,
-}
-
-/// Labels of junction frames.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ClassBy {
-    /// One class: the junction (the pose set's name), for junction recognition.
-    Junction,
-    /// The approach arm (`arm0`, `arm1`, ...).
-    Approach,
-    /// `left`, `straight` or `right`.
-    Manoeuvre,
-    /// Arm and manoeuvre (`arm0-left`).
-    Route,
-}
-
 /// `kind = "walk"`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WalkSpec {
@@ -159,17 +132,6 @@ pub struct WalkSpec {
     pub both_directions: bool,
     /// Traversals per direction.
     pub traversals: u32,
-}
-
-/// One row of a CSV pose file.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ExplicitPose {
-    /// Class label (the pose set's name when the file has no `class` column).
-    pub class: String,
-    /// Clip id, when the file has a `clip` column.
-    pub clip: Option<u64>,
-    /// The pose.
-    pub pose: Pose,
 }
 
 /// A frame's place in a sequence.
@@ -246,21 +208,6 @@ struct PathDef {
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct JunctionDef {
-    centre: Option<[f64; 2]>,
-    arms_deg: Vec<f64>,
-    arm_length: f64,
-    box_half: f64,
-    lane_offset: f64,
-    step: f64,
-    height: Option<RangeDef>,
-    lateral: Option<RangeDef>,
-    traversals: Option<u32>,
-    class_by: Option<ClassBy>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
 struct WalkDef {
     path: Vec<[f64; 2]>,
     step: f64,
@@ -291,7 +238,8 @@ fn polyline(src: &Source, span: &Range<usize>, field: &str, points: &[[f64; 2]])
     Ok(pts)
 }
 
-fn positive(src: &Source, span: &Range<usize>, field: &str, v: f64, max: f64) -> Result<f32, SceneError> {
+/// `v` as a positive f32 no larger than `max`, else an error naming `field`.
+pub(super) fn positive(src: &Source, span: &Range<usize>, field: &str, v: f64, max: f64) -> Result<f32, SceneError> {
     if !(v.is_finite() && v > 0.0 && v <= max) {
         return Err(src.err(span, field, format!("must be a number in (0, {max}], got {v}")));
     }
@@ -348,29 +296,7 @@ impl PoseSet {
                     per_class: d.per_class,
                 })
             }
-            "junction" => {
-                let d: JunctionDef = src.parse(&rest, sp, field)?;
-                if !(2..=8).contains(&d.arms_deg.len()) {
-                    return Err(src.err(sp, &f("arms_deg"), "a junction has 2 to 8 arms"));
-                }
-                let arm_length = positive(src, sp, &f("arm_length"), d.arm_length, 1e4)?;
-                let box_half = positive(src, sp, &f("box_half"), d.box_half, 1e4)?;
-                if box_half >= arm_length {
-                    return Err(src.err(sp, &f("box_half"), "must be less than `arm_length`"));
-                }
-                PoseSetKind::Junction(JunctionSpec {
-                    centre: d.centre.map_or(Vec2::ZERO, |c| Vec2::new(c[0] as f32, c[1] as f32)),
-                    arms_deg: d.arms_deg.iter().map(|a| *a as f32).collect(),
-                    arm_length,
-                    box_half,
-                    lane_offset: span(src, sp, &f("lane_offset"), Some(RangeDef::One(d.lane_offset)), Span::fixed(0.0), 0.0, 1e3)?.0,
-                    step: positive(src, sp, &f("step"), d.step, 1e3)?,
-                    height: span(src, sp, &f("height"), d.height, Span(1.3, 1.6), -1e4, 1e4)?,
-                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
-                    traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
-                    class_by: d.class_by.unwrap_or(ClassBy::Route),
-                })
-            }
+            "junction" => PoseSetKind::Junction(JunctionSpec::parse(src, &rest, sp, field)?),
             "walk" => {
                 let d: WalkDef = src.parse(&rest, sp, field)?;
                 PoseSetKind::Walk(WalkSpec {
@@ -519,42 +445,7 @@ impl PoseSet {
                 let (pose, drawn, rejected) = sample(&mut rng, &draw)?;
                 Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
             }
-            PoseSetKind::Junction(j) => {
-                let routes = j.routes();
-                let mut rest = index;
-                let mut clip_id = 0u64;
-                for route in &routes {
-                    let n = route.frames(j.step);
-                    for traversal in 0..j.traversals {
-                        if rest < n {
-                            // Height and lateral offset are per traversal: drawn from (seed, clip).
-                            let mut clip_rng = stream(seed, clip_id, "clip");
-                            let (height, lateral) = (j.height.sample(&mut clip_rng), j.lateral.sample(&mut clip_rng));
-                            let s = rest as f32 * j.step;
-                            let (at, dir) = point_at(&route.line, s.min(length(&route.line)));
-                            let plan = at + right_of(dir) * lateral;
-                            let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0);
-                            if !collider.is_free(pose.position, self.clearance) {
-                                return Err(DatasetError::Poses(format!("pose set `{}`, frame {index} ({}): the camera at {:?} is inside or within {} m of geometry; move the junction centre/arms or lower `lateral`", self.name, route.name, pose.position, self.clearance)));
-                            }
-                            let class = j.class_of(&self.name, route);
-                            let name = format!("{}#{traversal}", route.name);
-                            return Ok(FramePose {
-                                class_index: class_of(&class),
-                                class,
-                                pose,
-                                split_key: format!("clip:{clip_id}"),
-                                clip: Some(Clip { id: clip_id, index: rest, name }),
-                                drawn: serde_json::json!({"route": route.name, "manoeuvre": route.manoeuvre, "s": s, "height": height, "lateral": lateral}),
-                                rejected: 0,
-                            });
-                        }
-                        rest -= n;
-                        clip_id += 1;
-                    }
-                }
-                Err(DatasetError::Poses(format!("pose set `{}` has {} frames; frame {index} does not exist", self.name, self.len())))
-            }
+            PoseSetKind::Junction(j) => j.frame(self, seed, index, collider, class_of),
             PoseSetKind::Walk(w) => {
                 let n = frames_along(length(&w.path), w.step);
                 let clip_id = index / n;
@@ -635,153 +526,4 @@ impl PoseSet {
             "test"
         }
     }
-}
-
-/// One drive through a junction.
-#[derive(Debug, Clone)]
-pub struct Route {
-    /// `arm0-left`.
-    pub name: String,
-    /// Approach arm index.
-    pub arm: usize,
-    /// `left`, `straight` or `right`.
-    pub manoeuvre: &'static str,
-    /// The driving line (plan), densely sampled.
-    pub line: Vec<Vec2>,
-}
-
-impl Route {
-    fn frames(&self, step: f32) -> u64 {
-        frames_along(length(&self.line), step)
-    }
-}
-
-impl JunctionSpec {
-    fn arm_dir(&self, k: usize) -> Vec2 {
-        let a = self.arms_deg[k].to_radians();
-        Vec2::new(a.sin(), -a.cos())
-    }
-
-    /// Every route: from each arm into each other arm, classified by the turn angle.
-    pub fn routes(&self) -> Vec<Route> {
-        let mut out = Vec::new();
-        for a in 0..self.arms_deg.len() {
-            let inbound = -self.arm_dir(a);
-            for b in (0..self.arms_deg.len()).filter(|b| *b != a) {
-                let outbound = self.arm_dir(b);
-                // Signed turn from inbound to outbound heading; positive = turning left
-                // (counter-clockwise seen from above, with plan axes x right, z down).
-                let turn = inbound.perp_dot(outbound).atan2(inbound.dot(outbound)).to_degrees();
-                let manoeuvre = if turn.abs() < 30.0 {
-                    "straight"
-                } else if turn < 0.0 {
-                    "left"
-                } else {
-                    "right"
-                };
-                if turn.abs() > 170.0 {
-                    continue; // a U-turn is not a manoeuvre here
-                }
-                let entry_start = self.centre - inbound * self.arm_length + right_of(inbound) * self.lane_offset;
-                let entry_end = self.centre - inbound * self.box_half + right_of(inbound) * self.lane_offset;
-                let exit_start = self.centre + outbound * self.box_half + right_of(outbound) * self.lane_offset;
-                let exit_end = self.centre + outbound * self.arm_length + right_of(outbound) * self.lane_offset;
-                // The turn: a quadratic Bézier whose control point is where the two lane
-                // lines cross (the box edge midpoint for a straight drive).
-                let control = intersect(entry_end, inbound, exit_start, outbound).unwrap_or((entry_end + exit_start) / 2.0);
-                let mut line = vec![entry_start];
-                let n = 48;
-                for i in 0..=n {
-                    let t = i as f32 / n as f32;
-                    line.push(entry_end * (1.0 - t) * (1.0 - t) + control * 2.0 * t * (1.0 - t) + exit_start * t * t);
-                }
-                line.push(exit_end);
-                line.dedup_by(|p, q| p.distance(*q) < 1e-4);
-                out.push(Route { name: format!("arm{a}-{manoeuvre}"), arm: a, manoeuvre, line });
-            }
-        }
-        out
-    }
-
-    fn class_of(&self, set: &str, r: &Route) -> String {
-        match self.class_by {
-            ClassBy::Junction => set.to_string(),
-            ClassBy::Approach => format!("arm{}", r.arm),
-            ClassBy::Manoeuvre => r.manoeuvre.to_string(),
-            ClassBy::Route => r.name.clone(),
-        }
-    }
-}
-
-fn intersect(p: Vec2, d: Vec2, q: Vec2, e: Vec2) -> Option<Vec2> {
-    let denom = d.perp_dot(e);
-    (denom.abs() > 1e-4).then(|| p + d * ((q - p).perp_dot(e) / denom))
-}
-
-/// Frames at `0, step, 2·step, ...` along a line of `len` metres (at least one).
-fn frames_along(len: f32, step: f32) -> u64 {
-    (len / step).floor() as u64 + 1
-}
-
-/// Length of a polyline.
-pub fn length(line: &[Vec2]) -> f32 {
-    line.windows(2).map(|w| w[0].distance(w[1])).sum()
-}
-
-/// The point `s` metres along a polyline and the unit direction there.
-pub fn point_at(line: &[Vec2], s: f32) -> (Vec2, Vec2) {
-    let mut left = s.max(0.0);
-    for w in line.windows(2) {
-        let seg = w[0].distance(w[1]);
-        let dir = (w[1] - w[0]) / seg;
-        if left <= seg {
-            return (w[0] + dir * left, dir);
-        }
-        left -= seg;
-    }
-    let n = line.len();
-    (line[n - 1], (line[n - 1] - line[n - 2]).normalize())
-}
-
-/// The unit vector to the right of plan direction `d` (x right, z towards the viewer).
-pub fn right_of(d: Vec2) -> Vec2 {
-    Vec2::new(-d.y, d.x)
-}
-
-/// The camera yaw (degrees) that looks along plan direction `d`.
-pub fn heading_deg(d: Vec2) -> f32 {
-    (-d.x).atan2(-d.y).to_degrees()
-}
-
-
-/// Reads a CSV pose file ([`super::table`]): a header naming the pose columns (`x,y,z`
-/// and either `qx,qy,qz,qw` or `yaw,pitch,roll` in degrees), with optional `class` and
-/// `clip` columns.
-pub fn read_csv(path: &std::path::Path, default_class: &str) -> Result<Vec<ExplicitPose>, SceneError> {
-    let text = std::fs::read_to_string(path).map_err(|e| SceneError::file(path, format!("cannot read pose file: {e}")))?;
-    let at = |e: TableError| SceneError { file: path.to_path_buf(), line: Some(e.line), field: None, message: e.message };
-    let table = Table::parse(&text).map_err(at)?;
-    let columns = PoseColumns::find(&table).map_err(at)?.ok_or_else(|| at(TableError { line: 1, message: "header must name x,y,z and either qx,qy,qz,qw or yaw,pitch,roll".into() }))?;
-    let (class_col, clip_col) = (table.column("class"), table.column("clip"));
-    let mut rows = Vec::new();
-    for row in table.rows() {
-        let bad = |message: String| at(TableError { line: row.line, message });
-        let pose = columns.read(&table, row).map_err(at)?;
-        let class = class_col.map_or(default_class, |i| row.cell(i)).to_string();
-        if class.is_empty() || class.contains(['/', '\\', '.']) {
-            return Err(bad(format!("class `{class}` must be non-empty and contain no `/`, `\\` or `.`")));
-        }
-        let clip = match clip_col {
-            Some(i) => Some(row.cell(i).parse::<u64>().map_err(|_| bad(format!("clip `{}` is not a whole number", row.cell(i))))?),
-            None => None,
-        };
-        rows.push(ExplicitPose { class, clip, pose });
-        if rows.len() as u64 > MAX_FRAMES {
-            return Err(bad(format!("more than {MAX_FRAMES} rows")));
-        }
-    }
-    if rows.is_empty() {
-        return Err(SceneError::file(path, "no poses after the header"));
-    }
-    Ok(rows)
 }
