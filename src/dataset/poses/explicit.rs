@@ -17,7 +17,7 @@ pub struct ExplicitPose {
     pub pose: Pose,
 }
 
-/// Reads a CSV pose file ([`super::table`]): a header naming the pose columns (`x,y,z`
+/// Reads a CSV pose file ([`crate::dataset::table`]): a header naming the pose columns (`x,y,z`
 /// and either `qx,qy,qz,qw` or `yaw,pitch,roll` in degrees), with optional `class` and
 /// `clip` columns.
 pub fn read_csv(path: &std::path::Path, default_class: &str) -> Result<Vec<ExplicitPose>, SceneError> {
