@@ -7,8 +7,8 @@
 //! close to geometry are rejected and drawn again from the same generator.
 //!
 //! One file per kind as the kinds grow: `junction.rs` (routes, parsing and frames),
-//! `explicit.rs` (CSV poses), and `polyline.rs` (the plan geometry paths, walks and
-//! drives share); the target, path and walk kinds still live here.
+//! `walk.rs`, `explicit.rs` (CSV poses), and `polyline.rs` (the plan geometry paths,
+//! walks and drives share); the target and path kinds still live here.
 
 use super::collide::Collider;
 use super::config::{span, RangeDef, Source, Span};
@@ -23,10 +23,12 @@ use std::ops::Range;
 mod explicit;
 mod junction;
 mod polyline;
+mod walk;
 
 pub use explicit::{read_csv, ExplicitPose};
 pub use junction::{ClassBy, JunctionSpec, Route};
 pub use polyline::{heading_deg, length, point_at, right_of};
+pub use walk::WalkSpec;
 use polyline::frames_along;
 
 /// Most frames one pose set may describe.
@@ -117,23 +119,6 @@ pub struct PathSpec {
     pub per_class: u64,
 }
 
-/// `kind = "walk"`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct WalkSpec {
-    /// Plan polyline `(x, z)`.
-    pub path: Vec<Vec2>,
-    /// Metres between frames.
-    pub step: f32,
-    /// Camera height (m), drawn once per traversal.
-    pub height: Span,
-    /// Sideways offset (m), drawn once per traversal.
-    pub lateral: Span,
-    /// Also walk the path backwards.
-    pub both_directions: bool,
-    /// Traversals per direction.
-    pub traversals: u32,
-}
-
 /// A frame's place in a sequence.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Clip {
@@ -208,17 +193,6 @@ struct PathDef {
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct WalkDef {
-    path: Vec<[f64; 2]>,
-    step: f64,
-    height: Option<RangeDef>,
-    lateral: Option<RangeDef>,
-    both_directions: Option<bool>,
-    traversals: Option<u32>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
 struct CsvDef {
     file: String,
 }
@@ -227,7 +201,9 @@ fn without_common(table: &toml::Table) -> toml::Table {
     table.iter().filter(|(k, _)| !COMMON.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect()
 }
 
-fn polyline(src: &Source, span: &Range<usize>, field: &str, points: &[[f64; 2]]) -> Result<Vec<Vec2>, SceneError> {
+/// A plan polyline of at least two finite points, no two consecutive ones within 1 mm,
+/// from `points`; else an error naming `field`.
+pub(super) fn polyline(src: &Source, span: &Range<usize>, field: &str, points: &[[f64; 2]]) -> Result<Vec<Vec2>, SceneError> {
     let pts: Vec<Vec2> = points.iter().map(|p| Vec2::new(p[0] as f32, p[1] as f32)).collect();
     if pts.len() < 2 || pts.iter().any(|p| !p.is_finite()) {
         return Err(src.err(span, field, "needs at least two finite [x, z] points"));
@@ -297,17 +273,7 @@ impl PoseSet {
                 })
             }
             "junction" => PoseSetKind::Junction(JunctionSpec::parse(src, &rest, sp, field)?),
-            "walk" => {
-                let d: WalkDef = src.parse(&rest, sp, field)?;
-                PoseSetKind::Walk(WalkSpec {
-                    path: polyline(src, sp, &f("path"), &d.path)?,
-                    step: positive(src, sp, &f("step"), d.step, 1e3)?,
-                    height: span(src, sp, &f("height"), d.height, Span::fixed(1.5), -1e4, 1e4)?,
-                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
-                    both_directions: d.both_directions.unwrap_or(false),
-                    traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
-                })
-            }
+            "walk" => PoseSetKind::Walk(WalkSpec::parse(src, &rest, sp, field)?),
             "csv" => {
                 let d: CsvDef = src.parse(&rest, sp, field)?;
                 PoseSetKind::Explicit(read_csv(&src.resolve(&d.file), &common.name)?)
@@ -446,34 +412,7 @@ impl PoseSet {
                 Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
             }
             PoseSetKind::Junction(j) => j.frame(self, seed, index, collider, class_of),
-            PoseSetKind::Walk(w) => {
-                let n = frames_along(length(&w.path), w.step);
-                let clip_id = index / n;
-                let backward = w.both_directions && clip_id >= u64::from(w.traversals);
-                let mut line = w.path.clone();
-                if backward {
-                    line.reverse();
-                }
-                let mut clip_rng = stream(seed, clip_id, "clip");
-                let (height, lateral) = (w.height.sample(&mut clip_rng), w.lateral.sample(&mut clip_rng));
-                let s = (index % n) as f32 * w.step;
-                let (at, dir) = point_at(&line, s.min(length(&line)));
-                let plan = at + right_of(dir) * lateral;
-                let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0);
-                if !collider.is_free(pose.position, self.clearance) {
-                    return Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: the camera at {:?} is inside or within {} m of geometry", self.name, pose.position, self.clearance)));
-                }
-                let class = if backward { "backward" } else { "forward" }.to_string();
-                Ok(FramePose {
-                    class_index: class_of(&class),
-                    clip: Some(Clip { id: clip_id, index: index % n, name: format!("{class}#{}", clip_id % u64::from(w.traversals)) }),
-                    class,
-                    pose,
-                    split_key: format!("clip:{clip_id}"),
-                    drawn: serde_json::json!({"s": s, "height": height, "lateral": lateral}),
-                    rejected: 0,
-                })
-            }
+            PoseSetKind::Walk(w) => w.frame(self, seed, index, collider, class_of),
             PoseSetKind::Explicit(rows) => {
                 let row = rows.get(index as usize).ok_or_else(|| DatasetError::Poses(format!("pose set `{}` has {} rows; frame {index} does not exist", self.name, rows.len())))?;
                 let clip = row.clip.map(|id| Clip { id, index: rows[..index as usize].iter().filter(|r| r.clip == Some(id)).count() as u64, name: format!("clip{id}") });
