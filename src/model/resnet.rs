@@ -103,25 +103,28 @@ impl ResNet {
         let g = |s: &str| self.params.get(&format!("{name}.{s}"));
         let c = x.dim(1)?;
         let shape = (1, c, 1, 1);
-        // Frozen layers (fine-tuning) keep their running statistics.
         let mut restat = self.restat.lock().expect("statistics lock");
-        let (mean, var) = if let Some(acc) = restat.as_mut() {
-            // Re-estimation (AdaBN): batch statistics, summed per layer.
-            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.detach();
-            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.detach();
-            let n = (x.elem_count() / c) as f64;
-            let unbiased = (var.flatten_all()? * (n / (n - 1.0).max(1.0)))?;
-            let entry = acc.entry(name.to_string()).or_insert((mean.flatten_all()?.zeros_like()?, unbiased.zeros_like()?, 0));
-            *entry = ((&entry.0 + mean.flatten_all()?)?, (&entry.1 + unbiased)?, entry.2 + 1);
-            (mean, var)
-        } else if self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight")) {
+        // Batch statistics while re-estimating (AdaBN) or training an unfrozen layer; frozen
+        // layers (fine-tuning) keep their running statistics.
+        let (mean, var) = if restat.is_some() || (self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight"))) {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let n = (x.elem_count() / c) as f64;
-            let rm = ((g("running_mean")? * (1.0 - BN_MOMENTUM))? + (mean.flatten_all()?.detach() * BN_MOMENTUM)?)?;
-            let rv = ((g("running_var")? * (1.0 - BN_MOMENTUM))? + (var.flatten_all()?.detach() * (BN_MOMENTUM * n / (n - 1.0).max(1.0)))?)?;
-            self.params.set(&format!("{name}.running_mean"), &rm)?;
-            self.params.set(&format!("{name}.running_var"), &rv)?;
+            let (batch_mean, batch_var) = (mean.flatten_all()?.detach(), var.flatten_all()?.detach());
+            match restat.as_mut() {
+                // Re-estimation: summed per layer (unbiased variances), the running statistics untouched.
+                Some(acc) => {
+                    let unbiased = (batch_var * (n / (n - 1.0).max(1.0)))?;
+                    let entry = acc.entry(name.to_string()).or_insert((batch_mean.zeros_like()?, unbiased.zeros_like()?, 0));
+                    *entry = ((&entry.0 + batch_mean)?, (&entry.1 + unbiased)?, entry.2 + 1);
+                }
+                None => {
+                    let rm = ((g("running_mean")? * (1.0 - BN_MOMENTUM))? + (batch_mean * BN_MOMENTUM)?)?;
+                    let rv = ((g("running_var")? * (1.0 - BN_MOMENTUM))? + (batch_var * (BN_MOMENTUM * n / (n - 1.0).max(1.0)))?)?;
+                    self.params.set(&format!("{name}.running_mean"), &rm)?;
+                    self.params.set(&format!("{name}.running_var"), &rv)?;
+                }
+            }
             (mean, var)
         } else {
             (g("running_mean")?.reshape(shape)?, g("running_var")?.reshape(shape)?)

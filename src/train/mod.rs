@@ -243,7 +243,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     }
     // A feature-level method reads its target frames; DANN's classifier trains beside the model.
     let mut aligner = match &recipe.align {
-        Some(a) => Some(adapt::align::Aligner::build(a, recipe.size, adapt::align::descriptor_width(m.as_ref(), a.on)?, recipe.seed, &device)?),
+        Some(a) => Some(adapt::align::Aligner::build(a, m.as_ref(), recipe.seed)?),
         None => None,
     };
     let own = aligner.as_ref().and_then(|a| a.method.params()).map(|p| p.trainable()).unwrap_or_default();

@@ -367,15 +367,19 @@ pub struct Gates {
     pub levers: std::collections::BTreeMap<String, f64>,
 }
 
-/// Checks that no adaptation of `train` reads the real query walk: its target folder may
-/// be the reference walk or other unlabelled frames, never the query walk or a folder
-/// holding it (the query walk is what is measured).
-fn query_walk_unseen(exp: &Experiment, train: &TrainSettings, what: &str) -> Result<(), String> {
-    let Some(query) = exp.real.as_ref().map(|r| r.data.join("query")).and_then(|q| q.canonicalize().ok()) else { return Ok(()) };
-    let targets = train.adapt.iter().map(|a| ("adapt", &a.target)).chain(train.align.iter().map(|a| ("align", &a.target)));
-    for (key, target) in targets {
-        if target.canonicalize().is_ok_and(|t| query.starts_with(&t)) {
-            return Err(format!("{what} train.{key}.target {} holds the real query walk {}: adaptation may see the reference walk or other unlabelled frames, never the frames it is measured on", target.display(), query.display()));
+/// Checks the adaptations of `train` (`adapt`, `align`): their numbers, and that no
+/// target folder reads the real query walk — it may be the reference walk or other
+/// unlabelled frames, never the query walk or a folder holding it (the query walk is what
+/// is measured). Errors start with `prefix` (`[train] `, or `lever `x`: train.`).
+fn check_adaptations(exp: &Experiment, train: &TrainSettings, prefix: &str) -> Result<(), String> {
+    let checked = train.adapt.iter().map(|a| ("adapt", &a.target, a.validate())).chain(train.align.iter().map(|a| ("align", &a.target, a.validate())));
+    let query = exp.real.as_ref().map(|r| r.data.join("query")).and_then(|q| q.canonicalize().ok());
+    for (key, target, valid) in checked {
+        valid.map_err(|e| format!("{prefix}{e}"))?;
+        if let Some(query) = &query {
+            if target.canonicalize().is_ok_and(|t| query.starts_with(&t)) {
+                return Err(format!("{prefix}{key}.target {} holds the real query walk {}: adaptation may see the reference walk or other unlabelled frames, never the frames it is measured on", target.display(), query.display()));
+            }
         }
     }
     Ok(())
@@ -421,23 +425,11 @@ impl Experiment {
         if let Some(c) = exp.train.crop {
             crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
-        if let Some(a) = &exp.train.adapt {
-            a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
-        }
-        if let Some(a) = &exp.train.align {
-            a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
-        }
-        query_walk_unseen(&exp, &exp.train, "[train]").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+        check_adaptations(&exp, &exp.train, "[train] ").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
         let mut slugs = std::collections::HashSet::new();
         for lever in &exp.levers {
             let (_, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
-            query_walk_unseen(&exp, &t, &format!("lever `{}`:", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
-            if let Some(a) = &t.adapt {
-                a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: lever `{}`: train.{e}", path.display(), lever.name)))?;
-            }
-            if let Some(a) = &t.align {
-                a.validate().map_err(|e| WorkbenchError::Experiment(format!("{}: lever `{}`: train.{e}", path.display(), lever.name)))?;
-            }
+            check_adaptations(&exp, &t, &format!("lever `{}`: train.", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
             }

@@ -11,25 +11,23 @@ fn pct(v: f64) -> String {
     format!("{:.1} %", 100.0 * v)
 }
 
-/// `mean ± sd` (sample standard deviation) of the values, `–` for fewer than one, the
-/// value alone for one.
+/// `mean ± sd` (sample standard deviation) of the values to three decimals, `–` for
+/// fewer than one, the value alone for one.
 fn mean_sd(v: &[f64]) -> String {
+    mean_sd_to(v, 3)
+}
+
+/// [`mean_sd`] to `decimals` decimals.
+fn mean_sd_to(v: &[f64], decimals: usize) -> String {
     match v.len() {
         0 => "–".to_string(),
-        1 => format!("{:.3}", v[0]),
+        1 => format!("{:.decimals$}", v[0]),
         n => {
             let mean = v.iter().sum::<f64>() / n as f64;
             let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
-            format!("{mean:.3} ± {sd:.3}")
+            format!("{mean:.decimals$} ± {sd:.decimals$}")
         }
     }
-}
-
-/// [`mean_sd`] with no decimals (seconds).
-fn mean_sd0(v: &[f64]) -> String {
-    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt() } else { 0.0 };
-    if v.len() > 1 { format!("{mean:.0} ± {sd:.0}") } else { format!("{mean:.0}") }
 }
 
 /// The levers table: the main recipe (its main and spread runs) and each lever, every
@@ -64,7 +62,7 @@ fn levers_table(r: &Results, target: &str) -> String {
             col(&|c| c.domain_gap.as_ref().map(|g| g.frechet)),
             col(&|c| c.domain_gap.as_ref().map(|g| g.kid)),
             col(&|c| Some(c.train_images_per_s)),
-            mean_sd0(&runs.iter().map(|c| c.train_seconds).collect::<Vec<_>>()),
+            mean_sd_to(&runs.iter().map(|c| c.train_seconds).collect::<Vec<_>>(), 0),
         );
     }
     md + &format!("\nEvery row trains with the same seeds; the synthetic test split is the main render's (unseen 1 m cells of positions), the test renders a new render seed. A lever whose figures move by less than their sd has not been shown to help. The sequence column is its own protocol (SeqSLAM-style matching of the last {} frames of each walk), not single-image retrieval; training time counts the training steps only.\n\n", crate::eval::sequence::SequenceParams::default().length)

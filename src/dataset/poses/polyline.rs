@@ -1,7 +1,8 @@
 //! Plan polylines (x, z) that paths, walks and junction drives follow: length, the point
 //! and direction at a distance along them, and the frames a line holds.
 
-use glam::Vec2;
+use crate::scene::Pose;
+use glam::{Vec2, Vec3};
 
 /// Frames at `0, step, 2·step, ...` along a line of `len` metres (at least one).
 pub(super) fn frames_along(len: f32, step: f32) -> u64 {
@@ -36,4 +37,12 @@ pub fn right_of(d: Vec2) -> Vec2 {
 /// The camera yaw (degrees) that looks along plan direction `d`.
 pub fn heading_deg(d: Vec2) -> f32 {
     (-d.x).atan2(-d.y).to_degrees()
+}
+
+/// The camera of a drive or walk: `s` metres along `line` (clamped to its end), `lateral`
+/// metres to the right of it, at `height`, looking along the line (level, no roll).
+pub(super) fn camera_along(line: &[Vec2], s: f32, lateral: f32, height: f32) -> Pose {
+    let (at, dir) = point_at(line, s.min(length(line)));
+    let plan = at + right_of(dir) * lateral;
+    Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0)
 }

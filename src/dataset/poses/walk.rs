@@ -1,15 +1,14 @@
 //! `kind = "walk"`: frames every `step` metres along a polyline, each traversal (and,
 //! optionally, the walk backwards) a clip with its own height and sideways offset.
 
-use super::polyline::{frames_along, heading_deg, length, point_at, right_of};
+use super::polyline::{camera_along, frames_along, length};
 use super::{polyline, positive, Clip, FramePose, PoseSet};
 use crate::dataset::collide::Collider;
 use crate::dataset::config::{span, RangeDef, Source, Span};
 use crate::dataset::rng::stream;
 use crate::dataset::DatasetError;
 use crate::scene::error::SceneError;
-use crate::scene::Pose;
-use glam::{Vec2, Vec3};
+use glam::Vec2;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
@@ -70,9 +69,7 @@ impl WalkSpec {
         let mut clip_rng = stream(seed, clip_id, "clip");
         let (height, lateral) = (self.height.sample(&mut clip_rng), self.lateral.sample(&mut clip_rng));
         let s = (index % n) as f32 * self.step;
-        let (at, dir) = point_at(&line, s.min(length(&line)));
-        let plan = at + right_of(dir) * lateral;
-        let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), heading_deg(dir), 0.0, 0.0);
+        let pose = camera_along(&line, s, lateral, height);
         if !collider.is_free(pose.position, set.clearance) {
             return Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: the camera at {:?} is inside or within {} m of geometry", set.name, pose.position, set.clearance)));
         }

@@ -17,9 +17,9 @@
 //! batch go through the model as one batch (a batch-norm model normalises them together).
 
 use super::{coral, dann, entropy, adabn};
-use crate::model::{ImageModel, InputSize, ModelError, Output, Params};
+use crate::model::{ImageModel, ModelError, Output, Params};
 use crate::train::metric::Descriptor;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use rand::Rng;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -151,16 +151,18 @@ pub struct Aligner {
 }
 
 impl Aligner {
-    /// Reads `config.target`'s frames at `size` onto `device` and builds the method
-    /// (DANN's classifier for `features` inputs, initialised from `seed`).
-    pub fn build(config: &AlignConfig, size: InputSize, features: usize, seed: u64, device: &Device) -> Result<Self, ModelError> {
+    /// Reads `config.target`'s frames at `model`'s input size onto its device and builds
+    /// the method for it (DANN's classifier for the width of `model`'s descriptor `on`,
+    /// initialised from `seed`).
+    pub fn build(config: &AlignConfig, model: &dyn ImageModel, seed: u64) -> Result<Self, ModelError> {
         config.validate().map_err(ModelError::Config)?;
+        let (size, device) = (model.input_size(), model.params().device());
         let images = super::target_frames(&config.target, size, config.max_frames)?;
         let data: Vec<f32> = images.iter().flat_map(crate::train::data::normalise).collect();
         let frames = Tensor::from_vec(data, (images.len(), 3, size.height, size.width), device)?;
         let method: Box<dyn FeatureAligner> = match config.method {
             AlignMethod::Coral => Box::new(coral::Coral { on: config.on }),
-            AlignMethod::Dann => Box::new(dann::Dann::new(features, config.on, seed, device)?),
+            AlignMethod::Dann => Box::new(dann::Dann::new(descriptor_width(model, config.on)?, config.on, seed, device)?),
             AlignMethod::Entropy => Box::new(entropy::Entropy),
             AlignMethod::Adabn => Box::new(adabn::AdaBn),
         };
@@ -178,10 +180,7 @@ impl Aligner {
 
     /// The weighted term of a step, or None.
     pub fn loss(&self, source: &Output, target: &Output, progress: f64) -> Result<Option<Tensor>, ModelError> {
-        Ok(match self.method.loss(source, target, progress)? {
-            Some(l) => Some((l * self.weight)?),
-            None => None,
-        })
+        Ok(self.method.loss(source, target, progress)?.map(|l| l * self.weight).transpose()?)
     }
 }
 
@@ -192,7 +191,7 @@ pub fn narrow(out: &Output, start: usize, len: usize) -> Result<Output, ModelErr
 
 /// The width of `on` for a model (what DANN's classifier reads), from a forward pass of
 /// one blank image.
-pub fn descriptor_width(model: &dyn ImageModel, on: Descriptor) -> Result<usize, ModelError> {
+fn descriptor_width(model: &dyn ImageModel, on: Descriptor) -> Result<usize, ModelError> {
     let size = model.input_size();
     let x = Tensor::zeros((1, 3, size.height, size.width), candle_core::DType::F32, model.params().device())?;
     Ok(on.of(&model.forward(&x)?)?.dim(1)?)
