@@ -279,3 +279,47 @@ fn input_sizes_parse_and_serialise_as_a_side_or_width_height() {
     assert_eq!(InputSize { width: 96, height: 72 }.to_string(), "96×72");
     assert_eq!(InputSize::square(64).to_string(), "64²");
 }
+
+/// The official VisionLSTM2 (../shared/ref/vision-lstm, PyTorch) at vil-micro's settings with
+/// every parameter random: simgap's ViL (fused mLSTM cell, LayerNorms, biases, depthwise
+/// convolution) gives the same logits and the same gradient for every parameter. Skipped
+/// with a message where torch, einops or safetensors is missing.
+#[test]
+fn vil_logits_and_gradients_match_the_official_code_where_torch_is_installed() {
+    let have = Command::new("python3").args(["-c", "import torch, einops, safetensors"]).output().is_ok_and(|o| o.status.success());
+    if !have {
+        eprintln!("skipped: torch, einops or safetensors not installed (pip install torch einops safetensors)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let root = env!("CARGO_MANIFEST_DIR");
+    let out = Command::new("python3")
+        .arg(format!("{root}/tests/assets/vil_reference.py"))
+        .arg(dir.path())
+        .env("PYTHONPATH", format!("{root}/../shared/ref/vision-lstm"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let io = model::weights::read(&dir.path().join("vil.io.safetensors"), &Device::Cpu).unwrap();
+    let mut m = model::build("vil-micro", 10, 32, 0, &Device::Cpu).unwrap();
+    model::weights::load(m.as_mut(), &dir.path().join("vil.pth"), model::weights::HeadFit::Exact).unwrap();
+    let rel = |a: &Tensor, b: &Tensor| {
+        let max = |t: &Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        max(&(a - b).unwrap()) / max(b).max(1e-6)
+    };
+    let logits = m.forward(&io["input"]).unwrap().logits;
+    let e = rel(&logits, &io["logits"]);
+    assert!(e <= 1e-4, "logits differ from the official code's by {e:e} (relative)");
+    let grads = (logits * &io["weight"]).unwrap().sum_all().unwrap().backward().unwrap();
+    let (mut checked, mut worst) = (0, 0f32);
+    for (name, var) in m.params().all() {
+        let want = &io[&format!("grad.{name}")];
+        let got = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}")).reshape(want.shape()).unwrap();
+        let e = rel(&got, want);
+        assert!(e <= 1e-3, "∂{name} differs from the official code's by {e:e} (relative)");
+        worst = worst.max(e);
+        checked += 1;
+    }
+    eprintln!("official VisionLSTM2: logits relative error {:.1e}, worst parameter gradient {worst:.1e}", rel(&m.forward(&io["input"]).unwrap().logits, &io["logits"]));
+    assert_eq!(checked, io.keys().filter(|k| k.starts_with("grad.")).count(), "every official parameter has a simgap gradient");
+}

@@ -4,7 +4,8 @@
 //! LayerNorm and the head. `convnext-atto` (dims 40–320, depths 2-2-6-2) has 3,708,400
 //! parameters with 1000 classes; names follow the official release.
 
-use super::ops::{depthwise, gelu, layer_norm, linear};
+use super::fused::depthwise::depthwise;
+use super::ops::{gelu, layer_norm, linear};
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor, D};

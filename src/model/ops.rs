@@ -1,19 +1,21 @@
-//! Differentiable building blocks written from candle's basic ops, because some of
-//! candle's fused ops have no gradient (`LayerNorm` with a bias, `softmax_last_dim`; see
-//! `../shared/docs/toolchain-notes.md`).
+//! Differentiable building blocks: written from candle's basic ops, or through
+//! [`super::fused`]'s ops with their own backward where candle's op has no gradient
+//! (`softmax_last_dim`, `LayerNorm` with a bias; see `../shared/docs/toolchain-notes.md`) or
+//! the composed form was the bottleneck (LayerNorm, biases, activations).
 
+use super::fused;
 use candle_core::{Result, Tensor, D};
 
-/// LayerNorm over the last dimension: (x − mean) / √(var + eps) · gamma + beta.
+/// LayerNorm over the last dimension: (x − mean) / √(var + eps) · gamma + beta (the fused op
+/// of [`fused::layer_norm`], one group).
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
-    normalize(x, eps)?.broadcast_mul(gamma)?.broadcast_add(beta)
+    fused::layer_norm::layer_norm(x, gamma, beta, 1, eps)
 }
 
-/// Softmax over the last dimension, exp(x − max) / Σ exp(x − max), from basic ops.
+/// Softmax over the last dimension, exp(x − max) / Σ exp(x − max) (the fused op of
+/// [`fused::softmax`]; candle's `softmax_last_dim` has no gradient).
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    let shifted = x.broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?;
-    let e = shifted.exp()?;
-    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+    fused::softmax::softmax(x)
 }
 
 /// Each row of a (B, D) tensor scaled to unit Euclidean length (zero rows stay zero):
@@ -48,33 +50,25 @@ pub fn grid_descriptor(features: &Tensor, cells: usize) -> Result<Tensor> {
     Tensor::cat(&parts, 1)
 }
 
-/// Normalisation over the last dimension without an affine part.
-pub fn normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred.broadcast_div(&(var + eps)?.sqrt()?)
-}
-
 /// log σ(x) = min(x, 0) − log(1 + e^(−|x|)), stable for large |x|.
 pub fn log_sigmoid(x: &Tensor) -> Result<Tensor> {
     let neg_abs = x.abs()?.neg()?;
     x.minimum(0f64)? - (neg_abs.exp()? + 1.0)?.log()?
 }
 
-/// x · σ(x).
+/// x · σ(x) (the fused op of [`fused::activation`]).
 pub fn silu(x: &Tensor) -> Result<Tensor> {
-    x * candle_nn::ops::sigmoid(x)?
+    fused::activation::silu(x)
 }
 
-/// x Wᵀ + b for x (…, in), W (out, in), b (out).
+/// x Wᵀ + b for x (…, in), W (out, in), b (out) (the bias through [`fused::channel`]).
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let inner = dims[dims.len() - 1];
     let rows = x.elem_count() / inner;
     let y = x.reshape((rows, inner))?.matmul(&w.t()?)?;
     let y = match b {
-        Some(b) => y.broadcast_add(b)?,
+        Some(b) => fused::channel::add_bias(&y, b)?,
         None => y,
     };
     let mut out = dims;
@@ -96,34 +90,12 @@ pub fn lower_ones(n: usize, device: &candle_core::Device) -> Result<Tensor> {
     Tensor::from_vec(v, (n, n), device)
 }
 
-/// Depthwise k×k convolution (odd k, padding k/2) on channels-last x (B, H, W, C) with
-/// weight (C, 1, k, k) and bias (C): k² shifted slices times per-channel weights, which is
-/// much faster in candle than a grouped convolution.
-pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, k: usize) -> Result<Tensor> {
-    let (_, h, wd, c) = x.dims4()?;
-    let pad = k / 2;
-    let padded = x.pad_with_zeros(1, pad, pad)?.pad_with_zeros(2, pad, pad)?;
-    let taps = w.reshape((c, k * k))?.t()?.contiguous()?; // (k², C)
-    let mut acc: Option<Tensor> = None;
-    for ky in 0..k {
-        for kx in 0..k {
-            let tap = taps.narrow(0, ky * k + kx, 1)?.reshape(c)?;
-            let term = padded.narrow(1, ky, h)?.narrow(2, kx, wd)?.broadcast_mul(&tap)?;
-            acc = Some(match acc {
-                None => term,
-                Some(a) => (a + term)?,
-            });
-        }
-    }
-    acc.expect("at least one tap").broadcast_add(b)
-}
-
 /// GELU, exact: x · Φ(x) with the normal CDF Φ(x) = (1 + erf(x/√2)) / 2, as PyTorch's
 /// `nn.GELU()` used by timm's ViT and ConvNeXt and the official ConvNeXt V2 (the tanh
 /// approximation differs by up to ~5e-4 per activation, which moved ConvNeXt V2 logits
-/// 4e-4 relative to timm's). candle's `gelu_erf` has a gradient.
+/// 4e-4 relative to timm's); the fused op of [`fused::activation`].
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    x.gelu_erf()
+    fused::activation::gelu(x)
 }
 
 #[cfg(test)]
@@ -151,38 +123,12 @@ mod tests {
     use candle_core::Device;
 
     #[test]
-    fn softmax_rows_sum_to_one_and_match_the_definition() {
-        let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [1000.0, 1000.0, 0.0]], &Device::Cpu).unwrap();
-        let y = softmax(&x).unwrap().to_vec2::<f32>().unwrap();
-        let z: f32 = [1.0f32, 2.0, 3.0].iter().map(|v| v.exp()).sum();
-        for (k, v) in [1.0f32, 2.0, 3.0].iter().enumerate() {
-            assert!((y[0][k] - v.exp() / z).abs() < 1e-6);
-        }
-        assert!((y[1][0] - 0.5).abs() < 1e-6 && y[1][2] < 1e-30, "stable for large inputs: {:?}", y[1]);
-    }
-
-    #[test]
     fn log_sigmoid_matches_the_definition() {
         let x = Tensor::new(&[-30.0f32, -2.0, 0.0, 1.5, 40.0], &Device::Cpu).unwrap();
         let got = log_sigmoid(&x).unwrap().to_vec1::<f32>().unwrap();
         for (g, v) in got.iter().zip([-30.0f32, -2.0, 0.0, 1.5, 40.0]) {
             let want = -((-v as f64).exp().ln_1p()) as f32;
             assert!((g - want).abs() < 1e-5, "{v}: {g} vs {want}");
-        }
-    }
-
-    #[test]
-    fn depthwise_equals_grouped_convolution() {
-        for k in [3usize, 7] {
-        let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (2, 5, 4, 3), &dev).unwrap();
-        let w = Tensor::randn(0f32, 1.0, (3, 1, k, k), &dev).unwrap();
-        let b = Tensor::new(&[0.1f32, -0.2, 0.3], &dev).unwrap();
-        let ours = depthwise(&x, &w, &b, k).unwrap();
-        let nchw = x.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap();
-        let theirs = nchw.conv2d(&w, k / 2, 1, 1, 3).unwrap().broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap()).unwrap().permute((0, 2, 3, 1)).unwrap();
-        let diff = (ours - theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff < 1e-4, "k={k}: max difference {diff}");
         }
     }
 

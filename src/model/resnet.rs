@@ -3,6 +3,7 @@
 //! batch statistics while training (updating the running statistics), running
 //! statistics otherwise.
 
+use super::fused;
 use super::ops::linear;
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
@@ -106,11 +107,9 @@ impl ResNet {
         let mut restat = self.restat.lock().expect("statistics lock");
         // Batch statistics while re-estimating (AdaBN) or training an unfrozen layer; frozen
         // layers (fine-tuning) keep their running statistics.
-        let (mean, var) = if restat.is_some() || (self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight"))) {
-            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+        if restat.is_some() || (self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight"))) {
+            let (y, batch_mean, batch_var) = fused::batch_norm::batch_norm(x, &g("weight")?, &g("bias")?, BN_EPS)?;
             let n = (x.elem_count() / c) as f64;
-            let (batch_mean, batch_var) = (mean.flatten_all()?.detach(), var.flatten_all()?.detach());
             match restat.as_mut() {
                 // Re-estimation: summed per layer (unbiased variances), the running statistics untouched.
                 Some(acc) => {
@@ -125,10 +124,9 @@ impl ResNet {
                     self.params.set(&format!("{name}.running_var"), &rv)?;
                 }
             }
-            (mean, var)
-        } else {
-            (g("running_mean")?.reshape(shape)?, g("running_var")?.reshape(shape)?)
-        };
+            return Ok(y);
+        }
+        let (mean, var) = (g("running_mean")?.reshape(shape)?, g("running_var")?.reshape(shape)?);
         let y = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
         Ok(y.broadcast_mul(&g("weight")?.reshape(shape)?)?.broadcast_add(&g("bias")?.reshape(shape)?)?)
     }

@@ -4,7 +4,7 @@
 //! and head. Parameter names are the official checkpoint names.
 
 use super::fused;
-use super::ops::{depthwise, flip, layer_norm, linear, normalize, silu};
+use super::ops::{flip, layer_norm, linear, silu};
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor, D};
@@ -126,17 +126,10 @@ impl Vil {
         Ok(layer_norm(x, &gamma, &self.params.get(&format!("{prefix}.bias"))?, eps)?)
     }
 
-    /// The headwise (block-diagonal) projection y[h, o] = Σ_d x[h, d] · W[h, o, d] + b.
+    /// The headwise (block-diagonal) projection y[h, o] = Σ_d x[h, d] · W[h, o, d] + b
+    /// (the fused op of [`fused::headwise`]).
     fn headwise(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
-        let w = self.params.get(&format!("{prefix}.weight"))?; // (nb, 4, 4)
-        let b = self.params.get(&format!("{prefix}.bias"))?;
-        let (bsz, n, inner) = x.dims3()?;
-        let nb = inner / QKV_BLOCK;
-        // One batched matmul over the blocks: (nb, BN, 4) × (nb, 4, 4)ᵀ. (A broadcast
-        // multiply-and-sum builds a (BN, nb, 4, 4) temporary and measured 3× slower.)
-        let xs = x.reshape((bsz * n, nb, QKV_BLOCK))?.transpose(0, 1)?.contiguous()?;
-        let y = xs.matmul(&w.transpose(1, 2)?.contiguous()?)?.transpose(0, 1)?.contiguous()?; // (BN, nb, 4)
-        Ok(y.reshape((bsz, n, inner))?.broadcast_add(&b)?)
+        Ok(fused::headwise::headwise(x, &self.params.get(&format!("{prefix}.weight"))?, &self.params.get(&format!("{prefix}.bias"))?)?)
     }
 
     /// One sub-block: x + layer(norm(x)).
@@ -150,7 +143,7 @@ impl Vil {
         let x_m = up.narrow(D::Minus1, 0, inner)?;
         let z = up.narrow(D::Minus1, inner, inner)?;
         let grid = x_m.reshape((bsz, gh, gw, inner))?;
-        let x_c = silu(&depthwise(&grid, &p("conv.weight")?, &p("conv.bias")?, 3)?)?.reshape((bsz, n, inner))?;
+        let x_c = silu(&fused::depthwise::depthwise(&grid, &p("conv.weight")?, &p("conv.bias")?, 3)?)?.reshape((bsz, n, inner))?;
         let q = self.headwise(&x_c, &format!("{prefix}.layer.q_proj"))?;
         let k = self.headwise(&x_c, &format!("{prefix}.layer.k_proj"))?;
         let v = self.headwise(&x_m, &format!("{prefix}.layer.v_proj"))?;
@@ -163,10 +156,10 @@ impl Vil {
         // The fused cell reads [q, k, v] per token as it is, (B, N, 3, NH, DH): no head transposes.
         let qkv = gates_in.reshape((bsz, n, 3, HEADS, inner / HEADS))?;
         let hcell = fused::mlstm::chunkwise_packed(&qkv, &gates, fused::mlstm::CHUNK)?; // (B, N, NH, DH)
-        let normed = normalize(&hcell, EPS_DEFAULT)?.reshape((bsz, n, inner))?;
+        // The per-head output norm: a LayerNorm over each head's channels, then one affine.
         let gamma = (cell("outnorm.weight")? + 1.0)?;
-        let normed = normed.broadcast_mul(&gamma)?.broadcast_add(&cell("outnorm.bias")?)?;
-        let h = (normed + x_c.broadcast_mul(&p("learnable_skip")?)?)?;
+        let normed = fused::layer_norm::layer_norm(&hcell.reshape((bsz, n, inner))?, &gamma, &cell("outnorm.bias")?, HEADS, EPS_DEFAULT)?;
+        let h = (normed + fused::channel::scale(&x_c, &p("learnable_skip")?)?)?;
         let h = (h * silu(&z)?)?;
         let out = linear(&h, &p("proj_down.weight")?, Some(&p("proj_down.bias")?))?;
         Ok((x + out)?)

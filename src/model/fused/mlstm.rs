@@ -37,7 +37,8 @@
 //! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`.
 
 use crate::model::mlstm;
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor};
+use super::{values, with_values};
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::OnceLock;
 
@@ -460,23 +461,6 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
         df[t] = (acc / (1.0 + (x.fgate[t] as f64).exp())) as f32;
     }
     Grads { dq, dk, dv, di, df }
-}
-
-/// The values of a contiguous f32 CPU storage.
-fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
-        None => bail!("mlstm chunkwise: the op needs contiguous inputs"),
-    }
-}
-
-/// Runs `f` on the values of a contiguous f32 CPU tensor.
-fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        Storage::Cpu(cpu) => f(values(cpu, layout)?),
-        _ => bail!("mlstm chunkwise: the fused op runs on the CPU"),
-    }
 }
 
 /// The fused op over (qkv (B, S, 3, NH, DH), gates (B, S, 2, NH)) → h (B, S, NH, DH). The

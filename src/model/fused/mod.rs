@@ -2,7 +2,161 @@
 //! gradient test. Each op is a candle custom op over raw `f32` slices of the CPU storage
 //! (threads through rayon, small matmuls through the `gemm` crate candle itself uses), so
 //! the autograd graph keeps only the op's inputs and what its backward needs instead of every
-//! intermediate of the composed form; on other devices the entry point falls back to the
+//! intermediate of the composed form, and the reductions of the backward pass (a bias's or a
+//! norm's gradient summed over every row) run threaded instead of through candle's
+//! single-threaded strided reduction; on other devices the entry point falls back to the
 //! op composed from candle's own kernels.
 
+pub mod activation;
+pub mod batch_norm;
+pub mod channel;
+pub mod depthwise;
+pub mod headwise;
+pub mod layer_norm;
 pub mod mlstm;
+pub mod softmax;
+
+use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
+
+/// The values of a contiguous f32 CPU storage.
+fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
+        None => bail!("fused op: the op needs contiguous inputs"),
+    }
+}
+
+/// Runs `f` on the values of a contiguous f32 CPU tensor.
+fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(cpu) => f(values(cpu, layout)?),
+        _ => bail!("fused op: the fused kernel runs on the CPU"),
+    }
+}
+
+/// Whether the fused CPU kernels apply: every tensor f32 on the CPU (other devices and
+/// dtypes take the composed fallback).
+fn fusable(ts: &[&Tensor]) -> bool {
+    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
+}
+
+/// Rows per parallel task for `rows` rows: at most 64 tasks, so uneven tasks still balance
+/// on any thread count, and the partition (hence every partial sum's rounding) depends on
+/// the shape alone, never on the machine's threads.
+fn rows_per_task(rows: usize) -> usize {
+    rows.div_ceil(64).max(1)
+}
+
+/// Per-column sums of `f(row, column)` over the rows of a (rows × width) layout, threaded over
+/// row blocks: each block's partial sums, then their sum in block order, so the result is
+/// the same bit for bit from run to run (a parallel reduce would add in the order threads
+/// finish). The gradient of a per-channel parameter broadcast over rows.
+fn column_sums(rows: usize, width: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let per = rows_per_task(rows);
+    let partials: Vec<Vec<f32>> = (0..rows.div_ceil(per))
+        .into_par_iter()
+        .map(|task| {
+            let mut acc = vec![0f32; width];
+            for r in task * per..((task + 1) * per).min(rows) {
+                f(r, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    let mut sum = vec![0f32; width];
+    for p in &partials {
+        sum.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+    }
+    sum
+}
+
+/// Shared checks of the fused ops' tests: forward and gradients against the composed op in
+/// f32, and gradients against central finite differences of the composed op in f64.
+#[cfg(test)]
+pub(crate) mod check {
+    use candle_core::{DType, Tensor, Var};
+
+    /// max |a − b| / max(max |b|, floor).
+    pub fn rel(a: &Tensor, b: &Tensor, floor: f32) -> f32 {
+        let max = |t: &Tensor| t.abs().unwrap().max_all().unwrap().to_dtype(DType::F32).unwrap().to_scalar::<f32>().unwrap();
+        max(&(a - b).unwrap()) / max(b).max(floor)
+    }
+
+    /// Gradients of Σ op(x) ∘ w for every input.
+    pub fn gradients(op: &dyn Fn(&[Tensor]) -> Tensor, x: &[Tensor], w: &Tensor) -> Vec<Tensor> {
+        let vars: Vec<Var> = x.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let grads = (op(&ts) * w).unwrap().sum_all().unwrap().backward().unwrap();
+        ts.iter().map(|t| grads.get(t).expect("a gradient for every input").clone()).collect()
+    }
+
+    /// The fused op against the composed one: forward (relative 1e-5), every input's
+    /// gradient in f32 (relative 1e-4) and, on `probes` coordinates of each input, against
+    /// central differences of the composed op evaluated in f64 (relative 1e-4 of the
+    /// gradient's scale).
+    pub fn against_composed(fused: &dyn Fn(&[Tensor]) -> Tensor, composed: &dyn Fn(&[Tensor]) -> Tensor, x: &[Tensor], w: &Tensor, probes: usize, what: &str) {
+        let (yf, yc) = (fused(x), composed(x));
+        assert_eq!(yf.dims(), yc.dims(), "{what}: output shape");
+        let e = rel(&yf, &yc, 1e-3);
+        assert!(e <= 1e-5, "{what}: forward differs by {e:e}");
+        let gf = gradients(fused, x, w);
+        let gc = gradients(composed, x, w);
+        for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
+            let e = rel(a, b, 1e-3);
+            assert!(e <= 1e-4, "{what}: ∂input {i} differs from the composed op's by {e:e}");
+        }
+        // Finite differences in f64 through the composed op.
+        let x64: Vec<Tensor> = x.iter().map(|t| t.to_dtype(DType::F64).unwrap()).collect();
+        let w64 = w.to_dtype(DType::F64).unwrap();
+        let loss = |xs: &[Tensor]| (composed(xs) * &w64).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        for (i, g) in gf.iter().enumerate() {
+            let g: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+            let scale = g.iter().fold(1e-3f32, |m, v| m.max(v.abs())) as f64;
+            let n = g.len();
+            for p in 0..probes.min(n) {
+                let j = (p * 7919 + 13) % n;
+                let h = 1e-4;
+                let at = |d: f64| {
+                    let mut v: Vec<f64> = x64[i].flatten_all().unwrap().to_vec1().unwrap();
+                    v[j] += d;
+                    let mut xs = x64.clone();
+                    xs[i] = Tensor::from_vec(v, x64[i].shape(), x64[i].device()).unwrap();
+                    loss(&xs)
+                };
+                let fd = (at(h) - at(-h)) / (2.0 * h);
+                let e = (g[j] as f64 - fd).abs() / scale;
+                assert!(e <= 1e-4, "{what}: ∂input {i}[{j}] = {} against the finite difference {fd} (relative {e:e})", g[j]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::mlstm::tests::normal;
+
+    /// The backward passes that sum over rows give the same bits on one thread and on three
+    /// (training resumes bit for bit, and runs repeat, on any machine).
+    #[test]
+    fn gradients_do_not_depend_on_the_thread_count() {
+        let x = normal(&[3, 7, 5, 24], 1.0, 0.2, 1);
+        let w = normal(&[24, 1, 3, 3], 1.0, 0.0, 2);
+        let p = normal(&[24], 1.0, 1.0, 3);
+        let grads = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let f = |t: &[Tensor]| {
+                    let y = depthwise::depthwise(&t[0], &t[1], &t[2], 3).unwrap();
+                    let y = layer_norm::layer_norm(&y, &t[2], &t[2], 4, 1e-5).unwrap();
+                    activation::gelu(&channel::scale(&channel::add_bias(&y, &t[2]).unwrap(), &t[2]).unwrap()).unwrap()
+                };
+                let out = normal(&[3, 7, 5, 24], 1.0, 0.0, 4);
+                check::gradients(&f, &[x.clone(), w.clone(), p.clone()], &out).into_iter().map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
+            })
+        };
+        assert_eq!(grads(1), grads(3));
+    }
+}

@@ -1,0 +1,136 @@
+//! Element-wise activations, SiLU and exact GELU, as one op each with a hand-written,
+//! threaded backward.
+//!
+//! **Why.** candle's forward kernels for these run on one thread, and their backward is
+//! composed from five to nine element-wise ops (each a full pass over the activation and a
+//! node of the graph). Here the forward and the backward are one threaded pass each:
+//! SiLU y = x·σ(x), y' = σ(x)·(1 + x·(1 − σ(x))); GELU y = x·Φ(x) with
+//! Φ(x) = (1 + erf(x/√2))/2, y' = Φ(x) + x·φ(x), φ the standard normal density.
+
+use super::{fusable, values, with_values};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// SiLU, x · σ(x) (ViL's convolution output and gate).
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    apply(x, Kind::Silu)
+}
+
+/// GELU, exact: x · Φ(x) (PyTorch's `nn.GELU()`, used by timm's ViT and ConvNeXt).
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    apply(x, Kind::Gelu)
+}
+
+/// Which activation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Silu,
+    Gelu,
+}
+
+/// Elements per parallel task.
+const BLOCK: usize = 1 << 14;
+
+fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
+    if !fusable(&[x]) {
+        return match kind {
+            Kind::Silu => x.silu(),
+            Kind::Gelu => x.gelu_erf(),
+        };
+    }
+    x.contiguous()?.apply_op1(Activation { kind })
+}
+
+/// 1/√(2π).
+const INV_SQRT_2PI: f32 = 0.398_942_3;
+
+impl Kind {
+    fn value(self, x: f32) -> f32 {
+        match self {
+            Kind::Silu => x / (1.0 + (-x).exp()),
+            Kind::Gelu => x * cdf(x),
+        }
+    }
+
+    fn derivative(self, x: f32) -> f32 {
+        match self {
+            Kind::Silu => {
+                let s = 1.0 / (1.0 + (-x).exp());
+                s * (1.0 + x * (1.0 - s))
+            }
+            Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * (-0.5 * x * x).exp(),
+        }
+    }
+}
+
+/// The standard normal CDF Φ(x) (candle's erf, as its own `gelu_erf`).
+fn cdf(x: f32) -> f32 {
+    0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// The fused op.
+struct Activation {
+    kind: Kind,
+}
+
+impl CustomOp1 for Activation {
+    fn name(&self) -> &'static str {
+        match self.kind {
+            Kind::Silu => "silu",
+            Kind::Gelu => "gelu",
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = values(s, l)?;
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(o, v)| *o = self.kind.value(*v)));
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let grad = grad.contiguous()?;
+        let dx = with_values(x, |x| {
+            with_values(&grad, |dy| {
+                let mut dx = vec![0f32; x.len()];
+                dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| {
+                    let at = t * BLOCK;
+                    dc.iter_mut().zip(&x[at..]).zip(&dy[at..]).for_each(|((o, v), d)| *o = d * self.kind.derivative(*v));
+                });
+                Ok(dx)
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::fused::check;
+    use crate::model::mlstm::tests::normal;
+
+    #[test]
+    fn equal_candles_own_activations_with_their_gradients() {
+        // Sizes around the task block; inputs wide enough to reach both tails.
+        for (n, len) in [7usize, BLOCK + 3, 3 * BLOCK].into_iter().enumerate() {
+            let x = normal(&[len], 3.0, 0.0, 40 + n as u64);
+            let w = normal(&[len], 1.0, 0.0, 50 + n as u64);
+            check::against_composed(&|t| silu(&t[0]).unwrap(), &|t| t[0].silu().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("silu {len}"));
+            check::against_composed(&|t| gelu(&t[0]).unwrap(), &|t| t[0].gelu_erf().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("gelu {len}"));
+        }
+    }
+
+    #[test]
+    fn values_and_derivatives_by_hand() {
+        let x = Tensor::new(&[-2f32, 0.0, 1.0], &candle_core::Device::Cpu).unwrap();
+        // SiLU(1) = 1/(1 + e^−1); SiLU'(0) = 1/2. GELU(1) = Φ(1) = 0.841 344 7; GELU(−2) = −2·Φ(−2).
+        let s = silu(&x).unwrap().to_vec1::<f32>().unwrap();
+        let g = gelu(&x).unwrap().to_vec1::<f32>().unwrap();
+        assert!((s[2] - 1.0 / (1.0 + (-1f32).exp())).abs() < 1e-7 && s[1] == 0.0, "{s:?}");
+        assert!((g[2] - 0.841_344_7).abs() < 1e-6 && (g[0] + 2.0 * 0.022_750_132).abs() < 1e-6, "{g:?}");
+        assert!((Kind::Silu.derivative(0.0) - 0.5).abs() < 1e-7);
+        // GELU'(1) = Φ(1) + φ(1) = 0.841 344 7 + 0.241 970 7.
+        assert!((Kind::Gelu.derivative(1.0) - 1.083_315_4).abs() < 1e-6);
+    }
+}

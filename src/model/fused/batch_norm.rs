@@ -1,0 +1,162 @@
+//! Batch normalisation in training mode (the batch's own statistics) on (B, C, H, W)
+//! activations as one op with a hand-written, threaded backward.
+//!
+//! **What.** Per channel c over the N = B·H·W values of the batch: μ_c, the biased σ²_c,
+//! x̂ = (x − μ_c)/√(σ²_c + ε), y = x̂·γ_c + β_c (PyTorch's `BatchNorm2d` in training mode).
+//! The statistics are summed in f64, channel by channel in a fixed order.
+//!
+//! **Backward.** The full batch-norm gradient (μ and σ² depend on x):
+//! ∂x = γ/√(σ² + ε) · (∂y − Σ∂y/N − x̂ · Σ(∂y·x̂)/N), ∂γ = Σ ∂y·x̂, ∂β = Σ ∂y, per channel.
+//! The composed form (a reduction over the batch and both image axes, then four broadcasts)
+//! went through candle's single-threaded strided reductions forward and backward.
+
+use super::{fusable, values, with_values};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Batch norm of x (B, C, H, W) with the batch's statistics and γ, β (C): returns y and the
+/// batch's per-channel mean and biased variance (C), detached (for the running statistics).
+/// f32 on the CPU runs the fused op; other devices and dtypes the composed form.
+pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let (b, c, h, w) = x.dims4()?;
+    if gamma.dims() != [c] || beta.dims() != [c] {
+        bail!("batch_norm: x {:?} (B, C, H, W) needs γ, β of C values, got {:?}, {:?}", x.dims(), gamma.dims(), beta.dims());
+    }
+    if !fusable(&[x, gamma, beta]) {
+        return composed(x, gamma, beta, eps);
+    }
+    let x = x.contiguous()?;
+    let stats = with_values(&x, |v| Ok(channel_stats(v, b, c, h * w)))?;
+    let (mean, var): (Vec<f32>, Vec<f32>) = stats.iter().map(|&(m, v)| (m as f32, v as f32)).unzip();
+    let inv = var.iter().map(|v| 1.0 / (v + eps as f32).sqrt()).collect();
+    let op = BatchNorm { c, plane: h * w, mean: mean.clone(), inv };
+    let y = x.apply_op3(gamma, beta, op)?;
+    Ok((y, Tensor::from_vec(mean, c, x.device())?, Tensor::from_vec(var, c, x.device())?))
+}
+
+/// The same function from candle's ops (the fallback and the tests' reference).
+pub fn composed(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let c = x.dim(1)?;
+    let shape = (1, c, 1, 1);
+    let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+    let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+    let y = x.broadcast_sub(&mean)?.broadcast_div(&(&var + eps)?.sqrt()?)?;
+    let y = y.broadcast_mul(&gamma.reshape(shape)?)?.broadcast_add(&beta.reshape(shape)?)?;
+    Ok((y, mean.flatten_all()?.detach(), var.flatten_all()?.detach()))
+}
+
+/// Per-channel (mean, biased variance) of a (B, C, plane) layout, in f64, threaded over
+/// channels.
+fn channel_stats(x: &[f32], b: usize, c: usize, plane: usize) -> Vec<(f64, f64)> {
+    let n = (b * plane) as f64;
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let planes = || (0..b).map(move |i| &x[(i * c + ch) * plane..][..plane]);
+            let mean = planes().map(|p| p.iter().map(|&v| v as f64).sum::<f64>()).sum::<f64>() / n;
+            let var = planes().map(|p| p.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>()).sum::<f64>() / n;
+            (mean, var)
+        })
+        .collect()
+}
+
+/// The fused op with the batch's statistics (μ and 1/√(σ² + ε) per channel).
+struct BatchNorm {
+    c: usize,
+    plane: usize,
+    mean: Vec<f32>,
+    inv: Vec<f32>,
+}
+
+impl CustomOp3 for BatchNorm {
+    fn name(&self) -> &'static str {
+        "batch-norm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, gamma, beta) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(self.plane).zip(x.par_chunks(self.plane)).enumerate().for_each(|(p, (yp, xp))| {
+            let ch = p % self.c;
+            let (m, s, g, b) = (self.mean[ch], self.inv[ch], gamma[ch], beta[ch]);
+            yp.iter_mut().zip(xp).for_each(|(o, v)| *o = (v - m) * s * g + b);
+        });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, gamma: &Tensor, _beta: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (c, plane) = (self.c, self.plane);
+        let (dx, dgamma, dbeta) = with_values(x, |x| {
+            with_values(gamma, |gamma| {
+                with_values(&grad, |dy| {
+                    let b = x.len() / (c * plane);
+                    let n = (b * plane) as f64;
+                    // Per channel: Σ ∂y and Σ ∂y·x̂, in f64.
+                    let sums: Vec<(f64, f64)> = (0..c)
+                        .into_par_iter()
+                        .map(|ch| {
+                            let (m, s) = (self.mean[ch], self.inv[ch]);
+                            (0..b).fold((0f64, 0f64), |(a, q), i| {
+                                let at = (i * c + ch) * plane;
+                                let (xp, dp) = (&x[at..at + plane], &dy[at..at + plane]);
+                                let (sa, sq) = xp.iter().zip(dp).fold((0f64, 0f64), |(sa, sq), (v, d)| (sa + *d as f64, sq + (*d * (v - m) * s) as f64));
+                                (a + sa, q + sq)
+                            })
+                        })
+                        .collect();
+                    let mut dx = vec![0f32; x.len()];
+                    dx.par_chunks_mut(plane).enumerate().for_each(|(p, dxp)| {
+                        let ch = p % c;
+                        let (m, s, g) = (self.mean[ch], self.inv[ch], gamma[ch]);
+                        let (mdy, mdyx) = ((sums[ch].0 / n) as f32, (sums[ch].1 / n) as f32);
+                        let at = p * plane;
+                        for ((o, v), d) in dxp.iter_mut().zip(&x[at..at + plane]).zip(&dy[at..at + plane]) {
+                            *o = g * s * (d - mdy - (v - m) * s * mdyx);
+                        }
+                    });
+                    let dgamma: Vec<f32> = sums.iter().map(|s| s.1 as f32).collect();
+                    let dbeta: Vec<f32> = sums.iter().map(|s| s.0 as f32).collect();
+                    Ok((dx, dgamma, dbeta))
+                })
+            })
+        })?;
+        let dev = x.device();
+        Ok((Some(Tensor::from_vec(dx, x.shape(), dev)?), Some(Tensor::from_vec(dgamma, c, dev)?), Some(Tensor::from_vec(dbeta, c, dev)?)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::fused::check;
+    use crate::model::mlstm::tests::normal;
+
+    #[test]
+    fn equals_the_composed_batch_norm_with_its_gradients() {
+        for (n, dims) in [[2usize, 3, 4, 5], [1, 2, 1, 1], [4, 5, 3, 1], [3, 1, 7, 6]].into_iter().enumerate() {
+            let c = dims[1];
+            let seed = 60 * n as u64;
+            let (x, g, b, w) = (normal(&dims, 2.0, 0.5, seed), normal(&[c], 0.5, 1.0, seed + 1), normal(&[c], 0.5, 0.0, seed + 2), normal(&dims, 1.0, 0.0, seed + 3));
+            let fused = |t: &[Tensor]| batch_norm(&t[0], &t[1], &t[2], 1e-5).unwrap().0;
+            let reference = |t: &[Tensor]| composed(&t[0], &t[1], &t[2], 1e-5).unwrap().0;
+            check::against_composed(&fused, &reference, &[x.clone(), g.clone(), b.clone()], &w, 12, &format!("{dims:?}"));
+            // The returned statistics are the composed ones.
+            let (_, m, v) = batch_norm(&x, &g, &b, 1e-5).unwrap();
+            let (_, m2, v2) = composed(&x, &g, &b, 1e-5).unwrap();
+            assert!(check::rel(&m, &m2, 1.0) < 1e-5 && check::rel(&v, &v2, 1.0) < 1e-5, "{dims:?}: statistics");
+        }
+    }
+
+    #[test]
+    fn normalises_each_channel_over_the_batch_by_hand() {
+        // Two images of one pixel: channel 0 holds 1, 3 (mean 2, variance 1 → −1, 1),
+        // channel 1 holds 10, 14 (mean 12, variance 4 → −1, 1).
+        let dev = candle_core::Device::Cpu;
+        let x = Tensor::new(&[1f32, 10.0, 3.0, 14.0], &dev).unwrap().reshape((2, 2, 1, 1)).unwrap();
+        let ones = Tensor::new(&[1f32, 1.0], &dev).unwrap();
+        let (y, m, v) = batch_norm(&x, &ones, &ones.zeros_like().unwrap(), 0.0).unwrap();
+        assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), [-1.0, -1.0, 1.0, 1.0]);
+        assert_eq!((m.to_vec1::<f32>().unwrap(), v.to_vec1::<f32>().unwrap()), (vec![2.0, 12.0], vec![1.0, 4.0]));
+    }
+}
