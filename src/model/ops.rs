@@ -77,11 +77,9 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     y.reshape(out)
 }
 
-/// Reverses axis `dim` (differentiable: an index_select).
+/// Reverses axis `dim` (the fused op of [`fused::flip`]).
 pub fn flip(x: &Tensor, dim: usize) -> Result<Tensor> {
-    let n = x.dim(dim)?;
-    let idx = Tensor::from_vec((0..n as u32).rev().collect::<Vec<u32>>(), n, x.device())?;
-    x.index_select(&idx, dim)
+    fused::flip::flip(x, dim)
 }
 
 /// A lower-triangular (t ≥ s) matrix of ones, for cumulative sums as matmuls.

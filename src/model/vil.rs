@@ -160,7 +160,7 @@ impl Vil {
         let gamma = (cell("outnorm.weight")? + 1.0)?;
         let normed = fused::layer_norm::layer_norm(&hcell.reshape((bsz, n, inner))?, &gamma, &cell("outnorm.bias")?, HEADS, EPS_DEFAULT)?;
         let h = (normed + fused::channel::scale(&x_c, &p("learnable_skip")?)?)?;
-        let h = (h * silu(&z)?)?;
+        let h = fused::gate::silu_gate(&h, &z)?;
         let out = linear(&h, &p("proj_down.weight")?, Some(&p("proj_down.bias")?))?;
         Ok((x + out)?)
     }

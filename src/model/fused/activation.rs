@@ -23,13 +23,13 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 
 /// Which activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kind {
+pub(super) enum Kind {
     Silu,
     Gelu,
 }
 
 /// Elements per parallel task.
-const BLOCK: usize = 1 << 14;
+pub(super) const BLOCK: usize = 1 << 14;
 
 fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
     if !fusable(&[x]) {
@@ -45,14 +45,14 @@ fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
 impl Kind {
-    fn value(self, x: f32) -> f32 {
+    pub(super) fn value(self, x: f32) -> f32 {
         match self {
             Kind::Silu => x / (1.0 + (-x).exp()),
             Kind::Gelu => x * cdf(x),
         }
     }
 
-    fn derivative(self, x: f32) -> f32 {
+    pub(super) fn derivative(self, x: f32) -> f32 {
         match self {
             Kind::Silu => {
                 let s = 1.0 / (1.0 + (-x).exp());

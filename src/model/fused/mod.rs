@@ -11,6 +11,8 @@ pub mod activation;
 pub mod batch_norm;
 pub mod channel;
 pub mod depthwise;
+pub mod flip;
+pub mod gate;
 pub mod headwise;
 pub mod layer_norm;
 pub mod mlstm;
