@@ -1,7 +1,7 @@
 //! Differentiable building blocks: written from candle's basic ops, or through
 //! [`super::fused`]'s ops with their own backward where candle's op has no gradient
-//! (`softmax_last_dim`, `LayerNorm` with a bias; see `../shared/docs/toolchain-notes.md`) or
-//! the composed form was the bottleneck (LayerNorm, biases, activations).
+//! (`LayerNorm` with a bias; see `../shared/docs/toolchain-notes.md`) or the composed form
+//! was the bottleneck (LayerNorm, biases, activations, flips).
 
 use super::fused;
 use candle_core::{Result, Tensor, D};
@@ -10,12 +10,6 @@ use candle_core::{Result, Tensor, D};
 /// of [`fused::layer_norm`], one group).
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
     fused::layer_norm::layer_norm(x, gamma, beta, 1, eps)
-}
-
-/// Softmax over the last dimension, exp(x − max) / Σ exp(x − max) (the fused op of
-/// [`fused::softmax`]; candle's `softmax_last_dim` has no gradient).
-pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    fused::softmax::softmax(x)
 }
 
 /// Each row of a (B, D) tensor scaled to unit Euclidean length (zero rows stay zero):

@@ -4,7 +4,8 @@
 //! (candle's fused versions have no gradient).
 //! Parameter names follow timm's `vit_tiny_patch16_224`.
 
-use super::ops::{gelu, layer_norm, linear, softmax};
+use super::fused;
+use super::ops::{gelu, layer_norm, linear};
 use super::params::{Init, Params};
 use super::vil::patchify;
 use super::{ImageModel, InputSize, ModelError, Output};
@@ -106,10 +107,8 @@ impl ImageModel for Vit {
         let hd = d / c.heads;
         for i in 0..c.depth {
             let pre = |s: &str| format!("blocks.{i}.{s}");
-            let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?.reshape((b, n, 3, c.heads, hd))?.permute((2, 0, 3, 1, 4))?;
-            let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-            let att = softmax(&(q.matmul(&k.t()?)? / (hd as f64).sqrt())?)?;
-            let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+            let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?.reshape((b, n, 3, c.heads, hd))?;
+            let y = fused::attention::attention(&qkv)?.reshape((b, n, d))?;
             x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
             let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
             x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;

@@ -37,6 +37,7 @@
 //! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`.
 
 use crate::model::mlstm;
+use super::packed::{matmul, Packed, View};
 use super::{values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -118,102 +119,9 @@ impl Dims {
         self.dh * (self.dh + 1)
     }
 
-    /// Where row t of `part` of head `head` starts in a packed (B, S, parts, NH, width) tensor.
-    fn offset(&self, parts: usize, width: usize, head: usize, t: usize, part: usize) -> usize {
-        let (b, h) = (head / self.nh, head % self.nh);
-        (((b * self.s + t) * parts + part) * self.nh + h) * width
-    }
-
-    /// One head's rows (S, width) of `part`, gathered from a packed tensor.
-    fn gather(&self, src: &[f32], parts: usize, width: usize, head: usize, part: usize) -> Vec<f32> {
-        let mut out = Vec::with_capacity(self.s * width);
-        for t in 0..self.s {
-            let o = self.offset(parts, width, head, t, part);
-            out.extend_from_slice(&src[o..o + width]);
-        }
-        out
-    }
-
-    /// Writes every head's rows (`rows(head, part)`, (S, width) each) into a packed tensor,
-    /// one batch element per thread.
-    fn scatter<'a>(&self, out: &mut [f32], parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) {
-        let slab = self.s * parts * self.nh * width;
-        if slab == 0 {
-            return;
-        }
-        out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
-            for h in 0..self.nh {
-                let head = b * self.nh + h;
-                for part in 0..parts {
-                    let src = rows(head, part);
-                    for t in 0..self.s {
-                        let at = self.offset(parts, width, h, t, part);
-                        o[at..at + width].copy_from_slice(&src[t * width..(t + 1) * width]);
-                    }
-                }
-            }
-        });
-    }
-}
-
-/// A strided f32 matrix: element (i, j) is `data[i·rs + j·cs]`.
-#[derive(Clone, Copy)]
-struct View<'a> {
-    data: &'a [f32],
-    rows: usize,
-    cols: usize,
-    rs: usize,
-    cs: usize,
-}
-
-impl<'a> View<'a> {
-    /// The row-major `rows` × `cols` matrix at the start of `data`.
-    fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        View { data, rows, cols, rs: cols, cs: 1 }
-    }
-
-    /// The transpose (no copy).
-    fn t(self) -> Self {
-        View { rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs, ..self }
-    }
-
-    fn fits(&self) -> bool {
-        self.rows == 0 || self.cols == 0 || (self.rows - 1) * self.rs + (self.cols - 1) * self.cs < self.data.len()
-    }
-}
-
-/// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs (dst is not read when
-/// keep = 0), single-threaded through the `gemm` crate: the threads are the heads.
-fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
-    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    assert!(rhs.rows == k && lhs.fits() && rhs.fits() && dst.len() >= m * n, "matmul shapes");
-    if m == 0 || n == 0 {
-        return;
-    }
-    // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`
-    // and every element it writes inside `dst`, which (a unique borrow) aliases neither.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            keep != 0.0,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            keep,
-            scale,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
+    /// The packed layout of the op's tensors.
+    fn packed(&self) -> Packed {
+        Packed { b: self.b, s: self.s, nh: self.nh }
     }
 }
 
@@ -260,8 +168,8 @@ struct Head {
 
 impl Head {
     fn gather(d: &Dims, qkv: &[f32], gates: &[f32], head: usize) -> Self {
-        let igate = d.gather(gates, 2, 1, head, 0);
-        let fgate = d.gather(gates, 2, 1, head, 1);
+        let igate = d.packed().gather(gates, 2, 1, head, 0);
+        let fgate = d.packed().gather(gates, 2, 1, head, 1);
         let (mut a, mut prefix, mut neg_m) = (Vec::with_capacity(d.s), Vec::with_capacity(d.s), Vec::with_capacity(d.s));
         let (mut f_cum, mut max) = (0f64, f64::NEG_INFINITY);
         for (i, f) in igate.iter().zip(&fgate) {
@@ -273,7 +181,7 @@ impl Head {
             prefix.push(max);
             neg_m.push(-f_cum - max);
         }
-        Head { q: d.gather(qkv, 3, d.dh, head, 0), k: d.gather(qkv, 3, d.dh, head, 1), v: d.gather(qkv, 3, d.dh, head, 2), fgate, a, prefix, neg_m }
+        Head { q: d.packed().gather(qkv, 3, d.dh, head, 0), k: d.packed().gather(qkv, 3, d.dh, head, 1), v: d.packed().gather(qkv, 3, d.dh, head, 2), fgate, a, prefix, neg_m }
     }
 
     /// The chunk's decay matrix from token c₀ (l × l): D_ij = e^{a_{c₀+j} − M_{c₀+i}} for
@@ -480,7 +388,7 @@ impl CustomOp2 for Chunkwise {
         let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
         let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::gather(&d, qkv, gates, head))).unzip();
         let mut out = vec![0f32; d.b * d.s * d.nh * d.dh];
-        d.scatter(&mut out, 1, d.dh, |head, _| &h[head][..]);
+        d.packed().scatter(&mut out, 1, d.dh, |head, _| &h[head][..]);
         // A second forward pass through the same op cannot happen (one op per call).
         let _ = self.saved.set(saved);
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh))))
@@ -496,16 +404,16 @@ impl CustomOp2 for Chunkwise {
                     with_values(&grad, |g| {
                         Ok((0..d.heads())
                             .into_par_iter()
-                            .map(|head| backward_head(&d, &Head::gather(&d, qkv, gates, head), &d.gather(h, 1, d.dh, head, 0), &d.gather(g, 1, d.dh, head, 0), &saved[head]))
+                            .map(|head| backward_head(&d, &Head::gather(&d, qkv, gates, head), &d.packed().gather(h, 1, d.dh, head, 0), &d.packed().gather(g, 1, d.dh, head, 0), &saved[head]))
                             .collect())
                     })
                 })
             })
         })?;
         let mut dqkv = vec![0f32; qkv.elem_count()];
-        d.scatter(&mut dqkv, 3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
+        d.packed().scatter(&mut dqkv, 3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
         let mut dgates = vec![0f32; gates.elem_count()];
-        d.scatter(&mut dgates, 2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
+        d.packed().scatter(&mut dgates, 2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
         Ok((Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?), Some(Tensor::from_vec(dgates, gates.shape(), gates.device())?)))
     }
 }

@@ -8,6 +8,7 @@
 //! op composed from candle's own kernels.
 
 pub mod activation;
+pub mod attention;
 pub mod batch_norm;
 pub mod channel;
 pub mod depthwise;
@@ -16,7 +17,7 @@ pub mod gate;
 pub mod headwise;
 pub mod layer_norm;
 pub mod mlstm;
-pub mod softmax;
+mod packed;
 
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;

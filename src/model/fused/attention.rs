@@ -1,0 +1,176 @@
+//! Scaled dot-product attention over a packed qkv tensor as one op with a hand-written
+//! backward that recomputes the attention matrix.
+//!
+//! **What.** Per batch element and head, with q, k, v (N × dh) read straight out of the qkv
+//! projection's output (B, N, 3, H, dh): P = softmax(q kᵀ/√dh) row by row, o = P v, written
+//! as (B, N, H, dh) — the layout the output projection reads, so neither the three head
+//! transposes nor the output's transpose are copied, and the graph keeps qkv, o and one
+//! log-sum-exp per row instead of the scores, the softmax and the copies.
+//!
+//! The softmax is computed in the op (max-shifted, as candle's `softmax_last_dim`, which has
+//! no backward of its own).
+//!
+//! **Backward** (the standard attention gradient, as FlashAttention's): P is recomputed from
+//! q, k and the saved log-sum-exp; ∂v = Pᵀ ∂o, ∂P = ∂o vᵀ, ∂S = P ∘ (∂P − rowsum(∂o ∘ o)),
+//! ∂q = ∂S k/√dh, ∂k = ∂Sᵀ q/√dh. Heads run in parallel, each product through `gemm`.
+
+use super::packed::{matmul, Packed, View};
+use super::{values, with_values};
+use candle_core::D;
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::OnceLock;
+
+/// Attention over qkv (B, N, 3, H, dh) (q, k, v of every token and head, as a qkv linear
+/// layer's output reshaped): (B, N, H, dh). f32 on the CPU runs the fused op; other devices
+/// and dtypes the composed form.
+pub fn attention(qkv: &Tensor) -> Result<Tensor> {
+    let (b, s, parts, nh, dh) = qkv.dims5()?;
+    if parts != 3 {
+        bail!("attention: qkv {:?} must be (B, N, 3, H, dh)", qkv.dims());
+    }
+    if !super::fusable(&[qkv]) {
+        return composed(qkv);
+    }
+    qkv.contiguous()?.apply_op1(Attention { p: Packed { b, s, nh }, dh, lse: OnceLock::new() })
+}
+
+/// The same function from candle's ops (the fallback and the tests' reference).
+pub fn composed(qkv: &Tensor) -> Result<Tensor> {
+    let dh = qkv.dim(4)?;
+    let heads = qkv.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, dh)
+    let (q, k, v) = (heads.get(0)?.contiguous()?, heads.get(1)?.contiguous()?, heads.get(2)?.contiguous()?);
+    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
+    let e = scores.broadcast_sub(&scores.max_keepdim(D::Minus1)?.detach())?.exp()?;
+    let att = e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?;
+    att.matmul(&v)?.transpose(1, 2)
+}
+
+/// The fused op; the forward pass leaves every head's per-row log-sum-exp in `lse`.
+struct Attention {
+    p: Packed,
+    dh: usize,
+    lse: OnceLock<Vec<Vec<f32>>>,
+}
+
+impl Attention {
+    fn scale(&self) -> f32 {
+        1.0 / (self.dh as f32).sqrt()
+    }
+
+    /// One head's q, k, v (N × dh each).
+    fn head(&self, qkv: &[f32], head: usize) -> [Vec<f32>; 3] {
+        [0, 1, 2].map(|part| self.p.gather(qkv, 3, self.dh, head, part))
+    }
+
+    /// The scores q kᵀ/√dh (N × N).
+    fn scores(&self, q: &[f32], k: &[f32]) -> Vec<f32> {
+        let (n, dh) = (self.p.s, self.dh);
+        let mut s = vec![0f32; n * n];
+        matmul(&mut s, 0.0, self.scale(), View::new(q, n, dh), View::new(k, n, dh).t());
+        s
+    }
+}
+
+impl CustomOp1 for Attention {
+    fn name(&self) -> &'static str {
+        "attention"
+    }
+
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let qkv = values(st, l)?;
+        let (n, dh) = (self.p.s, self.dh);
+        let (outs, lses): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (0..self.p.heads())
+            .into_par_iter()
+            .map(|head| {
+                let [q, k, v] = self.head(qkv, head);
+                let mut s = self.scores(&q, &k);
+                let mut lse = vec![0f32; n];
+                for (row, l) in s.chunks_mut(n.max(1)).zip(lse.iter_mut()) {
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+                    let mut sum = 0f32;
+                    row.iter_mut().for_each(|v| {
+                        *v = (*v - max).exp();
+                        sum += *v;
+                    });
+                    row.iter_mut().for_each(|v| *v /= sum);
+                    *l = max + sum.ln();
+                }
+                let mut o = vec![0f32; n * dh];
+                matmul(&mut o, 0.0, 1.0, View::new(&s, n, n), View::new(&v, n, dh));
+                (o, lse)
+            })
+            .unzip();
+        let mut out = vec![0f32; self.p.b * n * self.p.nh * dh];
+        self.p.scatter(&mut out, 1, dh, |head, _| &outs[head][..]);
+        let _ = self.lse.set(lses);
+        Ok((CpuStorage::F32(out), Shape::from((self.p.b, n, self.p.nh, dh))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let Some(lses) = self.lse.get() else { bail!("attention: backward before forward") };
+        let grad = grad.contiguous()?;
+        let (n, dh) = (self.p.s, self.dh);
+        let grads: Vec<[Vec<f32>; 3]> = with_values(qkv, |qkv| {
+            with_values(res, |o| {
+                with_values(&grad, |g| {
+                    Ok((0..self.p.heads())
+                        .into_par_iter()
+                        .map(|head| {
+                            let [q, k, v] = self.head(qkv, head);
+                            let (oh, dout) = (self.p.gather(o, 1, dh, head, 0), self.p.gather(g, 1, dh, head, 0));
+                            // P recomputed from the scores and the saved log-sum-exp.
+                            let mut pm = self.scores(&q, &k);
+                            for (row, l) in pm.chunks_mut(n.max(1)).zip(&lses[head]) {
+                                row.iter_mut().for_each(|v| *v = (*v - l).exp());
+                            }
+                            let mut dv = vec![0f32; n * dh];
+                            matmul(&mut dv, 0.0, 1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));
+                            let mut ds = vec![0f32; n * n];
+                            matmul(&mut ds, 0.0, 1.0, View::new(&dout, n, dh), View::new(&v, n, dh).t());
+                            for (i, (dsr, pr)) in ds.chunks_mut(n.max(1)).zip(pm.chunks(n.max(1))).enumerate() {
+                                let d: f32 = oh[i * dh..(i + 1) * dh].iter().zip(&dout[i * dh..(i + 1) * dh]).map(|(a, b)| a * b).sum();
+                                dsr.iter_mut().zip(pr).for_each(|(x, p)| *x = p * (*x - d));
+                            }
+                            let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
+                            matmul(&mut dq, 0.0, self.scale(), View::new(&ds, n, n), View::new(&k, n, dh));
+                            matmul(&mut dk, 0.0, self.scale(), View::new(&ds, n, n).t(), View::new(&q, n, dh));
+                            [dq, dk, dv]
+                        })
+                        .collect())
+                })
+            })
+        })?;
+        let mut dqkv = vec![0f32; qkv.elem_count()];
+        self.p.scatter(&mut dqkv, 3, dh, |head, part| &grads[head][part][..]);
+        Ok(Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::fused::check;
+    use crate::model::mlstm::tests::normal;
+
+    #[test]
+    fn equals_the_composed_attention_with_its_gradients() {
+        // (B, N, H, dh): one token, one head, N not a power of two, large scores.
+        for (n, (dims, std)) in [([2usize, 7, 3, 4], 1.0f32), ([1, 1, 1, 8], 1.0), ([2, 13, 2, 6], 3.0), ([1, 33, 1, 16], 1.0)].into_iter().enumerate() {
+            let [b, s, h, dh] = dims;
+            let qkv = normal(&[b, s, 3, h, dh], std, 0.0, 150 + n as u64);
+            let w = normal(&[b, s, h, dh], 1.0, 0.0, 160 + n as u64);
+            check::against_composed(&|t| attention(&t[0]).unwrap(), &|t| composed(&t[0]).unwrap(), std::slice::from_ref(&qkv), &w, 16, &format!("{dims:?}"));
+        }
+    }
+
+    #[test]
+    fn one_key_gives_its_value_and_equal_scores_the_mean() {
+        let dev = candle_core::Device::Cpu;
+        // Two tokens, one head, dh 1, equal keys: each output is the mean of the values.
+        let qkv = Tensor::new(&[1f32, 1.0, 2.0, 3.0, 1.0, 6.0], &dev).unwrap().reshape((1, 2, 3, 1, 1)).unwrap();
+        let o = attention(&qkv).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(o.iter().all(|v| (v - 4.0).abs() < 1e-6), "{o:?}");
+        assert!(attention(&Tensor::zeros((1, 2, 2, 1, 1), candle_core::DType::F32, &dev).unwrap()).is_err());
+    }
+}
