@@ -39,10 +39,10 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
     }
 }
 
-/// Whether the fused CPU kernels apply: every tensor f32 on the CPU (other devices and
-/// dtypes take the composed fallback).
+/// Whether the fused CPU kernels apply: every tensor f32 on the CPU and none empty (other
+/// devices and dtypes, and empty tensors, take the composed fallback).
 fn fusable(ts: &[&Tensor]) -> bool {
-    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
+    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.elem_count() > 0)
 }
 
 /// Rows per parallel task for `rows` rows: at most 64 tasks, so uneven tasks still balance
@@ -161,5 +161,21 @@ mod tests {
             })
         };
         assert_eq!(grads(1), grads(3));
+    }
+
+    /// Empty inputs take the composed forms: a result or an error, never a panic.
+    #[test]
+    fn empty_tensors_do_not_panic() {
+        let dev = candle_core::Device::Cpu;
+        let e = Tensor::zeros((2, 0), candle_core::DType::F32, &dev).unwrap();
+        let p = Tensor::zeros(0, candle_core::DType::F32, &dev).unwrap();
+        let _ = layer_norm::layer_norm(&e, &p, &p, 1, 1e-5);
+        let _ = channel::add_bias(&e, &p);
+        let _ = activation::gelu(&e);
+        let _ = flip::flip(&e, 1);
+        let _ = gate::silu_gate(&e, &e);
+        let x = Tensor::zeros((1, 0, 3, 2), candle_core::DType::F32, &dev).unwrap();
+        let _ = depthwise::depthwise(&x, &Tensor::zeros((2, 1, 3, 3), candle_core::DType::F32, &dev).unwrap(), &Tensor::zeros(2, candle_core::DType::F32, &dev).unwrap(), 3);
+        let _ = attention::attention(&Tensor::zeros((1, 0, 3, 1, 4), candle_core::DType::F32, &dev).unwrap());
     }
 }
