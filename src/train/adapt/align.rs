@@ -109,16 +109,12 @@ pub struct AlignConfig {
     #[serde(default)]
     pub on: Descriptor,
     /// Most target frames read (evenly spaced over the folder's sorted files).
-    #[serde(default = "default_frames")]
+    #[serde(default = "super::default_frames")]
     pub max_frames: usize,
 }
 
 fn one() -> f64 {
     1.0
-}
-
-fn default_frames() -> usize {
-    super::DEFAULT_MAX_FRAMES
 }
 
 impl AlignConfig {

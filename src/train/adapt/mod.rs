@@ -101,7 +101,8 @@ fn one() -> f32 {
 /// Target frames read when a recipe does not say.
 pub const DEFAULT_MAX_FRAMES: usize = 64;
 
-fn default_frames() -> usize {
+/// The serde default of `max_frames` (here and in [`align::AlignConfig`]).
+pub(super) fn default_frames() -> usize {
     DEFAULT_MAX_FRAMES
 }
 
