@@ -103,7 +103,6 @@ impl ResNet {
     fn bn(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
         let g = |s: &str| self.params.get(&format!("{name}.{s}"));
         let c = x.dim(1)?;
-        let shape = (1, c, 1, 1);
         let mut restat = self.restat.lock().expect("statistics lock");
         // Batch statistics while re-estimating (AdaBN) or training an unfrozen layer; frozen
         // layers (fine-tuning) keep their running statistics.
@@ -126,9 +125,7 @@ impl ResNet {
             }
             return Ok(y);
         }
-        let (mean, var) = (g("running_mean")?.reshape(shape)?, g("running_var")?.reshape(shape)?);
-        let y = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
-        Ok(y.broadcast_mul(&g("weight")?.reshape(shape)?)?.broadcast_add(&g("bias")?.reshape(shape)?)?)
+        Ok(fused::batch_norm::with_statistics(x, &g("running_mean")?, &g("running_var")?, &g("weight")?, &g("bias")?, BN_EPS)?)
     }
 
     fn conv(&self, x: &Tensor, name: &str, stride: usize, padding: usize) -> Result<Tensor, ModelError> {

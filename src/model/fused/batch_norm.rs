@@ -36,13 +36,20 @@ pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result
 
 /// The same function from candle's ops (the fallback and the tests' reference).
 pub fn composed(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
-    let c = x.dim(1)?;
-    let shape = (1, c, 1, 1);
-    let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-    let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-    let y = x.broadcast_sub(&mean)?.broadcast_div(&(&var + eps)?.sqrt()?)?;
-    let y = y.broadcast_mul(&gamma.reshape(shape)?)?.broadcast_add(&beta.reshape(shape)?)?;
-    Ok((y, mean.flatten_all()?.detach(), var.flatten_all()?.detach()))
+    let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
+    let centred = x.broadcast_sub(&mean.reshape((1, mean.dim(0)?, 1, 1))?)?;
+    let var = centred.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
+    let y = with_statistics(x, &mean, &var, gamma, beta, eps)?;
+    Ok((y, mean.detach(), var.detach()))
+}
+
+/// Batch norm of x (B, C, H, W) with given per-channel statistics mean and var (C) — the
+/// running statistics at evaluation, or the batch's own in [`composed`] — from candle's ops:
+/// (x − mean)/√(var + ε)·γ + β.
+pub fn with_statistics(x: &Tensor, mean: &Tensor, var: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    let shape = (1, x.dim(1)?, 1, 1);
+    let y = x.broadcast_sub(&mean.reshape(shape)?)?.broadcast_div(&(var + eps)?.sqrt()?.reshape(shape)?)?;
+    y.broadcast_mul(&gamma.reshape(shape)?)?.broadcast_add(&beta.reshape(shape)?)
 }
 
 /// Per-channel (mean, biased variance) of a (B, C, plane) layout, in f64, threaded over

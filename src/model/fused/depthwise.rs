@@ -13,7 +13,7 @@
 //! kept k² products of the whole activation for its backward (49 for ConvNeXt) and summed each
 //! tap's gradient through candle's single-threaded strided reduction.
 
-use super::{column_sums, fusable, values, with_values};
+use super::{fusable, rows_and_sums, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -128,13 +128,13 @@ impl CustomOp3 for Depthwise {
             with_values(w, |w| {
                 with_values(&grad, |dy| {
                     let taps = self.taps(w);
-                    let rows = x.len() / row_len;
-                    // ∂x: the kernel mirrored over ∂y (p = k/2 makes the mirrored offsets the same).
+                    // ∂x: the kernel mirrored over ∂y (p = k/2 makes the mirrored offsets the
+                    // same), row by row, with ∂w (as k² × C taps) then ∂bias side by side in the
+                    // same sweep over output rows.
                     let mut dx = vec![0f32; x.len()];
-                    dx.par_chunks_mut(row_len).enumerate().for_each(|(row, out)| self.row(out, dy, &taps, row / self.h, row % self.h, true));
-                    // ∂w (as k² × C taps) then ∂bias, side by side, over output rows.
-                    let sums = column_sums(rows, (kk + 1) * c, |row, acc| {
+                    let sums = rows_and_sums(&mut dx, row_len, (kk + 1) * c, |row, out, acc| {
                         let (b, i) = (row / self.h, row % self.h);
+                        self.row(out, dy, &taps, b, i, true);
                         let dyr = &dy[row * row_len..][..row_len];
                         let (dtaps, dbias) = acc.split_at_mut(kk * c);
                         for j in 0..self.w {

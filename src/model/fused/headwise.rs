@@ -11,7 +11,7 @@
 //! copied the input and the output through two transposes each and kept all four copies,
 //! a fifth of a ViL-T training step's memory.
 
-use super::{column_sums, fusable, rows_per_task, values, with_values};
+use super::{fusable, rows_and_sums, rows_per_task, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -76,26 +76,15 @@ impl CustomOp3 for Headwise {
         let (dx, dw, db) = with_values(x, |x| {
             with_values(w, |w| {
                 with_values(&grad, |dy| {
-                    let rows = x.len() / inner;
-                    let per = rows_per_task(rows) * inner;
                     let mut dx = vec![0f32; x.len()];
-                    dx.par_chunks_mut(per).zip(dy.par_chunks(per)).for_each(|(dc, gc)| {
-                        for (dr, gr) in dc.chunks_mut(inner).zip(gc.chunks(inner)) {
-                            for (h, (db, gb)) in dr.chunks_mut(bs).zip(gr.chunks(bs)).enumerate() {
-                                for (o, g) in gb.iter().enumerate() {
-                                    let wr = &w[(h * bs + o) * bs..][..bs];
-                                    db.iter_mut().zip(wr).for_each(|(a, wv)| *a += g * wv);
-                                }
-                            }
-                        }
-                    });
-                    // ∂W (nb·bs·bs, as W) then ∂b (inner), side by side.
-                    let sums = column_sums(rows, inner * bs + inner, |r, acc| {
+                    // ∂x row by row, with ∂W (nb·bs·bs, as W) and ∂b (inner) side by side in the same sweep.
+                    let sums = rows_and_sums(&mut dx, inner, inner * bs + inner, |r, dr, acc| {
                         let (xr, gr) = (&x[r * inner..][..inner], &dy[r * inner..][..inner]);
                         let (dwa, dba) = acc.split_at_mut(inner * bs);
-                        for h in 0..nb {
-                            for o in 0..bs {
-                                let g = gr[h * bs + o];
+                        for (h, (db, gb)) in dr.chunks_mut(bs).zip(gr.chunks(bs)).enumerate() {
+                            for (o, g) in gb.iter().enumerate() {
+                                let wr = &w[(h * bs + o) * bs..][..bs];
+                                db.iter_mut().zip(wr).for_each(|(a, wv)| *a += g * wv);
                                 dwa[(h * bs + o) * bs..][..bs].iter_mut().zip(&xr[h * bs..][..bs]).for_each(|(a, v)| *a += g * v);
                             }
                         }

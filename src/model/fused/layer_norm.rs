@@ -13,7 +13,7 @@
 //! ([`composed`]), whose ∂γ, ∂β went through candle's single-threaded
 //! strided reduction (the largest item of a ViL-T training step's profile).
 
-use super::{column_sums, fusable, rows_per_task, values, with_values};
+use super::{fusable, rows_and_sums, rows_per_task, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -99,39 +99,27 @@ impl CustomOp3 for LayerNorm {
         let (dx, dgamma, dbeta) = with_values(x, |x| {
             with_values(gamma, |gamma| {
                 with_values(&grad, |dy| {
-                    let rows = x.len() / d;
-                    let per = rows_per_task(rows);
                     let mut dx = vec![0f32; x.len()];
-                    dx.par_chunks_mut(per * d).enumerate().for_each(|(task, dxc)| {
-                        let mut gbuf = vec![0f32; g];
-                        for (r, dxr) in dxc.chunks_mut(d).enumerate() {
-                            let row = task * per + r;
-                            for (j, dxg) in dxr.chunks_mut(g).enumerate() {
-                                let at = row * d + j * g;
-                                let (xg, dyg, gm) = (&x[at..at + g], &dy[at..at + g], &gamma[j * g..][..g]);
-                                let (mean, inv) = (stats[2 * (row * groups + j)], stats[2 * (row * groups + j) + 1]);
-                                let (mut a, mut b) = (0f32, 0f32);
-                                for (((o, dv), gv), xv) in gbuf.iter_mut().zip(dyg).zip(gm).zip(xg) {
-                                    *o = dv * gv;
-                                    a += *o;
-                                    b += *o * (xv - mean) * inv;
-                                }
-                                let (a, b) = (a / g as f32, b / g as f32);
-                                for ((o, gv), xv) in dxg.iter_mut().zip(&gbuf).zip(xg) {
-                                    *o = (gv - a - (xv - mean) * inv * b) * inv;
-                                }
-                            }
-                        }
-                    });
-                    // ∂γ and ∂β side by side: [Σ ∂y·x̂ | Σ ∂y].
-                    let sums = column_sums(rows, 2 * d, |row, acc| {
+                    // ∂x row by row, with ∂γ and ∂β side by side in the same sweep: [Σ ∂y·x̂ | Σ ∂y].
+                    let sums = rows_and_sums(&mut dx, d, 2 * d, |row, dxr, acc| {
                         let (dga, dbe) = acc.split_at_mut(d);
-                        for j in 0..groups {
+                        for (j, dxg) in dxr.chunks_mut(g).enumerate() {
                             let at = row * d + j * g;
+                            let (xg, dyg, gm) = (&x[at..at + g], &dy[at..at + g], &gamma[j * g..][..g]);
                             let (mean, inv) = (stats[2 * (row * groups + j)], stats[2 * (row * groups + j) + 1]);
+                            // a, b: the means of ∂y·γ and ∂y·γ·x̂ over the group.
+                            let (mut a, mut b) = (0f32, 0f32);
+                            for ((dv, gv), xv) in dyg.iter().zip(gm).zip(xg) {
+                                a += dv * gv;
+                                b += dv * gv * (xv - mean) * inv;
+                            }
+                            let (a, b) = (a / g as f32, b / g as f32);
+                            for (((o, dv), gv), xv) in dxg.iter_mut().zip(dyg).zip(gm).zip(xg) {
+                                *o = (dv * gv - a - (xv - mean) * inv * b) * inv;
+                            }
                             for k in 0..g {
-                                let dv = dy[at + k];
-                                dga[j * g + k] += dv * (x[at + k] - mean) * inv;
+                                let dv = dyg[k];
+                                dga[j * g + k] += dv * (xg[k] - mean) * inv;
                                 dbe[j * g + k] += dv;
                             }
                         }

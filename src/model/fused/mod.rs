@@ -58,7 +58,7 @@ fn rows_per_task(rows: usize) -> usize {
 /// finish). The gradient of a per-channel parameter broadcast over rows.
 fn column_sums(rows: usize, width: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
     let per = rows_per_task(rows);
-    let partials: Vec<Vec<f32>> = (0..rows.div_ceil(per))
+    let partials = (0..rows.div_ceil(per))
         .into_par_iter()
         .map(|task| {
             let mut acc = vec![0f32; width];
@@ -68,6 +68,31 @@ fn column_sums(rows: usize, width: usize, f: impl Fn(usize, &mut [f32]) + Sync) 
             acc
         })
         .collect();
+    sum_in_order(partials, width)
+}
+
+/// Row-wise outputs and per-column sums in one pass over the rows: `f(row, out_row, acc)`
+/// writes row `row` of `out` (rows of `row_len`) and adds that row's share into `acc`
+/// (`width` sums) — an input's gradient and a parameter's in the same sweep. The same row
+/// blocks and block-order sum as [`column_sums`], hence the same bits.
+fn rows_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> Vec<f32> {
+    let per = rows_per_task(out.len() / row_len);
+    let partials = out
+        .par_chunks_mut(per * row_len)
+        .enumerate()
+        .map(|(task, chunk)| {
+            let mut acc = vec![0f32; width];
+            for (r, o) in chunk.chunks_mut(row_len).enumerate() {
+                f(task * per + r, o, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    sum_in_order(partials, width)
+}
+
+/// The sum of the row blocks' partial sums, in block order.
+fn sum_in_order(partials: Vec<Vec<f32>>, width: usize) -> Vec<f32> {
     let mut sum = vec![0f32; width];
     for p in &partials {
         sum.iter_mut().zip(p).for_each(|(a, b)| *a += b);
