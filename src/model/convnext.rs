@@ -4,11 +4,11 @@
 //! LayerNorm and the head. `convnext-atto` (dims 40–320, depths 2-2-6-2) has 3,708,400
 //! parameters with 1000 classes; names follow the official release.
 
-use super::fused::depthwise::depthwise;
+use super::fused::{self, depthwise::depthwise};
 use super::ops::{gelu, layer_norm, linear};
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
-use candle_core::{Device, Tensor, D};
+use candle_core::{Device, Tensor};
 use serde::Serialize;
 
 /// A ConvNeXt V2 configuration.
@@ -92,20 +92,10 @@ impl ConvNext {
 
     /// A strided convolution on channels-last x, returning channels-last.
     fn conv(&self, x: &Tensor, name: &str, stride: usize) -> Result<Tensor, ModelError> {
-        let nchw = x.permute((0, 3, 1, 2))?.contiguous()?;
         let w = self.params.get(&format!("{name}.weight"))?;
-        let b = self.params.get(&format!("{name}.bias"))?;
-        let y = nchw.conv2d(&w, 0, stride, 1, 1)?.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?;
-        Ok(y.permute((0, 2, 3, 1))?.contiguous()?)
+        let y = fused::conv::conv2d(&x.permute((0, 3, 1, 2))?, &w, stride, 0)?.permute((0, 2, 3, 1))?;
+        Ok(fused::channel::add_bias(&y, &self.params.get(&format!("{name}.bias"))?)?)
     }
-}
-
-/// Global response normalisation on channels-last x (B, H, W, C): x + γ·(x·N(x)) + β with
-/// N(x) = ‖x‖₂ over H, W divided by its mean over channels.
-fn grn(x: &Tensor, gamma: &Tensor, beta: &Tensor) -> candle_core::Result<Tensor> {
-    let g = x.sqr()?.sum_keepdim(1)?.sum_keepdim(2)?.sqrt()?; // (B, 1, 1, C)
-    let n = g.broadcast_div(&(g.mean_keepdim(D::Minus1)? + 1e-6)?)?;
-    x.broadcast_mul(&n)?.broadcast_mul(gamma)?.broadcast_add(beta)? + x
 }
 
 impl ImageModel for ConvNext {
@@ -124,7 +114,7 @@ impl ImageModel for ConvNext {
                 let y = depthwise(&x, &p("dwconv.weight")?, &p("dwconv.bias")?, 7)?;
                 let y = self.ln(&y, &format!("stages.{i}.{j}.norm"))?;
                 let y = gelu(&linear(&y, &p("pwconv1.weight")?, Some(&p("pwconv1.bias")?))?)?;
-                let y = grn(&y, &p("grn.gamma")?, &p("grn.beta")?)?;
+                let y = fused::grn::grn(&y, &p("grn.gamma")?, &p("grn.beta")?)?;
                 let y = linear(&y, &p("pwconv2.weight")?, Some(&p("pwconv2.bias")?))?;
                 x = (x + y)?;
             }

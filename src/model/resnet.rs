@@ -1,9 +1,9 @@
 //! ResNet (He et al.) with basic blocks: ResNet-18 as in torchvision (names included), and
-//! a narrow `resnet-micro` for CPU tests. BatchNorm is written from differentiable ops:
-//! batch statistics while training (updating the running statistics), running
-//! statistics otherwise.
+//! a narrow `resnet-micro` for CPU tests. Convolutions, batch norm, ReLU and the stem's max
+//! pooling are the fused ops of [`super::fused`]; batch norm uses the batch's statistics while
+//! training (updating the running statistics), the running statistics otherwise.
 
-use super::fused;
+use super::fused::{self, activation::relu};
 use super::ops::linear;
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
@@ -129,48 +129,26 @@ impl ResNet {
     }
 
     fn conv(&self, x: &Tensor, name: &str, stride: usize, padding: usize) -> Result<Tensor, ModelError> {
-        Ok(x.conv2d(&self.params.get(&format!("{name}.weight"))?, padding, stride, 1, 1)?)
+        Ok(fused::conv::conv2d(x, &self.params.get(&format!("{name}.weight"))?, stride, padding)?)
     }
-}
-
-/// 3×3 max pooling with stride 2 and padding 1: the maximum of nine shifted slices, then
-/// every second row and column (candle's pooling has no backward for stride ≠ size). The
-/// input follows a ReLU (≥ 0), so zero padding acts as −∞ padding.
-fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor, ModelError> {
-    let (_, _, h, w) = x.dims4()?;
-    let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-    let mut m: Option<Tensor> = None;
-    for dy in 0..3 {
-        for dx in 0..3 {
-            let s = padded.narrow(2, dy, h)?.narrow(3, dx, w)?;
-            m = Some(match m {
-                None => s,
-                Some(a) => a.maximum(&s)?,
-            });
-        }
-    }
-    let m = m.expect("nine taps");
-    let rows = Tensor::from_vec((0..h.div_ceil(2) as u32).map(|i| 2 * i).collect::<Vec<_>>(), h.div_ceil(2), x.device())?;
-    let cols = Tensor::from_vec((0..w.div_ceil(2) as u32).map(|i| 2 * i).collect::<Vec<_>>(), w.div_ceil(2), x.device())?;
-    Ok(m.index_select(&rows, 2)?.index_select(&cols, 3)?)
 }
 
 impl ImageModel for ResNet {
     fn forward(&self, images: &Tensor) -> Result<Output, ModelError> {
-        let mut x = self.bn(&self.conv(images, "conv1", 2, 3)?, "bn1")?.relu()?;
-        x = max_pool_3x3_s2(&x)?;
+        let x = relu(&self.bn(&self.conv(images, "conv1", 2, 3)?, "bn1")?)?;
+        let mut x = fused::pool::max_pool2d(&x, 3, 2, 1)?;
         for (s, &n) in self.config.blocks.iter().enumerate() {
             for b in 0..n {
                 let pre = format!("layer{}.{b}", s + 1);
                 let stride = if b == 0 && s > 0 { 2 } else { 1 };
-                let y = self.bn(&self.conv(&x, &format!("{pre}.conv1"), stride, 1)?, &format!("{pre}.bn1"))?.relu()?;
+                let y = relu(&self.bn(&self.conv(&x, &format!("{pre}.conv1"), stride, 1)?, &format!("{pre}.bn1"))?)?;
                 let y = self.bn(&self.conv(&y, &format!("{pre}.conv2"), 1, 1)?, &format!("{pre}.bn2"))?;
                 let shortcut = if self.params.all().contains_key(&format!("{pre}.downsample.0.weight")) {
                     self.bn(&self.conv(&x, &format!("{pre}.downsample.0"), stride, 0)?, &format!("{pre}.downsample.1"))?
                 } else {
                     x.clone()
                 };
-                x = (y + shortcut)?.relu()?;
+                x = relu(&(y + shortcut)?)?;
             }
         }
         let embedding = x.mean(3)?.mean(2)?;

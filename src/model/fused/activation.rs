@@ -1,11 +1,13 @@
-//! Element-wise activations, SiLU and exact GELU, as one op each with a hand-written,
+//! Element-wise activations, SiLU, exact GELU and ReLU, as one op each with a hand-written,
 //! threaded backward.
 //!
 //! **Why.** candle's forward kernels for these run on one thread, and their backward is
 //! composed from five to nine element-wise ops (each a full pass over the activation and a
 //! node of the graph). Here the forward and the backward are one threaded pass each:
 //! SiLU y = x·σ(x), y' = σ(x)·(1 + x·(1 − σ(x))); GELU y = x·Φ(x) with
-//! Φ(x) = (1 + erf(x/√2))/2, y' = Φ(x) + x·φ(x), φ the standard normal density.
+//! Φ(x) = (1 + erf(x/√2))/2, y' = Φ(x) + x·φ(x), φ the standard normal density; ReLU
+//! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
+//! comparison, a cast and a product).
 
 use super::{fusable, values, with_values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -21,11 +23,17 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     apply(x, Kind::Gelu)
 }
 
+/// ReLU, max(x, 0) (ResNet).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    apply(x, Kind::Relu)
+}
+
 /// Which activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum Kind {
     Silu,
     Gelu,
+    Relu,
 }
 
 /// Elements per parallel task.
@@ -36,6 +44,7 @@ fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
         return match kind {
             Kind::Silu => x.silu(),
             Kind::Gelu => x.gelu_erf(),
+            Kind::Relu => x.relu(),
         };
     }
     x.contiguous()?.apply_op1(Activation { kind })
@@ -49,6 +58,7 @@ impl Kind {
         match self {
             Kind::Silu => x / (1.0 + (-x).exp()),
             Kind::Gelu => x * cdf(x),
+            Kind::Relu => x.max(0.0),
         }
     }
 
@@ -59,6 +69,7 @@ impl Kind {
                 s * (1.0 + x * (1.0 - s))
             }
             Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * (-0.5 * x * x).exp(),
+            Kind::Relu => f32::from(x > 0.0),
         }
     }
 }
@@ -78,6 +89,7 @@ impl CustomOp1 for Activation {
         match self.kind {
             Kind::Silu => "silu",
             Kind::Gelu => "gelu",
+            Kind::Relu => "relu",
         }
     }
 
@@ -118,6 +130,7 @@ mod tests {
             let w = normal(&[len], 1.0, 0.0, 50 + n as u64);
             check::against_composed(&|t| silu(&t[0]).unwrap(), &|t| t[0].silu().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("silu {len}"));
             check::against_composed(&|t| gelu(&t[0]).unwrap(), &|t| t[0].gelu_erf().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("gelu {len}"));
+            check::against_composed(&|t| relu(&t[0]).unwrap(), &|t| t[0].relu().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("relu {len}"));
         }
     }
 
@@ -132,5 +145,7 @@ mod tests {
         assert!((Kind::Silu.derivative(0.0) - 0.5).abs() < 1e-7);
         // GELU'(1) = Φ(1) + φ(1) = 0.841 344 7 + 0.241 970 7.
         assert!((Kind::Gelu.derivative(1.0) - 1.083_315_4).abs() < 1e-6);
+        assert_eq!(relu(&x).unwrap().to_vec1::<f32>().unwrap(), [0.0, 0.0, 1.0]);
+        assert_eq!([-2.0, 0.0, 1.0].map(|v| Kind::Relu.derivative(v)), [0.0, 0.0, 1.0]);
     }
 }

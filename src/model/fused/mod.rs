@@ -11,13 +11,16 @@ pub mod activation;
 pub mod attention;
 pub mod batch_norm;
 pub mod channel;
+pub mod conv;
 pub mod depthwise;
 pub mod flip;
 pub mod gate;
+pub mod grn;
 pub mod headwise;
 pub mod layer_norm;
 pub mod mlstm;
 mod packed;
+pub mod pool;
 
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
@@ -135,7 +138,13 @@ pub(crate) mod check {
             let e = rel(a, b, 1e-3);
             assert!(e <= 1e-4, "{what}: ∂input {i} differs from the composed op's by {e:e}");
         }
-        // Finite differences in f64 through the composed op.
+        against_differences(&gf, composed, x, w, probes, what);
+    }
+
+    /// Gradients `gf` (of Σ op(x) ∘ w, one per input) against central finite differences of
+    /// the composed op evaluated in f64, on `probes` coordinates of each input (relative 1e-4
+    /// of the gradient's scale).
+    pub fn against_differences(gf: &[Tensor], composed: &dyn Fn(&[Tensor]) -> Tensor, x: &[Tensor], w: &Tensor, probes: usize, what: &str) {
         let x64: Vec<Tensor> = x.iter().map(|t| t.to_dtype(DType::F64).unwrap()).collect();
         let w64 = w.to_dtype(DType::F64).unwrap();
         let loss = |xs: &[Tensor]| (composed(xs) * &w64).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
@@ -173,16 +182,18 @@ mod tests {
         let x = normal(&[3, 7, 5, 24], 1.0, 0.2, 1);
         let w = normal(&[24, 1, 3, 3], 1.0, 0.0, 2);
         let p = normal(&[24], 1.0, 1.0, 3);
+        let k = normal(&[24, 24, 3, 3], 0.2, 0.0, 5);
         let grads = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             pool.install(|| {
                 let f = |t: &[Tensor]| {
                     let y = depthwise::depthwise(&t[0], &t[1], &t[2], 3).unwrap();
+                    let y = conv::conv2d(&y.permute((0, 3, 1, 2)).unwrap(), &t[3], 1, 1).unwrap().permute((0, 2, 3, 1)).unwrap();
                     let y = layer_norm::layer_norm(&y, &t[2], &t[2], 4, 1e-5).unwrap();
                     activation::gelu(&channel::scale(&channel::add_bias(&y, &t[2]).unwrap(), &t[2]).unwrap()).unwrap()
                 };
                 let out = normal(&[3, 7, 5, 24], 1.0, 0.0, 4);
-                check::gradients(&f, &[x.clone(), w.clone(), p.clone()], &out).into_iter().map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
+                check::gradients(&f, &[x.clone(), w.clone(), p.clone(), k.clone()], &out).into_iter().map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
             })
         };
         assert_eq!(grads(1), grads(3));
@@ -202,5 +213,7 @@ mod tests {
         let x = Tensor::zeros((1, 0, 3, 2), candle_core::DType::F32, &dev).unwrap();
         let _ = depthwise::depthwise(&x, &Tensor::zeros((2, 1, 3, 3), candle_core::DType::F32, &dev).unwrap(), &Tensor::zeros(2, candle_core::DType::F32, &dev).unwrap(), 3);
         let _ = attention::attention(&Tensor::zeros((1, 0, 3, 1, 4), candle_core::DType::F32, &dev).unwrap());
+        let _ = pool::max_pool2d(&Tensor::zeros((0, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), 3, 2, 1);
+        let _ = conv::conv2d(&Tensor::zeros((0, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), &Tensor::zeros((2, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), 1, 1);
     }
 }
