@@ -8,7 +8,9 @@
 //! (comma-separated presets) limits the models. Where python3 has torch, timm and einops,
 //! each model's PyTorch peer (`benches/peers/torch_models.py`: the official VisionLSTM2
 //! from ../shared/ref/vision-lstm, timm's ViT-Tiny, ResNet-18 and ConvNeXt V2-Atto) runs in
-//! its own process right after it, and the simgap / PyTorch ratios are printed.
+//! its own process right after it, and the simgap / PyTorch ratios are printed. First, the
+//! FLOP/s of candle's and PyTorch's matrix products on the shapes the models spend their
+//! time in (the ceiling each model's training can reach through the library).
 
 use candle_core::{Device, Tensor, Var};
 use simgap::model::{self, fused};
@@ -38,16 +40,49 @@ fn peak_rss_mib() -> f64 {
 }
 
 fn matmul_gflops() -> f64 {
+    gemm_gflops(1024, 1024, 1024)
+}
+
+/// candle's FLOP/s for (m × k) · (k × n), f32, ten products after a warm-up.
+fn gemm_gflops(m: usize, k: usize, n: usize) -> f64 {
     let dev = Device::Cpu;
-    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
-    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (k, n), &dev).unwrap();
     let _ = a.matmul(&b).unwrap();
     let reps = 10;
     let t = Instant::now();
     for _ in 0..reps {
         std::hint::black_box(a.matmul(&b).unwrap());
     }
-    2.0 * 1024f64.powi(3) * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+    2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// The matrix products the models spend their time in, (name, m, k, n): the library's
+/// ceiling for each model, timed against `torch.matmul` on the same shapes when PyTorch is
+/// installed.
+const GEMM_SHAPES: [(&str, usize, usize, usize); 6] = [
+    ("square 1024", 1024, 1024, 1024),
+    ("vit-tiny qkv (B·N × D · D × 3D)", 3152, 192, 576),
+    ("vit-tiny mlp fc2 (B·N × 4D · 4D × D)", 3152, 768, 192),
+    ("resnet18 layer1 conv, one image (O × C·9 · C·9 × H·W)", 64, 576, 3136),
+    ("resnet18 layer4 conv, one image", 512, 4608, 49),
+    ("resnet18 layer4 conv, batch 16", 512, 4608, 784),
+];
+
+/// Prints candle's and (where installed) PyTorch's FLOP/s on [`GEMM_SHAPES`].
+fn gemm_table(peers: bool) {
+    let torch: Vec<Option<f64>> = if peers {
+        let shapes: Vec<String> = GEMM_SHAPES.iter().map(|(_, m, k, n)| format!("{m}x{k}x{n}")).collect();
+        let out = std::process::Command::new("python3").arg(concat!(env!("CARGO_MANIFEST_DIR"), "/benches/peers/torch_models.py")).arg("gemm").args(&shapes).env("OMP_NUM_THREADS", "2").output().unwrap();
+        String::from_utf8_lossy(&out.stdout).split_whitespace().map(|v| v.parse().ok()).collect()
+    } else {
+        vec![]
+    };
+    for (i, (name, m, k, n)) in GEMM_SHAPES.iter().enumerate() {
+        let ours = gemm_gflops(*m, *k, *n);
+        let theirs = torch.get(i).copied().flatten().map_or("null".into(), |t| format!("{t:.1}"));
+        println!("{{\"gemm\":\"{name}\",\"m\":{m},\"k\":{k},\"n\":{n},\"candle_gflops\":{ours:.1},\"torch_gflops\":{theirs}}}");
+    }
 }
 
 fn one(preset: &str) {
@@ -137,6 +172,7 @@ fn main() {
     if !peers {
         println!("PyTorch peers skipped: python3 with torch, timm and einops not found (pip install torch timm einops)");
     }
+    gemm_table(peers);
     for preset in models.split(',') {
         let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();
         let ours = String::from_utf8_lossy(&out.stdout).to_string();

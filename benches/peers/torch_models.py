@@ -1,13 +1,15 @@
 """The PyTorch peers of `cargo bench --bench model` (run by it, one model per process).
 
     python3 torch_models.py PRESET BATCH SIZE REPS
+    python3 torch_models.py gemm MxKxN ...
 
 PRESET is a simgap preset: vil-t is the official VisionLSTM2 (../shared/ref/vision-lstm on
 PYTHONPATH; ViL-T: dim 192, 12 block pairs, legacy norm), vit-tiny, resnet18 and
 convnext-atto are timm's vit_tiny_patch16_224, resnet18 and convnextv2_atto. Times REPS
 inference passes and REPS training steps (forward, cross-entropy, backward, AdamW) after
 one warm-up each, on random input, with 2 threads as simgap's bench, and prints one JSON
-line: images/s and the process's peak resident memory.
+line: images/s and the process's peak resident memory. `gemm` times torch.matmul (ten
+products after a warm-up) on each shape and prints the GFLOP/s, space-separated.
 """
 import json
 import resource
@@ -16,9 +18,22 @@ import time
 
 import torch
 
-preset, batch, size, reps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 torch.set_num_threads(2)
 torch.manual_seed(0)
+if sys.argv[1] == "gemm":
+    # python3 torch_models.py gemm MxKxN ...: GFLOP/s of torch.matmul per shape, one line.
+    rates = []
+    for shape in sys.argv[2:]:
+        m, k, n = (int(v) for v in shape.split("x"))
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        a @ b
+        t = time.perf_counter()
+        for _ in range(10):
+            a @ b
+        rates.append(f"{2 * m * k * n * 10 / (time.perf_counter() - t) / 1e9:.1f}")
+    print(" ".join(rates))
+    sys.exit(0)
+preset, batch, size, reps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 if preset == "vil-t":
     from vision_lstm import VisionLSTM2
 

@@ -9,7 +9,7 @@
 //! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
 //! comparison, a cast and a product).
 
-use super::{fusable, values, with_values};
+use super::{fusable, input_gradient, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -101,18 +101,12 @@ impl CustomOp1 for Activation {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let grad = grad.contiguous()?;
-        let dx = with_values(x, |x| {
-            with_values(&grad, |dy| {
-                let mut dx = vec![0f32; x.len()];
-                dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| {
-                    let at = t * BLOCK;
-                    dc.iter_mut().zip(&x[at..]).zip(&dy[at..]).for_each(|((o, v), d)| *o = d * self.kind.derivative(*v));
-                });
-                Ok(dx)
-            })
-        })?;
-        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+        input_gradient(x, grad, |x, dy, dx| {
+            dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| {
+                let at = t * BLOCK;
+                dc.iter_mut().zip(&x[at..]).zip(&dy[at..]).for_each(|((o, v), d)| *o = d * self.kind.derivative(*v));
+            });
+        })
     }
 }
 

@@ -9,7 +9,7 @@
 //! column buffer per task, so the unfolded input never exists for the whole batch.
 //!
 //! **Backward.** ∂W = Σ_b ∂y_b · col_bᵀ (the columns recomputed from x, not kept), summed
-//! over a fixed partition of the batch (at most [`GROUPS`] groups, each accumulating its
+//! over a fixed partition of the batch (at most 8 groups, each accumulating its
 //! images in order, then the groups in order: the same bits on any thread count);
 //! ∂x_b = col2im(Wᵀ · ∂y_b) (the transposed unfolding, adding every column back onto the
 //! pixels it was read from). Gradients are computed only for inputs the graph tracks (an

@@ -42,6 +42,20 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
     }
 }
 
+/// The input gradient of a one-input op: `f(x, ∂y, ∂x)` fills ∂x (zeroed, x's shape) from the
+/// values of x and of the (made contiguous) output gradient.
+fn input_gradient(x: &Tensor, grad: &Tensor, f: impl FnOnce(&[f32], &[f32], &mut [f32])) -> Result<Option<Tensor>> {
+    let grad = grad.contiguous()?;
+    let dx = with_values(x, |x| {
+        with_values(&grad, |dy| {
+            let mut dx = vec![0f32; x.len()];
+            f(x, dy, &mut dx);
+            Ok(dx)
+        })
+    })?;
+    Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+}
+
 /// Whether the fused CPU kernels apply: every tensor f32 on the CPU and none empty (other
 /// devices and dtypes, and empty tensors, take the composed fallback).
 fn fusable(ts: &[&Tensor]) -> bool {

@@ -10,7 +10,7 @@
 //! shifted slices, k² − 1 `maximum`s and two index selections) kept every slice for its
 //! backward and split ties evenly.
 
-use super::{fusable, values, with_values};
+use super::{fusable, input_gradient, values};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -103,20 +103,14 @@ impl CustomOp1 for MaxPool {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let grad = grad.contiguous()?;
         let (hw, opx) = (self.h * self.w, self.oh * self.ow);
-        let dx = with_values(x, |x| {
-            with_values(&grad, |dy| {
-                let mut dx = vec![0f32; x.len()];
-                dx.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(dy.par_chunks(opx)).for_each(|((dp, xp), gp)| {
-                    for (n, g) in gp.iter().enumerate() {
-                        dp[self.argmax(xp, n / self.ow, n % self.ow)] += g;
-                    }
-                });
-                Ok(dx)
-            })
-        })?;
-        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+        input_gradient(x, grad, |x, dy, dx| {
+            dx.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(dy.par_chunks(opx)).for_each(|((dp, xp), gp)| {
+                for (n, g) in gp.iter().enumerate() {
+                    dp[self.argmax(xp, n / self.ow, n % self.ow)] += g;
+                }
+            });
+        })
     }
 }
 
