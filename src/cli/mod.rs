@@ -1,6 +1,7 @@
 //! The command line: the only place that knows about flags and files on the command line.
 
 mod dataset;
+mod ifc;
 mod learn;
 mod model;
 mod preview;
@@ -36,6 +37,12 @@ pub enum Command {
         /// What to do with the scene.
         #[command(subcommand)]
         action: SceneAction,
+    },
+    /// IFC building-model commands.
+    Ifc {
+        /// What to do with the IFC file.
+        #[command(subcommand)]
+        action: ifc::IfcAction,
     },
     /// Render one view of a scene (RGB, depth, normals, ids and camera JSON).
     Preview(PreviewArgs),
@@ -209,6 +216,7 @@ pub fn run(cli: Cli) -> Result<()> {
             print_summary(&s);
             Ok(())
         }
+        Command::Ifc { action } => ifc::run(action),
         Command::Preview(args) => preview::preview(args, cli.adapter.as_deref()),
         Command::Previews { scene, out } => preview::previews(&scene, &out, cli.adapter.as_deref()),
         Command::Render(args) => dataset::render(args, cli.adapter),

@@ -500,6 +500,44 @@ impl Ctx {
             let class = self.class(m.class.as_ref(), SemanticClass::Object, &format!("{name}.class"))?;
             out.push(self, def.span(), name, class, surfaces)?;
         }
+        for (k, def) in file.ifc.iter().enumerate() {
+            self.add_ifc(out, def, &format!("ifc[{k}]"))?;
+        }
+        Ok(())
+    }
+
+    /// An `[[ifc]]` element: every building element of the file its own scene element
+    /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class and the material of its
+    /// class (the file's `materials` table, else a default per class).
+    fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
+        let d = def.get_ref();
+        let path = self.dir.join(d.path.get_ref());
+        let filter = super::ifc::Filter { storeys: d.storeys.clone(), skip: d.skip.clone() };
+        let model = super::ifc::read(&path, &filter).map_err(|e| self.err(d.path.span(), &format!("{name}.path"), e.to_string()))?;
+        for (class, (n, why)) in &model.skipped {
+            tracing::warn!("{}: {n} {class} without geometry ({why})", path.display());
+        }
+        let mut materials: HashMap<SemanticClass, MaterialId> = HashMap::new();
+        for (class, material) in &d.materials {
+            let field = format!("{name}.materials.{class}");
+            let c = SemanticClass::from_name(class).ok_or_else(|| self.err(material.span(), &field, format!("unknown class `{class}`")))?;
+            materials.insert(c, self.spanned_material(material, &field)?);
+        }
+        let transform = Mat4::from_rotation_translation(ypr(d.ypr_deg.as_ref()), d.position.as_ref().map(v3).unwrap_or(Vec3::ZERO));
+        let file_name = path.file_name().unwrap_or_default().to_string_lossy().to_string();
+        for p in model.products {
+            let material = match materials.get(&p.class) {
+                Some(m) => *m,
+                None => {
+                    let m = self.add_material(super::ifc::default_material(&file_name, p.class), None);
+                    materials.insert(p.class, m);
+                    m
+                }
+            };
+            let mut mesh = p.mesh;
+            mesh.transform(transform);
+            out.push(self, def.span(), format!("{name}.{}#{} {}", p.ifc_class, p.id, p.global_id), p.class, vec![(material, mesh)])?;
+        }
         Ok(())
     }
 }

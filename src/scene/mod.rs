@@ -10,6 +10,7 @@ pub mod camera;
 pub mod color;
 pub mod corridor;
 pub mod error;
+pub mod ifc;
 pub mod import;
 pub mod junction;
 mod load;
@@ -77,14 +78,29 @@ pub enum SemanticClass {
     Object = 18,
     /// Distractor objects added by domain randomisation.
     Distractor = 19,
+    /// Roofs and roof slabs (IFC).
+    Roof = 20,
+    /// Beams and structural members (IFC).
+    Beam = 21,
+    /// Stairs, stair flights and ramps (IFC).
+    Stair = 22,
+    /// Railings (IFC).
+    Railing = 23,
+    /// Curtain walls with their panels and mullions (IFC).
+    CurtainWall = 24,
+    /// Furniture (IFC furnishing elements).
+    Furniture = 25,
+    /// Building element proxies: whatever the exporter could not classify (IFC).
+    Proxy = 26,
 }
 
 impl SemanticClass {
     /// Every class, in id order.
-    pub const ALL: [SemanticClass; 20] = [
+    pub const ALL: [SemanticClass; 27] = [
         Self::Background, Self::Wall, Self::Floor, Self::Ceiling, Self::Door, Self::Window, Self::Column,
         Self::Fixture, Self::Light, Self::Sign, Self::Locker, Self::Road, Self::LaneMarking, Self::Sidewalk,
-        Self::Kerb, Self::Building, Self::Pole, Self::Vegetation, Self::Object, Self::Distractor,
+        Self::Kerb, Self::Building, Self::Pole, Self::Vegetation, Self::Object, Self::Distractor, Self::Roof,
+        Self::Beam, Self::Stair, Self::Railing, Self::CurtainWall, Self::Furniture, Self::Proxy,
     ];
 
     /// The id written to masks.

@@ -60,6 +60,8 @@ pub struct SceneFile {
     #[serde(default)]
     pub meshes: Vec<Spanned<MeshDef>>,
     #[serde(default)]
+    pub ifc: Vec<Spanned<IfcDef>>,
+    #[serde(default)]
     pub corridor: Vec<Spanned<super::corridor::CorridorDef>>,
     #[serde(default)]
     pub junction: Vec<Spanned<super::junction::JunctionDef>>,
@@ -215,6 +217,23 @@ pub struct FixtureLightDef {
     pub intensity: Num,
     pub range: Option<Num>,
     pub color_temperature_k: Option<Num>,
+}
+
+/// `[[ifc]]`: an IFC building model placed with a transform, optionally only some storeys,
+/// without some IFC classes, and with scene materials for some semantic classes.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IfcDef {
+    pub path: Spanned<String>,
+    pub position: Option<N3>,
+    pub ypr_deg: Option<N3>,
+    #[serde(default)]
+    pub storeys: Vec<String>,
+    #[serde(default)]
+    pub skip: Vec<String>,
+    /// Semantic class name → scene material name.
+    #[serde(default)]
+    pub materials: std::collections::BTreeMap<String, Spanned<String>>,
 }
 
 /// `[[meshes]]`: a glTF 2.0 or OBJ file placed with a transform.

@@ -1,0 +1,181 @@
+//! IFC import: a wall with a door-sized opening written by the test (millimetre units)
+//! meshes to its known dimensions, renders at the depth its placement gives and shows the
+//! opening as a hole; bad files fail with the file and the problem named; the shipped
+//! DigitalHub model reads with the counts its README lists and loads as a scene.
+
+mod common;
+use common::*;
+use simgap::scene::{ifc, SemanticClass};
+use std::path::Path;
+
+/// A 4 m × 0.2 m × 3 m wall (IFC x, y, z) centred on the origin in plan, with a 1 m × 2 m
+/// opening through its middle from the floor up; lengths in millimetres.
+const WALL: &str = "ISO-10303-21;
+HEADER;
+FILE_DESCRIPTION(('ViewDefinition [CoordinationView]'),'2;1');
+FILE_NAME('wall.ifc','2026-12-16T00:00:00',(''),(''),'simgap test','simgap test','');
+FILE_SCHEMA(('IFC4'));
+ENDSEC;
+DATA;
+#1=IFCPROJECT('0YvctVUKr0kugbFTf53O9L',$,'Test',$,$,$,$,(#20),#10);
+#10=IFCUNITASSIGNMENT((#11));
+#11=IFCSIUNIT(*,.LENGTHUNIT.,.MILLI.,.METRE.);
+#20=IFCGEOMETRICREPRESENTATIONCONTEXT($,'Model',3,1.E-05,#21,$);
+#21=IFCAXIS2PLACEMENT3D(#22,$,$);
+#22=IFCCARTESIANPOINT((0.,0.,0.));
+#40=IFCBUILDINGSTOREY('2FqdKk3kXCHhGX2ZaNo7oE',$,'Level 1',$,$,#41,$,$,.ELEMENT.,2500.);
+#41=IFCLOCALPLACEMENT($,#21);
+#50=IFCWALL('3vB2YO$MX4xv5uCqZZG05x',$,'Wall A',$,$,#51,#60,$,$);
+#51=IFCLOCALPLACEMENT(#41,#21);
+#60=IFCPRODUCTDEFINITIONSHAPE($,$,(#61));
+#61=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#62));
+#62=IFCEXTRUDEDAREASOLID(#63,#21,#68,3000.);
+#63=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,4000.,200.);
+#64=IFCAXIS2PLACEMENT2D(#65,$);
+#65=IFCCARTESIANPOINT((0.,0.));
+#68=IFCDIRECTION((0.,0.,1.));
+#70=IFCRELCONTAINEDINSPATIALSTRUCTURE('1Ykpz0A5X8kQ2bOc1mT2Ue',$,$,$,(#50),#40);
+#80=IFCOPENINGELEMENT('0aB5uVq9T3EuQ4VqC0O8p1',$,'Opening',$,$,#81,#82,$,.OPENING.);
+#81=IFCLOCALPLACEMENT(#51,#21);
+#82=IFCPRODUCTDEFINITIONSHAPE($,$,(#83));
+#83=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#84));
+#84=IFCEXTRUDEDAREASOLID(#85,#21,#68,2000.);
+#85=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,1000.,400.);
+#90=IFCRELVOIDSELEMENT('2b7Nq1aXv1OhV0n9l1tPq3',$,$,$,#50,#80);
+ENDSEC;
+END-ISO-10303-21;
+";
+
+fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn a_wall_meshes_to_its_dimensions_with_its_opening_cut() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write(dir.path(), "wall.ifc", WALL);
+    let model = ifc::read(&path, &ifc::Filter::default()).unwrap();
+    assert_eq!(model.info.schema, "IFC4");
+    assert!((model.info.unit_scale - 0.001).abs() < 1e-12);
+    assert_eq!(model.info.storeys, vec![ifc::Storey { name: "Level 1".into(), elevation_m: 2.5 }]);
+    assert_eq!(model.products.len(), 1, "the opening is not rendered");
+    let wall = &model.products[0];
+    assert_eq!((wall.ifc_class.as_str(), wall.global_id.as_str(), wall.name.as_str(), wall.class), ("IfcWall", "3vB2YO$MX4xv5uCqZZG05x", "Wall A", SemanticClass::Wall));
+    assert_eq!(wall.storey.as_deref(), Some("Level 1"));
+    // Scene frame: IFC (x, y, z) → (x, z, −y), metres.
+    let (lo, hi) = wall.mesh.positions.iter().fold((glam::Vec3::splat(f32::MAX), glam::Vec3::splat(f32::MIN)), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    for (got, want) in [(lo, [-2.0, 0.0, -0.1]), (hi, [2.0, 3.0, 0.1])] {
+        assert!((got - glam::Vec3::from(want)).abs().max_element() < 1e-4, "bounds {lo} .. {hi}");
+    }
+    // The opening removes 1 m × 2 m of each face: the faces facing ±z (scene) cover
+    // 4 × 3 − 1 × 2 = 10 m² each.
+    let area: f32 = wall.mesh.indices.chunks_exact(3).map(|t| {
+        let (a, b, c) = (wall.mesh.positions[t[0] as usize], wall.mesh.positions[t[1] as usize], wall.mesh.positions[t[2] as usize]);
+        let n = (b - a).cross(c - a);
+        if n.normalize().z.abs() > 0.99 { n.length() / 2.0 } else { 0.0 }
+    }).sum();
+    assert!((area - 20.0).abs() < 1e-3, "front and back faces {area} m²");
+}
+
+#[test]
+fn renders_at_the_depth_its_placement_gives_with_the_opening_open() {
+    let scene = TempScene::new(
+        r#"
+[scene]
+name = "ifc-wall"
+default_camera = "upper"
+
+[[ifc]]
+path = "wall.ifc"
+
+[[lights]]
+kind = "ambient"
+illuminance = 100
+
+[[cameras]]
+name = "upper"
+model = "pinhole"
+resolution = [64, 48]
+hfov_deg = 40
+position = [0.0, 2.5, 5.0]
+
+[[cameras]]
+name = "through"
+model = "pinhole"
+resolution = [64, 48]
+hfov_deg = 10
+position = [0.0, 1.0, 5.0]
+"#,
+    );
+    write(scene.dir.path(), "wall.ifc", WALL);
+    let s = scene.load();
+    assert_eq!(s.elements.len(), 1);
+    assert!(s.elements[0].name.contains("IfcWall#50 3vB2YO$MX4xv5uCqZZG05x"), "{}", s.elements[0].name);
+    let mut r = renderer(&s);
+    // Above the opening: the wall's front face, 5 − 0.1 m away, wall class.
+    let f = render_camera(&mut r, &s, "upper");
+    let centre = idx(&f, (32, 24));
+    let depth = f.depth.as_ref().unwrap()[centre];
+    assert!((depth - 4.9).abs() < 0.01, "depth {depth}");
+    assert_eq!(f.semantic.as_ref().unwrap()[centre], SemanticClass::Wall.id());
+    // Through the opening (a 10° view at 1 m height sees only the hole): nothing is hit.
+    let f = render_camera(&mut r, &s, "through");
+    assert!(f.semantic.as_ref().unwrap().iter().all(|&c| c == SemanticClass::Background.id()), "the opening is not cut");
+}
+
+#[test]
+fn bad_files_name_the_file_and_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("truncated.ifc", WALL[..WALL.len() / 2].to_string(), "truncated"),
+        ("schema.ifc", WALL.replace("FILE_SCHEMA(('IFC4'))", "FILE_SCHEMA(('IFC9'))"), "schema `IFC9`"),
+        ("notstep.ifc", "solid cube\nendsolid\n".to_string(), "not an IFC STEP file"),
+        ("twice.ifc", WALL.replace("#65=IFCCARTESIANPOINT((0.,0.));", "#65=IFCCARTESIANPOINT((0.,0.));\n#22=IFCCARTESIANPOINT((1.,0.,0.));"), "#22 is defined twice"),
+        ("empty.ifc", "ISO-10303-21;\nHEADER;\nFILE_SCHEMA(('IFC4'));\nENDSEC;\nDATA;\nENDSEC;\nEND-ISO-10303-21;\n".to_string(), "no entities"),
+    ];
+    for (name, text, want) in cases {
+        let path = write(dir.path(), name, &text);
+        let err = ifc::read(&path, &ifc::Filter::default()).expect_err(name).to_string();
+        assert!(err.contains(name) && err.contains(want), "{name}: {err}");
+    }
+    let gz = dir.path().join("corrupt.ifc.gz");
+    std::fs::write(&gz, [0x1f, 0x8b, 8, 0, 1, 2, 3]).unwrap();
+    let err = ifc::read(&gz, &ifc::Filter::default()).unwrap_err().to_string();
+    assert!(err.contains("corrupt gzip"), "{err}");
+    let wall = write(dir.path(), "wall.ifc", WALL);
+    let err = ifc::read(&wall, &ifc::Filter { storeys: vec!["Roof".into()], skip: vec![] }).unwrap_err().to_string();
+    assert!(err.contains("no storey `Roof`") && err.contains("Level 1"), "{err}");
+    assert!(ifc::read(&wall, &ifc::Filter { storeys: vec![], skip: vec!["IfcWall".into()] }).unwrap().products.is_empty());
+}
+
+#[test]
+fn the_shipped_digitalhub_model_reads_as_its_readme_counts() {
+    let path = scenes_dir().join("digitalhub/FM_ARC_DigitalHub_v1.ifc.gz");
+    let model = ifc::read(&path, &ifc::Filter::default()).unwrap();
+    let info = &model.info;
+    assert_eq!(info.schema, "IFC4");
+    let names: Vec<(&str, f64)> = info.storeys.iter().map(|s| (s.name.as_str(), (s.elevation_m * 100.0).round() / 100.0)).collect();
+    assert_eq!(names, [("B01_OKRD", -3.37), ("E00_OKRD", -0.15), ("E01_OKRD", 3.75)]);
+    for (class, n) in [("IfcWall", 178), ("IfcSlab", 24), ("IfcDoor", 70), ("IfcWindow", 47), ("IfcColumn", 62), ("IfcStair", 5)] {
+        assert_eq!(info.products.get(class), Some(&n), "{class}");
+    }
+    assert_eq!(info.spaces.len(), 64);
+    let flur = info.spaces.iter().find(|s| s.long_name == "Flur - OG").expect("the upper corridor");
+    assert_eq!(flur.storey.as_deref(), Some("E01_OKRD"));
+    assert!((flur.area_m2.unwrap() - 286.7).abs() < 0.5, "{:?}", flur.area_m2);
+    let walls = model.products.iter().filter(|p| p.ifc_class == "IfcWall").count();
+    assert_eq!(walls, 178, "every wall meshes");
+    assert!(model.products.iter().all(|p| p.global_id.len() == 22), "every element carries its GlobalId");
+}
+
+#[test]
+fn the_digitalhub_scene_renders_a_corridor() {
+    let s = simgap::scene::load(&scenes_dir().join("digitalhub.toml")).unwrap();
+    let f = render_camera(&mut renderer(&s), &s, "corridor");
+    let sem = f.semantic.as_ref().unwrap();
+    let share = |c: SemanticClass| sem.iter().filter(|&&v| v == c.id()).count() as f32 / sem.len() as f32;
+    // Walls on both sides, the floor below, doors along it.
+    assert!(share(SemanticClass::Wall) > 0.3 && share(SemanticClass::Floor) > 0.05 && share(SemanticClass::Door) > 0.01, "wall {} floor {} door {}", share(SemanticClass::Wall), share(SemanticClass::Floor), share(SemanticClass::Door));
+}
