@@ -64,10 +64,15 @@ case "${1:-}" in
         cargo build --release --locked
         ./target/release/simgap adapters
         ./target/release/simgap previews scenes/office_corridor.toml --out out/demo
+        # The DigitalHub office building read from its IFC model: what it holds, its corridor
+        # preview, and a small labelled training set (instance ids traced to IFC GlobalIds).
+        ./target/release/simgap ifc info scenes/digitalhub/FM_ARC_DigitalHub_v1.ifc.gz > out/demo/digitalhub-ifc.txt
+        ./target/release/simgap previews scenes/digitalhub.toml --out out/demo/digitalhub
+        ./target/release/simgap render scenes/digitalhub.toml --poses places --per-class 4 --size 160x120 --with depth,masks --out out/demo/digitalhub-set
         # The main job: render the corridor twin, train, measure on the real corridor photos
         # (../shared/realdata/corridor when present), fine-tune, report (a few minutes).
         ./target/release/simgap workbench experiments/default.toml --out out/corridor-default
-        echo "reports: out/corridor-default/report.html (report.md, metrics.json); previews: out/demo/index.html"
+        echo "reports: out/corridor-default/report.html (report.md, metrics.json); previews: out/demo/index.html, out/demo/digitalhub/index.html; IFC training set: out/demo/digitalhub-set"
         ;;
     test)
         ensure_vulkan

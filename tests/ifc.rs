@@ -1,6 +1,8 @@
 //! IFC import: a wall with a door-sized opening written by the test (millimetre units)
 //! meshes to its known dimensions, renders at the depth its placement gives and shows the
-//! opening as a hole; bad files fail with the file and the problem named; the shipped
+//! opening as a hole; bad files (truncated, another schema, dangling or looping references,
+//! absurd coordinates, too deep nesting) fail with the file, the line and entity and the
+//! problem named; the shipped
 //! DigitalHub model reads with the counts its README lists and loads as a scene.
 
 mod common;
@@ -125,6 +127,17 @@ position = [0.0, 1.0, 5.0]
     assert!(f.semantic.as_ref().unwrap().iter().all(|&c| c == SemanticClass::Background.id()), "the opening is not cut");
 }
 
+/// The storey's placement #41 at the end of a chain of 600 placements, each relative to
+/// the next.
+fn deep_placements() -> String {
+    let mut lines = vec!["#41=IFCLOCALPLACEMENT(#1000,#21);".to_string()];
+    for i in 0..600 {
+        let rel = if i == 599 { "$".to_string() } else { format!("#{}", 1001 + i) };
+        lines.push(format!("#{}=IFCLOCALPLACEMENT({rel},#21);", 1000 + i));
+    }
+    lines.join("\n")
+}
+
 #[test]
 fn bad_files_name_the_file_and_the_problem() {
     let dir = tempfile::tempdir().unwrap();
@@ -134,6 +147,11 @@ fn bad_files_name_the_file_and_the_problem() {
         ("notstep.ifc", "solid cube\nendsolid\n".to_string(), "not an IFC STEP file"),
         ("twice.ifc", WALL.replace("#65=IFCCARTESIANPOINT((0.,0.));", "#65=IFCCARTESIANPOINT((0.,0.));\n#22=IFCCARTESIANPOINT((1.,0.,0.));"), "#22 is defined twice"),
         ("empty.ifc", "ISO-10303-21;\nHEADER;\nFILE_SCHEMA(('IFC4'));\nENDSEC;\nDATA;\nENDSEC;\nEND-ISO-10303-21;\n".to_string(), "no entities"),
+        ("missing.ifc", WALL.replace("#62=IFCEXTRUDEDAREASOLID(#63,", "#62=IFCEXTRUDEDAREASOLID(#999,"), "line 20, entity #62 (IfcExtrudedAreaSolid): refers to #999, which the file does not define"),
+        ("cycle.ifc", WALL.replace("#51=IFCLOCALPLACEMENT(#41,#21);", "#51=IFCLOCALPLACEMENT(#81,#21);"), "reference cycle"),
+        ("absurd.ifc", WALL.replace("#65=IFCCARTESIANPOINT((0.,0.));", "#65=IFCCARTESIANPOINT((0.,1.E15));"), "entity #65 (IfcCartesianPoint): coordinate 1000000000000000 is not finite"),
+        ("infinite.ifc", WALL.replace("#65=IFCCARTESIANPOINT((0.,0.));", "#65=IFCCARTESIANPOINT((0.,1.E400));"), "entity #65"),
+        ("deep.ifc", WALL.replace("#41=IFCLOCALPLACEMENT($,#21);", &deep_placements()), "nest deeper than 512"),
     ];
     for (name, text, want) in cases {
         let path = write(dir.path(), name, &text);
@@ -178,4 +196,40 @@ fn the_digitalhub_scene_renders_a_corridor() {
     let share = |c: SemanticClass| sem.iter().filter(|&&v| v == c.id()).count() as f32 / sem.len() as f32;
     // Walls on both sides, the floor below, doors along it.
     assert!(share(SemanticClass::Wall) > 0.3 && share(SemanticClass::Floor) > 0.05 && share(SemanticClass::Door) > 0.01, "wall {} floor {} door {}", share(SemanticClass::Wall), share(SemanticClass::Floor), share(SemanticClass::Door));
+}
+
+#[test]
+fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().join("ds");
+    let scene = scenes_dir().join("digitalhub.toml");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_simgap"))
+        .args(["render", scene.to_str().unwrap(), "--poses", "places", "--per-class", "1", "--size", "64x48", "--with", "masks", "--out", dir.to_str().unwrap()])
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let table: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(dir.join("instances.json")).unwrap()).unwrap();
+    let by_id: std::collections::HashMap<u64, &serde_json::Value> = table.iter().map(|e| (e["id"].as_u64().unwrap(), e)).collect();
+    let mut seen = 0;
+    for entry in std::fs::read_dir(dir.join("masks")).unwrap().flat_map(|d| std::fs::read_dir(d.unwrap().path()).unwrap()) {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        let Some(key) = name.strip_suffix(".instance.png") else { continue };
+        let inst = image::open(&path).unwrap().into_luma16();
+        let sem = image::open(path.with_file_name(format!("{key}.semantic.png"))).unwrap().into_luma16();
+        for (i, s) in inst.pixels().zip(sem.pixels()) {
+            if i.0[0] == 0 {
+                continue;
+            }
+            // Every instance id of the mask is in the table, with the class the semantic mask
+            // shows, and names an IFC element by its 22-character GlobalId.
+            let e = by_id.get(&u64::from(i.0[0])).expect("the instance is in the table");
+            assert_eq!(e["class_id"].as_u64().unwrap(), u64::from(s.0[0]));
+            let global_id = e["name"].as_str().unwrap().rsplit(' ').next().unwrap();
+            assert_eq!(global_id.len(), 22, "{}", e["name"]);
+            seen += 1;
+        }
+    }
+    assert!(seen > 1000, "{seen} labelled pixels");
 }

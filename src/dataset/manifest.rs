@@ -14,6 +14,28 @@ pub const MANIFEST: &str = "manifest.jsonl";
 pub const SUMMARY: &str = "dataset.json";
 /// Resolved-configuration file name (written first; a resumed run must match it).
 pub const RUN: &str = "run.json";
+/// Instance-table file name (written with masks): what each instance id of the masks is.
+pub const INSTANCES: &str = "instances.json";
+
+/// One scene element of the instance masks: its id, name (an IFC element's name carries its
+/// STEP id and GlobalId, `ifc[0].IfcWall#123 <GlobalId>`) and semantic class. Distractors
+/// added by randomisation take the ids after the scene's.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Instance {
+    /// The id written to the instance masks.
+    pub id: u16,
+    /// The element's name in the scene.
+    pub name: String,
+    /// Its semantic class's name.
+    pub class: String,
+    /// Its semantic class's id in the semantic masks.
+    pub class_id: u16,
+}
+
+/// The instance table of a scene's elements, in id order.
+pub fn instances(scene: &crate::scene::Scene) -> Vec<Instance> {
+    scene.elements.iter().map(|e| Instance { id: e.instance, name: e.name.clone(), class: e.class.name(), class_id: e.class.id() }).collect()
+}
 
 /// One written file of a frame.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

@@ -81,6 +81,10 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<manifest::Counts, DatasetEr
         merged.push(r);
     }
     write_atomic_text(&out.join(manifest::RUN), &config_text)?;
+    // Shards of one run render one scene: one instance table for all.
+    if dirs[0].join(manifest::INSTANCES).exists() {
+        link_or_copy(&dirs[0].join(manifest::INSTANCES), &out.join(manifest::INSTANCES))?;
+    }
     let summary: manifest::Summary = serde_json::from_str(&std::fs::read_to_string(dirs[0].join(manifest::SUMMARY)).map_err(|e| DatasetError::io(&dirs[0].join(manifest::SUMMARY), e))?).map_err(|e| DatasetError::Output(format!("{}: {e}", dirs[0].join(manifest::SUMMARY).display())))?;
     write_manifest(out, &merged)?;
     write_summary(out, manifest::Counts::of(&merged), summary.config, summary.split_rule, dirs.len() as u32)

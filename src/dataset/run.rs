@@ -356,6 +356,10 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
     let config = config_json(&cfg)?;
     let dir = if job.shard.count > 1 { job.out.join(job.shard.folder()) } else { job.out.clone() };
     let kept = prepare_dir(&dir, &config, job.resume)?;
+    if cfg.extras.masks {
+        let table = serde_json::to_string_pretty(&manifest::instances(&scene)).map_err(|e| DatasetError::Output(e.to_string()))?;
+        write_atomic_text(&dir.join(manifest::INSTANCES), &table)?;
+    }
     let range = job.shard.range(cfg.pose_set.len());
     let done: std::collections::HashSet<u64> = kept.iter().map(|r| r.id).collect();
     let pending: Vec<u64> = range.clone().filter(|i| !done.contains(i)).collect();

@@ -227,6 +227,83 @@ impl Index {
     }
 }
 
+/// Deepest chain of references accepted (placements, mapped items, nested profiles): real
+/// models stay far below it.
+pub const MAX_REFERENCE_DEPTH: usize = 512;
+
+/// Largest coordinate magnitude accepted, in the file's length unit (a million kilometres
+/// in millimetres).
+const MAX_COORDINATE: f64 = 1e12;
+
+impl Index {
+    /// "line N, entity #id (Class)" for the entity at position `k`.
+    fn place(&self, content: &str, k: usize) -> String {
+        let (id, keyword, start, _) = &self.entities[k];
+        let line = content.as_bytes()[..*start].iter().filter(|&&b| b == b'\n').count() + 1;
+        format!("line {line}, entity #{id} ({})", camel(keyword))
+    }
+
+    /// Checks the whole file before anything is meshed: every entity decodes, every
+    /// reference names an entity the file defines, no chain of references loops or runs
+    /// deeper than [`MAX_REFERENCE_DEPTH`], and every point and direction is finite and
+    /// within [`MAX_COORDINATE`]. Memory: one edge per reference (bounded by the file size).
+    fn validate(&self, path: &Path, content: &str, decoder: &mut EntityDecoder) -> Result<(), SceneError> {
+        let at: HashMap<u32, usize> = self.entities.iter().enumerate().map(|(k, e)| (e.0, k)).collect();
+        let (mut starts, mut edges) = (Vec::with_capacity(self.entities.len() + 1), Vec::new());
+        starts.push(0);
+        let fail = |k: usize, what: String| SceneError::file(path, format!("{}: {what}", self.place(content, k)));
+        for (k, (id, keyword, s, e)) in self.entities.iter().enumerate() {
+            let entity = decoder.decode_at_with_id(*id, *s, *e).map_err(|err| fail(k, err.to_string()))?;
+            let mut stack: Vec<&ifc_lite_core::AttributeValue> = entity.attributes.iter().collect();
+            let point = keyword == "IFCCARTESIANPOINT" || keyword == "IFCDIRECTION";
+            while let Some(a) = stack.pop() {
+                use ifc_lite_core::AttributeValue as A;
+                match a {
+                    A::EntityRef(r) => match at.get(r) {
+                        Some(&j) => edges.push(j as u32),
+                        None => return Err(fail(k, format!("refers to #{r}, which the file does not define"))),
+                    },
+                    A::List(items) => stack.extend(items.iter()),
+                    A::Typed { value, .. } => stack.push(value),
+                    A::Float(v) if point && !(v.is_finite() && v.abs() <= MAX_COORDINATE) => return Err(fail(k, format!("coordinate {v} is not finite or beyond ±{MAX_COORDINATE:e}"))),
+                    _ => {}
+                }
+            }
+            starts.push(edges.len());
+        }
+        // Depth-first over the references: a node met again while on the path is a cycle.
+        let mut state = vec![0u8; self.entities.len()]; // 0 unseen, 1 on the path, 2 done
+        for root in 0..self.entities.len() {
+            if state[root] != 0 {
+                continue;
+            }
+            let mut path_stack: Vec<(usize, usize)> = vec![(root, starts[root])];
+            state[root] = 1;
+            while let Some((node, next)) = path_stack.last_mut() {
+                if *next == starts[*node + 1] {
+                    state[*node] = 2;
+                    path_stack.pop();
+                    continue;
+                }
+                let child = edges[*next] as usize;
+                *next += 1;
+                match state[child] {
+                    1 => return Err(fail(child, format!("reference cycle: it is reached again from #{}", self.entities[*node].0))),
+                    0 => {
+                        if path_stack.len() >= MAX_REFERENCE_DEPTH {
+                            return Err(fail(root, format!("references nest deeper than {MAX_REFERENCE_DEPTH} levels")));
+                        }
+                        state[child] = 1;
+                        path_stack.push((child, starts[child]));
+                    }
+                    _ => {}
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A string attribute (`$` and missing as empty).
 fn string(e: &DecodedEntity, i: usize) -> String {
     e.get(i).and_then(|a| a.as_string()).map(|s| ifc_lite_core::decode_ifc_string(s).into_owned()).unwrap_or_default()
@@ -284,6 +361,7 @@ pub fn info(path: &Path) -> Result<Info, SceneError> {
     let content = text(path)?;
     let index = Index::scan(path, &content)?;
     let mut decoder = EntityDecoder::new(&content);
+    index.validate(path, &content, &mut decoder)?;
     let structure = Structure::read(path, &index, &mut decoder)?;
     let router = GeometryRouter::with_units(&content, &mut decoder);
     info_of(path, &content, &index, &structure, &router, &mut decoder)
@@ -339,6 +417,7 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
     let content = text(path)?;
     let index = Index::scan(path, &content)?;
     let mut decoder = EntityDecoder::new(&content);
+    index.validate(path, &content, &mut decoder)?;
     let structure = Structure::read(path, &index, &mut decoder)?;
     let router = GeometryRouter::with_units(&content, &mut decoder);
     let info = info_of(path, &content, &index, &structure, &router, &mut decoder)?;
