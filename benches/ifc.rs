@@ -22,7 +22,7 @@ fn one(path: &std::path::Path) {
     let t = Instant::now();
     let model = ifc::read(path, &ifc::Filter::default()).expect("the model reads");
     let secs = t.elapsed().as_secs_f64();
-    let triangles: usize = model.products.iter().map(|p| p.mesh.triangle_count()).sum();
+    let triangles: usize = model.products.iter().map(|p| p.triangle_count()).sum();
     println!("{{\"importer\":\"simgap (ifc-lite)\",\"file\":\"{}\",\"read_and_mesh_s\":{secs:.3},\"elements\":{},\"triangles\":{triangles},\"peak_rss_mib\":{:.0}}}", path.display(), model.products.len(), peak_rss_mib());
 }
 

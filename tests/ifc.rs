@@ -11,7 +11,7 @@ use simgap::scene::{ifc, SemanticClass};
 use std::path::Path;
 
 /// A 4 m × 0.2 m × 3 m wall (IFC x, y, z) centred on the origin in plan, with a 1 m × 2 m
-/// opening through its middle from the floor up; lengths in millimetres.
+/// opening through its middle from the floor up, styled orange; lengths in millimetres.
 const WALL: &str = "ISO-10303-21;
 HEADER;
 FILE_DESCRIPTION(('ViewDefinition [CoordinationView]'),'2;1');
@@ -44,6 +44,10 @@ DATA;
 #84=IFCEXTRUDEDAREASOLID(#85,#21,#68,2000.);
 #85=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,1000.,400.);
 #90=IFCRELVOIDSELEMENT('2b7Nq1aXv1OhV0n9l1tPq3',$,$,$,#50,#80);
+#100=IFCSTYLEDITEM(#62,(#101),$);
+#101=IFCSURFACESTYLE('Orange',.BOTH.,(#102));
+#102=IFCSURFACESTYLERENDERING(#103,0.,$,$,$,$,$,$,.NOTDEFINED.);
+#103=IFCCOLOURRGB($,1.,0.5,0.);
 ENDSEC;
 END-ISO-10303-21;
 ";
@@ -64,17 +68,25 @@ fn a_wall_meshes_to_its_dimensions_with_its_opening_cut() {
     assert_eq!(model.info.storeys, vec![ifc::Storey { name: "Level 1".into(), elevation_m: 2.5 }]);
     assert_eq!(model.products.len(), 1, "the opening is not rendered");
     let wall = &model.products[0];
+    assert_eq!(wall.parts.len(), 1);
+    let mesh = &wall.parts[0].mesh;
+    // Its surface style: sRGB (1, 0.5, 0) is linear (1, 0.214, 0), opaque.
+    let style = wall.parts[0].style.expect("the styled item's colour");
+    assert!((style.color - glam::Vec3::new(1.0, 0.214_041, 0.0)).abs().max_element() < 1e-4 && style.opacity == 1.0, "{style:?}");
+    let glassy = write(dir.path(), "glassy.ifc", &WALL.replace("IFCSURFACESTYLERENDERING(#103,0.,", "IFCSURFACESTYLERENDERING(#103,0.75,"));
+    let glassy = ifc::read(&glassy, &ifc::Filter::default()).unwrap();
+    assert_eq!(glassy.products[0].parts[0].style.unwrap().opacity, 0.25, "1 − Transparency");
     assert_eq!((wall.ifc_class.as_str(), wall.global_id.as_str(), wall.name.as_str(), wall.class), ("IfcWall", "3vB2YO$MX4xv5uCqZZG05x", "Wall A", SemanticClass::Wall));
     assert_eq!(wall.storey.as_deref(), Some("Level 1"));
     // Scene frame: IFC (x, y, z) → (x, z, −y), metres.
-    let (lo, hi) = wall.mesh.positions.iter().fold((glam::Vec3::splat(f32::MAX), glam::Vec3::splat(f32::MIN)), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+    let (lo, hi) = mesh.positions.iter().fold((glam::Vec3::splat(f32::MAX), glam::Vec3::splat(f32::MIN)), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
     for (got, want) in [(lo, [-2.0, 0.0, -0.1]), (hi, [2.0, 3.0, 0.1])] {
         assert!((got - glam::Vec3::from(want)).abs().max_element() < 1e-4, "bounds {lo} .. {hi}");
     }
     // The opening removes 1 m × 2 m of each face: the faces facing ±z (scene) cover
     // 4 × 3 − 1 × 2 = 10 m² each.
-    let area: f32 = wall.mesh.indices.chunks_exact(3).map(|t| {
-        let (a, b, c) = (wall.mesh.positions[t[0] as usize], wall.mesh.positions[t[1] as usize], wall.mesh.positions[t[2] as usize]);
+    let area: f32 = mesh.indices.chunks_exact(3).map(|t| {
+        let (a, b, c) = (mesh.positions[t[0] as usize], mesh.positions[t[1] as usize], mesh.positions[t[2] as usize]);
         let n = (b - a).cross(c - a);
         if n.normalize().z.abs() > 0.99 { n.length() / 2.0 } else { 0.0 }
     }).sum();
@@ -122,6 +134,9 @@ position = [0.0, 1.0, 5.0]
     let depth = f.depth.as_ref().unwrap()[centre];
     assert!((depth - 4.9).abs() < 0.01, "depth {depth}");
     assert_eq!(f.semantic.as_ref().unwrap()[centre], SemanticClass::Wall.id());
+    // In the file's orange, not the class's default grey.
+    let px = &f.rgb[centre * 3..centre * 3 + 3];
+    assert!(px[0] > 20 && px[0] as f32 > 1.5 * px[1] as f32 && px[1] > px[2], "{px:?}");
     // Through the opening (a 10° view at 1 m height sees only the hole): nothing is hit.
     let f = render_camera(&mut r, &s, "through");
     assert!(f.semantic.as_ref().unwrap().iter().all(|&c| c == SemanticClass::Background.id()), "the opening is not cut");

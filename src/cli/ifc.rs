@@ -28,7 +28,7 @@ pub fn run(action: IfcAction) -> Result<()> {
             let info = &model.info;
             if json {
                 let skipped: Vec<_> = model.skipped.iter().map(|(class, (n, why))| serde_json::json!({"class": class, "count": n, "reason": why})).collect();
-                let triangles: usize = model.products.iter().map(|p| p.mesh.triangle_count()).sum();
+                let triangles: usize = model.products.iter().map(|p| p.triangle_count()).sum();
                 println!("{}", serde_json::to_string_pretty(&serde_json::json!({"info": info, "meshed": model.products.len(), "triangles": triangles, "no_geometry": skipped}))?);
                 return Ok(());
             }
@@ -40,7 +40,7 @@ pub fn run(action: IfcAction) -> Result<()> {
             println!("building elements ({} classes):", info.products.len());
             for (class, n) in &info.products {
                 let meshed = model.products.iter().filter(|p| &p.ifc_class == class).count();
-                let triangles: usize = model.products.iter().filter(|p| &p.ifc_class == class).map(|p| p.mesh.triangle_count()).sum();
+                let triangles: usize = model.products.iter().filter(|p| &p.ifc_class == class).map(|p| p.triangle_count()).sum();
                 println!("  {class:<28} {n:>5}, {meshed:>5} meshed, {triangles:>8} triangles");
             }
             println!("spaces ({}):", info.spaces.len());

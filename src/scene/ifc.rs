@@ -1,6 +1,9 @@
-//! IFC building models (ISO 10303-21 STEP files, IFC2x3 and IFC4): what a file holds
-//! ([`info`]: schema, storeys, product counts per class, spaces) and its building elements
-//! as meshes with semantic classes and their IFC GlobalIds ([`read`]).
+//! IFC building models (ISO 10303-21 STEP files, IFC2x3 and IFC4, plain or gzip): what a
+//! file holds ([`info`]: schema, storeys, product counts per class, spaces with areas) and
+//! its building elements as meshes with semantic classes, surface-style colours and their
+//! IFC GlobalIds ([`read`]). The whole file is validated first (every reference defined, no
+//! cycles, bounded nesting, finite coordinates), so a bad file fails naming the line and
+//! entity before anything is meshed.
 //!
 //! Entities are parsed by `ifc-lite-core` and meshed by `ifc-lite-geometry` (MPL-2.0): its
 //! geometry router evaluates extruded area solids over every profile kind, faceted and
@@ -89,8 +92,87 @@ pub struct Product {
     pub class: SemanticClass,
     /// The storey's name, where the element (or the element it is part of) is in one.
     pub storey: Option<String>,
-    /// Its geometry in scene coordinates (metres, +Y up), openings cut out.
+    /// Its geometry in scene coordinates (metres, +Y up), openings cut out: one part per
+    /// styled representation item (a window's frame and its glass).
+    pub parts: Vec<Part>,
+}
+
+impl Product {
+    /// Triangles over all parts.
+    pub fn triangle_count(&self) -> usize {
+        self.parts.iter().map(|p| p.mesh.triangle_count()).sum()
+    }
+}
+
+/// One representation item of an element: its mesh and the file's surface style for it.
+#[derive(Debug, Clone)]
+pub struct Part {
+    /// The item's `IfcSurfaceStyle` colour and transparency, where the file styles it.
+    pub style: Option<Style>,
+    /// The mesh, scene coordinates.
     pub mesh: Mesh,
+}
+
+/// A surface style of the file (`IfcSurfaceStyleRendering` / `IfcSurfaceStyleShading`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Style {
+    /// `SurfaceColour`, converted from sRGB to linear.
+    pub color: Vec3,
+    /// 1 − `Transparency`.
+    pub opacity: f32,
+}
+
+/// Representation item id → its surface style, from every `IfcStyledItem` of the file.
+fn styles(path: &Path, index: &Index, decoder: &mut EntityDecoder) -> Result<HashMap<u32, Style>, SceneError> {
+    let mut out = HashMap::new();
+    for item in index.decode_all(path, decoder, "IFCSTYLEDITEM")? {
+        let Some(target) = item.get_ref(0) else { continue };
+        if let Some(style) = item.get_refs(1).unwrap_or_default().into_iter().find_map(|r| surface_style(decoder, r, 0)) {
+            out.entry(target).or_insert(style);
+        }
+    }
+    Ok(out)
+}
+
+/// The style of an element's first styled representation item: its product shape's
+/// representations, their items, mapped items' source representations (bounded walk).
+fn element_style(e: &DecodedEntity, decoder: &mut EntityDecoder, styles: &HashMap<u32, Style>) -> Option<Style> {
+    let shape = decoder.decode_by_id(e.get_ref(6)?).ok()?;
+    let mut todo: Vec<u32> = shape.get_refs(2).unwrap_or_default();
+    for _ in 0..256 {
+        let id = todo.pop()?;
+        if let Some(s) = styles.get(&id) {
+            return Some(*s);
+        }
+        let Ok(item) = decoder.decode_by_id(id) else { continue };
+        match item.ifc_type.name().to_ascii_uppercase().as_str() {
+            "IFCSHAPEREPRESENTATION" => todo.extend(item.get_refs(3).unwrap_or_default()),
+            "IFCMAPPEDITEM" => todo.extend(item.get_ref(0)),
+            "IFCREPRESENTATIONMAP" => todo.extend(item.get_ref(1)),
+            _ => {}
+        }
+    }
+    None
+}
+
+/// The colour of a presentation style assignment, surface style, or its rendering/shading.
+fn surface_style(decoder: &mut EntityDecoder, id: u32, depth: usize) -> Option<Style> {
+    if depth > 4 {
+        return None;
+    }
+    let e = decoder.decode_by_id(id).ok()?;
+    let kind = e.ifc_type.name().to_ascii_uppercase();
+    match kind.as_str() {
+        "IFCPRESENTATIONSTYLEASSIGNMENT" => e.get_refs(0)?.into_iter().find_map(|r| surface_style(decoder, r, depth + 1)),
+        "IFCSURFACESTYLE" => e.get_refs(2)?.into_iter().find_map(|r| surface_style(decoder, r, depth + 1)),
+        "IFCSURFACESTYLERENDERING" | "IFCSURFACESTYLESHADING" => {
+            let colour = decoder.decode_by_id(e.get_ref(0)?).ok()?;
+            let c = |i: usize| colour.get(i).and_then(|a| a.as_float()).filter(|v| v.is_finite()).map(|v| super::color::srgb_to_linear(v.clamp(0.0, 1.0) as f32));
+            let transparency = e.get(1).and_then(|a| a.as_float()).filter(|v| v.is_finite()).unwrap_or(0.0) as f32;
+            Some(Style { color: Vec3::new(c(1)?, c(2)?, c(3)?), opacity: (1.0 - transparency).clamp(0.01, 1.0) })
+        }
+        _ => None,
+    }
 }
 
 /// An IFC file read for a scene: what it holds, its meshed elements, and per IFC class the
@@ -428,6 +510,7 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
         }
     }
     let skip: Vec<String> = filter.skip.iter().map(|s| s.to_ascii_uppercase()).collect();
+    let styles = styles(path, &index, &mut decoder)?;
     let mut voids: FxHashMap<u32, Vec<u32>> = FxHashMap::default();
     for rel in index.decode_all(path, &mut decoder, "IFCRELVOIDSELEMENT")? {
         if let (Some(host), Some(opening)) = (rel.get_ref(4), rel.get_ref(5)) {
@@ -453,19 +536,31 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
             let entry = skipped.entry(camel(keyword)).or_insert((0, reason));
             entry.0 += 1;
         };
-        let mesh = match router.process_element_with_voids(&e, &mut decoder, &voids) {
-            Ok(m) if m.indices.is_empty() => {
-                note("no body geometry (its parts carry it, or its representation is not a body)".into());
-                continue;
+        let bad = || SceneError::file(path, format!("entity #{id} ({}): non-finite or inconsistent mesh coordinates", camel(keyword)));
+        // Per styled item where the router splits the element (a window's frame and glass);
+        // else the whole element, styled by its first styled item.
+        let mut parts = Vec::new();
+        if let Ok(subs) = router.process_element_with_submeshes_and_voids(&e, &mut decoder, &voids) {
+            for sub in subs.sub_meshes.iter().filter(|m| !m.mesh.indices.is_empty()) {
+                // Layer slices are keyed by IfcMaterial, whose styles are not read.
+                let style = if subs.ids_are_materials { None } else { styles.get(&sub.geometry_id).copied() };
+                parts.push(Part { style, mesh: scene_mesh(&sub.mesh).ok_or_else(bad)? });
             }
-            Ok(m) => m,
-            Err(err) => {
-                note(format!("#{id}: {err}"));
-                continue;
+        }
+        if parts.is_empty() {
+            match router.process_element_with_voids(&e, &mut decoder, &voids) {
+                Ok(m) if m.indices.is_empty() => {
+                    note("no body geometry (its parts carry it, or its representation is not a body)".into());
+                    continue;
+                }
+                Ok(m) => parts.push(Part { style: element_style(&e, &mut decoder, &styles), mesh: scene_mesh(&m).ok_or_else(bad)? }),
+                Err(err) => {
+                    note(format!("#{id}: {err}"));
+                    continue;
+                }
             }
-        };
-        let mesh = scene_mesh(&mesh).ok_or_else(|| SceneError::file(path, format!("entity #{id} ({}): non-finite or inconsistent mesh coordinates", camel(keyword))))?;
-        products.push(Product { id: *id, ifc_class: camel(keyword), global_id: string(&e, 0), name: string(&e, 2), class, storey, mesh });
+        }
+        products.push(Product { id: *id, ifc_class: camel(keyword), global_id: string(&e, 0), name: string(&e, 2), class, storey, parts });
     }
     Ok(Model { info, products, skipped })
 }

@@ -507,8 +507,9 @@ impl Ctx {
     }
 
     /// An `[[ifc]]` element: every building element of the file its own scene element
-    /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class and the material of its
-    /// class (the file's `materials` table, else a default per class).
+    /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class; each part's material is
+    /// the scene material the `materials` table gives its class, else the file's surface
+    /// style for it (colour, transparency) with its class's finish, else its class's default.
     fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
         let d = def.get_ref();
         let path = self.dir.join(d.path.get_ref());
@@ -517,26 +518,44 @@ impl Ctx {
         for (class, (n, why)) in &model.skipped {
             tracing::warn!("{}: {n} {class} without geometry ({why})", path.display());
         }
-        let mut materials: HashMap<SemanticClass, MaterialId> = HashMap::new();
+        let mut chosen: HashMap<SemanticClass, MaterialId> = HashMap::new();
         for (class, material) in &d.materials {
             let field = format!("{name}.materials.{class}");
             let c = SemanticClass::from_name(class).ok_or_else(|| self.err(material.span(), &field, format!("unknown class `{class}`")))?;
-            materials.insert(c, self.spanned_material(material, &field)?);
+            chosen.insert(c, self.spanned_material(material, &field)?);
         }
+        // Materials made here, by class and style (colours compared bit for bit).
+        let mut made: HashMap<(SemanticClass, Option<[u32; 4]>), MaterialId> = HashMap::new();
         let transform = Mat4::from_rotation_translation(ypr(d.ypr_deg.as_ref()), d.position.as_ref().map(v3).unwrap_or(Vec3::ZERO));
         let file_name = path.file_name().unwrap_or_default().to_string_lossy().to_string();
         for p in model.products {
-            let material = match materials.get(&p.class) {
-                Some(m) => *m,
-                None => {
-                    let m = self.add_material(super::ifc::default_material(&file_name, p.class), None);
-                    materials.insert(p.class, m);
-                    m
-                }
-            };
-            let mut mesh = p.mesh;
-            mesh.transform(transform);
-            out.push(self, def.span(), format!("{name}.{}#{} {}", p.ifc_class, p.id, p.global_id), p.class, vec![(material, mesh)])?;
+            let mut surfaces = Vec::with_capacity(p.parts.len());
+            for part in p.parts {
+                let material = match chosen.get(&p.class) {
+                    Some(m) => *m,
+                    None => {
+                        let key = part.style.map(|s| [s.color.x.to_bits(), s.color.y.to_bits(), s.color.z.to_bits(), s.opacity.to_bits()]);
+                        match made.get(&(p.class, key)) {
+                            Some(m) => *m,
+                            None => {
+                                let mut m = super::ifc::default_material(&file_name, p.class);
+                                if let Some(style) = part.style {
+                                    m.name = format!("{}#{}", m.name, made.len());
+                                    m.base_color = style.color;
+                                    m.opacity = style.opacity;
+                                }
+                                let id = self.add_material(m, None);
+                                made.insert((p.class, key), id);
+                                id
+                            }
+                        }
+                    }
+                };
+                let mut mesh = part.mesh;
+                mesh.transform(transform);
+                surfaces.push((material, mesh));
+            }
+            out.push(self, def.span(), format!("{name}.{}#{} {}", p.ifc_class, p.id, p.global_id), p.class, surfaces)?;
         }
         Ok(())
     }
