@@ -248,3 +248,31 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
     }
     assert!(seen > 1000, "{seen} labelled pixels");
 }
+
+#[test]
+fn lamps_follow_the_corridor_spaces() {
+    let s = simgap::scene::load(&scenes_dir().join("digitalhub.toml")).unwrap();
+    let lamps: Vec<glam::Vec3> = s.lights.iter().filter_map(|l| match l {
+        simgap::scene::Light::Point { position, .. } => Some(*position),
+        _ => None,
+    }).collect();
+    // `Flur - OG`: 286.7 m² of 1.2 m corridors round a central hall, lamps 3 m apart.
+    assert!((25..=60).contains(&lamps.len()), "{} lamps", lamps.len());
+    let model = ifc::read(&scenes_dir().join("digitalhub/FM_ARC_DigitalHub_v1.ifc.gz"), &ifc::Filter { storeys: vec!["E01_OKRD".into()], skip: vec![] }).unwrap();
+    let flur = model.info.spaces.iter().find(|s| s.long_name == "Flur - OG").unwrap();
+    let ceiling = flur.ceiling_m.unwrap() as f32;
+    for (i, a) in lamps.iter().enumerate() {
+        assert!((a.y - (ceiling - 0.1)).abs() < 1e-4, "lamp {a} under the ceiling at {ceiling}");
+        for b in &lamps[i + 1..] {
+            assert!(a.distance(*b) >= 3.0 - 1e-4, "lamps {a} and {b} closer than the spacing");
+        }
+    }
+    // The north corridor (centre line z ≈ −20.3, 1.2 m wide) gets lamps on its centre line
+    // where it runs between rooms (x < 21 and x > 50; between, the space opens into a hall).
+    let on_line = lamps.iter().filter(|p| (p.z + 20.3).abs() < 0.05 && !(21.0..50.0).contains(&p.x)).count();
+    assert!(on_line >= 6, "{on_line} lamps on the corridor's centre line");
+    // A pattern no space matches is an error naming the field.
+    let t = TempScene::new(&std::fs::read_to_string(scenes_dir().join("digitalhub.toml")).unwrap().replace("spaces = \"Flur*\"", "spaces = \"Hallway*\"").replace("digitalhub/FM_ARC", &format!("{}/digitalhub/FM_ARC", scenes_dir().display())));
+    let err = simgap::scene::load(&t.path).unwrap_err().to_string();
+    assert!(err.contains("ifc[0].lamps.spaces") && err.contains("Hallway*"), "{err}");
+}

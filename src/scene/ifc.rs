@@ -58,6 +58,55 @@ pub struct Space {
     /// The footprint's area-weighted centre on the space's floor, in scene coordinates
     /// (metres, +Y up), where its body meshes.
     pub floor_centre: Option<[f64; 3]>,
+    /// The top of the space's body (its ceiling), scene y in metres.
+    pub ceiling_m: Option<f64>,
+    /// The footprint's triangles in the scene's plan, (x, z) corners.
+    #[serde(skip)]
+    pub footprint: Vec<[Vec2; 3]>,
+}
+
+impl Space {
+    /// Lamp positions over the footprint, `below` metres under the ceiling and at least
+    /// `spacing` metres apart: candidates on a 0.25 m grid inside the footprint, taken
+    /// greedily by their clearance from its edge (the largest circle, up to 1.5 m, that
+    /// stays inside), so lamps sit on the centre lines of narrow corridors and spread over
+    /// open halls.
+    pub fn lamps(&self, spacing: f32, below: f32) -> Vec<Vec3> {
+        let Some(ceiling) = self.ceiling_m else { return Vec::new() };
+        if self.footprint.is_empty() || spacing.is_nan() || spacing <= 0.0 {
+            return Vec::new();
+        }
+        let (lo, hi) = self.footprint.iter().flatten().fold((Vec2::splat(f32::MAX), Vec2::splat(f32::MIN)), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+        let inside = |p: Vec2| {
+            self.footprint.iter().any(|[a, b, c]| {
+                let side = |u: Vec2, v: Vec2| (v - u).perp_dot(p - u);
+                let (d1, d2, d3) = (side(*a, *b), side(*b, *c), side(*c, *a));
+                (d1 >= 0.0 && d2 >= 0.0 && d3 >= 0.0) || (d1 <= 0.0 && d2 <= 0.0 && d3 <= 0.0)
+            })
+        };
+        const STEP: f32 = 0.25;
+        let (nx, nz) = (((hi.x - lo.x) / STEP).ceil().min(4000.0) as usize, ((hi.y - lo.y) / STEP).ceil().min(4000.0) as usize);
+        let mut candidates: Vec<(f32, Vec2)> = Vec::new();
+        for i in 0..nx {
+            for j in 0..nz {
+                let p = Vec2::new(lo.x + (i as f32 + 0.5) * STEP, lo.y + (j as f32 + 0.5) * STEP);
+                if !inside(p) {
+                    continue;
+                }
+                let clear = |r: f32| (0..8).all(|k| inside(p + r * Vec2::from_angle(k as f32 * std::f32::consts::FRAC_PI_4)));
+                let clearance = (1..=10).map(|k| k as f32 * 0.15).take_while(|&r| clear(r)).last().unwrap_or(0.0);
+                candidates.push((clearance, p));
+            }
+        }
+        candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut taken: Vec<Vec2> = Vec::new();
+        for (_, p) in candidates {
+            if taken.iter().all(|q| q.distance(p) >= spacing) {
+                taken.push(p);
+            }
+        }
+        taken.into_iter().map(|p| Vec3::new(p.x, ceiling as f32 - below, p.y)).collect()
+    }
 }
 
 /// What an IFC file holds, as `simgap ifc info` prints it.
@@ -465,33 +514,48 @@ fn info_of(path: &Path, content: &str, index: &Index, structure: &Structure, rou
     let no_voids = FxHashMap::default();
     let mut spaces = Vec::new();
     for s in index.decode_all(path, decoder, "IFCSPACE")? {
-        let footprint = router.process_element_with_voids(&s, decoder, &no_voids).ok().map(|m| footprint(&m)).filter(|f| f.0 > 0.0);
-        spaces.push(Space { id: s.id, global_id: string(&s, 0), name: string(&s, 2), long_name: string(&s, 7), storey: structure.storey(s.id), area_m2: footprint.map(|f| f.0), floor_centre: footprint.map(|f| f.1) });
+        let body = router.process_element_with_voids(&s, decoder, &no_voids).ok().filter(|m| !m.indices.is_empty());
+        let shape = body.as_ref().map(footprint).filter(|f| f.0 > 0.0);
+        spaces.push(Space {
+            id: s.id,
+            global_id: string(&s, 0),
+            name: string(&s, 2),
+            long_name: string(&s, 7),
+            storey: structure.storey(s.id),
+            area_m2: shape.as_ref().map(|f| f.0),
+            floor_centre: shape.as_ref().map(|f| f.1),
+            ceiling_m: shape.as_ref().map(|f| f.2),
+            footprint: shape.map(|f| f.3).unwrap_or_default(),
+        });
     }
     Ok(Info { schema: schema(content).map_err(|m| SceneError::file(path, m))?, entities: index.entities.len(), unit_scale: scale, storeys, products, spaces })
 }
 
 /// A Z-up mesh's footprint: the area of its downward-facing triangles projected on the XY
-/// plane, and their area-weighted centre at the mesh's lowest point, in scene coordinates.
-fn footprint(m: &ifc_lite_geometry::Mesh) -> (f64, [f64; 3]) {
+/// plane, their area-weighted centre at the mesh's lowest point and the mesh's top (scene
+/// coordinates), and those triangles in the scene's plan (x, z).
+fn footprint(m: &ifc_lite_geometry::Mesh) -> (f64, [f64; 3], f64, Vec<[Vec2; 3]>) {
     let p = |i: u32| {
         let i = i as usize * 3;
         [m.positions[i] as f64 + m.origin[0], m.positions[i + 1] as f64 + m.origin[1], m.positions[i + 2] as f64 + m.origin[2]]
     };
-    let (mut area, mut cx, mut cy, mut floor) = (0.0, 0.0, 0.0, f64::INFINITY);
+    let (mut area, mut cx, mut cy, mut floor, mut top) = (0.0, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY);
+    let mut plan = Vec::new();
     for t in m.indices.chunks_exact(3) {
         let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
         floor = floor.min(a[2]).min(b[2]).min(c[2]);
+        top = top.max(a[2]).max(b[2]).max(c[2]);
         let z = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
         if z < 0.0 {
             let w = -z / 2.0;
             area += w;
             cx += w * (a[0] + b[0] + c[0]) / 3.0;
             cy += w * (a[1] + b[1] + c[1]) / 3.0;
+            plan.push([a, b, c].map(|v| Vec2::new(v[0] as f32, -v[1] as f32)));
         }
     }
     let (x, y) = if area > 0.0 { (cx / area, cy / area) } else { (0.0, 0.0) };
-    (area, [x, floor, -y])
+    (area, [x, floor, -y], top, plan)
 }
 
 /// The building elements of `path` that pass `filter`, meshed.

@@ -557,6 +557,24 @@ impl Ctx {
             }
             out.push(self, def.span(), format!("{name}.{}#{} {}", p.ifc_class, p.id, p.global_id), p.class, surfaces)?;
         }
+        if let Some(lamps) = &d.lamps {
+            let l = lamps.get_ref();
+            let field = format!("{name}.lamps");
+            let pattern = glob::Pattern::new(&l.spaces).map_err(|e| self.err(lamps.span(), &format!("{field}.spaces"), format!("not a glob: {e}")))?;
+            let (spacing, intensity, below) = (l.spacing.map_or(3.0, |n| n.0), l.intensity.map_or(300.0, |n| n.0), l.below_ceiling.map_or(0.1, |n| n.0));
+            if !(spacing >= 0.5 && intensity > 0.0 && below >= 0.0) {
+                return Err(self.err(lamps.span(), &field, "needs spacing ≥ 0.5 m, a positive intensity and below_ceiling ≥ 0"));
+            }
+            let spaces: Vec<_> = model.info.spaces.iter().filter(|s| filter.storeys.is_empty() || s.storey.as_ref().is_some_and(|t| filter.storeys.contains(t))).filter(|s| pattern.matches(&s.name) || pattern.matches(&s.long_name)).collect();
+            if spaces.is_empty() {
+                return Err(self.err(lamps.span(), &format!("{field}.spaces"), format!("no space of the file (on its storeys) is named `{}`", l.spaces)));
+            }
+            for s in spaces {
+                for p in s.lamps(spacing, below) {
+                    out.lights.push(Light::Point { position: transform.transform_point3(p), intensity, color: Vec3::ONE, range: super::default_range(intensity).max(0.01) });
+                }
+            }
+        }
         Ok(())
     }
 }

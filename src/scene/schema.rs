@@ -234,6 +234,18 @@ pub struct IfcDef {
     /// Semantic class name → scene material name.
     #[serde(default)]
     pub materials: std::collections::BTreeMap<String, Spanned<String>>,
+    pub lamps: Option<Spanned<IfcLampsDef>>,
+}
+
+/// `[ifc.lamps]`: a grid of ceiling lamps over the spaces whose name or long name matches
+/// `spaces` (a glob, e.g. `Flur*`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IfcLampsDef {
+    pub spaces: String,
+    pub spacing: Option<Num>,
+    pub intensity: Option<Num>,
+    pub below_ceiling: Option<Num>,
 }
 
 /// `[[meshes]]`: a glTF 2.0 or OBJ file placed with a transform.
