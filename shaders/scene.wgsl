@@ -39,6 +39,7 @@ struct VsIn {
     @location(3) material: u32,
     @location(4) ids: u32,
     @location(5) uv_density: f32,
+    @location(6) color: vec4<f32>,
 };
 
 struct VsOut {
@@ -49,6 +50,7 @@ struct VsOut {
     @location(3) @interpolate(flat) material: u32,
     @location(4) @interpolate(flat) ids: u32,
     @location(5) @interpolate(flat) uv_density: f32,
+    @location(6) color: vec4<f32>,
 };
 
 @vertex
@@ -61,6 +63,7 @@ fn vs_main(v: VsIn) -> VsOut {
     out.material = v.material;
     out.ids = v.ids;
     out.uv_density = v.uv_density;
+    out.color = v.color;
     return out;
 }
 
@@ -113,7 +116,8 @@ fn aces(x: vec3<f32>) -> vec3<f32> {
 fn fs_main(in: VsOut, @builtin(front_facing) front: bool) -> FsOut {
     let m = materials[in.material];
     let layer = i32(m.emissive.w);
-    var base = m.base_color;
+    // Vertex colours (glTF COLOR_0) multiply the base colour; white where a mesh has none.
+    var base = m.base_color * vec4<f32>(in.color.rgb, 1.0);
     var n = normalize(in.normal);
     if (!front) {
         n = -n;

@@ -154,3 +154,43 @@ fn gltf_cube_renders_with_its_texture_and_node_transform() {
     // The glTF node already lifts the cube by 0.5 m.
     check("cube.gltf", 0.0);
 }
+
+/// glTF `COLOR_0` multiplies the base colour: a white-material quad whose top vertices are
+/// red and bottom vertices blue renders red at the top, blue at the bottom (a mesh without
+/// vertex colours would be grey-white everywhere).
+#[test]
+fn gltf_vertex_colours_tint_the_base_colour() {
+    let pos: [f32; 12] = [-0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.5, 1.0, 0.0, -0.5, 1.0, 0.0];
+    let col: [f32; 16] = [0.05, 0.05, 1.0, 1.0, 0.05, 0.05, 1.0, 1.0, 1.0, 0.05, 0.05, 1.0, 1.0, 0.05, 0.05, 1.0];
+    let idx: [u16; 6] = [0, 1, 2, 0, 2, 3];
+    let t = TempScene::new(&scene_for("quad.gltf", 0.0));
+    let mut bin: Vec<u8> = bytemuck::cast_slice(&pos).to_vec();
+    bin.extend_from_slice(bytemuck::cast_slice(&col));
+    bin.extend_from_slice(bytemuck::cast_slice(&idx));
+    std::fs::write(t.file("quad.bin"), &bin).unwrap();
+    let json = format!(
+        r#"{{"asset": {{"version": "2.0"}}, "scene": 0, "scenes": [{{"nodes": [0]}}], "nodes": [{{"mesh": 0}}],
+  "meshes": [{{"primitives": [{{"attributes": {{"POSITION": 0, "COLOR_0": 1}}, "indices": 2, "material": 0}}]}}],
+  "materials": [{{"pbrMetallicRoughness": {{"baseColorFactor": [1, 1, 1, 1], "metallicFactor": 0, "roughnessFactor": 1}}}}],
+  "buffers": [{{"uri": "quad.bin", "byteLength": {}}}],
+  "bufferViews": [{{"buffer": 0, "byteOffset": 0, "byteLength": 48}}, {{"buffer": 0, "byteOffset": 48, "byteLength": 64}}, {{"buffer": 0, "byteOffset": 112, "byteLength": 12}}],
+  "accessors": [
+    {{"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3", "min": [-0.5, 0, 0], "max": [0.5, 1, 0]}},
+    {{"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC4"}},
+    {{"bufferView": 2, "componentType": 5123, "count": 6, "type": "SCALAR"}}
+  ]}}"#,
+        bin.len()
+    );
+    std::fs::write(t.file("quad.gltf"), json).unwrap();
+    let scene = t.load();
+    assert_eq!(scene.elements[0].surfaces[0].1.colors.len(), 4, "COLOR_0 imported");
+    let frame = render_camera(&mut renderer(&scene), &scene, "front");
+    let cam = scene.camera("front").unwrap();
+    let at = |y: f32| {
+        let p = pixel_of(&cam.intrinsics, &cam.pose, Vec3::new(0.0, y, 0.0)).unwrap();
+        frame.rgb_at(p.0, p.1).map(i32::from)
+    };
+    let (top, bottom) = (at(0.9), at(0.1));
+    assert!(top[0] > top[2] + 60 && top[0] > top[1] + 60, "top {top:?}");
+    assert!(bottom[2] > bottom[0] + 60 && bottom[2] > bottom[1] + 60, "bottom {bottom:?}");
+}

@@ -26,6 +26,8 @@ pub struct Vertex {
     ids: u32,
     /// UV units per metre of this vertex's surface (picks the mip level).
     uv_density: f32,
+    /// Linear RGBA vertex colour (white where the mesh has none).
+    color: [f32; 4],
 }
 
 impl Vertex {
@@ -33,7 +35,7 @@ impl Vertex {
     pub const LAYOUT: wgpu::VertexBufferLayout<'static> = wgpu::VertexBufferLayout {
         array_stride: std::mem::size_of::<Vertex>() as u64,
         step_mode: wgpu::VertexStepMode::Vertex,
-        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x2, 3 => Uint32, 4 => Uint32, 5 => Float32],
+        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x2, 3 => Uint32, 4 => Uint32, 5 => Float32, 6 => Float32x4],
     };
 }
 
@@ -185,7 +187,8 @@ impl Geometry {
                 let base = vertices.len() as u32;
                 let uv_density = uv_density(mesh);
                 for i in 0..mesh.positions.len() {
-                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids, uv_density });
+                    let color = mesh.colors.get(i).map_or([1.0; 4], |c| c.to_array());
+                    vertices.push(Vertex { position: mesh.positions[i].to_array(), normal: mesh.normals[i].to_array(), uv: mesh.uvs[i].to_array(), material: *material as u32, ids, uv_density, color });
                 }
                 let blended = materials.get(*material).is_some_and(|m| m.opacity < 1.0);
                 let target = if blended { &mut blend_idx } else { &mut opaque_idx };

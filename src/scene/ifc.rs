@@ -657,7 +657,7 @@ fn scene_mesh(m: &ifc_lite_geometry::Mesh) -> Option<Mesh> {
             }
         })
         .collect();
-    Some(Mesh { positions, normals, uvs, indices: m.indices.clone() })
+    Some(Mesh { positions, normals, uvs, indices: m.indices.clone(), colors: Vec::new() })
 }
 
 /// The material an IFC element of `class` gets when the scene maps none to its class:

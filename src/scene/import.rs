@@ -1,5 +1,5 @@
 //! Importing meshes: glTF 2.0 (.gltf/.glb, node transforms, materials, base-colour
-//! textures) and Wavefront OBJ + MTL. Imported materials join the scene's material table
+//! textures, `COLOR_0` vertex colours) and Wavefront OBJ + MTL. Imported materials join the scene's material table
 //! as `file#name`.
 
 use super::color::srgb_to_linear;
@@ -100,6 +100,12 @@ fn load_gltf(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
             if let Some(uv) = reader.read_tex_coords(0) {
                 m.uvs = uv.into_f32().map(Vec2::from).collect();
             }
+            if let Some(colors) = reader.read_colors(0) {
+                m.colors = colors.into_rgba_f32().map(glam::Vec4::from).collect();
+                if m.colors.len() != m.positions.len() || m.colors.iter().any(|c| !c.is_finite()) {
+                    return Err(SceneError::file(path, "corrupt mesh: COLOR_0 count or values"));
+                }
+            }
             m.indices = match reader.read_indices() {
                 Some(i) => i.into_u32().collect(),
                 None => (0..m.positions.len() as u32).collect(),
@@ -178,6 +184,7 @@ fn load_obj(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
             positions,
             indices: mesh.indices.clone(),
             normals: Vec::new(),
+            colors: Vec::new(),
         };
         check_indices(path, &m)?;
         if mesh.normals.len() == mesh.positions.len() {

@@ -1,7 +1,7 @@
 //! Triangle meshes and the parametric primitives (box, cylinder, panel) that BIM elements
 //! and fixtures are made of. Units are metres; +Y is up (glTF convention).
 
-use glam::{Mat4, Vec2, Vec3};
+use glam::{Mat4, Vec2, Vec3, Vec4};
 
 /// An indexed triangle mesh with per-vertex normals and texture coordinates.
 ///
@@ -17,6 +17,9 @@ pub struct Mesh {
     pub uvs: Vec<Vec2>,
     /// Triangle list, counter-clockwise seen from the front.
     pub indices: Vec<u32>,
+    /// Linear RGBA vertex colours multiplied into the material's base colour (glTF
+    /// `COLOR_0`), one per position; empty for white.
+    pub colors: Vec<Vec4>,
 }
 
 impl Mesh {
@@ -28,6 +31,14 @@ impl Mesh {
     /// Appends `other` to this mesh.
     pub fn append(&mut self, other: &Mesh) {
         let base = self.positions.len() as u32;
+        if !(self.colors.is_empty() && other.colors.is_empty()) {
+            self.colors.resize(self.positions.len(), Vec4::ONE);
+            if other.colors.is_empty() {
+                self.colors.extend(std::iter::repeat_n(Vec4::ONE, other.positions.len()));
+            } else {
+                self.colors.extend_from_slice(&other.colors);
+            }
+        }
         self.positions.extend_from_slice(&other.positions);
         self.normals.extend_from_slice(&other.normals);
         self.uvs.extend_from_slice(&other.uvs);
