@@ -276,3 +276,31 @@ fn lamps_follow_the_corridor_spaces() {
     let err = simgap::scene::load(&t.path).unwrap_err().to_string();
     assert!(err.contains("ifc[0].lamps.spaces") && err.contains("Hallway*"), "{err}");
 }
+
+#[test]
+fn light_fixtures_become_lamps() {
+    // A 0.6 m square, 0.1 m thick fixture 2.8 m up, 2 m in front of the wall (IFC −y).
+    let lamp = "#110=IFCLIGHTFIXTURE('1LgtFxt0000000000000aa',$,'Lamp',$,$,#111,#112,$,$);
+#111=IFCLOCALPLACEMENT(#41,#113);
+#113=IFCAXIS2PLACEMENT3D(#114,$,$);
+#114=IFCCARTESIANPOINT((0.,-2000.,2800.));
+#112=IFCPRODUCTDEFINITIONSHAPE($,$,(#115));
+#115=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#116));
+#116=IFCEXTRUDEDAREASOLID(#117,#21,#68,100.);
+#117=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,600.,600.);
+ENDSEC;";
+    let toml = |extra: &str| format!("[scene]\nname = \"lamp\"\n\n[[ifc]]\npath = \"lamp.ifc\"\n{extra}\n\n[[cameras]]\nname = \"c\"\nresolution = [16, 16]\nhfov_deg = 60\nposition = [0.0, 1.5, 5.0]\n");
+    let t = TempScene::new(&toml(""));
+    write(t.dir.path(), "lamp.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{lamp}\nEND-ISO"), 1));
+    let s = t.load();
+    assert!(s.elements.iter().any(|e| e.class == SemanticClass::Light && e.name.contains("1LgtFxt0000000000000aa")));
+    let lamps: Vec<_> = s.lights.iter().filter_map(|l| match l {
+        simgap::scene::Light::Point { position, intensity, .. } => Some((*position, *intensity)),
+        _ => None,
+    }).collect();
+    assert_eq!(lamps.len(), 1);
+    assert!((lamps[0].0 - glam::Vec3::new(0.0, 2.75, 2.0)).abs().max_element() < 1e-4 && lamps[0].1 == 300.0, "{lamps:?}");
+    let t = TempScene::new(&toml("fixture_intensity = 0"));
+    write(t.dir.path(), "lamp.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{lamp}\nEND-ISO"), 1));
+    assert!(t.load().lights.iter().all(|l| !matches!(l, simgap::scene::Light::Point { .. })), "fixture_intensity = 0 adds none");
+}

@@ -510,6 +510,8 @@ impl Ctx {
     /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class; each part's material is
     /// the scene material the `materials` table gives its class, else the file's surface
     /// style for it (colour, transparency) with its class's finish, else its class's default.
+    /// Every `IfcLightFixture` gets a point lamp under it; `[ifc.lamps]` adds a grid over
+    /// named spaces.
     fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
         let d = def.get_ref();
         let path = self.dir.join(d.path.get_ref());
@@ -528,6 +530,18 @@ impl Ctx {
         let mut made: HashMap<(SemanticClass, Option<[u32; 4]>), MaterialId> = HashMap::new();
         let transform = Mat4::from_rotation_translation(ypr(d.ypr_deg.as_ref()), d.position.as_ref().map(v3).unwrap_or(Vec3::ZERO));
         let file_name = path.file_name().unwrap_or_default().to_string_lossy().to_string();
+        let fixture_intensity = d.fixture_intensity.map_or(300.0, |n| n.0);
+        if fixture_intensity.is_nan() || fixture_intensity < 0.0 {
+            return Err(self.err(def.span(), &format!("{name}.fixture_intensity"), "must be ≥ 0"));
+        }
+        for p in model.products.iter().filter(|p| p.class == SemanticClass::Light && fixture_intensity > 0.0) {
+            // A lamp 5 cm under the fixture's body, at its plan centre.
+            let bounds = p.parts.iter().filter_map(|part| part.mesh.bounds()).reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)));
+            if let Some((lo, hi)) = bounds {
+                let at = Vec3::new((lo.x + hi.x) / 2.0, lo.y - 0.05, (lo.z + hi.z) / 2.0);
+                out.lights.push(Light::Point { position: transform.transform_point3(at), intensity: fixture_intensity, color: Vec3::ONE, range: super::default_range(fixture_intensity).max(0.01) });
+            }
+        }
         for p in model.products {
             let mut surfaces = Vec::with_capacity(p.parts.len());
             for part in p.parts {

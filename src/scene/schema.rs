@@ -235,6 +235,8 @@ pub struct IfcDef {
     #[serde(default)]
     pub materials: std::collections::BTreeMap<String, Spanned<String>>,
     pub lamps: Option<Spanned<IfcLampsDef>>,
+    /// Candela of the point lamp put under every `IfcLightFixture` (0: none).
+    pub fixture_intensity: Option<Num>,
 }
 
 /// `[ifc.lamps]`: a grid of ceiling lamps over the spaces whose name or long name matches
