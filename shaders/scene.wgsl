@@ -117,7 +117,10 @@ fn fs_main(in: VsOut, @builtin(front_facing) front: bool) -> FsOut {
     let m = materials[in.material];
     let layer = i32(m.emissive.w);
     // Vertex colours (glTF COLOR_0) multiply the base colour; white where a mesh has none.
-    var base = m.base_color * vec4<f32>(in.color.rgb, 1.0);
+    // Rounded to 1/65535: interpolating a constant white is not exactly 1 on every rasteriser,
+    // and uncoloured meshes must render bit for bit as without the attribute.
+    let tint = round(in.color.rgb * 65535.0) / 65535.0;
+    var base = m.base_color * vec4<f32>(tint, 1.0);
     var n = normalize(in.normal);
     if (!front) {
         n = -n;
