@@ -1,7 +1,7 @@
 //! IFC building models (ISO 10303-21 STEP files, IFC2x3 and IFC4, plain or gzip): what a
-//! file holds ([`info`]: schema, storeys, product counts per class, spaces with areas) and
+//! file holds ([`Info`]: schema, storeys, product counts per class, spaces with areas) and
 //! its building elements as meshes with semantic classes, surface-style colours and their
-//! IFC GlobalIds ([`read`]). The whole file is validated first (every reference defined, no
+//! IFC GlobalIds, both from [`read`]. The whole file is validated first (every reference defined, no
 //! cycles, bounded nesting, finite coordinates), so a bad file fails naming the line and
 //! entity before anything is meshed.
 //!
@@ -77,13 +77,7 @@ impl Space {
             return Vec::new();
         }
         let (lo, hi) = self.footprint.iter().flatten().fold((Vec2::splat(f32::MAX), Vec2::splat(f32::MIN)), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
-        let inside = |p: Vec2| {
-            self.footprint.iter().any(|[a, b, c]| {
-                let side = |u: Vec2, v: Vec2| (v - u).perp_dot(p - u);
-                let (d1, d2, d3) = (side(*a, *b), side(*b, *c), side(*c, *a));
-                (d1 >= 0.0 && d2 >= 0.0 && d3 >= 0.0) || (d1 <= 0.0 && d2 <= 0.0 && d3 <= 0.0)
-            })
-        };
+        let inside = |p: Vec2| self.footprint.iter().any(|t| super::polygon::in_triangle(p, *t));
         const STEP: f32 = 0.25;
         let (nx, nz) = (((hi.x - lo.x) / STEP).ceil().min(4000.0) as usize, ((hi.y - lo.y) / STEP).ceil().min(4000.0) as usize);
         let mut candidates: Vec<(f32, Vec2)> = Vec::new();
@@ -283,9 +277,9 @@ fn camel(keyword: &str) -> String {
     ifc_lite_core::IfcType::from_str(keyword).name().to_string()
 }
 
-/// A file's text (plain or gzip-compressed), its schema checked and its framing (header,
-/// data section, end) present.
-fn text(path: &Path) -> Result<String, SceneError> {
+/// A file's text (plain or gzip-compressed) and its schema, checked, with its framing
+/// (header, data section, end) present.
+fn text(path: &Path) -> Result<(String, String), SceneError> {
     let meta = std::fs::metadata(path).map_err(|e| SceneError::file(path, format!("cannot read IFC file: {e}")))?;
     if meta.len() > MAX_IFC_BYTES {
         return Err(SceneError::file(path, format!("IFC file is {} bytes, more than the {MAX_IFC_BYTES} allowed", meta.len())));
@@ -310,8 +304,8 @@ fn text(path: &Path) -> Result<String, SceneError> {
     if !content.trim_end().ends_with("END-ISO-10303-21;") {
         return Err(SceneError::file(path, "truncated IFC file: it does not end with `END-ISO-10303-21;`"));
     }
-    schema(&content).map_err(|m| SceneError::file(path, m))?;
-    Ok(content)
+    let schema = schema(&content).map_err(|m| SceneError::file(path, m))?;
+    Ok((content, schema))
 }
 
 /// The header's `FILE_SCHEMA`, if it is one simgap reads.
@@ -487,18 +481,8 @@ impl Structure {
     }
 }
 
-/// What `path` holds (no meshing but the spaces' footprints).
-pub fn info(path: &Path) -> Result<Info, SceneError> {
-    let content = text(path)?;
-    let index = Index::scan(path, &content)?;
-    let mut decoder = EntityDecoder::new(&content);
-    index.validate(path, &content, &mut decoder)?;
-    let structure = Structure::read(path, &index, &mut decoder)?;
-    let router = GeometryRouter::with_units(&content, &mut decoder);
-    info_of(path, &content, &index, &structure, &router, &mut decoder)
-}
-
-fn info_of(path: &Path, content: &str, index: &Index, structure: &Structure, router: &GeometryRouter, decoder: &mut EntityDecoder) -> Result<Info, SceneError> {
+/// What the file holds (no meshing but the spaces' bodies, for their footprints).
+fn info_of(path: &Path, schema: String, index: &Index, structure: &Structure, router: &GeometryRouter, decoder: &mut EntityDecoder) -> Result<Info, SceneError> {
     let scale = router.unit_scale();
     let mut storeys: Vec<Storey> = Vec::new();
     for s in index.decode_all(path, decoder, "IFCBUILDINGSTOREY")? {
@@ -528,7 +512,7 @@ fn info_of(path: &Path, content: &str, index: &Index, structure: &Structure, rou
             footprint: shape.map(|f| f.3).unwrap_or_default(),
         });
     }
-    Ok(Info { schema: schema(content).map_err(|m| SceneError::file(path, m))?, entities: index.entities.len(), unit_scale: scale, storeys, products, spaces })
+    Ok(Info { schema, entities: index.entities.len(), unit_scale: scale, storeys, products, spaces })
 }
 
 /// A Z-up mesh's footprint: the area of its downward-facing triangles projected on the XY
@@ -560,13 +544,13 @@ fn footprint(m: &ifc_lite_geometry::Mesh) -> (f64, [f64; 3], f64, Vec<[Vec2; 3]>
 
 /// The building elements of `path` that pass `filter`, meshed.
 pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
-    let content = text(path)?;
+    let (content, schema) = text(path)?;
     let index = Index::scan(path, &content)?;
     let mut decoder = EntityDecoder::new(&content);
     index.validate(path, &content, &mut decoder)?;
     let structure = Structure::read(path, &index, &mut decoder)?;
     let router = GeometryRouter::with_units(&content, &mut decoder);
-    let info = info_of(path, &content, &index, &structure, &router, &mut decoder)?;
+    let info = info_of(path, schema, &index, &structure, &router, &mut decoder)?;
     for s in &filter.storeys {
         if !info.storeys.iter().any(|t| &t.name == s) {
             let names: Vec<&str> = info.storeys.iter().map(|t| t.name.as_str()).collect();

@@ -545,25 +545,19 @@ impl Ctx {
         for p in model.products {
             let mut surfaces = Vec::with_capacity(p.parts.len());
             for part in p.parts {
+                let key = part.style.map(|s| [s.color.x.to_bits(), s.color.y.to_bits(), s.color.z.to_bits(), s.opacity.to_bits()]);
+                let n = made.len();
                 let material = match chosen.get(&p.class) {
                     Some(m) => *m,
-                    None => {
-                        let key = part.style.map(|s| [s.color.x.to_bits(), s.color.y.to_bits(), s.color.z.to_bits(), s.opacity.to_bits()]);
-                        match made.get(&(p.class, key)) {
-                            Some(m) => *m,
-                            None => {
-                                let mut m = super::ifc::default_material(&file_name, p.class);
-                                if let Some(style) = part.style {
-                                    m.name = format!("{}#{}", m.name, made.len());
-                                    m.base_color = style.color;
-                                    m.opacity = style.opacity;
-                                }
-                                let id = self.add_material(m, None);
-                                made.insert((p.class, key), id);
-                                id
-                            }
+                    None => *made.entry((p.class, key)).or_insert_with(|| {
+                        let mut m = super::ifc::default_material(&file_name, p.class);
+                        if let Some(style) = part.style {
+                            m.name = format!("{}#{n}", m.name);
+                            m.base_color = style.color;
+                            m.opacity = style.opacity;
                         }
-                    }
+                        self.add_material(m, None)
+                    }),
                 };
                 let mut mesh = part.mesh;
                 mesh.transform(transform);

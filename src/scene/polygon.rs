@@ -17,6 +17,12 @@ fn cross(o: Vec2, a: Vec2, b: Vec2) -> f32 {
     (a - o).perp_dot(b - o)
 }
 
+/// Whether `p` lies in triangle `t` or on its edges, whichever its orientation.
+pub fn in_triangle(p: Vec2, [a, b, c]: [Vec2; 3]) -> bool {
+    let (d1, d2, d3) = (cross(a, b, p), cross(b, c, p), cross(c, a, p));
+    (d1 >= 0.0 && d2 >= 0.0 && d3 >= 0.0) || (d1 <= 0.0 && d2 <= 0.0 && d3 <= 0.0)
+}
+
 fn segments_cross(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> bool {
     let (d1, d2) = (cross(a, b, c), cross(a, b, d));
     let (d3, d4) = (cross(c, d, a), cross(c, d, b));
@@ -74,9 +80,8 @@ pub fn triangulate(points: &[Vec2]) -> Vec<[u32; 3]> {
             if cross(p(a), p(b), p(c)) <= 1e-12 {
                 return false;
             }
-            !idx.iter().any(|&q| {
-                q != a && q != b && q != c && cross(p(a), p(b), p(q)) >= 0.0 && cross(p(b), p(c), p(q)) >= 0.0 && cross(p(c), p(a), p(q)) >= 0.0
-            })
+            // (a, b, c) is counter-clockwise here, so `in_triangle` is its one-sided test.
+            !idx.iter().any(|&q| q != a && q != b && q != c && in_triangle(p(q), [p(a), p(b), p(c)]))
         });
         // A validated simple polygon always has an ear; fall back to a fan on numerical trouble.
         let k = ear.unwrap_or(1);
