@@ -68,7 +68,7 @@ case "${1:-}" in
         # preview, and a small labelled training set (instance ids traced to IFC GlobalIds).
         ./target/release/simgap ifc info scenes/digitalhub/FM_ARC_DigitalHub_v1.ifc.gz > out/demo/digitalhub-ifc.txt
         ./target/release/simgap previews scenes/digitalhub.toml --out out/demo/digitalhub
-        ./target/release/simgap render scenes/digitalhub.toml --poses places --per-class 4 --size 160x120 --with depth,masks --out out/demo/digitalhub-set --resume
+        ./target/release/simgap render scenes/digitalhub.toml --poses corridor --per-class 4 --size 160x120 --with depth,masks --out out/demo/digitalhub-set --resume
         # The main job: render the corridor twin, train, measure on the real corridor photos
         # (../shared/realdata/corridor when present), fine-tune, report (a few minutes).
         ./target/release/simgap workbench experiments/default.toml --out out/corridor-default

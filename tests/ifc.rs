@@ -178,9 +178,9 @@ fn bad_files_name_the_file_and_the_problem() {
     let err = ifc::read(&gz, &ifc::Filter::default()).unwrap_err().to_string();
     assert!(err.contains("corrupt gzip"), "{err}");
     let wall = write(dir.path(), "wall.ifc", WALL);
-    let err = ifc::read(&wall, &ifc::Filter { storeys: vec!["Roof".into()], skip: vec![] }).unwrap_err().to_string();
+    let err = ifc::read(&wall, &ifc::Filter { storeys: vec!["Roof".into()], skip: vec![], only: vec![] }).unwrap_err().to_string();
     assert!(err.contains("no storey `Roof`") && err.contains("Level 1"), "{err}");
-    assert!(ifc::read(&wall, &ifc::Filter { storeys: vec![], skip: vec!["IfcWall".into()] }).unwrap().products.is_empty());
+    assert!(ifc::read(&wall, &ifc::Filter { storeys: vec![], skip: vec!["IfcWall".into()], only: vec![] }).unwrap().products.is_empty());
 }
 
 #[test]
@@ -219,7 +219,7 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
     let dir = out.path().join("ds");
     let scene = scenes_dir().join("digitalhub.toml");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_simgap"))
-        .args(["render", scene.to_str().unwrap(), "--poses", "places", "--per-class", "1", "--size", "64x48", "--with", "masks", "--out", dir.to_str().unwrap()])
+        .args(["render", scene.to_str().unwrap(), "--poses", "corridor", "--per-class", "1", "--size", "64x48", "--with", "masks", "--out", dir.to_str().unwrap()])
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
         .output()
         .unwrap();
@@ -258,7 +258,7 @@ fn lamps_follow_the_corridor_spaces() {
     }).collect();
     // `Flur - OG`: 286.7 m² of 1.2 m corridors round a central hall, lamps 3 m apart.
     assert!((25..=60).contains(&lamps.len()), "{} lamps", lamps.len());
-    let model = ifc::read(&scenes_dir().join("digitalhub/FM_ARC_DigitalHub_v1.ifc.gz"), &ifc::Filter { storeys: vec!["E01_OKRD".into()], skip: vec![] }).unwrap();
+    let model = ifc::read(&scenes_dir().join("digitalhub/FM_ARC_DigitalHub_v1.ifc.gz"), &ifc::Filter { storeys: vec!["E01_OKRD".into()], skip: vec![], only: vec![] }).unwrap();
     let flur = model.info.spaces.iter().find(|s| s.long_name == "Flur - OG").unwrap();
     let ceiling = flur.ceiling_m.unwrap() as f32;
     for (i, a) in lamps.iter().enumerate() {
@@ -303,4 +303,233 @@ ENDSEC;";
     let t = TempScene::new(&toml("fixture_intensity = 0"));
     write(t.dir.path(), "lamp.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{lamp}\nEND-ISO"), 1));
     assert!(t.load().lights.iter().all(|l| !matches!(l, simgap::scene::Light::Point { .. })), "fixture_intensity = 0 adds none");
+}
+
+/// A T-shaped corridor space, `Flur - Test` (number `1-01`): a 12 m × 2 m bar along IFC x
+/// with a 2 m wide stem from its middle to y = 8 m, 2.8 m high, on a 0.2 m floor slab whose
+/// top is at 0 and which has a void under the bar's last 2.5 m (x 9.5–12 m). In the scene
+/// (IFC y → −z) the junction is at (6, −1).
+fn t_corridor() -> String {
+    let head = &WALL[..WALL.find("#50=").unwrap()];
+    format!("{head}#200=IFCSPACE('0Spc0000000000000000aa',$,'1-01',$,$,#201,#202,'Flur - Test',.ELEMENT.,.INTERNAL.,$);
+#201=IFCLOCALPLACEMENT(#41,#21);
+#202=IFCPRODUCTDEFINITIONSHAPE($,$,(#203));
+#203=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#204));
+#204=IFCEXTRUDEDAREASOLID(#205,#21,#68,2800.);
+#68=IFCDIRECTION((0.,0.,1.));
+#64=IFCAXIS2PLACEMENT2D(#65,$);
+#65=IFCCARTESIANPOINT((0.,0.));
+#205=IFCARBITRARYCLOSEDPROFILEDEF(.AREA.,$,#206);
+#206=IFCPOLYLINE((#210,#211,#212,#213,#214,#215,#216,#217,#210));
+#210=IFCCARTESIANPOINT((0.,0.));
+#211=IFCCARTESIANPOINT((12000.,0.));
+#212=IFCCARTESIANPOINT((12000.,2000.));
+#213=IFCCARTESIANPOINT((7000.,2000.));
+#214=IFCCARTESIANPOINT((7000.,8000.));
+#215=IFCCARTESIANPOINT((5000.,8000.));
+#216=IFCCARTESIANPOINT((5000.,2000.));
+#217=IFCCARTESIANPOINT((0.,2000.));
+#220=IFCRELAGGREGATES('1Agg000000000000000000',$,$,$,#40,(#200));
+#300=IFCSLAB('0Slb0000000000000000aa',$,'Floor',$,$,#301,#302,$,.FLOOR.);
+#301=IFCLOCALPLACEMENT(#41,#303);
+#303=IFCAXIS2PLACEMENT3D(#304,$,$);
+#304=IFCCARTESIANPOINT((6000.,4000.,-200.));
+#302=IFCPRODUCTDEFINITIONSHAPE($,$,(#305));
+#305=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#306));
+#306=IFCEXTRUDEDAREASOLID(#307,#21,#68,200.);
+#307=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,14000.,10000.);
+#310=IFCRELCONTAINEDINSPATIALSTRUCTURE('2Cnt000000000000000000',$,$,$,(#300),#40);
+#320=IFCOPENINGELEMENT('0Opn0000000000000000bb',$,'Void',$,$,#321,#322,$,.OPENING.);
+#321=IFCLOCALPLACEMENT(#41,#323);
+#323=IFCAXIS2PLACEMENT3D(#324,$,$);
+#324=IFCCARTESIANPOINT((10750.,1000.,-500.));
+#322=IFCPRODUCTDEFINITIONSHAPE($,$,(#325));
+#325=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#326));
+#326=IFCEXTRUDEDAREASOLID(#327,#21,#68,1000.);
+#327=IFCRECTANGLEPROFILEDEF(.AREA.,$,#64,2500.,3000.);
+#330=IFCRELVOIDSELEMENT('3Vds000000000000000000',$,$,$,#300,#320);
+ENDSEC;
+END-ISO-10303-21;
+")
+}
+
+/// The scene around [`t_corridor`] with `pose_sets` appended.
+fn t_scene(pose_sets: &str) -> TempScene {
+    let t = TempScene::new(&format!("[scene]\nname = \"t\"\n\n[[ifc]]\npath = \"t.ifc\"\n\n[[cameras]]\nname = \"c\"\nresolution = [16, 16]\nhfov_deg = 60\nposition = [1.0, 1.5, -1.0]\n\n{pose_sets}"));
+    write(t.dir.path(), "t.ifc", &t_corridor());
+    t
+}
+
+#[test]
+fn space_pose_sets_follow_the_centre_lines_of_an_ifc_corridor() {
+    use simgap::dataset::poses::PoseSetKind;
+    let t = t_scene(
+        "[[pose_sets]]\nname = \"places\"\nkind = \"space\"\nspace = \"Flur*\"\nclasses = \"places\"\nplace_length = 2.0\nper_class = 4\nheight = 1.5\nlateral = [-0.2, 0.2]\nswing_deg = 0\n\n\
+         [[pose_sets]]\nname = \"views\"\nkind = \"space\"\nspace = \"1-01\"\nclasses = \"views\"\nper_class = 60\nheight = [1.2, 1.8]\n\n\
+         [[pose_sets]]\nname = \"junctions\"\nkind = \"space\"\nspace = \"Flur - Test\"\nclasses = \"junctions\"\nper_class = 20\nradius = 0.5\nheight = 1.6\n",
+    );
+    let config = simgap::dataset::config::load(&t.path).unwrap();
+    let scene = t.load();
+    let collider = simgap::dataset::collide::Collider::new(&scene);
+    let PoseSetKind::Space(spec) = &config.pose_sets[0].kind else { panic!("a space pose set") };
+    // The medial axis of the T less the void: one junction of three lines at (6, −1); the
+    // stem's line ends a clearance (1 m) short of its end at z = −8; the bar's right arm
+    // stops 1 m short of the void at x = 9.5 (not at 11, where the space ends).
+    assert_eq!(spec.junctions.len(), 1, "{:?}", spec.junctions);
+    assert_eq!(spec.junctions[0].degree, 3);
+    assert!(spec.junctions[0].at.distance(glam::Vec2::new(6.0, -1.0)) < 0.3, "{:?}", spec.junctions[0]);
+    assert_eq!(spec.lines.len(), 3);
+    let points: Vec<glam::Vec2> = spec.lines.iter().flat_map(|l| l.points.clone()).collect();
+    let max_x = points.iter().map(|p| p.x).fold(f32::MIN, f32::max);
+    let min_x = points.iter().map(|p| p.x).fold(f32::MAX, f32::min);
+    let min_z = points.iter().map(|p| p.y).fold(f32::MAX, f32::min);
+    assert!((max_x - 8.5).abs() < 0.3, "right arm ends at x = {max_x}");
+    assert!((min_x - 1.0).abs() < 0.3, "left arm ends at x = {min_x}");
+    assert!((min_z + 7.0).abs() < 0.3, "stem ends at z = {min_z}");
+    let total: f32 = spec.lines.iter().map(|l| l.length()).sum();
+    assert!((total - 13.5).abs() < 0.8, "{total} m of centre line");
+    let distance_to_lines = |p: glam::Vec2| {
+        spec.lines.iter().flat_map(|l| l.points.windows(2).map(|w| {
+            let (a, b) = (w[0], w[1]);
+            let t = ((p - a).dot(b - a) / (b - a).length_squared()).clamp(0.0, 1.0);
+            p.distance(a + (b - a) * t)
+        })).fold(f32::MAX, f32::min)
+    };
+    // Places: on the lines within the lateral offset, 1.5 m above the floor, each place's
+    // frames together, every frame level and heading along its line.
+    let places = &config.pose_sets[0];
+    assert!(places.classes().len() >= 6, "{:?}", places.classes());
+    for i in 0..places.len() {
+        let f = places.frame(7, i, &collider).unwrap();
+        let p = glam::Vec2::new(f.pose.position.x, f.pose.position.z);
+        assert!(distance_to_lines(p) <= 0.21, "frame {i} at {p} is {} m off the centre lines", distance_to_lines(p));
+        assert!((f.pose.position.y - 1.5).abs() < 1e-4, "height {}", f.pose.position.y);
+        assert_eq!(f.class_index, (i / 4) as usize);
+        assert_eq!(f, places.frame(7, i, &collider).unwrap(), "frame {i} depends on (seed, i) only");
+    }
+    // Views: inside the footprint, never over the void, heights drawn in range.
+    let views = &config.pose_sets[1];
+    assert_eq!(views.classes(), vec!["Flur - Test".to_string()]);
+    for i in 0..views.len() {
+        let p = views.frame(7, i, &collider).unwrap().pose.position;
+        let in_bar = (0.0..=12.0).contains(&p.x) && (-2.0..=0.0).contains(&p.z);
+        let in_stem = (5.0..=7.0).contains(&p.x) && (-8.0..=-2.0).contains(&p.z);
+        assert!(in_bar || in_stem, "view {i} at {p} outside the space");
+        assert!(p.x < 9.5, "view {i} at {p} over the void");
+        assert!((1.2..=1.8).contains(&p.y), "{p}");
+    }
+    // Junction views: within the radius of the junction.
+    let junctions = &config.pose_sets[2];
+    assert_eq!(junctions.classes(), vec!["junction0".to_string()]);
+    for i in 0..junctions.len() {
+        let p = junctions.frame(7, i, &collider).unwrap().pose.position;
+        assert!(glam::Vec2::new(p.x, p.z).distance(spec.junctions[0].at) <= 0.5 + 1e-4, "{p}");
+    }
+}
+
+#[test]
+fn space_pose_sets_report_bad_input() {
+    let err = |sets: &str| simgap::dataset::config::load(&t_scene(sets).path).unwrap_err().to_string();
+    let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"Hallway*\"\nclasses = \"places\"\nper_class = 1\n");
+    assert!(e.contains("pose_sets[0].space") && e.contains("Hallway*") && e.contains("Flur - Test"), "{e}");
+    let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"Flur*\"\nclasses = \"places\"\nplace_length = -1\nper_class = 1\n");
+    assert!(e.contains("pose_sets[0].place_length"), "{e}");
+    let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"Flur*\"\nifc = 3\nclasses = \"views\"\nper_class = 1\n");
+    assert!(e.contains("pose_sets[0].ifc") && e.contains("no [[ifc]] element 3"), "{e}");
+    // A straight corridor has no junction.
+    let t = TempScene::new("[scene]\nname = \"w\"\n\n[[ifc]]\npath = \"w.ifc\"\n\n[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"*\"\nclasses = \"junctions\"\nper_class = 1\n");
+    write(t.dir.path(), "w.ifc", &t_corridor().replace("#213=IFCCARTESIANPOINT((7000.,2000.));", "#213=IFCCARTESIANPOINT((7000.,2000.));\n").replace("(#210,#211,#212,#213,#214,#215,#216,#217,#210)", "(#210,#211,#212,#217,#210)"));
+    let e = simgap::dataset::config::load(&t.path).unwrap_err().to_string();
+    assert!(e.contains("pose_sets[0].classes") && e.contains("no junction"), "{e}");
+    // A pose-set file of its own with no [[ifc]] element must name the IFC file.
+    let t = TempScene::new("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"*\"\nclasses = \"views\"\nper_class = 1\n");
+    let e = simgap::dataset::config::load(&t.path).unwrap_err().to_string();
+    assert!(e.contains("pose_sets[0].ifc") && e.contains("no [[ifc]] element"), "{e}");
+}
+
+#[test]
+fn the_digitalhub_corridor_poses_come_from_its_spaces() {
+    use simgap::dataset::poses::PoseSetKind;
+    let path = scenes_dir().join("digitalhub.toml");
+    let config = simgap::dataset::config::load(&path).unwrap();
+    let set = config.pose_sets.iter().find(|s| s.name == "corridor").unwrap();
+    let PoseSetKind::Space(spec) = &set.kind else { panic!("a space pose set") };
+    // `Flur - OG` is two corridor rings joined through a gallery round the entrance hall's
+    // void: ~125 m of centre line, branching where the rings meet the gallery.
+    let total: f32 = spec.lines.iter().map(|l| l.length()).sum();
+    assert!((100.0..150.0).contains(&total), "{total} m of centre line");
+    assert!(spec.junctions.len() >= 2, "{:?}", spec.junctions);
+    // The north corridor's centre line (z ≈ −20.3, where the old hand-placed path ran) is
+    // one of them, from the gallery to the east end.
+    let along_north = spec.lines.iter().flat_map(|l| l.points.windows(2)).filter(|w| (w[0].y + 20.35).abs() < 0.15 && (w[1].y + 20.35).abs() < 0.15).map(|w| (w[0].x.min(w[1].x), w[0].x.max(w[1].x))).any(|(a, b)| a <= 51.0 && b >= 62.0);
+    assert!(along_north, "{:?}", spec.lines);
+    let scene = simgap::scene::load(&path).unwrap();
+    let collider = simgap::dataset::collide::Collider::new(&scene);
+    for k in 0..set.classes().len() as u64 {
+        let f = set.frame(3, k * 10, &collider).unwrap();
+        let above = f.pose.position.y - 3.9;
+        assert!((1.4 - 1e-4..=1.7 + 1e-4).contains(&above), "place {k}: {above} m above the floor");
+        assert!(collider.drop_below(f.pose.position).unwrap() <= 1.7 + 0.35 + 1e-4, "place {k} stands on the floor");
+    }
+}
+
+/// Checks simgap's meshes of an IfcOpenShell-written file against what IfcOpenShell's own
+/// geometry kernel made of it (`geometry_kinds.json` beside it): every element meshed, with
+/// the same bounds (to 2 mm) and, for closed meshes, the same volume (to 1 %), in IFC axes.
+fn matches_ifcopenshell(ifc_file: &Path) {
+    let expect: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ifc_file.with_extension("json")).unwrap()).unwrap();
+    let model = ifc::read(ifc_file, &ifc::Filter::default()).unwrap();
+    let elements = expect["elements"].as_object().unwrap();
+    assert_eq!(model.products.len(), elements.len(), "every element meshes: {:?}", model.skipped);
+    for (global_id, e) in elements {
+        let name = e["name"].as_str().unwrap();
+        let p = model.products.iter().find(|p| &p.global_id == global_id).unwrap_or_else(|| panic!("{name} ({global_id}) not meshed"));
+        assert_eq!(p.ifc_class, e["class"].as_str().unwrap());
+        // Scene axes to IFC's: IFC x = x, IFC y = −z, IFC z = y.
+        let ifc_point = |v: glam::Vec3| glam::Vec3::new(v.x, -v.z, v.y);
+        let (mut lo, mut hi, mut volume) = (glam::Vec3::splat(f32::MAX), glam::Vec3::splat(f32::MIN), 0.0f64);
+        for part in &p.parts {
+            let m = &part.mesh;
+            for t in m.indices.chunks_exact(3) {
+                let [a, b, c] = [t[0], t[1], t[2]].map(|i| ifc_point(m.positions[i as usize]).as_dvec3());
+                volume += a.dot(b.cross(c)) / 6.0;
+            }
+            for v in &m.positions {
+                lo = lo.min(ifc_point(*v));
+                hi = hi.max(ifc_point(*v));
+            }
+        }
+        let want = |k: &str| glam::Vec3::from_slice(&e[k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect::<Vec<_>>());
+        assert!(lo.distance(want("lo")) < 0.002 && hi.distance(want("hi")) < 0.002, "{name}: bounds {lo}..{hi}, IfcOpenShell {}..{}", want("lo"), want("hi"));
+        if let Some(v) = e["volume"].as_f64() {
+            assert!((volume.abs() - v).abs() <= 0.01 * v, "{name}: volume {volume} m³, IfcOpenShell {v}");
+        }
+    }
+}
+
+#[test]
+fn every_geometry_kind_meshes_as_ifcopenshell_meshes_it() {
+    let fixtures = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures"));
+    matches_ifcopenshell(&fixtures.join("geometry_kinds.ifc"));
+    // A fresh file from the script, where IfcOpenShell is installed (it is not in CI).
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = std::process::Command::new("python3").arg(fixtures.join("geometry_kinds.py")).arg(dir.path()).output();
+    match fresh {
+        Ok(out) if out.status.success() => matches_ifcopenshell(&dir.path().join("geometry_kinds.ifc")),
+        Ok(out) => eprintln!("IfcOpenShell not available, the committed file only: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")),
+        Err(e) => eprintln!("python3 not available, the committed file only: {e}"),
+    }
+    // The wall with the door opening at its known distance: 3 m from a camera level with
+    // it; through the opening nothing is hit. (IFC y 4.9 is scene z −4.9; the storey is 1 m up.)
+    let scene = TempScene::new(&format!(
+        "[scene]\nname = \"kinds\"\n\n[[ifc]]\npath = \"{}\"\n\n[[cameras]]\nname = \"wall\"\nresolution = [32, 24]\nhfov_deg = 20\nposition = [11.5, 2.5, -1.9]\n\n[[cameras]]\nname = \"door\"\nresolution = [32, 24]\nhfov_deg = 5\nposition = [9.0, 2.0, -1.9]\n",
+        fixtures.join("geometry_kinds.ifc").display()
+    ));
+    let s = scene.load();
+    let mut r = renderer(&s);
+    let f = render_camera(&mut r, &s, "wall");
+    let depth = f.depth.as_ref().unwrap()[idx(&f, (16, 12))];
+    assert!((depth - 3.0).abs() < 0.01, "depth {depth}");
+    let f = render_camera(&mut r, &s, "door");
+    assert!(f.semantic.as_ref().unwrap().iter().all(|&c| c == SemanticClass::Background.id()), "the door opening is not cut");
 }

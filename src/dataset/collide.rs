@@ -50,6 +50,19 @@ impl Collider {
     }
 }
 
+impl Collider {
+    /// How far below `p` the nearest surface lies, straight down, if any: a camera over a
+    /// stairwell or a gallery's void has none within its height.
+    pub fn drop_below(&self, p: Vec3) -> Option<f32> {
+        let down = Vec3::NEG_Y;
+        self.solids
+            .iter()
+            .filter(|s| p.x >= s.lo.x && p.x <= s.hi.x && p.z >= s.lo.z && p.z <= s.hi.z && s.lo.y <= p.y)
+            .flat_map(|s| s.triangles.iter().filter_map(|t| ray_distance(p, down, t)))
+            .min_by(f32::total_cmp)
+    }
+}
+
 fn solid(e: &Element) -> Option<Solid> {
     let triangles: Vec<[Vec3; 3]> = e.surfaces.iter().flat_map(|(_, m)| m.indices.chunks_exact(3).map(move |t| [m.positions[t[0] as usize], m.positions[t[1] as usize], m.positions[t[2] as usize]])).collect();
     let lo = triangles.iter().flatten().copied().reduce(Vec3::min)?;
@@ -58,25 +71,30 @@ fn solid(e: &Element) -> Option<Solid> {
 }
 
 /// Möller–Trumbore: does the ray `p + t·d`, t > 0, cross the triangle?
-fn ray_hits(p: Vec3, d: Vec3, [a, b, c]: &[Vec3; 3]) -> bool {
+fn ray_hits(p: Vec3, d: Vec3, t: &[Vec3; 3]) -> bool {
+    ray_distance(p, d, t).is_some()
+}
+
+/// Möller–Trumbore: the `t > 0` at which the ray `p + t·d` crosses the triangle, if it does.
+fn ray_distance(p: Vec3, d: Vec3, [a, b, c]: &[Vec3; 3]) -> Option<f32> {
     let (e1, e2) = (*b - *a, *c - *a);
     let h = d.cross(e2);
     let det = e1.dot(h);
     if det.abs() < 1e-9 {
-        return false;
+        return None;
     }
     let f = 1.0 / det;
     let s = p - *a;
     let u = f * s.dot(h);
     if !(0.0..=1.0).contains(&u) {
-        return false;
+        return None;
     }
     let q = s.cross(e1);
     let v = f * d.dot(q);
     if v < 0.0 || u + v > 1.0 {
-        return false;
+        return None;
     }
-    f * e2.dot(q) > 1e-6
+    Some(f * e2.dot(q)).filter(|t| *t > 1e-6)
 }
 
 /// The point of triangle `abc` closest to `p` (Ericson, Real-Time Collision Detection 5.1.5).
@@ -141,5 +159,14 @@ mod tests {
         let q = Vec3::splat(1.2);
         assert!(c.is_free(q, 0.34));
         assert!(!c.is_free(q, 0.35));
+    }
+
+    #[test]
+    fn the_drop_below_is_the_distance_to_the_surface_under_the_point() {
+        let c = cube();
+        assert!((c.drop_below(Vec3::new(0.5, 2.5, 0.5)).unwrap() - 1.5).abs() < 1e-5);
+        assert!((c.drop_below(Vec3::new(0.5, 0.25, 0.5)).unwrap() - 0.25).abs() < 1e-5, "inside: the bottom face");
+        assert_eq!(c.drop_below(Vec3::new(1.5, 2.5, 0.5)), None, "beside the box");
+        assert_eq!(c.drop_below(Vec3::new(0.5, -0.5, 0.5)), None, "under the box");
     }
 }

@@ -65,12 +65,16 @@ struct FileTables {
     pose_sets: Vec<Spanned<toml::Table>>,
     #[serde(default)]
     randomization: Vec<Spanned<toml::Table>>,
+    #[serde(default)]
+    ifc: Vec<toml::Table>,
 }
 
 /// Where a config table came from, for errors and relative paths.
 pub struct Source<'a> {
     /// The file.
     pub file: &'a Path,
+    /// The file's `[[ifc]]` scene elements, as written (for pose sets from IFC spaces).
+    pub ifc: Vec<toml::Table>,
     text: &'a str,
     lines: LineIndex,
 }
@@ -124,11 +128,12 @@ pub fn load(path: &Path) -> Result<DatasetConfig, SceneError> {
 
 /// Parses config text as if it were the file `path`.
 pub fn parse(text: &str, path: &Path) -> Result<DatasetConfig, SceneError> {
-    let src = Source { file: path, text, lines: LineIndex::new(text) };
+    let mut src = Source { file: path, ifc: Vec::new(), text, lines: LineIndex::new(text) };
     let tables: FileTables = toml::from_str(text).map_err(|e| {
         let span = e.span().unwrap_or(0..0);
         src.err(&span, "pose_sets/randomization", e.message().trim())
     })?;
+    src.ifc = tables.ifc;
     let mut config = DatasetConfig::default();
     for (k, t) in tables.pose_sets.iter().enumerate() {
         let set = PoseSet::from_table(&src, t.get_ref(), &t.span(), &format!("pose_sets[{k}]"))?;
@@ -212,7 +217,7 @@ pub fn pick<'a, T>(items: &'a [T], name: impl Fn(&T) -> &str, wanted: Option<&st
 
 impl PoseSetKind {
     /// The `kind` names accepted in `[[pose_sets]]`.
-    pub const KINDS: &'static str = "target, path, junction, walk, csv";
+    pub const KINDS: &'static str = "target, path, junction, walk, space, csv";
 }
 
 #[cfg(test)]

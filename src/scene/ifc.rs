@@ -237,6 +237,8 @@ pub struct Filter {
     pub storeys: Vec<String>,
     /// IFC classes to leave out (e.g. `IfcFurnishingElement`; case does not matter).
     pub skip: Vec<String>,
+    /// Only these IFC classes (case does not matter; empty: every class).
+    pub only: Vec<String>,
 }
 
 /// The semantic class of a building element's IFC class (upper case, as STEP writes it)
@@ -558,6 +560,7 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
         }
     }
     let skip: Vec<String> = filter.skip.iter().map(|s| s.to_ascii_uppercase()).collect();
+    let only: Vec<String> = filter.only.iter().map(|s| s.to_ascii_uppercase()).collect();
     let styles = styles(path, &index, &mut decoder)?;
     let mut voids: FxHashMap<u32, Vec<u32>> = FxHashMap::default();
     for rel in index.decode_all(path, &mut decoder, "IFCRELVOIDSELEMENT")? {
@@ -568,7 +571,7 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
     let curtain_walls: std::collections::HashSet<u32> = index.entities.iter().filter(|(_, k, _, _)| k == "IFCCURTAINWALL").map(|(id, ..)| *id).collect();
     let (mut products, mut skipped) = (Vec::new(), BTreeMap::new());
     for (id, keyword, start, end) in &index.entities {
-        if semantic(keyword, None, false).is_none() || skip.contains(keyword) {
+        if semantic(keyword, None, false).is_none() || skip.contains(keyword) || !(only.is_empty() || only.contains(keyword)) {
             continue;
         }
         let storey = structure.storey(*id);

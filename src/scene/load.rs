@@ -515,7 +515,7 @@ impl Ctx {
     fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
         let d = def.get_ref();
         let path = self.dir.join(d.path.get_ref());
-        let filter = super::ifc::Filter { storeys: d.storeys.clone(), skip: d.skip.clone() };
+        let filter = super::ifc::Filter { storeys: d.storeys.clone(), skip: d.skip.clone(), only: Vec::new() };
         let model = super::ifc::read(&path, &filter).map_err(|e| self.err(d.path.span(), &format!("{name}.path"), e.to_string()))?;
         for (class, (n, why)) in &model.skipped {
             tracing::warn!("{}: {n} {class} without geometry ({why})", path.display());

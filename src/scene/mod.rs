@@ -13,6 +13,7 @@ pub mod error;
 pub mod ifc;
 pub mod import;
 pub mod junction;
+pub mod medial;
 mod load;
 pub mod mesh;
 pub mod polygon;

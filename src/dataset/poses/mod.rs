@@ -2,31 +2,40 @@
 //! the frame belongs to. Frame `i` of a pose set depends only on `(seed, i)`.
 //!
 //! Kinds: views of a target (K directions), places or orientations along a path,
-//! junction trajectories (every approach arm and manoeuvre), walks along a polyline, and
-//! explicit poses from a CSV file. Random poses that would put the camera inside or too
+//! junction trajectories (every approach arm and manoeuvre), walks along a polyline,
+//! places, headings, views and junctions from the spaces of an IFC model, and explicit
+//! poses from a CSV file. Random poses that would put the camera inside or too
 //! close to geometry are rejected and drawn again from the same generator.
 //!
-//! One file per kind as the kinds grow: `junction.rs` (routes, parsing and frames),
-//! `walk.rs`, `explicit.rs` (CSV poses), and `polyline.rs` (the plan geometry paths,
-//! walks and drives share); the target and path kinds still live here.
+//! One file per kind: `target.rs`, `path.rs`, `junction.rs` (routes, parsing and frames),
+//! `walk.rs`, `space.rs` (IFC spaces), `explicit.rs` (CSV poses); `polyline.rs` holds the plan geometry paths,
+//! walks and drives share. This file holds what every kind shares: the common keys,
+//! labels, frame counts, rejection of blocked cameras and splits.
 
 use super::collide::Collider;
-use super::config::{span, RangeDef, Source, Span};
+use super::config::Source;
 use super::rng::{stream, unit_hash};
 use super::DatasetError;
 use crate::scene::error::SceneError;
 use crate::scene::Pose;
 use glam::{Vec2, Vec3};
+use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 
 mod explicit;
 mod junction;
+mod path;
 mod polyline;
+mod space;
+mod target;
 mod walk;
 
 pub use explicit::{read_csv, ExplicitPose};
 pub use junction::{ClassBy, JunctionSpec, Route};
+pub use path::{PathClasses, PathSpec};
+pub use space::{SpaceArea, SpaceClasses, SpaceSpec};
+pub use target::TargetSpec;
 pub use polyline::{heading_deg, length, point_at, right_of};
 pub use walk::WalkSpec;
 use polyline::frames_along;
@@ -62,61 +71,10 @@ pub enum PoseSetKind {
     Junction(JunctionSpec),
     /// Walks along a polyline at a fixed step.
     Walk(WalkSpec),
+    /// Places, headings, views or junctions from the spaces of an IFC model.
+    Space(SpaceSpec),
     /// Poses listed in a CSV file.
     Explicit(Vec<ExplicitPose>),
-}
-
-/// `kind = "target"`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct TargetSpec {
-    /// The point looked at (m).
-    pub target: Vec3,
-    /// Azimuth of each class: direction from the target to the camera (degrees; 0 =
-    /// north = −Z, 90 = east = +X, as for the sun).
-    pub azimuths_deg: Vec<f32>,
-    /// Viewing-angle offset range about each class azimuth (degrees).
-    pub offset_deg: Span,
-    /// Horizontal distance from the target (m).
-    pub distance: Span,
-    /// Camera height above the floor (world y, m).
-    pub height: Span,
-    /// Aim jitter: yaw/pitch offsets from looking exactly at the target (degrees).
-    pub aim_deg: Span,
-    /// Frames per class.
-    pub per_class: u64,
-}
-
-/// How a path pose set labels its frames.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PathClasses {
-    /// The path is cut into equal-length places; the camera heads along the path.
-    Places,
-    /// Each class is a heading relative to the path direction.
-    Orientations,
-}
-
-/// `kind = "path"`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct PathSpec {
-    /// Plan polyline `(x, z)`.
-    pub path: Vec<Vec2>,
-    /// Places or orientations.
-    pub classes: PathClasses,
-    /// Number of places (for `places`).
-    pub places: usize,
-    /// Heading of each orientation class relative to the path direction (degrees).
-    pub yaws_deg: Vec<f32>,
-    /// Left/right swing about the class heading (degrees).
-    pub swing_deg: Span,
-    /// Pitch range (degrees).
-    pub pitch_deg: Span,
-    /// Camera height (m).
-    pub height: Span,
-    /// Sideways offset from the path (m, + is to the right of the path direction).
-    pub lateral: Span,
-    /// Frames per class.
-    pub per_class: u64,
 }
 
 /// A frame's place in a sequence.
@@ -164,35 +122,6 @@ const COMMON: [&str; 5] = ["name", "kind", "camera", "clearance", "split_cell"];
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct TargetDef {
-    target: [f64; 3],
-    directions: Option<u32>,
-    first_azimuth_deg: Option<f64>,
-    azimuths_deg: Option<Vec<f64>>,
-    offset_deg: Option<RangeDef>,
-    distance: RangeDef,
-    height: Option<RangeDef>,
-    aim_deg: Option<RangeDef>,
-    per_class: u64,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct PathDef {
-    path: Vec<[f64; 2]>,
-    classes: PathClasses,
-    places: Option<usize>,
-    orientations: Option<usize>,
-    yaws_deg: Option<Vec<f64>>,
-    swing_deg: Option<RangeDef>,
-    pitch_deg: Option<RangeDef>,
-    height: Option<RangeDef>,
-    lateral: Option<RangeDef>,
-    per_class: u64,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
 struct CsvDef {
     file: String,
 }
@@ -230,50 +159,11 @@ impl PoseSet {
         let rest = without_common(table);
         let f = |k: &str| format!("{field}.{k}");
         let kind = match common.kind.as_str() {
-            "target" => {
-                let d: TargetDef = src.parse(&rest, sp, field)?;
-                let azimuths_deg = match (d.azimuths_deg, d.directions) {
-                    (Some(list), None) if !list.is_empty() && list.len() <= 360 => list.iter().map(|a| *a as f32).collect(),
-                    (None, Some(n)) if (1..=360).contains(&n) => (0..n).map(|k| d.first_azimuth_deg.unwrap_or(0.0) as f32 + k as f32 * 360.0 / n as f32).collect(),
-                    _ => return Err(src.err(sp, &f("directions"), "give either `directions` (1..=360) or a non-empty `azimuths_deg` list")),
-                };
-                PoseSetKind::Target(TargetSpec {
-                    target: Vec3::new(d.target[0] as f32, d.target[1] as f32, d.target[2] as f32),
-                    azimuths_deg,
-                    offset_deg: span(src, sp, &f("offset_deg"), d.offset_deg, Span(-10.0, 10.0), -180.0, 180.0)?,
-                    distance: span(src, sp, &f("distance"), Some(d.distance), Span::fixed(2.0), 0.05, 1e4)?,
-                    height: span(src, sp, &f("height"), d.height, Span(1.0, 1.6), -1e4, 1e4)?,
-                    aim_deg: span(src, sp, &f("aim_deg"), d.aim_deg, Span::fixed(0.0), -45.0, 45.0)?,
-                    per_class: d.per_class,
-                })
-            }
-            "path" => {
-                let d: PathDef = src.parse(&rest, sp, field)?;
-                let path = polyline(src, sp, &f("path"), &d.path)?;
-                let yaws_deg: Vec<f32> = match (d.classes, d.yaws_deg, d.orientations) {
-                    (PathClasses::Orientations, Some(list), None) if !list.is_empty() => list.iter().map(|a| *a as f32).collect(),
-                    (PathClasses::Orientations, None, Some(n)) if (1..=360).contains(&n) => (0..n).map(|k| k as f32 * 360.0 / n as f32).collect(),
-                    (PathClasses::Orientations, ..) => return Err(src.err(sp, &f("orientations"), "orientation classes need `orientations` (1..=360) or a `yaws_deg` list")),
-                    (PathClasses::Places, ..) => vec![0.0],
-                };
-                let places = match d.classes {
-                    PathClasses::Places => d.places.filter(|n| (1..=100_000).contains(n)).ok_or_else(|| src.err(sp, &f("places"), "place classes need `places` in 1..=100000"))?,
-                    PathClasses::Orientations => 1,
-                };
-                PoseSetKind::Path(PathSpec {
-                    path,
-                    classes: d.classes,
-                    places,
-                    yaws_deg,
-                    swing_deg: span(src, sp, &f("swing_deg"), d.swing_deg, Span(-10.0, 10.0), -180.0, 180.0)?,
-                    pitch_deg: span(src, sp, &f("pitch_deg"), d.pitch_deg, Span::fixed(0.0), -89.0, 89.0)?,
-                    height: span(src, sp, &f("height"), d.height, Span(1.0, 1.2), -1e4, 1e4)?,
-                    lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
-                    per_class: d.per_class,
-                })
-            }
+            "target" => PoseSetKind::Target(TargetSpec::parse(src, &rest, sp, field)?),
+            "path" => PoseSetKind::Path(PathSpec::parse(src, &rest, sp, field)?),
             "junction" => PoseSetKind::Junction(JunctionSpec::parse(src, &rest, sp, field)?),
             "walk" => PoseSetKind::Walk(WalkSpec::parse(src, &rest, sp, field)?),
+            "space" => PoseSetKind::Space(SpaceSpec::parse(src, &rest, sp, field)?),
             "csv" => {
                 let d: CsvDef = src.parse(&rest, sp, field)?;
                 PoseSetKind::Explicit(read_csv(&src.resolve(&d.file), &common.name)?)
@@ -313,6 +203,7 @@ impl PoseSet {
                 names
             }
             PoseSetKind::Walk(w) => if w.both_directions { vec!["forward".into(), "backward".into()] } else { vec!["forward".into()] },
+            PoseSetKind::Space(s) => s.labels(),
             PoseSetKind::Explicit(rows) => {
                 let mut names: Vec<String> = Vec::new();
                 for r in rows {
@@ -329,7 +220,8 @@ impl PoseSet {
     pub fn len(&self) -> u64 {
         match &self.kind {
             PoseSetKind::Target(t) => t.per_class.saturating_mul(t.azimuths_deg.len() as u64),
-            PoseSetKind::Path(p) => p.per_class.saturating_mul(if p.classes == PathClasses::Places { p.places } else { p.yaws_deg.len() } as u64),
+            PoseSetKind::Path(p) => p.per_class.saturating_mul(p.class_count() as u64),
+            PoseSetKind::Space(s) => s.per_class.saturating_mul(s.labels().len() as u64),
             PoseSetKind::Junction(j) => j.routes().iter().map(|r| r.frames(j.step)).sum::<u64>() * u64::from(j.traversals),
             PoseSetKind::Walk(w) => frames_along(length(&w.path), w.step) * u64::from(w.traversals) * if w.both_directions { 2 } else { 1 },
             PoseSetKind::Explicit(rows) => rows.len() as u64,
@@ -347,7 +239,8 @@ impl PoseSet {
         match &mut self.kind {
             PoseSetKind::Target(t) => t.per_class = n,
             PoseSetKind::Path(p) => p.per_class = n,
-            _ => return Err(format!("pose set `{}` is a sequence or a list; --per-class applies to target and path pose sets", self.name)),
+            PoseSetKind::Space(s) => s.per_class = n,
+            _ => return Err(format!("pose set `{}` is a sequence or a list; --per-class applies to target, path and space pose sets", self.name)),
         }
         if n == 0 || self.len() > MAX_FRAMES {
             return Err(format!("--per-class {n} gives {} frames; between 1 and {MAX_FRAMES} are allowed", self.len()));
@@ -360,57 +253,10 @@ impl PoseSet {
         let classes = self.classes();
         let class_of = |name: &str| classes.iter().position(|c| c == name).unwrap_or(0);
         let mut rng = stream(seed, index, "pose");
-        let cell = |p: Vec3| {
-            let c = (p / self.split_cell).floor();
-            format!("cell:{}:{}:{}", c.x as i64, c.y as i64, c.z as i64)
-        };
-        let sample = |rng: &mut rand_pcg::Pcg64, draw: &dyn Fn(&mut rand_pcg::Pcg64) -> (Pose, serde_json::Value)| -> Result<(Pose, serde_json::Value, u32), DatasetError> {
-            for attempt in 0..MAX_ATTEMPTS {
-                let (pose, drawn) = draw(rng);
-                if collider.is_free(pose.position, self.clearance) {
-                    return Ok((pose, drawn, attempt));
-                }
-            }
-            Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: no free camera position in {MAX_ATTEMPTS} draws (every draw was inside or within {} m of geometry)", self.name, self.clearance)))
-        };
         match &self.kind {
-            PoseSetKind::Target(t) => {
-                let k = (index / t.per_class) as usize;
-                let draw = |rng: &mut rand_pcg::Pcg64| {
-                    let offset = t.offset_deg.sample(rng);
-                    let distance = t.distance.sample(rng);
-                    let height = t.height.sample(rng);
-                    let (aim_yaw, aim_pitch) = (t.aim_deg.sample(rng), t.aim_deg.sample(rng));
-                    let az = (t.azimuths_deg[k] + offset).to_radians();
-                    let eye = Vec3::new(t.target.x + distance * az.sin(), height, t.target.z - distance * az.cos());
-                    let look = Pose::look_at(eye, t.target);
-                    let (yaw, pitch, _) = look.ypr_deg();
-                    let pose = Pose::from_ypr_deg(eye, yaw + aim_yaw, pitch + aim_pitch, 0.0);
-                    (pose, serde_json::json!({"azimuth_deg": t.azimuths_deg[k] + offset, "offset_deg": offset, "distance": distance, "height": height, "aim_deg": [aim_yaw, aim_pitch]}))
-                };
-                let (pose, drawn, rejected) = sample(&mut rng, &draw)?;
-                Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
-            }
-            PoseSetKind::Path(p) => {
-                let k = (index / p.per_class) as usize;
-                let total = length(&p.path);
-                let (s_range, yaw_class) = match p.classes {
-                    PathClasses::Places => (Span(total * k as f32 / p.places as f32, total * (k + 1) as f32 / p.places as f32), 0.0),
-                    PathClasses::Orientations => (Span(0.0, total), p.yaws_deg[k]),
-                };
-                let draw = |rng: &mut rand_pcg::Pcg64| {
-                    let s = s_range.sample(rng);
-                    let (lateral, height) = (p.lateral.sample(rng), p.height.sample(rng));
-                    let (swing, pitch) = (p.swing_deg.sample(rng), p.pitch_deg.sample(rng));
-                    let (at, dir) = point_at(&p.path, s);
-                    let plan = at + right_of(dir) * lateral;
-                    let yaw = heading_deg(dir) + yaw_class + swing;
-                    let pose = Pose::from_ypr_deg(Vec3::new(plan.x, height, plan.y), yaw, pitch, 0.0);
-                    (pose, serde_json::json!({"s": s, "lateral": lateral, "height": height, "swing_deg": swing, "pitch_deg": pitch, "yaw_deg": yaw}))
-                };
-                let (pose, drawn, rejected) = sample(&mut rng, &draw)?;
-                Ok(FramePose { class: classes[k].clone(), class_index: k, split_key: cell(pose.position), pose, clip: None, drawn, rejected })
-            }
+            PoseSetKind::Target(t) => t.frame(self, &mut rng, index, collider, &classes),
+            PoseSetKind::Path(p) => p.frame(self, &mut rng, index, collider, &classes),
+            PoseSetKind::Space(s) => s.frame(self, &mut rng, index, collider, &classes),
             PoseSetKind::Junction(j) => j.frame(self, seed, index, collider, class_of),
             PoseSetKind::Walk(w) => w.frame(self, seed, index, collider, class_of),
             PoseSetKind::Explicit(rows) => {
@@ -420,13 +266,33 @@ impl PoseSet {
                     class_index: class_of(&row.class),
                     class: row.class.clone(),
                     pose: row.pose,
-                    split_key: clip.as_ref().map_or_else(|| cell(row.pose.position), |c| format!("clip:{}", c.id)),
+                    split_key: clip.as_ref().map_or_else(|| self.cell_key(row.pose.position), |c| format!("clip:{}", c.id)),
                     clip,
                     drawn: serde_json::json!({"row": index}),
                     rejected: 0,
                 })
             }
         }
+    }
+
+    /// The split key of a free-standing frame at `p`: its cell of the split grid.
+    pub(super) fn cell_key(&self, p: Vec3) -> String {
+        let c = (p / self.split_cell).floor();
+        format!("cell:{}:{}:{}", c.x as i64, c.y as i64, c.z as i64)
+    }
+
+    /// A pose from `draw`, drawn again from the same generator while the camera is inside
+    /// or within the clearance of geometry or `draw` itself rejects it (returns `None`), at
+    /// most [`MAX_ATTEMPTS`] draws; with the values drawn and the number of rejected draws.
+    /// Frame `index` only names the frame in errors.
+    pub(super) fn draw_free(&self, rng: &mut Pcg64, index: u64, collider: &Collider, draw: &dyn Fn(&mut Pcg64) -> Option<(Pose, serde_json::Value)>) -> Result<(Pose, serde_json::Value, u32), DatasetError> {
+        for attempt in 0..MAX_ATTEMPTS {
+            if let Some((pose, drawn)) = draw(rng).filter(|(pose, _)| collider.is_free(pose.position, self.clearance)) {
+                return Ok((pose, drawn, attempt));
+            }
+        }
+        let extra = if matches!(self.kind, PoseSetKind::Space(_)) { ", or had no floor under it" } else { "" };
+        Err(DatasetError::Poses(format!("pose set `{}`, frame {index}: no free camera position in {MAX_ATTEMPTS} draws (every draw was inside or within {} m of geometry{extra})", self.name, self.clearance)))
     }
 
     /// Number of clips of a sequence pose set (junction, walk), known before rendering.
