@@ -533,3 +533,61 @@ fn every_geometry_kind_meshes_as_ifcopenshell_meshes_it() {
     let f = render_camera(&mut r, &s, "door");
     assert!(f.semantic.as_ref().unwrap().iter().all(|&c| c == SemanticClass::Background.id()), "the door opening is not cut");
 }
+
+#[test]
+fn material_names_map_to_scene_materials() {
+    // The wall gets a plaster-on-concrete layer set (its main material the first layer, the
+    // plaster one sees); a column, unstyled, takes its type's material, steel, whose
+    // definition representation styles it blue.
+    let extra = "#120=IFCMATERIAL('Putz',$,$);
+#121=IFCMATERIAL('Beton C25/30',$,$);
+#122=IFCMATERIALLAYER(#120,15.,$,$,$,$,$);
+#123=IFCMATERIALLAYER(#121,200.,$,$,$,$,$);
+#124=IFCMATERIALLAYERSET((#122,#123),'Wand',$);
+#125=IFCMATERIALLAYERSETUSAGE(#124,.AXIS2.,.POSITIVE.,-100.,$);
+#126=IFCRELASSOCIATESMATERIAL('0Mat0000000000000000aa',$,$,$,(#50),#125);
+#130=IFCMATERIAL('Stahl',$,$);
+#131=IFCMATERIALDEFINITIONREPRESENTATION($,$,(#132),#130);
+#132=IFCSTYLEDREPRESENTATION(#20,'Style','Material',(#133));
+#133=IFCSTYLEDITEM($,(#134),$);
+#134=IFCSURFACESTYLE('Blue',.BOTH.,(#135));
+#135=IFCSURFACESTYLERENDERING(#136,0.,$,$,$,$,$,$,.NOTDEFINED.);
+#136=IFCCOLOURRGB($,0.,0.,1.);
+#140=IFCCOLUMNTYPE('0Typ0000000000000000aa',$,'Steel column',$,$,$,$,$,$,.COLUMN.);
+#141=IFCRELASSOCIATESMATERIAL('0Mat0000000000000000bb',$,$,$,(#140),#130);
+#142=IFCRELDEFINESBYTYPE('0Def0000000000000000aa',$,$,$,(#150),#140);
+#150=IFCCOLUMN('1Col00000000000000000a',$,'Column',$,$,#151,#152,$,.COLUMN.);
+#151=IFCLOCALPLACEMENT(#41,#153);
+#153=IFCAXIS2PLACEMENT3D(#154,$,$);
+#154=IFCCARTESIANPOINT((3000.,0.,0.));
+#152=IFCPRODUCTDEFINITIONSHAPE($,$,(#155));
+#155=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#156));
+#156=IFCEXTRUDEDAREASOLID(#157,#21,#68,2500.);
+#157=IFCCIRCLEPROFILEDEF(.AREA.,$,#64,150.);
+ENDSEC;";
+    let dir = tempfile::tempdir().unwrap();
+    let file = write(dir.path(), "m.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{extra}\nEND-ISO"), 1));
+    let model = ifc::read(&file, &ifc::Filter::default()).unwrap();
+    assert_eq!(model.info.materials.get("Putz"), Some(&1), "{:?}", model.info.materials);
+    assert_eq!(model.info.materials.get("Stahl"), Some(&1));
+    let wall = model.products.iter().find(|p| p.ifc_class == "IfcWall").unwrap();
+    assert!(wall.parts.iter().all(|p| p.material.as_deref() == Some("Putz")), "{:?}", wall.parts.iter().map(|p| &p.material).collect::<Vec<_>>());
+    let column = model.products.iter().find(|p| p.ifc_class == "IfcColumn").unwrap();
+    assert_eq!(column.parts[0].material.as_deref(), Some("Stahl"));
+    let blue = column.parts[0].style.expect("the material's style");
+    assert!(blue.color.z > 0.99 && blue.color.x < 0.01, "{:?}", blue.color);
+    // In a scene: the longest name glob that matches (case ignored) beats the wall's own
+    // orange style; the column keeps its material's blue; a glob that matches no material
+    // is an error naming it.
+    let toml = |table: &str| format!("[scene]\nname = \"m\"\n\n[[materials]]\nname = \"grey\"\nbase_color = [0.5, 0.5, 0.5]\n\n[[materials]]\nname = \"white\"\nbase_color = [1.0, 1.0, 1.0]\n\n[[ifc]]\npath = \"m.ifc\"\n\n[ifc.materials]\n{table}\n\n[[cameras]]\nname = \"c\"\nresolution = [16, 16]\nhfov_deg = 60\nposition = [0.0, 1.5, 5.0]\n");
+    let t = TempScene::new(&toml("\"putz\" = \"grey\"\n\"P*\" = \"white\""));
+    write(t.dir.path(), "m.ifc", &std::fs::read_to_string(&file).unwrap());
+    let s = t.load();
+    let material_of = |class: SemanticClass| &s.materials[s.elements.iter().find(|e| e.class == class).unwrap().surfaces[0].0];
+    assert_eq!(material_of(SemanticClass::Wall).name, "grey");
+    assert!(material_of(SemanticClass::Column).base_color.z > 0.99);
+    let t = TempScene::new(&toml("\"Holz*\" = \"grey\""));
+    write(t.dir.path(), "m.ifc", &std::fs::read_to_string(&file).unwrap());
+    let err = simgap::scene::load(&t.path).unwrap_err().to_string();
+    assert!(err.contains("ifc[0].materials.Holz*") && err.contains("Stahl"), "{err}");
+}

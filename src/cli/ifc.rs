@@ -9,7 +9,8 @@ use std::path::PathBuf;
 #[derive(Debug, Subcommand)]
 pub enum IfcAction {
     /// Print an IFC file's schema, storeys, building elements per class, spaces (names and
-    /// floor areas) and, per class, the elements that give no geometry and why.
+    /// floor areas), material names (for `[ifc.materials]`) and, per class, the elements
+    /// that give no geometry and why.
     Info {
         /// The IFC file (STEP, IFC2x3 or IFC4).
         file: PathBuf,
@@ -48,6 +49,10 @@ pub fn run(action: IfcAction) -> Result<()> {
                 let area = s.area_m2.map_or("—".into(), |a| format!("{a:>7.1} m²"));
                 let centre = s.floor_centre.map_or(String::new(), |c| format!("  floor centre ({:.2}, {:.2}, {:.2})", c[0], c[1], c[2]));
                 println!("  #{:<7} {:<10} {:<28} {:<12} {area}{centre}", s.id, s.name, s.long_name, s.storey.as_deref().unwrap_or("—"));
+            }
+            println!("materials ({}; IfcMaterial name: building elements whose main material it is):", info.materials.len());
+            for (name, n) in &info.materials {
+                println!("  {name:<48} {n:>5}");
             }
             if !model.skipped.is_empty() {
                 println!("not meshed:");

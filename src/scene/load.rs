@@ -508,8 +508,9 @@ impl Ctx {
 
     /// An `[[ifc]]` element: every building element of the file its own scene element
     /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class; each part's material is
-    /// the scene material the `materials` table gives its class, else the file's surface
-    /// style for it (colour, transparency) with its class's finish, else its class's default.
+    /// the scene material the `materials` table gives its IfcMaterial's name (the longest
+    /// matching glob, case ignored), else its class, else the file's surface style for it
+    /// (colour, transparency) with its class's finish, else its class's default.
     /// Every `IfcLightFixture` gets a point lamp under it; `[ifc.lamps]` adds a grid over
     /// named spaces.
     fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
@@ -520,11 +521,22 @@ impl Ctx {
         for (class, (n, why)) in &model.skipped {
             tracing::warn!("{}: {n} {class} without geometry ({why})", path.display());
         }
+        // `[ifc.materials]`: semantic class → scene material, or IfcMaterial-name glob → scene material.
         let mut chosen: HashMap<SemanticClass, MaterialId> = HashMap::new();
-        for (class, material) in &d.materials {
-            let field = format!("{name}.materials.{class}");
-            let c = SemanticClass::from_name(class).ok_or_else(|| self.err(material.span(), &field, format!("unknown class `{class}`")))?;
-            chosen.insert(c, self.spanned_material(material, &field)?);
+        let mut by_name: Vec<(glob::Pattern, MaterialId)> = Vec::new();
+        for (key, material) in &d.materials {
+            let field = format!("{name}.materials.{key}");
+            let id = self.spanned_material(material, &field)?;
+            if let Some(c) = SemanticClass::from_name(key) {
+                chosen.insert(c, id);
+                continue;
+            }
+            let pattern = glob::Pattern::new(key).map_err(|e| self.err(material.span(), &field, format!("`{key}` is neither a semantic class nor an IfcMaterial name glob: {e}")))?;
+            if !model.info.materials.keys().any(|m| pattern.matches_with(m, NO_CASE)) {
+                let some: Vec<&str> = model.info.materials.keys().take(12).map(String::as_str).collect();
+                return Err(self.err(material.span(), &field, format!("`{key}` is no semantic class and matches no IfcMaterial of the file (it has {}: {})", model.info.materials.len(), some.join(", "))));
+            }
+            by_name.push((pattern, id));
         }
         // Materials made here, by class and style (colours compared bit for bit).
         let mut made: HashMap<(SemanticClass, Option<[u32; 4]>), MaterialId> = HashMap::new();
@@ -547,8 +559,10 @@ impl Ctx {
             for part in p.parts {
                 let key = part.style.map(|s| [s.color.x.to_bits(), s.color.y.to_bits(), s.color.z.to_bits(), s.opacity.to_bits()]);
                 let n = made.len();
-                let material = match chosen.get(&p.class) {
-                    Some(m) => *m,
+                // The most specific (longest) name glob that matches the part's material.
+                let named = part.material.as_deref().and_then(|m| by_name.iter().filter(|(g, _)| g.matches_with(m, NO_CASE)).max_by_key(|(g, _)| g.as_str().len()).map(|(_, id)| *id));
+                let material = match named.or_else(|| chosen.get(&p.class).copied()) {
+                    Some(m) => m,
                     None => *made.entry((p.class, key)).or_insert_with(|| {
                         let mut m = super::ifc::default_material(&file_name, p.class);
                         if let Some(style) = part.style {
@@ -586,6 +600,9 @@ impl Ctx {
         Ok(())
     }
 }
+
+/// Glob matching of IfcMaterial names: case ignored.
+const NO_CASE: glob::MatchOptions = glob::MatchOptions { case_sensitive: false, require_literal_separator: false, require_literal_leading_dot: false };
 
 /// Unit vector towards the sun from compass azimuth (0° = north = −Z, 90° = east = +X)
 /// and elevation above the horizon.

@@ -1,9 +1,10 @@
 //! IFC building models (ISO 10303-21 STEP files, IFC2x3 and IFC4, plain or gzip): what a
-//! file holds ([`Info`]: schema, storeys, product counts per class, spaces with areas) and
-//! its building elements as meshes with semantic classes, surface-style colours and their
-//! IFC GlobalIds, both from [`read`]. The whole file is validated first (every reference defined, no
-//! cycles, bounded nesting, finite coordinates), so a bad file fails naming the line and
-//! entity before anything is meshed.
+//! file holds ([`Info`]: schema, storeys, product counts per class, spaces with areas,
+//! material names) and its building elements as meshes with semantic classes, surface-style
+//! colours, material names (`appearance.rs`) and their IFC GlobalIds, both from [`read`].
+//! The whole file is validated first (every reference defined, no cycles, bounded nesting,
+//! finite coordinates), so a bad file fails naming the line and entity before anything is
+//! meshed.
 //!
 //! Entities are parsed by `ifc-lite-core` and meshed by `ifc-lite-geometry` (MPL-2.0): its
 //! geometry router evaluates extruded area solids over every profile kind, faceted and
@@ -14,6 +15,10 @@
 //! in under a second. IFC is Z-up; meshes come out in the scene's frame (+Y up, IFC's +Y
 //! becomes −Z), in metres.
 
+mod appearance;
+
+pub use appearance::Style;
+use appearance::{element_style, styles, Materials};
 use super::mesh::Mesh;
 use super::{SceneError, SemanticClass};
 use glam::{Vec2, Vec3};
@@ -118,6 +123,8 @@ pub struct Info {
     pub products: BTreeMap<String, usize>,
     /// Spaces.
     pub spaces: Vec<Space>,
+    /// `IfcMaterial` names → the building elements whose main material each is.
+    pub materials: BTreeMap<String, usize>,
 }
 
 /// One building element as a mesh.
@@ -147,75 +154,17 @@ impl Product {
     }
 }
 
-/// One representation item of an element: its mesh and the file's surface style for it.
+/// One representation item of an element (or one material layer of it): its mesh, the
+/// file's surface style for it and the name of its `IfcMaterial`.
 #[derive(Debug, Clone)]
 pub struct Part {
-    /// The item's `IfcSurfaceStyle` colour and transparency, where the file styles it.
+    /// The item's `IfcSurfaceStyle` colour and transparency where the file styles it, else
+    /// its material's style.
     pub style: Option<Style>,
+    /// The layer's material, else the element's main material (its own or its type's).
+    pub material: Option<String>,
     /// The mesh, scene coordinates.
     pub mesh: Mesh,
-}
-
-/// A surface style of the file (`IfcSurfaceStyleRendering` / `IfcSurfaceStyleShading`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Style {
-    /// `SurfaceColour`, converted from sRGB to linear.
-    pub color: Vec3,
-    /// 1 − `Transparency`.
-    pub opacity: f32,
-}
-
-/// Representation item id → its surface style, from every `IfcStyledItem` of the file.
-fn styles(path: &Path, index: &Index, decoder: &mut EntityDecoder) -> Result<HashMap<u32, Style>, SceneError> {
-    let mut out = HashMap::new();
-    for item in index.decode_all(path, decoder, "IFCSTYLEDITEM")? {
-        let Some(target) = item.get_ref(0) else { continue };
-        if let Some(style) = item.get_refs(1).unwrap_or_default().into_iter().find_map(|r| surface_style(decoder, r, 0)) {
-            out.entry(target).or_insert(style);
-        }
-    }
-    Ok(out)
-}
-
-/// The style of an element's first styled representation item: its product shape's
-/// representations, their items, mapped items' source representations (bounded walk).
-fn element_style(e: &DecodedEntity, decoder: &mut EntityDecoder, styles: &HashMap<u32, Style>) -> Option<Style> {
-    let shape = decoder.decode_by_id(e.get_ref(6)?).ok()?;
-    let mut todo: Vec<u32> = shape.get_refs(2).unwrap_or_default();
-    for _ in 0..256 {
-        let id = todo.pop()?;
-        if let Some(s) = styles.get(&id) {
-            return Some(*s);
-        }
-        let Ok(item) = decoder.decode_by_id(id) else { continue };
-        match item.ifc_type.name().to_ascii_uppercase().as_str() {
-            "IFCSHAPEREPRESENTATION" => todo.extend(item.get_refs(3).unwrap_or_default()),
-            "IFCMAPPEDITEM" => todo.extend(item.get_ref(0)),
-            "IFCREPRESENTATIONMAP" => todo.extend(item.get_ref(1)),
-            _ => {}
-        }
-    }
-    None
-}
-
-/// The colour of a presentation style assignment, surface style, or its rendering/shading.
-fn surface_style(decoder: &mut EntityDecoder, id: u32, depth: usize) -> Option<Style> {
-    if depth > 4 {
-        return None;
-    }
-    let e = decoder.decode_by_id(id).ok()?;
-    let kind = e.ifc_type.name().to_ascii_uppercase();
-    match kind.as_str() {
-        "IFCPRESENTATIONSTYLEASSIGNMENT" => e.get_refs(0)?.into_iter().find_map(|r| surface_style(decoder, r, depth + 1)),
-        "IFCSURFACESTYLE" => e.get_refs(2)?.into_iter().find_map(|r| surface_style(decoder, r, depth + 1)),
-        "IFCSURFACESTYLERENDERING" | "IFCSURFACESTYLESHADING" => {
-            let colour = decoder.decode_by_id(e.get_ref(0)?).ok()?;
-            let c = |i: usize| colour.get(i).and_then(|a| a.as_float()).filter(|v| v.is_finite()).map(|v| super::color::srgb_to_linear(v.clamp(0.0, 1.0) as f32));
-            let transparency = e.get(1).and_then(|a| a.as_float()).filter(|v| v.is_finite()).unwrap_or(0.0) as f32;
-            Some(Style { color: Vec3::new(c(1)?, c(2)?, c(3)?), opacity: (1.0 - transparency).clamp(0.01, 1.0) })
-        }
-        _ => None,
-    }
 }
 
 /// An IFC file read for a scene: what it holds, its meshed elements, and per IFC class the
@@ -484,17 +433,20 @@ impl Structure {
 }
 
 /// What the file holds (no meshing but the spaces' bodies, for their footprints).
-fn info_of(path: &Path, schema: String, index: &Index, structure: &Structure, router: &GeometryRouter, decoder: &mut EntityDecoder) -> Result<Info, SceneError> {
+fn info_of(path: &Path, schema: String, index: &Index, structure: &Structure, router: &GeometryRouter, decoder: &mut EntityDecoder, materials: &Materials) -> Result<Info, SceneError> {
     let scale = router.unit_scale();
     let mut storeys: Vec<Storey> = Vec::new();
     for s in index.decode_all(path, decoder, "IFCBUILDINGSTOREY")? {
         storeys.push(Storey { name: string(&s, 2), elevation_m: s.get(9).and_then(|a| a.as_float()).unwrap_or(0.0) * scale });
     }
     storeys.sort_by(|a, b| a.elevation_m.total_cmp(&b.elevation_m));
-    let mut products = BTreeMap::new();
-    for (_, k, _, _) in &index.entities {
+    let (mut products, mut used) = (BTreeMap::new(), BTreeMap::new());
+    for (id, k, _, _) in &index.entities {
         if semantic(k, None, false).is_some() {
             *products.entry(camel(k)).or_insert(0) += 1;
+            if let Some(m) = materials.of_element(*id) {
+                *used.entry(m.name.clone()).or_insert(0) += 1;
+            }
         }
     }
     let no_voids = FxHashMap::default();
@@ -514,7 +466,7 @@ fn info_of(path: &Path, schema: String, index: &Index, structure: &Structure, ro
             footprint: shape.map(|f| f.3).unwrap_or_default(),
         });
     }
-    Ok(Info { schema, entities: index.entities.len(), unit_scale: scale, storeys, products, spaces })
+    Ok(Info { schema, entities: index.entities.len(), unit_scale: scale, storeys, products, spaces, materials: used })
 }
 
 /// A Z-up mesh's footprint: the area of its downward-facing triangles projected on the XY
@@ -552,7 +504,8 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
     index.validate(path, &content, &mut decoder)?;
     let structure = Structure::read(path, &index, &mut decoder)?;
     let router = GeometryRouter::with_units(&content, &mut decoder);
-    let info = info_of(path, schema, &index, &structure, &router, &mut decoder)?;
+    let materials = Materials::read(path, &index, &mut decoder)?;
+    let info = info_of(path, schema, &index, &structure, &router, &mut decoder, &materials)?;
     for s in &filter.storeys {
         if !info.storeys.iter().any(|t| &t.name == s) {
             let names: Vec<&str> = info.storeys.iter().map(|t| t.name.as_str()).collect();
@@ -590,12 +543,14 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
         let bad = || SceneError::file(path, format!("entity #{id} ({}): non-finite or inconsistent mesh coordinates", camel(keyword)));
         // Per styled item where the router splits the element (a window's frame and glass);
         // else the whole element, styled by its first styled item.
+        let own = materials.of_element(*id);
         let mut parts = Vec::new();
         if let Ok(subs) = router.process_element_with_submeshes_and_voids(&e, &mut decoder, &voids) {
             for sub in subs.sub_meshes.iter().filter(|m| !m.mesh.indices.is_empty()) {
-                // Layer slices are keyed by IfcMaterial, whose styles are not read.
+                // Layer slices are keyed by their IfcMaterial, items by themselves.
+                let material = if subs.ids_are_materials { materials.by_id.get(&sub.geometry_id) } else { own };
                 let style = if subs.ids_are_materials { None } else { styles.get(&sub.geometry_id).copied() };
-                parts.push(Part { style, mesh: scene_mesh(&sub.mesh).ok_or_else(bad)? });
+                parts.push(Part { style: style.or(material.and_then(|m| m.style)), material: material.map(|m| m.name.clone()), mesh: scene_mesh(&sub.mesh).ok_or_else(bad)? });
             }
         }
         if parts.is_empty() {
@@ -604,7 +559,7 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
                     note("no body geometry (its parts carry it, or its representation is not a body)".into());
                     continue;
                 }
-                Ok(m) => parts.push(Part { style: element_style(&e, &mut decoder, &styles), mesh: scene_mesh(&m).ok_or_else(bad)? }),
+                Ok(m) => parts.push(Part { style: element_style(&e, &mut decoder, &styles).or(own.and_then(|m| m.style)), material: own.map(|m| m.name.clone()), mesh: scene_mesh(&m).ok_or_else(bad)? }),
                 Err(err) => {
                     note(format!("#{id}: {err}"));
                     continue;
