@@ -226,7 +226,7 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let table: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(dir.join("instances.json")).unwrap()).unwrap();
     let by_id: std::collections::HashMap<u64, &serde_json::Value> = table.iter().map(|e| (e["id"].as_u64().unwrap(), e)).collect();
-    let mut seen = 0;
+    let (mut seen, mut holes) = (0, 0);
     for entry in std::fs::read_dir(dir.join("masks")).unwrap().flat_map(|d| std::fs::read_dir(d.unwrap().path()).unwrap()) {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().to_string();
@@ -235,6 +235,7 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
         let sem = image::open(path.with_file_name(format!("{key}.semantic.png"))).unwrap().into_luma16();
         for (i, s) in inst.pixels().zip(sem.pixels()) {
             if i.0[0] == 0 {
+                holes += usize::from(s.0[0] == SemanticClass::Background.id());
                 continue;
             }
             // Every instance id of the mask is in the table, with the class the semantic mask
@@ -247,6 +248,9 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
         }
     }
     assert!(seen > 1000, "{seen} labelled pixels");
+    // Inside the building every ray hits something: no hole in walls, floors or ceilings
+    // (and the ground floor is there to see over the gallery's railing).
+    assert_eq!(holes, 0, "{holes} pixels see through the building");
 }
 
 #[test]
@@ -436,6 +440,8 @@ fn space_pose_sets_report_bad_input() {
     assert!(e.contains("pose_sets[0].place_length"), "{e}");
     let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"Flur*\"\nifc = 3\nclasses = \"views\"\nper_class = 1\n");
     assert!(e.contains("pose_sets[0].ifc") && e.contains("no [[ifc]] element 3"), "{e}");
+    let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"*\"\nstoreys = [\"Roof\"]\nclasses = \"views\"\nper_class = 1\n");
+    assert!(e.contains("pose_sets[0].storeys") && e.contains("Roof"), "{e}");
     // A straight corridor has no junction.
     let t = TempScene::new("[scene]\nname = \"w\"\n\n[[ifc]]\npath = \"w.ifc\"\n\n[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"*\"\nclasses = \"junctions\"\nper_class = 1\n");
     write(t.dir.path(), "w.ifc", &t_corridor().replace("#213=IFCCARTESIANPOINT((7000.,2000.));", "#213=IFCCARTESIANPOINT((7000.,2000.));\n").replace("(#210,#211,#212,#213,#214,#215,#216,#217,#210)", "(#210,#211,#212,#217,#210)"));

@@ -13,7 +13,8 @@
 //!
 //! Heights are above the floor of the space under the camera. The IFC file is the scene's
 //! `[[ifc]]` element (`ifc = k`, the only one by default), placed and filtered by storey as
-//! the scene places it, or a file of its own (`ifc = "path.ifc"`).
+//! the scene places it, or a file of its own (`ifc = "path.ifc"`); `storeys = [...]` keeps
+//! the spaces of some of those storeys.
 
 use super::path::orientation_yaws;
 use super::polyline::{heading_deg, point_at, right_of};
@@ -116,6 +117,7 @@ struct Level {
 struct SpaceDef {
     space: String,
     ifc: Option<toml::Value>,
+    storeys: Option<Vec<String>>,
     classes: SpaceClasses,
     place_length: Option<f64>,
     orientations: Option<usize>,
@@ -163,7 +165,14 @@ impl SpaceSpec {
         let pattern = glob::Pattern::new(&d.space).map_err(|e| src.err(sp, &f("space"), format!("not a glob: {e}")))?;
         let [yaw, pitch, roll] = element.ypr_deg.unwrap_or([0.0; 3]);
         let placement = Mat4::from_rotation_translation(Pose::from_ypr_deg(Vec3::ZERO, yaw, pitch, roll).rotation, Vec3::from(element.position.unwrap_or([0.0; 3])));
-        let on_storeys = |s: &ifc::Space| element.storeys.is_empty() || s.storey.as_ref().is_some_and(|t| element.storeys.contains(t));
+        let storeys = d.storeys.clone().unwrap_or_default();
+        for name in &storeys {
+            if !info.storeys.iter().any(|t| &t.name == name) || !(element.storeys.is_empty() || element.storeys.contains(name)) {
+                return Err(src.err(sp, &f("storeys"), format!("storey `{name}` is not one of the scene's storeys of {}", file.display())));
+            }
+        }
+        let on = |names: &[String], s: &ifc::Space| names.is_empty() || s.storey.as_ref().is_some_and(|t| names.contains(t));
+        let on_storeys = |s: &ifc::Space| on(&element.storeys, s) && on(&storeys, s);
         let matched: Vec<&ifc::Space> = info.spaces.iter().filter(|s| on_storeys(s) && (pattern.matches(&s.name) || pattern.matches(&s.long_name))).collect();
         if matched.is_empty() {
             let names: Vec<String> = info.spaces.iter().filter(|s| on_storeys(s)).take(12).map(|s| format!("`{}` ({})", s.long_name, s.name)).collect();
@@ -171,7 +180,7 @@ impl SpaceSpec {
         }
         let cell = within_or(src, sp, &f("cell"), d.cell, 0.1, 0.01, 2.0)?;
         let mut areas: Vec<SpaceArea> = Vec::new();
-        let mut storeys: Vec<Level> = Vec::new();
+        let mut levels: Vec<Level> = Vec::new();
         for s in matched {
             let Some(centre) = s.floor_centre.filter(|_| !s.footprint.is_empty()) else {
                 tracing::warn!("{}: space #{} `{}` has no footprint; pose set `{}` leaves it out", file.display(), s.id, s.long_name, d.space);
@@ -191,12 +200,12 @@ impl SpaceSpec {
             }
             let base = if s.long_name.is_empty() { s.name.clone() } else { s.long_name.clone() };
             let label = if areas.iter().any(|a| a.label == base) { format!("{base} #{}", s.id) } else { base };
-            match storeys.iter_mut().find(|l| l.storey == s.storey) {
+            match levels.iter_mut().find(|l| l.storey == s.storey) {
                 Some(level) => {
                     level.footprint.extend_from_slice(&footprint);
                     level.floor.extend_from_slice(&faces);
                 }
-                None => storeys.push(Level { storey: s.storey.clone(), footprint: footprint.clone(), floor: faces }),
+                None => levels.push(Level { storey: s.storey.clone(), footprint: footprint.clone(), floor: faces }),
             }
             let floor = placement.transform_point3(Vec3::new(centre[0] as f32, centre[1] as f32, centre[2] as f32)).y;
             areas.push(SpaceArea { label, names: [s.name.clone(), s.long_name.clone()], global_id: s.global_id.clone(), floor, area_m2: s.area_m2.unwrap_or(0.0) as f32, footprint });
@@ -205,7 +214,7 @@ impl SpaceSpec {
             return Err(src.err(sp, &f("space"), format!("no space named `{}` has a footprint and floor to draw poses in", d.space)));
         }
         let (mut lines, mut junctions) = (Vec::new(), Vec::new());
-        for level in &storeys {
+        for level in &levels {
             let s = skeleton(&level.footprint, Some(level.floor.as_slice()).filter(|t| !t.is_empty()), cell);
             lines.extend(s.lines.into_iter().filter(|l| l.length() >= MIN_LINE));
             junctions.extend(s.junctions);
