@@ -1,9 +1,12 @@
 //! IFC import: a wall with a door-sized opening written by the test (millimetre units)
 //! meshes to its known dimensions, renders at the depth its placement gives and shows the
-//! opening as a hole; bad files (truncated, another schema, dangling or looping references,
-//! absurd coordinates, too deep nesting) fail with the file, the line and entity and the
-//! problem named; the shipped
-//! DigitalHub model reads with the counts its README lists and loads as a scene.
+//! opening as a hole; an IfcOpenShell-written file per schema (IFC4, IFC2x3) with one
+//! element per geometry kind meshes as IfcOpenShell meshes it; bad files (truncated,
+//! another schema, dangling or looping references, absurd coordinates, too deep nesting)
+//! fail with the file, the line and entity and the problem named; material names map to
+//! scene materials; space pose sets follow the centre lines of a T corridor written by the
+//! test; the shipped DigitalHub model reads with the counts its README lists, loads as a
+//! scene, renders without holes and gives its corridor pose sets from its spaces.
 
 mod common;
 use common::*;
@@ -516,14 +519,16 @@ fn matches_ifcopenshell(ifc_file: &Path) {
 #[test]
 fn every_geometry_kind_meshes_as_ifcopenshell_meshes_it() {
     let fixtures = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures"));
-    matches_ifcopenshell(&fixtures.join("geometry_kinds.ifc"));
-    // A fresh file from the script, where IfcOpenShell is installed (it is not in CI).
-    let dir = tempfile::tempdir().unwrap();
-    let fresh = std::process::Command::new("python3").arg(fixtures.join("geometry_kinds.py")).arg(dir.path()).output();
-    match fresh {
-        Ok(out) if out.status.success() => matches_ifcopenshell(&dir.path().join("geometry_kinds.ifc")),
-        Ok(out) => eprintln!("IfcOpenShell not available, the committed file only: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")),
-        Err(e) => eprintln!("python3 not available, the committed file only: {e}"),
+    for (schema, file) in [("IFC4", "geometry_kinds.ifc"), ("IFC2X3", "geometry_kinds_ifc2x3.ifc")] {
+        matches_ifcopenshell(&fixtures.join(file));
+        // A fresh file from the script, where IfcOpenShell is installed (it is not in CI).
+        let dir = tempfile::tempdir().unwrap();
+        let fresh = std::process::Command::new("python3").arg(fixtures.join("geometry_kinds.py")).arg(dir.path()).arg(schema).output();
+        match fresh {
+            Ok(out) if out.status.success() => matches_ifcopenshell(&dir.path().join(file)),
+            Ok(out) => eprintln!("IfcOpenShell not available, the committed {schema} file only: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")),
+            Err(e) => eprintln!("python3 not available, the committed {schema} file only: {e}"),
+        }
     }
     // The wall with the door opening at its known distance: 3 m from a camera level with
     // it; through the opening nothing is hit. (IFC y 4.9 is scene z −4.9; the storey is 1 m up.)
