@@ -602,3 +602,60 @@ ENDSEC;";
     let err = simgap::scene::load(&t.path).unwrap_err().to_string();
     assert!(err.contains("ifc[0].materials.Holz*") && err.contains("Stahl"), "{err}");
 }
+
+/// `ifc::coplanar::overlaps` with element names, for messages.
+fn coplanar_overlaps(products: &[ifc::Product]) -> Vec<(f64, String, String)> {
+    let name = |i: usize| format!("{}#{} {}", products[i].ifc_class, products[i].id, products[i].name);
+    ifc::coplanar::overlaps(products).into_iter().map(|(area, a, b)| (area, name(a), name(b))).collect()
+}
+
+#[test]
+fn coplanar_faces_are_found() {
+    // Two 1 m boxes of different elements sharing their top face's plane, overlapping by
+    // half: 0.5 m² of the top fights; the sides facing each other are opposite faces.
+    let cube = |x: f32| simgap::scene::Mesh::cuboid(glam::Vec3::new(x, 0.0, 0.0), glam::Vec3::new(x + 1.0, 1.0, 1.0));
+    let product = |id: u32, mesh| ifc::Product { id, ifc_class: "IfcSlab".into(), global_id: String::new(), name: String::new(), class: SemanticClass::Floor, storey: None, parts: vec![ifc::Part { style: None, material: None, mesh }] };
+    let found = coplanar_overlaps(&[product(1, cube(0.0)), product(2, cube(0.5))]);
+    // Top, bottom, front and back faces overlap by half (0.5 m² each).
+    assert_eq!(found.len(), 1);
+    assert!((found[0].0 - 2.0).abs() < 1e-6, "{found:?}");
+    assert!(coplanar_overlaps(&[product(1, cube(0.0)), product(2, cube(1.0))]).is_empty(), "touching boxes share no face area");
+    // A wall duplicated in the file: the first copy's faces are all covered by the second's
+    // and left out (the element is listed as not meshed); the second is whole; nothing
+    // coplanar is left.
+    let twin = "#52=IFCWALL('3vB2YO$MX4xv5uCqZZG05y',$,'Wall B',$,$,#51,#60,$,$);\n#91=IFCRELVOIDSELEMENT('2b7Nq1aXv1OhV0n9l1tPq4',$,$,$,#52,#80);\nENDSEC;";
+    let dir = tempfile::tempdir().unwrap();
+    let file = write(dir.path(), "twin.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{twin}\nEND-ISO"), 1));
+    let model = ifc::read(&file, &ifc::Filter::default()).unwrap();
+    assert_eq!(model.products.len(), 1, "{:?}", model.products.iter().map(|p| &p.name).collect::<Vec<_>>());
+    assert_eq!(model.products[0].name, "Wall B");
+    let single = ifc::read(&write(dir.path(), "one.ifc", WALL), &ifc::Filter::default()).unwrap();
+    assert_eq!(model.products[0].triangle_count(), single.products[0].triangle_count());
+    assert_eq!(model.skipped.get("IfcWall").map(|s| s.0), Some(1));
+    assert!(coplanar_overlaps(&model.products).is_empty());
+    // A second, solid wall 2 m along x overlaps the first (with its opening) over x 0–2 m:
+    // the first cedes exactly the shared area — front and back 2 × 3 m less the opening's
+    // 0.5 × 2 m each, the top 2 × 0.2 m, the bottom 1.5 × 0.2 m (the opening reaches the
+    // floor): 10.7 m²; the second keeps all of its surface.
+    let shifted = "#52=IFCWALL('3vB2YO$MX4xv5uCqZZG05y',$,'Wall B',$,$,#53,#60,$,$);\n#53=IFCLOCALPLACEMENT(#41,#54);\n#54=IFCAXIS2PLACEMENT3D(#55,$,$);\n#55=IFCCARTESIANPOINT((2000.,0.,0.));\nENDSEC;";
+    let model = ifc::read(&write(dir.path(), "shifted.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{shifted}\nEND-ISO"), 1)), &ifc::Filter::default()).unwrap();
+    let surface = |p: &ifc::Product| -> f64 {
+        p.parts.iter().flat_map(|part| part.mesh.indices.chunks_exact(3).map(|t| {
+            let [a, b, c] = [t[0], t[1], t[2]].map(|i| part.mesh.positions[i as usize].as_dvec3());
+            (b - a).cross(c - a).length() / 2.0
+        })).sum()
+    };
+    let (a, b) = (&model.products[0], &model.products[1]);
+    assert_eq!((a.name.as_str(), b.name.as_str()), ("Wall A", "Wall B"));
+    assert!((surface(&single.products[0]) - surface(a) - 10.7).abs() < 1e-3, "ceded {} m²", surface(&single.products[0]) - surface(a));
+    assert!((surface(b) - 2.0 * (4.0 * 3.0 + 4.0 * 0.2 + 3.0 * 0.2)).abs() < 1e-3, "{}", surface(b));
+    assert!(coplanar_overlaps(&model.products).is_empty());
+}
+
+#[test]
+fn the_digitalhub_storeys_have_no_coplanar_faces() {
+    let model = ifc::read(&scenes_dir().join("digitalhub/FM_ARC_DigitalHub_v1.ifc.gz"), &ifc::Filter { storeys: vec!["E00_OKRD".into(), "E01_OKRD".into()], skip: vec![], only: vec![] }).unwrap();
+    let found = coplanar_overlaps(&model.products);
+    let total: f64 = found.iter().map(|f| f.0).sum();
+    assert!(total < 0.01, "{total:.3} m² of coplanar faces (z-fighting), largest: {:?}", &found[..found.len().min(8)]);
+}

@@ -16,6 +16,7 @@
 //! becomes −Z), in metres.
 
 mod appearance;
+pub mod coplanar;
 
 pub use appearance::Style;
 use appearance::{element_style, styles, Materials};
@@ -568,6 +569,17 @@ pub fn read(path: &Path, filter: &Filter) -> Result<Model, SceneError> {
         }
         products.push(Product { id: *id, ifc_class: camel(keyword), global_id: string(&e, 0), name: string(&e, 2), class, storey, parts });
     }
+    let cut = coplanar::cede_shared(&mut products);
+    if cut > 0 {
+        tracing::debug!("{}: {cut} triangles ceded the area they share with other elements' coplanar faces", path.display());
+    }
+    products.retain(|p| {
+        if p.parts.is_empty() {
+            let entry = skipped.entry(p.ifc_class.clone()).or_insert((0, "every face covered by other elements' coplanar faces".into()));
+            entry.0 += 1;
+        }
+        !p.parts.is_empty()
+    });
     Ok(Model { info, products, skipped })
 }
 
@@ -585,21 +597,21 @@ fn scene_mesh(m: &ifc_lite_geometry::Mesh) -> Option<Mesh> {
     if positions.iter().any(|p| !p.is_finite()) {
         return None;
     }
-    let uvs = positions
-        .iter()
-        .zip(&normals)
-        .map(|(p, nrm)| {
-            let a = nrm.abs();
-            if a.y >= a.x && a.y >= a.z {
-                Vec2::new(p.x, p.z)
-            } else if a.x >= a.z {
-                Vec2::new(p.z, p.y)
-            } else {
-                Vec2::new(p.x, p.y)
-            }
-        })
-        .collect();
+    let uvs = positions.iter().zip(&normals).map(|(p, n)| box_uv(*p, *n)).collect();
     Some(Mesh { positions, normals, uvs, indices: m.indices.clone(), colors: Vec::new() })
+}
+
+/// Box-projected texture coordinates in metres: the position on the axis plane the normal
+/// faces most.
+fn box_uv(p: Vec3, normal: Vec3) -> Vec2 {
+    let a = normal.abs();
+    if a.y >= a.x && a.y >= a.z {
+        Vec2::new(p.x, p.z)
+    } else if a.x >= a.z {
+        Vec2::new(p.z, p.y)
+    } else {
+        Vec2::new(p.x, p.y)
+    }
 }
 
 /// The material an IFC element of `class` gets when the scene maps none to its class:
