@@ -435,6 +435,37 @@ fn space_pose_sets_follow_the_centre_lines_of_an_ifc_corridor() {
 }
 
 #[test]
+fn junctions_where_corridor_spaces_meet() {
+    // The T as two spaces: the bar `Flur A` and the stem `Flur B`, sharing the edge
+    // x 5–7 m at IFC y = 2 m. Matched together (`Flur*`) their footprints join and the
+    // junction is where the stem's centre line meets the bar's; each alone has none.
+    let two = t_corridor()
+        .replace("'1-01',$,$,#201,#202,'Flur - Test'", "'1-01',$,$,#201,#202,'Flur A'")
+        .replace("(#210,#211,#212,#213,#214,#215,#216,#217,#210)", "(#210,#211,#212,#217,#210)")
+        .replace("#220=IFCRELAGGREGATES('1Agg000000000000000000',$,$,$,#40,(#200));", "#220=IFCRELAGGREGATES('1Agg000000000000000000',$,$,$,#40,(#200,#230));
+#230=IFCSPACE('0Spc0000000000000000bb',$,'1-02',$,$,#201,#231,'Flur B',.ELEMENT.,.INTERNAL.,$);
+#231=IFCPRODUCTDEFINITIONSHAPE($,$,(#232));
+#232=IFCSHAPEREPRESENTATION(#20,'Body','SweptSolid',(#233));
+#233=IFCEXTRUDEDAREASOLID(#234,#21,#68,2800.);
+#234=IFCARBITRARYCLOSEDPROFILEDEF(.AREA.,$,#235);
+#235=IFCPOLYLINE((#216,#213,#214,#215,#216));");
+    let set = |space: &str| format!("[[pose_sets]]\nname = \"j\"\nkind = \"space\"\nspace = \"{space}\"\nclasses = \"junctions\"\nper_class = 1\n");
+    let t = t_scene(&set("Flur*"));
+    write(t.dir.path(), "t.ifc", &two);
+    let config = simgap::dataset::config::load(&t.path).unwrap();
+    let simgap::dataset::poses::PoseSetKind::Space(spec) = &config.pose_sets[0].kind else { panic!() };
+    assert_eq!(spec.areas.len(), 2);
+    assert_eq!(spec.junctions.len(), 1, "{:?}", spec.junctions);
+    assert!(spec.junctions[0].at.distance(glam::Vec2::new(6.0, -1.0)) < 0.3, "{:?}", spec.junctions[0]);
+    for alone in ["Flur A", "Flur B"] {
+        let t = t_scene(&set(alone));
+        write(t.dir.path(), "t.ifc", &two);
+        let e = simgap::dataset::config::load(&t.path).unwrap_err().to_string();
+        assert!(e.contains("no junction"), "{alone}: {e}");
+    }
+}
+
+#[test]
 fn space_pose_sets_report_bad_input() {
     let err = |sets: &str| simgap::dataset::config::load(&t_scene(sets).path).unwrap_err().to_string();
     let e = err("[[pose_sets]]\nname = \"x\"\nkind = \"space\"\nspace = \"Hallway*\"\nclasses = \"places\"\nper_class = 1\n");

@@ -4,7 +4,8 @@
 //! colours, material names (`appearance.rs`) and their IFC GlobalIds, both from [`read`].
 //! The whole file is validated first (every reference defined, no cycles, bounded nesting,
 //! finite coordinates), so a bad file fails naming the line and entity before anything is
-//! meshed.
+//! meshed; after meshing, faces that two elements share in one plane are kept by one of
+//! them only (`coplanar.rs`), so renders do not z-fight.
 //!
 //! Entities are parsed by `ifc-lite-core` and meshed by `ifc-lite-geometry` (MPL-2.0): its
 //! geometry router evaluates extruded area solids over every profile kind, faceted and
