@@ -6,7 +6,7 @@
 //! culled, so opposite faces never fight and are left alone.
 
 use super::Product;
-use glam::{DVec2, DVec3};
+use glam::{DVec2, DVec3, Vec3};
 use rustc_hash::FxHashMap;
 
 /// Normals within this (~0.2°) and planes within 1 mm count as the same plane.
@@ -21,15 +21,20 @@ const SLIVER: f64 = 1e-8;
 /// One triangle: its element, part and index within the part's triangles.
 struct Face {
     element: usize,
-    part: usize,
-    triangle: usize,
-    corners: [DVec3; 3],
-    normal: DVec3,
+    part: u32,
+    triangle: u32,
+    /// Corners as the mesh holds them (f32: half the memory of f64 over a model's
+    /// hundreds of thousands of shared-plane triangles).
+    corners: [Vec3; 3],
+    normal: Vec3,
 }
 
-/// Every front face, bucketed by quantised plane (normal and offset).
-fn planes(products: &[Product]) -> FxHashMap<(i64, i64, i64, i64), Vec<Face>> {
-    let mut buckets: FxHashMap<(i64, i64, i64, i64), Vec<Face>> = FxHashMap::default();
+/// A quantised plane: normal and offset.
+type Plane = (i64, i64, i64, i64);
+
+/// Calls `f` with every non-degenerate triangle of `products`: element, part, triangle
+/// index, corners, unit normal and quantised plane.
+fn each_face(products: &[Product], mut f: impl FnMut(usize, usize, usize, [DVec3; 3], DVec3, Plane)) {
     for (element, p) in products.iter().enumerate() {
         for (part, m) in p.parts.iter().map(|part| &part.mesh).enumerate() {
             for (triangle, t) in m.indices.chunks_exact(3).enumerate() {
@@ -40,11 +45,32 @@ fn planes(products: &[Product]) -> FxHashMap<(i64, i64, i64, i64), Vec<Face>> {
                 }
                 let normal = cross.normalize();
                 let q = |v: f64, s: f64| (v / s).round() as i64;
-                let key = (q(normal.x, NORMAL_STEP), q(normal.y, NORMAL_STEP), q(normal.z, NORMAL_STEP), q(normal.dot(corners[0]), OFFSET_STEP));
-                buckets.entry(key).or_default().push(Face { element, part, triangle, corners, normal });
+                f(element, part, triangle, corners, normal, (q(normal.x, NORMAL_STEP), q(normal.y, NORMAL_STEP), q(normal.z, NORMAL_STEP), q(normal.dot(corners[0]), OFFSET_STEP)));
             }
         }
     }
+}
+
+/// The faces of every plane that faces of two or more elements lie in. Two passes, so
+/// that only those faces are held (a plane of one element's faces is never shared).
+fn planes(products: &[Product]) -> FxHashMap<Plane, Vec<Face>> {
+    // Hash of the plane → the first element seen in it, or `SHARED` once another is too
+    // (hash collisions only add candidates; the second pass keys by the plane itself).
+    const SHARED: u32 = u32::MAX;
+    let hash = |key: &Plane| std::hash::BuildHasher::hash_one(&rustc_hash::FxBuildHasher, key);
+    let mut seen: FxHashMap<u64, u32> = FxHashMap::default();
+    each_face(products, |element, _, _, _, _, key| {
+        let first = seen.entry(hash(&key)).or_insert(element as u32);
+        if *first != element as u32 {
+            *first = SHARED;
+        }
+    });
+    let mut buckets: FxHashMap<Plane, Vec<Face>> = FxHashMap::default();
+    each_face(products, |element, part, triangle, corners, normal, key| {
+        if seen[&hash(&key)] == SHARED {
+            buckets.entry(key).or_default().push(Face { element, part: part as u32, triangle: triangle as u32, corners: corners.map(|c| c.as_vec3()), normal: normal.as_vec3() });
+        }
+    });
     buckets.retain(|_, faces| faces.iter().any(|f| f.element != faces[0].element));
     buckets
 }
@@ -53,19 +79,21 @@ fn planes(products: &[Product]) -> FxHashMap<(i64, i64, i64, i64), Vec<Face>> {
 fn coplanar(a: &Face, b: &Face) -> bool {
     let (lo, hi) = (a.corners[0].min(a.corners[1]).min(a.corners[2]), a.corners[0].max(a.corners[1]).max(a.corners[2]));
     let (blo, bhi) = (b.corners[0].min(b.corners[1]).min(b.corners[2]), b.corners[0].max(b.corners[1]).max(b.corners[2]));
-    (blo - hi).max_element() <= OFFSET_STEP && (lo - bhi).max_element() <= OFFSET_STEP && a.normal.dot(b.normal) >= 0.99999
+    let slack = OFFSET_STEP as f32;
+    (blo - hi).max_element() <= slack && (lo - bhi).max_element() <= slack && a.normal.dot(b.normal) >= 0.99999
 }
 
 /// The plane of face `a` as a 2-D basis: origin, u, v (u × v = the face's normal).
 fn basis(a: &Face) -> (DVec3, DVec3, DVec3) {
-    let u = (a.corners[1] - a.corners[0]).normalize();
-    (a.corners[0], u, a.normal.cross(u))
+    let c = a.corners.map(|p| p.as_dvec3());
+    let u = (c[1] - c[0]).normalize();
+    (c[0], u, (c[1] - c[0]).cross(c[2] - c[0]).normalize().cross(u))
 }
 
 /// `b`'s corners in `a`'s plane basis, counter-clockwise.
 fn flat(a: &Face, b: &Face) -> [DVec2; 3] {
     let (o, u, v) = basis(a);
-    let mut t = b.corners.map(|p| DVec2::new((p - o).dot(u), (p - o).dot(v)));
+    let mut t = b.corners.map(|p| DVec2::new((p.as_dvec3() - o).dot(u), (p.as_dvec3() - o).dot(v)));
     if (t[1] - t[0]).perp_dot(t[2] - t[0]) < 0.0 {
         t.swap(1, 2);
     }
@@ -169,7 +197,7 @@ pub(super) fn cede_shared(products: &mut [Product]) -> usize {
             let (o, u, v) = basis(a);
             let lift = |p: DVec2| o + u * p.x + v * p.y;
             let left = pieces.iter().flat_map(|p| (1..p.len() - 1).map(move |k| [lift(p[0]), lift(p[k]), lift(p[k + 1])])).collect();
-            cut.entry((a.element, a.part)).or_default().insert(a.triangle, left);
+            cut.entry((a.element, a.part as usize)).or_default().insert(a.triangle as usize, left);
         }
     }
     let mut changed = 0;
