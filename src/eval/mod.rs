@@ -4,6 +4,7 @@
 
 pub mod gap;
 pub mod metrics;
+pub mod pairs;
 pub mod predict;
 pub mod retrieval;
 pub mod sequence;

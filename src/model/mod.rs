@@ -2,6 +2,7 @@
 //! the seed paper compares it with ([`vit`], [`resnet`], [`convnext`]). Every model returns logits and
 //! a pooled embedding (for retrieval); parameters carry official checkpoint names.
 
+pub mod bilstm;
 pub mod checkpoint;
 pub mod convnext;
 pub mod fused;

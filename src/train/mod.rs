@@ -8,6 +8,7 @@ pub mod adapt;
 pub mod data;
 pub mod metric;
 pub mod optim;
+pub mod siamese;
 
 use crate::model::weights::{HeadFit, Loaded};
 use crate::model::{self, ImageModel, ModelError};

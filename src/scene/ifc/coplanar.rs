@@ -1,7 +1,7 @@
 //! Coplanar faces of different elements: where two elements' front faces lie in one plane
 //! facing the same way (a wall standing on a slab's underside, a window frame flush with
 //! its opening's reveal, two tree billboards in a row), the depth test has no winner and
-//! the render z-fights. [`overlaps`] measures them; [`cede_shared`] cuts the shared area
+//! the render z-fights. [`overlaps`] measures them; `cede_shared` cuts the shared area
 //! out of all but one of the elements, so every surface is drawn once. Back faces are
 //! culled, so opposite faces never fight and are left alone.
 

@@ -1,0 +1,108 @@
+//! Pair verification, as the IROS 2018 seed's Table II reports it: a pair of clips (or
+//! frames) is called "the same junction" when its descriptor distance is below a
+//! threshold θ; accuracy, precision, recall and F1 of that call over labelled pairs, at
+//! the paper's θ = 0.5 and at the θ that maximises accuracy on a validation split.
+
+use serde::Serialize;
+
+/// Confusion counts of "same" calls (distance < θ) against labels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PairCounts {
+    /// Same pairs called same.
+    pub true_positive: usize,
+    /// Different pairs called same.
+    pub false_positive: usize,
+    /// Different pairs called different.
+    pub true_negative: usize,
+    /// Same pairs called different.
+    pub false_negative: usize,
+}
+
+impl PairCounts {
+    /// The counts of `distances` against `same` at threshold `threshold`.
+    pub fn at(distances: &[f32], same: &[bool], threshold: f32) -> Self {
+        let mut c = PairCounts::default();
+        for (d, s) in distances.iter().zip(same) {
+            match (*d < threshold, *s) {
+                (true, true) => c.true_positive += 1,
+                (true, false) => c.false_positive += 1,
+                (false, false) => c.true_negative += 1,
+                (false, true) => c.false_negative += 1,
+            }
+        }
+        c
+    }
+
+    /// Share of pairs called right.
+    pub fn accuracy(&self) -> f64 {
+        let n = self.true_positive + self.false_positive + self.true_negative + self.false_negative;
+        ratio(self.true_positive + self.true_negative, n)
+    }
+
+    /// Share of "same" calls that are same pairs (0 when nothing is called same).
+    pub fn precision(&self) -> f64 {
+        ratio(self.true_positive, self.true_positive + self.false_positive)
+    }
+
+    /// Share of same pairs called same.
+    pub fn recall(&self) -> f64 {
+        ratio(self.true_positive, self.true_positive + self.false_negative)
+    }
+
+    /// Harmonic mean of precision and recall (0 when both are).
+    pub fn f1(&self) -> f64 {
+        let (p, r) = (self.precision(), self.recall());
+        if p + r > 0.0 { 2.0 * p * r / (p + r) } else { 0.0 }
+    }
+}
+
+fn ratio(a: usize, b: usize) -> f64 {
+    if b == 0 { 0.0 } else { a as f64 / b as f64 }
+}
+
+/// The threshold that maximises accuracy on `distances` / `same` (the smallest of equal
+/// ones), among the midpoints between consecutive distinct distances and the two ends;
+/// with that accuracy.
+pub fn best_threshold(distances: &[f32], same: &[bool]) -> (f32, f64) {
+    let mut sorted: Vec<f32> = distances.iter().copied().filter(|d| d.is_finite()).collect();
+    sorted.sort_by(f32::total_cmp);
+    sorted.dedup();
+    let Some((&lo, &hi)) = sorted.first().zip(sorted.last()) else { return (0.5, 0.0) };
+    let candidates = std::iter::once(lo - 1e-3).chain(sorted.windows(2).map(|w| (w[0] + w[1]) / 2.0)).chain(std::iter::once(hi + 1e-3));
+    let mut best = (lo - 1e-3, -1.0);
+    for t in candidates {
+        let acc = PairCounts::at(distances, same, t).accuracy();
+        if acc > best.1 {
+            best = (t, acc);
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_and_metrics_are_the_hand_computed_ones() {
+        // θ = 0.5: 0.1 and 0.4 are same pairs called same, 0.45 a different pair called
+        // same, 0.7 a same pair missed, 0.9 and 1.2 different pairs called different.
+        let d = [0.1, 0.4, 0.45, 0.7, 0.9, 1.2];
+        let same = [true, true, false, true, false, false];
+        let c = PairCounts::at(&d, &same, 0.5);
+        assert_eq!(c, PairCounts { true_positive: 2, false_positive: 1, true_negative: 2, false_negative: 1 });
+        assert!((c.accuracy() - 4.0 / 6.0).abs() < 1e-12);
+        assert!((c.precision() - 2.0 / 3.0).abs() < 1e-12);
+        assert!((c.recall() - 2.0 / 3.0).abs() < 1e-12);
+        assert!((c.f1() - 2.0 / 3.0).abs() < 1e-12);
+        // Nothing called same: precision and F1 are 0, not NaN.
+        let none = PairCounts::at(&d, &same, 0.0);
+        assert_eq!((none.precision(), none.f1(), none.recall()), (0.0, 0.0, 0.0));
+        // The best threshold: between 0.4 and 0.45 (only the 0.7 same pair missed) and
+        // between 0.7 and 0.9 (only the 0.45 different pair wrong) 5 of 6 are right; the
+        // smaller, 0.425, wins.
+        let (t, acc) = best_threshold(&d, &same);
+        assert!((t - 0.425).abs() < 1e-6, "{t}");
+        assert!((acc - 5.0 / 6.0).abs() < 1e-12);
+    }
+}
