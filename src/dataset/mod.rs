@@ -9,6 +9,7 @@ pub mod config;
 pub mod manifest;
 pub mod merge;
 pub mod occlusion;
+pub mod pairs;
 pub mod poses;
 pub mod randomize;
 pub mod real;

@@ -58,6 +58,8 @@ pub struct Route {
     pub name: String,
     /// Approach arm index.
     pub arm: usize,
+    /// Exit arm index.
+    pub exit: usize,
     /// `left`, `straight` or `right`.
     pub manoeuvre: &'static str,
     /// The driving line (plan), densely sampled.
@@ -190,7 +192,7 @@ impl JunctionSpec {
                 }
                 line.push(exit_end);
                 line.dedup_by(|p, q| p.distance(*q) < 1e-4);
-                out.push(Route { name: format!("arm{a}-{manoeuvre}"), arm: a, manoeuvre, line });
+                out.push(Route { name: format!("arm{a}-{manoeuvre}"), arm: a, exit: b, manoeuvre, line });
             }
         }
         out
