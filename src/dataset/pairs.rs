@@ -1,11 +1,16 @@
-//! How two traversals of one junction relate, for the clip pairs of the IROS 2018 seed
-//! (its Table I scenarios "overlap in view and trajectory" and "all combinations"): the
-//! relation of their routes (approach and exit arms) and how much of what one clip sees
-//! the other sees too.
+//! Clip pairs for junction verification, as the IROS 2018 seed's Table I builds them:
+//! positives are two traversals of the same junction, negatives two clips of different
+//! junctions, sampled to a stated ratio, never across splits; with how two traversals
+//! of one junction relate — the relation of their routes (approach and exit arms) and how
+//! much of what one clip sees the other sees too — for its scenarios "overlap in view
+//! and trajectory" and "all combinations".
 
+use super::rng::stream;
 use crate::scene::Pose;
 use glam::Vec2;
+use rand::Rng;
 use serde::Serialize;
+use std::collections::{BTreeMap, HashSet};
 
 /// How the routes of two traversals of one junction relate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -81,10 +86,168 @@ pub fn view_overlap(a: &[Pose], b: &[Pose], hfov_deg: f32, range: f32, cell: f32
     if seen == 0 { 0.0 } else { both as f32 / seen as f32 }
 }
 
+/// What pair sampling needs to know of a clip.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClipMeta {
+    /// Clip id (unique).
+    pub id: u64,
+    /// The junction it traverses.
+    pub junction: usize,
+    /// Its route: approach and exit arm.
+    pub route: (usize, usize),
+    /// Its split (`train`, `val`, `test`).
+    pub split: String,
+}
+
+/// A pair of clips and what it is.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Pair {
+    /// The clips' ids (the first the smaller).
+    pub clips: (u64, u64),
+    /// Whether both traverse the same junction.
+    pub same: bool,
+    /// For a positive, how the two routes relate.
+    pub relation: Option<Relation>,
+    /// The split both belong to.
+    pub split: String,
+}
+
+/// Every positive pair of each split (two clips of one junction) and, per split,
+/// `negatives_per_positive` times as many negatives (clips of two junctions) drawn without
+/// repeats from `(seed, split)` — all of them where fewer exist. Errors when a junction's
+/// clips are in more than one split (the splits must be disjoint by junction).
+pub fn sample(clips: &[ClipMeta], negatives_per_positive: f64, seed: u64) -> Result<Vec<Pair>, String> {
+    let mut split_of: BTreeMap<usize, &str> = BTreeMap::new();
+    for c in clips {
+        if let Some(other) = split_of.insert(c.junction, &c.split).filter(|s| *s != c.split) {
+            return Err(format!("junction {} has clips in `{other}` and `{}`: splits must be disjoint by junction", c.junction, c.split));
+        }
+    }
+    let mut splits: BTreeMap<&str, Vec<&ClipMeta>> = BTreeMap::new();
+    for c in clips {
+        splits.entry(&c.split).or_default().push(c);
+    }
+    let mut out = Vec::new();
+    for (k, (split, members)) in splits.iter().enumerate() {
+        let pair = |a: &ClipMeta, b: &ClipMeta| (a.id.min(b.id), a.id.max(b.id));
+        let mut positives = 0usize;
+        for (i, a) in members.iter().enumerate() {
+            for b in members[i + 1..].iter().filter(|b| b.junction == a.junction) {
+                out.push(Pair { clips: pair(a, b), same: true, relation: Some(Relation::of(a.route, b.route)), split: split.to_string() });
+                positives += 1;
+            }
+        }
+        let n = members.len();
+        let by_junction = members.iter().fold(BTreeMap::new(), |mut m: BTreeMap<usize, usize>, c| {
+            *m.entry(c.junction).or_default() += 1;
+            m
+        });
+        let available = (n * n.saturating_sub(1) / 2).saturating_sub(by_junction.values().map(|c| c * c.saturating_sub(1) / 2).sum::<usize>());
+        let wanted = ((positives as f64 * negatives_per_positive).round() as usize).min(available);
+        let mut rng = stream(seed, k as u64, "pairs");
+        let mut taken: HashSet<(u64, u64)> = HashSet::new();
+        let mut negatives = Vec::with_capacity(wanted);
+        if wanted * 2 > available {
+            // Dense: every negative, then a seeded subset.
+            let mut all: Vec<(u64, u64)> = Vec::with_capacity(available);
+            for (i, a) in members.iter().enumerate() {
+                all.extend(members[i + 1..].iter().filter(|b| b.junction != a.junction).map(|b| pair(a, b)));
+            }
+            for i in 0..wanted {
+                let j = rng.random_range(i..all.len());
+                all.swap(i, j);
+            }
+            negatives.extend_from_slice(&all[..wanted]);
+        } else {
+            while negatives.len() < wanted {
+                let (a, b) = (members[rng.random_range(0..n)], members[rng.random_range(0..n)]);
+                if a.junction != b.junction && taken.insert(pair(a, b)) {
+                    negatives.push(pair(a, b));
+                }
+            }
+        }
+        out.extend(negatives.into_iter().map(|clips| Pair { clips, same: false, relation: None, split: split.to_string() }));
+    }
+    Ok(out)
+}
+
+/// Table I's counts of one split: clips, positive pairs (all, and those whose routes
+/// drive a stretch the same way), negative pairs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct SplitCounts {
+    /// Clips in the split.
+    pub clips: usize,
+    /// Positive pairs.
+    pub positives: usize,
+    /// Positive pairs whose trajectories overlap ([`Relation::trajectories_overlap`]).
+    pub positives_overlapping: usize,
+    /// Negative pairs.
+    pub negatives: usize,
+}
+
+/// Table I: the counts per split.
+pub fn table(clips: &[ClipMeta], pairs: &[Pair]) -> BTreeMap<String, SplitCounts> {
+    let mut t: BTreeMap<String, SplitCounts> = BTreeMap::new();
+    for c in clips {
+        t.entry(c.split.clone()).or_default().clips += 1;
+    }
+    for p in pairs {
+        let row = t.entry(p.split.clone()).or_default();
+        if p.same {
+            row.positives += 1;
+            row.positives_overlapping += usize::from(p.relation.is_some_and(Relation::trajectories_overlap));
+        } else {
+            row.negatives += 1;
+        }
+    }
+    t
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use glam::Vec3;
+
+    fn clip(id: u64, junction: usize, route: (usize, usize), split: &str) -> ClipMeta {
+        ClipMeta { id, junction, route, split: split.into() }
+    }
+
+    #[test]
+    fn pairs_stay_in_their_split_at_the_stated_ratio() {
+        // Train: junctions 0 and 1 with 3 clips each (3 + 3 positives, 9 negatives exist);
+        // test: junction 2 with 2 clips and junction 3 with 1 (1 positive, 2 negatives).
+        let clips = vec![
+            clip(0, 0, (0, 1), "train"), clip(1, 0, (0, 1), "train"), clip(2, 0, (1, 0), "train"),
+            clip(3, 1, (0, 2), "train"), clip(4, 1, (1, 2), "train"), clip(5, 1, (2, 1), "train"),
+            clip(6, 2, (0, 1), "test"), clip(7, 2, (0, 2), "test"), clip(8, 3, (0, 1), "test"),
+        ];
+        let pairs = sample(&clips, 1.0, 7).unwrap();
+        let t = table(&clips, &pairs);
+        // Overlapping trajectories among the train positives: clips 0–1 (same route) and
+        // 3–4 (shared exit arm 2); 0–2 and 1–2 are reversed, 3–5 opposite, 4–5 reversed.
+        assert_eq!(t["train"], SplitCounts { clips: 6, positives: 6, positives_overlapping: 2, negatives: 6 });
+        assert_eq!(t["test"], SplitCounts { clips: 3, positives: 1, positives_overlapping: 1, negatives: 1 });
+        let split = |id: u64| clips.iter().find(|c| c.id == id).unwrap();
+        for p in &pairs {
+            let (a, b) = (split(p.clips.0), split(p.clips.1));
+            assert_eq!(a.split, b.split, "{p:?} crosses splits");
+            assert_eq!(p.same, a.junction == b.junction);
+        }
+        // Relations of the train positives of junction 0: (0,1)-(0,1) same route,
+        // (0,1)-(1,0) reversed twice.
+        let rel = |a: u64, b: u64| pairs.iter().find(|p| p.clips == (a, b)).unwrap().relation;
+        assert_eq!(rel(0, 1), Some(Relation::SameRoute));
+        assert_eq!(rel(0, 2), Some(Relation::Reversed));
+        // No negative twice; the same draw from the same seed; ratio 10 takes all 9.
+        let negatives: HashSet<_> = pairs.iter().filter(|p| !p.same).map(|p| p.clips).collect();
+        assert_eq!(negatives.len(), 7);
+        assert_eq!(pairs, sample(&clips, 1.0, 7).unwrap());
+        assert_eq!(table(&clips, &sample(&clips, 10.0, 7).unwrap())["train"].negatives, 9);
+        // A junction in two splits is refused.
+        let mut leaky = clips.clone();
+        leaky[2].split = "val".into();
+        assert!(sample(&leaky, 1.0, 7).unwrap_err().contains("junction 0"));
+    }
 
     #[test]
     fn relations_of_routes() {
