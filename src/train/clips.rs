@@ -1,0 +1,132 @@
+//! Training a clip model on pairs, as the IROS 2018 seed trains its temporal model: the
+//! same [`BiLstm`] on both clips of a pair (Siamese), the Euclidean distance of their
+//! descriptors, the contrastive loss ([`super::siamese::contrastive_pairs`]) and Adam. The
+//! clips are per-frame features (T, F) of a frozen frame encoder, cached — the paper's
+//! greedy training.
+
+use super::optim::{AdamW, AdamWConfig};
+use super::siamese::contrastive_pairs;
+use crate::dataset::pairs::Pair;
+use crate::dataset::rng::stream;
+use crate::model::bilstm::{pair_distance, BiLstm};
+use crate::model::ModelError;
+use candle_core::{Tensor, Var};
+use rand::seq::SliceRandom;
+use std::collections::HashMap;
+
+/// Hyper-parameters of Siamese clip training.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SiameseConfig {
+    /// Passes over the pairs.
+    pub epochs: usize,
+    /// Adam's learning rate.
+    pub lr: f64,
+    /// Contrastive margin m.
+    pub margin: f64,
+    /// Weight of positive pairs in the loss.
+    pub positive_weight: f64,
+    /// Pairs per step.
+    pub batch: usize,
+    /// Seed of the pair order (epoch e's order depends only on (seed, e)).
+    pub seed: u64,
+}
+
+impl Default for SiameseConfig {
+    fn default() -> Self {
+        SiameseConfig { epochs: 20, lr: 1e-3, margin: 1.0, positive_weight: 1.0, batch: 32, seed: 0 }
+    }
+}
+
+/// The descriptor distance of each pair.
+fn pair_distances(net: &BiLstm, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -> Result<Tensor, ModelError> {
+    let clip = |id: u64| clips.get(&id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")));
+    let mut d = Vec::with_capacity(pairs.len());
+    for p in pairs {
+        let (a, b) = (clip(p.clips.0)?, clip(p.clips.1)?);
+        let (da, db) = (net.descriptor(&a.unsqueeze(0)?)?, net.descriptor(&b.unsqueeze(0)?)?);
+        d.push(pair_distance(&da, &db)?);
+    }
+    Ok(Tensor::cat(&d, 0)?)
+}
+
+/// Trains `net` (its parameters `vars`) on `pairs` of the clips `clips` (clip id →
+/// features (T, F)). Returns the mean loss of each epoch.
+pub fn train(net: &BiLstm, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
+    if pairs.is_empty() || config.batch == 0 {
+        return Err(ModelError::Config("Siamese training needs pairs and a batch of at least one".into()));
+    }
+    let mut optimiser = AdamW::new(vars, AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() })?;
+    let device = clips.values().next().map(|t| t.device().clone()).unwrap_or(candle_core::Device::Cpu);
+    let mut losses = Vec::with_capacity(config.epochs);
+    for epoch in 0..config.epochs {
+        let mut order: Vec<&Pair> = pairs.iter().collect();
+        order.shuffle(&mut stream(config.seed, epoch as u64, "siamese-order"));
+        let (mut sum, mut n) = (0.0, 0usize);
+        for batch in order.chunks(config.batch) {
+            let d = pair_distances(net, clips, batch)?;
+            let same = Tensor::from_vec(batch.iter().map(|p| if p.same { 1f32 } else { 0.0 }).collect::<Vec<_>>(), batch.len(), &device)?.to_dtype(d.dtype())?;
+            let loss = contrastive_pairs(&d, &same, config.margin, config.positive_weight)?;
+            sum += f64::from(loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?) * batch.len() as f64;
+            n += batch.len();
+            optimiser.step(&loss.backward()?, config.lr, None)?;
+        }
+        losses.push(sum / n as f64);
+    }
+    Ok(losses)
+}
+
+/// The descriptor distance of each pair, for verification ([`crate::eval::pairs`]).
+pub fn distances(net: &BiLstm, clips: &HashMap<u64, Tensor>, pairs: &[Pair]) -> Result<Vec<f32>, ModelError> {
+    let refs: Vec<&Pair> = pairs.iter().collect();
+    Ok(pair_distances(net, clips, &refs)?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::pairs::{sample, ClipMeta};
+    use crate::eval::pairs::best_threshold;
+    use candle_core::{DType, Device};
+    use candle_nn::{VarBuilder, VarMap};
+
+    /// Two "junctions" whose clips hold the same frames in opposite orders (a ramp up and
+    /// a ramp down, each frame a noisy one-hot of its step): no bag of frames tells them
+    /// apart, the order does.
+    fn clips(n: usize, seed: u64) -> (Vec<ClipMeta>, HashMap<u64, Tensor>) {
+        use rand::Rng;
+        let (frames, features) = (6, 6);
+        let mut rng = stream(seed, 0, "toy-clips");
+        let (mut meta, mut data) = (Vec::new(), HashMap::new());
+        for id in 0..n as u64 {
+            let junction = (id % 2) as usize;
+            let mut v = vec![0f32; frames * features];
+            for t in 0..frames {
+                let step = if junction == 0 { t } else { frames - 1 - t };
+                for f in 0..features {
+                    v[t * features + f] = if f == step { 1.0 } else { 0.0 } + rng.random_range(-0.2..0.2);
+                }
+            }
+            data.insert(id, Tensor::from_vec(v, (frames, features), &Device::Cpu).unwrap());
+            meta.push(ClipMeta { id, junction: junction + 2 * usize::from(id >= n as u64 / 2), route: (0, 1), split: if id < n as u64 / 2 { "train" } else { "test" }.into() });
+        }
+        (meta, data)
+    }
+
+    #[test]
+    fn a_siamese_bilstm_learns_what_only_frame_order_tells() {
+        let (meta, data) = clips(40, 3);
+        // Junctions 0/1 train, 2/3 test: the same two orders, fresh clips.
+        let pairs = sample(&meta, 1.0, 5).unwrap();
+        let (train_pairs, test_pairs): (Vec<Pair>, Vec<Pair>) = pairs.into_iter().partition(|p| p.split == "train");
+        let map = VarMap::new();
+        let net = BiLstm::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 6, 8).unwrap();
+        let vars: Vec<(String, Var)> = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let same: Vec<bool> = test_pairs.iter().map(|p| p.same).collect();
+        let before = best_threshold(&distances(&net, &data, &test_pairs).unwrap(), &same).1;
+        let config = SiameseConfig { epochs: 25, lr: 1e-2, batch: 16, ..SiameseConfig::default() };
+        let losses = train(&net, vars, &data, &train_pairs, &config).unwrap();
+        let after = best_threshold(&distances(&net, &data, &test_pairs).unwrap(), &same).1;
+        assert!(losses[losses.len() - 1] < 0.5 * losses[0], "loss {losses:?}");
+        assert!(after >= 0.95, "held-out verification accuracy {before:.2} → {after:.2}");
+    }
+}
