@@ -203,6 +203,64 @@ pub fn table(clips: &[ClipMeta], pairs: &[Pair]) -> BTreeMap<String, SplitCounts
     t
 }
 
+/// A clip of a real walk: `length` consecutive frames from `start`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct WalkClip {
+    /// First frame.
+    pub start: usize,
+    /// Frames.
+    pub length: usize,
+}
+
+impl WalkClip {
+    /// The clip's centre frame.
+    pub fn centre(&self) -> usize {
+        self.start + self.length / 2
+    }
+}
+
+/// A pair of a query-walk clip and a reference-walk clip (indices into the clip lists).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct WalkPair {
+    /// The query clip.
+    pub query: usize,
+    /// The reference clip.
+    pub reference: usize,
+    /// Whether they show the same place.
+    pub same: bool,
+}
+
+/// Clip pairs of a real place-recognition set (two walks with ground truth): clips of
+/// `length` frames every `stride` frames on both walks; a pair is positive when the
+/// reference clip's centre is one of the query centre's ground-truth matches, negative
+/// when it lies at least `far` frames from every match; pairs in between are left out,
+/// as are query clips whose centre has no match.
+pub fn walk_clip_pairs(set: &super::real::PlaceSet, length: usize, stride: usize, far: usize) -> (Vec<WalkClip>, Vec<WalkClip>, Vec<WalkPair>) {
+    let clips = |frames: usize| -> Vec<WalkClip> {
+        if length == 0 || frames < length {
+            return Vec::new();
+        }
+        (0..=frames - length).step_by(stride.max(1)).map(|start| WalkClip { start, length }).collect()
+    };
+    let (queries, references) = (clips(set.queries.len()), clips(set.references.len()));
+    let mut pairs = Vec::new();
+    for (qi, q) in queries.iter().enumerate() {
+        let matches = &set.matches[q.centre()];
+        if matches.is_empty() {
+            continue;
+        }
+        for (ri, r) in references.iter().enumerate() {
+            let c = r.centre();
+            if matches.contains(&c) {
+                pairs.push(WalkPair { query: qi, reference: ri, same: true });
+            } else if matches.iter().all(|m| m.abs_diff(c) >= far) {
+                pairs.push(WalkPair { query: qi, reference: ri, same: false });
+            }
+        }
+    }
+    (queries, references, pairs)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,6 +305,30 @@ mod tests {
         let mut leaky = clips.clone();
         leaky[2].split = "val".into();
         assert!(sample(&leaky, 1.0, 7).unwrap_err().contains("junction 0"));
+    }
+
+    #[test]
+    fn walk_clip_pairs_follow_the_ground_truth() {
+        // 20 frames a walk, query q matching references q−1..q+1; clips of 4 every 2
+        // (centres 2, 4, .., 18): a positive where the centres agree (9), a negative where
+        // they are 8 or more apart (≥ 6 from every match): 2·(5 + 4 + 3 + 2 + 1) = 30.
+        let frames: Vec<std::path::PathBuf> = (0..20).map(|i| format!("{i}.png").into()).collect();
+        let set = crate::dataset::real::PlaceSet {
+            root: "walks".into(),
+            references: frames.clone(),
+            queries: frames,
+            matches: (0..20usize).map(|q| (q.saturating_sub(1)..(q + 2).min(20)).collect()).collect(),
+            skipped: Vec::new(),
+        };
+        let (queries, references, pairs) = walk_clip_pairs(&set, 4, 2, 6);
+        assert_eq!((queries.len(), references.len()), (9, 9));
+        assert_eq!(queries[8], WalkClip { start: 16, length: 4 });
+        assert_eq!(pairs.iter().filter(|p| p.same).count(), 9);
+        assert!(pairs.iter().filter(|p| p.same).all(|p| p.query == p.reference));
+        assert_eq!(pairs.iter().filter(|p| !p.same).count(), 30);
+        assert!(pairs.iter().filter(|p| !p.same).all(|p| p.query.abs_diff(p.reference) >= 4));
+        // Clips longer than the walk: none.
+        assert!(walk_clip_pairs(&set, 21, 2, 6).2.is_empty());
     }
 
     #[test]
