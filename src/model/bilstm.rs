@@ -9,7 +9,8 @@
 //! load as they are); it is composed of candle's differentiable ops, so its gradients come
 //! from autograd (checked against finite differences in the tests).
 
-use candle_core::{IndexOp, Tensor};
+use super::temporal::{reversed, ClipEncoder};
+use candle_core::Tensor;
 use candle_nn::rnn::{Direction, LSTMConfig, LSTM, RNN};
 use candle_nn::VarBuilder;
 
@@ -30,23 +31,24 @@ impl BiLstm {
         Ok(BiLstm { forward, backward, hidden })
     }
 
-    /// Width of the descriptor: both directions' hidden states.
-    pub fn width(&self) -> usize {
-        2 * self.hidden
-    }
+}
 
+impl ClipEncoder for BiLstm {
     /// The descriptor (B, 2·hidden) of clips (B, T, features): the forward state after
     /// frame T−1 beside the backward state after frame 0. Clips of one batch share T.
-    pub fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
-        let t = clips.dim(1)?;
-        if t == 0 {
+    fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+        if clips.dim(1)? == 0 {
             candle_core::bail!("a clip needs at least one frame");
         }
-        let reversed = Tensor::cat(&(0..t).rev().map(|i| clips.i((.., i..i + 1, ..))).collect::<candle_core::Result<Vec<_>>>()?, 1)?;
         let last = |states: Vec<candle_nn::rnn::LSTMState>| states.into_iter().last().map(|s| s.h).expect("a clip has frames");
         let forward = last(self.forward.seq(clips)?);
-        let backward = last(self.backward.seq(&reversed)?);
+        let backward = last(self.backward.seq(&reversed(clips)?)?);
         Tensor::cat(&[forward, backward], 1)
+    }
+
+    /// Both directions' hidden states.
+    fn width(&self) -> usize {
+        2 * self.hidden
     }
 }
 
@@ -59,7 +61,7 @@ pub fn pair_distance(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{DType, Device};
+    use candle_core::{DType, Device, IndexOp};
     use candle_nn::VarMap;
 
     /// A plain f64 LSTM step in PyTorch's gate order, written independently of candle.

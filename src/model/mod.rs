@@ -10,6 +10,7 @@ pub mod mlstm;
 pub mod ops;
 pub mod params;
 pub mod resnet;
+pub mod temporal;
 pub mod vil;
 pub mod vit;
 pub mod weights;

@@ -1,5 +1,5 @@
 //! Training a clip model on pairs, as the IROS 2018 seed trains its temporal model: the
-//! same [`BiLstm`] on both clips of a pair (Siamese), the Euclidean distance of their
+//! same [`ClipEncoder`] (its BiLSTM, or the mLSTM over time) on both clips of a pair (Siamese), the Euclidean distance of their
 //! descriptors, the contrastive loss ([`super::siamese::contrastive_pairs`]) and Adam. The
 //! clips are per-frame features (T, F) of a frozen frame encoder, cached — the paper's
 //! greedy training.
@@ -8,7 +8,8 @@ use super::optim::{AdamW, AdamWConfig};
 use super::siamese::contrastive_pairs;
 use crate::dataset::pairs::Pair;
 use crate::dataset::rng::stream;
-use crate::model::bilstm::{pair_distance, BiLstm};
+use crate::model::bilstm::pair_distance;
+use crate::model::temporal::ClipEncoder;
 use crate::model::ModelError;
 use candle_core::{Tensor, Var};
 use rand::seq::SliceRandom;
@@ -38,7 +39,7 @@ impl Default for SiameseConfig {
 }
 
 /// The descriptor distance of each pair.
-fn pair_distances(net: &BiLstm, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -> Result<Tensor, ModelError> {
+fn pair_distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -> Result<Tensor, ModelError> {
     let clip = |id: u64| clips.get(&id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")));
     let mut d = Vec::with_capacity(pairs.len());
     for p in pairs {
@@ -51,7 +52,7 @@ fn pair_distances(net: &BiLstm, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -
 
 /// Trains `net` (its parameters `vars`) on `pairs` of the clips `clips` (clip id →
 /// features (T, F)). Returns the mean loss of each epoch.
-pub fn train(net: &BiLstm, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
+pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
     if pairs.is_empty() || config.batch == 0 {
         return Err(ModelError::Config("Siamese training needs pairs and a batch of at least one".into()));
     }
@@ -76,7 +77,7 @@ pub fn train(net: &BiLstm, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor
 }
 
 /// The descriptor distance of each pair, for verification ([`crate::eval::pairs`]).
-pub fn distances(net: &BiLstm, clips: &HashMap<u64, Tensor>, pairs: &[Pair]) -> Result<Vec<f32>, ModelError> {
+pub fn distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[Pair]) -> Result<Vec<f32>, ModelError> {
     let refs: Vec<&Pair> = pairs.iter().collect();
     Ok(pair_distances(net, clips, &refs)?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)
 }
@@ -86,6 +87,8 @@ mod tests {
     use super::*;
     use crate::dataset::pairs::{sample, ClipMeta};
     use crate::eval::pairs::best_threshold;
+    use crate::model::bilstm::BiLstm;
+    use crate::model::temporal::MlstmClip;
     use candle_core::{DType, Device};
     use candle_nn::{VarBuilder, VarMap};
 
@@ -113,20 +116,23 @@ mod tests {
     }
 
     #[test]
-    fn a_siamese_bilstm_learns_what_only_frame_order_tells() {
+    fn siamese_clip_models_learn_what_only_frame_order_tells() {
         let (meta, data) = clips(40, 3);
         // Junctions 0/1 train, 2/3 test: the same two orders, fresh clips.
         let pairs = sample(&meta, 1.0, 5).unwrap();
         let (train_pairs, test_pairs): (Vec<Pair>, Vec<Pair>) = pairs.into_iter().partition(|p| p.split == "train");
-        let map = VarMap::new();
-        let net = BiLstm::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 6, 8).unwrap();
-        let vars: Vec<(String, Var)> = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         let same: Vec<bool> = test_pairs.iter().map(|p| p.same).collect();
-        let before = best_threshold(&distances(&net, &data, &test_pairs).unwrap(), &same).1;
-        let config = SiameseConfig { epochs: 25, lr: 1e-2, batch: 16, ..SiameseConfig::default() };
-        let losses = train(&net, vars, &data, &train_pairs, &config).unwrap();
-        let after = best_threshold(&distances(&net, &data, &test_pairs).unwrap(), &same).1;
-        assert!(losses[losses.len() - 1] < 0.5 * losses[0], "loss {losses:?}");
-        assert!(after >= 0.95, "held-out verification accuracy {before:.2} → {after:.2}");
+        for kind in ["bilstm", "mlstm"] {
+            let map = VarMap::new();
+            let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+            let net: Box<dyn ClipEncoder> = if kind == "bilstm" { Box::new(BiLstm::new(vb, 6, 8).unwrap()) } else { Box::new(MlstmClip::new(vb, 6, 8).unwrap()) };
+            let vars: Vec<(String, Var)> = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            let before = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
+            let config = SiameseConfig { epochs: 25, lr: 1e-2, batch: 16, ..SiameseConfig::default() };
+            let losses = train(net.as_ref(), vars, &data, &train_pairs, &config).unwrap();
+            let after = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
+            assert!(losses[losses.len() - 1] < 0.5 * losses[0], "{kind}: loss {losses:?}");
+            assert!(after >= 0.95, "{kind}: held-out verification accuracy {before:.2} → {after:.2}");
+        }
     }
 }

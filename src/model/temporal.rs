@@ -1,0 +1,121 @@
+//! Temporal models: a clip of per-frame features (B, T, F) in, one descriptor per clip
+//! out, so pairs of clips can be compared by distance. Two: the IROS 2018 seed's
+//! bidirectional LSTM ([`super::bilstm::BiLstm`]) and, beyond the paper, the Vision-LSTM
+//! cell run over time ([`MlstmClip`]).
+
+use super::mlstm::parallel;
+use candle_core::{IndexOp, Tensor};
+use candle_nn::{linear, Linear, Module, VarBuilder};
+
+/// A model that turns clips into descriptors.
+pub trait ClipEncoder {
+    /// The descriptors (B, width) of clips (B, T, F); the clips of a batch share T.
+    fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor>;
+    /// Width of a descriptor.
+    fn width(&self) -> usize;
+}
+
+/// Clips read backwards in time (B, T, F).
+pub fn reversed(clips: &Tensor) -> candle_core::Result<Tensor> {
+    let t = clips.dim(1)?;
+    Tensor::cat(&(0..t).rev().map(|i| clips.i((.., i..i + 1, ..))).collect::<candle_core::Result<Vec<_>>>()?, 1)
+}
+
+/// One direction of [`MlstmClip`]: projections of each frame to the cell's query, key,
+/// value, input and forget pre-activations and an output gate.
+#[derive(Debug, Clone)]
+struct Direction {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    gates: Linear,
+    out: Linear,
+    hidden: usize,
+}
+
+impl Direction {
+    fn new(vb: VarBuilder, features: usize, hidden: usize) -> candle_core::Result<Self> {
+        Ok(Direction {
+            q: linear(features, hidden, vb.pp("q"))?,
+            k: linear(features, hidden, vb.pp("k"))?,
+            v: linear(features, hidden, vb.pp("v"))?,
+            gates: linear(features, 2, vb.pp("gates"))?,
+            out: linear(features, hidden, vb.pp("out"))?,
+            hidden,
+        })
+    }
+
+    /// The output-gated mLSTM state after the last frame (B, hidden).
+    fn last(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, t, _) = clips.dims3()?;
+        let heads = |l: &Linear| l.forward(clips)?.reshape((b, 1, t, self.hidden));
+        let gates = self.gates.forward(clips)?; // (B, T, 2)
+        let gate = |k: usize| gates.i((.., .., k))?.contiguous()?.reshape((b, 1, t));
+        let h = parallel(&heads(&self.q)?, &heads(&self.k)?, &heads(&self.v)?, &gate(0)?, &gate(1)?)?;
+        let last = h.i((.., 0, t - 1, ..))?;
+        let o = candle_nn::ops::sigmoid(&self.out.forward(&clips.i((.., t - 1, ..))?)?)?;
+        last * o
+    }
+}
+
+/// The mLSTM cell of Vision-LSTM over the frames of a clip, in both directions (as ViL
+/// alternates its blocks' directions): one head of `hidden` units, the descriptor the
+/// output-gated state after the last frame of the forward pass beside that after the
+/// first frame of the backward pass.
+#[derive(Debug, Clone)]
+pub struct MlstmClip {
+    forward: Direction,
+    backward: Direction,
+}
+
+impl MlstmClip {
+    /// A model reading `features`-wide frames into `hidden` units per direction, its
+    /// parameters under `vb` (`forward.*`, `backward.*`).
+    pub fn new(vb: VarBuilder, features: usize, hidden: usize) -> candle_core::Result<Self> {
+        Ok(MlstmClip { forward: Direction::new(vb.pp("forward"), features, hidden)?, backward: Direction::new(vb.pp("backward"), features, hidden)? })
+    }
+}
+
+impl ClipEncoder for MlstmClip {
+    fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+        if clips.dim(1)? == 0 {
+            candle_core::bail!("a clip needs at least one frame");
+        }
+        Tensor::cat(&[self.forward.last(clips)?, self.backward.last(&reversed(clips)?)?], 1)
+    }
+
+    fn width(&self) -> usize {
+        2 * self.forward.hidden
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::mlstm::recurrent;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn the_mlstm_descriptor_is_the_recurrent_cells_last_state() {
+        let map = VarMap::new();
+        let net = MlstmClip::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 3, 4).unwrap();
+        let x = Tensor::from_vec((0..2 * 5 * 3).map(|k| ((k * 7 % 13) as f32 - 6.0) / 5.0).collect::<Vec<_>>(), (2, 5, 3), &Device::Cpu).unwrap();
+        let d = net.descriptor(&x).unwrap();
+        assert_eq!(d.dims(), &[2, 8]);
+        // The same projections through the step-by-step recurrent form of the cell (the
+        // oracle `model::mlstm`'s own tests hold the parallel form to).
+        let oracle = |dir: &Direction, clips: &Tensor| {
+            let (b, t, _) = clips.dims3().unwrap();
+            let heads = |l: &Linear| l.forward(clips).unwrap().reshape((b, 1, t, 4)).unwrap();
+            let g = dir.gates.forward(clips).unwrap();
+            let gate = |k: usize| g.i((.., .., k)).unwrap().contiguous().unwrap().reshape((b, 1, t)).unwrap();
+            let h = recurrent(&heads(&dir.q), &heads(&dir.k), &heads(&dir.v), &gate(0), &gate(1)).unwrap();
+            let o = candle_nn::ops::sigmoid(&dir.out.forward(&clips.i((.., t - 1, ..)).unwrap()).unwrap()).unwrap();
+            (h.i((.., 0, t - 1, ..)).unwrap() * o).unwrap()
+        };
+        let want = Tensor::cat(&[oracle(&net.forward, &x), oracle(&net.backward, &reversed(&x).unwrap())], 1).unwrap();
+        let diff = (d - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "parallel vs recurrent: {diff}");
+    }
+}
