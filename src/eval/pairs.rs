@@ -1,7 +1,8 @@
 //! Pair verification, as the IROS 2018 seed's Table II reports it: a pair of clips (or
 //! frames) is called "the same junction" when its descriptor distance is below a
 //! threshold θ; accuracy, precision, recall and F1 of that call over labelled pairs, at
-//! the paper's θ = 0.5 and at the θ that maximises accuracy on a validation split.
+//! the paper's θ = 0.5 and at the θ that maximises accuracy on a validation split; and
+//! the ROC and precision–recall curves of the sweep over θ with the ROC's area.
 
 use serde::Serialize;
 
@@ -79,6 +80,47 @@ pub fn best_threshold(distances: &[f32], same: &[bool]) -> (f32, f64) {
     best
 }
 
+/// One point of a threshold sweep: the "same" call at distance < `threshold`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SweepPoint {
+    /// The threshold.
+    pub threshold: f32,
+    /// False-positive rate (different pairs called same).
+    pub false_positive_rate: f64,
+    /// True-positive rate = recall.
+    pub true_positive_rate: f64,
+    /// Precision (1 where nothing is called same yet).
+    pub precision: f64,
+}
+
+/// The ROC and precision–recall curves of pair distances: one point per distinct
+/// distance (the threshold just above it), from calling nothing same to calling all, with
+/// the area under the ROC curve (trapezoids; 0.5 for distances that do not separate).
+pub fn sweep(distances: &[f32], same: &[bool]) -> (Vec<SweepPoint>, f64) {
+    let mut order: Vec<(f32, bool)> = distances.iter().copied().zip(same.iter().copied()).filter(|(d, _)| d.is_finite()).collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (positives, negatives) = (order.iter().filter(|p| p.1).count(), order.iter().filter(|p| !p.1).count());
+    let point = |threshold: f32, tp: usize, fp: usize| SweepPoint {
+        threshold,
+        false_positive_rate: ratio(fp, negatives),
+        true_positive_rate: ratio(tp, positives),
+        precision: if tp + fp == 0 { 1.0 } else { tp as f64 / (tp + fp) as f64 },
+    };
+    let mut curve = vec![point(order.first().map_or(0.0, |p| p.0), 0, 0)];
+    let (mut tp, mut fp) = (0, 0);
+    let mut i = 0;
+    while i < order.len() {
+        let d = order[i].0;
+        while i < order.len() && order[i].0 == d {
+            if order[i].1 { tp += 1 } else { fp += 1 }
+            i += 1;
+        }
+        curve.push(point(order.get(i).map_or(d + 1e-3, |p| (d + p.0) / 2.0), tp, fp));
+    }
+    let auc = curve.windows(2).map(|w| (w[1].false_positive_rate - w[0].false_positive_rate) * (w[1].true_positive_rate + w[0].true_positive_rate) / 2.0).sum();
+    (curve, auc)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -104,5 +146,15 @@ mod tests {
         let (t, acc) = best_threshold(&d, &same);
         assert!((t - 0.425).abs() < 1e-6, "{t}");
         assert!((acc - 5.0 / 6.0).abs() < 1e-12);
+        // ROC: positives at ranks 1, 2, 4 of 6, negatives at 3, 5, 6: of the 9
+        // positive–negative pairs the positive is nearer in 8 (all but 0.7 vs 0.45): AUC 8/9.
+        let (curve, auc) = sweep(&d, &same);
+        assert!((auc - 8.0 / 9.0).abs() < 1e-12, "{auc}");
+        assert_eq!(curve.len(), 7);
+        assert_eq!((curve[0].true_positive_rate, curve[0].false_positive_rate), (0.0, 0.0));
+        assert_eq!((curve[6].true_positive_rate, curve[6].false_positive_rate), (1.0, 1.0));
+        assert!((curve[3].precision - 2.0 / 3.0).abs() < 1e-12 && (curve[3].threshold - 0.575).abs() < 1e-6, "{:?}", curve[3]);
+        // Ties count together; distances that do not separate give 0.5.
+        assert!((sweep(&[1.0, 1.0, 1.0, 1.0], &[true, false, true, false]).1 - 0.5).abs() < 1e-12);
     }
 }
