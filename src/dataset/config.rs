@@ -75,6 +75,9 @@ pub struct Source<'a> {
     pub file: &'a Path,
     /// The file's `[[ifc]]` scene elements, as written (for pose sets from IFC spaces).
     pub ifc: Vec<toml::Table>,
+    /// IFC files read by its space pose sets (spaces and floor slabs), by path: read once
+    /// however many pose sets use one.
+    pub(in crate::dataset) ifc_floors: std::cell::RefCell<std::collections::HashMap<PathBuf, std::rc::Rc<crate::scene::ifc::Model>>>,
     text: &'a str,
     lines: LineIndex,
 }
@@ -128,7 +131,7 @@ pub fn load(path: &Path) -> Result<DatasetConfig, SceneError> {
 
 /// Parses config text as if it were the file `path`.
 pub fn parse(text: &str, path: &Path) -> Result<DatasetConfig, SceneError> {
-    let mut src = Source { file: path, ifc: Vec::new(), text, lines: LineIndex::new(text) };
+    let mut src = Source { file: path, ifc: Vec::new(), ifc_floors: Default::default(), text, lines: LineIndex::new(text) };
     let tables: FileTables = toml::from_str(text).map_err(|e| {
         let span = e.span().unwrap_or(0..0);
         src.err(&span, "pose_sets/randomization", e.message().trim())

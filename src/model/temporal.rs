@@ -21,6 +21,9 @@ pub fn reversed(clips: &Tensor) -> candle_core::Result<Tensor> {
     Tensor::cat(&(0..t).rev().map(|i| clips.i((.., i..i + 1, ..))).collect::<candle_core::Result<Vec<_>>>()?, 1)
 }
 
+/// A form of the mLSTM cell: (q, k, v, ĩ, f̃) → h, shapes as in [`super::mlstm`].
+type Cell = fn(&Tensor, &Tensor, &Tensor, &Tensor, &Tensor) -> candle_core::Result<Tensor>;
+
 /// One direction of [`MlstmClip`]: projections of each frame to the cell's query, key,
 /// value, input and forget pre-activations and an output gate.
 #[derive(Debug, Clone)]
@@ -45,13 +48,14 @@ impl Direction {
         })
     }
 
-    /// The output-gated mLSTM state after the last frame (B, hidden).
-    fn last(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+    /// The output-gated mLSTM state after the last frame (B, hidden), the cell evaluated
+    /// by `cell` ([`parallel`]; the tests pass the recurrent form).
+    fn last(&self, clips: &Tensor, cell: Cell) -> candle_core::Result<Tensor> {
         let (b, t, _) = clips.dims3()?;
         let heads = |l: &Linear| l.forward(clips)?.reshape((b, 1, t, self.hidden));
         let gates = self.gates.forward(clips)?; // (B, T, 2)
         let gate = |k: usize| gates.i((.., .., k))?.contiguous()?.reshape((b, 1, t));
-        let h = parallel(&heads(&self.q)?, &heads(&self.k)?, &heads(&self.v)?, &gate(0)?, &gate(1)?)?;
+        let h = cell(&heads(&self.q)?, &heads(&self.k)?, &heads(&self.v)?, &gate(0)?, &gate(1)?)?;
         let last = h.i((.., 0, t - 1, ..))?;
         let o = candle_nn::ops::sigmoid(&self.out.forward(&clips.i((.., t - 1, ..))?)?)?;
         last * o
@@ -81,7 +85,7 @@ impl ClipEncoder for MlstmClip {
         if clips.dim(1)? == 0 {
             candle_core::bail!("a clip needs at least one frame");
         }
-        Tensor::cat(&[self.forward.last(clips)?, self.backward.last(&reversed(clips)?)?], 1)
+        Tensor::cat(&[self.forward.last(clips, parallel)?, self.backward.last(&reversed(clips)?, parallel)?], 1)
     }
 
     fn width(&self) -> usize {
@@ -105,16 +109,7 @@ mod tests {
         assert_eq!(d.dims(), &[2, 8]);
         // The same projections through the step-by-step recurrent form of the cell (the
         // oracle `model::mlstm`'s own tests hold the parallel form to).
-        let oracle = |dir: &Direction, clips: &Tensor| {
-            let (b, t, _) = clips.dims3().unwrap();
-            let heads = |l: &Linear| l.forward(clips).unwrap().reshape((b, 1, t, 4)).unwrap();
-            let g = dir.gates.forward(clips).unwrap();
-            let gate = |k: usize| g.i((.., .., k)).unwrap().contiguous().unwrap().reshape((b, 1, t)).unwrap();
-            let h = recurrent(&heads(&dir.q), &heads(&dir.k), &heads(&dir.v), &gate(0), &gate(1)).unwrap();
-            let o = candle_nn::ops::sigmoid(&dir.out.forward(&clips.i((.., t - 1, ..)).unwrap()).unwrap()).unwrap();
-            (h.i((.., 0, t - 1, ..)).unwrap() * o).unwrap()
-        };
-        let want = Tensor::cat(&[oracle(&net.forward, &x), oracle(&net.backward, &reversed(&x).unwrap())], 1).unwrap();
+        let want = Tensor::cat(&[net.forward.last(&x, recurrent).unwrap(), net.backward.last(&reversed(&x).unwrap(), recurrent).unwrap()], 1).unwrap();
         let diff = (d - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-5, "parallel vs recurrent: {diff}");
     }

@@ -38,15 +38,17 @@ impl Default for SiameseConfig {
     }
 }
 
-/// The descriptor distance of each pair.
+/// The descriptor distance of each pair; each clip's descriptor computed once however
+/// many of the pairs hold it.
 fn pair_distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -> Result<Tensor, ModelError> {
-    let clip = |id: u64| clips.get(&id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")));
-    let mut d = Vec::with_capacity(pairs.len());
-    for p in pairs {
-        let (a, b) = (clip(p.clips.0)?, clip(p.clips.1)?);
-        let (da, db) = (net.descriptor(&a.unsqueeze(0)?)?, net.descriptor(&b.unsqueeze(0)?)?);
-        d.push(pair_distance(&da, &db)?);
+    let mut descriptors: HashMap<u64, Tensor> = HashMap::new();
+    for id in pairs.iter().flat_map(|p| [p.clips.0, p.clips.1]) {
+        if let std::collections::hash_map::Entry::Vacant(slot) = descriptors.entry(id) {
+            let clip = clips.get(&id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")))?;
+            slot.insert(net.descriptor(&clip.unsqueeze(0)?)?);
+        }
     }
+    let d = pairs.iter().map(|p| pair_distance(&descriptors[&p.clips.0], &descriptors[&p.clips.1])).collect::<candle_core::Result<Vec<_>>>()?;
     Ok(Tensor::cat(&d, 0)?)
 }
 

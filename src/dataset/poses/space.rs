@@ -158,9 +158,18 @@ impl SpaceSpec {
         };
         let element: IfcElement = element.try_into().map_err(|e: toml::de::Error| src.err(sp, &f("ifc"), format!("the [[ifc]] element: {}", e.message())))?;
         let file = src.resolve(&element.path);
-        // The spaces, and the floor slabs and coverings that say where one can stand in them.
-        let floors = ifc::Filter { only: vec!["IfcSlab".into(), "IfcCovering".into()], ..ifc::Filter::default() };
-        let model = ifc::read(&file, &floors).map_err(|e| src.err(sp, &f("ifc"), e.to_string()))?;
+        // The spaces, and the floor slabs and coverings that say where one can stand in them
+        // (read once per file for all the space pose sets of the config).
+        let cached = src.ifc_floors.borrow().get(&file).cloned();
+        let model = match cached {
+            Some(m) => m,
+            None => {
+                let floors = ifc::Filter { only: vec!["IfcSlab".into(), "IfcCovering".into()], ..ifc::Filter::default() };
+                let m = std::rc::Rc::new(ifc::read(&file, &floors).map_err(|e| src.err(sp, &f("ifc"), e.to_string()))?);
+                src.ifc_floors.borrow_mut().insert(file.clone(), m.clone());
+                m
+            }
+        };
         let info = &model.info;
         let pattern = glob::Pattern::new(&d.space).map_err(|e| src.err(sp, &f("space"), format!("not a glob: {e}")))?;
         let [yaw, pitch, roll] = element.ypr_deg.unwrap_or([0.0; 3]);
