@@ -329,12 +329,17 @@ fn every_shipped_experiment_file_loads() {
     for e in std::fs::read_dir(&dir).unwrap() {
         let p = e.unwrap().path();
         if p.extension().is_some_and(|x| x == "toml") {
-            let exp = Experiment::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            assert!(exp.render.scene.is_file(), "{}: scene {} missing", p.display(), exp.render.scene.display());
+            // Each file is read by its kind's schema.
+            let scene = if workbench::experiment::Header::kind_of(&p).unwrap() == "junctions" {
+                workbench::junctions::experiment::JunctionsExperiment::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).junctions.scene
+            } else {
+                Experiment::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).render.scene
+            };
+            assert!(scene.is_file(), "{}: scene {} missing", p.display(), scene.display());
             n += 1;
         }
     }
-    assert!(n >= 3, "default, ci-corridor and paper-scale");
+    assert!(n >= 5, "default, ci-corridor, paper-scale, ci-junctions, junctions");
     let bad = tempfile::tempdir().unwrap();
     std::fs::write(bad.path().join("x.toml"), "[experiment]\nname = \"x\"\nspeed = 1\n").unwrap();
     let err = Experiment::load(&bad.path().join("x.toml")).unwrap_err().to_string();
@@ -498,4 +503,45 @@ fn main_model_starts_from_a_pretrained_checkpoint_and_the_report_says_so() {
     std::fs::remove_file(&ckpt).unwrap();
     let err = workbench::run(&Experiment::load(&path).unwrap(), &tmp.path().join("out2"), None, |_| {}).unwrap_err().to_string();
     assert!(err.contains("train.init") && err.contains("resnet-micro-in1k.safetensors") && !tmp.path().join("out2").exists(), "{err}");
+}
+
+#[test]
+fn the_clip_check_measures_a_rendered_walk_clip_model_on_the_real_walk_pairs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+    let text = format!(
+        "[experiment]\nname = \"clips\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 1\nsize = [48, 36]\n[train]\nmodel = \"resnet-micro\"\nsize = 32\nepochs = 1\n[real]\ndata = \"{}\"\nplaces = 12\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n[clips]\npose_set = \"walk\"\nprofile = \"walk-clips\"\nlength = 4\nstride = 2\nfar = 8\nnear_m = 1.0\nfar_m = 8.0\nhidden = 8\nepochs = 2\nseed = 1\n",
+        scene.display(),
+        real.display()
+    );
+    let path = tmp.path().join("clips.toml");
+    std::fs::write(&path, text).unwrap();
+    let exp = Experiment::load(&path).unwrap();
+    let out = tmp.path().join("out");
+    let r = workbench::run(&exp, &out, None, |_| {}).unwrap();
+    let c = r.clips.as_ref().expect("the clip check ran");
+    // The real pairs are walk_clip_pairs' of the walks.
+    let walks = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Fail).unwrap();
+    let (q, refs, pairs) = simgap::dataset::pairs::walk_clip_pairs(&walks, 4, 2, 8);
+    assert_eq!(c.real_clips, [q.len(), refs.len()]);
+    assert_eq!(c.real_pairs, [pairs.iter().filter(|p| p.same).count(), pairs.iter().filter(|p| !p.same).count()]);
+    // Rendered: 4 traversals of the 111-frame walk, a 4-frame clip every 2 frames.
+    assert_eq!(c.rendered_clips, 4 * 54);
+    assert!(c.rendered_pairs[0] > 0 && c.rendered_pairs[1] == c.rendered_pairs[0] && c.rendered_pairs[2] > 0, "{:?}", c.rendered_pairs);
+    assert_eq!(c.rows.len(), 6);
+    assert_eq!(c.rows[1].threshold, 0.5);
+    for row in &c.rows {
+        assert!((0.0..=1.0).contains(&row.auc) && (0.0..=1.0).contains(&row.recall_at_1) && (0.0..=1.0).contains(&row.accuracy), "{row:?}");
+    }
+    // Both SeqSLAM rows and the single frame come from the training-free descriptors.
+    assert!(c.rows[3].method.contains("SAD") && c.rows[4].method.contains("HOG") && c.rows[5].method.contains("centre frame"));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Clip pairs of the real walks"), "{md}");
+    // A rerun finds the clip renders and the clip model cached.
+    let mut log = Vec::new();
+    let again = workbench::run(&exp, &out, None, |l| log.push(l)).unwrap();
+    assert!(log.iter().any(|l| l.starts_with("render walk clips: cached")) && log.iter().any(|l| l.starts_with("train the walk clip model") && l.contains("cached")), "{log:?}");
+    assert_eq!(again.clips, r.clips);
 }

@@ -90,9 +90,10 @@ pub enum Command {
         #[arg(long)]
         force: bool,
         /// Rerun this stage and every later one even when cached: render, train, compare,
-        /// ablation, held-out, finetune.
+        /// ablation, levers, held-out, finetune (a junction experiment: render, encoder,
+        /// features, temporal, baseline).
         #[arg(long, value_name = "STAGE", conflicts_with = "force")]
-        from: Option<crate::workbench::Stage>,
+        from: Option<String>,
     },
     /// Check a real-data folder (place-recognition walks, ImageFolder tree or `path,class`
     /// CSV) and summarise it; images are read in place, nothing is copied.
@@ -252,8 +253,23 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("{}", crate::workbench::report::compare(&old, &new));
             Ok(())
         }
+        Command::Workbench { experiment, out, force, from } if crate::workbench::experiment::Header::kind_of(&experiment)? == "junctions" => {
+            use crate::workbench::junctions::{self, JunctionStage};
+            let exp = junctions::experiment::JunctionsExperiment::load(&experiment)?;
+            let out = out.unwrap_or_else(|| PathBuf::from("out").join(&exp.experiment.name));
+            let from = if force { Some(JunctionStage::Render) } else { from.as_deref().map(str::parse).transpose().map_err(anyhow::Error::msg)? };
+            let started = std::time::Instant::now();
+            let results = junctions::run(&exp, &out, from, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
+            println!("{}", junctions::report::markdown(&results));
+            println!("report: {}", out.join("report.html").display());
+            if let Some((name, v, min, _)) = results.gates.iter().find(|g| !g.3) {
+                bail!("gate failed: {name} = {v:.3} < {min:.3}");
+            }
+            Ok(())
+        }
         Command::Workbench { experiment, out, force, from } => {
             let exp = crate::workbench::experiment::Experiment::load(&experiment)?;
+            let from = from.as_deref().map(str::parse::<crate::workbench::Stage>).transpose().map_err(anyhow::Error::msg)?;
             let out = out.unwrap_or_else(|| PathBuf::from("out").join(&exp.experiment.name));
             let started = std::time::Instant::now();
             let results = crate::workbench::run(&exp, &out, if force { Some(crate::workbench::Stage::Render) } else { from }, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;

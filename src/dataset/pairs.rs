@@ -13,7 +13,7 @@ use serde::Serialize;
 use std::collections::{BTreeMap, HashSet};
 
 /// How the routes of two traversals of one junction relate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Relation {
     /// The same approach and exit.
@@ -112,11 +112,12 @@ pub struct Pair {
     pub split: String,
 }
 
-/// Every positive pair of each split (two clips of one junction) and, per split,
+/// Every positive pair of each split (two clips of one junction) — or a seeded subset of
+/// `max_positives` of them where there are more (frame pairs are many) — and, per split,
 /// `negatives_per_positive` times as many negatives (clips of two junctions) drawn without
 /// repeats from `(seed, split)` — all of them where fewer exist. Errors when a junction's
 /// clips are in more than one split (the splits must be disjoint by junction).
-pub fn sample(clips: &[ClipMeta], negatives_per_positive: f64, seed: u64) -> Result<Vec<Pair>, String> {
+pub fn sample(clips: &[ClipMeta], negatives_per_positive: f64, max_positives: Option<usize>, seed: u64) -> Result<Vec<Pair>, String> {
     let mut split_of: BTreeMap<usize, &str> = BTreeMap::new();
     for c in clips {
         if let Some(other) = split_of.insert(c.junction, &c.split).filter(|s| *s != c.split) {
@@ -130,13 +131,22 @@ pub fn sample(clips: &[ClipMeta], negatives_per_positive: f64, seed: u64) -> Res
     let mut out = Vec::new();
     for (k, (split, members)) in splits.iter().enumerate() {
         let pair = |a: &ClipMeta, b: &ClipMeta| (a.id.min(b.id), a.id.max(b.id));
-        let mut positives = 0usize;
+        let mut same = Vec::new();
         for (i, a) in members.iter().enumerate() {
             for b in members[i + 1..].iter().filter(|b| b.junction == a.junction) {
-                out.push(Pair { clips: pair(a, b), same: true, relation: Some(Relation::of(a.route, b.route)), split: split.to_string() });
-                positives += 1;
+                same.push(Pair { clips: pair(a, b), same: true, relation: Some(Relation::of(a.route, b.route)), split: split.to_string() });
             }
         }
+        if let Some(cap) = max_positives.filter(|c| *c < same.len()) {
+            let mut rng = stream(seed, k as u64, "positive-cap");
+            for i in 0..cap {
+                let j = rng.random_range(i..same.len());
+                same.swap(i, j);
+            }
+            same.truncate(cap);
+        }
+        let positives = same.len();
+        out.extend(same);
         let n = members.len();
         let by_junction = members.iter().fold(BTreeMap::new(), |mut m: BTreeMap<usize, usize>, c| {
             *m.entry(c.junction).or_default() += 1;
@@ -173,7 +183,7 @@ pub fn sample(clips: &[ClipMeta], negatives_per_positive: f64, seed: u64) -> Res
 
 /// Table I's counts of one split: clips, positive pairs (all, and those whose routes
 /// drive a stretch the same way), negative pairs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
 pub struct SplitCounts {
     /// Clips in the split.
     pub clips: usize,
@@ -279,7 +289,7 @@ mod tests {
             clip(3, 1, (0, 2), "train"), clip(4, 1, (1, 2), "train"), clip(5, 1, (2, 1), "train"),
             clip(6, 2, (0, 1), "test"), clip(7, 2, (0, 2), "test"), clip(8, 3, (0, 1), "test"),
         ];
-        let pairs = sample(&clips, 1.0, 7).unwrap();
+        let pairs = sample(&clips, 1.0, None, 7).unwrap();
         let t = table(&clips, &pairs);
         // Overlapping trajectories among the train positives: clips 0–1 (same route) and
         // 3–4 (shared exit arm 2); 0–2 and 1–2 are reversed, 3–5 opposite, 4–5 reversed.
@@ -299,12 +309,17 @@ mod tests {
         // No negative twice; the same draw from the same seed; ratio 10 takes all 9.
         let negatives: HashSet<_> = pairs.iter().filter(|p| !p.same).map(|p| p.clips).collect();
         assert_eq!(negatives.len(), 7);
-        assert_eq!(pairs, sample(&clips, 1.0, 7).unwrap());
-        assert_eq!(table(&clips, &sample(&clips, 10.0, 7).unwrap())["train"].negatives, 9);
+        assert_eq!(pairs, sample(&clips, 1.0, None, 7).unwrap());
+        assert_eq!(table(&clips, &sample(&clips, 10.0, None, 7).unwrap())["train"].negatives, 9);
         // A junction in two splits is refused.
         let mut leaky = clips.clone();
         leaky[2].split = "val".into();
-        assert!(sample(&leaky, 1.0, 7).unwrap_err().contains("junction 0"));
+        assert!(sample(&leaky, 1.0, None, 7).unwrap_err().contains("junction 0"));
+        // A cap keeps that many positives per split (a seeded subset), negatives to match.
+        let capped = sample(&clips, 1.0, Some(2), 7).unwrap();
+        let t = table(&clips, &capped);
+        assert_eq!((t["train"].positives, t["train"].negatives, t["test"].positives), (2, 2, 1));
+        assert!(capped.iter().filter(|p| p.same).all(|p| pairs.contains(p)));
     }
 
     #[test]

@@ -51,6 +51,11 @@ pub struct Profile {
     /// Materials given another texture for every frame (`[[randomization.retexture]]`):
     /// a twin change such as ceiling tiles, measured as a profile against the scene's own.
     pub retexture: Vec<Retexture>,
+    /// Scene draws per clip (`per_clip = true`): every frame of a clip (a traversal of a
+    /// junction, a walk) shares its lighting, materials, distractors and weather, drawn
+    /// from (seed, clip), as a video does; camera jitter, the sensor and occlusion stay
+    /// per frame. Frames outside clips draw per frame as usual.
+    pub per_clip: bool,
 }
 
 /// `[[randomization.retexture]]`: the scene material `material` drawn with `texture` at
@@ -318,6 +323,7 @@ struct ProfileDef {
     sensor: Option<toml::Table>,
     occlusion: Option<toml::Table>,
     retexture: Option<Vec<Retexture>>,
+    per_clip: Option<bool>,
 }
 
 #[derive(Deserialize)]
@@ -395,7 +401,7 @@ impl Profile {
         let d: ProfileDef = src.parse(table, sp, field)?;
         let f = |section: &str, key: &str| format!("{field}.{section}.{key}");
         let on = |e: Option<bool>| e.unwrap_or(true);
-        let mut p = Profile { name: d.name, ..Default::default() };
+        let mut p = Profile { name: d.name, per_clip: d.per_clip.unwrap_or(false), ..Default::default() };
         if let Some(t) = &d.lighting {
             let l: LightingDef = src.parse(t, sp, &format!("{field}.lighting"))?;
             let opt = |k: &str, r: Option<super::config::RangeDef>, min: f32, max: f32| r.map(|r| span(src, sp, &f("lighting", k), Some(r), Span::fixed(0.0), min, max)).transpose();
@@ -580,25 +586,36 @@ impl Randomizer {
         &self.profile
     }
 
-    /// Draws frame `index`'s setup from `(seed, index)`, starting from `pose`.
-    pub fn draw(&self, seed: u64, index: u64, pose: Pose) -> FrameSetup {
-        let mut rng = stream(seed, index, "randomize");
+    /// Draws frame `index`'s setup from `(seed, index)`, starting from `pose`. `clip` is
+    /// the frame's clip and the pose of the clip's first frame: with [`Profile::per_clip`]
+    /// the scene draws come from `(seed, clip)` and distractors are placed around that
+    /// first pose, so they stand still while the camera drives past.
+    pub fn draw(&self, seed: u64, index: u64, pose: Pose, clip: Option<(u64, Pose)>) -> FrameSetup {
+        let mut frame_rng = stream(seed, index, "randomize");
+        let (mut clip_rng, anchor) = match clip.filter(|_| self.profile.per_clip) {
+            Some((id, first)) => (Some(stream(seed, id, "randomize-clip")), first),
+            None => (None, pose),
+        };
+        // The stream of the scene draws: the clip's, else the frame's own.
+        fn scene<'r>(clip: &'r mut Option<Pcg64>, frame: &'r mut Pcg64) -> &'r mut Pcg64 {
+            clip.as_mut().unwrap_or(frame)
+        }
         let mut lighting = self.base_lighting.clone();
         let mut materials = self.base_materials.clone();
         let mut draws = Draws::default();
         let mut ev_offset = 0.0;
         let mut pose = pose;
         if let Some(l) = &self.profile.lighting {
-            let d = self.draw_lighting(l, &mut rng, &mut lighting);
+            let d = self.draw_lighting(l, scene(&mut clip_rng, &mut frame_rng), &mut lighting);
             ev_offset = d.ev_offset;
             draws.lighting = Some(d);
         }
         if let Some(m) = &self.profile.materials {
-            draws.materials = Some(self.draw_materials(m, &mut rng, &mut materials));
+            draws.materials = Some(self.draw_materials(m, scene(&mut clip_rng, &mut frame_rng), &mut materials));
         }
         if let Some(c) = &self.profile.camera {
-            let offset = Vec3::new(c.position_m.sample(&mut rng), c.position_m.sample(&mut rng), c.position_m.sample(&mut rng));
-            let ypr = [c.yaw_deg.sample(&mut rng), c.pitch_deg.sample(&mut rng), c.roll_deg.sample(&mut rng)];
+            let offset = Vec3::new(c.position_m.sample(&mut frame_rng), c.position_m.sample(&mut frame_rng), c.position_m.sample(&mut frame_rng));
+            let ypr = [c.yaw_deg.sample(&mut frame_rng), c.pitch_deg.sample(&mut frame_rng), c.roll_deg.sample(&mut frame_rng)];
             let original = pose.position;
             let jittered = Pose { position: original + offset, rotation: pose.rotation * Pose::from_ypr_deg(Vec3::ZERO, ypr[0], ypr[1], ypr[2]).rotation };
             // Keep the unjittered position when the offset would enter geometry.
@@ -607,11 +624,13 @@ impl Randomizer {
         }
         let mut extras = Vec::new();
         if let Some(d) = &self.profile.distractors {
-            let placed = self.draw_distractors(d, &mut rng, pose, &mut materials, &mut extras);
+            let around = if clip_rng.is_some() { anchor } else { pose };
+            let placed = self.draw_distractors(d, scene(&mut clip_rng, &mut frame_rng), around, &mut materials, &mut extras);
             draws.distractors = Some(placed);
         }
         if let Some(w) = &self.profile.weather {
-            let fog_density = if rng.random::<f32>() < w.fog { w.fog_density.sample(&mut rng) } else { 0.0 };
+            let rng = scene(&mut clip_rng, &mut frame_rng);
+            let fog_density = if rng.random::<f32>() < w.fog { w.fog_density.sample(rng) } else { 0.0 };
             if fog_density > 0.0 {
                 lighting.fog = Some(Fog { density: fog_density, color: w.fog_color });
             }
@@ -622,7 +641,7 @@ impl Randomizer {
                     m.base_color *= 0.75;
                 }
             }
-            let rain_streaks = if rng.random::<f32>() < w.rain { w.rain_streaks.sample(&mut rng).round() as u32 } else { 0 };
+            let rain_streaks = if rng.random::<f32>() < w.rain { w.rain_streaks.sample(rng).round() as u32 } else { 0 };
             draws.weather = Some(WeatherDraw { fog_density, wet, rain_streaks });
         }
         if let Some(s) = &self.profile.sensor {

@@ -146,7 +146,12 @@ struct Planned {
 fn plan(id: u64, cfg: &RunConfig, collider: &Collider, randomizer: &Randomizer) -> Result<Planned, DatasetError> {
     let set = &cfg.pose_set;
     let fp = set.frame(cfg.seed, id, collider)?;
-    let setup = randomizer.draw(cfg.seed, id, fp.pose);
+    // A clip's first frame anchors its per-clip draws (frames of a clip are consecutive).
+    let clip = match &fp.clip {
+        Some(c) if randomizer.profile().per_clip => Some((c.id, if c.index == 0 { fp.pose } else { set.frame(cfg.seed, id - c.index, collider)?.pose })),
+        _ => None,
+    };
+    let setup = randomizer.draw(cfg.seed, id, fp.pose, clip);
     let view = View { pose: setup.pose, intrinsics: cfg.intrinsics, exposure_ev100: cfg.exposure_ev100 + setup.ev_offset };
     let (yaw, pitch, roll) = setup.pose.ypr_deg();
     let record = Record {

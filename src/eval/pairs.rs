@@ -7,7 +7,7 @@
 use serde::Serialize;
 
 /// Confusion counts of "same" calls (distance < θ) against labels.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
 pub struct PairCounts {
     /// Same pairs called same.
     pub true_positive: usize,
@@ -121,6 +121,41 @@ pub fn sweep(distances: &[f32], same: &[bool]) -> (Vec<SweepPoint>, f64) {
     (curve, auc)
 }
 
+/// The Siamese-CNN baseline's clip-pair distance (the IROS 2018 seed's): each of the n·m
+/// frame pairs of two clips is called same when its frame distance is at most `theta`
+/// (Eq. 5), and the clip pair's score is the sum of those calls. Returned as the share of
+/// frame pairs *not* called same, `1 − sum / (n·m)`, so that clips of different lengths
+/// compare and, like every distance here, smaller means "same"; for clips of one length
+/// it orders pairs exactly as the sum does. `frame_distances` holds the n·m distances.
+pub fn frame_vote_distance(frame_distances: &[f32], theta: f32) -> f32 {
+    if frame_distances.is_empty() {
+        return 1.0;
+    }
+    let votes = frame_distances.iter().filter(|d| **d <= theta).count();
+    1.0 - votes as f32 / frame_distances.len() as f32
+}
+
+/// Clip retrieval: each item ranks every *other* item by `distance` (smaller first); the
+/// share of items whose first `k` ranked hold one of the same `group` (the same junction),
+/// for each `k` of `ks`. Items with no other member of their group are left out.
+pub fn retrieval_recall(n: usize, group: &[usize], distance: impl Fn(usize, usize) -> f32, ks: &[usize]) -> Vec<f64> {
+    let mut hits = vec![0usize; ks.len()];
+    let mut queries = 0usize;
+    for q in 0..n {
+        if !(0..n).any(|r| r != q && group[r] == group[q]) {
+            continue;
+        }
+        queries += 1;
+        let mut others: Vec<(f32, usize)> = (0..n).filter(|&r| r != q).map(|r| (distance(q, r), r)).collect();
+        others.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let first = others.iter().position(|(_, r)| group[*r] == group[q]).expect("a same-group item exists");
+        for (h, k) in hits.iter_mut().zip(ks) {
+            *h += usize::from(first < *k);
+        }
+    }
+    hits.iter().map(|h| ratio(*h, queries)).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,5 +191,25 @@ mod tests {
         assert!((curve[3].precision - 2.0 / 3.0).abs() < 1e-12 && (curve[3].threshold - 0.575).abs() < 1e-6, "{:?}", curve[3]);
         // Ties count together; distances that do not separate give 0.5.
         assert!((sweep(&[1.0, 1.0, 1.0, 1.0], &[true, false, true, false]).1 - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_siamese_cnn_clip_score_counts_frame_pairs_under_theta() {
+        // 2 × 3 frame pairs, three of them at most 0.5 apart: 1 − 3/6.
+        assert!((frame_vote_distance(&[0.1, 0.5, 0.9, 0.2, 0.7, 1.3], 0.5) - 0.5).abs() < 1e-6);
+        assert_eq!(frame_vote_distance(&[0.6, 0.7], 0.5), 1.0);
+        assert_eq!(frame_vote_distance(&[0.0; 4], 0.5), 0.0);
+        assert_eq!(frame_vote_distance(&[], 0.5), 1.0);
+    }
+
+    #[test]
+    fn retrieval_recall_is_the_hand_counted_share() {
+        // Points on a line, groups a a b b c (c alone: left out). Item 0's nearest other
+        // is 1 (a: hit); 1's nearest is 2 (b), then 0 (a): a hit at 2; 2's nearest is 1
+        // (a), then 3 (b); 3's nearest is 2 (b: hit).
+        let x = [0.0f32, 1.0, 1.6, 2.5, 9.0];
+        let group = [0, 0, 1, 1, 2];
+        let r = retrieval_recall(5, &group, |q, r| (x[q] - x[r]).abs(), &[1, 2]);
+        assert!((r[0] - 0.5).abs() < 1e-12 && (r[1] - 1.0).abs() < 1e-12, "{r:?}");
     }
 }

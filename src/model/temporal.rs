@@ -93,6 +93,38 @@ impl ClipEncoder for MlstmClip {
     }
 }
 
+/// The Siamese-CNN baseline's head: single frames (B, 1, F) of the frozen frame encoder
+/// through a two-layer perceptron (ReLU between) to a `width`-wide descriptor. Trained as
+/// a Siamese network on frame pairs; a clip pair is then scored by its n·m frame pairs
+/// ([`crate::eval::pairs::frame_vote_distance`]). No temporal modelling, by design.
+#[derive(Debug, Clone)]
+pub struct FrameHead {
+    hidden: Linear,
+    out: Linear,
+    width: usize,
+}
+
+impl FrameHead {
+    /// A head reading `features`-wide frames through `hidden` units into `width`, its
+    /// parameters under `vb` (`hidden.*`, `out.*`).
+    pub fn new(vb: VarBuilder, features: usize, hidden: usize, width: usize) -> candle_core::Result<Self> {
+        Ok(FrameHead { hidden: linear(features, hidden, vb.pp("hidden"))?, out: linear(hidden, width, vb.pp("out"))?, width })
+    }
+}
+
+impl ClipEncoder for FrameHead {
+    fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+        if clips.dim(1)? != 1 {
+            candle_core::bail!("the frame head reads single frames (B, 1, F), not clips of {} frames", clips.dim(1)?);
+        }
+        self.out.forward(&self.hidden.forward(&clips.i((.., 0, ..))?)?.relu()?)
+    }
+
+    fn width(&self) -> usize {
+        self.width
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,5 +144,25 @@ mod tests {
         let want = Tensor::cat(&[net.forward.last(&x, recurrent).unwrap(), net.backward.last(&reversed(&x).unwrap(), recurrent).unwrap()], 1).unwrap();
         let diff = (d - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-5, "parallel vs recurrent: {diff}");
+    }
+
+    #[test]
+    fn the_frame_head_is_a_two_layer_perceptron_of_one_frame() {
+        let map = VarMap::new();
+        let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 3, 4, 2).unwrap();
+        let x = Tensor::from_vec(vec![0.5f32, -1.0, 2.0, 1.5, 0.25, -0.75], (2, 1, 3), &Device::Cpu).unwrap();
+        let got = head.descriptor(&x).unwrap().to_vec2::<f32>().unwrap();
+        // By hand from the parameters: out · relu(hidden · x + b) + b.
+        let data = map.data().lock().unwrap();
+        let p = |k: &str| data[k].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (w1, b1, w2, b2) = (p("hidden.weight"), p("hidden.bias"), p("out.weight"), p("out.bias"));
+        for (row, frame) in got.iter().zip(x.flatten_to(1).unwrap().to_vec2::<f32>().unwrap()) {
+            let h: Vec<f32> = (0..4).map(|j| ((0..3).map(|i| w1[j * 3 + i] * frame[i]).sum::<f32>() + b1[j]).max(0.0)).collect();
+            for (o, v) in row.iter().enumerate() {
+                let want = (0..4).map(|j| w2[o * 4 + j] * h[j]).sum::<f32>() + b2[o];
+                assert!((v - want).abs() < 1e-5, "{v} vs {want}");
+            }
+        }
+        assert!(head.descriptor(&Tensor::zeros((1, 2, 3), DType::F32, &Device::Cpu).unwrap()).is_err());
     }
 }

@@ -46,6 +46,18 @@ pub struct JunctionDef {
     pub sign_material: Option<String>,
     pub trunk_material: Option<String>,
     pub foliage_material: Option<String>,
+    /// Facade materials each building draws one of (by the seed); default: `building_material`.
+    pub building_materials: Option<Vec<String>>,
+    /// Shop-sign materials: about half the buildings carry a sign over the ground floor of
+    /// their first facade, in one of these. None: no shop signs.
+    pub shop_sign_materials: Option<Vec<String>>,
+    /// Most cars parked along the kerb of each arm (drawn 0..=n by the seed; only where
+    /// there are two lanes or more, so the inner lane stays free). Default 0.
+    pub parked_cars: Option<u32>,
+    /// Materials the parked cars draw from; default `metal`.
+    pub car_materials: Option<Vec<String>>,
+    /// Traffic lights at each arm's stop line. Default false.
+    pub traffic_lights: Option<bool>,
 }
 
 fn num(n: Option<Num>, default: f32) -> f32 {
@@ -77,6 +89,8 @@ pub(crate) fn build(def: &JunctionDef, ctx: &Ctx, span: Range<usize>, name: &str
     let (road_m, mark_m, side_m, kerb_m) = (m("road_material", &def.road_material, "asphalt")?, m("marking_material", &def.marking_material, "marking")?, m("sidewalk_material", &def.sidewalk_material, "concrete")?, m("kerb_material", &def.kerb_material, "concrete")?);
     let (bld_m, win_m, pole_m, sign_m) = (m("building_material", &def.building_material, "brick")?, m("window_material", &def.window_material, "glass")?, m("pole_material", &def.pole_material, "metal")?, m("sign_material", &def.sign_material, "sign")?);
     let (trunk_m, leaf_m) = (m("trunk_material", &def.trunk_material, "wood")?, m("foliage_material", &def.foliage_material, "foliage")?);
+    let pick_list = |field: &str, list: &Option<Vec<String>>| -> Result<Vec<usize>, SceneError> { list.iter().flatten().map(|n| ctx.material(n, span.clone(), &format!("{name}.{field}"))).collect() };
+    let (facades_m, shop_m, car_m) = (pick_list("building_materials", &def.building_materials)?, pick_list("shop_sign_materials", &def.shop_sign_materials)?, pick_list("car_materials", &def.car_materials)?);
     let r = lanes as f32 * lw; // road half-width
     let e = r + arm; // extent
     let four = def.arms == 4;
@@ -118,12 +132,19 @@ pub(crate) fn build(def: &JunctionDef, ctx: &Ctx, span: Range<usize>, name: &str
             hi -= Vec2::splat(setback);
             let height = rng.random_range(hmin..=hmax);
             let (shape, t) = box_at(Vec3::new(lo.x, kerb, lo.y), Vec3::new(hi.x, kerb + height, hi.y));
-            fixtures.push((SemanticClass::Building, shape, t, bld_m));
+            // Lists draw only when given, so junctions without them keep their seed's look.
+            let facade = if facades_m.is_empty() { bld_m } else { facades_m[rng.random_range(0..facades_m.len())] };
+            fixtures.push((SemanticClass::Building, shape, t, facade));
+            let shop = (!shop_m.is_empty() && rng.random_bool(0.5)).then(|| shop_m[rng.random_range(0..shop_m.len())]);
             // Windows on the two facades that face the junction centre.
             let facades = [(Vec2::new(lo.x, if lo.y.abs() < hi.y.abs() { lo.y } else { hi.y }), Vec2::X, hi.x - lo.x, if lo.y.abs() < hi.y.abs() { -1.0 } else { 1.0 }), (Vec2::new(if lo.x.abs() < hi.x.abs() { lo.x } else { hi.x }, lo.y), Vec2::Y, hi.y - lo.y, if lo.x.abs() < hi.x.abs() { -1.0 } else { 1.0 })];
-            for (start, along, length, outward) in facades {
+            for (side, (start, along, length, outward)) in facades.into_iter().enumerate() {
                 let normal = if along == Vec2::X { Vec2::new(0.0, outward) } else { Vec2::new(outward, 0.0) };
                 let yaw = normal.x.atan2(normal.y);
+                if let Some(material) = shop.filter(|_| side == 0 && length > 3.0) {
+                    let centre = start + along * (length / 2.0) + normal * 0.05;
+                    fixtures.push((SemanticClass::Sign, Shape::Panel(Vec2::new((length * 0.6).min(7.0), 0.9)), Mat4::from_translation(Vec3::new(centre.x, kerb + 3.4, centre.y)) * Mat4::from_rotation_y(yaw), material));
+                }
                 let cols = ((length - 1.0) / 3.0).floor().max(0.0) as usize;
                 let floors = ((height - 1.0) / 3.2).floor().max(0.0) as usize;
                 for c in 0..cols.min(40) {
@@ -196,6 +217,26 @@ pub(crate) fn build(def: &JunctionDef, ctx: &Ctx, span: Range<usize>, name: &str
                     fixtures.push((SemanticClass::Vegetation, Shape::Cylinder { radius: crown, height: crown * 1.6 }, Mat4::from_translation(Vec3::new(p.x, kerb + trunk_h, p.y)), leaf_m));
                 }
                 s += rng.random_range(8.0..14.0);
+            }
+        }
+    }
+    // Traffic lights on the inbound kerb at each stop line, parked cars along the outer
+    // lane (drawn last, so junctions without them keep their seed's look).
+    for &dir in &arms {
+        let side = Vec2::new(-dir.y, dir.x);
+        if def.traffic_lights.unwrap_or(false) {
+            let post = dir * (r + 6.0) + side * -(r + 0.4);
+            fixtures.push((SemanticClass::Pole, Shape::Cylinder { radius: 0.07, height: 3.6 }, Mat4::from_translation(Vec3::new(post.x, kerb, post.y)), pole_m));
+            fixtures.push((SemanticClass::Sign, Shape::Box(Vec3::new(0.35, 1.0, 0.3)), Mat4::from_translation(Vec3::new(post.x, kerb + 3.6, post.y)), pole_m));
+        }
+        if lanes >= 2 {
+            let cars = rng.random_range(0..=def.parked_cars.unwrap_or(0));
+            for _ in 0..cars {
+                let s = rng.random_range(r + 10.0..(e - 4.0).max(r + 10.5));
+                let at = dir * s + side * -(r - 1.1);
+                let material = if car_m.is_empty() { pole_m } else { car_m[rng.random_range(0..car_m.len())] };
+                let yaw = dir.x.atan2(dir.y);
+                fixtures.push((SemanticClass::Object, Shape::Box(Vec3::new(1.8, 1.45, 4.3)), Mat4::from_translation(Vec3::new(at.x, 0.0, at.y)) * Mat4::from_rotation_y(yaw), material));
             }
         }
     }

@@ -38,18 +38,33 @@ impl Default for SiameseConfig {
     }
 }
 
-/// The descriptor distance of each pair; each clip's descriptor computed once however
-/// many of the pairs hold it.
+/// The descriptor distance of each pair. Each clip's descriptor is computed once however
+/// many of the pairs hold it, and clips of one length go through the model as one batch
+/// (a step of the recurrence then serves them all).
 fn pair_distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[&Pair]) -> Result<Tensor, ModelError> {
-    let mut descriptors: HashMap<u64, Tensor> = HashMap::new();
+    let mut by_length: std::collections::BTreeMap<usize, Vec<u64>> = std::collections::BTreeMap::new();
+    let mut seen = std::collections::HashSet::new();
     for id in pairs.iter().flat_map(|p| [p.clips.0, p.clips.1]) {
-        if let std::collections::hash_map::Entry::Vacant(slot) = descriptors.entry(id) {
+        if seen.insert(id) {
             let clip = clips.get(&id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")))?;
-            slot.insert(net.descriptor(&clip.unsqueeze(0)?)?);
+            by_length.entry(clip.dim(0)?).or_default().push(id);
         }
     }
-    let d = pairs.iter().map(|p| pair_distance(&descriptors[&p.clips.0], &descriptors[&p.clips.1])).collect::<candle_core::Result<Vec<_>>>()?;
-    Ok(Tensor::cat(&d, 0)?)
+    // Descriptors of every clip, row `row[id]` of `all`.
+    let (mut blocks, mut row, mut n) = (Vec::new(), HashMap::new(), 0u32);
+    for ids in by_length.values() {
+        let batch = Tensor::stack(&ids.iter().map(|id| &clips[id]).collect::<Vec<_>>(), 0)?;
+        blocks.push(net.descriptor(&batch)?);
+        for id in ids {
+            row.insert(*id, n);
+            n += 1;
+        }
+    }
+    let all = Tensor::cat(&blocks, 0)?;
+    let device = all.device().clone();
+    let index = |pick: fn(&Pair) -> u64| Tensor::from_vec(pairs.iter().map(|p| row[&pick(p)]).collect::<Vec<u32>>(), pairs.len(), &device);
+    let (a, b) = (all.index_select(&index(|p| p.clips.0)?, 0)?, all.index_select(&index(|p| p.clips.1)?, 0)?);
+    Ok(pair_distance(&a, &b)?)
 }
 
 /// Trains `net` (its parameters `vars`) on `pairs` of the clips `clips` (clip id →
@@ -76,6 +91,31 @@ pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u6
         losses.push(sum / n as f64);
     }
     Ok(losses)
+}
+
+/// Re-initialises every parameter of `map` from `seed` (candle's own initialisers draw
+/// from an unseeded generator): uniform in ±1/√fan-in, PyTorch's default for linear and
+/// LSTM layers — a 2-D weight's fan-in is its second dimension; a bias takes that of its
+/// weight (`bias…` ↔ `weight…`), else its own length. Parameters are visited by name, so
+/// the draw depends only on (seed, names, shapes).
+pub fn init_seeded(map: &candle_nn::VarMap, seed: u64) -> Result<(), ModelError> {
+    use rand::Rng;
+    let data = map.data().lock().map_err(|_| ModelError::Config("parameter map poisoned".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = stream(seed, 0, "clip-model-init");
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let fan_in = match dims.as_slice() {
+            [_, fan] => *fan,
+            _ => data.get(&name.replacen("bias", "weight", 1)).and_then(|w| w.dims().get(1).copied()).unwrap_or(dims.iter().product()),
+        };
+        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+        let values: Vec<f32> = (0..dims.iter().product::<usize>()).map(|_| rng.random_range(-bound..=bound)).collect();
+        var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
 }
 
 /// The descriptor distance of each pair, for verification ([`crate::eval::pairs`]).
@@ -121,7 +161,7 @@ mod tests {
     fn siamese_clip_models_learn_what_only_frame_order_tells() {
         let (meta, data) = clips(40, 3);
         // Junctions 0/1 train, 2/3 test: the same two orders, fresh clips.
-        let pairs = sample(&meta, 1.0, 5).unwrap();
+        let pairs = sample(&meta, 1.0, None, 5).unwrap();
         let (train_pairs, test_pairs): (Vec<Pair>, Vec<Pair>) = pairs.into_iter().partition(|p| p.split == "train");
         let same: Vec<bool> = test_pairs.iter().map(|p| p.same).collect();
         for kind in ["bilstm", "mlstm"] {
@@ -135,6 +175,28 @@ mod tests {
             let after = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
             assert!(losses[losses.len() - 1] < 0.5 * losses[0], "{kind}: loss {losses:?}");
             assert!(after >= 0.95, "{kind}: held-out verification accuracy {before:.2} → {after:.2}");
+        }
+    }
+
+    #[test]
+    fn seeded_initialisation_repeats_and_follows_the_fan_in() {
+        let draw = |seed: u64| {
+            let map = VarMap::new();
+            let _net = BiLstm::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 6, 4).unwrap();
+            init_seeded(&map, seed).unwrap();
+            let data = map.data().lock().unwrap();
+            let mut v: Vec<(String, Vec<f32>)> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let (a, b, c) = (draw(1), draw(1), draw(2));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        // weight_ih (16 × 6): within ±1/√6; its bias too; weight_hh (16 × 4): ±1/2.
+        for (name, values) in &a {
+            let bound = if name.contains("_ih") { 1.0 / 6f32.sqrt() } else { 0.5 };
+            assert!(values.iter().all(|v| v.abs() <= bound + 1e-6), "{name}");
+            assert!(values.iter().any(|v| v.abs() > bound * 0.5), "{name}: spread");
         }
     }
 }

@@ -38,6 +38,57 @@ pub struct Experiment {
     /// measured like it: one row each of the report's lever table.
     #[serde(default)]
     pub levers: Vec<Lever>,
+    /// `[clips]`: the clip check on the real walks (issue #14): a clip model trained on
+    /// clips rendered along the twin's walk, on the main model's frame features.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clips: Option<ClipCheck>,
+}
+
+/// `[clips]`: clips of `length` frames every `stride` frames, on renders of the walk pose
+/// set `pose_set` (profile `profile`, drawn per clip) and on the real walks; a BiLSTM
+/// trained Siamese on the rendered pairs (positives: two traversals the same way with
+/// centres within `near_m`; negatives: at least `far_m` apart) and measured on the real
+/// pairs (positives at ground-truth matches, negatives at least `far` frames from every
+/// match), beside SeqSLAM-style sequence matching of SAD and HOG over the same length and
+/// the main model's single centre frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipCheck {
+    /// The scene's walk pose set (`kind = "walk"`).
+    pub pose_set: String,
+    /// Randomisation profile of the clip renders (one with `per_clip = true`).
+    pub profile: String,
+    /// Frames per clip.
+    pub length: usize,
+    /// Frames between clip starts.
+    pub stride: usize,
+    /// Real negatives: frames from every ground-truth match.
+    pub far: usize,
+    /// Rendered positives: most metres between the clips' centres.
+    pub near_m: f32,
+    /// Rendered negatives: least metres between the clips' centres.
+    pub far_m: f32,
+    /// Hidden units per direction.
+    #[serde(default = "default_hidden")]
+    pub hidden: usize,
+    /// Epochs.
+    pub epochs: usize,
+    /// Adam's learning rate.
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// Negative pairs per positive (rendered).
+    #[serde(default = "default_ratio")]
+    pub negatives_per_positive: f64,
+    /// Seed of the clip renders, pairs, initialisation and order.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_hidden() -> usize {
+    250
+}
+fn default_ratio() -> f64 {
+    1.0
 }
 
 /// `[test_renders]`: the experiment's pose set rendered again with the training profile
@@ -168,6 +219,26 @@ pub struct Compare {
 pub struct Header {
     /// Name shown in the report.
     pub name: String,
+    /// The experiment kind: `corridor` (the default: place recognition of a walk, this
+    /// file's schema) or `junctions` ([`super::junctions`]: junction recognition from clip
+    /// pairs, its own schema).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
+}
+
+impl Header {
+    /// The kind named in the file at `path` (`corridor` when none), read before the rest
+    /// so the file is parsed by its kind's schema.
+    pub fn kind_of(path: &Path) -> Result<String, WorkbenchError> {
+        let text = std::fs::read_to_string(path).map_err(|e| WorkbenchError::Experiment(format!("{}: cannot read: {e}", path.display())))?;
+        let table: toml::Table = toml::from_str(&text).map_err(|e| WorkbenchError::Experiment(format!("{}: {}", path.display(), e.message().trim())))?;
+        let kind = table.get("experiment").and_then(|e| e.get("kind"));
+        match kind {
+            None => Ok("corridor".into()),
+            Some(toml::Value::String(k)) if k == "corridor" || k == "junctions" => Ok(k.clone()),
+            Some(k) => Err(WorkbenchError::Experiment(format!("{}: experiment.kind = {k}: the kinds are `corridor` and `junctions`", path.display()))),
+        }
+    }
 }
 
 /// `[render]`.
@@ -391,6 +462,9 @@ impl Experiment {
         let text = std::fs::read_to_string(path).map_err(|e| WorkbenchError::Experiment(format!("{}: cannot read: {e}", path.display())))?;
         let lines = crate::scene::error::LineIndex::new(&text);
         let mut exp: Experiment = toml::from_str(&text).map_err(|e| WorkbenchError::Experiment(format!("{}:{}: {}", path.display(), lines.line(e.span().map_or(0, |s| s.start)), e.message().trim())))?;
+        if let Some(kind) = exp.experiment.kind.as_deref().filter(|k| *k != "corridor") {
+            return Err(WorkbenchError::Experiment(format!("{}: experiment.kind = `{kind}` is not read by the corridor workbench (use `simgap workbench`, which reads each kind)", path.display())));
+        }
         let base = path.parent().unwrap_or(Path::new(""));
         exp.render.scene = base.join(&exp.render.scene);
         if let Some(r) = &mut exp.real {

@@ -3,31 +3,12 @@
 //! see — the real-label rows every adaptation method reads against.
 
 use super::target::{self, Target};
-use super::{hash_of, io, train, RealFigures, Stage, Trained, Workbench, WorkbenchError};
+use super::stage::link_folder;
+use super::{hash_of, train, RealFigures, Stage, Trained, Workbench, WorkbenchError};
 use crate::dataset::real::PlaceSet;
 use crate::model;
 use crate::train::data::Sample;
-use std::path::{Path, PathBuf};
-
-/// An ImageFolder of symbolic links to the chosen real frames (the photos stay where they
-/// are): `dir/<class>/<name>`, with a folder for every class (empty ones too, so the
-/// fine-tuned head keeps every training class).
-fn link_folder(dir: &Path, frames: &[(PathBuf, usize)], classes: &[String]) -> Result<(), WorkbenchError> {
-    for class in classes {
-        let class_dir = dir.join(class);
-        std::fs::create_dir_all(&class_dir).map_err(|e| io(&class_dir, e))?;
-    }
-    for (p, c) in frames {
-        let class_dir = dir.join(&classes[*c]);
-        let target = std::fs::canonicalize(p).map_err(|e| io(p, e))?;
-        let link = class_dir.join(p.file_name().unwrap_or_default());
-        #[cfg(unix)]
-        std::os::unix::fs::symlink(&target, &link).map_err(|e| io(&link, e))?;
-        #[cfg(not(unix))]
-        std::fs::copy(&target, &link).map_err(|e| io(&link, e))?;
-    }
-    Ok(())
-}
+use std::path::PathBuf;
 
 impl Workbench<'_> {
     /// Fine-tunes the main model on each `[finetune]` fraction of the real photos, with the
@@ -63,7 +44,8 @@ impl Workbench<'_> {
             let ft_weights = self.exp.train.weights;
             let label = format!("fine-tune on {:.0} % of {of}{}", fraction * 100.0, seed.map_or(String::new(), |s| format!(", seed {s}")));
             self.stage(&dir, &label, Stage::Finetune, &hash, |d, _| {
-                link_folder(&d.join("real"), &chosen, classes)?;
+                let links: Vec<(PathBuf, usize, String)> = chosen.iter().map(|(p, c)| (p.clone(), *c, p.file_name().unwrap_or_default().to_string_lossy().into_owned())).collect();
+                link_folder(&d.join("real"), &links, classes)?;
                 let mut recipe = train::finetune_recipe(&main.run_dir, &d.join("real"), &ft.freeze.to_string(), ft.epochs, ft.lr)?;
                 recipe.warmup_epochs = 0;
                 recipe.init = Some(main.run_dir.join(format!("{}.safetensors", ft_weights.name())));
@@ -75,7 +57,7 @@ impl Workbench<'_> {
             })?;
             let run = self.out.join(&dir).join("run");
             let (_, tuned) = train::load_run(&run, "last", &model::device())?;
-            (self.log)(format!("evaluate after {label}"));
+            (self.stages.log)(format!("evaluate after {label}"));
             let measured = match target {
                 Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
                 _ => target::classify(tuned.as_ref(), &rest, classes, true)?,

@@ -7,11 +7,14 @@
 
 pub mod experiment;
 mod finetune;
+pub mod junctions;
 mod levers;
 pub mod plots;
 pub mod report;
 mod rows;
+mod stage;
 mod target;
+mod walk_clips;
 
 use crate::dataset::real::{LabelledSet, PlaceSet};
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
@@ -76,11 +79,13 @@ pub enum Stage {
     HeldOut,
     /// Fine-tuning on the real reference walk.
     Finetune,
+    /// The clip check on the real walks (`[clips]`).
+    Clips,
 }
 
 impl Stage {
     /// Every stage, in order.
-    pub const ALL: [Stage; 7] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::Levers, Stage::HeldOut, Stage::Finetune];
+    pub const ALL: [Stage; 8] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::Levers, Stage::HeldOut, Stage::Finetune, Stage::Clips];
 
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
@@ -92,6 +97,7 @@ impl Stage {
             Stage::Levers => "levers",
             Stage::HeldOut => "held-out",
             Stage::Finetune => "finetune",
+            Stage::Clips => "clips",
         }
     }
 }
@@ -103,16 +109,7 @@ impl std::str::FromStr for Stage {
     }
 }
 
-/// One stage's record (`DIR/<stage>/stage.json`): the hash of its inputs.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct StageRecord {
-    hash: String,
-}
-
-/// SHA-256 of a JSON value's text.
-fn hash_of(v: &serde_json::Value) -> String {
-    dataset::manifest::sha256_hex(v.to_string().as_bytes())
-}
+use stage::{hash_of, Stages};
 
 /// Figures of one evaluation of the model on the real photos.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -235,6 +232,9 @@ pub struct Results {
     /// What the main model was initialised from (`[train] init`); None: random weights.
     #[serde(default)]
     pub init: Option<String>,
+    /// The clip check on the real walks (`[clips]`).
+    #[serde(default)]
+    pub clips: Option<walk_clips::ClipFigures>,
 }
 
 impl Results {
@@ -265,12 +265,16 @@ struct RenderSpec<'a> {
     camera: Option<&'a str>,
     /// Image size `[w, h]` (None: the camera's).
     size: Option<[u32; 2]>,
+    /// Another pose set of the scene, rendered as it is (None: `[render] pose_set` with
+    /// `per_class`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pose_set: Option<&'a str>,
 }
 
 impl<'a> RenderSpec<'a> {
     /// The `[render]` settings as they are.
     fn of(render: &'a experiment::Render) -> Self {
-        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: render.camera.as_deref(), size: render.size }
+        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: render.camera.as_deref(), size: render.size, pose_set: None }
     }
 }
 
@@ -312,39 +316,22 @@ struct Workbench<'a> {
     exp: &'a Experiment,
     out: &'a Path,
     from: Option<Stage>,
-    log: &'a mut dyn FnMut(String),
+    /// The stage cache (and the progress log).
+    stages: Stages<'a>,
     /// SHA-256 of the scene file.
     scene_hash: String,
     /// The experiment's resolved settings.
     settings: serde_json::Value,
     /// SHA-256 of `[train] init`, the checkpoint the main recipe starts from.
     init_hash: Option<String>,
-    /// Stage folders run so far in this run.
-    ran: std::collections::HashSet<PathBuf>,
 }
 
 impl Workbench<'_> {
-    /// Runs `work` into `out/<dir>` unless its `stage.json` records the same input hash
-    /// (and `--from` does not force `kind`). Returns whether the stage ran.
+    /// Runs `work` into `out/<dir>` unless cached ([`Stages::run`]); `--from` forces
+    /// stages of `kind` and later.
     fn stage(&mut self, dir: &str, label: &str, kind: Stage, hash: &str, work: impl FnOnce(&Path, &mut dyn FnMut(String)) -> Result<(), WorkbenchError>) -> Result<bool, WorkbenchError> {
-        let dir = self.out.join(dir);
-        let record = dir.join("stage.json");
-        let cached = std::fs::read_to_string(&record).ok().and_then(|t| serde_json::from_str::<StageRecord>(&t).ok()).is_some_and(|r| r.hash == hash);
-        // A stage that ran earlier in this run (levers sharing a render or a training) is
-        // not forced again by `--from`.
-        if cached && (self.from.is_none_or(|f| f > kind) || self.ran.contains(&dir)) {
-            (self.log)(format!("{label}: cached ({})", &hash[..12]));
-            return Ok(false);
-        }
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).map_err(|e| io(&dir, e))?;
-        }
-        std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
-        (self.log)(format!("{label}: running"));
-        work(&dir, self.log)?;
-        std::fs::write(&record, serde_json::to_string(&StageRecord { hash: hash.to_string() }).expect("serialisable")).map_err(|e| io(&record, e))?;
-        self.ran.insert(dir);
-        Ok(true)
+        let force = self.from.is_some_and(|f| f <= kind);
+        self.stages.run(dir, label, force, hash, work)
     }
 
     /// The stage hash of a render: the `[render]` settings, the scene file and the variant.
@@ -407,7 +394,7 @@ impl Workbench<'_> {
         let Some(h) = &exp.held_out else {
             return Ok((Target::Absent, format!("no real data found ({missing}); figures are synthetic only")));
         };
-        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: exp.render.camera.as_deref(), size: exp.render.size };
+        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: exp.render.camera.as_deref(), size: exp.render.size, pose_set: None };
         let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
@@ -418,7 +405,8 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
     let scene_text = std::fs::read_to_string(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?;
     let scene = crate::scene::load(&exp.render.scene)?;
     let cfg = config::load(&exp.render.scene)?;
-    let mut set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.render.pose_set), "pose set", &exp.render.scene)?.clone().with_per_class(spec.per_class).map_err(WorkbenchError::Experiment)?;
+    let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(spec.pose_set.unwrap_or(&exp.render.pose_set)), "pose set", &exp.render.scene)?.clone();
+    let mut set = if spec.pose_set.is_some() { set } else { set.with_per_class(spec.per_class).map_err(WorkbenchError::Experiment)? };
     let mut profile = match spec.profile {
         None | Some("none") => None,
         Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", &exp.render.scene)?.clone()),
@@ -463,7 +451,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
-    let mut wb = Workbench { exp, out, from, log: &mut log, scene_hash, settings: settings.clone(), init_hash, ran: Default::default() };
+    let mut wb = Workbench { exp, out, from, stages: Stages::new(out, &mut log), scene_hash, settings: settings.clone(), init_hash };
     // Render and train the main model.
     let main_spec = RenderSpec::of(&exp.render);
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
@@ -480,7 +468,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     };
     // The target, read (and every image decoded) once.
     let (target, description) = wb.target(&classes)?;
-    (wb.log)(format!("target: {description}"));
+    (wb.stages.log)(format!("target: {description}"));
     let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, classes: &classes, target: &target };
     let (main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
     let mut results = Results {
@@ -511,6 +499,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         gates: Vec::new(),
         parameters: main.model.params().count(),
         init: train::InitRecord::read(&main.run_dir)?.map(|i| i.summary),
+        clips: None,
     };
     if !main_measured.predictions.embeddings.is_empty() {
         let target_embeddings = &main_measured.predictions.embeddings;
@@ -570,6 +559,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         }
     }
     results.after = wb.finetune(&main, None, &target, &classes)?;
+    if let (Some(c), Target::Walks { walks, .. }) = (&exp.clips, &target) {
+        results.clips = Some(wb.walk_clips(c, &main, walks)?);
+    }
     for (seed, trained) in &spread_models {
         let after = wb.finetune(trained, Some(*seed), &target, &classes)?;
         results.after_seeds.push((*seed, after));

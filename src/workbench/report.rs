@@ -7,7 +7,7 @@ use super::{ModelRow, Results, WorkbenchError};
 use crate::eval::vpr::CORRIDOR_PUBLISHED;
 use std::path::Path;
 
-fn pct(v: f64) -> String {
+pub(super) fn pct(v: f64) -> String {
     format!("{:.1} %", 100.0 * v)
 }
 
@@ -133,6 +133,16 @@ fn sequence_table(r: &Results) -> String {
     md + "\nA query here is matched with the frames before it on its walk, assuming both walks run the same way: temporal context, not single-image recognition, so these rows are not comparable with the published ones.\n\n"
 }
 
+/// The clip check on the real walks (`[clips]`).
+fn clips_table(r: &Results) -> String {
+    let Some(c) = &r.clips else { return String::new() };
+    let mut md = format!("## Clip pairs of the real walks (issue #14's real check: {}-frame clips every {} frames)\n\n{} query and {} reference clips, {} positive pairs (reference centre a ground-truth match of the query centre) and {} negatives (30 frames or more from every match). Rendered along the twin's walk: {} clips, train pairs {} + / {} −, validation pairs {} + / {} −.\n\n| method | θ from | θ | accuracy | precision | recall | F1 | ROC AUC | clip R@1 |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n", c.length, c.stride, c.real_clips[0], c.real_clips[1], c.real_pairs[0], c.real_pairs[1], c.rendered_clips, c.rendered_pairs[0], c.rendered_pairs[1], c.rendered_pairs[2], c.rendered_pairs[3]);
+    for row in &c.rows {
+        md += &format!("| {} | {} | {:.3} | {} | {} | {} | {} | {:.3} | {:.3} |\n", row.method, row.threshold_from, row.threshold, pct(row.accuracy), pct(row.precision), pct(row.recall), pct(row.f1), row.auc, row.recall_at_1);
+    }
+    md + "\nθ \"best on these pairs\" is chosen on the real pairs themselves: an upper bound for every method alike; ROC AUC and clip R@1 need no threshold.\n\n"
+}
+
 /// Fine-tuning of the main model and of each spread seed's (`[finetune] every_seed`):
 /// per fraction, mean ± sd over the seeds of the query walk's figures.
 fn finetune_seeds_table(r: &Results) -> String {
@@ -193,6 +203,7 @@ pub fn markdown(r: &Results) -> String {
             }
             md += "\nRows centred per walk subtract each walk's mean descriptor before matching: no labels, but the whole walk at once (the published rows match single images).\n\n";
             md += &sequence_table(r);
+            md += &clips_table(r);
         }
         md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
@@ -328,7 +339,7 @@ fn figures_html(r: &Results) -> String {
 }
 
 /// A PNG thumbnail (at most 120 pixels wide) of `path` as a data URI.
-fn thumbnail(path: &Path) -> Result<String, String> {
+pub(super) fn thumbnail(path: &Path) -> Result<String, String> {
     use base64::Engine;
     let img = crate::dataset::real::decode_image(path)?.thumbnail(120, 120);
     let mut png = Vec::new();
@@ -362,11 +373,18 @@ fn samples_html(r: &Results) -> String {
 
 /// The self-contained HTML report.
 pub fn html(r: &Results) -> String {
-    let md = markdown(r);
+    page(&r.experiment, &markdown(r), &format!("<h2>Figures</h2>{}{}", figures_html(r), samples_html(r)))
+}
+
+/// A self-contained HTML page: the Markdown report `md` (headings, tables, paragraphs)
+/// followed by `extra` (figures), titled after the experiment.
+pub(super) fn page(experiment: &str, md: &str, extra: &str) -> String {
     let mut body = String::new();
     let mut in_table = false;
     for line in md.lines() {
-        if let Some(t) = line.strip_prefix("## ") {
+        if let Some(t) = line.strip_prefix("### ") {
+            body += &format!("<h3>{}</h3>", escape(t));
+        } else if let Some(t) = line.strip_prefix("## ") {
             body += &format!("<h2>{}</h2>", escape(t));
         } else if let Some(t) = line.strip_prefix("# ") {
             body += &format!("<h1>{}</h1>", escape(t));
@@ -393,17 +411,23 @@ pub fn html(r: &Results) -> String {
     if in_table {
         body += "</table>";
     }
-    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}div.grid{{display:flex;flex-wrap:wrap;gap:.5em}}figure{{margin:0;font-size:80%;text-align:center}}</style></head><body>{body}<h2>Figures</h2>{}{}</body></html>", escape(&r.experiment), figures_html(r), samples_html(r))
+    format!("<!doctype html><html><head><meta charset=\"utf-8\"><title>simgap workbench: {}</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td{{border:1px solid #ccc;padding:.2em .6em}}tr:first-child td{{font-weight:bold;background:#f4f4f4}}div.grid{{display:flex;flex-wrap:wrap;gap:.5em}}figure{{margin:0;font-size:80%;text-align:center}}</style></head><body>{body}{extra}</body></html>", escape(experiment))
 }
 
-fn escape(s: &str) -> String {
+pub(super) fn escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 /// Writes `metrics.json`, `report.md` and `report.html` into `dir` (atomically).
 pub fn write(dir: &Path, r: &Results) -> Result<(), WorkbenchError> {
     let json = serde_json::to_string_pretty(r).map_err(|e| super::io(dir, e))?;
-    for (name, text) in [("metrics.json", json), ("report.md", markdown(r)), ("report.html", html(r))] {
+    write_files(dir, &[("metrics.json", json), ("report.md", markdown(r)), ("report.html", html(r))])
+}
+
+/// Writes each `(name, text)` into `dir`, each file atomically (a killed run leaves the
+/// old file or the new one, never half of one).
+pub(super) fn write_files(dir: &Path, files: &[(&str, String)]) -> Result<(), WorkbenchError> {
+    for (name, text) in files {
         let path = dir.join(name);
         crate::render::frame::write_atomic(&path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| super::io(&path, e))?;
     }

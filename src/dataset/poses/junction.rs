@@ -27,6 +27,9 @@ pub struct JunctionSpec {
     pub lane_offset: f32,
     /// Metres between frames.
     pub step: f32,
+    /// Frames per traversal, evenly spread from start to end of the drive (`frames = 8`:
+    /// a clip of 8 frames whatever the route's length); overrides `step`.
+    pub frames: Option<u32>,
     /// Camera height (m), drawn once per traversal.
     pub height: Span,
     /// Sideways offset of a traversal from the lane line (m), drawn once per traversal.
@@ -67,8 +70,18 @@ pub struct Route {
 }
 
 impl Route {
-    pub(super) fn frames(&self, step: f32) -> u64 {
-        frames_along(length(&self.line), step)
+    /// Frames of one traversal: `frames` when set, else one every `step` metres.
+    pub(super) fn frames(&self, step: f32, frames: Option<u32>) -> u64 {
+        frames.map_or_else(|| frames_along(length(&self.line), step), u64::from)
+    }
+
+    /// Metres along the driving line of frame `k` of a traversal.
+    fn at(&self, k: u64, step: f32, frames: Option<u32>) -> f32 {
+        match frames {
+            Some(n) if n > 1 => length(&self.line) * k as f32 / (n - 1) as f32,
+            Some(_) => length(&self.line) / 2.0,
+            None => k as f32 * step,
+        }
     }
 }
 
@@ -80,7 +93,8 @@ struct JunctionDef {
     arm_length: f64,
     box_half: f64,
     lane_offset: f64,
-    step: f64,
+    step: Option<f64>,
+    frames: Option<u32>,
     height: Option<RangeDef>,
     lateral: Option<RangeDef>,
     traversals: Option<u32>,
@@ -107,7 +121,15 @@ impl JunctionSpec {
             arm_length,
             box_half,
             lane_offset: span(src, sp, &f("lane_offset"), Some(RangeDef::One(d.lane_offset)), Span::fixed(0.0), 0.0, 1e3)?.0,
-            step: positive(src, sp, &f("step"), d.step, 1e3)?,
+            step: match (d.step, d.frames) {
+                (Some(step), _) => positive(src, sp, &f("step"), step, 1e3)?,
+                (None, Some(_)) => 1.0,
+                (None, None) => return Err(src.err(sp, &f("step"), "a junction pose set needs `step` (metres between frames) or `frames` (per traversal)")),
+            },
+            frames: match d.frames {
+                Some(n) if !(1..=10_000).contains(&n) => return Err(src.err(sp, &f("frames"), format!("{n} frames per traversal: 1 to 10000"))),
+                n => n,
+            },
             height: span(src, sp, &f("height"), d.height, Span(1.3, 1.6), -1e4, 1e4)?,
             lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
             traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
@@ -122,13 +144,13 @@ impl JunctionSpec {
         let mut rest = index;
         let mut clip_id = 0u64;
         for route in &routes {
-            let n = route.frames(self.step);
+            let n = route.frames(self.step, self.frames);
             for traversal in 0..self.traversals {
                 if rest < n {
                     // Height and lateral offset are per traversal: drawn from (seed, clip).
                     let mut clip_rng = stream(seed, clip_id, "clip");
                     let (height, lateral) = (self.height.sample(&mut clip_rng), self.lateral.sample(&mut clip_rng));
-                    let s = rest as f32 * self.step;
+                    let s = route.at(rest, self.step, self.frames);
                     let pose = camera_along(&route.line, s, lateral, height);
                     if !collider.is_free(pose.position, set.clearance) {
                         return Err(DatasetError::Poses(format!("pose set `{}`, frame {index} ({}): the camera at {:?} is inside or within {} m of geometry; move the junction centre/arms or lower `lateral`", set.name, route.name, pose.position, set.clearance)));

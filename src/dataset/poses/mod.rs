@@ -222,7 +222,7 @@ impl PoseSet {
             PoseSetKind::Target(t) => t.per_class.saturating_mul(t.azimuths_deg.len() as u64),
             PoseSetKind::Path(p) => p.per_class.saturating_mul(p.class_count() as u64),
             PoseSetKind::Space(s) => s.per_class.saturating_mul(s.labels().len() as u64),
-            PoseSetKind::Junction(j) => j.routes().iter().map(|r| r.frames(j.step)).sum::<u64>() * u64::from(j.traversals),
+            PoseSetKind::Junction(j) => j.routes().iter().map(|r| r.frames(j.step, j.frames)).sum::<u64>() * u64::from(j.traversals),
             PoseSetKind::Walk(w) => frames_along(length(&w.path), w.step) * u64::from(w.traversals) * if w.both_directions { 2 } else { 1 },
             PoseSetKind::Explicit(rows) => rows.len() as u64,
         }

@@ -1,0 +1,221 @@
+//! The junction experiment file (`[experiment] kind = "junctions"`): the junction set, how
+//! its drives are rendered (clips), the lighting settings, the frame encoder, the temporal
+//! models, the Siamese-CNN baseline and the CI gates. Paths are relative to the file.
+
+use super::set::JunctionSet;
+use crate::workbench::experiment::Header;
+use crate::workbench::WorkbenchError;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A whole junction experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JunctionsExperiment {
+    /// `[experiment]` (`kind = "junctions"`).
+    pub experiment: Header,
+    /// `[junctions]`: the junction set.
+    pub junctions: JunctionSet,
+    /// `[render]`: how each junction's drives are rendered.
+    pub render: ClipRender,
+    /// `[[lighting]]`: the lighting settings, each rendered and learned on its own (the
+    /// seed's `day` and `day and night`).
+    pub lighting: Vec<LightingSetting>,
+    /// `[encoder]`: the frame encoder.
+    pub encoder: EncoderSettings,
+    /// `[temporal]`: the clip models and their Siamese training.
+    pub temporal: TemporalSettings,
+    /// `[baseline]`: the Siamese-CNN on frame pairs.
+    #[serde(default)]
+    pub baseline: BaselineSettings,
+    /// `[[gates]]`: minimum figures CI checks.
+    #[serde(default)]
+    pub gates: Vec<Gate>,
+}
+
+/// `[render]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipRender {
+    /// Image size `[w, h]` (the camera's field of view is kept).
+    pub size: [u32; 2],
+    /// Frames per clip (a traversal, from before the junction box to after it).
+    pub frames: u32,
+    /// Traversals of each route (each with its own lateral offset, height and scene draws).
+    pub traversals: u32,
+    /// Dataset seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// One `[[lighting]]` setting: a name for the tables and a randomisation profile of the
+/// set's scene (drawn per clip: `per_clip = true` in the profile).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LightingSetting {
+    /// `day`, `day and night`.
+    pub name: String,
+    /// Profile name in the scene file.
+    pub profile: String,
+}
+
+impl LightingSetting {
+    /// The setting's name as a folder name (`day-and-night`).
+    pub fn slug(&self) -> String {
+        self.name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
+    }
+}
+
+/// `[encoder]`: the frame encoder, trained first on the train junctions' renders as a
+/// junction classifier, then frozen (the seed's greedy training).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderSettings {
+    /// Model preset (`resnet-micro`, `vil-micro`, ...).
+    pub model: String,
+    /// Input side (square).
+    pub size: usize,
+    /// Epochs.
+    pub epochs: u64,
+    /// Batch size.
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    /// Peak learning rate.
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// Seed of initialisation, order and augmentation.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_batch() -> usize {
+    16
+}
+fn default_lr() -> f64 {
+    1e-3
+}
+
+/// `[temporal]`: the clip models, trained as Siamese networks on cached frame features.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TemporalSettings {
+    /// `bilstm` (the seed's) and/or `mlstm` (the ViL cell over time).
+    pub models: Vec<String>,
+    /// Hidden units per direction (the seed: 250).
+    #[serde(default = "default_hidden")]
+    pub hidden: usize,
+    /// Contrastive margin m (the seed: 1).
+    #[serde(default = "default_margin")]
+    pub margin: f64,
+    /// Weight of positive pairs in the loss; default: negatives / positives of the
+    /// training pairs (the seed's choice).
+    pub positive_weight: Option<f64>,
+    /// Epochs.
+    pub epochs: usize,
+    /// Adam's learning rate.
+    #[serde(default = "default_lr")]
+    pub lr: f64,
+    /// Pairs per step.
+    #[serde(default = "default_pairs_batch")]
+    pub batch: usize,
+    /// Negative pairs per positive (sampled per split, without repeats).
+    #[serde(default = "default_ratio")]
+    pub negatives_per_positive: f64,
+    /// Least share of view (plan field-of-view overlap, both ways averaged) for a
+    /// positive to count as "overlap in view and trajectory".
+    #[serde(default = "default_view_overlap")]
+    pub view_overlap: f32,
+    /// Seed of pair sampling, initialisation and pair order.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_hidden() -> usize {
+    250
+}
+fn default_margin() -> f64 {
+    1.0
+}
+fn default_pairs_batch() -> usize {
+    32
+}
+fn default_ratio() -> f64 {
+    1.0
+}
+fn default_view_overlap() -> f32 {
+    0.3
+}
+
+/// `[baseline]`: the seed's Siamese-CNN — a Siamese head on single frames of the same
+/// frozen encoder, trained on frame pairs; a clip pair's score is the sum of its n·m
+/// frame-pair calls at θ = 0.5, its threshold learned on validation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineSettings {
+    /// Positive frame pairs per split (a seeded subset; negatives as `[temporal]`'s ratio).
+    pub frame_pairs: usize,
+    /// Epochs.
+    pub epochs: usize,
+    /// Hidden units of the head.
+    pub hidden: usize,
+    /// Descriptor width.
+    pub width: usize,
+}
+
+impl Default for BaselineSettings {
+    fn default() -> Self {
+        BaselineSettings { frame_pairs: 4000, epochs: 10, hidden: 256, width: 128 }
+    }
+}
+
+/// One `[[gates]]` entry: a Table II figure (or clip retrieval) that must reach `min`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gate {
+    /// The lighting setting's name.
+    pub lighting: String,
+    /// `all` or `overlap`.
+    pub scenario: String,
+    /// `bilstm`, `mlstm` or `siamese-cnn`.
+    pub method: String,
+    /// `accuracy` (at the validation threshold), `f1`, `auc` or `recall_at_1`.
+    pub metric: String,
+    /// The least value that passes.
+    pub min: f64,
+}
+
+/// The temporal models this build knows.
+pub const TEMPORAL_MODELS: [&str; 2] = ["bilstm", "mlstm"];
+/// The metrics a gate may name.
+pub const GATE_METRICS: [&str; 4] = ["accuracy", "f1", "auc", "recall_at_1"];
+
+impl JunctionsExperiment {
+    /// Reads a junction experiment file, resolving its paths relative to it.
+    pub fn load(path: &Path) -> Result<Self, WorkbenchError> {
+        let text = std::fs::read_to_string(path).map_err(|e| WorkbenchError::Experiment(format!("{}: cannot read: {e}", path.display())))?;
+        let lines = crate::scene::error::LineIndex::new(&text);
+        let mut exp: JunctionsExperiment = toml::from_str(&text).map_err(|e| WorkbenchError::Experiment(format!("{}:{}: {}", path.display(), lines.line(e.span().map_or(0, |s| s.start)), e.message().trim())))?;
+        let bad = |m: String| WorkbenchError::Experiment(format!("{}: {m}", path.display()));
+        exp.junctions.scene = path.parent().unwrap_or(Path::new("")).join(&exp.junctions.scene);
+        exp.junctions.check().map_err(bad)?;
+        if exp.lighting.is_empty() {
+            return Err(bad("needs at least one [[lighting]] setting".into()));
+        }
+        if let Some(m) = exp.temporal.models.iter().find(|m| !TEMPORAL_MODELS.contains(&m.as_str())) {
+            return Err(bad(format!("temporal.models: unknown model `{m}` (models: {})", TEMPORAL_MODELS.join(", "))));
+        }
+        if exp.render.frames < 2 || exp.render.traversals == 0 || exp.render.size.iter().any(|s| *s < 16) {
+            return Err(bad("render: frames ≥ 2, traversals ≥ 1 and a size of at least 16 × 16".into()));
+        }
+        if exp.temporal.epochs == 0 || exp.temporal.hidden == 0 || exp.temporal.negatives_per_positive <= 0.0 || exp.encoder.epochs == 0 {
+            return Err(bad("temporal.epochs, temporal.hidden, encoder.epochs and temporal.negatives_per_positive must be positive".into()));
+        }
+        for g in &exp.gates {
+            let method_ok = g.method == "siamese-cnn" || exp.temporal.models.contains(&g.method);
+            if !exp.lighting.iter().any(|l| l.name == g.lighting) || !["all", "overlap"].contains(&g.scenario.as_str()) || !method_ok || !GATE_METRICS.contains(&g.metric.as_str()) {
+                return Err(bad(format!("gate {g:?}: lighting must be a [[lighting]] name, scenario `all` or `overlap`, method a temporal model or `siamese-cnn`, metric one of {}", GATE_METRICS.join(", "))));
+            }
+        }
+        Ok(exp)
+    }
+}

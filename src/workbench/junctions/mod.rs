@@ -1,0 +1,477 @@
+//! The junction experiment (`[experiment] kind = "junctions"`), the IROS 2018 seed end to
+//! end: a set of distinct junctions rendered drive by drive (every route, a few
+//! traversals, per-clip lighting and weather) under each lighting setting; a frame encoder
+//! trained on the train junctions' frames as a junction classifier, frozen, its per-frame
+//! features cached; Siamese clip models (the seed's BiLSTM, and the mLSTM over time) trained
+//! with the contrastive loss on the pairs of each scenario; the Siamese-CNN baseline on
+//! frame pairs; verification (Table II) and clip retrieval on the test junctions; the
+//! report. Every stage is cached like the corridor experiment's ([`super::stage`]).
+
+mod clips;
+pub mod experiment;
+pub mod report;
+pub mod set;
+
+use super::stage::{hash_of, link_folder, Stages};
+use super::{git_revision, io, WorkbenchError};
+use crate::dataset::pairs::{self, Pair, Relation};
+use crate::dataset::{self, config, Extras, Format, Job, Shard};
+use crate::eval::pairs::{best_threshold, frame_vote_distance, retrieval_recall, sweep, PairCounts};
+use crate::model::bilstm::BiLstm;
+use crate::model::temporal::{ClipEncoder, FrameHead, MlstmClip};
+use crate::model::{self, ModelError};
+use crate::train::clips::{self as clip_training, SiameseConfig};
+use crate::train::data::Sample;
+use crate::train::{self, Recipe};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use clips::{ClipData, Scenario};
+use experiment::{JunctionsExperiment, LightingSetting};
+pub use report::{JunctionResults, LightingResults, PairMetrics, PairRow};
+use set::Junction;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The junction experiment's stages in order; `--from STAGE` reruns that stage and every
+/// later one even when cached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum JunctionStage {
+    /// Rendering each junction's drives.
+    Render,
+    /// Training the frame encoder.
+    Encoder,
+    /// Caching the per-frame features.
+    Features,
+    /// Training the clip models.
+    Temporal,
+    /// Training the Siamese-CNN baseline.
+    Baseline,
+}
+
+impl JunctionStage {
+    /// Every stage, in order.
+    pub const ALL: [JunctionStage; 5] = [JunctionStage::Render, JunctionStage::Encoder, JunctionStage::Features, JunctionStage::Temporal, JunctionStage::Baseline];
+
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            JunctionStage::Render => "render",
+            JunctionStage::Encoder => "encoder",
+            JunctionStage::Features => "features",
+            JunctionStage::Temporal => "temporal",
+            JunctionStage::Baseline => "baseline",
+        }
+    }
+}
+
+impl std::str::FromStr for JunctionStage {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        JunctionStage::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| format!("unknown stage `{s}` of a junction experiment (stages: {})", JunctionStage::ALL.map(JunctionStage::name).join(", ")))
+    }
+}
+
+/// Seconds a stage took and how much it did, kept in its folder (`timing.json`) so the
+/// report's throughput figures survive a cached rerun.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Timing {
+    seconds: f64,
+    /// Clips rendered, or pairs trained (pairs × epochs).
+    count: f64,
+}
+
+fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), WorkbenchError> {
+    std::fs::write(path, serde_json::to_string_pretty(v).expect("serialisable")).map_err(|e| io(path, e))
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, WorkbenchError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| io(path, e))
+}
+
+/// The frozen frame encoder: the network, its stage hash and training curves.
+struct Encoder {
+    model: Box<dyn model::ImageModel>,
+    hash: String,
+    curves: Vec<train::EpochMetrics>,
+}
+
+/// A trained clip model with its epoch losses and training timing.
+struct ClipModel {
+    net: Box<dyn ClipEncoder>,
+    losses: Vec<f64>,
+    timing: Timing,
+}
+
+/// The trained Siamese-CNN: every frame's descriptor (frame id → descriptor) and the
+/// epoch losses.
+struct Baseline {
+    frames: HashMap<u64, Vec<f32>>,
+    losses: Vec<f64>,
+}
+
+/// The running junction experiment.
+struct Run<'a> {
+    exp: &'a JunctionsExperiment,
+    from: Option<JunctionStage>,
+    stages: Stages<'a>,
+    base_text: String,
+    junctions: Vec<Junction>,
+}
+
+/// A clip model by name, its parameters in `map`, initialised from `seed`.
+fn clip_model(name: &str, map: &VarMap, features: usize, hidden: usize, seed: u64) -> Result<Box<dyn ClipEncoder>, ModelError> {
+    let vb = VarBuilder::from_varmap(map, DType::F32, &Device::Cpu);
+    let net: Box<dyn ClipEncoder> = match name {
+        "bilstm" => Box::new(BiLstm::new(vb, features, hidden)?),
+        "mlstm" => Box::new(MlstmClip::new(vb, features, hidden)?),
+        other => return Err(ModelError::Config(format!("unknown clip model `{other}`"))),
+    };
+    clip_training::init_seeded(map, seed)?;
+    Ok(net)
+}
+
+/// Trainable variables of a map, by name.
+fn vars_of(map: &VarMap) -> Vec<(String, candle_core::Var)> {
+    let mut v: Vec<(String, candle_core::Var)> = map.data().lock().expect("var map").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Euclidean distance of two descriptors.
+fn euclid(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+}
+
+impl Run<'_> {
+    fn force(&self, kind: JunctionStage) -> bool {
+        self.from.is_some_and(|f| f <= kind)
+    }
+
+    /// Renders junction `j` under `lighting` (cached); returns its render hash and folder.
+    fn render(&mut self, lighting: &LightingSetting, j: &Junction) -> Result<(String, PathBuf), WorkbenchError> {
+        let exp = self.exp;
+        let r = &exp.render;
+        let text = set::scene_text(&self.base_text, &exp.junctions.pose_set, j, r.frames, r.traversals).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", exp.junctions.scene.display())))?;
+        let hash = hash_of(&serde_json::json!({"scene": text, "profile": lighting.profile, "size": r.size, "seed": r.seed}));
+        let dir = format!("render-{}/{}", lighting.slug(), j.name);
+        let scene_path = exp.junctions.scene.clone();
+        let force = self.force(JunctionStage::Render);
+        self.stages.run(&dir, &format!("render {} {} ({}-way)", lighting.name, j.name, j.arms), force, &hash, |d, _| {
+            std::fs::write(d.join("scene.toml"), &text).map_err(|e| io(&d.join("scene.toml"), e))?;
+            let scene = crate::scene::load_str(&text, &scene_path)?;
+            let cfg = config::parse(&text, &scene_path)?;
+            let pose_set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.junctions.pose_set), "pose set", &scene_path)?.clone();
+            let profile = config::pick(&cfg.profiles, |p| &p.name, Some(&lighting.profile), "profile", &scene_path)?.clone();
+            let clips = pose_set.clip_count().unwrap_or(0);
+            let started = Instant::now();
+            let job = Job { scene, scene_text: &text, pose_set, profile: Some(profile), seed: r.seed, size: Some((r.size[0], r.size[1])), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: d.join("data") };
+            dataset::render(job, |_, _| {})?;
+            write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: clips as f64 })
+        })?;
+        Ok((hash, self.stages.out.join(dir)))
+    }
+
+    /// The clips of every junction under `lighting`, rendering what is missing; with the
+    /// render hashes, the camera's field of view and the render timing (seconds, clips).
+    fn clips(&mut self, lighting: &LightingSetting) -> Result<(Vec<ClipData>, Vec<String>, f32, Timing), WorkbenchError> {
+        let (mut all, mut hashes, mut hfov, mut timing) = (Vec::new(), Vec::new(), 90.0, Timing::default());
+        let junctions = self.junctions.clone();
+        for (k, j) in junctions.iter().enumerate() {
+            let (hash, dir) = self.render(lighting, j)?;
+            let text = std::fs::read_to_string(dir.join("scene.toml")).map_err(|e| io(&dir.join("scene.toml"), e))?;
+            let cfg = config::parse(&text, &self.exp.junctions.scene)?;
+            let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&self.exp.junctions.pose_set), "pose set", &self.exp.junctions.scene)?;
+            let (clips, h) = clips::read(&dir.join("data"), k, set)?;
+            let t: Timing = read_json(&dir.join("timing.json"))?;
+            timing.seconds += t.seconds;
+            timing.count += t.count;
+            hfov = h;
+            all.extend(clips);
+            hashes.push(hash);
+        }
+        Ok((all, hashes, hfov, timing))
+    }
+
+    /// Trains the frame encoder on the train junctions' frames (a junction classifier;
+    /// the render's val and test clips of those junctions validate) and loads it.
+    fn encoder(&mut self, lighting: &LightingSetting, clips: &[ClipData], render_hashes: &[String]) -> Result<Encoder, WorkbenchError> {
+        let exp = self.exp;
+        let classes: Vec<String> = self.junctions.iter().filter(|j| j.split == "train").map(|j| j.name.clone()).collect();
+        let hash = hash_of(&serde_json::json!({"renders": render_hashes, "encoder": exp.encoder}));
+        let dir = format!("encoder-{}", lighting.slug());
+        let junctions = self.junctions.clone();
+        let force = self.force(JunctionStage::Encoder);
+        self.stages.run(&dir, &format!("train frame encoder ({})", lighting.name), force, &hash, |d, log| {
+            for split in ["train", "val"] {
+                let frames: Vec<(PathBuf, usize, String)> = clips
+                    .iter()
+                    .filter(|c| junctions[c.junction].split == "train" && (c.render_split == "train") == (split == "train"))
+                    .flat_map(|c| {
+                        let name = &junctions[c.junction].name;
+                        let class = classes.iter().position(|n| n == name).expect("a train junction");
+                        c.frames.iter().map(move |f| (f.clone(), class, format!("{name}-{}", f.file_name().unwrap_or_default().to_string_lossy())))
+                    })
+                    .collect();
+                link_folder(&d.join("data").join(split), &frames, &classes)?;
+            }
+            let e = &exp.encoder;
+            let mut recipe = Recipe::paper(&e.model, classes.clone(), e.size, d.join("data"));
+            recipe.epochs = e.epochs;
+            recipe.batch = e.batch;
+            recipe.lr = e.lr;
+            recipe.warmup_epochs = 1.min(e.epochs);
+            recipe.augment.flip = false;
+            recipe.seed = e.seed;
+            let label = format!("encoder {}", lighting.name);
+            let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
+            train::train(&recipe, &d.join("run"), false, |_, _, _| {}, progress)?;
+            Ok(())
+        })?;
+        let run_dir = self.stages.out.join(&dir).join("run");
+        let (_, m) = train::load_run(&run_dir, "last", &model::device())?;
+        let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        Ok(Encoder { model: m, hash, curves })
+    }
+
+    /// The L2-normalised per-frame features of every clip (cached): clip id → (T, F).
+    fn features(&mut self, lighting: &LightingSetting, clips: &[ClipData], encoder: &dyn model::ImageModel, encoder_hash: &str) -> Result<(HashMap<u64, Tensor>, String), WorkbenchError> {
+        let hash = hash_of(&serde_json::json!({"encoder": encoder_hash, "clips": clips.len()}));
+        let dir = format!("features-{}", lighting.slug());
+        let force = self.force(JunctionStage::Features);
+        self.stages.run(&dir, &format!("cache frame features ({})", lighting.name), force, &hash, |d, _| {
+            let samples: Vec<Sample> = clips.iter().flat_map(|c| c.frames.iter().map(|f| Sample { path: f.clone(), label: 0, split: "test".into(), pose: None })).collect();
+            let embeddings = crate::eval::predict(encoder, &samples)?.embeddings;
+            let mut next = embeddings.into_iter();
+            let mut tensors = HashMap::new();
+            for c in clips {
+                let rows: Vec<Vec<f32>> = next.by_ref().take(c.frames.len()).collect();
+                let width = rows[0].len();
+                let flat: Vec<f32> = rows.iter().flat_map(|r| {
+                    let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+                    r.iter().map(move |v| v / norm)
+                }).collect();
+                tensors.insert(format!("c{}", c.id), Tensor::from_vec(flat, (rows.len(), width), &Device::Cpu).map_err(ModelError::from)?);
+            }
+            model::params::save_safetensors(&tensors, &d.join("features.safetensors"))?;
+            Ok(())
+        })?;
+        let path = self.stages.out.join(&dir).join("features.safetensors");
+        let loaded = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| io(&path, e))?;
+        let features = loaded.into_iter().filter_map(|(k, v)| Some((k.strip_prefix('c')?.parse::<u64>().ok()?, v))).collect();
+        Ok((features, hash))
+    }
+
+    /// Trains clip model `name` on the train pairs of a scenario (cached).
+    fn temporal(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, features: &HashMap<u64, Tensor>, pairs: &[Pair], features_hash: &str) -> Result<ClipModel, WorkbenchError> {
+        let t = &self.exp.temporal;
+        let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
+        let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
+        let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
+        let positive_weight = t.positive_weight.unwrap_or(if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) });
+        let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight, batch: t.batch, seed: t.seed };
+        let hash = hash_of(&serde_json::json!({"features": features_hash, "temporal": t, "scenario": scenario.name(), "model": name}));
+        let dir = format!("temporal-{}/{}-{name}", lighting.slug(), scenario.name());
+        let force = self.force(JunctionStage::Temporal);
+        self.stages.run(&dir, &format!("train {name} on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
+            let map = VarMap::new();
+            let net = clip_model(name, &map, width, t.hidden, t.seed)?;
+            let started = Instant::now();
+            let losses = clip_training::train(net.as_ref(), vars_of(&map), features, &train_pairs, &config)?;
+            log(format!("  {name}: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
+            write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: (train_pairs.len() * t.epochs) as f64 })?;
+            write_json(&d.join("losses.json"), &losses)?;
+            map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
+        })?;
+        let d = self.stages.out.join(&dir);
+        let mut map = VarMap::new();
+        let net = clip_model(name, &map, width, t.hidden, t.seed)?;
+        map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
+        Ok(ClipModel { net, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? })
+    }
+
+    /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
+    fn baseline(&mut self, lighting: &LightingSetting, clips: &[ClipData], features: &HashMap<u64, Tensor>, features_hash: &str) -> Result<Baseline, WorkbenchError> {
+        let (b, t) = (&self.exp.baseline, &self.exp.temporal);
+        let mut frames: HashMap<u64, Tensor> = HashMap::new();
+        let mut metas = Vec::new();
+        for c in clips {
+            let f = &features[&c.id];
+            for k in 0..c.frames.len() {
+                frames.insert(c.frame_id(k), f.narrow(0, k, 1).map_err(ModelError::from)?);
+                metas.push(pairs::ClipMeta { id: c.frame_id(k), junction: c.junction, route: c.route, split: self.junctions[c.junction].split.clone() });
+            }
+        }
+        let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
+        let hash = hash_of(&serde_json::json!({"features": features_hash, "baseline": b, "ratio": t.negatives_per_positive, "margin": t.margin, "lr": t.lr, "batch": t.batch, "seed": t.seed}));
+        let dir = format!("baseline-{}", lighting.slug());
+        let force = self.force(JunctionStage::Baseline);
+        self.stages.run(&dir, &format!("train Siamese-CNN on frame pairs ({})", lighting.name), force, &hash, |d, log| {
+            let frame_pairs: Vec<Pair> = pairs::sample(&metas, t.negatives_per_positive, Some(b.frame_pairs), t.seed).map_err(WorkbenchError::Experiment)?.into_iter().filter(|p| p.split == "train").collect();
+            let (pos, neg) = (frame_pairs.iter().filter(|p| p.same).count(), frame_pairs.iter().filter(|p| !p.same).count());
+            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }, batch: t.batch, seed: t.seed };
+            let map = VarMap::new();
+            let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
+            clip_training::init_seeded(&map, t.seed)?;
+            let losses = clip_training::train(&head, vars_of(&map), &frames, &frame_pairs, &config)?;
+            log(format!("  Siamese-CNN: {} frame pairs, loss {:.4} → {:.4}", frame_pairs.len(), losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
+            write_json(&d.join("losses.json"), &losses)?;
+            map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
+        })?;
+        let d = self.stages.out.join(&dir);
+        let mut map = VarMap::new();
+        let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
+        map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
+        let mut out = HashMap::new();
+        for c in clips {
+            let rows = head.descriptor(&features[&c.id].unsqueeze(1).map_err(ModelError::from)?).map_err(ModelError::from)?.to_vec2::<f32>().map_err(ModelError::from)?;
+            for (k, r) in rows.into_iter().enumerate() {
+                out.insert(c.frame_id(k), r);
+            }
+        }
+        Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))? })
+    }
+}
+
+/// Verification figures of one method on one scenario: θ fixed (the seed's 0.5) when
+/// given, and θ chosen on the validation pairs; ROC and precision–recall curves, distance
+/// histograms and recall per route relation on the test pairs.
+fn pair_row(method: &str, scenario: Scenario, fixed: Option<f32>, val: (&[f32], &[bool]), test: (&[f32], &[bool], &[Option<Relation>]), losses: Vec<f64>) -> PairRow {
+    let metrics = |theta: f32| {
+        let c = PairCounts::at(test.0, test.1, theta);
+        PairMetrics { threshold: theta, accuracy: c.accuracy(), precision: c.precision(), recall: c.recall(), f1: c.f1(), counts: c }
+    };
+    let (theta, val_accuracy) = best_threshold(val.0, val.1);
+    let (curve, auc) = sweep(test.0, test.1);
+    let relations = [Relation::SameRoute, Relation::Reversed, Relation::SharedArm, Relation::OppositeArm, Relation::Disjoint]
+        .into_iter()
+        .filter_map(|rel| {
+            let idx: Vec<usize> = (0..test.0.len()).filter(|&i| test.2[i] == Some(rel)).collect();
+            (!idx.is_empty()).then(|| (rel, idx.len(), idx.iter().filter(|&&i| test.0[i] < theta).count()))
+        })
+        .collect();
+    PairRow {
+        method: method.to_string(),
+        scenario,
+        fixed: fixed.map(metrics),
+        validated: metrics(theta),
+        val_accuracy,
+        auc,
+        roc: curve.iter().map(|p| (p.false_positive_rate, p.true_positive_rate)).collect(),
+        pr: curve.iter().map(|p| (p.true_positive_rate, p.precision)).collect(),
+        histogram: report::Histogram::of(test.0, test.1, 20),
+        relations,
+        losses,
+    }
+}
+
+/// Runs the junction experiment into `out`; `from` reruns that stage and every later one
+/// even when cached; `log` receives progress lines.
+pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, mut log: impl FnMut(String)) -> Result<JunctionResults, WorkbenchError> {
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    let base_text = std::fs::read_to_string(&exp.junctions.scene).map_err(|e| io(&exp.junctions.scene, e))?;
+    let junctions = exp.junctions.junctions();
+    let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
+    let mut run = Run { exp, from, stages: Stages::new(out, &mut log), base_text, junctions: junctions.clone() };
+    let t = &exp.temporal;
+    let mut results = JunctionResults {
+        experiment: exp.experiment.name.clone(),
+        config_hash: hash_of(&settings),
+        git_revision: git_revision(),
+        seeds: vec![("junction set".into(), exp.junctions.seed), ("renders".into(), exp.render.seed), ("frame encoder".into(), exp.encoder.seed), ("pairs, clip models, baseline".into(), t.seed)],
+        junctions: junctions.clone(),
+        lighting: Vec::new(),
+        gates: Vec::new(),
+    };
+    for lighting in &exp.lighting {
+        let (clips, render_hashes, hfov, render_timing) = run.clips(lighting)?;
+        let encoder = run.encoder(lighting, &clips, &render_hashes)?;
+        let (features, features_hash) = run.features(lighting, &clips, encoder.model.as_ref(), &encoder.hash)?;
+        let encoder_curves = encoder.curves;
+        let metas = clips::metas(&clips, &junctions);
+        let all = pairs::sample(&metas, t.negatives_per_positive, None, t.seed).map_err(WorkbenchError::Experiment)?;
+        let clips::ScenarioPairs { all, overlap, views } = clips::scenarios(&clips, all, hfov, t.view_overlap);
+        let by_id: HashMap<u64, &ClipData> = clips.iter().map(|c| (c.id, c)).collect();
+        let split_of = |ps: &[Pair], split: &str| -> Vec<Pair> { ps.iter().filter(|p| p.split == split).cloned().collect() };
+        let Baseline { frames: frame_descriptors, losses: baseline_losses } = run.baseline(lighting, &clips, &features, &features_hash)?;
+        // The baseline's clip-pair distance: the share of its n·m frame pairs not called
+        // same at the seed's θ = 0.5.
+        let vote = |a: u64, b: u64| {
+            let (ca, cb) = (by_id[&a], by_id[&b]);
+            let d: Vec<f32> = (0..ca.frames.len()).flat_map(|i| (0..cb.frames.len()).map(move |k| (i, k))).map(|(i, k)| euclid(&frame_descriptors[&ca.frame_id(i)], &frame_descriptors[&cb.frame_id(k)])).collect();
+            frame_vote_distance(&d, 0.5)
+        };
+        let mut rows = Vec::new();
+        let mut table1 = Vec::new();
+        let mut retrieval = Vec::new();
+        let mut pair_seconds = Timing::default();
+        let test_clips: Vec<&ClipData> = clips.iter().filter(|c| junctions[c.junction].split == "test").collect();
+        let groups: Vec<usize> = test_clips.iter().map(|c| c.junction).collect();
+        let mut sample_distances: HashMap<(u64, u64), Vec<(String, f32)>> = HashMap::new();
+        for scenario in Scenario::BOTH {
+            let pairs = if scenario == Scenario::All { &all } else { &overlap };
+            table1.push((scenario, pairs::table(&metas, pairs)));
+            let (val, test) = (split_of(pairs, "val"), split_of(pairs, "test"));
+            let labels = |ps: &[Pair]| ps.iter().map(|p| p.same).collect::<Vec<bool>>();
+            let relations: Vec<Option<Relation>> = test.iter().map(|p| p.relation).collect();
+            for name in &t.models {
+                let ClipModel { net, losses, timing } = run.temporal(lighting, scenario, name, &features, pairs, &features_hash)?;
+                pair_seconds.seconds += timing.seconds;
+                pair_seconds.count += timing.count;
+                let (dv, dt) = (clip_training::distances(net.as_ref(), &features, &val)?, clip_training::distances(net.as_ref(), &features, &test)?);
+                if scenario == Scenario::All {
+                    let descriptors: Vec<Vec<f32>> = test_clips.iter().map(|c| net.descriptor(&features[&c.id].unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
+                    let r = retrieval_recall(test_clips.len(), &groups, |q, r| euclid(&descriptors[q], &descriptors[r]), &[1, 5]);
+                    retrieval.push((name.clone(), [r[0], r[1]]));
+                    for (p, d) in test.iter().zip(&dt) {
+                        sample_distances.entry(p.clips).or_default().push((name.clone(), *d));
+                    }
+                }
+                rows.push(pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses));
+            }
+            let (dv, dt): (Vec<f32>, Vec<f32>) = (val.iter().map(|p| vote(p.clips.0, p.clips.1)).collect(), test.iter().map(|p| vote(p.clips.0, p.clips.1)).collect());
+            if scenario == Scenario::All {
+                let r = retrieval_recall(test_clips.len(), &groups, |q, r| vote(test_clips[q].id, test_clips[r].id), &[1, 5]);
+                retrieval.push(("siamese-cnn".into(), [r[0], r[1]]));
+                for (p, d) in test.iter().zip(&dt) {
+                    sample_distances.entry(p.clips).or_default().push(("siamese-cnn".into(), *d));
+                }
+            }
+            rows.push(pair_row("siamese-cnn", scenario, None, (&dv, &labels(&val)), (&dt, &labels(&test), &relations), baseline_losses.clone()));
+        }
+        let samples = report::pick_samples(&all, &by_id, &junctions, &views, &sample_distances);
+        results.lighting.push(LightingResults {
+            lighting: lighting.name.clone(),
+            profile: lighting.profile.clone(),
+            clips: clips.len(),
+            frames: clips.iter().map(|c| c.frames.len()).sum(),
+            table1,
+            encoder_val_top1: encoder_curves.last().and_then(|m| m.val_acc),
+            encoder_epochs: encoder_curves.len(),
+            rows,
+            retrieval,
+            samples,
+            clips_per_second: (render_timing.seconds > 0.0).then(|| render_timing.count / render_timing.seconds),
+            pairs_per_second: (pair_seconds.seconds > 0.0).then(|| pair_seconds.count / pair_seconds.seconds),
+        });
+    }
+    for g in &exp.gates {
+        let value = results.lighting.iter().find(|l| l.lighting == g.lighting).and_then(|l| {
+            if g.metric == "recall_at_1" {
+                return l.retrieval.iter().find(|(m, _)| *m == g.method).map(|(_, r)| r[0]);
+            }
+            let row = l.rows.iter().find(|r| r.method == g.method && r.scenario.name() == g.scenario)?;
+            Some(match g.metric.as_str() {
+                "accuracy" => row.validated.accuracy,
+                "f1" => row.validated.f1,
+                _ => row.auc,
+            })
+        });
+        if let Some(v) = value {
+            results.gates.push((format!("{} / {} / {} {}", g.lighting, g.scenario, g.method, g.metric), v, g.min, v >= g.min));
+        }
+    }
+    report::write(out, &results)?;
+    Ok(results)
+}

@@ -1,0 +1,180 @@
+//! The junction experiment end to end on a tiny set: six 3-way junctions (two per split),
+//! one traversal of each route, 3-frame clips at 32 × 24; every stage runs and then is
+//! cached, Table I holds the hand-counted pairs, the report holds every table and figure,
+//! clips keep their lighting from frame to frame, and bad experiment files are refused.
+
+use simgap::workbench::junctions::{self, experiment::JunctionsExperiment, JunctionResults, JunctionStage};
+use std::path::Path;
+
+fn experiment(dir: &Path, extra: &str) -> std::path::PathBuf {
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/junction_set.toml");
+    let text = format!(
+        r#"[experiment]
+name = "tiny-junctions"
+kind = "junctions"
+
+[junctions]
+scene = "{}"
+pose_set = "drives"
+splits = [2, 2, 2]
+four_way = 0.0
+lanes = [1, 1]
+seed = 3
+
+[render]
+size = [32, 24]
+frames = 3
+traversals = 1
+seed = 2
+
+[[lighting]]
+name = "day and night"
+profile = "day_and_night"
+
+[encoder]
+model = "resnet-micro"
+size = 32
+epochs = 1
+batch = 8
+
+[temporal]
+models = ["bilstm", "mlstm"]
+hidden = 8
+epochs = 2
+batch = 16
+
+[baseline]
+frame_pairs = 40
+epochs = 1
+hidden = 16
+width = 8
+
+[[gates]]
+lighting = "day and night"
+scenario = "all"
+method = "bilstm"
+metric = "auc"
+min = 0.0
+
+[[gates]]
+lighting = "day and night"
+scenario = "all"
+method = "siamese-cnn"
+metric = "accuracy"
+min = 1.01
+{extra}"#,
+        scene.display()
+    );
+    let path = dir.join("tiny.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run(exp: &JunctionsExperiment, out: &Path) -> (JunctionResults, Vec<String>) {
+    let mut log = Vec::new();
+    let r = junctions::run(exp, out, None, |l| log.push(l)).unwrap();
+    (r, log)
+}
+
+#[test]
+fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "")).unwrap();
+    let out = dir.path().join("out");
+    let (r, log) = run(&exp, &out);
+    assert_eq!(r.junctions.len(), 6);
+    assert!(r.junctions.iter().all(|j| j.arms == 3 && j.lanes == 1));
+    let l = &r.lighting[0];
+    // 6 routes of a 3-way junction × 1 traversal = 6 clips of 3 frames per junction.
+    assert_eq!((l.clips, l.frames), (36, 108));
+    // Table I by hand: per split 12 clips; positives 2 × C(6, 2) = 30, of which 2 × 6
+    // share an arm driven the same way (3 share the approach, 3 the exit); negatives at
+    // ratio 1 from the C(12, 2) − 30 = 36 there are: 30.
+    let (scenario, all) = &l.table1[0];
+    assert_eq!(scenario.name(), "all");
+    for split in ["train", "val", "test"] {
+        let c = all[split];
+        assert_eq!((c.clips, c.positives, c.positives_overlapping, c.negatives), (12, 30, 12, 30), "{split}");
+    }
+    // The overlap scenario keeps only overlapping positives (those whose views overlap
+    // enough too) and every negative.
+    let overlap = &l.table1[1].1;
+    assert!(overlap["test"].positives <= 12 && overlap["test"].negatives == 30);
+    // Table II: both clip models and the baseline on both scenarios; the test pairs of a
+    // row are all counted; the fixed θ only for the clip models.
+    assert_eq!(l.rows.len(), 6);
+    for row in &l.rows {
+        let c = row.validated.counts;
+        let scenario_test = &l.table1[usize::from(row.scenario.name() == "overlap")].1["test"];
+        assert_eq!(c.true_positive + c.false_negative, scenario_test.positives, "{}", row.method);
+        assert_eq!(c.true_negative + c.false_positive, scenario_test.negatives, "{}", row.method);
+        assert_eq!(row.fixed.is_some(), row.method != "siamese-cnn");
+        assert!((0.0..=1.0).contains(&row.auc) && !row.roc.is_empty());
+        let hist = row.histogram.positives.iter().sum::<usize>() + row.histogram.negatives.iter().sum::<usize>();
+        assert_eq!(hist, scenario_test.positives + scenario_test.negatives);
+    }
+    // Relations of the test positives (all scenario): 3-way routes pair as 3 reversed,
+    // 6 shared-arm and 6 opposite-arm pairs per junction.
+    let rel: Vec<(String, usize)> = l.rows[0].relations.iter().map(|(r, n, _)| (serde_json::to_string(r).unwrap(), *n)).collect();
+    assert_eq!(rel, [("\"reversed\"".to_string(), 6), ("\"shared_arm\"".to_string(), 12), ("\"opposite_arm\"".to_string(), 12)]);
+    assert_eq!(l.retrieval.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(), ["bilstm", "mlstm", "siamese-cnn"]);
+    // Gates: the reachable one passes, the impossible one fails.
+    assert_eq!(r.gates.iter().map(|g| g.3).collect::<Vec<_>>(), [true, false]);
+    // The report holds every table and figure.
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for heading in ["## Junction set", "### Table I", "### Table II", "### Recall per route relation", "### Clip retrieval", "published Table II", "70.95", "## Gates"] {
+        assert!(md.contains(heading), "report.md lacks {heading}");
+    }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("ROC") && html.contains("distance histogram") && html.contains("data:image/png") && html.contains("<polyline"), "report.html lacks a figure");
+    let back: JunctionResults = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(junctions::report::markdown(&back), md);
+    assert!(log.iter().any(|l| l.contains("running")));
+    // A clip keeps its lighting from frame to frame (per-clip draws); clips differ.
+    let manifest = std::fs::read_to_string(out.join("render-day-and-night/j00/data/manifest.jsonl")).unwrap();
+    let records: Vec<serde_json::Value> = manifest.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lighting = |k: usize| records[k]["randomization"]["lighting"].clone();
+    let clip = |k: usize| records[k]["clip"]["id"].as_u64().unwrap();
+    for k in 1..records.len() {
+        if clip(k) == clip(k - 1) {
+            assert_eq!(lighting(k), lighting(k - 1), "frame {k}");
+            assert_ne!(records[k]["randomization"]["camera"], records[k - 1]["randomization"]["camera"], "camera jitter stays per frame");
+        }
+    }
+    assert!((1..records.len()).any(|k| lighting(k) != lighting(0)));
+    // A clip runs from before the junction to after it: 24 m out, 24 m out.
+    let at = |k: usize| { let p = &records[k]["pose"]["position"]; (p[0].as_f64().unwrap().powi(2) + p[2].as_f64().unwrap().powi(2)).sqrt() };
+    assert!((at(0) - 24.0).abs() < 1.5 && (at(2) - 24.0).abs() < 1.5 && at(1) < 8.0, "{} {} {}", at(0), at(1), at(2));
+    // A rerun finds every stage cached and gives the same figures.
+    let (again, log) = run(&exp, &out);
+    assert!(log.iter().all(|l| !l.contains(": running")), "{log:?}");
+    assert_eq!(again.lighting, r.lighting);
+    // `--from temporal` retrains the clip models and the baseline only.
+    let mut log = Vec::new();
+    junctions::run(&exp, &out, Some(JunctionStage::Temporal), |l| log.push(l)).unwrap();
+    let ran: Vec<&String> = log.iter().filter(|l| l.ends_with(": running")).collect();
+    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 5, "{ran:?}");
+}
+
+#[test]
+fn bad_junction_experiments_are_refused_with_the_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = experiment(dir.path(), "");
+    let text = std::fs::read_to_string(&path).unwrap();
+    for (from, to, wanted) in [
+        ("models = [\"bilstm\", \"mlstm\"]", "models = [\"gru\"]", "unknown model `gru`"),
+        ("splits = [2, 2, 2]", "splits = [2, 0, 2]", "at least one junction per split"),
+        ("metric = \"auc\"", "metric = \"speed\"", "metric one of"),
+        ("frames = 3", "frames = 1", "frames ≥ 2"),
+        ("seed = 3", "seed = 3\nlanes_typo = 1", "unknown field `lanes_typo`"),
+    ] {
+        std::fs::write(&path, text.replace(from, to)).unwrap();
+        let err = JunctionsExperiment::load(&path).unwrap_err().to_string();
+        assert!(err.contains("tiny.toml") && err.contains(wanted), "{to}: {err}");
+    }
+    // A junction file is not read as a corridor experiment, and the kind is checked.
+    std::fs::write(&path, &text).unwrap();
+    assert_eq!(simgap::workbench::experiment::Header::kind_of(&path).unwrap(), "junctions");
+    std::fs::write(&path, text.replace("kind = \"junctions\"", "kind = \"tunnels\"")).unwrap();
+    assert!(simgap::workbench::experiment::Header::kind_of(&path).unwrap_err().to_string().contains("the kinds are"));
+}
