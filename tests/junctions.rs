@@ -178,3 +178,40 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
     std::fs::write(&path, text.replace("kind = \"junctions\"", "kind = \"tunnels\"")).unwrap();
     assert!(simgap::workbench::experiment::Header::kind_of(&path).unwrap_err().to_string().contains("the kinds are"));
 }
+
+#[test]
+fn real_clips_are_verified_and_retrieved_with_the_rendered_models() {
+    let dir = tempfile::tempdir().unwrap();
+    let real = dir.path().join("real");
+    for (clip, v) in [("a1", 10u8), ("a2", 20), ("b1", 200), ("b2", 210)] {
+        std::fs::create_dir_all(real.join(clip)).unwrap();
+        for k in 0..3u8 {
+            image::RgbImage::from_pixel(32, 24, image::Rgb([v, v.wrapping_add(k * 5), 255 - v])).save(real.join(clip).join(format!("{k}.png"))).unwrap();
+        }
+    }
+    std::fs::write(real.join("b2/1.png"), b"broken").unwrap();
+    std::fs::write(real.join("clips.csv"), "clip,junction,approach,exit\na1,A,0,1\na2,A,1,0\nb1,B,,\nb2,B,,\n").unwrap();
+    // A corrupt frame fails the run before anything is rendered, naming the file ...
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\n")).unwrap();
+    let out = dir.path().join("out");
+    let err = junctions::run(&exp, &out, None, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("b2/1.png") && err.contains("cannot decode"), "{err}");
+    assert!(!out.join("render-day-and-night").exists());
+    // ... or, with skip_corrupt, is left out and listed.
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n")).unwrap();
+    let r = junctions::run(&exp, &out, None, |_| {}).unwrap();
+    let real = r.lighting[0].real.as_ref().expect("the real clips are measured");
+    // Two junctions of two clips: 2 positives, and at ratio 1 two of the 4 negatives.
+    assert_eq!((real.clips, real.junctions, real.pairs), (4, 2, [2, 2]));
+    assert!(real.skipped.iter().any(|p| p.ends_with("b2/1.png")));
+    assert_eq!(real.rows.iter().map(|r| r.method.as_str()).collect::<Vec<_>>(), ["bilstm", "mlstm", "siamese-cnn"]);
+    for row in &real.rows {
+        let c = row.validated.counts;
+        assert_eq!((c.true_positive + c.false_negative, c.true_negative + c.false_positive), (2, 2));
+    }
+    // a1–a2 give their arms (the same route driven back: reversed); b1–b2 do not.
+    assert_eq!(real.rows[0].relations.iter().map(|(r, n, _)| (serde_json::to_string(r).unwrap(), *n)).collect::<Vec<_>>(), [("\"reversed\"".to_string(), 1)]);
+    assert_eq!(real.retrieval.len(), 3);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("### Real clips") && md.contains("Skipped (cannot decode)"), "{md}");
+}

@@ -229,7 +229,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Import { data, skip_corrupt } => {
             use crate::dataset::real::{LabelledSet, OnCorrupt, PlaceSet};
             let policy = if skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail };
-            if PlaceSet::detect(&data) {
+            if crate::dataset::real_clips::ClipFolder::detect(&data) {
+                let f = crate::dataset::real_clips::ClipFolder::open(&data, policy)?;
+                let frames: usize = f.clips.iter().map(|c| c.frames.len()).sum();
+                println!("{}: clip folder: {} clips of {} junctions, {frames} frames ({} with approach and exit arms)", data.display(), f.clips.len(), f.junctions.len(), f.clips.iter().filter(|c| c.route.is_some()).count());
+                for s in &f.skipped {
+                    println!("  skipped (cannot decode): {}", s.display());
+                }
+            } else if PlaceSet::detect(&data) {
                 let p = PlaceSet::open(&data, policy)?;
                 let with_matches = p.matches.iter().filter(|m| !m.is_empty()).count();
                 println!("{}: place-recognition layout: {} reference frames, {} query frames ({} with ground-truth matches)", data.display(), p.references.len(), p.queries.len(), with_matches);

@@ -13,6 +13,7 @@ pub mod pairs;
 pub mod poses;
 pub mod randomize;
 pub mod real;
+pub mod real_clips;
 pub mod rng;
 pub mod run;
 pub mod sensor;

@@ -432,6 +432,9 @@ pub struct Gates {
     pub real_top1: Option<f64>,
     /// Minimum top-1 on the `[test_renders]`.
     pub test_renders_top1: Option<f64>,
+    /// Minimum ROC area of the `[clips]` clip model on the real walk pairs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clips_auc: Option<f64>,
     /// Minimum real Recall@1 with the grid descriptor of a `[[levers]]` row, the mean over
     /// its seeds, by lever name (`levers = { "histogram matching" = 0.3 }`).
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]

@@ -31,6 +31,23 @@ pub struct JunctionsExperiment {
     /// `[[gates]]`: minimum figures CI checks.
     #[serde(default)]
     pub gates: Vec<Gate>,
+    /// `[real_clips]`: a folder of real clips measured with each lighting's models.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_clips: Option<RealClips>,
+}
+
+/// `[real_clips]`: real clips ([`crate::dataset::real_clips`]: a folder per clip and
+/// `clips.csv` naming each clip's junction), every pair of them verified and every clip
+/// retrieved with the models trained on the renders, thresholds from the rendered
+/// validation pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RealClips {
+    /// The folder.
+    pub data: std::path::PathBuf,
+    /// Leave out undecodable frames (listed in the report) instead of failing.
+    #[serde(default)]
+    pub skip_corrupt: bool,
 }
 
 /// `[render]`.
@@ -198,6 +215,9 @@ impl JunctionsExperiment {
         let bad = |m: String| WorkbenchError::Experiment(format!("{}: {m}", path.display()));
         exp.junctions.scene = path.parent().unwrap_or(Path::new("")).join(&exp.junctions.scene);
         exp.junctions.check().map_err(bad)?;
+        if let Some(r) = &mut exp.real_clips {
+            r.data = path.parent().unwrap_or(Path::new("")).join(&r.data);
+        }
         if exp.lighting.is_empty() {
             return Err(bad("needs at least one [[lighting]] setting".into()));
         }

@@ -15,6 +15,8 @@ pub mod set;
 use super::stage::{hash_of, link_folder, Stages};
 use super::{git_revision, io, WorkbenchError};
 use crate::dataset::pairs::{self, Pair, Relation};
+use crate::dataset::real::OnCorrupt;
+use crate::dataset::real_clips::ClipFolder;
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
 use crate::eval::pairs::{best_threshold, frame_vote_distance, retrieval_recall, sweep, PairCounts};
 use crate::model::bilstm::BiLstm;
@@ -27,7 +29,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use clips::{ClipData, Scenario};
 use experiment::{JunctionsExperiment, LightingSetting};
-pub use report::{JunctionResults, LightingResults, PairMetrics, PairRow};
+pub use report::{JunctionResults, LightingResults, PairMetrics, PairRow, RealClipResults};
 use set::Junction;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -108,6 +110,17 @@ struct ClipModel {
 /// epoch losses.
 struct Baseline {
     frames: HashMap<u64, Vec<f32>>,
+    losses: Vec<f64>,
+    head: FrameHead,
+}
+
+/// A method as trained on the rendered all-combinations pairs, for the real clips: its
+/// clip model (None: the Siamese-CNN), validation distances and labels, epoch losses.
+struct Validated {
+    method: String,
+    net: Option<Box<dyn ClipEncoder>>,
+    val_distances: Vec<f32>,
+    val_same: Vec<bool>,
     losses: Vec<f64>,
 }
 
@@ -330,7 +343,7 @@ impl Run<'_> {
                 out.insert(c.frame_id(k), r);
             }
         }
-        Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))? })
+        Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))?, head })
     }
 }
 
@@ -366,6 +379,54 @@ fn pair_row(method: &str, scenario: Scenario, fixed: Option<f32>, val: (&[f32], 
     }
 }
 
+/// The real clips measured with one lighting setting's models: every positive pair (two
+/// clips of one junction) and negatives to the experiment's ratio, each method at the θ
+/// it validated on the rendered junctions (and 0.5 for the clip models), and clip
+/// retrieval among the real clips.
+fn real_clips(folder: &ClipFolder, settings: &experiment::RealClips, encoder: &dyn model::ImageModel, head: &FrameHead, models: &[Validated], t: &experiment::TemporalSettings) -> Result<RealClipResults, WorkbenchError> {
+    let samples: Vec<Sample> = folder.clips.iter().flat_map(|c| c.frames.iter().map(|f| Sample { path: f.clone(), label: 0, split: "test".into(), pose: None })).collect();
+    let mut embeddings = crate::eval::predict(encoder, &samples)?.embeddings.into_iter();
+    let mut features: HashMap<u64, Tensor> = HashMap::new();
+    let mut metas = Vec::new();
+    for (k, c) in folder.clips.iter().enumerate() {
+        let rows: Vec<f32> = embeddings.by_ref().take(c.frames.len()).flat_map(|r| {
+            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            r.into_iter().map(move |v| v / norm)
+        }).collect();
+        let width = rows.len() / c.frames.len();
+        features.insert(k as u64, Tensor::from_vec(rows, (c.frames.len(), width), &Device::Cpu).map_err(ModelError::from)?);
+        let junction = folder.junctions.iter().position(|j| *j == c.junction).expect("listed");
+        // Clips without arms get routes of their own (their relation is left unknown).
+        metas.push(pairs::ClipMeta { id: k as u64, junction, route: c.route.unwrap_or((usize::MAX - 2 * k, usize::MAX - 2 * k - 1)), split: "real".into() });
+    }
+    let mut all = pairs::sample(&metas, t.negatives_per_positive, None, t.seed).map_err(WorkbenchError::Experiment)?;
+    for p in all.iter_mut().filter(|p| p.same) {
+        if folder.clips[p.clips.0 as usize].route.is_none() || folder.clips[p.clips.1 as usize].route.is_none() {
+            p.relation = None;
+        }
+    }
+    let same: Vec<bool> = all.iter().map(|p| p.same).collect();
+    let relations: Vec<Option<Relation>> = all.iter().map(|p| p.relation).collect();
+    let groups: Vec<usize> = metas.iter().map(|m| m.junction).collect();
+    let n = folder.clips.len();
+    let frames: Vec<Vec<Vec<f32>>> = (0..n).map(|k| head.descriptor(&features[&(k as u64)].unsqueeze(1)?)?.to_vec2::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
+    let vote = |a: usize, b: usize| frame_vote_distance(&frames[a].iter().flat_map(|x| frames[b].iter().map(move |y| euclid(x, y))).collect::<Vec<_>>(), 0.5);
+    let (mut rows, mut retrieval) = (Vec::new(), Vec::new());
+    for Validated { method: name, net, val_distances: val_d, val_same, losses } in models {
+        let (d, r) = match net {
+            Some(net) => {
+                let descriptors: Vec<Vec<f32>> = (0..n).map(|k| net.descriptor(&features[&(k as u64)].unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
+                let d: Vec<f32> = all.iter().map(|p| euclid(&descriptors[p.clips.0 as usize], &descriptors[p.clips.1 as usize])).collect();
+                (d, retrieval_recall(n, &groups, |q, r| euclid(&descriptors[q], &descriptors[r]), &[1, 5]))
+            }
+            None => (all.iter().map(|p| vote(p.clips.0 as usize, p.clips.1 as usize)).collect(), retrieval_recall(n, &groups, vote, &[1, 5])),
+        };
+        rows.push(pair_row(name, Scenario::All, net.is_some().then_some(0.5), (val_d, val_same), (&d, &same, &relations), losses.clone()));
+        retrieval.push((name.clone(), [r[0], r[1]]));
+    }
+    Ok(RealClipResults { data: settings.data.clone(), clips: n, junctions: folder.junctions.len(), pairs: [same.iter().filter(|s| **s).count(), same.iter().filter(|s| !**s).count()], rows, retrieval, skipped: folder.skipped.clone() })
+}
+
 /// Runs the junction experiment into `out`; `from` reruns that stage and every later one
 /// even when cached; `log` receives progress lines.
 pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, mut log: impl FnMut(String)) -> Result<JunctionResults, WorkbenchError> {
@@ -373,6 +434,10 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
     let base_text = std::fs::read_to_string(&exp.junctions.scene).map_err(|e| io(&exp.junctions.scene, e))?;
     let junctions = exp.junctions.junctions();
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
+    let real_folder = match &exp.real_clips {
+        Some(r) => Some(ClipFolder::open(&r.data, if r.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail })?),
+        None => None,
+    };
     let mut run = Run { exp, from, stages: Stages::new(out, &mut log), base_text, junctions: junctions.clone() };
     let t = &exp.temporal;
     let mut results = JunctionResults {
@@ -388,13 +453,13 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
         let (clips, render_hashes, hfov, render_timing) = run.clips(lighting)?;
         let encoder = run.encoder(lighting, &clips, &render_hashes)?;
         let (features, features_hash) = run.features(lighting, &clips, encoder.model.as_ref(), &encoder.hash)?;
-        let encoder_curves = encoder.curves;
+        let encoder_curves = encoder.curves.clone();
         let metas = clips::metas(&clips, &junctions);
         let all = pairs::sample(&metas, t.negatives_per_positive, None, t.seed).map_err(WorkbenchError::Experiment)?;
         let clips::ScenarioPairs { all, overlap, views } = clips::scenarios(&clips, all, hfov, t.view_overlap);
         let by_id: HashMap<u64, &ClipData> = clips.iter().map(|c| (c.id, c)).collect();
         let split_of = |ps: &[Pair], split: &str| -> Vec<Pair> { ps.iter().filter(|p| p.split == split).cloned().collect() };
-        let Baseline { frames: frame_descriptors, losses: baseline_losses } = run.baseline(lighting, &clips, &features, &features_hash)?;
+        let Baseline { frames: frame_descriptors, losses: baseline_losses, head } = run.baseline(lighting, &clips, &features, &features_hash)?;
         // The baseline's clip-pair distance: the share of its n·m frame pairs not called
         // same at the seed's θ = 0.5.
         let vote = |a: u64, b: u64| {
@@ -409,6 +474,9 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
         let test_clips: Vec<&ClipData> = clips.iter().filter(|c| junctions[c.junction].split == "test").collect();
         let groups: Vec<usize> = test_clips.iter().map(|c| c.junction).collect();
         let mut sample_distances: HashMap<(u64, u64), Vec<(String, f32)>> = HashMap::new();
+        // What the real clips need of the all-combinations models: each, with its
+        // validation distances.
+        let mut for_real: Vec<Validated> = Vec::new();
         for scenario in Scenario::BOTH {
             let pairs = if scenario == Scenario::All { &all } else { &overlap };
             table1.push((scenario, pairs::table(&metas, pairs)));
@@ -428,7 +496,10 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                         sample_distances.entry(p.clips).or_default().push((name.clone(), *d));
                     }
                 }
-                rows.push(pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses));
+                rows.push(pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses.clone()));
+                if scenario == Scenario::All {
+                    for_real.push(Validated { method: name.clone(), net: Some(net), val_distances: dv, val_same: labels(&val), losses });
+                }
             }
             let (dv, dt): (Vec<f32>, Vec<f32>) = (val.iter().map(|p| vote(p.clips.0, p.clips.1)).collect(), test.iter().map(|p| vote(p.clips.0, p.clips.1)).collect());
             if scenario == Scenario::All {
@@ -439,7 +510,14 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                 }
             }
             rows.push(pair_row("siamese-cnn", scenario, None, (&dv, &labels(&val)), (&dt, &labels(&test), &relations), baseline_losses.clone()));
+            if scenario == Scenario::All {
+                for_real.push(Validated { method: "siamese-cnn".into(), net: None, val_distances: dv, val_same: labels(&val), losses: baseline_losses.clone() });
+            }
         }
+        let real = match (&real_folder, &exp.real_clips) {
+            (Some(folder), Some(settings)) => Some(real_clips(folder, settings, encoder.model.as_ref(), &head, &for_real, t)?),
+            _ => None,
+        };
         let samples = report::pick_samples(&all, &by_id, &junctions, &views, &sample_distances);
         results.lighting.push(LightingResults {
             lighting: lighting.name.clone(),
@@ -454,6 +532,7 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
             samples,
             clips_per_second: (render_timing.seconds > 0.0).then(|| render_timing.count / render_timing.seconds),
             pairs_per_second: (pair_seconds.seconds > 0.0).then(|| pair_seconds.count / pair_seconds.seconds),
+            real,
         });
     }
     for g in &exp.gates {

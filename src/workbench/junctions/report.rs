@@ -135,6 +135,29 @@ pub struct LightingResults {
     pub clips_per_second: Option<f64>,
     /// Clip pairs trained per second (pairs × epochs over the clip models' training time).
     pub pairs_per_second: Option<f64>,
+    /// The real clips (`[real_clips]`) measured with this setting's models.
+    #[serde(default)]
+    pub real: Option<RealClipResults>,
+}
+
+/// The real clips' figures under one lighting setting's models.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RealClipResults {
+    /// The folder.
+    pub data: PathBuf,
+    /// Clips and junctions read.
+    pub clips: usize,
+    /// Junctions.
+    pub junctions: usize,
+    /// Positive and negative pairs.
+    pub pairs: [usize; 2],
+    /// Verification rows (θ from the rendered validation pairs, and 0.5 for the clip
+    /// models).
+    pub rows: Vec<PairRow>,
+    /// Clip retrieval among the real clips: (method, [Recall@1, Recall@5]).
+    pub retrieval: Vec<(String, [f64; 2])>,
+    /// Frames and clips left out (undecodable).
+    pub skipped: Vec<PathBuf>,
 }
 
 /// Everything the report shows (`DIR/metrics.json`).
@@ -258,6 +281,18 @@ pub fn markdown(r: &JunctionResults) -> String {
         s += "\n### Clip retrieval (each test clip ranks every other test clip)\n\n| method | Recall@1 | Recall@5 |\n|---|---|---|\n";
         for (m, rec) in &l.retrieval {
             s += &format!("| {m} | {} | {} |\n", pct(rec[0]), pct(rec[1]));
+        }
+        if let Some(real) = &l.real {
+            s += &format!("\n### Real clips: {} ({} clips of {} junctions, {} positive and {} negative pairs)\n\n| method | accuracy | precision | recall | F1 | θ (rendered validation) | accuracy at θ = 0.5 | F1 at θ = 0.5 | ROC AUC | clip R@1 | clip R@5 |\n|---|---|---|---|---|---|---|---|---|---|---|\n", real.data.display(), real.clips, real.junctions, real.pairs[0], real.pairs[1]);
+            for row in &real.rows {
+                let fixed = row.fixed.as_ref().map_or("– | –".into(), |f| format!("{} | {}", pct(f.accuracy), pct(f.f1)));
+                let r = real.retrieval.iter().find(|(m, _)| *m == row.method).map_or("– | –".into(), |(_, r)| format!("{} | {}", pct(r[0]), pct(r[1])));
+                s += &format!("| {} | {} | {fixed} | {:.3} | {r} |\n", row.method, metrics_cells(&row.validated), row.auc);
+            }
+            for p in &real.skipped {
+                s += &format!("\nSkipped (cannot decode): {}", p.display());
+            }
+            s += "\n";
         }
         s += "\n";
     }
