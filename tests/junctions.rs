@@ -42,6 +42,7 @@ models = ["bilstm", "mlstm"]
 hidden = 8
 epochs = 2
 batch = 16
+spread_seeds = [5]
 
 [baseline]
 frame_pairs = 40
@@ -118,11 +119,16 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     let rel: Vec<(String, usize)> = l.rows[0].relations.iter().map(|(r, n, _)| (serde_json::to_string(r).unwrap(), *n)).collect();
     assert_eq!(rel, [("\"reversed\"".to_string(), 6), ("\"shared_arm\"".to_string(), 12), ("\"opposite_arm\"".to_string(), 12)]);
     assert_eq!(l.retrieval.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(), ["bilstm", "mlstm", "siamese-cnn"]);
+    // The spread: each clip model's row holds its seed 0 figures and seed 5's.
+    for row in l.rows.iter().filter(|r| r.method != "siamese-cnn") {
+        assert_eq!(row.spread.iter().map(|f| f.seed).collect::<Vec<_>>(), [0, 5]);
+        assert_eq!(row.spread[0].auc, row.auc);
+    }
     // Gates: the reachable one passes, the impossible one fails.
     assert_eq!(r.gates.iter().map(|g| g.3).collect::<Vec<_>>(), [true, false]);
     // The report holds every table and figure.
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for heading in ["## Junction set", "### Table I", "### Table II", "### Recall per route relation", "### Clip retrieval", "published Table II", "70.95", "## Gates"] {
+    for heading in ["## Junction set", "### Table I", "### Table II", "### Spread over the clip models' seeds", "### Recall per route relation", "### Clip retrieval", "published Table II", "70.95", "## Gates"] {
         assert!(md.contains(heading), "report.md lacks {heading}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
@@ -153,7 +159,8 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     let mut log = Vec::new();
     junctions::run(&exp, &out, Some(JunctionStage::Temporal), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.ends_with(": running")).collect();
-    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 5, "{ran:?}");
+    // Two clip models × two scenarios × two seeds, and the baseline.
+    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 9, "{ran:?}");
 }
 
 #[test]

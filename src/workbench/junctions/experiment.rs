@@ -145,6 +145,10 @@ pub struct TemporalSettings {
     /// Seed of pair sampling, initialisation and pair order.
     #[serde(default)]
     pub seed: u64,
+    /// Each clip model trained again with these seeds (initialisation and pair order; the
+    /// pairs stay the same): the run-to-run spread beside every Table II row.
+    #[serde(default)]
+    pub spread_seeds: Vec<u64>,
 }
 
 fn default_hidden() -> usize {

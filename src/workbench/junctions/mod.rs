@@ -5,7 +5,7 @@
 //! features cached; Siamese clip models (the seed's BiLSTM, and the mLSTM over time) trained
 //! with the contrastive loss on the pairs of each scenario; the Siamese-CNN baseline on
 //! frame pairs; verification (Table II) and clip retrieval on the test junctions; the
-//! report. Every stage is cached like the corridor experiment's ([`super::stage`]).
+//! report. Every stage is cached like the corridor experiment's (`workbench/stage.rs`).
 
 mod clips;
 pub mod experiment;
@@ -97,6 +97,12 @@ struct Encoder {
     model: Box<dyn model::ImageModel>,
     hash: String,
     curves: Vec<train::EpochMetrics>,
+}
+
+/// The cached per-frame features of every clip (clip id → (T, F)) and their stage hash.
+struct FeatureCache {
+    tensors: HashMap<u64, Tensor>,
+    hash: String,
 }
 
 /// A trained clip model with its epoch losses and training timing.
@@ -249,7 +255,7 @@ impl Run<'_> {
     }
 
     /// The L2-normalised per-frame features of every clip (cached): clip id → (T, F).
-    fn features(&mut self, lighting: &LightingSetting, clips: &[ClipData], encoder: &dyn model::ImageModel, encoder_hash: &str) -> Result<(HashMap<u64, Tensor>, String), WorkbenchError> {
+    fn features(&mut self, lighting: &LightingSetting, clips: &[ClipData], encoder: &dyn model::ImageModel, encoder_hash: &str) -> Result<FeatureCache, WorkbenchError> {
         let hash = hash_of(&serde_json::json!({"encoder": encoder_hash, "clips": clips.len()}));
         let dir = format!("features-{}", lighting.slug());
         let force = self.force(JunctionStage::Features);
@@ -272,22 +278,26 @@ impl Run<'_> {
         })?;
         let path = self.stages.out.join(&dir).join("features.safetensors");
         let loaded = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| io(&path, e))?;
-        let features = loaded.into_iter().filter_map(|(k, v)| Some((k.strip_prefix('c')?.parse::<u64>().ok()?, v))).collect();
-        Ok((features, hash))
+        let tensors = loaded.into_iter().filter_map(|(k, v)| Some((k.strip_prefix('c')?.parse::<u64>().ok()?, v))).collect();
+        Ok(FeatureCache { tensors, hash })
     }
 
     /// Trains clip model `name` on the train pairs of a scenario (cached).
-    fn temporal(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, features: &HashMap<u64, Tensor>, pairs: &[Pair], features_hash: &str) -> Result<ClipModel, WorkbenchError> {
-        let t = &self.exp.temporal;
+    /// `seed` is the initialisation and pair-order seed (`[temporal] seed` or a spread
+    /// seed, whose runs have folders of their own).
+    fn temporal(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, cache: &FeatureCache, pairs: &[Pair], seed: u64) -> Result<ClipModel, WorkbenchError> {
+        let (features, features_hash) = (&cache.tensors, &cache.hash);
+        let t = &experiment::TemporalSettings { seed, spread_seeds: Vec::new(), ..self.exp.temporal.clone() };
+        let tag = if seed == self.exp.temporal.seed { String::new() } else { format!("-seed-{seed}") };
         let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
         let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
         let positive_weight = t.positive_weight.unwrap_or(if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) });
         let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight, batch: t.batch, seed: t.seed };
         let hash = hash_of(&serde_json::json!({"features": features_hash, "temporal": t, "scenario": scenario.name(), "model": name}));
-        let dir = format!("temporal-{}/{}-{name}", lighting.slug(), scenario.name());
+        let dir = format!("temporal-{}/{}-{name}{tag}", lighting.slug(), scenario.name());
         let force = self.force(JunctionStage::Temporal);
-        self.stages.run(&dir, &format!("train {name} on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
+        self.stages.run(&dir, &format!("train {name}{tag} on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
             let map = VarMap::new();
             let net = clip_model(name, &map, width, t.hidden, t.seed)?;
             let started = Instant::now();
@@ -305,7 +315,8 @@ impl Run<'_> {
     }
 
     /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
-    fn baseline(&mut self, lighting: &LightingSetting, clips: &[ClipData], features: &HashMap<u64, Tensor>, features_hash: &str) -> Result<Baseline, WorkbenchError> {
+    fn baseline(&mut self, lighting: &LightingSetting, clips: &[ClipData], cache: &FeatureCache) -> Result<Baseline, WorkbenchError> {
+        let (features, features_hash) = (&cache.tensors, &cache.hash);
         let (b, t) = (&self.exp.baseline, &self.exp.temporal);
         let mut frames: HashMap<u64, Tensor> = HashMap::new();
         let mut metas = Vec::new();
@@ -376,6 +387,7 @@ fn pair_row(method: &str, scenario: Scenario, fixed: Option<f32>, val: (&[f32], 
         histogram: report::Histogram::of(test.0, test.1, 20),
         relations,
         losses,
+        spread: Vec::new(),
     }
 }
 
@@ -452,14 +464,15 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
     for lighting in &exp.lighting {
         let (clips, render_hashes, hfov, render_timing) = run.clips(lighting)?;
         let encoder = run.encoder(lighting, &clips, &render_hashes)?;
-        let (features, features_hash) = run.features(lighting, &clips, encoder.model.as_ref(), &encoder.hash)?;
+        let cache = run.features(lighting, &clips, encoder.model.as_ref(), &encoder.hash)?;
+        let features = &cache.tensors;
         let encoder_curves = encoder.curves.clone();
         let metas = clips::metas(&clips, &junctions);
         let all = pairs::sample(&metas, t.negatives_per_positive, None, t.seed).map_err(WorkbenchError::Experiment)?;
         let clips::ScenarioPairs { all, overlap, views } = clips::scenarios(&clips, all, hfov, t.view_overlap);
         let by_id: HashMap<u64, &ClipData> = clips.iter().map(|c| (c.id, c)).collect();
         let split_of = |ps: &[Pair], split: &str| -> Vec<Pair> { ps.iter().filter(|p| p.split == split).cloned().collect() };
-        let Baseline { frames: frame_descriptors, losses: baseline_losses, head } = run.baseline(lighting, &clips, &features, &features_hash)?;
+        let Baseline { frames: frame_descriptors, losses: baseline_losses, head } = run.baseline(lighting, &clips, &cache)?;
         // The baseline's clip-pair distance: the share of its n·m frame pairs not called
         // same at the seed's θ = 0.5.
         let vote = |a: u64, b: u64| {
@@ -484,10 +497,10 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
             let labels = |ps: &[Pair]| ps.iter().map(|p| p.same).collect::<Vec<bool>>();
             let relations: Vec<Option<Relation>> = test.iter().map(|p| p.relation).collect();
             for name in &t.models {
-                let ClipModel { net, losses, timing } = run.temporal(lighting, scenario, name, &features, pairs, &features_hash)?;
+                let ClipModel { net, losses, timing } = run.temporal(lighting, scenario, name, &cache, pairs, t.seed)?;
                 pair_seconds.seconds += timing.seconds;
                 pair_seconds.count += timing.count;
-                let (dv, dt) = (clip_training::distances(net.as_ref(), &features, &val)?, clip_training::distances(net.as_ref(), &features, &test)?);
+                let (dv, dt) = (clip_training::distances(net.as_ref(), features, &val)?, clip_training::distances(net.as_ref(), features, &test)?);
                 if scenario == Scenario::All {
                     let descriptors: Vec<Vec<f32>> = test_clips.iter().map(|c| net.descriptor(&features[&c.id].unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
                     let r = retrieval_recall(test_clips.len(), &groups, |q, r| euclid(&descriptors[q], &descriptors[r]), &[1, 5]);
@@ -496,7 +509,16 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                         sample_distances.entry(p.clips).or_default().push((name.clone(), *d));
                     }
                 }
-                rows.push(pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses.clone()));
+                let mut row = pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses.clone());
+                // The spread: the same model and pairs with other seeds.
+                row.spread.push(report::SeedFigures::of(t.seed, &row));
+                for &seed in &t.spread_seeds {
+                    let again = run.temporal(lighting, scenario, name, &cache, pairs, seed)?;
+                    let (sv, st) = (clip_training::distances(again.net.as_ref(), features, &val)?, clip_training::distances(again.net.as_ref(), features, &test)?);
+                    let other = pair_row(name, scenario, Some(0.5), (&sv, &labels(&val)), (&st, &labels(&test), &relations), Vec::new());
+                    row.spread.push(report::SeedFigures::of(seed, &other));
+                }
+                rows.push(row);
                 if scenario == Scenario::All {
                     for_real.push(Validated { method: name.clone(), net: Some(net), val_distances: dv, val_same: labels(&val), losses });
                 }

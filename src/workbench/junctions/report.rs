@@ -82,6 +82,40 @@ pub struct PairRow {
     pub relations: Vec<(Relation, usize, usize)>,
     /// Training loss per epoch.
     pub losses: Vec<f64>,
+    /// The clip models' figures for each seed (`[temporal] seed`, then `spread_seeds`).
+    #[serde(default)]
+    pub spread: Vec<SeedFigures>,
+}
+
+/// One seed's headline figures of a Table II row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedFigures {
+    /// The seed (initialisation and pair order).
+    pub seed: u64,
+    /// Accuracy at the validated θ.
+    pub accuracy: f64,
+    /// Accuracy and F1 at θ = 0.5.
+    pub accuracy_fixed: f64,
+    /// F1 at θ = 0.5.
+    pub f1_fixed: f64,
+    /// ROC area.
+    pub auc: f64,
+}
+
+impl SeedFigures {
+    /// The figures of `row`, trained with `seed`.
+    pub fn of(seed: u64, row: &PairRow) -> Self {
+        let fixed = row.fixed.as_ref();
+        SeedFigures { seed, accuracy: row.validated.accuracy, accuracy_fixed: fixed.map_or(f64::NAN, |f| f.accuracy), f1_fixed: fixed.map_or(f64::NAN, |f| f.f1), auc: row.auc }
+    }
+}
+
+/// `mean ± sd` (sample sd) of a figure over seeds, in per cent or plain.
+fn spread(values: &[f64], percent: bool) -> String {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let sd = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+    if percent { format!("{:.1} ± {:.1} %", 100.0 * mean, 100.0 * sd) } else { format!("{mean:.3} ± {sd:.3}") }
 }
 
 /// A pair shown in the report: a few frames of each clip and both drives in plan.
@@ -127,7 +161,7 @@ pub struct LightingResults {
     pub encoder_epochs: usize,
     /// Table II rows.
     pub rows: Vec<PairRow>,
-    /// Clip retrieval among the test junctions' clips: (method, [Recall@1, Recall@5]).
+    /// Clip retrieval among the test junctions' clips: (method, Recall@1 and Recall@5).
     pub retrieval: Vec<(String, [f64; 2])>,
     /// Sample pairs.
     pub samples: Vec<PairSample>,
@@ -154,7 +188,7 @@ pub struct RealClipResults {
     /// Verification rows (θ from the rendered validation pairs, and 0.5 for the clip
     /// models).
     pub rows: Vec<PairRow>,
-    /// Clip retrieval among the real clips: (method, [Recall@1, Recall@5]).
+    /// Clip retrieval among the real clips: (method, Recall@1 and Recall@5).
     pub retrieval: Vec<(String, [f64; 2])>,
     /// Frames and clips left out (undecodable).
     pub skipped: Vec<PathBuf>,
@@ -270,6 +304,14 @@ pub fn markdown(r: &JunctionResults) -> String {
         for row in &l.rows {
             let fixed = row.fixed.as_ref().map_or("– | –".into(), |f| format!("{} | {}", pct(f.accuracy), pct(f.f1)));
             s += &format!("| {} | {} | {} | {fixed} | {:.3} |\n", row.scenario.title(), row.method, metrics_cells(&row.validated), row.auc);
+        }
+        if l.rows.iter().any(|r| r.spread.len() > 1) {
+            s += "\n### Spread over the clip models' seeds (initialisation and pair order; same pairs)\n\n| scenario | method | seeds | accuracy (val θ) | accuracy at θ = 0.5 | F1 at θ = 0.5 | ROC AUC |\n|---|---|---|---|---|---|---|\n";
+            for row in l.rows.iter().filter(|r| r.spread.len() > 1) {
+                let pick = |f: fn(&SeedFigures) -> f64| row.spread.iter().map(f).collect::<Vec<_>>();
+                let seeds = row.spread.iter().map(|f| f.seed.to_string()).collect::<Vec<_>>().join(", ");
+                s += &format!("| {} | {} | {seeds} | {} | {} | {} | {} |\n", row.scenario.title(), row.method, spread(&pick(|f| f.accuracy), true), spread(&pick(|f| f.accuracy_fixed), true), spread(&pick(|f| f.f1_fixed), true), spread(&pick(|f| f.auc), false));
+            }
         }
         s += "\nθ: the threshold that maximises validation accuracy (the seed fixes θ = 0.5 for its model and learns the Siamese-CNN's on validation; both are shown). The Siamese-CNN's distance is the share of a clip pair's n·m frame pairs not called same at θ = 0.5.\n";
         s += "\n### Recall per route relation (test positives, validated θ)\n\n| scenario | method | relation | positives | recognised |\n|---|---|---|---|---|\n";
