@@ -14,7 +14,7 @@ use simgap::dataset::pairs::{sample, ClipMeta};
 use simgap::dataset::{self, config, Extras, Format, Job, Shard};
 use simgap::model::bilstm::BiLstm;
 use simgap::model::temporal::{ClipEncoder, MlstmClip};
-use simgap::train::clips::{init_seeded, train, SiameseConfig};
+use simgap::train::clips::{init_seeded, train, trainable, SiameseConfig};
 use simgap::workbench::junctions::set::{scene_text, Junction};
 use std::collections::HashMap;
 use std::path::Path;
@@ -53,10 +53,9 @@ fn pairs_per_second(kind: &str) -> f64 {
     let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
     let net: Box<dyn ClipEncoder> = if kind == "bilstm" { Box::new(BiLstm::new(vb, 64, 250).unwrap()) } else { Box::new(MlstmClip::new(vb, 64, 250).unwrap()) };
     init_seeded(&map, 1).unwrap();
-    let vars = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     let config = SiameseConfig { epochs: 2, batch: 32, ..SiameseConfig::default() };
     let t = Instant::now();
-    train(net.as_ref(), vars, &data, &pairs, &config).unwrap();
+    train(net.as_ref(), trainable(&map), &data, &pairs, &config).unwrap();
     (pairs.len() * config.epochs) as f64 / t.elapsed().as_secs_f64()
 }
 

@@ -11,5 +11,5 @@ pub mod sequence;
 pub mod vpr;
 
 pub use metrics::Classification;
-pub use predict::{predict, Predictions};
+pub use predict::{predict, unit_embeddings, Predictions};
 pub use retrieval::Retrieval;

@@ -121,6 +121,12 @@ pub fn sweep(distances: &[f32], same: &[bool]) -> (Vec<SweepPoint>, f64) {
     (curve, auc)
 }
 
+/// The Euclidean distance of two descriptors (the distance every clip model here is
+/// trained and thresholded on).
+pub fn euclidean(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+}
+
 /// The Siamese-CNN baseline's clip-pair distance (the IROS 2018 seed's): each of the n·m
 /// frame pairs of two clips is called same when its frame distance is at most `theta`
 /// (Eq. 5), and the clip pair's score is the sum of those calls. Returned as the share of

@@ -33,3 +33,17 @@ pub fn predict(model: &dyn ImageModel, samples: &[Sample]) -> Result<Predictions
     }
     Ok(p)
 }
+/// `model`'s pooled embeddings of the images at `paths`, each scaled to unit length: the
+/// per-frame features clip models read (no augmentation, one pass).
+pub fn unit_embeddings(model: &dyn ImageModel, paths: &[std::path::PathBuf]) -> Result<Vec<Vec<f32>>, ModelError> {
+    let samples: Vec<Sample> = paths.iter().map(|p| Sample { path: p.clone(), label: 0, split: "test".into(), pose: None }).collect();
+    Ok(predict(model, &samples)?
+        .embeddings
+        .into_iter()
+        .map(|v| {
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            v.into_iter().map(|x| x / norm).collect()
+        })
+        .collect())
+}
+

@@ -93,6 +93,29 @@ pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u6
     Ok(losses)
 }
 
+/// The parameters of `map` by name, in name order: what [`train`] optimises.
+pub fn trainable(map: &candle_nn::VarMap) -> Vec<(String, Var)> {
+    let mut v: Vec<(String, Var)> = map.data().lock().expect("var map").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// One clip's features (T, F) from its frames' rows (T of width F), on the CPU.
+pub fn clip_tensor(rows: &[Vec<f32>]) -> Result<Tensor, ModelError> {
+    let width = rows.first().map_or(0, Vec::len);
+    Ok(Tensor::from_vec(rows.concat(), (rows.len(), width), &candle_core::Device::Cpu)?)
+}
+
+/// The descriptor of each clip `ids` names (its features in `clips`), each clip on its own.
+pub fn descriptors(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, ids: &[u64]) -> Result<Vec<Vec<f32>>, ModelError> {
+    ids.iter()
+        .map(|id| {
+            let clip = clips.get(id).ok_or_else(|| ModelError::Config(format!("no features for clip {id}")))?;
+            Ok(net.descriptor(&clip.unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()?)
+        })
+        .collect()
+}
+
 /// Re-initialises every parameter of `map` from `seed` (candle's own initialisers draw
 /// from an unseeded generator): uniform in ±1/√fan-in, PyTorch's default for linear and
 /// LSTM layers — a 2-D weight's fan-in is its second dimension; a bias takes that of its
@@ -168,10 +191,9 @@ mod tests {
             let map = VarMap::new();
             let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
             let net: Box<dyn ClipEncoder> = if kind == "bilstm" { Box::new(BiLstm::new(vb, 6, 8).unwrap()) } else { Box::new(MlstmClip::new(vb, 6, 8).unwrap()) };
-            let vars: Vec<(String, Var)> = map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
             let before = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
             let config = SiameseConfig { epochs: 25, lr: 1e-2, batch: 16, ..SiameseConfig::default() };
-            let losses = train(net.as_ref(), vars, &data, &train_pairs, &config).unwrap();
+            let losses = train(net.as_ref(), trainable(&map), &data, &train_pairs, &config).unwrap();
             let after = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
             assert!(losses[losses.len() - 1] < 0.5 * losses[0], "{kind}: loss {losses:?}");
             assert!(after >= 0.95, "{kind}: held-out verification accuracy {before:.2} → {after:.2}");

@@ -430,15 +430,32 @@ fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), Wor
     Ok(())
 }
 
+/// One training-free descriptor of both walks: its name, the query and reference
+/// descriptors, and its similarity.
+struct WalkDescriptor {
+    name: &'static str,
+    queries: Vec<Vec<f32>>,
+    references: Vec<Vec<f32>>,
+    similarity: fn(&[f32], &[f32]) -> f64,
+}
+
+/// The training-free descriptors of the walks, SAD (grey 32×24) then HOG (64×48, cosine),
+/// computed once for the baseline rows and the clip check.
+fn walk_descriptors(walks: &PlaceSet) -> Result<[WalkDescriptor; 2], WorkbenchError> {
+    let of = |name, describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity| -> Result<WalkDescriptor, WorkbenchError> {
+        let all = |paths: &[PathBuf]| paths.iter().map(|p| describe(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
+        Ok(WalkDescriptor { name, queries: all(&walks.queries)?, references: all(&walks.references)?, similarity })
+    };
+    Ok([of("SAD", &|p| vpr::sad_descriptor(p, 32, 24), vpr::sad_similarity)?, of("HOG", &|p| vpr::hog_descriptor(p, 64, 48), evaluation::retrieval::cosine)?])
+}
+
 /// The training-free baselines on the walks, SAD then HOG, each as it is, centred per
 /// walk, and with sequence matching.
-fn baselines(walks: &PlaceSet) -> Result<[[VprFigures; 3]; 2], WorkbenchError> {
-    let both = |describe: &dyn Fn(&Path) -> Result<Vec<f32>, String>, similarity: fn(&[f32], &[f32]) -> f64| -> Result<[VprFigures; 3], WorkbenchError> {
-        let descriptors = |paths: &[PathBuf]| paths.iter().map(|p| describe(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
-        let (q, r) = (descriptors(&walks.queries)?, descriptors(&walks.references)?);
-        Ok([vpr::match_walks(&q, &r, similarity, &walks.matches), vpr::match_walks_centred(&q, &r, similarity, &walks.matches), vpr::match_walks_sequence(&q, &r, similarity, &walks.matches)])
-    };
-    Ok([both(&|p| vpr::sad_descriptor(p, 32, 24), vpr::sad_similarity)?, both(&|p| vpr::hog_descriptor(p, 64, 48), evaluation::retrieval::cosine)?])
+fn baselines(walks: &PlaceSet, descriptors: &[WalkDescriptor; 2]) -> [[VprFigures; 3]; 2] {
+    descriptors.each_ref().map(|d| {
+        let (q, r, similarity) = (&d.queries, &d.references, d.similarity);
+        [vpr::match_walks(q, r, similarity, &walks.matches), vpr::match_walks_centred(q, r, similarity, &walks.matches), vpr::match_walks_sequence(q, r, similarity, &walks.matches)]
+    })
 }
 
 /// Runs the experiment into `out`; `from` reruns that stage and every later one even when
@@ -537,15 +554,19 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         results.ablation.push(row_of(&exp.train.model, Some(factor), &trained, &on)?.0);
     }
     results.levers = wb.levers(&recipe, &render_hash, &on)?;
-    // The real walks: the untrained control and training-free baselines.
+    // The real walks: the untrained control and training-free baselines (their
+    // descriptors kept for the clip check).
+    let mut walk_baselines = None;
     if let Target::Walks { walks, .. } = &target {
         let (untrained, _) = train::build_model(&recipe, &model::device())?;
         results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
-        let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks)?;
+        let descriptors = walk_descriptors(walks)?;
+        let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks, &descriptors);
         results.sad_baseline = Some(sad);
         results.hog_baseline = Some(hog);
         results.centred_baselines = Some([sad_centred, hog_centred]);
         results.sequence_baselines = Some([sad_sequence, hog_sequence]);
+        walk_baselines = Some(descriptors);
     }
     // Posed real photos: the pose of the nearest training render.
     if let Target::Labelled(samples) = &target {
@@ -559,8 +580,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         }
     }
     results.after = wb.finetune(&main, None, &target, &classes)?;
-    if let (Some(c), Target::Walks { walks, .. }) = (&exp.clips, &target) {
-        results.clips = Some(wb.walk_clips(c, &main, walks)?);
+    if let (Some(c), Target::Walks { walks, .. }, Some(descriptors)) = (&exp.clips, &target, &walk_baselines) {
+        results.clips = Some(wb.walk_clips(c, &main, walks, descriptors)?);
     }
     for (seed, trained) in &spread_models {
         let after = wb.finetune(trained, Some(*seed), &target, &classes)?;

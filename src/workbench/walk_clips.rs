@@ -9,20 +9,19 @@
 //! visible.
 
 use super::experiment::ClipCheck;
-use super::{hash_of, io, RenderSpec, Stage, Trained, Workbench, WorkbenchError};
+use super::{hash_of, io, RenderSpec, Stage, Trained, WalkDescriptor, Workbench, WorkbenchError};
 use crate::dataset::manifest;
 use crate::dataset::pairs::{walk_clip_pairs, Pair, WalkClip};
 use crate::dataset::real::PlaceSet;
 use crate::dataset::rng::stream;
-use crate::eval::pairs::{best_threshold, sweep, PairCounts};
+use crate::eval::pairs::{best_threshold, euclidean, sweep, PairCounts};
+use crate::eval::unit_embeddings;
 use crate::eval::retrieval::cosine;
 use crate::eval::sequence::{sequence_similarity, SequenceParams};
 use crate::eval::vpr;
 use crate::model::bilstm::BiLstm;
-use crate::model::temporal::ClipEncoder;
 use crate::model::ModelError;
 use crate::train::clips::{self as clip_training, SiameseConfig};
-use crate::train::data::Sample;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::seq::SliceRandom;
@@ -84,17 +83,6 @@ struct Rendered {
     centre: glam::Vec2,
 }
 
-/// L2-normalised embeddings of `paths` by the main model.
-fn embed(main: &Trained, paths: &[PathBuf]) -> Result<Vec<Vec<f32>>, WorkbenchError> {
-    let samples: Vec<Sample> = paths.iter().map(|p| Sample { path: p.clone(), label: 0, split: "test".into(), pose: None }).collect();
-    let e = crate::eval::predict(main.model.as_ref(), &samples)?.embeddings;
-    Ok(e.into_iter().map(|v| { let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12); v.into_iter().map(|x| x / n).collect() }).collect())
-}
-
-fn stack(rows: &[Vec<f32>]) -> Result<Tensor, WorkbenchError> {
-    Ok(Tensor::from_vec(rows.concat(), (rows.len(), rows[0].len()), &Device::Cpu).map_err(ModelError::from)?)
-}
-
 /// Verification at `theta` and the threshold-free figures of one method's distances.
 fn row(method: &str, threshold_from: &str, theta: f32, d: &[f32], same: &[bool], recall_at_1: f64) -> ClipRow {
     let c = PairCounts::at(d, same, theta);
@@ -117,7 +105,8 @@ fn recall_at_1(queries: &[WalkClip], references: &[WalkClip], matches: &[Vec<usi
 
 impl Workbench<'_> {
     /// Runs the clip check with the main model's features.
-    pub(super) fn walk_clips(&mut self, c: &ClipCheck, main: &Trained, walks: &PlaceSet) -> Result<ClipFigures, WorkbenchError> {
+    /// `descriptors`: the walks' training-free descriptors (SAD, HOG) of the baseline rows.
+    pub(super) fn walk_clips(&mut self, c: &ClipCheck, main: &Trained, walks: &PlaceSet, descriptors: &[WalkDescriptor; 2]) -> Result<ClipFigures, WorkbenchError> {
         let spec = RenderSpec { profile: Some(&c.profile), per_class: 0, seed: c.seed, without: None, camera: self.exp.render.camera.as_deref(), size: self.exp.render.size, pose_set: Some(&c.pose_set) };
         let (_, render_hash) = self.render("render-clips", "render walk clips", Stage::Clips, &spec)?;
         let data = self.out.join("render-clips/data");
@@ -171,10 +160,10 @@ impl Workbench<'_> {
         }
         // Frame features: rendered and real, by the frozen main model.
         let all_frames: Vec<PathBuf> = rendered.iter().flat_map(|r| r.frames.clone()).collect();
-        let embedded = embed(main, &all_frames)?;
+        let embedded = unit_embeddings(main.model.as_ref(), &all_frames)?;
         let mut features: HashMap<u64, Tensor> = HashMap::new();
         for (k, r) in rendered.iter().enumerate() {
-            features.insert(r.id, stack(&embedded[k * c.length..(k + 1) * c.length])?);
+            features.insert(r.id, clip_training::clip_tensor(&embedded[k * c.length..(k + 1) * c.length])?);
         }
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
         let val_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
@@ -189,8 +178,7 @@ impl Workbench<'_> {
         self.stage("clips", &format!("train the walk clip model ({} train pairs)", train_pairs.len()), Stage::Clips, &hash, |d, log| {
             let map = VarMap::new();
             let net = build(&map)?;
-            let vars = map.data().lock().expect("var map").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-            let losses = clip_training::train(&net, vars, &features, &train_pairs, &config)?;
+            let losses = clip_training::train(&net, clip_training::trainable(&map), &features, &train_pairs, &config)?;
             log(format!("  walk clips: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             std::fs::write(d.join("losses.json"), serde_json::to_string(&losses).expect("numbers")).map_err(|e| io(&d.join("losses.json"), e))?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
@@ -202,14 +190,14 @@ impl Workbench<'_> {
         let losses: Vec<f64> = serde_json::from_str(&std::fs::read_to_string(dir.join("losses.json")).map_err(|e| io(&dir.join("losses.json"), e))?).map_err(|e| io(&dir.join("losses.json"), e))?;
         // The real pairs.
         let (queries, references, real) = walk_clip_pairs(walks, c.length, c.stride, c.far);
-        let (q_emb, r_emb) = (embed(main, &walks.queries)?, embed(main, &walks.references)?);
+        let (q_emb, r_emb) = (unit_embeddings(main.model.as_ref(), &walks.queries)?, unit_embeddings(main.model.as_ref(), &walks.references)?);
         let (qid, rid) = (|i: usize| 1_000_000_000 + i as u64, |j: usize| 2_000_000_000 + j as u64);
         let mut real_features = HashMap::new();
         for (i, q) in queries.iter().enumerate() {
-            real_features.insert(qid(i), stack(&q_emb[q.start..q.start + q.length])?);
+            real_features.insert(qid(i), clip_training::clip_tensor(&q_emb[q.start..q.start + q.length])?);
         }
         for (j, r) in references.iter().enumerate() {
-            real_features.insert(rid(j), stack(&r_emb[r.start..r.start + r.length])?);
+            real_features.insert(rid(j), clip_training::clip_tensor(&r_emb[r.start..r.start + r.length])?);
         }
         let real_pairs: Vec<Pair> = real.iter().map(|p| Pair { clips: (qid(p.query), rid(p.reference)), same: p.same, relation: None, split: "test".into() }).collect();
         let same: Vec<bool> = real.iter().map(|p| p.same).collect();
@@ -219,24 +207,21 @@ impl Workbench<'_> {
         let d = clip_training::distances(&net, &real_features, &real_pairs)?;
         let val_d = clip_training::distances(&net, &features, &val_pairs)?;
         let theta = best_threshold(&val_d, &val_pairs.iter().map(|p| p.same).collect::<Vec<_>>()).0;
-        let descriptor = |id: u64| -> Result<Vec<f32>, WorkbenchError> { Ok(net.descriptor(&real_features[&id].unsqueeze(0).map_err(ModelError::from)?).map_err(ModelError::from)?.flatten_all().map_err(ModelError::from)?.to_vec1::<f32>().map_err(ModelError::from)?) };
-        let (qd, rd): (Vec<Vec<f32>>, Vec<Vec<f32>>) = ((0..queries.len()).map(|i| descriptor(qid(i))).collect::<Result<_, _>>()?, (0..references.len()).map(|j| descriptor(rid(j))).collect::<Result<_, _>>()?);
-        let euclid = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
-        let r1 = recall_at_1(&queries, &references, &walks.matches, |i, j| euclid(&qd[i], &rd[j]));
+        let qd = clip_training::descriptors(&net, &real_features, &(0..queries.len()).map(qid).collect::<Vec<_>>())?;
+        let rd = clip_training::descriptors(&net, &real_features, &(0..references.len()).map(rid).collect::<Vec<_>>())?;
+        let r1 = recall_at_1(&queries, &references, &walks.matches, |i, j| euclidean(&qd[i], &rd[j]));
         let method = "BiLSTM on the main model's frame features (trained on rendered walk clips)";
         rows.push(row(method, "rendered validation pairs", theta, &d, &same, r1));
         rows.push(row(method, "fixed (the seed's)", 0.5, &d, &same, r1));
         rows.push(row(method, "best on these pairs (upper bound)", best_threshold(&d, &same).0, &d, &same, r1));
         // Training-free sequence matching over the same clip length, and one frame.
         let params = SequenceParams { length: c.length, ..SequenceParams::default() };
-        let describe = |paths: &[PathBuf], f: &dyn Fn(&std::path::Path) -> Result<Vec<f32>, String>| paths.iter().map(|p| f(p).map_err(WorkbenchError::Experiment)).collect::<Result<Vec<_>, _>>();
-        let sad = |p: &std::path::Path| vpr::sad_descriptor(p, 32, 24);
-        let hog = |p: &std::path::Path| vpr::hog_descriptor(p, 64, 48);
-        for (name, f, similarity) in [("SeqSLAM-style sequence matching, SAD", &sad as &dyn Fn(&std::path::Path) -> Result<Vec<f32>, String>, vpr::sad_similarity as fn(&[f32], &[f32]) -> f64), ("SeqSLAM-style sequence matching, HOG", &hog, cosine)] {
-            let s = sequence_similarity(&vpr::similarity_matrix(&describe(&walks.queries, f)?, &describe(&walks.references, f)?, similarity), &params);
+        for d in descriptors {
+            let name = format!("SeqSLAM-style sequence matching, {}", d.name);
+            let s = sequence_similarity(&vpr::similarity_matrix(&d.queries, &d.references, d.similarity), &params);
             let dist = |i: usize, j: usize| -(s[queries[i].start + c.length - 1][references[j].start + c.length - 1] as f32);
             let d: Vec<f32> = real.iter().map(|p| dist(p.query, p.reference)).collect();
-            rows.push(row(name, "best on these pairs (upper bound)", best_threshold(&d, &same).0, &d, &same, recall_at_1(&queries, &references, &walks.matches, dist)));
+            rows.push(row(&name, "best on these pairs (upper bound)", best_threshold(&d, &same).0, &d, &same, recall_at_1(&queries, &references, &walks.matches, dist)));
         }
         let centre = |e: &[Vec<f32>], w: &WalkClip| e[w.centre()].clone();
         let dist = |i: usize, j: usize| 1.0 - cosine(&centre(&q_emb, &queries[i]), &centre(&r_emb, &references[j])) as f32;

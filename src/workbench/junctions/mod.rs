@@ -17,13 +17,13 @@ use super::{git_revision, io, WorkbenchError};
 use crate::dataset::pairs::{self, Pair, Relation};
 use crate::dataset::real::OnCorrupt;
 use crate::dataset::real_clips::ClipFolder;
+use crate::dataset::poses::PoseSet;
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
-use crate::eval::pairs::{best_threshold, frame_vote_distance, retrieval_recall, sweep, PairCounts};
+use crate::eval::pairs::{best_threshold, euclidean, frame_vote_distance, retrieval_recall, sweep, PairCounts};
 use crate::model::bilstm::BiLstm;
 use crate::model::temporal::{ClipEncoder, FrameHead, MlstmClip};
 use crate::model::{self, ModelError};
 use crate::train::clips::{self as clip_training, SiameseConfig};
-use crate::train::data::Sample;
 use crate::train::{self, Recipe};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -151,45 +151,35 @@ fn clip_model(name: &str, map: &VarMap, features: usize, hidden: usize, seed: u6
     Ok(net)
 }
 
-/// Trainable variables of a map, by name.
-fn vars_of(map: &VarMap) -> Vec<(String, candle_core::Var)> {
-    let mut v: Vec<(String, candle_core::Var)> = map.data().lock().expect("var map").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
-/// Euclidean distance of two descriptors.
-fn euclid(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
-}
 
 impl Run<'_> {
     fn force(&self, kind: JunctionStage) -> bool {
         self.from.is_some_and(|f| f <= kind)
     }
 
-    /// Renders junction `j` under `lighting` (cached); returns its render hash and folder.
-    fn render(&mut self, lighting: &LightingSetting, j: &Junction) -> Result<(String, PathBuf), WorkbenchError> {
+    /// Renders junction `j` under `lighting` (cached); returns its render hash, folder and
+    /// drive pose set (its scene text is parsed once, whether or not the stage runs).
+    fn render(&mut self, lighting: &LightingSetting, j: &Junction) -> Result<(String, PathBuf, PoseSet), WorkbenchError> {
         let exp = self.exp;
         let r = &exp.render;
         let text = set::scene_text(&self.base_text, &exp.junctions.pose_set, j, r.frames, r.traversals).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", exp.junctions.scene.display())))?;
         let hash = hash_of(&serde_json::json!({"scene": text, "profile": lighting.profile, "size": r.size, "seed": r.seed}));
         let dir = format!("render-{}/{}", lighting.slug(), j.name);
-        let scene_path = exp.junctions.scene.clone();
+        let scene_path = &exp.junctions.scene;
+        let cfg = config::parse(&text, scene_path)?;
+        let pose_set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.junctions.pose_set), "pose set", scene_path)?.clone();
         let force = self.force(JunctionStage::Render);
         self.stages.run(&dir, &format!("render {} {} ({}-way)", lighting.name, j.name, j.arms), force, &hash, |d, _| {
             std::fs::write(d.join("scene.toml"), &text).map_err(|e| io(&d.join("scene.toml"), e))?;
-            let scene = crate::scene::load_str(&text, &scene_path)?;
-            let cfg = config::parse(&text, &scene_path)?;
-            let pose_set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&exp.junctions.pose_set), "pose set", &scene_path)?.clone();
-            let profile = config::pick(&cfg.profiles, |p| &p.name, Some(&lighting.profile), "profile", &scene_path)?.clone();
+            let scene = crate::scene::load_str(&text, scene_path)?;
+            let profile = config::pick(&cfg.profiles, |p| &p.name, Some(&lighting.profile), "profile", scene_path)?.clone();
             let clips = pose_set.clip_count().unwrap_or(0);
             let started = Instant::now();
-            let job = Job { scene, scene_text: &text, pose_set, profile: Some(profile), seed: r.seed, size: Some((r.size[0], r.size[1])), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: d.join("data") };
+            let job = Job { scene, scene_text: &text, pose_set: pose_set.clone(), profile: Some(profile), seed: r.seed, size: Some((r.size[0], r.size[1])), extras: Extras::default(), format: Format::Folder, splits: [0.8, 0.1, 0.1], shard: Shard::ALL, resume: false, jobs: 1, msaa: 1, max_tar_bytes: dataset::run::DEFAULT_TAR_BYTES, adapter: None, out: d.join("data") };
             dataset::render(job, |_, _| {})?;
             write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: clips as f64 })
         })?;
-        Ok((hash, self.stages.out.join(dir)))
+        Ok((hash, self.stages.out.join(dir), pose_set))
     }
 
     /// The clips of every junction under `lighting`, rendering what is missing; with the
@@ -198,11 +188,8 @@ impl Run<'_> {
         let (mut all, mut hashes, mut hfov, mut timing) = (Vec::new(), Vec::new(), 90.0, Timing::default());
         let junctions = self.junctions.clone();
         for (k, j) in junctions.iter().enumerate() {
-            let (hash, dir) = self.render(lighting, j)?;
-            let text = std::fs::read_to_string(dir.join("scene.toml")).map_err(|e| io(&dir.join("scene.toml"), e))?;
-            let cfg = config::parse(&text, &self.exp.junctions.scene)?;
-            let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(&self.exp.junctions.pose_set), "pose set", &self.exp.junctions.scene)?;
-            let (clips, h) = clips::read(&dir.join("data"), k, set)?;
+            let (hash, dir, set) = self.render(lighting, j)?;
+            let (clips, h) = clips::read(&dir.join("data"), k, &set)?;
             let t: Timing = read_json(&dir.join("timing.json"))?;
             timing.seconds += t.seconds;
             timing.count += t.count;
@@ -260,19 +247,7 @@ impl Run<'_> {
         let dir = format!("features-{}", lighting.slug());
         let force = self.force(JunctionStage::Features);
         self.stages.run(&dir, &format!("cache frame features ({})", lighting.name), force, &hash, |d, _| {
-            let samples: Vec<Sample> = clips.iter().flat_map(|c| c.frames.iter().map(|f| Sample { path: f.clone(), label: 0, split: "test".into(), pose: None })).collect();
-            let embeddings = crate::eval::predict(encoder, &samples)?.embeddings;
-            let mut next = embeddings.into_iter();
-            let mut tensors = HashMap::new();
-            for c in clips {
-                let rows: Vec<Vec<f32>> = next.by_ref().take(c.frames.len()).collect();
-                let width = rows[0].len();
-                let flat: Vec<f32> = rows.iter().flat_map(|r| {
-                    let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-                    r.iter().map(move |v| v / norm)
-                }).collect();
-                tensors.insert(format!("c{}", c.id), Tensor::from_vec(flat, (rows.len(), width), &Device::Cpu).map_err(ModelError::from)?);
-            }
+            let tensors = clip_features(encoder, clips.iter().map(|c| (c.id, c.frames.as_slice())))?.into_iter().map(|(id, t)| (format!("c{id}"), t)).collect();
             model::params::save_safetensors(&tensors, &d.join("features.safetensors"))?;
             Ok(())
         })?;
@@ -301,7 +276,7 @@ impl Run<'_> {
             let map = VarMap::new();
             let net = clip_model(name, &map, width, t.hidden, t.seed)?;
             let started = Instant::now();
-            let losses = clip_training::train(net.as_ref(), vars_of(&map), features, &train_pairs, &config)?;
+            let losses = clip_training::train(net.as_ref(), clip_training::trainable(&map), features, &train_pairs, &config)?;
             log(format!("  {name}: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: (train_pairs.len() * t.epochs) as f64 })?;
             write_json(&d.join("losses.json"), &losses)?;
@@ -338,7 +313,7 @@ impl Run<'_> {
             let map = VarMap::new();
             let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
             clip_training::init_seeded(&map, t.seed)?;
-            let losses = clip_training::train(&head, vars_of(&map), &frames, &frame_pairs, &config)?;
+            let losses = clip_training::train(&head, clip_training::trainable(&map), &frames, &frame_pairs, &config)?;
             log(format!("  Siamese-CNN: {} frame pairs, loss {:.4} → {:.4}", frame_pairs.len(), losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             write_json(&d.join("losses.json"), &losses)?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
@@ -356,6 +331,14 @@ impl Run<'_> {
         }
         Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))?, head })
     }
+}
+
+/// The unit-length per-frame features (T, F) of each clip `(id, frames)` by `encoder`, all
+/// frames embedded in one pass.
+fn clip_features<'c>(encoder: &dyn model::ImageModel, clips: impl Iterator<Item = (u64, &'c [PathBuf])> + Clone) -> Result<Vec<(u64, Tensor)>, WorkbenchError> {
+    let frames: Vec<PathBuf> = clips.clone().flat_map(|(_, f)| f.iter().cloned()).collect();
+    let mut rows = crate::eval::unit_embeddings(encoder, &frames)?.into_iter();
+    clips.map(|(id, f)| Ok((id, clip_training::clip_tensor(&rows.by_ref().take(f.len()).collect::<Vec<_>>())?))).collect()
 }
 
 /// Verification figures of one method on one scenario: θ fixed (the seed's 0.5) when
@@ -396,17 +379,9 @@ fn pair_row(method: &str, scenario: Scenario, fixed: Option<f32>, val: (&[f32], 
 /// it validated on the rendered junctions (and 0.5 for the clip models), and clip
 /// retrieval among the real clips.
 fn real_clips(folder: &ClipFolder, settings: &experiment::RealClips, encoder: &dyn model::ImageModel, head: &FrameHead, models: &[Validated], t: &experiment::TemporalSettings) -> Result<RealClipResults, WorkbenchError> {
-    let samples: Vec<Sample> = folder.clips.iter().flat_map(|c| c.frames.iter().map(|f| Sample { path: f.clone(), label: 0, split: "test".into(), pose: None })).collect();
-    let mut embeddings = crate::eval::predict(encoder, &samples)?.embeddings.into_iter();
-    let mut features: HashMap<u64, Tensor> = HashMap::new();
+    let features: HashMap<u64, Tensor> = clip_features(encoder, folder.clips.iter().enumerate().map(|(k, c)| (k as u64, c.frames.as_slice())))?.into_iter().collect();
     let mut metas = Vec::new();
     for (k, c) in folder.clips.iter().enumerate() {
-        let rows: Vec<f32> = embeddings.by_ref().take(c.frames.len()).flat_map(|r| {
-            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            r.into_iter().map(move |v| v / norm)
-        }).collect();
-        let width = rows.len() / c.frames.len();
-        features.insert(k as u64, Tensor::from_vec(rows, (c.frames.len(), width), &Device::Cpu).map_err(ModelError::from)?);
         let junction = folder.junctions.iter().position(|j| *j == c.junction).expect("listed");
         // Clips without arms get routes of their own (their relation is left unknown).
         metas.push(pairs::ClipMeta { id: k as u64, junction, route: c.route.unwrap_or((usize::MAX - 2 * k, usize::MAX - 2 * k - 1)), split: "real".into() });
@@ -422,14 +397,14 @@ fn real_clips(folder: &ClipFolder, settings: &experiment::RealClips, encoder: &d
     let groups: Vec<usize> = metas.iter().map(|m| m.junction).collect();
     let n = folder.clips.len();
     let frames: Vec<Vec<Vec<f32>>> = (0..n).map(|k| head.descriptor(&features[&(k as u64)].unsqueeze(1)?)?.to_vec2::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
-    let vote = |a: usize, b: usize| frame_vote_distance(&frames[a].iter().flat_map(|x| frames[b].iter().map(move |y| euclid(x, y))).collect::<Vec<_>>(), 0.5);
+    let vote = |a: usize, b: usize| frame_vote_distance(&frames[a].iter().flat_map(|x| frames[b].iter().map(move |y| euclidean(x, y))).collect::<Vec<_>>(), 0.5);
     let (mut rows, mut retrieval) = (Vec::new(), Vec::new());
     for Validated { method: name, net, val_distances: val_d, val_same, losses } in models {
         let (d, r) = match net {
             Some(net) => {
-                let descriptors: Vec<Vec<f32>> = (0..n).map(|k| net.descriptor(&features[&(k as u64)].unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
-                let d: Vec<f32> = all.iter().map(|p| euclid(&descriptors[p.clips.0 as usize], &descriptors[p.clips.1 as usize])).collect();
-                (d, retrieval_recall(n, &groups, |q, r| euclid(&descriptors[q], &descriptors[r]), &[1, 5]))
+                let descriptors = clip_training::descriptors(net.as_ref(), &features, &(0..n as u64).collect::<Vec<_>>())?;
+                let d: Vec<f32> = all.iter().map(|p| euclidean(&descriptors[p.clips.0 as usize], &descriptors[p.clips.1 as usize])).collect();
+                (d, retrieval_recall(n, &groups, |q, r| euclidean(&descriptors[q], &descriptors[r]), &[1, 5]))
             }
             None => (all.iter().map(|p| vote(p.clips.0 as usize, p.clips.1 as usize)).collect(), retrieval_recall(n, &groups, vote, &[1, 5])),
         };
@@ -477,7 +452,7 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
         // same at the seed's θ = 0.5.
         let vote = |a: u64, b: u64| {
             let (ca, cb) = (by_id[&a], by_id[&b]);
-            let d: Vec<f32> = (0..ca.frames.len()).flat_map(|i| (0..cb.frames.len()).map(move |k| (i, k))).map(|(i, k)| euclid(&frame_descriptors[&ca.frame_id(i)], &frame_descriptors[&cb.frame_id(k)])).collect();
+            let d: Vec<f32> = (0..ca.frames.len()).flat_map(|i| (0..cb.frames.len()).map(move |k| (i, k))).map(|(i, k)| euclidean(&frame_descriptors[&ca.frame_id(i)], &frame_descriptors[&cb.frame_id(k)])).collect();
             frame_vote_distance(&d, 0.5)
         };
         let mut rows = Vec::new();
@@ -502,8 +477,8 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                 pair_seconds.count += timing.count;
                 let (dv, dt) = (clip_training::distances(net.as_ref(), features, &val)?, clip_training::distances(net.as_ref(), features, &test)?);
                 if scenario == Scenario::All {
-                    let descriptors: Vec<Vec<f32>> = test_clips.iter().map(|c| net.descriptor(&features[&c.id].unsqueeze(0)?)?.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
-                    let r = retrieval_recall(test_clips.len(), &groups, |q, r| euclid(&descriptors[q], &descriptors[r]), &[1, 5]);
+                    let descriptors = clip_training::descriptors(net.as_ref(), features, &test_clips.iter().map(|c| c.id).collect::<Vec<_>>())?;
+                    let r = retrieval_recall(test_clips.len(), &groups, |q, r| euclidean(&descriptors[q], &descriptors[r]), &[1, 5]);
                     retrieval.push((name.clone(), [r[0], r[1]]));
                     for (p, d) in test.iter().zip(&dt) {
                         sample_distances.entry(p.clips).or_default().push((name.clone(), *d));
