@@ -24,9 +24,9 @@ fn render(dir: &Path) -> (f64, u64) {
     let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/junction_set.toml"));
     let base = std::fs::read_to_string(path).unwrap();
     let (mut seconds, mut clips) = (0.0, 0);
-    for (k, arms) in [3u32, 4].into_iter().enumerate() {
-        let j = Junction { name: format!("j{k}"), split: "train".into(), arms, lanes: 2, lane_width: 3.3, sidewalk_width: 3.5, building_height: [8.0, 24.0], traffic_lights: true, seed: 11 + k as u64 };
-        let text = scene_text(&base, "drives", &j, 8, 2).unwrap();
+    for (k, (arms, arms_deg)) in [(3u32, vec![85.0, 160.0, 272.0]), (4, vec![6.0, 95.0, 182.0, 268.0])].into_iter().enumerate() {
+        let j = Junction { name: format!("j{k}"), split: "train".into(), arms, arms_deg, lanes: 2, lane_width: 3.3, sidewalk_width: 3.5, building_height: [8.0, 24.0], traffic_lights: true, seed: 11 + k as u64 };
+        let text = scene_text(&base, "drives", &j, 8, 2, [0.7, 1.0]).unwrap();
         let scene = simgap::scene::load_str(&text, path).unwrap();
         let cfg = config::parse(&text, path).unwrap();
         let set = cfg.pose_sets.iter().find(|s| s.name == "drives").unwrap().clone();

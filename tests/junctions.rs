@@ -80,7 +80,7 @@ fn run(exp: &JunctionsExperiment, out: &Path) -> (JunctionResults, Vec<String>) 
 #[test]
 fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     let dir = tempfile::tempdir().unwrap();
-    let exp = JunctionsExperiment::load(&experiment(dir.path(), "")).unwrap();
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\nbatch = 64\n")).unwrap();
     let out = dir.path().join("out");
     let (r, log) = run(&exp, &out);
     assert_eq!(r.junctions.len(), 6);
@@ -101,9 +101,10 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     // enough too) and every negative.
     let overlap = &l.table1[1].1;
     assert!(overlap["test"].positives <= 12 && overlap["test"].negatives == 30);
-    // Table II: both clip models and the baseline on both scenarios; the test pairs of a
-    // row are all counted; the fixed θ only for the clip models.
-    assert_eq!(l.rows.len(), 6);
+    // Table II: both clip models, the BiLSTM trained end to end with the encoder, and the
+    // baseline on both scenarios; the test pairs of a row are all counted; the fixed θ
+    // only for the clip models.
+    assert_eq!(l.rows.iter().map(|r| r.method.as_str()).collect::<Vec<_>>(), ["bilstm", "bilstm-e2e", "mlstm", "siamese-cnn"].repeat(2));
     for row in &l.rows {
         let c = row.validated.counts;
         let scenario_test = &l.table1[usize::from(row.scenario.name() == "overlap")].1["test"];
@@ -118,9 +119,14 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     // 6 shared-arm and 6 opposite-arm pairs per junction.
     let rel: Vec<(String, usize)> = l.rows[0].relations.iter().map(|(r, n, _)| (serde_json::to_string(r).unwrap(), *n)).collect();
     assert_eq!(rel, [("\"reversed\"".to_string(), 6), ("\"shared_arm\"".to_string(), 12), ("\"opposite_arm\"".to_string(), 12)]);
-    assert_eq!(l.retrieval.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(), ["bilstm", "mlstm", "siamese-cnn"]);
-    // The spread: each clip model's row holds its seed 0 figures and seed 5's.
-    for row in l.rows.iter().filter(|r| r.method != "siamese-cnn") {
+    assert_eq!(l.retrieval.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(), ["bilstm", "bilstm-e2e", "mlstm", "siamese-cnn"]);
+    // End to end: the tuned encoder is saved beside the clip model, and its distances are
+    // not the greedy model's.
+    assert!(out.join("temporal-day-and-night/all-bilstm-e2e/encoder.safetensors").exists());
+    assert_ne!(l.rows[1].roc, l.rows[0].roc);
+    assert_eq!(l.rows[1].losses.len(), 1);
+    // The spread: each greedy clip model's row holds its seed 0 figures and seed 5's.
+    for row in l.rows.iter().filter(|r| r.method != "siamese-cnn" && !r.method.ends_with("-e2e")) {
         assert_eq!(row.spread.iter().map(|f| f.seed).collect::<Vec<_>>(), [0, 5]);
         assert_eq!(row.spread[0].auc, row.auc);
     }
@@ -159,8 +165,9 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     let mut log = Vec::new();
     junctions::run(&exp, &out, Some(JunctionStage::Temporal), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.ends_with(": running")).collect();
-    // Two clip models × two scenarios × two seeds, and the baseline.
-    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 9, "{ran:?}");
+    // Two clip models × two scenarios × two seeds, the BiLSTM end to end per scenario,
+    // and the baseline.
+    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 11, "{ran:?}");
 }
 
 #[test]
@@ -174,6 +181,9 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("metric = \"auc\"", "metric = \"speed\"", "metric one of"),
         ("frames = 3", "frames = 1", "frames ≥ 2"),
         ("seed = 3", "seed = 3\nlanes_typo = 1", "unknown field `lanes_typo`"),
+        ("seed = 3", "seed = 3\narm_jitter_deg = 30", "arm_jitter_deg 30 (0 to 14)"),
+        ("min = 1.01", "min = 1.01\n[end_to_end]\nmodels = [\"gru\"]", "end_to_end.models: `gru` is not one of temporal.models"),
+        ("method = \"bilstm\"", "method = \"mlstm-e2e\"", "method a temporal model"),
     ] {
         std::fs::write(&path, text.replace(from, to)).unwrap();
         let err = JunctionsExperiment::load(&path).unwrap_err().to_string();

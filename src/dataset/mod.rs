@@ -32,10 +32,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     /// A scene or config file problem (names the file, line and field).
-    #[error("{0}")]
+    #[error(transparent)]
     Config(#[from] crate::scene::SceneError),
     /// Rendering failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Render(#[from] crate::render::RenderError),
     /// A pose set cannot produce a frame.
     #[error("{0}")]

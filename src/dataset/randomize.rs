@@ -92,6 +92,17 @@ impl Preset {
             Preset::Night => (Span(0.0, 0.0), Span(0.0, 0.0), Span(0.0005, 0.003), Span(2700.0, 4000.0), -8.0),
         }
     }
+
+    /// The sky's dimming (a factor range) and tint at this time of day, as output colour
+    /// after the preset's exposure: a dusk sky glows warm at about half the day sky's
+    /// brightness, a night sky is a dim blue; None by day (the scene's own background).
+    fn sky(self) -> Option<(Span, Vec3)> {
+        match self {
+            Preset::Day => None,
+            Preset::Dusk => Some((Span(0.35, 0.7), Vec3::new(1.0, 0.72, 0.55))),
+            Preset::Night => Some((Span(0.02, 0.06), Vec3::new(0.45, 0.55, 1.0))),
+        }
+    }
 }
 
 /// `[randomization.lighting]`.
@@ -237,6 +248,9 @@ pub struct LightingDraw {
     pub lamp_intensity: f32,
     /// Exposure offset applied with the preset (EV).
     pub ev_offset: f32,
+    /// The factor (per channel) on the background and fog colours at dusk or night.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sky: Option<[f32; 3]>,
 }
 
 /// Drawn material change.
@@ -632,7 +646,9 @@ impl Randomizer {
             let rng = scene(&mut clip_rng, &mut frame_rng);
             let fog_density = if rng.random::<f32>() < w.fog { w.fog_density.sample(rng) } else { 0.0 };
             if fog_density > 0.0 {
-                lighting.fog = Some(Fog { density: fog_density, color: w.fog_color });
+                // Fog is lit by the sky: dim and tinted as the sky at dusk and night.
+                let sky = draws.lighting.as_ref().and_then(|l| l.sky).map_or(Vec3::ONE, Vec3::from_array);
+                lighting.fog = Some(Fog { density: fog_density, color: w.fog_color * sky });
             }
             let wet = rng.random::<f32>() < w.wet;
             if wet {
@@ -696,7 +712,15 @@ impl Randomizer {
         });
         lighting.ambient.sky *= ambient_scale;
         lighting.ambient.ground *= ambient_scale;
-        LightingDraw { preset, sun, color_temperature_k: temperature, ambient_scale, lamps_on, lamp_intensity, ev_offset: if has_sun { ev } else { 0.0 } }
+        // Drawn last, and only at dusk and night, so day draws are what they always were.
+        let sky = preset.and_then(Preset::sky).map(|(dim, tint)| tint * dim.sample(rng));
+        if let Some(f) = sky {
+            lighting.background *= f;
+            if let Some(fog) = &mut lighting.fog {
+                fog.color *= f;
+            }
+        }
+        LightingDraw { preset, sun, color_temperature_k: temperature, ambient_scale, lamps_on, lamp_intensity, ev_offset: if has_sun { ev } else { 0.0 }, sky: sky.map(|f| f.to_array()) }
     }
 
     fn draw_materials(&self, m: &MaterialRanges, rng: &mut Pcg64, materials: &mut [Material]) -> Vec<MaterialDraw> {
@@ -806,6 +830,39 @@ fn distractor_mesh(shape: Shape, size: Vec3, foot: Vec3, yaw_deg: f32) -> Mesh {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dusk_and_night_dim_and_tint_the_sky_and_fog_and_day_keeps_them() {
+        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/t.toml"));
+        let text = |preset: &str| format!("[scene]\nname = \"t\"\nbackground = [0.6, 0.7, 0.9]\n[[materials]]\nname = \"m\"\n[[cameras]]\nname = \"c\"\nmodel = \"pinhole\"\nresolution = [8, 8]\nhfov_deg = 90\nposition = [0, 1.5, 0]\n[[lights]]\nkind = \"sun\"\nazimuth_deg = 100\nelevation_deg = 40\n[[randomization]]\nname = \"p\"\n[randomization.lighting]\npresets = [\"{preset}\"]\n[randomization.weather]\nfog = 1.0\n");
+        for (preset, dim, tint) in [("day", None, Vec3::ONE), ("dusk", Some((0.35, 0.7)), Vec3::new(1.0, 0.72, 0.55)), ("night", Some((0.02, 0.06)), Vec3::new(0.45, 0.55, 1.0))] {
+            let t = text(preset);
+            let mut scene = crate::scene::load_str(&t, path).unwrap();
+            let background = scene.background;
+            let profile = crate::dataset::config::parse(&t, path).unwrap().profiles.remove(0);
+            let r = Randomizer::new(&mut scene, profile).unwrap();
+            for index in 0..20 {
+                let f = r.draw(3, index, Pose::from_ypr_deg(Vec3::new(0.0, 1.5, 0.0), 0.0, 0.0, 0.0), None);
+                let fog = f.lighting.fog.expect("fog = 1").color;
+                let sky = f.draws.lighting.as_ref().unwrap().sky;
+                match dim {
+                    None => {
+                        assert_eq!((f.lighting.background, sky), (background, None));
+                        assert_eq!(fog, Vec3::new(0.7, 0.72, 0.75));
+                    }
+                    Some((lo, hi)) => {
+                        // The same factor on every channel of both, within the preset's range.
+                        let factor = Vec3::from_array(sky.unwrap());
+                        let k = factor.x / tint.x;
+                        assert!(k >= lo - 1e-6 && k <= hi + 1e-6, "{preset}: {k}");
+                        assert!((factor - tint * k).abs().max_element() < 1e-6);
+                        assert!((f.lighting.background - background * factor).abs().max_element() < 1e-6);
+                        assert!((fog - Vec3::new(0.7, 0.72, 0.75) * factor).abs().max_element() < 1e-6);
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn hsv_shift_keeps_grey_grey_and_rotates_hue() {

@@ -22,7 +22,7 @@ pub use params::Params;
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     /// A tensor operation failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Tensor(#[from] candle_core::Error),
     /// The configuration is not valid.
     #[error("{0}")]

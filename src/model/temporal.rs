@@ -125,6 +125,30 @@ impl ClipEncoder for FrameHead {
     }
 }
 
+/// A frame encoder and a clip model as one clip model, so both can be trained together
+/// (the seed's end-to-end option, after its greedy training): clips of images
+/// (B, T, 3, H, W) in; each frame's pooled embedding, scaled to unit length as the cached
+/// per-frame features are ([`crate::eval::unit_embeddings`]), goes through `clip`.
+pub struct EndToEnd<'a> {
+    /// The frame encoder (its pooled embedding is the frame's feature).
+    pub encoder: &'a dyn super::ImageModel,
+    /// The clip model over the frames' features.
+    pub clip: &'a dyn ClipEncoder,
+}
+
+impl ClipEncoder for EndToEnd<'_> {
+    fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, t, c, h, w) = clips.dims5()?;
+        let e = self.encoder.forward(&clips.reshape((b * t, c, h, w))?).map_err(candle_core::Error::wrap)?.embedding;
+        let unit = e.broadcast_div(&e.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?)?;
+        self.clip.descriptor(&unit.reshape((b, t, ()))?)
+    }
+
+    fn width(&self) -> usize {
+        self.clip.width()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -164,5 +188,29 @@ mod tests {
             }
         }
         assert!(head.descriptor(&Tensor::zeros((1, 2, 3), DType::F32, &Device::Cpu).unwrap()).is_err());
+    }
+
+    #[test]
+    fn end_to_end_is_the_clip_model_on_unit_encoder_features_and_trains_the_encoder() {
+        let encoder = crate::model::build("resnet-micro", 3, 32, 4, &Device::Cpu).unwrap();
+        let map = VarMap::new();
+        let clip = MlstmClip::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), encoder.forward(&Tensor::zeros((1, 3, 32, 32), DType::F32, &Device::Cpu).unwrap()).unwrap().embedding.dim(1).unwrap(), 4).unwrap();
+        let images = Tensor::from_vec((0..2 * 3 * 3 * 32 * 32).map(|k| ((k * 37 % 101) as f32 - 50.0) / 40.0).collect::<Vec<_>>(), (2, 3, 3, 32, 32), &Device::Cpu).unwrap();
+        let e2e = EndToEnd { encoder: encoder.as_ref(), clip: &clip };
+        let got = e2e.descriptor(&images).unwrap();
+        // By hand: the encoder on the six frames, each embedding divided by its length,
+        // then the clip model on (2, 3, F).
+        let emb = encoder.forward(&images.reshape((6, 3, 32, 32)).unwrap()).unwrap().embedding.to_vec2::<f32>().unwrap();
+        let unit: Vec<f32> = emb.iter().flat_map(|r| { let n = r.iter().map(|x| x * x).sum::<f32>().sqrt(); r.iter().map(move |x| x / n) }).collect();
+        let f = emb[0].len();
+        let want = clip.descriptor(&Tensor::from_vec(unit, (2, 3, f), &Device::Cpu).unwrap()).unwrap();
+        let diff = (&got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "end to end vs by hand: {diff}");
+        assert_eq!(e2e.width(), clip.width());
+        // Gradients reach the encoder's parameters through the clip model.
+        let grads = got.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let body: Vec<(String, candle_core::Var)> = encoder.params().trainable().into_iter().filter(|(n, _)| !crate::model::params::is_buffer(n) && !n.starts_with(encoder.head_prefix())).collect();
+        let reached = body.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_some_and(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0)).count();
+        assert!(!body.is_empty() && reached == body.len(), "{reached} of {} encoder parameters got a gradient", body.len());
     }
 }

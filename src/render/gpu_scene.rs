@@ -79,12 +79,16 @@ pub struct Lighting {
     pub ambient: Ambient,
     /// Fog.
     pub fog: Option<Fog>,
+    /// What shows where nothing is hit (the sky), as output colour: the scene's
+    /// `background`, dimmed and tinted by a dusk or night lighting draw. Fog's colour
+    /// replaces it when there is fog.
+    pub background: Vec3,
 }
 
 impl Lighting {
     /// The scene's own lighting.
     pub fn of(scene: &Scene) -> Self {
-        Lighting { lights: scene.lights.clone(), ambient: scene.ambient, fog: scene.fog }
+        Lighting { lights: scene.lights.clone(), ambient: scene.ambient, fog: scene.fog, background: scene.background }
     }
 
     /// The uniform for these lights, with the sun's shadow frustum fitted to `bounds`,

@@ -8,7 +8,7 @@ use super::lens::{face_from_camera, RayTable};
 use super::RenderError;
 use crate::scene::{CameraSpec, Element, Intrinsics, Lens, Material, Pose, Scene};
 use bytemuck::{Pod, Zeroable};
-use glam::{Mat4, Vec3};
+use glam::Mat4;
 use std::collections::HashMap;
 use std::sync::mpsc;
 
@@ -261,7 +261,6 @@ pub struct Renderer {
     linear_sampler: wgpu::Sampler,
     lighting: Lighting,
     shadow_dirty: bool,
-    background: Vec3,
     targets: Option<Targets>,
     ring: Vec<Slot>,
 }
@@ -452,7 +451,6 @@ impl Renderer {
             linear_sampler,
             lighting: Lighting::of(scene),
             shadow_dirty: true,
-            background: scene.background,
             targets: None,
             ring: (0..RING).map(|_| Slot { buffer: None, size: 0, pending: None }).collect(),
             gpu,
@@ -607,7 +605,7 @@ impl Renderer {
     }
 
     fn clear_color(&self) -> wgpu::Color {
-        let bg = self.lighting.fog.filter(|f| f.density > 0.0).map(|f| f.color).unwrap_or(self.background);
+        let bg = self.lighting.fog.filter(|f| f.density > 0.0).map(|f| f.color).unwrap_or(self.lighting.background);
         wgpu::Color { r: bg.x as f64, g: bg.y as f64, b: bg.z as f64, a: 1.0 }
     }
 

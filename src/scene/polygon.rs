@@ -35,6 +35,13 @@ fn segments_cross(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> bool {
     on(a, b, c) || on(a, b, d) || on(c, d, a) || on(c, d, b)
 }
 
+/// Where the line through `p` along `d` meets the line through `q` along `e`; None
+/// when they are (nearly) parallel.
+pub fn intersect(p: Vec2, d: Vec2, q: Vec2, e: Vec2) -> Option<Vec2> {
+    let denom = d.perp_dot(e);
+    (denom.abs() > 1e-4).then(|| p + d * ((q - p).perp_dot(e) / denom))
+}
+
 /// Checks that `points` form a simple polygon with a real area: at least three
 /// vertices, no repeated consecutive vertex, no self-intersection, area above 1 cm².
 pub fn validate(points: &[Vec2]) -> Result<(), String> {

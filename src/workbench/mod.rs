@@ -39,13 +39,13 @@ pub enum WorkbenchError {
     #[error("{0}")]
     Experiment(String),
     /// Rendering the training set failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Dataset(#[from] dataset::DatasetError),
     /// Training or evaluating failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Model(#[from] model::ModelError),
     /// A scene or config problem.
-    #[error("{0}")]
+    #[error(transparent)]
     Scene(#[from] crate::scene::SceneError),
     /// Writing a result failed.
     #[error("{path}: {message}")]

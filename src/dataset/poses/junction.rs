@@ -8,6 +8,7 @@ use crate::dataset::config::{span, RangeDef, Source, Span};
 use crate::dataset::rng::stream;
 use crate::dataset::DatasetError;
 use crate::scene::error::SceneError;
+use crate::scene::polygon::intersect;
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
@@ -34,6 +35,10 @@ pub struct JunctionSpec {
     pub height: Span,
     /// Sideways offset of a traversal from the lane line (m), drawn once per traversal.
     pub lateral: Span,
+    /// The share of the drive a traversal's `frames` cover, centred on the drive's middle,
+    /// drawn once per traversal: the speed of the car relative to the fastest (at one frame
+    /// rate, a slower car's frames cover less road). `[1, 1]` (the default): the whole drive.
+    pub speed: Span,
     /// Traversals of each route.
     pub traversals: u32,
     /// How frames are labelled.
@@ -75,11 +80,13 @@ impl Route {
         frames.map_or_else(|| frames_along(length(&self.line), step), u64::from)
     }
 
-    /// Metres along the driving line of frame `k` of a traversal.
-    fn at(&self, k: u64, step: f32, frames: Option<u32>) -> f32 {
+    /// Metres along the driving line of frame `k` of a traversal whose frames cover the
+    /// share `speed` of the drive (with `frames`).
+    fn at(&self, k: u64, step: f32, frames: Option<u32>, speed: f32) -> f32 {
+        let l = length(&self.line);
         match frames {
-            Some(n) if n > 1 => length(&self.line) * k as f32 / (n - 1) as f32,
-            Some(_) => length(&self.line) / 2.0,
+            Some(n) if n > 1 => l * (1.0 - speed) / 2.0 + l * speed * k as f32 / (n - 1) as f32,
+            Some(_) => l / 2.0,
             None => k as f32 * step,
         }
     }
@@ -97,6 +104,7 @@ struct JunctionDef {
     frames: Option<u32>,
     height: Option<RangeDef>,
     lateral: Option<RangeDef>,
+    speed: Option<RangeDef>,
     traversals: Option<u32>,
     class_by: Option<ClassBy>,
 }
@@ -132,13 +140,17 @@ impl JunctionSpec {
             },
             height: span(src, sp, &f("height"), d.height, Span(1.3, 1.6), -1e4, 1e4)?,
             lateral: span(src, sp, &f("lateral"), d.lateral, Span::fixed(0.0), -1e3, 1e3)?,
+            speed: match (d.speed, d.frames) {
+                (Some(_), None) => return Err(src.err(sp, &f("speed"), "`speed` (the share of the drive a traversal's frames cover) needs `frames`")),
+                (speed, _) => span(src, sp, &f("speed"), speed, Span::fixed(1.0), 0.1, 1.0)?,
+            },
             traversals: d.traversals.unwrap_or(1).clamp(1, 100_000),
             class_by: d.class_by.unwrap_or(ClassBy::Route),
         })
     }
 
     /// Frame `index` of the pose set `set` (this junction's): the route and traversal it
-    /// falls in, that traversal's height and lateral offset drawn from (seed, clip).
+    /// falls in, that traversal's height, lateral offset and speed drawn from (seed, clip).
     pub(super) fn frame(&self, set: &PoseSet, seed: u64, index: u64, collider: &Collider, class_of: impl Fn(&str) -> usize) -> Result<FramePose, DatasetError> {
         let routes = self.routes();
         let mut rest = index;
@@ -150,7 +162,9 @@ impl JunctionSpec {
                     // Height and lateral offset are per traversal: drawn from (seed, clip).
                     let mut clip_rng = stream(seed, clip_id, "clip");
                     let (height, lateral) = (self.height.sample(&mut clip_rng), self.lateral.sample(&mut clip_rng));
-                    let s = route.at(rest, self.step, self.frames);
+                    // Drawn after the others, so traversals without a speed range keep theirs.
+                    let speed = self.speed.sample(&mut clip_rng);
+                    let s = route.at(rest, self.step, self.frames, speed);
                     let pose = camera_along(&route.line, s, lateral, height);
                     if !collider.is_free(pose.position, set.clearance) {
                         return Err(DatasetError::Poses(format!("pose set `{}`, frame {index} ({}): the camera at {:?} is inside or within {} m of geometry; move the junction centre/arms or lower `lateral`", set.name, route.name, pose.position, set.clearance)));
@@ -163,7 +177,7 @@ impl JunctionSpec {
                         pose,
                         split_key: format!("clip:{clip_id}"),
                         clip: Some(Clip { id: clip_id, index: rest, name }),
-                        drawn: serde_json::json!({"route": route.name, "manoeuvre": route.manoeuvre, "s": s, "height": height, "lateral": lateral}),
+                        drawn: serde_json::json!({"route": route.name, "manoeuvre": route.manoeuvre, "s": s, "height": height, "lateral": lateral, "speed": speed}),
                         rejected: 0,
                     });
                 }
@@ -228,9 +242,4 @@ impl JunctionSpec {
             ClassBy::Route => r.name.clone(),
         }
     }
-}
-
-fn intersect(p: Vec2, d: Vec2, q: Vec2, e: Vec2) -> Option<Vec2> {
-    let denom = d.perp_dot(e);
-    (denom.abs() > 1e-4).then(|| p + d * ((q - p).perp_dot(e) / denom))
 }

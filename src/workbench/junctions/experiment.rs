@@ -31,6 +31,9 @@ pub struct JunctionsExperiment {
     /// `[[gates]]`: minimum figures CI checks.
     #[serde(default)]
     pub gates: Vec<Gate>,
+    /// `[end_to_end]`: clip models trained again together with the frame encoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub end_to_end: Option<EndToEndSettings>,
     /// `[real_clips]`: a folder of real clips measured with each lighting's models.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_clips: Option<RealClips>,
@@ -58,8 +61,13 @@ pub struct ClipRender {
     pub size: [u32; 2],
     /// Frames per clip (a traversal, from before the junction box to after it).
     pub frames: u32,
-    /// Traversals of each route (each with its own lateral offset, height and scene draws).
+    /// Traversals of each route (each with its own lateral offset, height, speed and
+    /// scene draws).
     pub traversals: u32,
+    /// Speed of a traversal as the share of the drive its frames cover, `[min, max]` in
+    /// (0.1, 1], drawn per traversal (default `[1, 1]`: every clip covers the whole drive).
+    #[serde(default = "full_speed")]
+    pub speed: [f64; 2],
     /// Dataset seed.
     #[serde(default)]
     pub seed: u64,
@@ -105,6 +113,9 @@ pub struct EncoderSettings {
     pub seed: u64,
 }
 
+fn full_speed() -> [f64; 2] {
+    [1.0, 1.0]
+}
 fn default_batch() -> usize {
     16
 }
@@ -167,6 +178,45 @@ fn default_view_overlap() -> f32 {
     0.3
 }
 
+/// `[end_to_end]`: the seed's end-to-end option after its greedy training — each named
+/// clip model and the frame encoder, both from their greedy weights, trained together on
+/// the same train pairs with the contrastive loss (the encoder no longer frozen); reported
+/// as `<model>-e2e` beside the greedy rows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EndToEndSettings {
+    /// Which of `[temporal] models` (default: all of them).
+    #[serde(default)]
+    pub models: Vec<String>,
+    /// Epochs over the pairs.
+    #[serde(default = "default_e2e_epochs")]
+    pub epochs: usize,
+    /// Adam's learning rate (both networks; lower than the greedy stages').
+    #[serde(default = "default_e2e_lr")]
+    pub lr: f64,
+    /// Pairs per step: every clip of a step's pairs goes through the encoder once, so a
+    /// batch of many pairs over few train clips costs little more than one of few pairs.
+    #[serde(default = "default_e2e_batch")]
+    pub batch: usize,
+}
+
+fn default_e2e_epochs() -> usize {
+    3
+}
+fn default_e2e_lr() -> f64 {
+    1e-4
+}
+fn default_e2e_batch() -> usize {
+    256
+}
+
+impl EndToEndSettings {
+    /// Whether clip model `name` is also trained end to end.
+    pub fn covers(&self, name: &str) -> bool {
+        self.models.is_empty() || self.models.iter().any(|m| m == name)
+    }
+}
+
 /// `[baseline]`: the seed's Siamese-CNN — a Siamese head on single frames of the same
 /// frozen encoder, trained on frame pairs; a clip pair's score is the sum of its n·m
 /// frame-pair calls at θ = 0.5, its threshold learned on validation.
@@ -197,7 +247,8 @@ pub struct Gate {
     pub lighting: String,
     /// `all` or `overlap`.
     pub scenario: String,
-    /// `bilstm`, `mlstm` or `siamese-cnn`.
+    /// `bilstm`, `mlstm`, `siamese-cnn`, or a clip model trained end to end
+    /// (`bilstm-e2e`).
     pub method: String,
     /// `accuracy` (at the validation threshold), `f1`, `auc` or `recall_at_1`.
     pub metric: String,
@@ -228,16 +279,26 @@ impl JunctionsExperiment {
         if let Some(m) = exp.temporal.models.iter().find(|m| !TEMPORAL_MODELS.contains(&m.as_str())) {
             return Err(bad(format!("temporal.models: unknown model `{m}` (models: {})", TEMPORAL_MODELS.join(", "))));
         }
-        if exp.render.frames < 2 || exp.render.traversals == 0 || exp.render.size.iter().any(|s| *s < 16) {
-            return Err(bad("render: frames ≥ 2, traversals ≥ 1 and a size of at least 16 × 16".into()));
+        let [slow, fast] = exp.render.speed;
+        if exp.render.frames < 2 || exp.render.traversals == 0 || exp.render.size.iter().any(|s| *s < 16) || !(0.1..=1.0).contains(&slow) || !(slow..=1.0).contains(&fast) {
+            return Err(bad("render: frames ≥ 2, traversals ≥ 1, a size of at least 16 × 16 and speed [min, max] within [0.1, 1]".into()));
         }
         if exp.temporal.epochs == 0 || exp.temporal.hidden == 0 || exp.temporal.negatives_per_positive <= 0.0 || exp.encoder.epochs == 0 {
             return Err(bad("temporal.epochs, temporal.hidden, encoder.epochs and temporal.negatives_per_positive must be positive".into()));
         }
+        if let Some(e) = &exp.end_to_end {
+            if let Some(m) = e.models.iter().find(|m| !exp.temporal.models.contains(m)) {
+                return Err(bad(format!("end_to_end.models: `{m}` is not one of temporal.models ({})", exp.temporal.models.join(", "))));
+            }
+            if e.epochs == 0 || e.batch == 0 || e.lr.is_nan() || e.lr <= 0.0 {
+                return Err(bad("end_to_end: epochs, batch and lr must be positive".into()));
+            }
+        }
         for g in &exp.gates {
-            let method_ok = g.method == "siamese-cnn" || exp.temporal.models.contains(&g.method);
+            let e2e = |m: &str| exp.end_to_end.as_ref().is_some_and(|e| e.covers(m) && exp.temporal.models.iter().any(|t| t == m));
+            let method_ok = g.method == "siamese-cnn" || exp.temporal.models.contains(&g.method) || g.method.strip_suffix("-e2e").is_some_and(e2e);
             if !exp.lighting.iter().any(|l| l.name == g.lighting) || !["all", "overlap"].contains(&g.scenario.as_str()) || !method_ok || !GATE_METRICS.contains(&g.metric.as_str()) {
-                return Err(bad(format!("gate {g:?}: lighting must be a [[lighting]] name, scenario `all` or `overlap`, method a temporal model or `siamese-cnn`, metric one of {}", GATE_METRICS.join(", "))));
+                return Err(bad(format!("gate {g:?}: lighting must be a [[lighting]] name, scenario `all` or `overlap`, method a temporal model, `<model>-e2e` (with [end_to_end]) or `siamese-cnn`, metric one of {}", GATE_METRICS.join(", "))));
             }
         }
         Ok(exp)

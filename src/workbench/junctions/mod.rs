@@ -21,7 +21,7 @@ use crate::dataset::poses::PoseSet;
 use crate::dataset::{self, config, Extras, Format, Job, Shard};
 use crate::eval::pairs::{best_threshold, euclidean, frame_vote_distance, retrieval_recall, sweep, PairCounts};
 use crate::model::bilstm::BiLstm;
-use crate::model::temporal::{ClipEncoder, FrameHead, MlstmClip};
+use crate::model::temporal::{ClipEncoder, EndToEnd, FrameHead, MlstmClip};
 use crate::model::{self, ModelError};
 use crate::train::clips::{self as clip_training, SiameseConfig};
 use crate::train::{self, Recipe};
@@ -92,9 +92,10 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Workbench
     serde_json::from_str(&text).map_err(|e| io(path, e))
 }
 
-/// The frozen frame encoder: the network, its stage hash and training curves.
+/// The frozen frame encoder: the network, its run folder, stage hash and training curves.
 struct Encoder {
     model: Box<dyn model::ImageModel>,
+    run: PathBuf,
     hash: String,
     curves: Vec<train::EpochMetrics>,
 }
@@ -105,9 +106,10 @@ struct FeatureCache {
     hash: String,
 }
 
-/// A trained clip model with its epoch losses and training timing.
+/// A trained clip model with its stage hash, epoch losses and training timing.
 struct ClipModel {
     net: Box<dyn ClipEncoder>,
+    hash: String,
     losses: Vec<f64>,
     timing: Timing,
 }
@@ -162,7 +164,7 @@ impl Run<'_> {
     fn render(&mut self, lighting: &LightingSetting, j: &Junction) -> Result<(String, PathBuf, PoseSet), WorkbenchError> {
         let exp = self.exp;
         let r = &exp.render;
-        let text = set::scene_text(&self.base_text, &exp.junctions.pose_set, j, r.frames, r.traversals).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", exp.junctions.scene.display())))?;
+        let text = set::scene_text(&self.base_text, &exp.junctions.pose_set, j, r.frames, r.traversals, r.speed).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", exp.junctions.scene.display())))?;
         let hash = hash_of(&serde_json::json!({"scene": text, "profile": lighting.profile, "size": r.size, "seed": r.seed}));
         let dir = format!("render-{}/{}", lighting.slug(), j.name);
         let scene_path = &exp.junctions.scene;
@@ -238,7 +240,7 @@ impl Run<'_> {
         let run_dir = self.stages.out.join(&dir).join("run");
         let (_, m) = train::load_run(&run_dir, "last", &model::device())?;
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-        Ok(Encoder { model: m, hash, curves })
+        Ok(Encoder { model: m, run: run_dir, hash, curves })
     }
 
     /// The L2-normalised per-frame features of every clip (cached): clip id → (T, F).
@@ -266,9 +268,7 @@ impl Run<'_> {
         let tag = if seed == self.exp.temporal.seed { String::new() } else { format!("-seed-{seed}") };
         let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
-        let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
-        let positive_weight = t.positive_weight.unwrap_or(if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) });
-        let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight, batch: t.batch, seed: t.seed };
+        let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: t.batch, seed: t.seed };
         let hash = hash_of(&serde_json::json!({"features": features_hash, "temporal": t, "scenario": scenario.name(), "model": name}));
         let dir = format!("temporal-{}/{}-{name}{tag}", lighting.slug(), scenario.name());
         let force = self.force(JunctionStage::Temporal);
@@ -286,7 +286,50 @@ impl Run<'_> {
         let mut map = VarMap::new();
         let net = clip_model(name, &map, width, t.hidden, t.seed)?;
         map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        Ok(ClipModel { net, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? })
+        Ok(ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? })
+    }
+
+    /// Trains the frame encoder and clip model `name` together on the train pairs of a
+    /// scenario (cached), both from their greedy weights (`greedy`: the clip model's
+    /// greedy stage hash): `[end_to_end]`. Returns the tuned encoder and clip model.
+    #[allow(clippy::too_many_arguments)]
+    fn end_to_end(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, settings: &experiment::EndToEndSettings, encoder: &Encoder, greedy: &str, clips: &[ClipData], pairs: &[Pair], width: usize) -> Result<(Box<dyn model::ImageModel>, ClipModel), WorkbenchError> {
+        let t = &self.exp.temporal;
+        let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
+        let config = SiameseConfig { epochs: settings.epochs, lr: settings.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: settings.batch, seed: t.seed };
+        let hash = hash_of(&serde_json::json!({"greedy": greedy, "encoder": encoder.hash, "end_to_end": settings}));
+        let greedy_dir = self.stages.out.join(format!("temporal-{}/{}-{name}", lighting.slug(), scenario.name()));
+        let dir = format!("temporal-{}/{}-{name}-e2e", lighting.slug(), scenario.name());
+        let force = self.force(JunctionStage::Temporal);
+        let load_encoder = || train::load_run(&encoder.run, "last", &Device::Cpu).map(|(_, m)| m);
+        self.stages.run(&dir, &format!("train {name} and the frame encoder end to end on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
+            let mut tuned = load_encoder()?;
+            tuned.set_training(true);
+            let mut map = VarMap::new();
+            let net = clip_model(name, &map, width, t.hidden, t.seed)?;
+            map.load(greedy_dir.join("weights.safetensors")).map_err(|e| io(&greedy_dir.join("weights.safetensors"), e))?;
+            let used: std::collections::HashSet<u64> = train_pairs.iter().flat_map(|p| [p.clips.0, p.clips.1]).collect();
+            let images = clip_images(clips.iter().filter(|c| used.contains(&c.id)), tuned.input_size())?;
+            // The encoder's weights less its classifier head (unused by the descriptor) and
+            // its batch-norm statistics, and the clip model's.
+            let head = tuned.head_prefix();
+            let mut vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| !model::params::is_buffer(n) && !n.starts_with(head)).collect();
+            vars.extend(clip_training::trainable(&map));
+            let started = Instant::now();
+            let losses = clip_training::train(&EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() }, vars, &images, &train_pairs, &config)?;
+            log(format!("  {name}-e2e: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
+            write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: (train_pairs.len() * settings.epochs) as f64 })?;
+            write_json(&d.join("losses.json"), &losses)?;
+            tuned.params().save(&d.join("encoder.safetensors"))?;
+            map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
+        })?;
+        let d = self.stages.out.join(&dir);
+        let mut tuned = load_encoder()?;
+        model::weights::load(tuned.as_mut(), &d.join("encoder.safetensors"), model::weights::HeadFit::Exact)?;
+        let mut map = VarMap::new();
+        let net = clip_model(name, &map, width, t.hidden, t.seed)?;
+        map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
+        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? }))
     }
 
     /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
@@ -331,6 +374,33 @@ impl Run<'_> {
         }
         Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))?, head })
     }
+}
+
+/// The contrastive loss's weight of positive pairs: `[temporal] positive_weight`, or
+/// negatives / positives of the training pairs (the seed's choice; at least 1).
+fn positive_weight(t: &experiment::TemporalSettings, train_pairs: &[Pair]) -> f64 {
+    let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
+    t.positive_weight.unwrap_or(if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) })
+}
+
+/// Each clip's frames as one tensor of images (T, 3, H, W) at the encoder's input size,
+/// normalised as in training (no augmentation): what [`EndToEnd`] reads.
+fn clip_images<'c>(clips: impl Iterator<Item = &'c ClipData>, size: model::InputSize) -> Result<HashMap<u64, Tensor>, WorkbenchError> {
+    let mut out = HashMap::new();
+    for c in clips {
+        let samples: Vec<train::data::Sample> = c.frames.iter().map(|f| train::data::Sample { path: f.clone(), label: 0, split: "train".into(), pose: None }).collect();
+        let mut images = Vec::new();
+        for b in train::data::batches(samples, c.frames.len(), size, None, None, false, 0, 0) {
+            images.push(b?.images);
+        }
+        out.insert(c.id, Tensor::cat(&images, 0).map_err(ModelError::from)?);
+    }
+    Ok(out)
+}
+
+/// A clip model's distances of the validation and the test pairs.
+fn val_test_distances(net: &dyn ClipEncoder, features: &HashMap<u64, Tensor>, val: &[Pair], test: &[Pair]) -> Result<(Vec<f32>, Vec<f32>), WorkbenchError> {
+    Ok((clip_training::distances(net, features, val)?, clip_training::distances(net, features, test)?))
 }
 
 /// The unit-length per-frame features (T, F) of each clip `(id, frames)` by `encoder`, all
@@ -471,31 +541,47 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
             let (val, test) = (split_of(pairs, "val"), split_of(pairs, "test"));
             let labels = |ps: &[Pair]| ps.iter().map(|p| p.same).collect::<Vec<bool>>();
             let relations: Vec<Option<Relation>> = test.iter().map(|p| p.relation).collect();
-            for name in &t.models {
-                let ClipModel { net, losses, timing } = run.temporal(lighting, scenario, name, &cache, pairs, t.seed)?;
-                pair_seconds.seconds += timing.seconds;
-                pair_seconds.count += timing.count;
-                let (dv, dt) = (clip_training::distances(net.as_ref(), features, &val)?, clip_training::distances(net.as_ref(), features, &test)?);
+            // A clip model's test-clip retrieval and sample-pair distances (all combinations).
+            let mut retrieved = |method: &str, net: &dyn ClipEncoder, features: &HashMap<u64, Tensor>, dt: &[f32]| -> Result<(), WorkbenchError> {
                 if scenario == Scenario::All {
-                    let descriptors = clip_training::descriptors(net.as_ref(), features, &test_clips.iter().map(|c| c.id).collect::<Vec<_>>())?;
+                    let descriptors = clip_training::descriptors(net, features, &test_clips.iter().map(|c| c.id).collect::<Vec<_>>())?;
                     let r = retrieval_recall(test_clips.len(), &groups, |q, r| euclidean(&descriptors[q], &descriptors[r]), &[1, 5]);
-                    retrieval.push((name.clone(), [r[0], r[1]]));
-                    for (p, d) in test.iter().zip(&dt) {
-                        sample_distances.entry(p.clips).or_default().push((name.clone(), *d));
+                    retrieval.push((method.to_string(), [r[0], r[1]]));
+                    for (p, d) in test.iter().zip(dt) {
+                        sample_distances.entry(p.clips).or_default().push((method.to_string(), *d));
                     }
                 }
+                Ok(())
+            };
+            for name in &t.models {
+                let ClipModel { net, hash: greedy_hash, losses, timing } = run.temporal(lighting, scenario, name, &cache, pairs, t.seed)?;
+                pair_seconds.seconds += timing.seconds;
+                pair_seconds.count += timing.count;
+                let (dv, dt) = val_test_distances(net.as_ref(), features, &val, &test)?;
+                retrieved(name, net.as_ref(), features, &dt)?;
                 let mut row = pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses.clone());
                 // The spread: the same model and pairs with other seeds.
                 row.spread.push(report::SeedFigures::of(t.seed, &row));
                 for &seed in &t.spread_seeds {
                     let again = run.temporal(lighting, scenario, name, &cache, pairs, seed)?;
-                    let (sv, st) = (clip_training::distances(again.net.as_ref(), features, &val)?, clip_training::distances(again.net.as_ref(), features, &test)?);
+                    let (sv, st) = val_test_distances(again.net.as_ref(), features, &val, &test)?;
                     let other = pair_row(name, scenario, Some(0.5), (&sv, &labels(&val)), (&st, &labels(&test), &relations), Vec::new());
                     row.spread.push(report::SeedFigures::of(seed, &other));
                 }
                 rows.push(row);
                 if scenario == Scenario::All {
                     for_real.push(Validated { method: name.clone(), net: Some(net), val_distances: dv, val_same: labels(&val), losses });
+                }
+                // End to end: encoder and clip model tuned together from their greedy
+                // weights, every clip's features recomputed with the tuned encoder.
+                if let Some(e2e) = exp.end_to_end.as_ref().filter(|e| e.covers(name)) {
+                    let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
+                    let (tuned, tuned_model) = run.end_to_end(lighting, scenario, name, e2e, &encoder, &greedy_hash, &clips, pairs, width)?;
+                    let tuned_features: HashMap<u64, Tensor> = clip_features(tuned.as_ref(), clips.iter().map(|c| (c.id, c.frames.as_slice())))?.into_iter().collect();
+                    let method = format!("{name}-e2e");
+                    let (dv, dt) = val_test_distances(tuned_model.net.as_ref(), &tuned_features, &val, &test)?;
+                    retrieved(&method, tuned_model.net.as_ref(), &tuned_features, &dt)?;
+                    rows.push(pair_row(&method, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), tuned_model.losses));
                 }
             }
             let (dv, dt): (Vec<f32>, Vec<f32>) = (val.iter().map(|p| vote(p.clips.0, p.clips.1)).collect(), test.iter().map(|p| vote(p.clips.0, p.clips.1)).collect());

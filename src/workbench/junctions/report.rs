@@ -135,8 +135,9 @@ pub struct PairSample {
     pub frames: (Vec<PathBuf>, Vec<PathBuf>),
     /// Camera positions in plan (x, z) of each clip.
     pub tracks: (Vec<[f32; 2]>, Vec<[f32; 2]>),
-    /// The first clip's junction: arms and road half-width, for the map.
-    pub junction: (u32, f64),
+    /// The first clip's junction: its arms' compass directions and road half-width, for
+    /// the map.
+    pub junction: (Vec<f64>, f64),
     /// Each method's distance for the pair.
     pub distances: Vec<(String, f32)>,
 }
@@ -260,7 +261,7 @@ pub(super) fn pick_samples(all: &[Pair], clips: &HashMap<u64, &ClipData>, juncti
                 names: (format!("{} {}", junctions[a.junction].name, a.name), format!("{} {}", junctions[b.junction].name, b.name)),
                 frames: (some(a), some(b)),
                 tracks: (track(a), track(b)),
-                junction: (j.arms, j.half_width()),
+                junction: (j.arms_deg.clone(), j.half_width()),
                 distances: distances.get(&p.clips).cloned().unwrap_or_default(),
             }
         })
@@ -285,9 +286,10 @@ fn metrics_cells(m: &PairMetrics) -> String {
 pub fn markdown(r: &JunctionResults) -> String {
     let mut s = format!("# {} — junction recognition from clip pairs\n\n", r.experiment);
     s += &format!("Config hash `{}`, git revision `{}`. Seeds: {}.\n\n", &r.config_hash[..12], r.git_revision.as_deref().unwrap_or("unknown"), r.seeds.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
-    s += "## Junction set\n\n| junction | split | arms | lanes | lane width | sidewalk | buildings | traffic lights |\n|---|---|---|---|---|---|---|---|\n";
+    s += "## Junction set\n\n| junction | split | arms | arm directions | lanes | lane width | sidewalk | buildings | traffic lights |\n|---|---|---|---|---|---|---|---|---|\n";
     for j in &r.junctions {
-        s += &format!("| {} | {} | {} | {} | {:.2} m | {:.2} m | {:.0}–{:.0} m | {} |\n", j.name, j.split, j.arms, j.lanes, j.lane_width, j.sidewalk_width, j.building_height[0], j.building_height[1], if j.traffic_lights { "yes" } else { "no" });
+        let directions = j.arms_deg.iter().map(|a| format!("{a:.0}°")).collect::<Vec<_>>().join(" ");
+        s += &format!("| {} | {} | {} | {directions} | {} | {:.2} m | {:.2} m | {:.0}–{:.0} m | {} |\n", j.name, j.split, j.arms, j.lanes, j.lane_width, j.sidewalk_width, j.building_height[0], j.building_height[1], if j.traffic_lights { "yes" } else { "no" });
     }
     s += "\nSplits are by junction: no junction has clips in two splits.\n\n";
     for l in &r.lighting {
@@ -354,16 +356,20 @@ pub fn markdown(r: &JunctionResults) -> String {
 
 /// A top view of both drives over the junction's roads (SVG).
 fn map_svg(sample: &PairSample) -> String {
-    let (arms, half) = sample.junction;
+    let (arms, half) = &sample.junction;
     let all: Vec<[f32; 2]> = sample.tracks.0.iter().chain(&sample.tracks.1).copied().collect();
     let extent = all.iter().map(|p| p[0].abs().max(p[1].abs())).fold(10f32, f32::max) + 4.0;
     let scale = 90.0 / extent;
     let at = |p: [f32; 2]| (100.0 + p[0] * scale, 100.0 + p[1] * scale);
-    let h = half as f32 * scale;
-    let mut svg = String::from("<svg width=\"200\" height=\"200\" viewBox=\"0 0 200 200\" xmlns=\"http://www.w3.org/2000/svg\"><rect width=\"200\" height=\"200\" fill=\"#e8e4d8\"/>");
-    svg += &format!("<rect x=\"0\" y=\"{:.1}\" width=\"200\" height=\"{:.1}\" fill=\"#888\"/>", 100.0 - h, 2.0 * h);
-    let north = if arms == 4 { 0.0 } else { 100.0 - h };
-    svg += &format!("<rect x=\"{:.1}\" y=\"{north:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"#888\"/>", 100.0 - h, 2.0 * h, 200.0 - north);
+    let width = 2.0 * *half as f32 * scale;
+    let mut svg = String::from("<svg width=\"200\" height=\"200\" viewBox=\"0 0 200 200\" overflow=\"hidden\" xmlns=\"http://www.w3.org/2000/svg\"><rect width=\"200\" height=\"200\" fill=\"#e8e4d8\"/>");
+    // Each arm: a road as wide as the junction's, from the centre out of the picture.
+    for a in arms {
+        let (sin, cos) = (a.to_radians() as f32).sin_cos();
+        let (x, y) = at([sin * extent * 1.5, -cos * extent * 1.5]);
+        svg += &format!("<line x1=\"100\" y1=\"100\" x2=\"{x:.1}\" y2=\"{y:.1}\" stroke=\"#888\" stroke-width=\"{width:.1}\"/>");
+    }
+    svg += &format!("<circle cx=\"100\" cy=\"100\" r=\"{:.1}\" fill=\"#888\"/>", width / 2.0);
     for (track, colour) in [(&sample.tracks.0, "#1f77b4"), (&sample.tracks.1, "#ff7f0e")] {
         let pts: Vec<String> = track.iter().map(|p| { let (x, y) = at(*p); format!("{x:.1},{y:.1}") }).collect();
         svg += &format!("<polyline points=\"{}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"3\"/>", pts.join(" "));
