@@ -215,20 +215,22 @@ fn real_clips_are_verified_and_retrieved_with_the_rendered_models() {
     assert!(err.contains("b2/1.png") && err.contains("cannot decode"), "{err}");
     assert!(!out.join("render-day-and-night").exists());
     // ... or, with skip_corrupt, is left out and listed.
-    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n")).unwrap();
+    // The BiLSTM trained end to end is measured on the real clips too, with its own encoder.
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\n")).unwrap();
     let r = junctions::run(&exp, &out, None, |_| {}).unwrap();
     let real = r.lighting[0].real.as_ref().expect("the real clips are measured");
     // Two junctions of two clips: 2 positives, and at ratio 1 two of the 4 negatives.
     assert_eq!((real.clips, real.junctions, real.pairs), (4, 2, [2, 2]));
     assert!(real.skipped.iter().any(|p| p.ends_with("b2/1.png")));
-    assert_eq!(real.rows.iter().map(|r| r.method.as_str()).collect::<Vec<_>>(), ["bilstm", "mlstm", "siamese-cnn"]);
+    assert_eq!(real.rows.iter().map(|r| r.method.as_str()).collect::<Vec<_>>(), ["bilstm", "bilstm-e2e", "mlstm", "siamese-cnn"]);
+    assert_ne!(real.rows[1].histogram.edges, real.rows[0].histogram.edges, "the tuned models give other real distances");
     for row in &real.rows {
         let c = row.validated.counts;
         assert_eq!((c.true_positive + c.false_negative, c.true_negative + c.false_positive), (2, 2));
     }
     // a1–a2 give their arms (the same route driven back: reversed); b1–b2 do not.
     assert_eq!(real.rows[0].relations.iter().map(|(r, n, _)| (serde_json::to_string(r).unwrap(), *n)).collect::<Vec<_>>(), [("\"reversed\"".to_string(), 1)]);
-    assert_eq!(real.retrieval.len(), 3);
+    assert_eq!(real.retrieval.len(), 4);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("### Real clips") && md.contains("Skipped (cannot decode)"), "{md}");
 }

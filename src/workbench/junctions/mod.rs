@@ -123,10 +123,12 @@ struct Baseline {
 }
 
 /// A method as trained on the rendered all-combinations pairs, for the real clips: its
-/// clip model (None: the Siamese-CNN), validation distances and labels, epoch losses.
+/// clip model (None: the Siamese-CNN), its own frame encoder when trained end to end
+/// (None: the greedy one), validation distances and labels, epoch losses.
 struct Validated {
     method: String,
     net: Option<Box<dyn ClipEncoder>>,
+    encoder: Option<Box<dyn model::ImageModel>>,
     val_distances: Vec<f32>,
     val_same: Vec<bool>,
     losses: Vec<f64>,
@@ -469,10 +471,14 @@ fn real_clips(folder: &ClipFolder, settings: &experiment::RealClips, encoder: &d
     let frames: Vec<Vec<Vec<f32>>> = (0..n).map(|k| head.descriptor(&features[&(k as u64)].unsqueeze(1)?)?.to_vec2::<f32>()).collect::<candle_core::Result<_>>().map_err(ModelError::from)?;
     let vote = |a: usize, b: usize| frame_vote_distance(&frames[a].iter().flat_map(|x| frames[b].iter().map(move |y| euclidean(x, y))).collect::<Vec<_>>(), 0.5);
     let (mut rows, mut retrieval) = (Vec::new(), Vec::new());
-    for Validated { method: name, net, val_distances: val_d, val_same, losses } in models {
+    for Validated { method: name, net, encoder: tuned, val_distances: val_d, val_same, losses } in models {
         let (d, r) = match net {
             Some(net) => {
-                let descriptors = clip_training::descriptors(net.as_ref(), &features, &(0..n as u64).collect::<Vec<_>>())?;
+                let tuned_features: Option<HashMap<u64, Tensor>> = match tuned {
+                    Some(e) => Some(clip_features(e.as_ref(), folder.clips.iter().enumerate().map(|(k, c)| (k as u64, c.frames.as_slice())))?.into_iter().collect()),
+                    None => None,
+                };
+                let descriptors = clip_training::descriptors(net.as_ref(), tuned_features.as_ref().unwrap_or(&features), &(0..n as u64).collect::<Vec<_>>())?;
                 let d: Vec<f32> = all.iter().map(|p| euclidean(&descriptors[p.clips.0 as usize], &descriptors[p.clips.1 as usize])).collect();
                 (d, retrieval_recall(n, &groups, |q, r| euclidean(&descriptors[q], &descriptors[r]), &[1, 5]))
             }
@@ -570,7 +576,7 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                 }
                 rows.push(row);
                 if scenario == Scenario::All {
-                    for_real.push(Validated { method: name.clone(), net: Some(net), val_distances: dv, val_same: labels(&val), losses });
+                    for_real.push(Validated { method: name.clone(), net: Some(net), encoder: None, val_distances: dv, val_same: labels(&val), losses });
                 }
                 // End to end: encoder and clip model tuned together from their greedy
                 // weights, every clip's features recomputed with the tuned encoder.
@@ -581,7 +587,10 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                     let method = format!("{name}-e2e");
                     let (dv, dt) = val_test_distances(tuned_model.net.as_ref(), &tuned_features, &val, &test)?;
                     retrieved(&method, tuned_model.net.as_ref(), &tuned_features, &dt)?;
-                    rows.push(pair_row(&method, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), tuned_model.losses));
+                    rows.push(pair_row(&method, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), tuned_model.losses.clone()));
+                    if scenario == Scenario::All {
+                        for_real.push(Validated { method, net: Some(tuned_model.net), encoder: Some(tuned), val_distances: dv, val_same: labels(&val), losses: tuned_model.losses });
+                    }
                 }
             }
             let (dv, dt): (Vec<f32>, Vec<f32>) = (val.iter().map(|p| vote(p.clips.0, p.clips.1)).collect(), test.iter().map(|p| vote(p.clips.0, p.clips.1)).collect());
@@ -594,7 +603,7 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
             }
             rows.push(pair_row("siamese-cnn", scenario, None, (&dv, &labels(&val)), (&dt, &labels(&test), &relations), baseline_losses.clone()));
             if scenario == Scenario::All {
-                for_real.push(Validated { method: "siamese-cnn".into(), net: None, val_distances: dv, val_same: labels(&val), losses: baseline_losses.clone() });
+                for_real.push(Validated { method: "siamese-cnn".into(), net: None, encoder: None, val_distances: dv, val_same: labels(&val), losses: baseline_losses.clone() });
             }
         }
         let real = match (&real_folder, &exp.real_clips) {
