@@ -3,7 +3,8 @@
 //! the `day_and_night` profile, through the dataset writer as the workbench renders them)
 //! and clip pairs trained per second (Siamese training of the BiLSTM and the mLSTM,
 //! hidden 250, on seeded random 8 × 64 frame features — the CI encoder's width — batches
-//! of 32 pairs, 2 epochs over 512 pairs).
+//! of 32 pairs, 2 epochs over 512 pairs; the BiLSTM on 12-frame clips too, the paper-scale
+//! run's length).
 //!
 //! `XDG_RUNTIME_DIR=/tmp cargo bench --bench junctions` (figures recorded in BENCHMARKS.md).
 
@@ -40,12 +41,12 @@ fn render(dir: &Path) -> (f64, u64) {
     (seconds, clips)
 }
 
-fn pairs_per_second(kind: &str) -> f64 {
+fn pairs_per_second(kind: &str, frames: usize) -> f64 {
     let mut rng = simgap::dataset::rng::stream(5, 0, "bench-clips");
     let (mut meta, mut data) = (Vec::new(), HashMap::new());
     for id in 0..128u64 {
-        let v: Vec<f32> = (0..8 * 64).map(|_| rng.random_range(-1.0..1.0)).collect();
-        data.insert(id, Tensor::from_vec(v, (8, 64), &Device::Cpu).unwrap());
+        let v: Vec<f32> = (0..frames * 64).map(|_| rng.random_range(-1.0..1.0)).collect();
+        data.insert(id, Tensor::from_vec(v, (frames, 64), &Device::Cpu).unwrap());
         meta.push(ClipMeta { id, junction: (id % 8) as usize, route: (0, 1), split: "train".into() });
     }
     let pairs: Vec<_> = sample(&meta, 1.0, Some(256), 1).unwrap();
@@ -63,7 +64,7 @@ fn main() {
     let dir = tempfile::tempdir().unwrap();
     let (seconds, clips) = render(dir.path());
     println!("{{\"what\":\"render junction clips (64x48, 8 frames, day_and_night)\",\"clips\":{clips},\"seconds\":{seconds:.2},\"clips_per_s\":{:.2}}}", clips as f64 / seconds);
-    for kind in ["bilstm", "mlstm"] {
-        println!("{{\"what\":\"Siamese training, {kind} hidden 250, T 8, F 64, batch 32\",\"pairs_per_s\":{:.0}}}", pairs_per_second(kind));
+    for (kind, frames) in [("bilstm", 8), ("mlstm", 8), ("bilstm", 12)] {
+        println!("{{\"what\":\"Siamese training, {kind} hidden 250, T {frames}, F 64, batch 32\",\"pairs_per_s\":{:.0}}}", pairs_per_second(kind, frames));
     }
 }

@@ -80,7 +80,8 @@ fn run(exp: &JunctionsExperiment, out: &Path) -> (JunctionResults, Vec<String>) 
 #[test]
 fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     let dir = tempfile::tempdir().unwrap();
-    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\nbatch = 64\n")).unwrap();
+    let path = experiment(dir.path(), "[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\nbatch = 64\n");
+    let exp = JunctionsExperiment::load(&path).unwrap();
     let out = dir.path().join("out");
     let (r, log) = run(&exp, &out);
     assert_eq!(r.junctions.len(), 6);
@@ -168,6 +169,25 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     // Two clip models × two scenarios × two seeds, the BiLSTM end to end per scenario,
     // and the baseline.
     assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 11, "{ran:?}");
+    // Early stopping on validation (and weight decay): the clip models train again, each
+    // greedy row names the epoch it kept — the best of its reported validation AUCs — and
+    // the report says so; renders, encoder and features stay cached.
+    let text = std::fs::read_to_string(&path).unwrap().replace("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"validation\"\nweight_decay = 0.01");
+    std::fs::write(&path, text).unwrap();
+    let (selected, log) = run(&JunctionsExperiment::load(&path).unwrap(), &out);
+    let ran: Vec<&String> = log.iter().filter(|l| l.ends_with(": running")).collect();
+    assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm")) && ran.len() == 10, "{ran:?}");
+    for row in &selected.lighting[0].rows {
+        match row.method.as_str() {
+            "bilstm" | "mlstm" => {
+                let k = row.kept.as_ref().unwrap_or_else(|| panic!("{}: no kept epoch", row.method));
+                assert_eq!(k.val_auc.len(), 2);
+                assert!(k.val_auc.iter().all(|a| *a <= k.val_auc[k.epoch - 1]) && k.val_auc[..k.epoch - 1].iter().all(|a| *a < k.val_auc[k.epoch - 1]), "{k:?}");
+            }
+            _ => assert!(row.kept.is_none(), "{}", row.method),
+        }
+    }
+    assert!(junctions::report::markdown(&selected).contains("Epochs kept on validation"));
 }
 
 #[test]
@@ -184,6 +204,8 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("seed = 3", "seed = 3\narm_jitter_deg = 30", "arm_jitter_deg 30 (0 to 14)"),
         ("min = 1.01", "min = 1.01\n[end_to_end]\nmodels = [\"gru\"]", "end_to_end.models: `gru` is not one of temporal.models"),
         ("method = \"bilstm\"", "method = \"mlstm-e2e\"", "method a temporal model"),
+        ("spread_seeds = [5]", "spread_seeds = [5]\nweight_decay = -0.1", "temporal.weight_decay: -0.1 is not in [0, 1)"),
+        ("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"best\"", "unknown variant `best`"),
     ] {
         std::fs::write(&path, text.replace(from, to)).unwrap();
         let err = JunctionsExperiment::load(&path).unwrap_err().to_string();

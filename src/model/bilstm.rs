@@ -4,21 +4,53 @@
 //! LSTM's state after the clip's last frame beside the backward LSTM's state after its
 //! first. A Siamese pair runs the same network on both clips.
 //!
-//! The cells are candle-nn's [`LSTM`] (PyTorch's gate order i, f, g, o and parameter names,
-//! `weight_ih_l0` / `weight_ih_l0_reverse`, so `torch.nn.LSTM(bidirectional=True)` weights
-//! load as they are); it is composed of candle's differentiable ops, so its gradients come
-//! from autograd (checked against finite differences in the tests).
+//! Each direction is candle-nn's `LSTM` in its parameters (PyTorch's gate order i, f, g, o
+//! and names, `weight_ih_l0` / `weight_ih_l0_reverse`, so `torch.nn.LSTM(bidirectional=True)`
+//! weights load as they are, and candle-nn's initialisation) and in its function, run as
+//! one matrix product of every frame's input projection and the fused recurrence
+//! [`crate::model::fused::lstm`] with its hand-written backward (checked against candle-nn's
+//! step-by-step composition there, and against hand-computed states and finite differences
+//! here).
 
-use super::temporal::{reversed, ClipEncoder};
-use candle_core::Tensor;
-use candle_nn::rnn::{Direction, LSTMConfig, LSTM, RNN};
+use super::fused::{channel, lstm};
+use super::temporal::ClipEncoder;
+use candle_core::{IndexOp, Tensor};
 use candle_nn::VarBuilder;
+
+/// One direction's parameters, as candle-nn's `LSTM` names and initialises them.
+#[derive(Debug, Clone)]
+struct Direction {
+    /// W_ih (4H, F).
+    w_ih: Tensor,
+    /// W_hh (4H, H).
+    w_hh: Tensor,
+    /// b_ih (4H), added to every frame's projection (PyTorch keeps two biases).
+    b_ih: Tensor,
+    /// b_hh (4H), added likewise.
+    b_hh: Tensor,
+}
+
+impl Direction {
+    fn new(vb: &VarBuilder, features: usize, hidden: usize, suffix: &str) -> candle_core::Result<Self> {
+        let weight = |shape: (usize, usize), name: &str| vb.get_with_hints(shape, &format!("{name}_l0{suffix}"), candle_nn::init::DEFAULT_KAIMING_UNIFORM);
+        let bias = |name: &str| vb.get_with_hints(4 * hidden, &format!("{name}_l0{suffix}"), candle_nn::Init::Const(0.0));
+        Ok(Direction { w_ih: weight((4 * hidden, features), "weight_ih")?, w_hh: weight((4 * hidden, hidden), "weight_hh")?, b_ih: bias("bias_ih")?, b_hh: bias("bias_hh")? })
+    }
+
+    /// The hidden states (B, T, H) over clips (B, T, F), from t = T−1 down when `reverse`.
+    fn states(&self, clips: &Tensor, reverse: bool) -> candle_core::Result<Tensor> {
+        let (b, t, f) = clips.dims3()?;
+        let gx = clips.reshape((b * t, f))?.matmul(&self.w_ih.t()?)?;
+        let gx = channel::add_bias(&gx, &(&self.b_ih + &self.b_hh)?)?;
+        lstm::lstm(&gx.reshape((b, t, ()))?, &self.w_hh, reverse)
+    }
+}
 
 /// One bidirectional LSTM layer over clips of frame features.
 #[derive(Debug, Clone)]
 pub struct BiLstm {
-    forward: LSTM,
-    backward: LSTM,
+    forward: Direction,
+    backward: Direction,
     hidden: usize,
 }
 
@@ -26,23 +58,20 @@ impl BiLstm {
     /// A layer reading `features`-wide frames into `hidden` units per direction (the paper:
     /// 250), its parameters under `vb` with PyTorch's names.
     pub fn new(vb: VarBuilder, features: usize, hidden: usize) -> candle_core::Result<Self> {
-        let forward = candle_nn::rnn::lstm(features, hidden, LSTMConfig::default(), vb.clone())?;
-        let backward = candle_nn::rnn::lstm(features, hidden, LSTMConfig { direction: Direction::Backward, ..LSTMConfig::default() }, vb)?;
-        Ok(BiLstm { forward, backward, hidden })
+        Ok(BiLstm { forward: Direction::new(&vb, features, hidden, "")?, backward: Direction::new(&vb, features, hidden, "_reverse")?, hidden })
     }
-
 }
 
 impl ClipEncoder for BiLstm {
     /// The descriptor (B, 2·hidden) of clips (B, T, features): the forward state after
     /// frame T−1 beside the backward state after frame 0. Clips of one batch share T.
     fn descriptor(&self, clips: &Tensor) -> candle_core::Result<Tensor> {
-        if clips.dim(1)? == 0 {
+        let t = clips.dim(1)?;
+        if t == 0 {
             candle_core::bail!("a clip needs at least one frame");
         }
-        let last = |states: Vec<candle_nn::rnn::LSTMState>| states.into_iter().last().map(|s| s.h).expect("a clip has frames");
-        let forward = last(self.forward.seq(clips)?);
-        let backward = last(self.backward.seq(&reversed(clips)?)?);
+        let forward = self.forward.states(clips, false)?.i((.., t - 1, ..))?;
+        let backward = self.backward.states(clips, true)?.i((.., 0, ..))?;
         Tensor::cat(&[forward, backward], 1)
     }
 

@@ -30,12 +30,25 @@ pub struct SiameseConfig {
     pub batch: usize,
     /// Seed of the pair order (epoch e's order depends only on (seed, e)).
     pub seed: u64,
+    /// AdamW's decoupled weight decay (0: plain Adam, the seed's optimiser).
+    pub weight_decay: f64,
 }
 
 impl Default for SiameseConfig {
     fn default() -> Self {
-        SiameseConfig { epochs: 20, lr: 1e-3, margin: 1.0, positive_weight: 1.0, batch: 32, seed: 0 }
+        SiameseConfig { epochs: 20, lr: 1e-3, margin: 1.0, positive_weight: 1.0, batch: 32, seed: 0, weight_decay: 0.0 }
     }
+}
+
+/// What a training run kept when each epoch was scored ([`train_selecting`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Selected {
+    /// The mean loss of each epoch.
+    pub losses: Vec<f64>,
+    /// Each epoch's score (higher is better).
+    pub scores: Vec<f64>,
+    /// The epoch whose weights were kept (0-based): the best score, the earliest of ties.
+    pub epoch: usize,
 }
 
 /// The descriptor distance of each pair. Each clip's descriptor is computed once however
@@ -70,10 +83,37 @@ fn pair_distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[
 /// Trains `net` (its parameters `vars`) on `pairs` of the clips `clips` (clip id →
 /// features (T, F)). Returns the mean loss of each epoch.
 pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
+    epochs(net, vars, clips, pairs, config, |_, _| Ok(()))
+}
+
+/// [`train`], scoring the model after every epoch with `score` (e.g. its validation AUC,
+/// computed by the caller: training knows nothing of evaluation) and keeping the weights of
+/// the best-scoring epoch — early stopping on validation, with every epoch still run so
+/// the scores of all are reported.
+pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig, mut score: impl FnMut(&dyn ClipEncoder) -> Result<f64, ModelError>) -> Result<Selected, ModelError> {
+    let (mut scores, mut best): (Vec<f64>, Option<(usize, Vec<Tensor>)>) = (Vec::new(), None);
+    let kept = vars.clone();
+    let losses = epochs(net, vars, clips, pairs, config, |epoch, net| {
+        let s = score(net)?;
+        if best.is_none() || scores.iter().all(|b| s > *b) {
+            best = Some((epoch, kept.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<Vec<_>>>()?));
+        }
+        scores.push(s);
+        Ok(())
+    })?;
+    let (epoch, weights) = best.ok_or_else(|| ModelError::Config("selecting an epoch needs at least one".into()))?;
+    for ((_, var), w) in kept.iter().zip(&weights) {
+        var.set(w)?;
+    }
+    Ok(Selected { losses, scores, epoch })
+}
+
+/// The epochs of [`train`], calling `after(epoch, net)` at the end of each.
+fn epochs(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig, mut after: impl FnMut(usize, &dyn ClipEncoder) -> Result<(), ModelError>) -> Result<Vec<f64>, ModelError> {
     if pairs.is_empty() || config.batch == 0 {
         return Err(ModelError::Config("Siamese training needs pairs and a batch of at least one".into()));
     }
-    let mut optimiser = AdamW::new(vars, AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() })?;
+    let mut optimiser = AdamW::new(vars, AdamWConfig { weight_decay: config.weight_decay, ..AdamWConfig::default() })?;
     let device = clips.values().next().map(|t| t.device().clone()).unwrap_or(candle_core::Device::Cpu);
     let mut losses = Vec::with_capacity(config.epochs);
     for epoch in 0..config.epochs {
@@ -89,6 +129,7 @@ pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u6
             optimiser.step(&loss.backward()?, config.lr, None)?;
         }
         losses.push(sum / n as f64);
+        after(epoch, net)?;
     }
     Ok(losses)
 }
@@ -198,6 +239,38 @@ mod tests {
             assert!(losses[losses.len() - 1] < 0.5 * losses[0], "{kind}: loss {losses:?}");
             assert!(after >= 0.95, "{kind}: held-out verification accuracy {before:.2} → {after:.2}");
         }
+    }
+
+    /// The weights kept are those of the best-scoring epoch (the earliest of ties), the
+    /// scores and losses of every epoch are reported, and without scores nothing changes:
+    /// the last epoch's weights, the same losses as `train`.
+    #[test]
+    fn selecting_keeps_the_best_scored_epochs_weights() {
+        let (meta, data) = clips(16, 4);
+        let pairs: Vec<Pair> = sample(&meta, 1.0, None, 5).unwrap().into_iter().filter(|p| p.split == "train").collect();
+        let ids: Vec<u64> = data.keys().copied().collect();
+        let config = SiameseConfig { epochs: 4, lr: 1e-2, batch: 8, ..SiameseConfig::default() };
+        let fresh = || {
+            let map = VarMap::new();
+            let net = BiLstm::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), 6, 5).unwrap();
+            init_seeded(&map, 2).unwrap();
+            (map, net)
+        };
+        let (map, net) = fresh();
+        let mut seen = Vec::new();
+        let made_up = [0.2, 0.7, 0.7, 0.4];
+        let kept = train_selecting(&net, trainable(&map), &data, &pairs, &config, |net| {
+            seen.push(descriptors(net, &data, &ids).unwrap());
+            Ok(made_up[seen.len() - 1])
+        })
+        .unwrap();
+        assert_eq!((kept.epoch, kept.scores.as_slice(), kept.losses.len()), (1, &made_up[..], 4));
+        assert_eq!(descriptors(&net, &data, &ids).unwrap(), seen[1]);
+        assert_ne!(seen[1], seen[3], "the epochs' weights differ");
+        let (map, plain) = fresh();
+        let losses = train(&plain, trainable(&map), &data, &pairs, &config).unwrap();
+        assert_eq!(losses, kept.losses);
+        assert_eq!(descriptors(&plain, &data, &ids).unwrap(), seen[3]);
     }
 
     #[test]

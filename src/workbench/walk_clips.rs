@@ -169,7 +169,7 @@ impl Workbench<'_> {
         let val_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
         let width = embedded.first().map_or(0, Vec::len);
         let hash = hash_of(&serde_json::json!({"render": render_hash, "main": main.hash, "clips": c}));
-        let config = SiameseConfig { epochs: c.epochs, lr: c.lr, margin: 1.0, positive_weight: (counts[1] as f64 / counts[0].max(1) as f64).max(1.0), batch: 32, seed: c.seed };
+        let config = SiameseConfig { epochs: c.epochs, lr: c.lr, margin: 1.0, positive_weight: (counts[1] as f64 / counts[0].max(1) as f64).max(1.0), batch: 32, seed: c.seed, weight_decay: 0.0 };
         let build = |map: &VarMap| -> Result<BiLstm, WorkbenchError> {
             let net = BiLstm::new(VarBuilder::from_varmap(map, DType::F32, &Device::Cpu), width, c.hidden).map_err(ModelError::from)?;
             clip_training::init_seeded(map, c.seed)?;

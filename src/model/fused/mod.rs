@@ -18,6 +18,7 @@ pub mod gate;
 pub mod grn;
 pub mod headwise;
 pub mod layer_norm;
+pub mod lstm;
 pub mod mlstm;
 mod packed;
 pub mod pool;

@@ -76,6 +76,12 @@ impl<'a> View<'a> {
         View { data, rows, cols, rs: cols, cs: 1 }
     }
 
+    /// The `rows` × `cols` matrix at the start of `data` whose rows lie `row_stride` floats
+    /// apart (rows of a larger row-major tensor, e.g. one time step of a (B, T, width) one).
+    pub(super) fn rows(data: &'a [f32], rows: usize, cols: usize, row_stride: usize) -> Self {
+        View { data, rows, cols, rs: row_stride, cs: 1 }
+    }
+
     /// The transpose (no copy).
     pub(super) fn t(self) -> Self {
         View { rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs, ..self }
@@ -89,6 +95,17 @@ impl<'a> View<'a> {
 /// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs (dst is not read when
 /// keep = 0), single-threaded through the `gemm` crate: the threads are the heads.
 pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
+    product(dst, keep, scale, lhs, rhs, gemm::Parallelism::None);
+}
+
+/// [`matmul`] on rayon's threads, for a product with nothing else to run beside it (one
+/// step of a recurrence). `gemm` splits the output, never a dot product, so the result is
+/// the same bit for bit on any thread count.
+pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
+    product(dst, keep, scale, lhs, rhs, gemm::Parallelism::Rayon(rayon::current_num_threads()));
+}
+
+fn product(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert!(rhs.rows == k && lhs.fits() && rhs.fits() && dst.len() >= m * n, "matmul shapes");
     if m == 0 || n == 0 {
@@ -116,8 +133,7 @@ pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: Vie
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            parallelism,
         );
     }
 }
-

@@ -160,6 +160,26 @@ pub struct TemporalSettings {
     /// pairs stay the same): the run-to-run spread beside every Table II row.
     #[serde(default)]
     pub spread_seeds: Vec<u64>,
+    /// Which epoch's weights each clip model keeps: `last` (the seed's) or `validation`.
+    #[serde(default)]
+    pub select: EpochSelection,
+    /// AdamW's decoupled weight decay of the clip models' weight matrices (0: plain Adam, the
+    /// seed's optimiser).
+    #[serde(default)]
+    pub weight_decay: f64,
+}
+
+/// `[temporal] select`: which epoch of a clip model's training is kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EpochSelection {
+    /// The last epoch's weights (the seed's training).
+    #[default]
+    Last,
+    /// The weights of the epoch whose validation pairs score the highest ROC AUC — early
+    /// stopping on the validation junctions (every epoch still runs; each one's AUC is
+    /// reported).
+    Validation,
 }
 
 fn default_hidden() -> usize {
@@ -282,6 +302,9 @@ impl JunctionsExperiment {
         let [slow, fast] = exp.render.speed;
         if exp.render.frames < 2 || exp.render.traversals == 0 || exp.render.size.iter().any(|s| *s < 16) || !(0.1..=1.0).contains(&slow) || !(slow..=1.0).contains(&fast) {
             return Err(bad("render: frames ≥ 2, traversals ≥ 1, a size of at least 16 × 16 and speed [min, max] within [0.1, 1]".into()));
+        }
+        if !(exp.temporal.weight_decay >= 0.0 && exp.temporal.weight_decay < 1.0) {
+            return Err(bad(format!("temporal.weight_decay: {} is not in [0, 1)", exp.temporal.weight_decay)));
         }
         if exp.temporal.epochs == 0 || exp.temporal.hidden == 0 || exp.temporal.negatives_per_positive <= 0.0 || exp.encoder.epochs == 0 {
             return Err(bad("temporal.epochs, temporal.hidden, encoder.epochs and temporal.negatives_per_positive must be positive".into()));

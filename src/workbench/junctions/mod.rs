@@ -106,12 +106,20 @@ struct FeatureCache {
     hash: String,
 }
 
-/// A trained clip model with its stage hash, epoch losses and training timing.
+/// A trained clip model with its stage hash, epoch losses, training timing and, when
+/// selected on validation, the epoch it kept.
 struct ClipModel {
     net: Box<dyn ClipEncoder>,
     hash: String,
     losses: Vec<f64>,
     timing: Timing,
+    kept: Option<report::KeptEpoch>,
+}
+
+/// The stage folder of clip model `name` trained on a scenario's pairs with a lighting
+/// setting (greedy; the end-to-end stage adds `-e2e`, a spread seed `-seed-N`).
+fn clip_dir(lighting: &LightingSetting, scenario: Scenario, name: &str) -> String {
+    format!("temporal-{}/{}-{name}", lighting.slug(), scenario.name())
 }
 
 /// The trained Siamese-CNN: every frame's descriptor (frame id → descriptor) and the
@@ -270,15 +278,26 @@ impl Run<'_> {
         let tag = if seed == self.exp.temporal.seed { String::new() } else { format!("-seed-{seed}") };
         let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
-        let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: t.batch, seed: t.seed };
+        let config = SiameseConfig { epochs: t.epochs, lr: t.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: t.batch, seed: t.seed, weight_decay: t.weight_decay };
         let hash = hash_of(&serde_json::json!({"features": features_hash, "temporal": t, "scenario": scenario.name(), "model": name}));
-        let dir = format!("temporal-{}/{}-{name}{tag}", lighting.slug(), scenario.name());
+        let dir = format!("{}{tag}", clip_dir(lighting, scenario, name));
         let force = self.force(JunctionStage::Temporal);
         self.stages.run(&dir, &format!("train {name}{tag} on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
             let map = VarMap::new();
             let net = clip_model(name, &map, width, t.hidden, t.seed)?;
             let started = Instant::now();
-            let losses = clip_training::train(net.as_ref(), clip_training::trainable(&map), features, &train_pairs, &config)?;
+            let vars = clip_training::trainable(&map);
+            let losses = match t.select {
+                experiment::EpochSelection::Last => clip_training::train(net.as_ref(), vars, features, &train_pairs, &config)?,
+                experiment::EpochSelection::Validation => {
+                    let val: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
+                    let same: Vec<bool> = val.iter().map(|p| p.same).collect();
+                    let kept = clip_training::train_selecting(net.as_ref(), vars, features, &train_pairs, &config, |net| Ok(sweep(&clip_training::distances(net, features, &val)?, &same).1))?;
+                    log(format!("  {name}: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
+                    write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
+                    kept.losses
+                }
+            };
             log(format!("  {name}: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: (train_pairs.len() * t.epochs) as f64 })?;
             write_json(&d.join("losses.json"), &losses)?;
@@ -288,7 +307,11 @@ impl Run<'_> {
         let mut map = VarMap::new();
         let net = clip_model(name, &map, width, t.hidden, t.seed)?;
         map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        Ok(ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? })
+        let kept = match t.select {
+            experiment::EpochSelection::Validation => Some(read_json(&d.join("kept.json"))?),
+            experiment::EpochSelection::Last => None,
+        };
+        Ok(ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept })
     }
 
     /// Trains the frame encoder and clip model `name` together on the train pairs of a
@@ -298,10 +321,10 @@ impl Run<'_> {
     fn end_to_end(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, settings: &experiment::EndToEndSettings, encoder: &Encoder, greedy: &str, clips: &[ClipData], pairs: &[Pair], width: usize) -> Result<(Box<dyn model::ImageModel>, ClipModel), WorkbenchError> {
         let t = &self.exp.temporal;
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
-        let config = SiameseConfig { epochs: settings.epochs, lr: settings.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: settings.batch, seed: t.seed };
+        let config = SiameseConfig { epochs: settings.epochs, lr: settings.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: settings.batch, seed: t.seed, weight_decay: t.weight_decay };
         let hash = hash_of(&serde_json::json!({"greedy": greedy, "encoder": encoder.hash, "end_to_end": settings}));
-        let greedy_dir = self.stages.out.join(format!("temporal-{}/{}-{name}", lighting.slug(), scenario.name()));
-        let dir = format!("temporal-{}/{}-{name}-e2e", lighting.slug(), scenario.name());
+        let greedy_dir = self.stages.out.join(clip_dir(lighting, scenario, name));
+        let dir = format!("{}-e2e", clip_dir(lighting, scenario, name));
         let force = self.force(JunctionStage::Temporal);
         let load_encoder = || train::load_run(&encoder.run, "last", &Device::Cpu).map(|(_, m)| m);
         self.stages.run(&dir, &format!("train {name} and the frame encoder end to end on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
@@ -331,7 +354,7 @@ impl Run<'_> {
         let mut map = VarMap::new();
         let net = clip_model(name, &map, width, t.hidden, t.seed)?;
         map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))? }))
+        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept: None }))
     }
 
     /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
@@ -354,7 +377,7 @@ impl Run<'_> {
         self.stages.run(&dir, &format!("train Siamese-CNN on frame pairs ({})", lighting.name), force, &hash, |d, log| {
             let frame_pairs: Vec<Pair> = pairs::sample(&metas, t.negatives_per_positive, Some(b.frame_pairs), t.seed).map_err(WorkbenchError::Experiment)?.into_iter().filter(|p| p.split == "train").collect();
             let (pos, neg) = (frame_pairs.iter().filter(|p| p.same).count(), frame_pairs.iter().filter(|p| !p.same).count());
-            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }, batch: t.batch, seed: t.seed };
+            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }, batch: t.batch, seed: t.seed, weight_decay: 0.0 };
             let map = VarMap::new();
             let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
             clip_training::init_seeded(&map, t.seed)?;
@@ -443,6 +466,7 @@ fn pair_row(method: &str, scenario: Scenario, fixed: Option<f32>, val: (&[f32], 
         relations,
         losses,
         spread: Vec::new(),
+        kept: None,
     }
 }
 
@@ -560,12 +584,13 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                 Ok(())
             };
             for name in &t.models {
-                let ClipModel { net, hash: greedy_hash, losses, timing } = run.temporal(lighting, scenario, name, &cache, pairs, t.seed)?;
+                let ClipModel { net, hash: greedy_hash, losses, timing, kept } = run.temporal(lighting, scenario, name, &cache, pairs, t.seed)?;
                 pair_seconds.seconds += timing.seconds;
                 pair_seconds.count += timing.count;
                 let (dv, dt) = val_test_distances(net.as_ref(), features, &val, &test)?;
                 retrieved(name, net.as_ref(), features, &dt)?;
                 let mut row = pair_row(name, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), losses.clone());
+                row.kept = kept;
                 // The spread: the same model and pairs with other seeds.
                 row.spread.push(report::SeedFigures::of(t.seed, &row));
                 for &seed in &t.spread_seeds {

@@ -85,6 +85,18 @@ pub struct PairRow {
     /// The clip models' figures for each seed (`[temporal] seed`, then `spread_seeds`).
     #[serde(default)]
     pub spread: Vec<SeedFigures>,
+    /// The epoch whose weights the clip model kept, with `[temporal] select = "validation"`.
+    #[serde(default)]
+    pub kept: Option<KeptEpoch>,
+}
+
+/// The epoch a clip model kept on validation (`[temporal] select = "validation"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeptEpoch {
+    /// The epoch kept, counted from 1.
+    pub epoch: usize,
+    /// The validation pairs' ROC AUC after each epoch.
+    pub val_auc: Vec<f64>,
 }
 
 /// One seed's headline figures of a Table II row.
@@ -314,6 +326,10 @@ pub fn markdown(r: &JunctionResults) -> String {
                 let seeds = row.spread.iter().map(|f| f.seed.to_string()).collect::<Vec<_>>().join(", ");
                 s += &format!("| {} | {} | {seeds} | {} | {} | {} | {} |\n", row.scenario.title(), row.method, spread(&pick(|f| f.accuracy), true), spread(&pick(|f| f.accuracy_fixed), true), spread(&pick(|f| f.f1_fixed), true), spread(&pick(|f| f.auc), false));
             }
+        }
+        let kept: Vec<String> = l.rows.iter().filter_map(|r| r.kept.as_ref().map(|k| format!("{} ({}): epoch {} of {} (validation AUC {:.3}; after the last epoch {:.3})", r.method, r.scenario.title(), k.epoch, k.val_auc.len(), k.val_auc[k.epoch - 1], k.val_auc.last().copied().unwrap_or(f64::NAN)))).collect();
+        if !kept.is_empty() {
+            s += &format!("\nEpochs kept on validation (`[temporal] select = \"validation\"`): {}.\n", kept.join("; "));
         }
         s += "\nθ: the threshold that maximises validation accuracy (the seed fixes θ = 0.5 for its model and learns the Siamese-CNN's on validation; both are shown). The Siamese-CNN's distance is the share of a clip pair's n·m frame pairs not called same at θ = 0.5.\n";
         s += "\n### Recall per route relation (test positives, validated θ)\n\n| scenario | method | relation | positives | recognised |\n|---|---|---|---|---|\n";
