@@ -376,8 +376,7 @@ impl Run<'_> {
         let force = self.force(JunctionStage::Baseline);
         self.stages.run(&dir, &format!("train Siamese-CNN on frame pairs ({})", lighting.name), force, &hash, |d, log| {
             let frame_pairs: Vec<Pair> = pairs::sample(&metas, t.negatives_per_positive, Some(b.frame_pairs), t.seed).map_err(WorkbenchError::Experiment)?.into_iter().filter(|p| p.split == "train").collect();
-            let (pos, neg) = (frame_pairs.iter().filter(|p| p.same).count(), frame_pairs.iter().filter(|p| !p.same).count());
-            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }, batch: t.batch, seed: t.seed, weight_decay: 0.0 };
+            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: balance(&frame_pairs), batch: t.batch, seed: t.seed, weight_decay: 0.0 };
             let map = VarMap::new();
             let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
             clip_training::init_seeded(&map, t.seed)?;
@@ -401,11 +400,18 @@ impl Run<'_> {
     }
 }
 
-/// The contrastive loss's weight of positive pairs: `[temporal] positive_weight`, or
-/// negatives / positives of the training pairs (the seed's choice; at least 1).
+/// The clip models' contrastive weight of positive pairs: `[temporal] positive_weight`, or
+/// [`balance`] of their training pairs.
 fn positive_weight(t: &experiment::TemporalSettings, train_pairs: &[Pair]) -> f64 {
+    t.positive_weight.unwrap_or_else(|| balance(train_pairs))
+}
+
+/// Negatives / positives of training pairs, at least 1 (1 without positives): the seed's
+/// weight of positive pairs. The Siamese-CNN's frame pairs always take it —
+/// `[temporal] positive_weight` is a setting of the clip models, not of the baseline.
+fn balance(train_pairs: &[Pair]) -> f64 {
     let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
-    t.positive_weight.unwrap_or(if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) })
+    if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }
 }
 
 /// Each clip's frames as one tensor of images (T, 3, H, W) at the encoder's input size,
