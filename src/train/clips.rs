@@ -95,7 +95,8 @@ pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &
     let kept = vars.clone();
     let losses = epochs(net, vars, clips, pairs, config, |epoch, net| {
         let s = score(net)?;
-        if best.is_none() || scores.iter().all(|b| s > *b) {
+        // The first epoch, or one that beats every earlier score (ties keep the earlier).
+        if scores.iter().all(|b| s > *b) {
             best = Some((epoch, kept.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<Vec<_>>>()?));
         }
         scores.push(s);

@@ -16,8 +16,8 @@
 //! ∂c_next carried from the step after: ∂h = ∂y_t + ∂h_next, ∂o = ∂h∘tanh(c_t),
 //! ∂c = ∂c_next + ∂h∘o∘(1 − tanh²c_t), ∂i = ∂c∘g, ∂g = ∂c∘i, ∂f = ∂c∘c_{t−1},
 //! ∂c_next = ∂c∘f; the pre-activations' gradients ∂z (σ′ = σ(1 − σ), tanh′ = 1 − tanh²)
-//! are ∂gx_t, ∂h_next = W_hhᵀ·∂z_t, and ∂W_hh = Σ_t ∂z_t·h_{t−1}ᵀ — one product per task
-//! over all its steps after the loop.
+//! are ∂gx_t, ∂h_next = W_hhᵀ·∂z_t, and ∂W_hh = Σ_t ∂z_t·h_{t−1}ᵀ — one product over
+//! every clip and step after the loop.
 //!
 //! **Threads.** Each step's product is one `gemm` call over every clip's row on rayon's
 //! threads (one call per step amortises the packing of W_hh over the batch: cutting the
@@ -195,8 +195,8 @@ mod tests {
     use crate::model::mlstm::tests::normal;
 
     /// Forward and both gradients against the step-by-step composition of candle's ops (and
-    /// finite differences), both directions, one-step and odd-sized clips, a batch that
-    /// splits into uneven blocks.
+    /// finite differences), both directions, one-step clips and odd batch, step and
+    /// hidden sizes.
     #[test]
     fn equals_the_composed_recurrence_with_its_gradients() {
         for (n, (b, t, h)) in [(3usize, 5usize, 4usize), (1, 1, 3), (11, 7, 6), (2, 2, 1)].into_iter().enumerate() {
