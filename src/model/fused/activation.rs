@@ -9,6 +9,7 @@
 //! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
 //! comparison, a cast and a product).
 
+use super::math::{erf, exp};
 use super::{fusable, input_gradient, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -56,7 +57,7 @@ const INV_SQRT_2PI: f32 = 0.398_942_3;
 impl Kind {
     pub(super) fn value(self, x: f32) -> f32 {
         match self {
-            Kind::Silu => x / (1.0 + (-x).exp()),
+            Kind::Silu => x / (1.0 + exp(-x)),
             Kind::Gelu => x * cdf(x),
             Kind::Relu => x.max(0.0),
         }
@@ -65,18 +66,19 @@ impl Kind {
     pub(super) fn derivative(self, x: f32) -> f32 {
         match self {
             Kind::Silu => {
-                let s = 1.0 / (1.0 + (-x).exp());
+                let s = 1.0 / (1.0 + exp(-x));
                 s * (1.0 + x * (1.0 - s))
             }
-            Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * (-0.5 * x * x).exp(),
+            Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * exp(-0.5 * x * x),
             Kind::Relu => f32::from(x > 0.0),
         }
     }
 }
 
-/// The standard normal CDF Φ(x) (candle's erf, as its own `gelu_erf`).
+/// The standard normal CDF Φ(x), through the vectorisable erf PyTorch's CPU GELU uses
+/// ([`super::math`]; candle's `gelu_erf`, the composed form, calls `libm`'s).
 fn cdf(x: f32) -> f32 {
-    0.5 * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+    0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// The fused op.

@@ -14,6 +14,7 @@
 //! q, k and the saved log-sum-exp; ∂v = Pᵀ ∂o, ∂P = ∂o vᵀ, ∂S = P ∘ (∂P − rowsum(∂o ∘ o)),
 //! ∂q = ∂S k/√dh, ∂k = ∂Sᵀ q/√dh. Heads run in parallel, each product through `gemm`.
 
+use super::math::exp;
 use super::packed::{matmul, Packed, View};
 use super::{values, with_values};
 use candle_core::D;
@@ -88,11 +89,8 @@ impl CustomOp1 for Attention {
                 let mut lse = vec![0f32; n];
                 for (row, l) in s.chunks_mut(n.max(1)).zip(lse.iter_mut()) {
                     let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-                    let mut sum = 0f32;
-                    row.iter_mut().for_each(|v| {
-                        *v = (*v - max).exp();
-                        sum += *v;
-                    });
+                    row.iter_mut().for_each(|v| *v = exp(*v - max));
+                    let sum: f32 = row.iter().sum();
                     row.iter_mut().for_each(|v| *v /= sum);
                     *l = max + sum.ln();
                 }
@@ -122,7 +120,7 @@ impl CustomOp1 for Attention {
                             // P recomputed from the scores and the saved log-sum-exp.
                             let mut pm = self.scores(&q, &k);
                             for (row, l) in pm.chunks_mut(n.max(1)).zip(&lses[head]) {
-                                row.iter_mut().for_each(|v| *v = (*v - l).exp());
+                                row.iter_mut().for_each(|v| *v = exp(*v - l));
                             }
                             let mut dv = vec![0f32; n * dh];
                             matmul(&mut dv, 0.0, 1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));

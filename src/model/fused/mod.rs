@@ -19,6 +19,7 @@ pub mod grn;
 pub mod headwise;
 pub mod layer_norm;
 pub mod lstm;
+mod math;
 pub mod mlstm;
 mod packed;
 pub mod pool;

@@ -1,0 +1,89 @@
+//! e^x and erf(x) in f32 as branch-free arithmetic, so that the fused element-wise loops
+//! over slices vectorise: glibc's `expf` and the `libm` crate's `erff` (candle's `erf`) are
+//! one call per element, which no loop around them can vectorise (in a ViT-Tiny training
+//! step `erff` took 9.7 % and `expf` 8 % of the time, BENCHMARKS.md).
+//!
+//! - [`exp`]: Cody–Waite range reduction x = n·ln 2 + r, |r| ≤ ln 2 / 2, then Cephes' degree-6
+//!   polynomial for e^r (`expf.c`, S. L. Moshier) and 2ⁿ built in the exponent bits; within
+//!   2 ulp of the correctly rounded value on its whole range.
+//! - [`erf`]: Abramowitz & Stegun 7.1.26, erf |x| = 1 − (a₁t + … + a₅t⁵)·e^(−x²) with
+//!   t = 1 / (1 + p|x|), absolute error 1.5·10⁻⁷ in exact arithmetic and 6.6·10⁻⁷ measured
+//!   in f32 (the alternating polynomial's rounding) — the formula PyTorch's vectorised CPU
+//!   `erf` uses (ATen's `Vectorized<float>::erf`), hence its exact GELU too. Absolute, not
+//!   relative: near 0 it loses the relative precision `libm` keeps, which GELU's
+//!   Φ(x) = (1 + erf(x/√2))/2 never needs.
+
+/// e^x for f32. Inputs below −87.33 give e^−87.33 (≈ 1.2·10⁻³⁸, the smallest normal power
+/// the reduction reaches) and above 88.37 give e^88.37 (≈ 2.4·10³⁸), where `f32::exp` goes
+/// to denormals and 0 or to +∞; NaN stays NaN. Within 2 ulp of the correctly rounded value
+/// between the bounds (tested against f64).
+#[inline(always)]
+pub(super) fn exp(x: f32) -> f32 {
+    /// ln 2 in two parts, ln 2 = LN2_HI + LN2_LO, LN2_HI exact in few bits (Cephes).
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    /// 1.5·2²³: adding it to |v| < 2²² and subtracting it again rounds v to an integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.33, 88.37);
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5) * r * r + r + 1.0;
+    // 2ⁿ: n + 127 in the exponent field (n ∈ [−126, 127] after the clamp).
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// erf(x) for f32 to an absolute error below 10⁻⁶ (Abramowitz & Stegun 7.1.26 with f32
+/// rounding: 6.6·10⁻⁷ measured), odd in x; NaN stays NaN.
+#[inline(always)]
+pub(super) fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_7) * t - 0.284_496_74) * t + 0.254_829_6) * t;
+    (1.0 - poly * exp(-a * a)).copysign(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Distance in units in the last place between two finite f32 of the same sign.
+    fn ulps(a: f32, b: f32) -> u32 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs() as u32
+    }
+
+    #[test]
+    fn exp_is_within_two_ulp_of_the_rounded_value() {
+        // A dense sweep of the range plus the points that stress the reduction: integers
+        // times ln 2 (r = 0) and halfway between them (|r| = ln 2 / 2).
+        let mut xs: Vec<f32> = (0..=400_000).map(|i| -87.33 + 175.7 * i as f32 / 400_000.0).collect();
+        xs.extend((-126..=127).flat_map(|n| [n as f32 * std::f32::consts::LN_2, (n as f32 + 0.5) * std::f32::consts::LN_2]).filter(|x| (-87.33..=88.37).contains(x)));
+        xs.extend([0.0, -0.0, 1e-30, -1e-30, 1.0, -1.0]);
+        let worst = xs.iter().map(|&x| ulps(exp(x), (x as f64).exp() as f32)).max().unwrap();
+        assert!(worst <= 2, "exp: {worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
+    fn exp_outside_the_range_and_nan() {
+        assert_eq!(exp(-1000.0), exp(-87.33));
+        assert!(exp(-1000.0) > 0.0 && exp(-1000.0) < 1.3e-38);
+        assert_eq!(exp(1000.0), exp(88.37));
+        assert!(exp(1000.0).is_finite() && exp(1000.0) > 2.3e38);
+        assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn erf_is_within_a_millionth() {
+        let worst = (0..=200_000)
+            .map(|i| -6.0 + 12.0 * i as f64 / 200_000.0)
+            .map(|x| (erf(x as f32) as f64 - candle_core::cpu::erf::erf_f64(x as f32 as f64)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-6, "erf: absolute error {worst:e}");
+        // Odd, bounded, exact in the tails; at 0 the formula's 1 − (a₁ + … + a₅) = 1.8·10⁻⁷.
+        assert!(erf(0.0).abs() < 2e-7);
+        assert_eq!(erf(-0.7), -erf(0.7));
+        assert_eq!(erf(10.0), 1.0);
+        assert_eq!(erf(-10.0), -1.0);
+        assert!(erf(f32::NAN).is_nan());
+    }
+}
