@@ -281,7 +281,8 @@ impl CustomOp2 for Conv {
                             let mut dw = vec![0f32; if need_dw { self.o * k } else { 0 }];
                             let (first, end) = (part * per, ((part + 1) * per).min(self.b));
                             for b in (first..end).step_by(g) {
-                                let (n, np) = (g.min(end - b), g.min(end - b) * p);
+                                let n = g.min(end - b);
+                                let np = n * p;
                                 let dyg = self.gradient_of(&dy[b * opx..][..n * opx], n, dys);
                                 if need_dw {
                                     let col = self.columns_of(&x[b * chw..][..n * chw], n, cols);
