@@ -188,6 +188,20 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
         }
     }
     assert!(junctions::report::markdown(&selected).contains("Epochs kept on validation"));
+    // `spread_models` limits the spread seeds to the models it names: the runs it keeps
+    // are cached (it is not in any stage's hash), the mLSTM rows lose their seed-5 figures.
+    let text = std::fs::read_to_string(&path).unwrap().replace("spread_seeds = [5]", "spread_seeds = [5]\nspread_models = [\"bilstm\"]");
+    std::fs::write(&path, text).unwrap();
+    let (narrowed, log) = run(&JunctionsExperiment::load(&path).unwrap(), &out);
+    assert!(log.iter().all(|l| !l.contains(": running")), "{log:?}");
+    for (row, before) in narrowed.lighting[0].rows.iter().zip(&selected.lighting[0].rows) {
+        let seeds: Vec<u64> = row.spread.iter().map(|f| f.seed).collect();
+        match row.method.as_str() {
+            "bilstm" => assert_eq!((seeds, &row.spread), (vec![0, 5], &before.spread)),
+            "mlstm" => assert_eq!((seeds, &row.spread[0]), (vec![0], &before.spread[0])),
+            _ => assert!(row.spread.is_empty(), "{}", row.method),
+        }
+    }
 }
 
 #[test]
@@ -206,6 +220,7 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("method = \"bilstm\"", "method = \"mlstm-e2e\"", "method a temporal model"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nweight_decay = -0.1", "temporal.weight_decay: -0.1 is not in [0, 1)"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"best\"", "unknown variant `best`"),
+        ("spread_seeds = [5]", "spread_seeds = [5]\nspread_models = [\"gru\"]", "temporal.spread_models: `gru` is not one of temporal.models"),
     ] {
         std::fs::write(&path, text.replace(from, to)).unwrap();
         let err = JunctionsExperiment::load(&path).unwrap_err().to_string();

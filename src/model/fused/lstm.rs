@@ -25,6 +25,7 @@
 //! gate work is threaded over the clips; every dot product is one thread's, so the bits do
 //! not depend on the thread count.
 
+use super::math::{sigmoid, tanh};
 use super::packed::{matmul_threaded, View};
 use super::{fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, IndexOp, Layout, Result, Shape, Tensor};
@@ -92,8 +93,20 @@ struct Lstm {
     saved: OnceLock<Saved>,
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// A clip's cells (T, H) split into step `step`'s row, to write, and the row of the step
+/// before it in the walk (`before`, either side of it), to read.
+fn step_and_before(cells: &mut [f32], step: usize, before: Option<usize>, h: usize) -> (Option<&[f32]>, &mut [f32]) {
+    match before {
+        Some(p) if p < step => {
+            let (lo, hi) = cells.split_at_mut(step * h);
+            (Some(&lo[p * h..(p + 1) * h]), &mut hi[..h])
+        }
+        Some(p) => {
+            let (lo, hi) = cells.split_at_mut(p * h);
+            (Some(&hi[..h]), &mut lo[step * h..(step + 1) * h])
+        }
+        None => (None, &mut cells[step * h..(step + 1) * h]),
+    }
 }
 
 impl CustomOp2 for Lstm {
@@ -118,13 +131,23 @@ impl CustomOp2 for Lstm {
                 matmul_threaded(&mut z, 1.0, 1.0, View::rows(&hs[p * h..], b, h, t * h), View::new(w, 4 * h, h).t());
             }
             gates.par_chunks_mut(t * 4 * h).zip(cells.par_chunks_mut(t * h)).zip(hs.par_chunks_mut(t * h)).zip(z.par_chunks(4 * h)).for_each(|(((gr, cr), hr), zr)| {
-                for j in 0..h {
-                    let (i, f, g, o) = (sigmoid(zr[j]), sigmoid(zr[h + j]), zr[2 * h + j].tanh(), sigmoid(zr[3 * h + j]));
-                    let at = step * 4 * h;
-                    (gr[at + j], gr[at + h + j], gr[at + 2 * h + j], gr[at + 3 * h + j]) = (i, f, g, o);
-                    let c = f * before.map_or(0.0, |p| cr[p * h + j]) + i * g;
-                    cr[step * h + j] = c;
-                    hr[step * h + j] = o * c.tanh();
+                // Every gate through σ, then g's quarter through tanh instead: two loops the
+                // compiler vectorises.
+                let gates = &mut gr[step * 4 * h..(step + 1) * 4 * h];
+                for (a, &z) in gates.iter_mut().zip(zr) {
+                    *a = sigmoid(z);
+                }
+                for (a, &z) in gates[2 * h..3 * h].iter_mut().zip(&zr[2 * h..3 * h]) {
+                    *a = tanh(z);
+                }
+                let (i, f, g, o) = (&gates[..h], &gates[h..2 * h], &gates[2 * h..3 * h], &gates[3 * h..]);
+                let (before, c) = step_and_before(cr, step, before, h);
+                match before {
+                    Some(cb) => c.iter_mut().zip(cb).zip(f).zip(i.iter().zip(g)).for_each(|(((c, &cb), &f), (&i, &g))| *c = f * cb + i * g),
+                    None => c.iter_mut().zip(i.iter().zip(g)).for_each(|(c, (&i, &g))| *c = i * g),
+                }
+                for ((y, &c), &o) in hr[step * h..(step + 1) * h].iter_mut().zip(&*c).zip(o) {
+                    *y = o * tanh(c);
                 }
             });
         }
@@ -140,24 +163,30 @@ impl CustomOp2 for Lstm {
             with_values(res, |hs| {
                 with_values(&grad, |dy| {
                     let mut dgx = vec![0f32; b * t * 4 * h];
-                    let (mut dh_next, mut dc_next) = (vec![0f32; b * h], vec![0f32; b * h]);
+                    let (mut dh_next, mut dc_next, zeros) = (vec![0f32; b * h], vec![0f32; b * h], vec![0f32; h]);
                     let steps: Vec<usize> = order(t, self.reverse).collect();
                     for k in (0..t).rev() {
                         let (step, before) = (steps[k], (k > 0).then(|| steps[k - 1]));
                         dgx.par_chunks_mut(t * 4 * h).zip(dh_next.par_chunks(h)).zip(dc_next.par_chunks_mut(h)).enumerate().for_each(|(r, ((dz, dh_next), dc_next))| {
                             let at = (r * t + step) * h;
-                            let (gr, cr, dz) = (&saved.gates[at * 4..(at + h) * 4], &saved.cells[at..at + h], &mut dz[step * 4 * h..(step + 1) * 4 * h]);
+                            let gr = &saved.gates[at * 4..(at + h) * 4];
+                            let (i, f, g, o) = (&gr[..h], &gr[h..2 * h], &gr[2 * h..3 * h], &gr[3 * h..4 * h]);
+                            let (cr, dy) = (&saved.cells[at..at + h], &dy[at..at + h]);
+                            let c_before = before.map_or(&zeros[..], |p| &saved.cells[(r * t + p) * h..(r * t + p + 1) * h]);
+                            let (dz_i, rest) = dz[step * 4 * h..(step + 1) * 4 * h].split_at_mut(h);
+                            let (dz_f, rest) = rest.split_at_mut(h);
+                            let (dz_g, dz_o) = rest.split_at_mut(h);
+                            let (dh_next, dc_next) = (&dh_next[..h], &mut dc_next[..h]);
                             for j in 0..h {
-                                let (i, f, g, o) = (gr[j], gr[h + j], gr[2 * h + j], gr[3 * h + j]);
-                                let dh = dy[at + j] + dh_next[j];
-                                let tc = cr[j].tanh();
+                                let (i, f, g, o) = (i[j], f[j], g[j], o[j]);
+                                let dh = dy[j] + dh_next[j];
+                                let tc = tanh(cr[j]);
                                 let dc = dc_next[j] + dh * o * (1.0 - tc * tc);
-                                let c_before = before.map_or(0.0, |p| saved.cells[(r * t + p) * h + j]);
                                 dc_next[j] = dc * f;
-                                dz[j] = dc * g * i * (1.0 - i);
-                                dz[h + j] = dc * c_before * f * (1.0 - f);
-                                dz[2 * h + j] = dc * i * (1.0 - g * g);
-                                dz[3 * h + j] = dh * tc * o * (1.0 - o);
+                                dz_i[j] = dc * g * i * (1.0 - i);
+                                dz_f[j] = dc * c_before[j] * f * (1.0 - f);
+                                dz_g[j] = dc * i * (1.0 - g * g);
+                                dz_o[j] = dh * tc * o * (1.0 - o);
                             }
                         });
                         if k > 0 {

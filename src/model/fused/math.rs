@@ -12,6 +12,9 @@
 //!   `erf` uses (ATen's `Vectorized<float>::erf`), hence its exact GELU too. Absolute, not
 //!   relative: near 0 it loses the relative precision `libm` keeps, which GELU's
 //!   Φ(x) = (1 + erf(x/√2))/2 never needs.
+//! - [`sigmoid`] and [`tanh`] for the LSTM cell (`fused::lstm`): σ(x) = 1 / (1 + e^−x) with
+//!   [`exp`]; tanh as Cephes' `tanhf.c` — its odd degree-9 polynomial below |x| = 0.625 and
+//!   1 − 2 / (e^2|x| + 1) above, both computed and one selected, so no branch.
 
 /// e^x for f32. Inputs below −87.33 give e^−87.33 (≈ 1.2·10⁻³⁸, the smallest normal power
 /// the reduction reaches) and above 88.37 give e^88.37 (≈ 2.4·10³⁸), where `f32::exp` goes
@@ -40,6 +43,24 @@ pub(super) fn erf(x: f32) -> f32 {
     let t = 1.0 / (1.0 + 0.327_591_1 * a);
     let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_7) * t - 0.284_496_74) * t + 0.254_829_6) * t;
     (1.0 - poly * exp(-a * a)).copysign(x)
+}
+
+/// The logistic function σ(x) = 1 / (1 + e^−x) for f32, within 4 ulp where σ(x) ≥ 10⁻³⁰
+/// (tested against f64); 0 < σ < 1 never leaves [0, 1], NaN stays NaN.
+#[inline(always)]
+pub(super) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh(x) for f32, within 3 ulp of the correctly rounded value (tested against f64), odd in
+/// x and exactly ±1 for |x| ≥ 9.1; NaN stays NaN.
+#[inline(always)]
+pub(super) fn tanh(x: f32) -> f32 {
+    let a = x.abs();
+    let z = x * x;
+    let small = ((((-5.704_988_7e-3 * z + 2.063_908_8e-2) * z - 5.373_971_6e-2) * z + 0.133_314_42) * z - 0.333_332_8) * z * x + x;
+    let large = (1.0 - 2.0 / (exp(2.0 * a) + 1.0)).copysign(x);
+    if a < 0.625 { small } else { large }
 }
 
 #[cfg(test)]
@@ -85,5 +106,20 @@ mod tests {
         assert_eq!(erf(10.0), 1.0);
         assert_eq!(erf(-10.0), -1.0);
         assert!(erf(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn sigmoid_and_tanh_are_within_a_few_ulp() {
+        let xs: Vec<f32> = (0..=400_000).map(|i| -60.0 + 120.0 * i as f32 / 400_000.0).chain([0.0, -0.0, 1e-30, -1e-30, 0.625, -0.625, 0.624_999_94]).collect();
+        let sig = xs.iter().filter(|&&x| x > -69.0).map(|&x| ulps(sigmoid(x), (1.0 / (1.0 + (-(x as f64)).exp())) as f32)).max().unwrap();
+        assert!(sig <= 4, "sigmoid: {sig} ulp");
+        // tanh's sign is x's, so compare magnitudes (ulps wants one sign).
+        let th = xs.iter().map(|&x| ulps(tanh(x).abs(), (x as f64).tanh().abs() as f32)).max().unwrap();
+        assert!(th <= 3, "tanh: {th} ulp");
+        assert_eq!(tanh(-0.3), -tanh(0.3));
+        assert_eq!((tanh(9.1), tanh(-9.1), tanh(500.0)), (1.0, -1.0, 1.0));
+        assert_eq!((sigmoid(0.0), sigmoid(200.0)), (0.5, 1.0));
+        assert!(sigmoid(-200.0) >= 0.0 && sigmoid(-200.0) < 1e-37);
+        assert!(sigmoid(f32::NAN).is_nan() && tanh(f32::NAN).is_nan());
     }
 }

@@ -160,6 +160,11 @@ pub struct TemporalSettings {
     /// pairs stay the same): the run-to-run spread beside every Table II row.
     #[serde(default)]
     pub spread_seeds: Vec<u64>,
+    /// The clip models retrained with `spread_seeds` (empty, the default: every model of
+    /// `models`) — e.g. only the gated model in a short CI run. Left out of the stage
+    /// hashes (each run's own seed is hashed instead), so it never reruns a stage.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub spread_models: Vec<String>,
     /// Which epoch's weights each clip model keeps: `last` (the seed's) or `validation`.
     #[serde(default)]
     pub select: EpochSelection,
@@ -228,6 +233,18 @@ fn default_e2e_lr() -> f64 {
 }
 fn default_e2e_batch() -> usize {
     256
+}
+
+impl TemporalSettings {
+    /// The seeds clip model `name` is trained with beside `seed`: `spread_seeds` when
+    /// `spread_models` names it (or is empty), none otherwise.
+    pub fn spread_seeds_of(&self, name: &str) -> &[u64] {
+        if self.spread_models.is_empty() || self.spread_models.iter().any(|m| m == name) {
+            &self.spread_seeds
+        } else {
+            &[]
+        }
+    }
 }
 
 impl EndToEndSettings {
@@ -308,6 +325,9 @@ impl JunctionsExperiment {
         }
         if exp.temporal.epochs == 0 || exp.temporal.hidden == 0 || exp.temporal.negatives_per_positive <= 0.0 || exp.encoder.epochs == 0 {
             return Err(bad("temporal.epochs, temporal.hidden, encoder.epochs and temporal.negatives_per_positive must be positive".into()));
+        }
+        if let Some(m) = exp.temporal.spread_models.iter().find(|m| !exp.temporal.models.contains(m)) {
+            return Err(bad(format!("temporal.spread_models: `{m}` is not one of temporal.models ({})", exp.temporal.models.join(", "))));
         }
         if let Some(e) = &exp.end_to_end {
             if let Some(m) = e.models.iter().find(|m| !exp.temporal.models.contains(m)) {

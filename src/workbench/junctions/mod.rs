@@ -274,7 +274,7 @@ impl Run<'_> {
     /// seed, whose runs have folders of their own).
     fn temporal(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, cache: &FeatureCache, pairs: &[Pair], seed: u64) -> Result<ClipModel, WorkbenchError> {
         let (features, features_hash) = (&cache.tensors, &cache.hash);
-        let t = &experiment::TemporalSettings { seed, spread_seeds: Vec::new(), ..self.exp.temporal.clone() };
+        let t = &experiment::TemporalSettings { seed, spread_seeds: Vec::new(), spread_models: Vec::new(), ..self.exp.temporal.clone() };
         let tag = if seed == self.exp.temporal.seed { String::new() } else { format!("-seed-{seed}") };
         let width = features.values().next().map_or(0, |f| f.dim(1).unwrap_or(0));
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
@@ -599,7 +599,7 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                 row.kept = kept;
                 // The spread: the same model and pairs with other seeds.
                 row.spread.push(report::SeedFigures::of(t.seed, &row));
-                for &seed in &t.spread_seeds {
+                for &seed in t.spread_seeds_of(name) {
                     let again = run.temporal(lighting, scenario, name, &cache, pairs, seed)?;
                     let (sv, st) = val_test_distances(again.net.as_ref(), features, &val, &test)?;
                     let other = pair_row(name, scenario, Some(0.5), (&sv, &labels(&val)), (&st, &labels(&test), &relations), Vec::new());
