@@ -202,6 +202,23 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
             _ => assert!(row.spread.is_empty(), "{}", row.method),
         }
     }
+    // A contrastive term on the frame encoder: it trains from a manifest whose frames carry
+    // their poses, each junction moved 10 km along x so that no radius below that joins two of them;
+    // the encoder and everything after it run again, the renders stay cached.
+    let text = std::fs::read_to_string(&path).unwrap().replace("batch = 8\n", "batch = 8\ncontrastive = { weight = 0.5, temperature = 0.1, radius_m = 5.0 }\n");
+    std::fs::write(&path, text).unwrap();
+    let (_, log) = run(&JunctionsExperiment::load(&path).unwrap(), &out);
+    assert!(log.iter().any(|l| l == "train frame encoder (day and night): running") && log.iter().all(|l| !(l.starts_with("render") && l.ends_with("running"))), "{log:?}");
+    let manifest = std::fs::read_to_string(out.join("encoder-day-and-night/data/manifest.jsonl")).unwrap();
+    let records: Vec<serde_json::Value> = manifest.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let train_frames = records.iter().filter(|r| r["split"] == "train").count();
+    assert!(train_frames > 0 && train_frames < records.len(), "both splits: {train_frames} of {}", records.len());
+    for r in &records {
+        let (x, z) = (r["pose"]["position"][0].as_f64().unwrap(), r["pose"]["position"][2].as_f64().unwrap());
+        let junction: f64 = r["class"].as_str().unwrap().trim_start_matches('j').parse().unwrap();
+        assert!((x - 10_000.0 * junction).abs() < 60.0 && z.abs() < 60.0, "{r}");
+        assert!(std::path::Path::new(r["files"]["rgb"]["path"].as_str().unwrap()).is_file(), "{r}");
+    }
 }
 
 #[test]
@@ -221,6 +238,7 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("spread_seeds = [5]", "spread_seeds = [5]\nweight_decay = -0.1", "temporal.weight_decay: -0.1 is not in [0, 1)"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"best\"", "unknown variant `best`"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nspread_models = [\"gru\"]", "temporal.spread_models: `gru` is not one of temporal.models"),
+        ("batch = 8\n", "batch = 8\ncontrastive = { weight = 1.0, temperature = 0.0, radius_m = 5.0 }\n", "encoder.contrastive.temperature = 0: needs a temperature > 0"),
     ] {
         std::fs::write(&path, text.replace(from, to)).unwrap();
         let err = JunctionsExperiment::load(&path).unwrap_err().to_string();

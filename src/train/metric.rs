@@ -29,6 +29,23 @@ pub struct MetricLoss {
     pub on: Descriptor,
 }
 
+impl MetricLoss {
+    /// Checks the numbers (a finite weight ≥ 0, a temperature and a radius > 0); the error
+    /// names the key under `key` (`metric`, `encoder.contrastive`).
+    pub fn validate(&self, key: &str) -> Result<(), String> {
+        if !(self.weight.is_finite() && self.weight >= 0.0) {
+            return Err(format!("{key}.weight = {}: needs a finite weight ≥ 0", self.weight));
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err(format!("{key}.temperature = {}: needs a temperature > 0", self.temperature));
+        }
+        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
+            return Err(format!("{key}.radius_m = {}: needs a radius > 0", self.radius_m));
+        }
+        Ok(())
+    }
+}
+
 /// A descriptor of an image that the contrastive term can shape.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

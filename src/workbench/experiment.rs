@@ -441,11 +441,14 @@ pub struct Gates {
     pub levers: std::collections::BTreeMap<String, f64>,
 }
 
-/// Checks the adaptations of `train` (`adapt`, `align`): their numbers, and that no
-/// target folder reads the real query walk — it may be the reference walk or other
-/// unlabelled frames, never the query walk or a folder holding it (the query walk is what
-/// is measured). Errors start with `prefix` (`[train] `, or `lever `x`: train.`).
+/// Checks the numbers of `train`'s contrastive term and adaptations (`adapt`, `align`),
+/// and that no adaptation target folder reads the real query walk — it may be the
+/// reference walk or other unlabelled frames, never the query walk or a folder holding it
+/// (the query walk is what is measured). Errors start with `prefix` (`[train] `, or `lever `x`: train.`).
 fn check_adaptations(exp: &Experiment, train: &TrainSettings, prefix: &str) -> Result<(), String> {
+    if let Some(m) = &train.metric {
+        m.validate("metric").map_err(|e| format!("{prefix}{e}"))?;
+    }
     let checked = train.adapt.iter().map(|a| ("adapt", &a.target, a.validate())).chain(train.align.iter().map(|a| ("align", &a.target, a.validate())));
     let query = exp.real.as_ref().map(|r| r.data.join("query")).and_then(|q| q.canonicalize().ok());
     for (key, target, valid) in checked {

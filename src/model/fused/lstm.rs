@@ -24,6 +24,11 @@
 //! batch into per-thread blocks packed it once per block and ran slower), the element-wise
 //! gate work is threaded over the clips; every dot product is one thread's, so the bits do
 //! not depend on the thread count.
+//!
+//! **Element-wise.** σ and tanh are [`super::math`]'s branch-free forms (within 4 and 3 ulp),
+//! not glibc's `expf`/`tanhf` calls, so the gate loops over a row's slices vectorise (the
+//! Siamese BiLSTM trained 1.3–1.4× faster, BENCHMARKS.md); the composed reference keeps
+//! candle's own, and the tests compare the two.
 
 use super::math::{sigmoid, tanh};
 use super::packed::{matmul_threaded, View};

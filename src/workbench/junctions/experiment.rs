@@ -3,6 +3,7 @@
 //! models, the Siamese-CNN baseline and the CI gates. Paths are relative to the file.
 
 use super::set::JunctionSet;
+use crate::train::metric::MetricLoss;
 use crate::workbench::experiment::Header;
 use crate::workbench::WorkbenchError;
 use serde::{Deserialize, Serialize};
@@ -111,6 +112,12 @@ pub struct EncoderSettings {
     /// Seed of initialisation, order and augmentation.
     #[serde(default)]
     pub seed: u64,
+    /// A contrastive term beside the junction classification (the corridor recipe's
+    /// `metric`, `train::metric`): frames of the same junction taken within `radius_m` of
+    /// each other are positives, every other frame of the batch (other junctions' frames
+    /// always) a negative. Left out of the stage hash when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contrastive: Option<MetricLoss>,
 }
 
 fn full_speed() -> [f64; 2] {
@@ -325,6 +332,9 @@ impl JunctionsExperiment {
         }
         if exp.temporal.epochs == 0 || exp.temporal.hidden == 0 || exp.temporal.negatives_per_positive <= 0.0 || exp.encoder.epochs == 0 {
             return Err(bad("temporal.epochs, temporal.hidden, encoder.epochs and temporal.negatives_per_positive must be positive".into()));
+        }
+        if let Some(m) = &exp.encoder.contrastive {
+            m.validate("encoder.contrastive").map_err(bad)?;
         }
         if let Some(m) = exp.temporal.spread_models.iter().find(|m| !exp.temporal.models.contains(m)) {
             return Err(bad(format!("temporal.spread_models: `{m}` is not one of temporal.models ({})", exp.temporal.models.join(", "))));

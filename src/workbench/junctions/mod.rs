@@ -1,9 +1,10 @@
 //! The junction experiment (`[experiment] kind = "junctions"`), the IROS 2018 seed end to
 //! end: a set of distinct junctions rendered drive by drive (every route, a few
 //! traversals, per-clip lighting and weather) under each lighting setting; a frame encoder
-//! trained on the train junctions' frames as a junction classifier, frozen, its per-frame
-//! features cached; Siamese clip models (the seed's BiLSTM, and the mLSTM over time) trained
-//! with the contrastive loss on the pairs of each scenario; the Siamese-CNN baseline on
+//! trained on the train junctions' frames as a junction classifier (optionally with a
+//! contrastive term on the frames' poses beside it), frozen, its per-frame features cached;
+//! Siamese clip models (the seed's BiLSTM, and the mLSTM over time) trained with the
+//! contrastive loss on the pairs of each scenario; the Siamese-CNN baseline on
 //! frame pairs; verification (Table II) and clip retrieval on the test junctions; the
 //! report. Every stage is cached like the corridor experiment's (`workbench/stage.rs`).
 
@@ -222,17 +223,21 @@ impl Run<'_> {
         let junctions = self.junctions.clone();
         let force = self.force(JunctionStage::Encoder);
         self.stages.run(&dir, &format!("train frame encoder ({})", lighting.name), force, &hash, |d, log| {
-            for split in ["train", "val"] {
-                let frames: Vec<(PathBuf, usize, String)> = clips
-                    .iter()
-                    .filter(|c| junctions[c.junction].split == "train" && (c.render_split == "train") == (split == "train"))
-                    .flat_map(|c| {
-                        let name = &junctions[c.junction].name;
-                        let class = classes.iter().position(|n| n == name).expect("a train junction");
-                        c.frames.iter().map(move |f| (f.clone(), class, format!("{name}-{}", f.file_name().unwrap_or_default().to_string_lossy())))
-                    })
-                    .collect();
-                link_folder(&d.join("data").join(split), &frames, &classes)?;
+            // The train junctions' frames: the render's train clips train, its val clips validate.
+            let frames = clips.iter().filter(|c| junctions[c.junction].split == "train").flat_map(|c| {
+                let name = &junctions[c.junction].name;
+                let class = classes.iter().position(|n| n == name).expect("a train junction");
+                let split = if c.render_split == "train" { "train" } else { "val" };
+                c.frames.iter().zip(&c.poses).map(move |(f, pose)| EncoderFrame { path: f, class, split, junction: c.junction, pose, link: format!("{name}-{}", f.file_name().unwrap_or_default().to_string_lossy()) })
+            });
+            if exp.encoder.contrastive.is_some() {
+                write_encoder_manifest(&d.join("data"), frames, &classes)?;
+            } else {
+                let frames: Vec<EncoderFrame> = frames.collect();
+                for split in ["train", "val"] {
+                    let chosen: Vec<(PathBuf, usize, String)> = frames.iter().filter(|f| f.split == split).map(|f| (f.path.clone(), f.class, f.link.clone())).collect();
+                    link_folder(&d.join("data").join(split), &chosen, &classes)?;
+                }
             }
             let e = &exp.encoder;
             let mut recipe = Recipe::paper(&e.model, classes.clone(), e.size, d.join("data"));
@@ -242,6 +247,7 @@ impl Run<'_> {
             recipe.warmup_epochs = 1.min(e.epochs);
             recipe.augment.flip = false;
             recipe.seed = e.seed;
+            recipe.metric = e.contrastive;
             let label = format!("encoder {}", lighting.name);
             let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
             train::train(&recipe, &d.join("run"), false, |_, _, _| {}, progress)?;
@@ -398,6 +404,44 @@ impl Run<'_> {
         }
         Ok(Baseline { frames: out, losses: read_json(&d.join("losses.json"))?, head })
     }
+}
+
+/// One frame of the frame encoder's training set.
+struct EncoderFrame<'a> {
+    path: &'a PathBuf,
+    /// Its junction's class index among the train junctions.
+    class: usize,
+    /// `train` or `val`.
+    split: &'static str,
+    /// Its junction's index in the set.
+    junction: usize,
+    /// Its camera pose in its junction's frame.
+    pose: &'a crate::scene::Pose,
+    /// Its file name in an ImageFolder.
+    link: String,
+}
+
+/// How far apart the encoder manifest places two junctions (m): every junction is built
+/// around the origin, so their frames are moved this far apart along x per junction index
+/// and no contrastive radius below it makes frames of two junctions positives (f32 keeps
+/// ~3 cm of a position 27 junctions out).
+const JUNCTION_SPACING_M: f32 = 10_000.0;
+
+/// The frame encoder's training set as a simgap manifest (`dir/manifest.jsonl`, absolute
+/// frame paths) instead of an ImageFolder, so that each frame carries the pose the
+/// contrastive term needs: its own position, shifted by [`JUNCTION_SPACING_M`] × its
+/// junction's index.
+fn write_encoder_manifest<'a>(dir: &Path, frames: impl Iterator<Item = EncoderFrame<'a>>, classes: &[String]) -> Result<(), WorkbenchError> {
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let mut text = String::new();
+    for f in frames {
+        let path = std::fs::canonicalize(f.path).map_err(|e| io(f.path, e))?;
+        let p = f.pose.position + glam::Vec3::X * JUNCTION_SPACING_M * f.junction as f32;
+        let record = serde_json::json!({"class": classes[f.class], "class_index": f.class, "split": f.split, "files": {"rgb": {"path": path}}, "pose": {"position": [p.x, p.y, p.z], "quaternion_xyzw": f.pose.rotation.to_array()}});
+        text += &format!("{record}\n");
+    }
+    let path = dir.join("manifest.jsonl");
+    std::fs::write(&path, text).map_err(|e| io(&path, e))
 }
 
 /// The clip models' contrastive weight of positive pairs: `[temporal] positive_weight`, or
