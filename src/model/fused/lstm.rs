@@ -25,7 +25,7 @@
 //! gate work is threaded over the clips; every dot product is one thread's, so the bits do
 //! not depend on the thread count.
 //!
-//! **Element-wise.** σ and tanh are [`super::math`]'s branch-free forms (within 4 and 3 ulp),
+//! **Element-wise.** σ and tanh are `fused::math`'s branch-free forms (within 4 and 3 ulp),
 //! not glibc's `expf`/`tanhf` calls, so the gate loops over a row's slices vectorise (the
 //! Siamese BiLSTM trained 1.3–1.4× faster, BENCHMARKS.md); the composed reference keeps
 //! candle's own, and the tests compare the two.
