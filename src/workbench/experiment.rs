@@ -445,7 +445,7 @@ pub struct Gates {
 /// and that no adaptation target folder reads the real query walk — it may be the
 /// reference walk or other unlabelled frames, never the query walk or a folder holding it
 /// (the query walk is what is measured). Errors start with `prefix` (`[train] `, or `lever `x`: train.`).
-fn check_adaptations(exp: &Experiment, train: &TrainSettings, prefix: &str) -> Result<(), String> {
+fn check_train_settings(exp: &Experiment, train: &TrainSettings, prefix: &str) -> Result<(), String> {
     if let Some(m) = &train.metric {
         m.validate("metric").map_err(|e| format!("{prefix}{e}"))?;
     }
@@ -505,11 +505,11 @@ impl Experiment {
         if let Some(c) = exp.train.crop {
             crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
-        check_adaptations(&exp, &exp.train, "[train] ").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+        check_train_settings(&exp, &exp.train, "[train] ").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
         let mut slugs = std::collections::HashSet::new();
         for lever in &exp.levers {
             let (_, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
-            check_adaptations(&exp, &t, &format!("lever `{}`: train.", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            check_train_settings(&exp, &t, &format!("lever `{}`: train.", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
             }

@@ -9,7 +9,7 @@
 //! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
 //! comparison, a cast and a product).
 
-use super::math::{erf, exp};
+use super::math::{erf, exp, sigmoid};
 use super::{fusable, input_gradient, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -66,7 +66,7 @@ impl Kind {
     pub(super) fn derivative(self, x: f32) -> f32 {
         match self {
             Kind::Silu => {
-                let s = 1.0 / (1.0 + exp(-x));
+                let s = sigmoid(x);
                 s * (1.0 + x * (1.0 - s))
             }
             Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * exp(-0.5 * x * x),

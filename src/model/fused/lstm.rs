@@ -136,15 +136,13 @@ impl CustomOp2 for Lstm {
                 matmul_threaded(&mut z, 1.0, 1.0, View::rows(&hs[p * h..], b, h, t * h), View::new(w, 4 * h, h).t());
             }
             gates.par_chunks_mut(t * 4 * h).zip(cells.par_chunks_mut(t * h)).zip(hs.par_chunks_mut(t * h)).zip(z.par_chunks(4 * h)).for_each(|(((gr, cr), hr), zr)| {
-                // Every gate through σ, then g's quarter through tanh instead: two loops the
-                // compiler vectorises.
+                // i and f through σ, g through tanh, o through σ: loops the compiler vectorises.
                 let gates = &mut gr[step * 4 * h..(step + 1) * 4 * h];
-                for (a, &z) in gates.iter_mut().zip(zr) {
-                    *a = sigmoid(z);
-                }
-                for (a, &z) in gates[2 * h..3 * h].iter_mut().zip(&zr[2 * h..3 * h]) {
-                    *a = tanh(z);
-                }
+                let (i_f, rest) = gates.split_at_mut(2 * h);
+                let (g, o) = rest.split_at_mut(h);
+                i_f.iter_mut().zip(&zr[..2 * h]).for_each(|(a, &z)| *a = sigmoid(z));
+                g.iter_mut().zip(&zr[2 * h..3 * h]).for_each(|(a, &z)| *a = tanh(z));
+                o.iter_mut().zip(&zr[3 * h..]).for_each(|(a, &z)| *a = sigmoid(z));
                 let (i, f, g, o) = (&gates[..h], &gates[h..2 * h], &gates[2 * h..3 * h], &gates[3 * h..]);
                 let (before, c) = step_and_before(cr, step, before, h);
                 match before {

@@ -246,7 +246,7 @@ impl TemporalSettings {
     /// The seeds clip model `name` is trained with beside `seed`: `spread_seeds` when
     /// `spread_models` names it (or is empty), none otherwise.
     pub fn spread_seeds_of(&self, name: &str) -> &[u64] {
-        if self.spread_models.is_empty() || self.spread_models.iter().any(|m| m == name) {
+        if names(&self.spread_models, name) {
             &self.spread_seeds
         } else {
             &[]
@@ -257,7 +257,21 @@ impl TemporalSettings {
 impl EndToEndSettings {
     /// Whether clip model `name` is also trained end to end.
     pub fn covers(&self, name: &str) -> bool {
-        self.models.is_empty() || self.models.iter().any(|m| m == name)
+        names(&self.models, name)
+    }
+}
+
+/// Whether a list of clip models (`spread_models`, `[end_to_end] models`) takes in `name`:
+/// an empty list means every model.
+fn names(list: &[String], name: &str) -> bool {
+    list.is_empty() || list.iter().any(|m| m == name)
+}
+
+/// The first name of `list` (the key `key`) that is not one of `models`, as an error.
+fn only_temporal_models(key: &str, list: &[String], models: &[String]) -> Result<(), String> {
+    match list.iter().find(|m| !models.contains(m)) {
+        Some(m) => Err(format!("{key}: `{m}` is not one of temporal.models ({})", models.join(", "))),
+        None => Ok(()),
     }
 }
 
@@ -336,13 +350,9 @@ impl JunctionsExperiment {
         if let Some(m) = &exp.encoder.contrastive {
             m.validate("encoder.contrastive").map_err(bad)?;
         }
-        if let Some(m) = exp.temporal.spread_models.iter().find(|m| !exp.temporal.models.contains(m)) {
-            return Err(bad(format!("temporal.spread_models: `{m}` is not one of temporal.models ({})", exp.temporal.models.join(", "))));
-        }
+        only_temporal_models("temporal.spread_models", &exp.temporal.spread_models, &exp.temporal.models).map_err(bad)?;
         if let Some(e) = &exp.end_to_end {
-            if let Some(m) = e.models.iter().find(|m| !exp.temporal.models.contains(m)) {
-                return Err(bad(format!("end_to_end.models: `{m}` is not one of temporal.models ({})", exp.temporal.models.join(", "))));
-            }
+            only_temporal_models("end_to_end.models", &e.models, &exp.temporal.models).map_err(bad)?;
             if e.epochs == 0 || e.batch == 0 || e.lr.is_nan() || e.lr <= 0.0 {
                 return Err(bad("end_to_end: epochs, batch and lr must be positive".into()));
             }

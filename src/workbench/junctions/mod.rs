@@ -225,17 +225,17 @@ impl Run<'_> {
         self.stages.run(&dir, &format!("train frame encoder ({})", lighting.name), force, &hash, |d, log| {
             // The train junctions' frames: the render's train clips train, its val clips validate.
             let frames = clips.iter().filter(|c| junctions[c.junction].split == "train").flat_map(|c| {
-                let name = &junctions[c.junction].name;
-                let class = classes.iter().position(|n| n == name).expect("a train junction");
+                let class = classes.iter().position(|n| *n == junctions[c.junction].name).expect("a train junction");
                 let split = if c.render_split == "train" { "train" } else { "val" };
-                c.frames.iter().zip(&c.poses).map(move |(f, pose)| EncoderFrame { path: f, class, split, junction: c.junction, pose, link: format!("{name}-{}", f.file_name().unwrap_or_default().to_string_lossy()) })
+                c.frames.iter().zip(&c.poses).map(move |(f, pose)| EncoderFrame { path: f, class, split, junction: c.junction, pose })
             });
             if exp.encoder.contrastive.is_some() {
                 write_encoder_manifest(&d.join("data"), frames, &classes)?;
             } else {
                 let frames: Vec<EncoderFrame> = frames.collect();
                 for split in ["train", "val"] {
-                    let chosen: Vec<(PathBuf, usize, String)> = frames.iter().filter(|f| f.split == split).map(|f| (f.path.clone(), f.class, f.link.clone())).collect();
+                    // Linked as `<junction>-<file name>` (frame file names repeat across junctions).
+                    let chosen: Vec<(PathBuf, usize, String)> = frames.iter().filter(|f| f.split == split).map(|f| (f.path.clone(), f.class, format!("{}-{}", classes[f.class], f.path.file_name().unwrap_or_default().to_string_lossy()))).collect();
                     link_folder(&d.join("data").join(split), &chosen, &classes)?;
                 }
             }
@@ -417,8 +417,6 @@ struct EncoderFrame<'a> {
     junction: usize,
     /// Its camera pose in its junction's frame.
     pose: &'a crate::scene::Pose,
-    /// Its file name in an ImageFolder.
-    link: String,
 }
 
 /// How far apart the encoder manifest places two junctions (m): every junction is built
