@@ -158,17 +158,31 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     // A clip runs from before the junction to after it: 24 m out, 24 m out.
     let at = |k: usize| { let p = &records[k]["pose"]["position"]; (p[0].as_f64().unwrap().powi(2) + p[2].as_f64().unwrap().powi(2)).sqrt() };
     assert!((at(0) - 24.0).abs() < 1.5 && (at(2) - 24.0).abs() < 1.5 && at(1) < 8.0, "{} {} {}", at(0), at(1), at(2));
+    let first_weights: std::collections::HashMap<&str, Vec<u8>> = ["all-bilstm-e2e/encoder.safetensors", "all-bilstm-e2e/weights.safetensors"]
+        .into_iter()
+        .map(|name| (name, std::fs::read(out.join("temporal-day-and-night").join(name)).unwrap()))
+        .collect();
     // A rerun finds every stage cached and gives the same figures.
     let (again, log) = run(&exp, &out);
     assert!(log.iter().all(|l| !l.contains(": running")), "{log:?}");
     assert_eq!(again.lighting, r.lighting);
     // `--from temporal` retrains the clip models and the baseline only.
     let mut log = Vec::new();
-    junctions::run(&exp, &out, Some(JunctionStage::Temporal), |l| log.push(l)).unwrap();
+    let retrained = junctions::run(&exp, &out, Some(JunctionStage::Temporal), |l| log.push(l)).unwrap();
     let ran: Vec<&String> = log.iter().filter(|l| l.ends_with(": running")).collect();
     // Two clip models × two scenarios × two seeds, the BiLSTM end to end per scenario,
     // and the baseline.
     assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 11, "{ran:?}");
+    // Trained again from the same seeds, every model (the encoder tuned end to end too)
+    // gives the same figures bit for bit: only the measured throughput may differ.
+    for (again, first) in retrained.lighting.iter().zip(&r.lighting) {
+        assert_eq!(again.rows, first.rows);
+        assert_eq!(again.retrieval, first.retrieval);
+    }
+    for name in ["all-bilstm-e2e/encoder.safetensors", "all-bilstm-e2e/weights.safetensors"] {
+        let file = out.join("temporal-day-and-night").join(name);
+        assert_eq!(std::fs::read(&file).unwrap(), first_weights[name], "{}", file.display());
+    }
     // Early stopping on validation (and weight decay): the clip models train again, each
     // greedy row names the epoch it kept — the best of its reported validation AUCs — and
     // the report says so; renders, encoder and features stay cached.
