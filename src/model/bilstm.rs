@@ -12,7 +12,7 @@
 //! step-by-step composition there, and against hand-computed states and finite differences
 //! here).
 
-use super::fused::{channel, lstm};
+use super::fused::{linear, lstm};
 use super::temporal::ClipEncoder;
 use candle_core::{IndexOp, Tensor};
 use candle_nn::VarBuilder;
@@ -39,10 +39,8 @@ impl Direction {
 
     /// The hidden states (B, T, H) over clips (B, T, F), from t = T−1 down when `reverse`.
     fn states(&self, clips: &Tensor, reverse: bool) -> candle_core::Result<Tensor> {
-        let (b, t, f) = clips.dims3()?;
-        let gx = clips.reshape((b * t, f))?.matmul(&self.w_ih.t()?)?;
-        let gx = channel::add_bias(&gx, &(&self.b_ih + &self.b_hh)?)?;
-        lstm::lstm(&gx.reshape((b, t, ()))?, &self.w_hh, reverse)
+        let gx = linear::linear(clips, &self.w_ih, Some(&(&self.b_ih + &self.b_hh)?))?;
+        lstm::lstm(&gx, &self.w_hh, reverse)
     }
 }
 

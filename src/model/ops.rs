@@ -55,20 +55,9 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
     fused::activation::silu(x)
 }
 
-/// x Wᵀ + b for x (…, in), W (out, in), b (out) (the bias through [`fused::channel`]).
+/// x Wᵀ + b for x (…, in), W (out, in), b (out): the fused op of [`fused::linear`].
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
-    let inner = dims[dims.len() - 1];
-    let rows = x.elem_count() / inner;
-    let y = x.reshape((rows, inner))?.matmul(&w.t()?)?;
-    let y = match b {
-        Some(b) => fused::channel::add_bias(&y, b)?,
-        None => y,
-    };
-    let mut out = dims;
-    let last = out.len() - 1;
-    out[last] = w.dim(0)?;
-    y.reshape(out)
+    fused::linear::linear(x, w, b)
 }
 
 /// Reverses axis `dim` (the fused op of [`fused::flip`]).

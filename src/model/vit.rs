@@ -104,11 +104,10 @@ impl ImageModel for Vit {
         let cls = self.params.get("cls_token")?.broadcast_as((b, 1, d))?;
         let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.params.get("pos_embed")?)?;
         let n = x.dim(1)?;
-        let hd = d / c.heads;
         for i in 0..c.depth {
             let pre = |s: &str| format!("blocks.{i}.{s}");
-            let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?.reshape((b, n, 3, c.heads, hd))?;
-            let y = fused::attention::attention(&qkv)?.reshape((b, n, d))?;
+            let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?;
+            let y = fused::attention::attention(&qkv, c.heads)?;
             x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
             let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
             x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;

@@ -9,7 +9,7 @@
 //! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
 //! comparison, a cast and a product).
 
-use super::math::{erf, exp, sigmoid};
+use super::math::{erf, exp, sigmoid, vectorised};
 use super::{fusable, input_gradient, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -55,6 +55,7 @@ fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
 impl Kind {
+    #[inline(always)]
     pub(super) fn value(self, x: f32) -> f32 {
         match self {
             Kind::Silu => x / (1.0 + exp(-x)),
@@ -63,6 +64,7 @@ impl Kind {
         }
     }
 
+    #[inline(always)]
     pub(super) fn derivative(self, x: f32) -> f32 {
         match self {
             Kind::Silu => {
@@ -77,8 +79,23 @@ impl Kind {
 
 /// The standard normal CDF Φ(x), through the vectorisable erf PyTorch's CPU GELU uses
 /// ([`super::math`]; candle's `gelu_erf`, the composed form, calls `libm`'s).
+#[inline(always)]
 fn cdf(x: f32) -> f32 {
     0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+vectorised! {
+    /// y = f(x) element by element, at the CPU's vector width.
+    fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
+        y.iter_mut().zip(x).for_each(|(o, v)| *o = kind.value(*v));
+    }
+}
+
+vectorised! {
+    /// ∂x = ∂y · f′(x) element by element over ∂x's length, at the CPU's vector width.
+    fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        dx.iter_mut().zip(x).zip(dy).for_each(|((o, v), d)| *o = d * kind.derivative(*v));
+    }
 }
 
 /// The fused op.
@@ -98,7 +115,7 @@ impl CustomOp1 for Activation {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = values(s, l)?;
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(o, v)| *o = self.kind.value(*v)));
+        y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(self.kind, xc, yc));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -106,7 +123,7 @@ impl CustomOp1 for Activation {
         input_gradient(x, grad, |x, dy, dx| {
             dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| {
                 let at = t * BLOCK;
-                dc.iter_mut().zip(&x[at..]).zip(&dy[at..]).for_each(|((o, v), d)| *o = d * self.kind.derivative(*v));
+                gradients_of(self.kind, &x[at..], &dy[at..], dc);
             });
         })
     }

@@ -2,10 +2,10 @@
 //! backward that recomputes the attention matrix.
 //!
 //! **What.** Per batch element and head, with q, k, v (N × dh) read straight out of the qkv
-//! projection's output (B, N, 3, H, dh): P = softmax(q kᵀ/√dh) row by row, o = P v, written
-//! as (B, N, H, dh) — the layout the output projection reads, so neither the three head
-//! transposes nor the output's transpose are copied, and the graph keeps qkv, o and one
-//! log-sum-exp per row instead of the scores, the softmax and the copies.
+//! projection's output (B, N, 3·H·dh, i.e. (B, N, 3, H, dh)): P = softmax(q kᵀ/√dh) row by
+//! row, o = P v, written as (B, N, H·dh) — the layout the output projection reads, so neither
+//! the three head transposes nor the output's transpose are copied, and the graph keeps qkv,
+//! o and one log-sum-exp per row instead of the scores, the softmax and the copies.
 //!
 //! The softmax is computed in the op (max-shifted, as candle's `softmax_last_dim`, which has
 //! no backward of its own).
@@ -14,7 +14,7 @@
 //! q, k and the saved log-sum-exp; ∂v = Pᵀ ∂o, ∂P = ∂o vᵀ, ∂S = P ∘ (∂P − rowsum(∂o ∘ o)),
 //! ∂q = ∂S k/√dh, ∂k = ∂Sᵀ q/√dh. Heads run in parallel, each product through `gemm`.
 
-use super::math::exp;
+use super::math::{exp, lanewise, vectorised};
 use super::packed::{matmul, Packed, View};
 use super::{values, with_values};
 use candle_core::D;
@@ -22,29 +22,69 @@ use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::OnceLock;
 
-/// Attention over qkv (B, N, 3, H, dh) (q, k, v of every token and head, as a qkv linear
-/// layer's output reshaped): (B, N, H, dh). f32 on the CPU runs the fused op; other devices
-/// and dtypes the composed form.
-pub fn attention(qkv: &Tensor) -> Result<Tensor> {
-    let (b, s, parts, nh, dh) = qkv.dims5()?;
-    if parts != 3 {
-        bail!("attention: qkv {:?} must be (B, N, 3, H, dh)", qkv.dims());
+/// Attention over qkv (B, N, 3·H·dh) — a qkv linear layer's output, each token's q, k and v
+/// of every head side by side ([q | k | v], each H heads of dh) — with `heads` heads:
+/// (B, N, H·dh), each token's heads side by side, the layout the output projection reads.
+/// Taking and giving the linear layers' own layouts keeps reshapes (each a node of the
+/// autograd graph, whose gradient candle accumulates into a zero tensor) out of the block.
+/// f32 on the CPU runs the fused op; other devices and dtypes the composed form.
+pub fn attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, s, width) = qkv.dims3()?;
+    if heads == 0 || width % (3 * heads) != 0 {
+        bail!("attention: qkv {:?} must be (B, N, 3·{heads}·dh)", qkv.dims());
     }
     if !super::fusable(&[qkv]) {
-        return composed(qkv);
+        return composed(qkv, heads);
     }
-    qkv.contiguous()?.apply_op1(Attention { p: Packed { b, s, nh }, dh, lse: OnceLock::new() })
+    qkv.contiguous()?.apply_op1(Attention { p: Packed { b, s, nh: heads }, dh: width / (3 * heads), lse: OnceLock::new() })
 }
 
 /// The same function from candle's ops (the fallback and the tests' reference).
-pub fn composed(qkv: &Tensor) -> Result<Tensor> {
-    let dh = qkv.dim(4)?;
-    let heads = qkv.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, dh)
+pub fn composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, width) = qkv.dims3()?;
+    let dh = width / (3 * heads);
+    let heads = qkv.reshape((b, n, 3, heads, dh))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, dh)
     let (q, k, v) = (heads.get(0)?.contiguous()?, heads.get(1)?.contiguous()?, heads.get(2)?.contiguous()?);
     let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
     let e = scores.broadcast_sub(&scores.max_keepdim(D::Minus1)?.detach())?.exp()?;
     let att = e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?;
-    att.matmul(&v)?.transpose(1, 2)
+    att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, width / 3))
+}
+
+vectorised! {
+    /// Each row of the scores `s` (rows of `lse.len()`) to its softmax in place (max-shifted),
+    /// and the row's log-sum-exp into `lse`.
+    fn softmax_rows(s: &mut [f32], lse: &mut [f32]) {
+        for (row, l) in s.chunks_mut(lse.len().max(1)).zip(lse.iter_mut()) {
+            let max = lanewise(row, f32::NEG_INFINITY, f32::max);
+            row.iter_mut().for_each(|v| *v = exp(*v - max));
+            let sum = lanewise(row, 0.0, |a, b| a + b);
+            row.iter_mut().for_each(|v| *v /= sum);
+            *l = max + sum.ln();
+        }
+    }
+}
+
+vectorised! {
+    /// The scores `s` (rows of `lse.len()`) back to the softmax in place, from each row's
+    /// saved log-sum-exp.
+    fn probabilities(s: &mut [f32], lse: &[f32]) {
+        for (row, l) in s.chunks_mut(lse.len().max(1)).zip(lse) {
+            row.iter_mut().for_each(|v| *v = exp(*v - l));
+        }
+    }
+}
+
+vectorised! {
+    /// ∂S = P ∘ (∂P − rowsum(∂o ∘ o)) in place of ∂P (`ds`, n × n), from P (`p`) and one head's
+    /// output o and its gradient ∂o (n × dh each).
+    fn score_gradients(ds: &mut [f32], p: &[f32], o: &[f32], dout: &[f32], n: usize) {
+        let dh = o.len() / n.max(1);
+        for (i, (dsr, pr)) in ds.chunks_mut(n.max(1)).zip(p.chunks(n.max(1))).enumerate() {
+            let d: f32 = o[i * dh..(i + 1) * dh].iter().zip(&dout[i * dh..(i + 1) * dh]).map(|(a, b)| a * b).sum();
+            dsr.iter_mut().zip(pr).for_each(|(x, p)| *x = p * (*x - d));
+        }
+    }
 }
 
 /// The fused op; the forward pass leaves every head's per-row log-sum-exp in `lse`.
@@ -87,13 +127,7 @@ impl CustomOp1 for Attention {
                 let [q, k, v] = self.head(qkv, head);
                 let mut s = self.scores(&q, &k);
                 let mut lse = vec![0f32; n];
-                for (row, l) in s.chunks_mut(n.max(1)).zip(lse.iter_mut()) {
-                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-                    row.iter_mut().for_each(|v| *v = exp(*v - max));
-                    let sum: f32 = row.iter().sum();
-                    row.iter_mut().for_each(|v| *v /= sum);
-                    *l = max + sum.ln();
-                }
+                softmax_rows(&mut s, &mut lse);
                 let mut o = vec![0f32; n * dh];
                 matmul(&mut o, 0.0, 1.0, View::new(&s, n, n), View::new(&v, n, dh));
                 (o, lse)
@@ -102,7 +136,7 @@ impl CustomOp1 for Attention {
         let mut out = vec![0f32; self.p.b * n * self.p.nh * dh];
         self.p.scatter(&mut out, 1, dh, |head, _| &outs[head][..]);
         let _ = self.lse.set(lses);
-        Ok((CpuStorage::F32(out), Shape::from((self.p.b, n, self.p.nh, dh))))
+        Ok((CpuStorage::F32(out), Shape::from((self.p.b, n, self.p.nh * dh))))
     }
 
     fn bwd(&self, qkv: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -119,17 +153,12 @@ impl CustomOp1 for Attention {
                             let (oh, dout) = (self.p.gather(o, 1, dh, head, 0), self.p.gather(g, 1, dh, head, 0));
                             // P recomputed from the scores and the saved log-sum-exp.
                             let mut pm = self.scores(&q, &k);
-                            for (row, l) in pm.chunks_mut(n.max(1)).zip(&lses[head]) {
-                                row.iter_mut().for_each(|v| *v = exp(*v - l));
-                            }
+                            probabilities(&mut pm, &lses[head]);
                             let mut dv = vec![0f32; n * dh];
                             matmul(&mut dv, 0.0, 1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));
                             let mut ds = vec![0f32; n * n];
                             matmul(&mut ds, 0.0, 1.0, View::new(&dout, n, dh), View::new(&v, n, dh).t());
-                            for (i, (dsr, pr)) in ds.chunks_mut(n.max(1)).zip(pm.chunks(n.max(1))).enumerate() {
-                                let d: f32 = oh[i * dh..(i + 1) * dh].iter().zip(&dout[i * dh..(i + 1) * dh]).map(|(a, b)| a * b).sum();
-                                dsr.iter_mut().zip(pr).for_each(|(x, p)| *x = p * (*x - d));
-                            }
+                            score_gradients(&mut ds, &pm, &oh, &dout, n);
                             let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
                             matmul(&mut dq, 0.0, self.scale(), View::new(&ds, n, n), View::new(&k, n, dh));
                             matmul(&mut dk, 0.0, self.scale(), View::new(&ds, n, n).t(), View::new(&q, n, dh));
@@ -156,9 +185,9 @@ mod tests {
         // (B, N, H, dh): one token, one head, N not a power of two, large scores.
         for (n, (dims, std)) in [([2usize, 7, 3, 4], 1.0f32), ([1, 1, 1, 8], 1.0), ([2, 13, 2, 6], 3.0), ([1, 33, 1, 16], 1.0)].into_iter().enumerate() {
             let [b, s, h, dh] = dims;
-            let qkv = normal(&[b, s, 3, h, dh], std, 0.0, 150 + n as u64);
-            let w = normal(&[b, s, h, dh], 1.0, 0.0, 160 + n as u64);
-            check::against_composed(&|t| attention(&t[0]).unwrap(), &|t| composed(&t[0]).unwrap(), std::slice::from_ref(&qkv), &w, 16, &format!("{dims:?}"));
+            let qkv = normal(&[b, s, 3 * h * dh], std, 0.0, 150 + n as u64);
+            let w = normal(&[b, s, h * dh], 1.0, 0.0, 160 + n as u64);
+            check::against_composed(&|t| attention(&t[0], h).unwrap(), &|t| composed(&t[0], h).unwrap(), std::slice::from_ref(&qkv), &w, 16, &format!("{dims:?}"));
         }
     }
 
@@ -166,9 +195,10 @@ mod tests {
     fn one_key_gives_its_value_and_equal_scores_the_mean() {
         let dev = candle_core::Device::Cpu;
         // Two tokens, one head, dh 1, equal keys: each output is the mean of the values.
-        let qkv = Tensor::new(&[1f32, 1.0, 2.0, 3.0, 1.0, 6.0], &dev).unwrap().reshape((1, 2, 3, 1, 1)).unwrap();
-        let o = attention(&qkv).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let qkv = Tensor::new(&[1f32, 1.0, 2.0, 3.0, 1.0, 6.0], &dev).unwrap().reshape((1, 2, 3)).unwrap();
+        let o = attention(&qkv, 1).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(o.iter().all(|v| (v - 4.0).abs() < 1e-6), "{o:?}");
-        assert!(attention(&Tensor::zeros((1, 2, 2, 1, 1), candle_core::DType::F32, &dev).unwrap()).is_err());
+        assert!(attention(&Tensor::zeros((1, 2, 4), candle_core::DType::F32, &dev).unwrap(), 1).is_err());
+        assert!(attention(&qkv, 0).is_err());
     }
 }

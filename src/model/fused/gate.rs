@@ -6,6 +6,7 @@
 //! product's backward is one pass instead of two multiplications.
 
 use super::activation::{Kind, BLOCK};
+use super::math::vectorised;
 use super::{fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -27,6 +28,23 @@ pub fn composed(a: &Tensor, z: &Tensor) -> Result<Tensor> {
     a * z.silu()?
 }
 
+vectorised! {
+    /// y = a · SiLU(z) over y's length, at the CPU's vector width.
+    fn gated(a: &[f32], z: &[f32], y: &mut [f32]) {
+        y.iter_mut().zip(a).zip(z).for_each(|((o, av), zv)| *o = av * Kind::Silu.value(*zv));
+    }
+}
+
+vectorised! {
+    /// ∂a = ∂y · SiLU(z) and ∂z = ∂y · a · SiLU′(z) over ∂a's length, at the CPU's vector width.
+    fn gate_gradients(a: &[f32], z: &[f32], dy: &[f32], da: &mut [f32], dz: &mut [f32]) {
+        for ((((oa, oz), &av), &zv), &d) in da.iter_mut().zip(dz.iter_mut()).zip(a).zip(z).zip(dy) {
+            *oa = d * Kind::Silu.value(zv);
+            *oz = d * av * Kind::Silu.derivative(zv);
+        }
+    }
+}
+
 /// The fused op.
 struct SiluGate;
 
@@ -40,7 +58,7 @@ impl CustomOp2 for SiluGate {
         let mut y = vec![0f32; a.len()];
         y.par_chunks_mut(BLOCK).enumerate().for_each(|(t, yc)| {
             let at = t * BLOCK;
-            yc.iter_mut().zip(&a[at..]).zip(&z[at..]).for_each(|((o, av), zv)| *o = av * Kind::Silu.value(*zv));
+            gated(&a[at..], &z[at..], yc);
         });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -53,11 +71,7 @@ impl CustomOp2 for SiluGate {
                     let (mut da, mut dz) = (vec![0f32; a.len()], vec![0f32; a.len()]);
                     da.par_chunks_mut(BLOCK).zip(dz.par_chunks_mut(BLOCK)).enumerate().for_each(|(t, (dac, dzc))| {
                         let at = t * BLOCK;
-                        for (i, (oa, oz)) in dac.iter_mut().zip(dzc.iter_mut()).enumerate() {
-                            let (av, zv, d) = (a[at + i], z[at + i], dy[at + i]);
-                            *oa = d * Kind::Silu.value(zv);
-                            *oz = d * av * Kind::Silu.derivative(zv);
-                        }
+                        gate_gradients(&a[at..], &z[at..], &dy[at..], dac, dzc);
                     });
                     Ok((da, dz))
                 })

@@ -30,7 +30,7 @@
 //! Siamese BiLSTM trained 1.3–1.4× faster, BENCHMARKS.md); the composed reference keeps
 //! candle's own, and the tests compare the two.
 
-use super::math::{sigmoid, tanh};
+use super::math::{sigmoid, tanh, vectorised};
 use super::packed::{matmul_threaded, View};
 use super::{fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, IndexOp, Layout, Result, Shape, Tensor};
@@ -114,6 +114,55 @@ fn step_and_before(cells: &mut [f32], step: usize, before: Option<usize>, h: usi
     }
 }
 
+vectorised! {
+    /// One step of one clip, forward: the gates [i f g o] (each of H) from z = W_ih·x + W_hh·h
+    /// + b (i and f through σ, g through tanh, o through σ), the cell c = f·c_before + i·g
+    /// (i·g at the walk's first step, `before` None) and the output y = o·tanh c.
+    fn step_forward(gates: &mut [f32], z: &[f32], before: Option<&[f32]>, c: &mut [f32], y: &mut [f32]) {
+        let h = c.len();
+        let (i_f, rest) = gates.split_at_mut(2 * h);
+        let (g, o) = rest.split_at_mut(h);
+        i_f.iter_mut().zip(&z[..2 * h]).for_each(|(a, &z)| *a = sigmoid(z));
+        g.iter_mut().zip(&z[2 * h..3 * h]).for_each(|(a, &z)| *a = tanh(z));
+        o.iter_mut().zip(&z[3 * h..4 * h]).for_each(|(a, &z)| *a = sigmoid(z));
+        let (i, f, g, o) = (&gates[..h], &gates[h..2 * h], &gates[2 * h..3 * h], &gates[3 * h..4 * h]);
+        match before {
+            Some(cb) => c.iter_mut().zip(cb).zip(f).zip(i.iter().zip(g)).for_each(|(((c, &cb), &f), (&i, &g))| *c = f * cb + i * g),
+            None => c.iter_mut().zip(i.iter().zip(g)).for_each(|(c, (&i, &g))| *c = i * g),
+        }
+        for ((y, &c), &o) in y.iter_mut().zip(&*c).zip(o) {
+            *y = o * tanh(c);
+        }
+    }
+}
+
+vectorised! {
+    /// One step of one clip, backward: from the step's gates [i f g o] (4H), its cell and
+    /// the cell before it (zeros at the walk's first step), the gradients of its output
+    /// (`dy`) and of h from the next step (`dh_next`), and c's from the next step
+    /// (`dc_next`, replaced by the gradient this step passes on to the cell before it), the
+    /// gradients `dz` (4H) of the four gates' pre-activations z.
+    fn step_backward(gates: &[f32], [c, c_before]: [&[f32]; 2], [dy, dh_next]: [&[f32]; 2], dc_next: &mut [f32], dz: &mut [f32]) {
+        let h = c.len();
+        let (i, f, g, o) = (&gates[..h], &gates[h..2 * h], &gates[2 * h..3 * h], &gates[3 * h..4 * h]);
+        let (c_before, dy, dh_next, dc_next) = (&c_before[..h], &dy[..h], &dh_next[..h], &mut dc_next[..h]);
+        let (dz_i, rest) = dz[..4 * h].split_at_mut(h);
+        let (dz_f, rest) = rest.split_at_mut(h);
+        let (dz_g, dz_o) = rest.split_at_mut(h);
+        for j in 0..h {
+            let (i, f, g, o) = (i[j], f[j], g[j], o[j]);
+            let dh = dy[j] + dh_next[j];
+            let tc = tanh(c[j]);
+            let dc = dc_next[j] + dh * o * (1.0 - tc * tc);
+            dc_next[j] = dc * f;
+            dz_i[j] = dc * g * i * (1.0 - i);
+            dz_f[j] = dc * c_before[j] * f * (1.0 - f);
+            dz_g[j] = dc * i * (1.0 - g * g);
+            dz_o[j] = dh * tc * o * (1.0 - o);
+        }
+    }
+}
+
 impl CustomOp2 for Lstm {
     fn name(&self) -> &'static str {
         "lstm"
@@ -136,22 +185,8 @@ impl CustomOp2 for Lstm {
                 matmul_threaded(&mut z, 1.0, 1.0, View::rows(&hs[p * h..], b, h, t * h), View::new(w, 4 * h, h).t());
             }
             gates.par_chunks_mut(t * 4 * h).zip(cells.par_chunks_mut(t * h)).zip(hs.par_chunks_mut(t * h)).zip(z.par_chunks(4 * h)).for_each(|(((gr, cr), hr), zr)| {
-                // i and f through σ, g through tanh, o through σ: loops the compiler vectorises.
-                let gates = &mut gr[step * 4 * h..(step + 1) * 4 * h];
-                let (i_f, rest) = gates.split_at_mut(2 * h);
-                let (g, o) = rest.split_at_mut(h);
-                i_f.iter_mut().zip(&zr[..2 * h]).for_each(|(a, &z)| *a = sigmoid(z));
-                g.iter_mut().zip(&zr[2 * h..3 * h]).for_each(|(a, &z)| *a = tanh(z));
-                o.iter_mut().zip(&zr[3 * h..]).for_each(|(a, &z)| *a = sigmoid(z));
-                let (i, f, g, o) = (&gates[..h], &gates[h..2 * h], &gates[2 * h..3 * h], &gates[3 * h..]);
                 let (before, c) = step_and_before(cr, step, before, h);
-                match before {
-                    Some(cb) => c.iter_mut().zip(cb).zip(f).zip(i.iter().zip(g)).for_each(|(((c, &cb), &f), (&i, &g))| *c = f * cb + i * g),
-                    None => c.iter_mut().zip(i.iter().zip(g)).for_each(|(c, (&i, &g))| *c = i * g),
-                }
-                for ((y, &c), &o) in hr[step * h..(step + 1) * h].iter_mut().zip(&*c).zip(o) {
-                    *y = o * tanh(c);
-                }
+                step_forward(&mut gr[step * 4 * h..(step + 1) * 4 * h], zr, before, c, &mut hr[step * h..(step + 1) * h]);
             });
         }
         let _ = self.saved.set(Saved { gates, cells });
@@ -172,25 +207,9 @@ impl CustomOp2 for Lstm {
                         let (step, before) = (steps[k], (k > 0).then(|| steps[k - 1]));
                         dgx.par_chunks_mut(t * 4 * h).zip(dh_next.par_chunks(h)).zip(dc_next.par_chunks_mut(h)).enumerate().for_each(|(r, ((dz, dh_next), dc_next))| {
                             let at = (r * t + step) * h;
-                            let gr = &saved.gates[at * 4..(at + h) * 4];
-                            let (i, f, g, o) = (&gr[..h], &gr[h..2 * h], &gr[2 * h..3 * h], &gr[3 * h..4 * h]);
-                            let (cr, dy) = (&saved.cells[at..at + h], &dy[at..at + h]);
                             let c_before = before.map_or(&zeros[..], |p| &saved.cells[(r * t + p) * h..(r * t + p + 1) * h]);
-                            let (dz_i, rest) = dz[step * 4 * h..(step + 1) * 4 * h].split_at_mut(h);
-                            let (dz_f, rest) = rest.split_at_mut(h);
-                            let (dz_g, dz_o) = rest.split_at_mut(h);
-                            let (dh_next, dc_next) = (&dh_next[..h], &mut dc_next[..h]);
-                            for j in 0..h {
-                                let (i, f, g, o) = (i[j], f[j], g[j], o[j]);
-                                let dh = dy[j] + dh_next[j];
-                                let tc = tanh(cr[j]);
-                                let dc = dc_next[j] + dh * o * (1.0 - tc * tc);
-                                dc_next[j] = dc * f;
-                                dz_i[j] = dc * g * i * (1.0 - i);
-                                dz_f[j] = dc * c_before[j] * f * (1.0 - f);
-                                dz_g[j] = dc * i * (1.0 - g * g);
-                                dz_o[j] = dh * tc * o * (1.0 - o);
-                            }
+                            let cells = [&saved.cells[at..at + h], c_before];
+                            step_backward(&saved.gates[at * 4..(at + h) * 4], cells, [&dy[at..at + h], dh_next], dc_next, &mut dz[step * 4 * h..(step + 1) * 4 * h]);
                         });
                         if k > 0 {
                             matmul_threaded(&mut dh_next, 0.0, 1.0, View::rows(&dgx[step * 4 * h..], b, 4 * h, t * 4 * h), View::new(w, 4 * h, h));

@@ -16,6 +16,41 @@
 //!   [`exp`]; tanh as Cephes' `tanhf.c` — its odd degree-9 polynomial below |x| = 0.625 and
 //!   1 − 2 / (e^2|x| + 1) above, both computed and one selected, so no branch.
 
+/// Compiles the function it wraps three times — for AVX-512 (with AVX2 and FMA), for AVX2
+/// and FMA, and for the baseline x86-64 target (SSE2) — and calls the widest one the CPU
+/// has (`multiversion`, detected at run time). A release build targets the baseline so that
+/// one binary runs on every x86-64 machine (shards on a cluster's mixed nodes), which leaves
+/// the element-wise loops 4 lanes wide; the wrapped loops get 16 or 8. The math functions
+/// here are `#[inline(always)]` so that each clone computes them at its own width. The
+/// results are the same bits on every path: Rust never contracts a·b + c into a fused
+/// multiply-add nor reorders a float sum, so wider vectors only compute the same
+/// operations side by side.
+macro_rules! vectorised {
+    ($f:item) => {
+        #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma+bmi1+bmi2+lzcnt", "x86_64+avx2+fma+bmi1+bmi2+lzcnt"))]
+        $f
+    };
+}
+pub(super) use vectorised;
+
+/// `xs` folded by `f` from `init` as 16 interleaved partial results (element i into partial
+/// i mod 16), then the leftover tail and the partials in order: a reduction loop the
+/// compiler vectorises, where one running value (a float sum in element order) cannot be.
+/// A maximum is exact in any order; a sum gets a fixed order of its own (the same bits on
+/// every run, thread count and vector width).
+#[inline(always)]
+pub(super) fn lanewise(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [init; 16];
+    let chunks = xs.chunks_exact(16);
+    let tail = chunks.remainder().iter().fold(init, |a, &v| f(a, v));
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = f(*a, v);
+        }
+    }
+    acc.iter().fold(tail, |a, &v| f(a, v))
+}
+
 /// e^x for f32. Inputs below −87.33 give e^−87.33 (≈ 1.2·10⁻³⁸, the smallest normal power
 /// the reduction reaches) and above 88.37 give e^88.37 (≈ 2.4·10³⁸), where `f32::exp` goes
 /// to denormals and 0 or to +∞; NaN stays NaN. Within 2 ulp of the correctly rounded value
@@ -28,11 +63,16 @@ pub(super) fn exp(x: f32) -> f32 {
     /// 1.5·2²³: adding it to |v| < 2²² and subtracting it again rounds v to an integer.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.33, 88.37);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    // t's last mantissa bits hold n: t lies in [2²³, 2²⁴), where one ulp is 1, so n is
+    // also the integer distance between t's bits and ROUND's — no float-to-int cast, which
+    // (saturating in Rust) would keep the loops around this function from vectorising.
+    let t = x * std::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
+    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5) * r * r + r + 1.0;
     // 2ⁿ: n + 127 in the exponent field (n ∈ [−126, 127] after the clamp).
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    p * f32::from_bits(((ni + 127) as u32) << 23)
 }
 
 /// erf(x) for f32 to an absolute error below 10⁻⁶ (Abramowitz & Stegun 7.1.26 with f32
@@ -91,6 +131,16 @@ mod tests {
         assert_eq!(exp(1000.0), exp(88.37));
         assert!(exp(1000.0).is_finite() && exp(1000.0) > 2.3e38);
         assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn lanewise_reductions_cover_every_element() {
+        // 37 elements: two chunks of 16 and a tail of 5.
+        let xs: Vec<f32> = (0..37).map(|i| ((i * 11) % 37) as f32 - 18.0).collect();
+        assert_eq!(lanewise(&xs, f32::NEG_INFINITY, f32::max), 18.0);
+        assert_eq!(lanewise(&xs, 0.0, |a, b| a + b), xs.iter().sum::<f32>());
+        assert_eq!(lanewise(&[], 0.0, |a, b| a + b), 0.0);
+        assert_eq!(lanewise(&[2.5], f32::NEG_INFINITY, f32::max), 2.5);
     }
 
     #[test]

@@ -18,6 +18,7 @@ pub mod gate;
 pub mod grn;
 pub mod headwise;
 pub mod layer_norm;
+pub mod linear;
 pub mod lstm;
 mod math;
 pub mod mlstm;
@@ -206,9 +207,10 @@ mod tests {
                     let y = depthwise::depthwise(&t[0], &t[1], &t[2], 3).unwrap();
                     let y = conv::conv2d(&y.permute((0, 3, 1, 2)).unwrap(), &t[3], 1, 1).unwrap().permute((0, 2, 3, 1)).unwrap();
                     let y = layer_norm::layer_norm(&y, &t[2], &t[2], 4, 1e-5).unwrap();
-                    activation::gelu(&channel::scale(&channel::add_bias(&y, &t[2]).unwrap(), &t[2]).unwrap()).unwrap()
+                    let y = activation::gelu(&channel::scale(&channel::add_bias(&y, &t[2]).unwrap(), &t[2]).unwrap()).unwrap();
+                    linear::linear(&y, &t[3].reshape((216, 24)).unwrap(), Some(&t[3].flatten_all().unwrap().narrow(0, 0, 216).unwrap())).unwrap()
                 };
-                let out = normal(&[3, 7, 5, 24], 1.0, 0.0, 4);
+                let out = normal(&[3, 7, 5, 216], 1.0, 0.0, 4);
                 check::gradients(&f, &[x.clone(), w.clone(), p.clone(), k.clone()], &out).into_iter().map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
             })
         };
@@ -223,12 +225,13 @@ mod tests {
         let p = Tensor::zeros(0, candle_core::DType::F32, &dev).unwrap();
         let _ = layer_norm::layer_norm(&e, &p, &p, 1, 1e-5);
         let _ = channel::add_bias(&e, &p);
+        let _ = linear::linear(&e, &Tensor::zeros((3, 0), candle_core::DType::F32, &dev).unwrap(), Some(&Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap()));
         let _ = activation::gelu(&e);
         let _ = flip::flip(&e, 1);
         let _ = gate::silu_gate(&e, &e);
         let x = Tensor::zeros((1, 0, 3, 2), candle_core::DType::F32, &dev).unwrap();
         let _ = depthwise::depthwise(&x, &Tensor::zeros((2, 1, 3, 3), candle_core::DType::F32, &dev).unwrap(), &Tensor::zeros(2, candle_core::DType::F32, &dev).unwrap(), 3);
-        let _ = attention::attention(&Tensor::zeros((1, 0, 3, 1, 4), candle_core::DType::F32, &dev).unwrap());
+        let _ = attention::attention(&Tensor::zeros((1, 0, 12), candle_core::DType::F32, &dev).unwrap(), 1);
         let _ = pool::max_pool2d(&Tensor::zeros((0, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), 3, 2, 1);
         let _ = conv::conv2d(&Tensor::zeros((0, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), &Tensor::zeros((2, 2, 3, 3), candle_core::DType::F32, &dev).unwrap(), 1, 1);
     }

@@ -1,0 +1,189 @@
+//! A linear layer y = x·Wᵀ + b over the last dimension of x (…, in) as one op with a
+//! hand-written backward.
+//!
+//! **Why.** Composed from candle's ops a linear layer is four nodes of the autograd graph:
+//! x reshaped to rows, the product with the transposed weight, the bias, the rows reshaped
+//! back. In candle's backward pass every node's input gradient is accumulated into a fresh
+//! zero tensor (`GradStore::or_insert` then `add`), so each node costs a zero fill and an
+//! add over its whole input: in a ViT-Tiny training step those were 18 % of the time
+//! (`memset` and candle's binary add, BENCHMARKS.md). As one node, the layer's products
+//! go straight to `gemm` on the row-major slices (the bias as the product's starting value,
+//! no copy of a transposed view), and its graph keeps x and W only.
+//!
+//! **Backward.** ∂x = ∂y·W, ∂W = ∂yᵀ·x (both one threaded product, each only where the
+//! input takes part in the graph), ∂b = Σ_rows ∂y summed threaded over row blocks.
+
+use super::packed::{matmul_threaded, View};
+use super::{column_sums, fusable, values, with_values};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+
+/// x (…, in) · Wᵀ (W: (out, in)) + b (out), the bias optional. f32 on the CPU runs the fused
+/// op; other devices and dtypes the composed form.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let inp = x.dim(D::Minus1)?;
+    let (out, w_in) = w.dims2()?;
+    if w_in != inp || b.is_some_and(|b| b.dims() != [out]) {
+        bail!("linear: x {:?} needs W (out, {inp}) and b (out), got W {:?}, b {:?}", x.dims(), w.dims(), b.map(|b| b.dims().to_vec()));
+    }
+    let mut ts = vec![x, w];
+    ts.extend(b);
+    if !fusable(&ts) {
+        return composed(x, w, b);
+    }
+    let op = Linear { rows: rows(x), inp, out };
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    match b {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+        None => x.apply_op2(&w, op),
+    }
+}
+
+/// The same function from candle's ops (the fallback and the tests' reference).
+pub fn composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let y = x.reshape((rows(x), dims[dims.len() - 1]))?.matmul(&w.t()?)?;
+    let y = match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut shape = dims;
+    let last = shape.len() - 1;
+    shape[last] = w.dim(0)?;
+    y.reshape(shape)
+}
+
+/// The rows of x (…, in): the product of its leading dimensions.
+fn rows(x: &Tensor) -> usize {
+    x.dims()[..x.rank() - 1].iter().product()
+}
+
+/// The fused op: `rows` rows of `inp` in, of `out` out.
+struct Linear {
+    rows: usize,
+    inp: usize,
+    out: usize,
+}
+
+impl Linear {
+    fn shape(&self, x: &Layout) -> Shape {
+        let mut dims = x.dims().to_vec();
+        let last = dims.len() - 1;
+        dims[last] = self.out;
+        Shape::from(dims)
+    }
+
+    /// y = x·Wᵀ (+ b): the bias in every row first, then the product added to it.
+    fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
+        let mut y = vec![0f32; self.rows * self.out];
+        if let Some(b) = b {
+            y.chunks_mut(self.out).for_each(|row| row.copy_from_slice(b));
+        }
+        let keep = if b.is_some() { 1.0 } else { 0.0 };
+        matmul_threaded(&mut y, keep, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
+        y
+    }
+
+    /// (∂x, ∂W, ∂b), each only where asked for.
+    fn backward(&self, x: &Tensor, w: &Tensor, grad: &Tensor, [need_dx, need_dw, need_db]: [bool; 3]) -> Result<[Option<Tensor>; 3]> {
+        let grad = grad.contiguous()?;
+        let (rows, inp, out) = (self.rows, self.inp, self.out);
+        let (dx, dw, db) = with_values(x, |x| {
+            with_values(w, |w| {
+                with_values(&grad, |dy| {
+                    let dx = need_dx.then(|| {
+                        let mut dx = vec![0f32; rows * inp];
+                        matmul_threaded(&mut dx, 0.0, 1.0, View::new(dy, rows, out), View::new(w, out, inp));
+                        dx
+                    });
+                    let dw = need_dw.then(|| {
+                        let mut dw = vec![0f32; out * inp];
+                        matmul_threaded(&mut dw, 0.0, 1.0, View::new(dy, rows, out).t(), View::new(x, rows, inp));
+                        dw
+                    });
+                    let db = need_db.then(|| column_sums(rows, out, |r, acc| acc.iter_mut().zip(&dy[r * out..(r + 1) * out]).for_each(|(a, v)| *a += v)));
+                    Ok((dx, dw, db))
+                })
+            })
+        })?;
+        let dev = x.device();
+        Ok([
+            dx.map(|v| Tensor::from_vec(v, x.shape(), dev)).transpose()?,
+            dw.map(|v| Tensor::from_vec(v, w.shape(), dev)).transpose()?,
+            db.map(|v| Tensor::from_vec(v, out, dev)).transpose()?,
+        ])
+    }
+}
+
+impl CustomOp2 for Linear {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        Ok((CpuStorage::F32(self.forward(values(s1, l1)?, values(s2, l2)?, None)), self.shape(l1)))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let [dx, dw, _] = self.backward(x, w, grad, [x.track_op(), w.track_op(), false])?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        Ok((CpuStorage::F32(self.forward(values(s1, l1)?, values(s2, l2)?, Some(values(s3, l3)?))), self.shape(l1)))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [dx, dw, db] = self.backward(x, w, grad, [x.track_op(), w.track_op(), b.track_op()])?;
+        Ok((dx, dw, db))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::fused::check;
+    use crate::model::mlstm::tests::normal;
+
+    /// Shapes (x's dims, out): one row, one input, leading dims folded into rows, and sizes
+    /// not multiples of any vector width.
+    const CASES: [(&[usize], usize); 5] = [(&[3, 8], 5), (&[2, 5, 12], 7), (&[1, 1], 1), (&[1, 3, 4, 9], 3), (&[97, 24], 33)];
+
+    #[test]
+    fn equals_the_composed_layer_with_its_gradients() {
+        for (n, &(dims, out)) in CASES.iter().enumerate() {
+            let inp = dims[dims.len() - 1];
+            let seed = 300 + 10 * n as u64;
+            let (x, w, b) = (normal(dims, 1.0, 0.3, seed), normal(&[out, inp], 0.5, 0.0, seed + 1), normal(&[out], 1.0, 0.2, seed + 2));
+            let mut y_dims = dims.to_vec();
+            *y_dims.last_mut().unwrap() = out;
+            let weights = normal(&y_dims, 1.0, 0.0, seed + 3);
+            let with_bias = [x.clone(), w.clone(), b];
+            check::against_composed(&|t| linear(&t[0], &t[1], Some(&t[2])).unwrap(), &|t| composed(&t[0], &t[1], Some(&t[2])).unwrap(), &with_bias, &weights, 12, &format!("{dims:?} → {out} with bias"));
+            check::against_composed(&|t| linear(&t[0], &t[1], None).unwrap(), &|t| composed(&t[0], &t[1], None).unwrap(), &[x, w], &weights, 12, &format!("{dims:?} → {out}"));
+        }
+    }
+
+    #[test]
+    fn computes_a_layer_by_hand_and_skips_untracked_inputs() {
+        // y = x·Wᵀ + b for x = [[1, 2], [3, 4]], W = [[1, 0], [1, −1], [0, 2]], b = [1, 2, 3].
+        let dev = candle_core::Device::Cpu;
+        let x = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &dev).unwrap();
+        let w = candle_core::Var::new(&[[1f32, 0.0], [1.0, -1.0], [0.0, 2.0]], &dev).unwrap();
+        let b = candle_core::Var::new(&[1f32, 2.0, 3.0], &dev).unwrap();
+        let y = linear(&x, w.as_tensor(), Some(b.as_tensor())).unwrap();
+        assert_eq!(y.to_vec2::<f32>().unwrap(), [[2.0, 1.0, 7.0], [4.0, 1.0, 11.0]]);
+        // Σ y: ∂W = column sums of x in every row, ∂b = the row count; x (a constant) gets none.
+        let g = y.sum_all().unwrap().backward().unwrap();
+        assert_eq!(g.get(w.as_tensor()).unwrap().to_vec2::<f32>().unwrap(), [[4.0, 6.0]; 3]);
+        assert_eq!(g.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), [2.0; 3]);
+        assert!(g.get(&x).is_none());
+        assert!(linear(&x, w.as_tensor(), Some(&Tensor::new(&[1f32, 2.0], &dev).unwrap())).is_err());
+        assert!(linear(&x, &Tensor::zeros((3, 3), candle_core::DType::F32, &dev).unwrap(), None).is_err());
+    }
+}
