@@ -5,7 +5,7 @@
 //! parameters with 1000 classes; names follow the official release.
 
 use super::fused::{self, depthwise::depthwise};
-use super::ops::{gelu, layer_norm, linear};
+use super::ops::{layer_norm, linear};
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
@@ -113,7 +113,7 @@ impl ImageModel for ConvNext {
                 let p = |s: &str| self.params.get(&format!("stages.{i}.{j}.{s}"));
                 let y = depthwise(&x, &p("dwconv.weight")?, &p("dwconv.bias")?, 7)?;
                 let y = self.ln(&y, &format!("stages.{i}.{j}.norm"))?;
-                let y = gelu(&linear(&y, &p("pwconv1.weight")?, Some(&p("pwconv1.bias")?))?)?;
+                let y = fused::linear::linear_gelu(&y, &p("pwconv1.weight")?, Some(&p("pwconv1.bias")?))?;
                 let y = fused::grn::grn(&y, &p("grn.gamma")?, &p("grn.beta")?)?;
                 let y = linear(&y, &p("pwconv2.weight")?, Some(&p("pwconv2.bias")?))?;
                 x = (x + y)?;

@@ -71,36 +71,9 @@ pub fn lower_ones(n: usize, device: &candle_core::Device) -> Result<Tensor> {
     Tensor::from_vec(v, (n, n), device)
 }
 
-/// GELU, exact: x · Φ(x) with the normal CDF Φ(x) = (1 + erf(x/√2)) / 2, as PyTorch's
-/// `nn.GELU()` used by timm's ViT and ConvNeXt and the official ConvNeXt V2 (the tanh
-/// approximation differs by up to ~5e-4 per activation, which moved ConvNeXt V2 logits
-/// 4e-4 relative to timm's); the fused op of [`fused::activation`].
-pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    fused::activation::gelu(x)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn gelu_is_exact_and_has_its_derivative() {
-        let x = candle_core::Var::new(&[-2f32, -1.0, 0.0, 0.5, 1.0, 2.0], &candle_core::Device::Cpu).unwrap();
-        let y = gelu(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
-        // x·Φ(x) from tables of the normal CDF.
-        let want = [-0.045_500_26f32, -0.158_655_25, 0.0, 0.345_731_37, 0.841_344_7, 1.954_499_7];
-        for (a, b) in y.iter().zip(want) {
-            assert!((a - b).abs() < 1e-6, "{y:?}");
-        }
-        // d/dx = Φ(x) + x·φ(x).
-        let g = gelu(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
-        let phi = |v: f32| (-v * v / 2.0).exp() / (2.0 * std::f32::consts::PI).sqrt();
-        for (i, v) in [-2f32, -1.0, 0.0, 0.5, 1.0, 2.0].into_iter().enumerate() {
-            let cdf = want[i] / v;
-            let d = if v == 0.0 { 0.5 } else { cdf + v * phi(v) };
-            assert!((g[i] - d).abs() < 1e-5, "gelu'({v}) = {}, want {d}", g[i]);
-        }
-    }
     use candle_core::Device;
 
     #[test]

@@ -5,7 +5,7 @@
 //! Parameter names follow timm's `vit_tiny_patch16_224`.
 
 use super::fused;
-use super::ops::{gelu, layer_norm, linear};
+use super::ops::{layer_norm, linear};
 use super::params::{Init, Params};
 use super::vil::patchify;
 use super::{ImageModel, InputSize, ModelError, Output};
@@ -109,7 +109,8 @@ impl ImageModel for Vit {
             let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?;
             let y = fused::attention::attention(&qkv, c.heads)?;
             x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
-            let m = gelu(&self.lin(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?)?;
+            let fc1 = |s: &str| self.params.get(&pre(&format!("mlp.fc1.{s}")));
+            let m = fused::linear::linear_gelu(&self.norm(&x, &pre("norm2"))?, &fc1("weight")?, Some(&fc1("bias")?))?;
             x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;
         }
         let x = self.norm(&x, "norm")?;

@@ -19,7 +19,11 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
     apply(x, Kind::Silu)
 }
 
-/// GELU, exact: x · Φ(x) (PyTorch's `nn.GELU()`, used by timm's ViT and ConvNeXt).
+/// GELU, exact: x · Φ(x) with the normal CDF Φ(x) = (1 + erf(x/√2)) / 2, as PyTorch's
+/// `nn.GELU()` used by timm's ViT and ConvNeXt and the official ConvNeXt V2 (the tanh
+/// approximation differs by up to ~5e-4 per activation, which moved ConvNeXt V2 logits
+/// 4e-4 relative to timm's). After a linear layer, [`super::linear::linear_gelu`] is the
+/// same function in the layer's own node.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     apply(x, Kind::Gelu)
 }
@@ -86,14 +90,14 @@ fn cdf(x: f32) -> f32 {
 
 vectorised! {
     /// y = f(x) element by element, at the CPU's vector width.
-    fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
+    pub(super) fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
         y.iter_mut().zip(x).for_each(|(o, v)| *o = kind.value(*v));
     }
 }
 
 vectorised! {
     /// ∂x = ∂y · f′(x) element by element over ∂x's length, at the CPU's vector width.
-    fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    pub(super) fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
         dx.iter_mut().zip(x).zip(dy).for_each(|((o, v), d)| *o = d * kind.derivative(*v));
     }
 }

@@ -10,16 +10,33 @@
 //! go straight to `gemm` on the row-major slices (the bias as the product's starting value,
 //! no copy of a transposed view), and its graph keeps x and W only.
 //!
+//! [`linear_gelu`] folds the GELU that follows the first linear layer of ViT's MLP and of
+//! ConvNeXt's block into the same node (the op keeps the pre-activation for its backward,
+//! as the GELU node kept its input): one node, one zero fill and one add fewer per block.
+//!
 //! **Backward.** ∂x = ∂y·W, ∂W = ∂yᵀ·x (both one threaded product, each only where the
-//! input takes part in the graph), ∂b = Σ_rows ∂y summed threaded over row blocks.
+//! input takes part in the graph), ∂b = Σ_rows ∂y summed threaded over row blocks; with the
+//! GELU, ∂y is first ∂y · GELU′(z) of the saved pre-activation z.
 
+use super::activation::{gradients_of, values_of, Kind, BLOCK};
 use super::packed::{matmul_threaded, View};
 use super::{column_sums, fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
+use std::sync::OnceLock;
 
 /// x (…, in) · Wᵀ (W: (out, in)) + b (out), the bias optional. f32 on the CPU runs the fused
 /// op; other devices and dtypes the composed form.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    apply(x, w, b, false)
+}
+
+/// GELU(x (…, in) · Wᵀ + b) (exact GELU, as [`super::activation::gelu`]) as one op.
+pub fn linear_gelu(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    apply(x, w, b, true)
+}
+
+fn apply(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
     let inp = x.dim(D::Minus1)?;
     let (out, w_in) = w.dims2()?;
     if w_in != inp || b.is_some_and(|b| b.dims() != [out]) {
@@ -28,9 +45,10 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let mut ts = vec![x, w];
     ts.extend(b);
     if !fusable(&ts) {
-        return composed(x, w, b);
+        let y = composed(x, w, b)?;
+        return if gelu { super::activation::gelu(&y) } else { Ok(y) };
     }
-    let op = Linear { rows: rows(x), inp, out };
+    let op = Linear { rows: rows(x), inp, out, gelu: gelu.then(OnceLock::new) };
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -57,11 +75,13 @@ fn rows(x: &Tensor) -> usize {
     x.dims()[..x.rank() - 1].iter().product()
 }
 
-/// The fused op: `rows` rows of `inp` in, of `out` out.
+/// The fused op: `rows` rows of `inp` in, of `out` out; with a GELU after the layer, the
+/// forward pass leaves the pre-activation in `gelu`.
 struct Linear {
     rows: usize,
     inp: usize,
     out: usize,
+    gelu: Option<OnceLock<Vec<f32>>>,
 }
 
 impl Linear {
@@ -80,7 +100,11 @@ impl Linear {
         }
         let keep = if b.is_some() { 1.0 } else { 0.0 };
         matmul_threaded(&mut y, keep, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
-        y
+        let Some(saved) = &self.gelu else { return y };
+        let mut a = vec![0f32; y.len()];
+        a.par_chunks_mut(BLOCK).zip(y.par_chunks(BLOCK)).for_each(|(ac, zc)| values_of(Kind::Gelu, zc, ac));
+        let _ = saved.set(y);
+        a
     }
 
     /// (∂x, ∂W, ∂b), each only where asked for.
@@ -90,6 +114,17 @@ impl Linear {
         let (dx, dw, db) = with_values(x, |x| {
             with_values(w, |w| {
                 with_values(&grad, |dy| {
+                    // Through the GELU first: ∂z = ∂y · GELU′(z).
+                    let dz = match &self.gelu {
+                        Some(saved) => {
+                            let Some(z) = saved.get() else { bail!("linear: backward before forward") };
+                            let mut dz = vec![0f32; z.len()];
+                            dz.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(Kind::Gelu, &z[t * BLOCK..], &dy[t * BLOCK..], dc));
+                            Some(dz)
+                        }
+                        None => None,
+                    };
+                    let dy = dz.as_deref().unwrap_or(dy);
                     let dx = need_dx.then(|| {
                         let mut dx = vec![0f32; rows * inp];
                         matmul_threaded(&mut dx, 0.0, 1.0, View::new(dy, rows, out), View::new(w, out, inp));
@@ -165,7 +200,10 @@ mod tests {
             let weights = normal(&y_dims, 1.0, 0.0, seed + 3);
             let with_bias = [x.clone(), w.clone(), b];
             check::against_composed(&|t| linear(&t[0], &t[1], Some(&t[2])).unwrap(), &|t| composed(&t[0], &t[1], Some(&t[2])).unwrap(), &with_bias, &weights, 12, &format!("{dims:?} → {out} with bias"));
-            check::against_composed(&|t| linear(&t[0], &t[1], None).unwrap(), &|t| composed(&t[0], &t[1], None).unwrap(), &[x, w], &weights, 12, &format!("{dims:?} → {out}"));
+            check::against_composed(&|t| linear(&t[0], &t[1], None).unwrap(), &|t| composed(&t[0], &t[1], None).unwrap(), &[x.clone(), w.clone()], &weights, 12, &format!("{dims:?} → {out}"));
+            let gelu_after = |t: &[Tensor]| composed(&t[0], &t[1], t.get(2)).unwrap().gelu_erf().unwrap();
+            check::against_composed(&|t| linear_gelu(&t[0], &t[1], Some(&t[2])).unwrap(), &gelu_after, &with_bias, &weights, 12, &format!("GELU of {dims:?} → {out} with bias"));
+            check::against_composed(&|t| linear_gelu(&t[0], &t[1], None).unwrap(), &gelu_after, &[x, w], &weights, 12, &format!("GELU of {dims:?} → {out}"));
         }
     }
 
