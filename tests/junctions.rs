@@ -175,9 +175,11 @@ fn a_tiny_junction_experiment_runs_every_stage_and_reports_every_table() {
     assert!(ran.iter().all(|l| l.contains("train bilstm") || l.contains("train mlstm") || l.contains("Siamese-CNN")) && ran.len() == 11, "{ran:?}");
     // Trained again from the same seeds, every model (the encoder tuned end to end too)
     // gives the same figures bit for bit: only the measured throughput may differ.
+    assert_eq!(retrained.lighting.len(), r.lighting.len());
     for (again, first) in retrained.lighting.iter().zip(&r.lighting) {
         assert_eq!(again.rows, first.rows);
         assert_eq!(again.retrieval, first.retrieval);
+        assert_eq!(again.samples, first.samples);
     }
     for name in ["all-bilstm-e2e/encoder.safetensors", "all-bilstm-e2e/weights.safetensors"] {
         let file = out.join("temporal-day-and-night").join(name);

@@ -5,7 +5,7 @@
 //! parameters with 1000 classes; names follow the official release.
 
 use super::fused::{self, depthwise::depthwise};
-use super::ops::{layer_norm, linear};
+use super::ops::{layer_norm, linear, linear_gelu};
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
@@ -48,7 +48,7 @@ const EPS: f64 = 1e-6;
 impl ConvNext {
     /// A freshly initialised model (truncated normal 0.02 weights, zero biases).
     pub fn new(config: ConvNextConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.input.width % 32 != 0 || config.input.height % 32 != 0 || config.classes == 0 {
+        if !config.input.width.is_multiple_of(32) || !config.input.height.is_multiple_of(32) || config.classes == 0 {
             return Err(ModelError::Config(format!("ConvNeXt needs image sides that are multiples of 32 (got {}) and a class", config.input)));
         }
         let mut p = Params::new(seed, device);
@@ -113,7 +113,7 @@ impl ImageModel for ConvNext {
                 let p = |s: &str| self.params.get(&format!("stages.{i}.{j}.{s}"));
                 let y = depthwise(&x, &p("dwconv.weight")?, &p("dwconv.bias")?, 7)?;
                 let y = self.ln(&y, &format!("stages.{i}.{j}.norm"))?;
-                let y = fused::linear::linear_gelu(&y, &p("pwconv1.weight")?, Some(&p("pwconv1.bias")?))?;
+                let y = linear_gelu(&y, &p("pwconv1.weight")?, Some(&p("pwconv1.bias")?))?;
                 let y = fused::grn::grn(&y, &p("grn.gamma")?, &p("grn.beta")?)?;
                 let y = linear(&y, &p("pwconv2.weight")?, Some(&p("pwconv2.bias")?))?;
                 x = (x + y)?;

@@ -1,7 +1,7 @@
 //! Differentiable building blocks: written from candle's basic ops, or through
 //! [`super::fused`]'s ops with their own backward where candle's op has no gradient
 //! (`LayerNorm` with a bias; see `../shared/docs/toolchain-notes.md`) or the composed form
-//! was the bottleneck (LayerNorm, biases, activations, flips).
+//! was the bottleneck (LayerNorm, linear layers, activations, flips).
 
 use super::fused;
 use candle_core::{Result, Tensor, D};
@@ -58,6 +58,12 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
 /// x Wᵀ + b for x (…, in), W (out, in), b (out): the fused op of [`fused::linear`].
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     fused::linear::linear(x, w, b)
+}
+
+/// GELU(x Wᵀ + b): [`linear`] with the exact GELU after it in the same node
+/// ([`fused::linear::linear_gelu`]; ViT's MLP, ConvNeXt's pointwise convolution).
+pub fn linear_gelu(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    fused::linear::linear_gelu(x, w, b)
 }
 
 /// Reverses axis `dim` (the fused op of [`fused::flip`]).

@@ -78,7 +78,7 @@ impl Vil {
         if width % config.patch != 0 || height % config.patch != 0 || width.min(height) < config.patch {
             return Err(ModelError::Config(format!("image size {} is not a multiple of the patch size {}", config.input, config.patch)));
         }
-        if config.inner() % (HEADS * QKV_BLOCK) != 0 || config.classes == 0 {
+        if !config.inner().is_multiple_of(HEADS * QKV_BLOCK) || config.classes == 0 {
             return Err(ModelError::Config(format!("dim {} must be a multiple of 8, and classes at least 1", config.dim)));
         }
         let mut p = Params::new(seed, device);

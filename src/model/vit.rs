@@ -5,7 +5,7 @@
 //! Parameter names follow timm's `vit_tiny_patch16_224`.
 
 use super::fused;
-use super::ops::{layer_norm, linear};
+use super::ops::{layer_norm, linear, linear_gelu};
 use super::params::{Init, Params};
 use super::vil::patchify;
 use super::{ImageModel, InputSize, ModelError, Output};
@@ -54,7 +54,7 @@ const EPS: f64 = 1e-6;
 impl Vit {
     /// A freshly initialised model.
     pub fn new(config: VitConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
-        if config.input.width % config.patch != 0 || config.input.height % config.patch != 0 || config.dim % config.heads != 0 || config.classes == 0 {
+        if !config.input.width.is_multiple_of(config.patch) || !config.input.height.is_multiple_of(config.patch) || !config.dim.is_multiple_of(config.heads) || config.classes == 0 {
             return Err(ModelError::Config(format!("ViT: size {} must be a multiple of patch {}, dim {} of heads {}", config.input, config.patch, config.dim, config.heads)));
         }
         let mut p = Params::new(seed, device);
@@ -89,6 +89,11 @@ impl Vit {
     fn lin(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
         Ok(linear(x, &self.params.get(&format!("{prefix}.weight"))?, Some(&self.params.get(&format!("{prefix}.bias"))?))?)
     }
+
+    /// [`Self::lin`] with the GELU after it, in one node.
+    fn lin_gelu(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
+        Ok(linear_gelu(x, &self.params.get(&format!("{prefix}.weight"))?, Some(&self.params.get(&format!("{prefix}.bias"))?))?)
+    }
 }
 
 impl ImageModel for Vit {
@@ -109,8 +114,7 @@ impl ImageModel for Vit {
             let qkv = self.lin(&self.norm(&x, &pre("norm1"))?, &pre("attn.qkv"))?;
             let y = fused::attention::attention(&qkv, c.heads)?;
             x = (&x + self.lin(&y, &pre("attn.proj"))?)?;
-            let fc1 = |s: &str| self.params.get(&pre(&format!("mlp.fc1.{s}")));
-            let m = fused::linear::linear_gelu(&self.norm(&x, &pre("norm2"))?, &fc1("weight")?, Some(&fc1("bias")?))?;
+            let m = self.lin_gelu(&self.norm(&x, &pre("norm2"))?, &pre("mlp.fc1"))?;
             x = (&x + self.lin(&m, &pre("mlp.fc2"))?)?;
         }
         let x = self.norm(&x, "norm")?;

@@ -51,7 +51,7 @@ fn smooth_normals(m: &mut Mesh) {
 /// Checks indices are in range; corrupt files must not panic later.
 fn check_indices(path: &Path, m: &Mesh) -> Result<(), SceneError> {
     let n = m.positions.len() as u32;
-    if m.indices.len() % 3 != 0 || m.indices.iter().any(|i| *i >= n) {
+    if !m.indices.len().is_multiple_of(3) || m.indices.iter().any(|i| *i >= n) {
         return Err(SceneError::file(path, "corrupt mesh: triangle indices out of range"));
     }
     if m.positions.iter().any(|p| !p.is_finite()) {

@@ -26,7 +26,7 @@ impl Workbench<'_> {
                     let mut seen = vec![0usize; classes.len()];
                     let (mut chosen, mut rest) = (Vec::new(), Vec::new());
                     for s in samples {
-                        if seen[s.label] % step == 0 {
+                        if seen[s.label].is_multiple_of(step) {
                             chosen.push((s.path.clone(), s.label));
                         } else {
                             rest.push(s.clone());

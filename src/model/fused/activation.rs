@@ -152,6 +152,25 @@ mod tests {
     }
 
     #[test]
+    fn gelu_is_exact_and_has_its_derivative() {
+        let points = [-2f32, -1.0, 0.0, 0.5, 1.0, 2.0];
+        let x = candle_core::Var::new(&points, &candle_core::Device::Cpu).unwrap();
+        let y = gelu(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        // x·Φ(x) from tables of the normal CDF.
+        let want = [-0.045_500_26f32, -0.158_655_25, 0.0, 0.345_731_37, 0.841_344_7, 1.954_499_7];
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{y:?}");
+        }
+        // d/dx = Φ(x) + x·φ(x), through the backward pass.
+        let g = gelu(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        let phi = |v: f32| (-v * v / 2.0).exp() / (2.0 * std::f32::consts::PI).sqrt();
+        for (i, v) in points.into_iter().enumerate() {
+            let d = if v == 0.0 { 0.5 } else { want[i] / v + v * phi(v) };
+            assert!((g[i] - d).abs() < 1e-5, "gelu'({v}) = {}, want {d}", g[i]);
+        }
+    }
+
+    #[test]
     fn values_and_derivatives_by_hand() {
         let x = Tensor::new(&[-2f32, 0.0, 1.0], &candle_core::Device::Cpu).unwrap();
         // SiLU(1) = 1/(1 + e^−1); SiLU'(0) = 1/2. GELU(1) = Φ(1) = 0.841 344 7; GELU(−2) = −2·Φ(−2).

@@ -42,6 +42,9 @@ pub fn attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
 /// The same function from candle's ops (the fallback and the tests' reference).
 pub fn composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
     let (b, n, width) = qkv.dims3()?;
+    if heads == 0 || width % (3 * heads) != 0 {
+        bail!("attention: qkv {:?} must be (B, N, 3·{heads}·dh)", qkv.dims());
+    }
     let dh = width / (3 * heads);
     let heads = qkv.reshape((b, n, 3, heads, dh))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, dh)
     let (q, k, v) = (heads.get(0)?.contiguous()?, heads.get(1)?.contiguous()?, heads.get(2)?.contiguous()?);

@@ -1,13 +1,14 @@
 //! A per-channel bias or scale over the last dimension, x (…, C) + b (C) or x · s (C), as
 //! one op with a hand-written, threaded backward.
 //!
-//! **Why.** Every linear layer's bias and every per-channel scale (ViL's learnable skip)
-//! is a broadcast in candle, whose backward sums the gradient over all rows through a
+//! **Why.** A per-channel bias (ConvNeXt's convolution biases, the BiLSTM's; a linear
+//! layer's is in [`super::linear`]) and a per-channel scale (ViL's learnable skip) is a
+//! broadcast in candle, whose backward sums the gradient over all rows through a
 //! single-threaded strided reduction — in a ViL-T training step the largest single item of
 //! the profile. Here ∂b = Σ_rows ∂y and ∂s = Σ_rows ∂y · x are summed threaded over row
 //! blocks; ∂x = ∂y (bias) or ∂y · s (scale).
 
-use super::{column_sums, fusable, rows_per_task, values, with_values};
+use super::{bias_gradient, column_sums, fusable, rows_per_task, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -85,7 +86,7 @@ impl CustomOp2 for Channel {
         let rows = x.elem_count() / c.max(1);
         let (dx, dp) = match self.kind {
             Kind::Bias => {
-                let dp = with_values(&grad, |dy| Ok(column_sums(rows, c, |r, acc| acc.iter_mut().zip(&dy[r * c..(r + 1) * c]).for_each(|(a, v)| *a += v))))?;
+                let dp = with_values(&grad, |dy| Ok(bias_gradient(dy, rows, c)))?;
                 (grad.clone(), dp)
             }
             Kind::Scale => {

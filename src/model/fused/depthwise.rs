@@ -22,7 +22,7 @@ use rayon::prelude::*;
 /// and dtypes the composed form.
 pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, k: usize) -> Result<Tensor> {
     let (_, h, wd, c) = x.dims4()?;
-    if k % 2 == 0 || w.dims() != [c, 1, k, k] || b.dims() != [c] {
+    if k.is_multiple_of(2) || w.dims() != [c, 1, k, k] || b.dims() != [c] {
         bail!("depthwise: x {:?} (B, H, W, C) needs an odd k, weight (C, 1, k, k) and bias (C); got k {k}, {:?}, {:?}", x.dims(), w.dims(), b.dims());
     }
     if !fusable(&[x, w, b]) {

@@ -1,14 +1,15 @@
 //! A linear layer y = x·Wᵀ + b over the last dimension of x (…, in) as one op with a
 //! hand-written backward.
 //!
-//! **Why.** Composed from candle's ops a linear layer is four nodes of the autograd graph:
+//! **Why.** Composed from candle's ops a linear layer is five nodes of the autograd graph:
 //! x reshaped to rows, the product with the transposed weight, the bias, the rows reshaped
-//! back. In candle's backward pass every node's input gradient is accumulated into a fresh
-//! zero tensor (`GradStore::or_insert` then `add`), so each node costs a zero fill and an
-//! add over its whole input: in a ViT-Tiny training step those were 18 % of the time
-//! (`memset` and candle's binary add, BENCHMARKS.md). As one node, the layer's products
-//! go straight to `gemm` on the row-major slices (the bias as the product's starting value,
-//! no copy of a transposed view), and its graph keeps x and W only.
+//! back — four over x's rows — and W's transpose. In candle's backward pass every node's
+//! input gradient is accumulated into a fresh zero tensor (`GradStore::or_insert` then
+//! `add`), so each node costs a zero fill and an add over its whole input: in a ViT-Tiny
+//! training step those were 16 % of the time (`memset` 7 %, candle's binary add 9 %,
+//! BENCHMARKS.md). As one node, the layer's products go straight to `gemm` on the row-major
+//! slices (the bias as the product's starting value, no copy of a transposed view), and its
+//! graph keeps x, W and b (and, with the GELU, the pre-activation).
 //!
 //! [`linear_gelu`] folds the GELU that follows the first linear layer of ViT's MLP and of
 //! ConvNeXt's block into the same node (the op keeps the pre-activation for its backward,
@@ -20,7 +21,7 @@
 
 use super::activation::{gradients_of, values_of, Kind, BLOCK};
 use super::packed::{matmul_threaded, View};
-use super::{column_sums, fusable, values, with_values};
+use super::{bias_gradient, fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -58,6 +59,9 @@ fn apply(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gelu: bool) -> Result<Tenso
 
 /// The same function from candle's ops (the fallback and the tests' reference).
 pub fn composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    if x.rank() == 0 {
+        bail!("linear: x must have a last dimension, got a scalar");
+    }
     let dims = x.dims().to_vec();
     let y = x.reshape((rows(x), dims[dims.len() - 1]))?.matmul(&w.t()?)?;
     let y = match b {
@@ -135,7 +139,7 @@ impl Linear {
                         matmul_threaded(&mut dw, 0.0, 1.0, View::new(dy, rows, out).t(), View::new(x, rows, inp));
                         dw
                     });
-                    let db = need_db.then(|| column_sums(rows, out, |r, acc| acc.iter_mut().zip(&dy[r * out..(r + 1) * out]).for_each(|(a, v)| *a += v)));
+                    let db = need_db.then(|| bias_gradient(dy, rows, out));
                     Ok((dx, dw, db))
                 })
             })

@@ -24,7 +24,8 @@
 /// here are `#[inline(always)]` so that each clone computes them at its own width. The
 /// results are the same bits on every path: Rust never contracts a·b + c into a fused
 /// multiply-add nor reorders a float sum, so wider vectors only compute the same
-/// operations side by side.
+/// operations side by side. (The matrix products, through `gemm`'s own run-time kernels,
+/// may still round differently from one instruction set to another.)
 macro_rules! vectorised {
     ($f:item) => {
         #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma+bmi1+bmi2+lzcnt", "x86_64+avx2+fma+bmi1+bmi2+lzcnt"))]
@@ -36,8 +37,9 @@ pub(super) use vectorised;
 /// `xs` folded by `f` from `init` as 16 interleaved partial results (element i into partial
 /// i mod 16), then the leftover tail and the partials in order: a reduction loop the
 /// compiler vectorises, where one running value (a float sum in element order) cannot be.
-/// A maximum is exact in any order; a sum gets a fixed order of its own (the same bits on
-/// every run, thread count and vector width).
+/// `init` starts every partial and the tail, so it must be `f`'s identity (−∞ for a
+/// maximum, 0 for a sum). A maximum is exact in any order; a sum gets a fixed order of its
+/// own (the same bits on every run, thread count and vector width).
 #[inline(always)]
 pub(super) fn lanewise(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
     let mut acc = [init; 16];

@@ -91,6 +91,12 @@ fn column_sums(rows: usize, width: usize, f: impl Fn(usize, &mut [f32]) + Sync) 
     sum_in_order(partials, width)
 }
 
+/// The gradient of a per-channel bias: ∂b = Σ_rows ∂y over `rows` rows of `width`
+/// ([`column_sums`]' fixed row blocks).
+fn bias_gradient(dy: &[f32], rows: usize, width: usize) -> Vec<f32> {
+    column_sums(rows, width, |r, acc| acc.iter_mut().zip(&dy[r * width..(r + 1) * width]).for_each(|(a, v)| *a += v))
+}
+
 /// Row-wise outputs and per-column sums in one pass over the rows: `f(row, out_row, acc)`
 /// writes row `row` of `out` (rows of `row_len`) and adds that row's share into `acc`
 /// (`width` sums) — an input's gradient and a parameter's in the same sweep. The same row
