@@ -90,16 +90,30 @@ fn cdf(x: f32) -> f32 {
 
 vectorised! {
     /// y = f(x) element by element, at the CPU's vector width.
-    pub(super) fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
+    fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
         y.iter_mut().zip(x).for_each(|(o, v)| *o = kind.value(*v));
     }
 }
 
 vectorised! {
     /// ∂x = ∂y · f′(x) element by element over ∂x's length, at the CPU's vector width.
-    pub(super) fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
         dx.iter_mut().zip(x).zip(dy).for_each(|((o, v), d)| *o = d * kind.derivative(*v));
     }
+}
+
+/// f(x) of every element, threaded over blocks of [`BLOCK`]: the op's forward, and the GELU
+/// inside [`super::linear::linear_gelu`].
+pub(super) fn map_values(kind: Kind, x: &[f32]) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(kind, xc, yc));
+    y
+}
+
+/// ∂x = ∂y · f′(x) of every element (x, ∂y and ∂x of one length), threaded over blocks of
+/// [`BLOCK`]: the op's backward, and the GELU's inside [`super::linear::linear_gelu`].
+pub(super) fn map_gradients(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(kind, &x[t * BLOCK..], &dy[t * BLOCK..], dc));
 }
 
 /// The fused op.
@@ -117,19 +131,11 @@ impl CustomOp1 for Activation {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = values(s, l)?;
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(self.kind, xc, yc));
-        Ok((CpuStorage::F32(y), l.shape().clone()))
+        Ok((CpuStorage::F32(map_values(self.kind, values(s, l)?)), l.shape().clone()))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        input_gradient(x, grad, |x, dy, dx| {
-            dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| {
-                let at = t * BLOCK;
-                gradients_of(self.kind, &x[at..], &dy[at..], dc);
-            });
-        })
+        input_gradient(x, grad, |x, dy, dx| map_gradients(self.kind, x, dy, dx))
     }
 }
 

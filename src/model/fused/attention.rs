@@ -29,29 +29,32 @@ use std::sync::OnceLock;
 /// autograd graph, whose gradient candle accumulates into a zero tensor) out of the block.
 /// f32 on the CPU runs the fused op; other devices and dtypes the composed form.
 pub fn attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
-    let (b, s, width) = qkv.dims3()?;
-    if heads == 0 || width % (3 * heads) != 0 {
-        bail!("attention: qkv {:?} must be (B, N, 3·{heads}·dh)", qkv.dims());
-    }
+    let (b, s, dh) = head_width(qkv, heads)?;
     if !super::fusable(&[qkv]) {
         return composed(qkv, heads);
     }
-    qkv.contiguous()?.apply_op1(Attention { p: Packed { b, s, nh: heads }, dh: width / (3 * heads), lse: OnceLock::new() })
+    qkv.contiguous()?.apply_op1(Attention { p: Packed { b, s, nh: heads }, dh, lse: OnceLock::new() })
 }
 
-/// The same function from candle's ops (the fallback and the tests' reference).
-pub fn composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+/// (B, N, dh) of qkv (B, N, 3·heads·dh), or the error naming its shape.
+fn head_width(qkv: &Tensor, heads: usize) -> Result<(usize, usize, usize)> {
     let (b, n, width) = qkv.dims3()?;
     if heads == 0 || width % (3 * heads) != 0 {
         bail!("attention: qkv {:?} must be (B, N, 3·{heads}·dh)", qkv.dims());
     }
-    let dh = width / (3 * heads);
+    Ok((b, n, width / (3 * heads)))
+}
+
+/// The same function from candle's ops (the fallback and the tests' reference).
+pub fn composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, dh) = head_width(qkv, heads)?;
+    let d = heads * dh;
     let heads = qkv.reshape((b, n, 3, heads, dh))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, N, dh)
     let (q, k, v) = (heads.get(0)?.contiguous()?, heads.get(1)?.contiguous()?, heads.get(2)?.contiguous()?);
     let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
     let e = scores.broadcast_sub(&scores.max_keepdim(D::Minus1)?.detach())?.exp()?;
     let att = e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?;
-    att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, width / 3))
+    att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
 }
 
 vectorised! {

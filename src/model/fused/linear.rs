@@ -19,11 +19,10 @@
 //! input takes part in the graph), ∂b = Σ_rows ∂y summed threaded over row blocks; with the
 //! GELU, ∂y is first ∂y · GELU′(z) of the saved pre-activation z.
 
-use super::activation::{gradients_of, values_of, Kind, BLOCK};
+use super::activation::{map_gradients, map_values, Kind};
 use super::packed::{matmul_threaded, View};
 use super::{bias_gradient, fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
-use rayon::prelude::*;
 use std::sync::OnceLock;
 
 /// x (…, in) · Wᵀ (W: (out, in)) + b (out), the bias optional. f32 on the CPU runs the fused
@@ -105,8 +104,7 @@ impl Linear {
         let keep = if b.is_some() { 1.0 } else { 0.0 };
         matmul_threaded(&mut y, keep, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
         let Some(saved) = &self.gelu else { return y };
-        let mut a = vec![0f32; y.len()];
-        a.par_chunks_mut(BLOCK).zip(y.par_chunks(BLOCK)).for_each(|(ac, zc)| values_of(Kind::Gelu, zc, ac));
+        let a = map_values(Kind::Gelu, &y);
         let _ = saved.set(y);
         a
     }
@@ -123,7 +121,7 @@ impl Linear {
                         Some(saved) => {
                             let Some(z) = saved.get() else { bail!("linear: backward before forward") };
                             let mut dz = vec![0f32; z.len()];
-                            dz.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(Kind::Gelu, &z[t * BLOCK..], &dy[t * BLOCK..], dc));
+                            map_gradients(Kind::Gelu, z, dy, &mut dz);
                             Some(dz)
                         }
                         None => None,
