@@ -58,11 +58,10 @@ impl CustomOp3 for Headwise {
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
             for (yr, xr) in yc.chunks_mut(inner).zip(xc.chunks(inner)) {
-                for (h, (yb, xb)) in yr.chunks_mut(bs).zip(xr.chunks(bs)).enumerate() {
-                    for (o, out) in yb.iter_mut().enumerate() {
-                        let wr = &w[(h * bs + o) * bs..][..bs];
-                        *out = b[h * bs + o] + wr.iter().zip(xb).map(|(a, v)| a * v).sum::<f32>();
-                    }
+                // ViL's blocks of 4 with the width a constant: unrolled, no bounds checks.
+                match bs {
+                    4 => forward_row(4, w, b, yr, xr),
+                    _ => forward_row(bs, w, b, yr, xr),
                 }
             }
         });
@@ -81,12 +80,9 @@ impl CustomOp3 for Headwise {
                     let sums = rows_and_sums(&mut dx, inner, inner * bs + inner, |r, dr, acc| {
                         let (xr, gr) = (&x[r * inner..][..inner], &dy[r * inner..][..inner]);
                         let (dwa, dba) = acc.split_at_mut(inner * bs);
-                        for (h, (db, gb)) in dr.chunks_mut(bs).zip(gr.chunks(bs)).enumerate() {
-                            for (o, g) in gb.iter().enumerate() {
-                                let wr = &w[(h * bs + o) * bs..][..bs];
-                                db.iter_mut().zip(wr).for_each(|(a, wv)| *a += g * wv);
-                                dwa[(h * bs + o) * bs..][..bs].iter_mut().zip(&xr[h * bs..][..bs]).for_each(|(a, v)| *a += g * v);
-                            }
+                        match bs {
+                            4 => backward_row(4, w, xr, gr, dr, dwa),
+                            _ => backward_row(bs, w, xr, gr, dr, dwa),
                         }
                         dba.iter_mut().zip(gr).for_each(|(a, g)| *a += g);
                     });
@@ -96,6 +92,34 @@ impl CustomOp3 for Headwise {
         })?;
         let dev = x.device();
         Ok((Some(Tensor::from_vec(dx, x.shape(), dev)?), Some(Tensor::from_vec(dw, (nb, bs, bs), dev)?), Some(Tensor::from_vec(db, inner, dev)?)))
+    }
+}
+
+/// One row of the forward pass: y[h·bs + o] = b[h·bs + o] + Σ_d W[h, o, d] · x[h·bs + d].
+/// Inlined into each call site, so a call with a literal `bs` (ViL's 4) compiles to
+/// unrolled blocks without bounds checks; the sums run in the same order either way.
+#[inline(always)]
+fn forward_row(bs: usize, w: &[f32], b: &[f32], yr: &mut [f32], xr: &[f32]) {
+    for (h, (yb, xb)) in yr.chunks_exact_mut(bs).zip(xr.chunks_exact(bs)).enumerate() {
+        let (wh, bh) = (&w[h * bs * bs..][..bs * bs], &b[h * bs..][..bs]);
+        for (o, out) in yb.iter_mut().enumerate() {
+            *out = bh[o] + wh[o * bs..][..bs].iter().zip(xb).map(|(a, v)| a * v).sum::<f32>();
+        }
+    }
+}
+
+/// One row of the backward pass: ∂x's row (`dr`) from ∂y's (`gr`), and this row's terms of ∂W
+/// added into `dwa` (nb·bs·bs, as W). Inlined as [`forward_row`], for the same reason.
+#[inline(always)]
+fn backward_row(bs: usize, w: &[f32], xr: &[f32], gr: &[f32], dr: &mut [f32], dwa: &mut [f32]) {
+    for (h, (db, gb)) in dr.chunks_exact_mut(bs).zip(gr.chunks_exact(bs)).enumerate() {
+        let (xb, wh, dwh) = (&xr[h * bs..][..bs], &w[h * bs * bs..][..bs * bs], &mut dwa[h * bs * bs..][..bs * bs]);
+        for (o, g) in gb.iter().enumerate() {
+            for d in 0..bs {
+                db[d] += g * wh[o * bs + d];
+                dwh[o * bs + d] += g * xb[d];
+            }
+        }
     }
 }
 
