@@ -69,18 +69,28 @@ impl MaxPool {
         start.saturating_sub(self.pad)..(start + self.k - self.pad).min(n)
     }
 
-    /// The index within the plane of output (i, j)'s first maximum (row-major).
-    fn argmax(&self, plane: &[f32], i: usize, j: usize) -> usize {
-        let (mut best, mut at) = (f32::NEG_INFINITY, usize::MAX);
-        for r in self.window(i, self.h) {
-            for c in self.window(j, self.w) {
-                let v = plane[r * self.w + c];
-                if v > best || at == usize::MAX {
-                    (best, at) = (v, r * self.w + c);
+    /// Calls `f(n, at)` for each output n of a plane in row-major order, `at` the index
+    /// within the plane of its window's first maximum (row-major; a NaN first pixel wins, a
+    /// later NaN never does). Each window's bounds are found once per row and column and
+    /// the running maximum is a select, not a branch.
+    fn for_each_argmax(&self, plane: &[f32], mut f: impl FnMut(usize, usize)) {
+        for i in 0..self.oh {
+            let rows = self.window(i, self.h);
+            for j in 0..self.ow {
+                let cols = self.window(j, self.w);
+                let mut at = rows.start * self.w + cols.start;
+                let mut best = plane[at];
+                for r in rows.clone() {
+                    for c in cols.clone() {
+                        let v = plane[r * self.w + c];
+                        let gt = v > best;
+                        best = if gt { v } else { best };
+                        at = if gt { r * self.w + c } else { at };
+                    }
                 }
+                f(i * self.ow + j, at);
             }
         }
-        at
     }
 }
 
@@ -93,11 +103,7 @@ impl CustomOp1 for MaxPool {
         let x = values(s, l)?;
         let (hw, opx) = (self.h * self.w, self.oh * self.ow);
         let mut y = vec![0f32; x.len() / hw * opx];
-        y.par_chunks_mut(opx).zip(x.par_chunks(hw)).for_each(|(yp, xp)| {
-            for (n, o) in yp.iter_mut().enumerate() {
-                *o = xp[self.argmax(xp, n / self.ow, n % self.ow)];
-            }
-        });
+        y.par_chunks_mut(opx).zip(x.par_chunks(hw)).for_each(|(yp, xp)| self.for_each_argmax(xp, |n, at| yp[n] = xp[at]));
         let d = l.shape().dims();
         Ok((CpuStorage::F32(y), Shape::from((d[0], d[1], self.oh, self.ow))))
     }
@@ -105,11 +111,7 @@ impl CustomOp1 for MaxPool {
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (hw, opx) = (self.h * self.w, self.oh * self.ow);
         input_gradient(x, grad, |x, dy, dx| {
-            dx.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(dy.par_chunks(opx)).for_each(|((dp, xp), gp)| {
-                for (n, g) in gp.iter().enumerate() {
-                    dp[self.argmax(xp, n / self.ow, n % self.ow)] += g;
-                }
-            });
+            dx.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(dy.par_chunks(opx)).for_each(|((dp, xp), gp)| self.for_each_argmax(xp, |n, at| dp[at] += gp[n]));
         })
     }
 }
