@@ -8,7 +8,9 @@
 //! (comma-separated presets) limits the models. Where python3 has torch, timm and einops,
 //! each model's PyTorch peer (`benches/peers/torch_models.py`: the official VisionLSTM2
 //! from ../shared/ref/vision-lstm, timm's ViT-Tiny, ResNet-18 and ConvNeXt V2-Atto) runs in
-//! its own process right after it, and the simgap / PyTorch ratios are printed. First, the
+//! its own process right after it, and the simgap / PyTorch ratios are printed;
+//! `SIMGAP_BENCH_ROUNDS=N` repeats each (simgap, PyTorch) pair N times and prints the
+//! median ratios with every round's (the figure to quote on a shared machine). First, the
 //! FLOP/s of candle's and PyTorch's matrix products on the shapes the models spend their
 //! time in (the ceiling each model's training can reach through the library).
 
@@ -173,16 +175,31 @@ fn main() {
         println!("PyTorch peers skipped: python3 with torch, timm and einops not found (pip install torch timm einops)");
     }
     gemm_table(peers);
+    // Rounds of (simgap, PyTorch) one after the other per model: on a shared machine one
+    // pair's ratio mixes two load levels; the median over rounds is the figure to quote.
+    let rounds: usize = std::env::var("SIMGAP_BENCH_ROUNDS").ok().and_then(|r| r.parse().ok()).filter(|&r| r > 0).unwrap_or(1);
     for preset in models.split(',') {
-        let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();
-        let ours = String::from_utf8_lossy(&out.stdout).to_string();
-        print!("{ours}");
-        if !out.status.success() {
-            eprintln!("{preset}: {}", String::from_utf8_lossy(&out.stderr));
-            continue;
+        let mut ratios = Vec::new();
+        for _ in 0..rounds {
+            let out = std::process::Command::new(std::env::current_exe().unwrap()).env("SIMGAP_BENCH_ONE", preset).output().unwrap();
+            let ours = String::from_utf8_lossy(&out.stdout).to_string();
+            print!("{ours}");
+            if !out.status.success() {
+                eprintln!("{preset}: {}", String::from_utf8_lossy(&out.stderr));
+                break;
+            }
+            if peers {
+                ratios.extend(peer(preset, &ours));
+            }
         }
-        if peers {
-            peer(preset, &ours);
+        if rounds > 1 && !ratios.is_empty() {
+            let median = |k: usize| {
+                let mut v: Vec<f64> = ratios.iter().map(|r: &[f64; 3]| r[k]).collect();
+                v.sort_by(f64::total_cmp);
+                if v.len() % 2 == 1 { v[v.len() / 2] } else { (v[v.len() / 2 - 1] + v[v.len() / 2]) / 2.0 }
+            };
+            let list = |k: usize| ratios.iter().map(|r| format!("{:.2}", r[k])).collect::<Vec<_>>().join(",");
+            println!("{{\"model\":\"{preset}\",\"rounds\":{},\"median_simgap_over_pytorch\":{{\"infer\":{:.2},\"train\":{:.2},\"peak_rss\":{:.2}}},\"infer\":[{}],\"train\":[{}]}}", ratios.len(), median(0), median(1), median(2), list(0), list(1));
         }
     }
 }
@@ -193,8 +210,9 @@ fn have_torch() -> bool {
 }
 
 /// Times the PyTorch peer of `preset` in its own process right after simgap's run
-/// (`ours`: that run's JSON line) and prints its line and simgap / PyTorch ratios.
-fn peer(preset: &str, ours: &str) {
+/// (`ours`: that run's JSON line) and prints its line and simgap / PyTorch ratios; returns
+/// the ratios (inference, training, peak) where both runs gave them.
+fn peer(preset: &str, ours: &str) -> Option<[f64; 3]> {
     let root = env!("CARGO_MANIFEST_DIR");
     let out = std::process::Command::new("python3")
         .arg(format!("{root}/benches/peers/torch_models.py"))
@@ -207,12 +225,15 @@ fn peer(preset: &str, ours: &str) {
     print!("{text}");
     if !out.status.success() {
         eprintln!("{preset} (PyTorch): {}", String::from_utf8_lossy(&out.stderr));
-        return;
+        return None;
     }
     let field = |line: &str, key: &str| line.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).find(|v| v.get(key).is_some()).and_then(|v| v[key].as_f64());
     let ratio = |key: &str| match (field(ours, key), field(&text, key)) {
-        (Some(a), Some(b)) if b > 0.0 => format!("{:.2}", a / b),
-        _ => "null".into(),
+        (Some(a), Some(b)) if b > 0.0 => Some(a / b),
+        _ => None,
     };
-    println!("{{\"model\":\"{preset}\",\"simgap_over_pytorch\":{{\"infer\":{},\"train\":{},\"peak_rss\":{}}}}}", ratio("infer_img_s"), ratio("train_img_s"), ratio("peak_rss_mib"));
+    let shown = |r: Option<f64>| r.map_or("null".into(), |r| format!("{r:.2}"));
+    let (infer, train, peak) = (ratio("infer_img_s"), ratio("train_img_s"), ratio("peak_rss_mib"));
+    println!("{{\"model\":\"{preset}\",\"simgap_over_pytorch\":{{\"infer\":{},\"train\":{},\"peak_rss\":{}}}}}", shown(infer), shown(train), shown(peak));
+    Some([infer?, train?, peak?])
 }
