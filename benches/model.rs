@@ -193,11 +193,7 @@ fn main() {
             }
         }
         if rounds > 1 && !ratios.is_empty() {
-            let median = |k: usize| {
-                let mut v: Vec<f64> = ratios.iter().map(|r: &[f64; 3]| r[k]).collect();
-                v.sort_by(f64::total_cmp);
-                if v.len() % 2 == 1 { v[v.len() / 2] } else { (v[v.len() / 2 - 1] + v[v.len() / 2]) / 2.0 }
-            };
+            let median = |k: usize| simgap::eval::retrieval::median(ratios.iter().map(|r: &[f64; 3]| r[k]).collect()).unwrap_or(f64::NAN);
             let list = |k: usize| ratios.iter().map(|r| format!("{:.2}", r[k])).collect::<Vec<_>>().join(",");
             println!("{{\"model\":\"{preset}\",\"rounds\":{},\"median_simgap_over_pytorch\":{{\"infer\":{:.2},\"train\":{:.2},\"peak_rss\":{:.2}}},\"infer\":[{}],\"train\":[{}]}}", ratios.len(), median(0), median(1), median(2), list(0), list(1));
         }

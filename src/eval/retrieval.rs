@@ -43,7 +43,9 @@ pub struct Retrieval {
     pub median_orientation_error_deg: Option<f64>,
 }
 
-fn median(mut v: Vec<f64>) -> Option<f64> {
+/// The median of `v` (the mean of the two middle values for an even count); `None` when
+/// empty. Also the benches' median over repeated rounds.
+pub fn median(mut v: Vec<f64>) -> Option<f64> {
     if v.is_empty() {
         return None;
     }

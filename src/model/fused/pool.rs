@@ -71,8 +71,9 @@ impl MaxPool {
 
     /// Calls `f(n, at)` for each output n of a plane in row-major order, `at` the index
     /// within the plane of its window's first maximum (row-major; a NaN first pixel wins, a
-    /// later NaN never does). Each window's bounds are found once per row and column and
-    /// the running maximum is a select, not a branch.
+    /// later NaN never does). Outputs are walked by row, so a window's row bounds are found
+    /// once per output row (its column bounds per output, two compares), with no division
+    /// per output, and the running maximum is a select, not a branch.
     fn for_each_argmax(&self, plane: &[f32], mut f: impl FnMut(usize, usize)) {
         for i in 0..self.oh {
             let rows = self.window(i, self.h);
