@@ -13,6 +13,7 @@ use super::math::{erf, exp, sigmoid, vectorised};
 use super::{fusable, input_gradient, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// SiLU, x · σ(x) (ViL's convolution output and gate).
 pub fn silu(x: &Tensor) -> Result<Tensor> {
@@ -89,31 +90,43 @@ fn cdf(x: f32) -> f32 {
 }
 
 vectorised! {
-    /// y = f(x) element by element, at the CPU's vector width.
-    fn values_of(kind: Kind, x: &[f32], y: &mut [f32]) {
-        y.iter_mut().zip(x).for_each(|(o, v)| *o = kind.value(*v));
+    /// y = f(x) element by element over y's length, at the CPU's vector width.
+    fn values_of(kind: Kind, x: &[f32], y: &mut [MaybeUninit<f32>]) {
+        y.iter_mut().zip(x).for_each(|(o, v)| {
+            o.write(kind.value(*v));
+        });
     }
 }
 
 vectorised! {
     /// ∂x = ∂y · f′(x) element by element over ∂x's length, at the CPU's vector width.
-    fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
-        dx.iter_mut().zip(x).zip(dy).for_each(|((o, v), d)| *o = d * kind.derivative(*v));
+    fn gradients_of(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [MaybeUninit<f32>]) {
+        dx.iter_mut().zip(x).zip(dy).for_each(|((o, v), d)| {
+            o.write(d * kind.derivative(*v));
+        });
     }
 }
 
 /// f(x) of every element, threaded over blocks of [`BLOCK`]: the op's forward, and the GELU
 /// inside [`super::linear::linear_gelu`].
 pub(super) fn map_values(kind: Kind, x: &[f32]) -> Vec<f32> {
-    let mut y = vec![0f32; x.len()];
-    y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(kind, xc, yc));
+    // Written element by element into fresh memory: no zero fill first.
+    let mut y = Vec::with_capacity(x.len());
+    y.spare_capacity_mut()[..x.len()].par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(kind, xc, yc));
+    // SAFETY: each block of y was written in full: it zips with the block of x of its length.
+    unsafe { y.set_len(x.len()) };
     y
 }
 
-/// ∂x = ∂y · f′(x) of every element (x, ∂y and ∂x of one length), threaded over blocks of
+/// ∂x = ∂y · f′(x) of every element (x and ∂y of one length), threaded over blocks of
 /// [`BLOCK`]: the op's backward, and the GELU's inside [`super::linear::linear_gelu`].
-pub(super) fn map_gradients(kind: Kind, x: &[f32], dy: &[f32], dx: &mut [f32]) {
-    dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(kind, &x[t * BLOCK..], &dy[t * BLOCK..], dc));
+pub(super) fn map_gradients(kind: Kind, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    assert_eq!(x.len(), dy.len(), "activation gradient lengths");
+    let mut dx = Vec::with_capacity(x.len());
+    dx.spare_capacity_mut()[..x.len()].par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(kind, &x[t * BLOCK..], &dy[t * BLOCK..], dc));
+    // SAFETY: each block of ∂x was written in full: x and ∂y run at least as far as it.
+    unsafe { dx.set_len(x.len()) };
+    dx
 }
 
 /// The fused op.
@@ -135,7 +148,7 @@ impl CustomOp1 for Activation {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        input_gradient(x, grad, |x, dy, dx| map_gradients(self.kind, x, dy, dx))
+        input_gradient(x, grad, |x, dy| map_gradients(self.kind, x, dy))
     }
 }
 

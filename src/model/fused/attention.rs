@@ -15,7 +15,7 @@
 //! ∂q = ∂S k/√dh, ∂k = ∂Sᵀ q/√dh. Heads run in parallel, each product through `gemm`.
 
 use super::math::{exp, lanewise, vectorised};
-use super::packed::{matmul, Packed, View};
+use super::packed::{matmul_new, Packed, View};
 use super::{values, with_values};
 use candle_core::D;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -113,9 +113,7 @@ impl Attention {
     /// The scores q kᵀ/√dh (N × N).
     fn scores(&self, q: &[f32], k: &[f32]) -> Vec<f32> {
         let (n, dh) = (self.p.s, self.dh);
-        let mut s = vec![0f32; n * n];
-        matmul(&mut s, 0.0, self.scale(), View::new(q, n, dh), View::new(k, n, dh).t());
-        s
+        matmul_new(self.scale(), View::new(q, n, dh), View::new(k, n, dh).t())
     }
 }
 
@@ -134,13 +132,10 @@ impl CustomOp1 for Attention {
                 let mut s = self.scores(&q, &k);
                 let mut lse = vec![0f32; n];
                 softmax_rows(&mut s, &mut lse);
-                let mut o = vec![0f32; n * dh];
-                matmul(&mut o, 0.0, 1.0, View::new(&s, n, n), View::new(&v, n, dh));
-                (o, lse)
+                (matmul_new(1.0, View::new(&s, n, n), View::new(&v, n, dh)), lse)
             })
             .unzip();
-        let mut out = vec![0f32; self.p.b * n * self.p.nh * dh];
-        self.p.scatter(&mut out, 1, dh, |head, _| &outs[head][..]);
+        let out = self.p.scatter(1, dh, |head, _| &outs[head][..]);
         let _ = self.lse.set(lses);
         Ok((CpuStorage::F32(out), Shape::from((self.p.b, n, self.p.nh * dh))))
     }
@@ -160,22 +155,18 @@ impl CustomOp1 for Attention {
                             // P recomputed from the scores and the saved log-sum-exp.
                             let mut pm = self.scores(&q, &k);
                             probabilities(&mut pm, &lses[head]);
-                            let mut dv = vec![0f32; n * dh];
-                            matmul(&mut dv, 0.0, 1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));
-                            let mut ds = vec![0f32; n * n];
-                            matmul(&mut ds, 0.0, 1.0, View::new(&dout, n, dh), View::new(&v, n, dh).t());
+                            let dv = matmul_new(1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));
+                            let mut ds = matmul_new(1.0, View::new(&dout, n, dh), View::new(&v, n, dh).t());
                             score_gradients(&mut ds, &pm, &oh, &dout, n);
-                            let (mut dq, mut dk) = (vec![0f32; n * dh], vec![0f32; n * dh]);
-                            matmul(&mut dq, 0.0, self.scale(), View::new(&ds, n, n), View::new(&k, n, dh));
-                            matmul(&mut dk, 0.0, self.scale(), View::new(&ds, n, n).t(), View::new(&q, n, dh));
+                            let dq = matmul_new(self.scale(), View::new(&ds, n, n), View::new(&k, n, dh));
+                            let dk = matmul_new(self.scale(), View::new(&ds, n, n).t(), View::new(&q, n, dh));
                             [dq, dk, dv]
                         })
                         .collect())
                 })
             })
         })?;
-        let mut dqkv = vec![0f32; qkv.elem_count()];
-        self.p.scatter(&mut dqkv, 3, dh, |head, part| &grads[head][part][..]);
+        let dqkv = self.p.scatter(3, dh, |head, part| &grads[head][part][..]);
         Ok(Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?))
     }
 }

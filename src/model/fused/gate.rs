@@ -10,6 +10,7 @@ use super::math::vectorised;
 use super::{fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// a ∘ SiLU(z) for a and z of one shape. f32 on the CPU runs the fused op; other devices
 /// and dtypes the composed form.
@@ -30,17 +31,19 @@ pub fn composed(a: &Tensor, z: &Tensor) -> Result<Tensor> {
 
 vectorised! {
     /// y = a · SiLU(z) over y's length, at the CPU's vector width.
-    fn gated(a: &[f32], z: &[f32], y: &mut [f32]) {
-        y.iter_mut().zip(a).zip(z).for_each(|((o, av), zv)| *o = av * Kind::Silu.value(*zv));
+    fn gated(a: &[f32], z: &[f32], y: &mut [MaybeUninit<f32>]) {
+        y.iter_mut().zip(a).zip(z).for_each(|((o, av), zv)| {
+            o.write(av * Kind::Silu.value(*zv));
+        });
     }
 }
 
 vectorised! {
     /// ∂a = ∂y · SiLU(z) and ∂z = ∂y · a · SiLU′(z) over ∂a's length, at the CPU's vector width.
-    fn gate_gradients(a: &[f32], z: &[f32], dy: &[f32], da: &mut [f32], dz: &mut [f32]) {
+    fn gate_gradients(a: &[f32], z: &[f32], dy: &[f32], da: &mut [MaybeUninit<f32>], dz: &mut [MaybeUninit<f32>]) {
         for ((((oa, oz), &av), &zv), &d) in da.iter_mut().zip(dz.iter_mut()).zip(a).zip(z).zip(dy) {
-            *oa = d * Kind::Silu.value(zv);
-            *oz = d * av * Kind::Silu.derivative(zv);
+            oa.write(d * Kind::Silu.value(zv));
+            oz.write(d * av * Kind::Silu.derivative(zv));
         }
     }
 }
@@ -55,11 +58,14 @@ impl CustomOp2 for SiluGate {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (a, z) = (values(s1, l1)?, values(s2, l2)?);
-        let mut y = vec![0f32; a.len()];
-        y.par_chunks_mut(BLOCK).enumerate().for_each(|(t, yc)| {
+        // Written straight into fresh memory (no zero fill first).
+        let mut y = Vec::with_capacity(a.len());
+        y.spare_capacity_mut()[..a.len()].par_chunks_mut(BLOCK).enumerate().for_each(|(t, yc)| {
             let at = t * BLOCK;
             gated(&a[at..], &z[at..], yc);
         });
+        // SAFETY: every block of y was written in full: a and z (of y's length) run past it.
+        unsafe { y.set_len(a.len()) };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -68,11 +74,18 @@ impl CustomOp2 for SiluGate {
         let (da, dz) = with_values(a, |a| {
             with_values(z, |z| {
                 with_values(&grad, |dy| {
-                    let (mut da, mut dz) = (vec![0f32; a.len()], vec![0f32; a.len()]);
-                    da.par_chunks_mut(BLOCK).zip(dz.par_chunks_mut(BLOCK)).enumerate().for_each(|(t, (dac, dzc))| {
+                    let n = a.len();
+                    let (mut da, mut dz) = (Vec::with_capacity(n), Vec::with_capacity(n));
+                    da.spare_capacity_mut()[..n].par_chunks_mut(BLOCK).zip(dz.spare_capacity_mut()[..n].par_chunks_mut(BLOCK)).enumerate().for_each(|(t, (dac, dzc))| {
                         let at = t * BLOCK;
                         gate_gradients(&a[at..], &z[at..], &dy[at..], dac, dzc);
                     });
+                    // SAFETY: every block of both was written in full: the two blocks have one
+                    // length, and a, z and ∂y (of that length) run past them.
+                    unsafe {
+                        da.set_len(n);
+                        dz.set_len(n);
+                    }
                     Ok((da, dz))
                 })
             })

@@ -14,6 +14,7 @@
 use super::{fusable, rows_and_sums, rows_per_task, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The headwise projection of x (…, nb·bs) by W (nb, bs, bs) and bias (nb·bs). f32 on the
 /// CPU runs the fused op; other devices and dtypes the composed form.
@@ -55,8 +56,9 @@ impl CustomOp3 for Headwise {
         let (x, w, b) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         let (bs, inner) = (self.bs, self.nb * self.bs);
         let per = rows_per_task(x.len() / inner) * inner;
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
+        // Written straight into fresh memory (no zero fill first).
+        let mut y = Vec::with_capacity(x.len());
+        y.spare_capacity_mut()[..x.len()].par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
             for (yr, xr) in yc.chunks_mut(inner).zip(xc.chunks(inner)) {
                 // ViL's blocks of 4 with the width a constant: unrolled, no bounds checks.
                 match bs {
@@ -65,6 +67,9 @@ impl CustomOp3 for Headwise {
                 }
             }
         });
+        // SAFETY: every row of `inner` was written (x's length is a multiple of it, bs divides
+        // it, and `forward_row` writes each of a row's blocks in full).
+        unsafe { y.set_len(x.len()) };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -99,11 +104,11 @@ impl CustomOp3 for Headwise {
 /// Inlined into each call site, so a call with a literal `bs` (ViL's 4) compiles to
 /// unrolled blocks without bounds checks; the sums run in the same order either way.
 #[inline(always)]
-fn forward_row(bs: usize, w: &[f32], b: &[f32], yr: &mut [f32], xr: &[f32]) {
+fn forward_row(bs: usize, w: &[f32], b: &[f32], yr: &mut [MaybeUninit<f32>], xr: &[f32]) {
     for (h, (yb, xb)) in yr.chunks_exact_mut(bs).zip(xr.chunks_exact(bs)).enumerate() {
         let (wh, bh) = (&w[h * bs * bs..][..bs * bs], &b[h * bs..][..bs]);
         for (o, out) in yb.iter_mut().enumerate() {
-            *out = bh[o] + wh[o * bs..][..bs].iter().zip(xb).map(|(a, v)| a * v).sum::<f32>();
+            out.write(bh[o] + wh[o * bs..][..bs].iter().zip(xb).map(|(a, v)| a * v).sum::<f32>());
         }
     }
 }

@@ -71,23 +71,35 @@ impl CustomOp3 for LayerNorm {
         let (d, g) = (self.width, self.group());
         let rows = x.len() / d;
         let per = rows_per_task(rows);
-        let mut y = vec![0f32; x.len()];
-        let mut stats = vec![0f32; 2 * rows * self.groups];
-        y.par_chunks_mut(per * d).zip(stats.par_chunks_mut(per * 2 * self.groups)).enumerate().for_each(|(task, (yc, sc))| {
-            for (r, (yr, sr)) in yc.chunks_mut(d).zip(sc.chunks_mut(2 * self.groups)).enumerate() {
-                let xr = &x[(task * per + r) * d..][..d];
-                for (j, ((xg, yg), s)) in xr.chunks(g).zip(yr.chunks_mut(g)).zip(sr.chunks_mut(2)).enumerate() {
-                    let mean = xg.iter().sum::<f32>() / g as f32;
-                    let var = xg.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / g as f32;
-                    let inv = 1.0 / (var + self.eps).sqrt();
+        // y and the statistics are written straight into fresh memory (no zero fill first).
+        let (mut y, mut stats) = (Vec::with_capacity(x.len()), Vec::with_capacity(2 * rows * self.groups));
+        let (yu, su) = (&mut y.spare_capacity_mut()[..x.len()], &mut stats.spare_capacity_mut()[..2 * rows * self.groups]);
+        yu.par_chunks_mut(per * d).zip(su.par_chunks_mut(per * 2 * self.groups)).enumerate().for_each(|(task, (yc, sc))| {
+            let first = task * per * self.groups; // the task's first row group
+            let xc = &x[first * g..][..yc.len()];
+            for (n, ((xb, yb), sb)) in xc.chunks(SIDE * g).zip(yc.chunks_mut(SIDE * g)).zip(sc.chunks_mut(2 * SIDE)).enumerate() {
+                let segs = xb.len() / g;
+                let mean = side_sums(xb, g, segs, |_, v| v).map(|s| s / g as f32);
+                let var = side_sums(xb, g, segs, |l, v| (v - mean[l]) * (v - mean[l])).map(|s| s / g as f32);
+                for (l, ((xg, yg), st)) in xb.chunks(g).zip(yb.chunks_mut(g)).zip(sb.chunks_mut(2)).enumerate() {
+                    let j = (first + n * SIDE + l) % self.groups;
+                    let (mean, inv) = (mean[l], 1.0 / (var[l] + self.eps).sqrt());
                     let (gg, bg) = (&gamma[j * g..][..g], &beta[j * g..][..g]);
                     for (((o, v), gm), bt) in yg.iter_mut().zip(xg).zip(gg).zip(bg) {
-                        *o = (v - mean) * inv * gm + bt;
+                        o.write((v - mean) * inv * gm + bt);
                     }
-                    s.copy_from_slice(&[mean, inv]);
+                    st[0].write(mean);
+                    st[1].write(inv);
                 }
             }
         });
+        // SAFETY: every element of both was written: each task's rows of d, in blocks of
+        // SIDE groups of g (g divides d, so a block holds whole groups), and each group's pair
+        // of statistics.
+        unsafe {
+            y.set_len(x.len());
+            stats.set_len(2 * rows * self.groups);
+        }
         let _ = self.stats.set(stats);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -99,6 +111,8 @@ impl CustomOp3 for LayerNorm {
         let (dx, dgamma, dbeta) = with_values(x, |x| {
             with_values(gamma, |gamma| {
                 with_values(&grad, |dy| {
+                    // a, b: the means of ∂y·γ and ∂y·γ·x̂ over each row group, SIDE groups at once.
+                    let ab = gradient_means(x, dy, gamma, stats, g, groups);
                     let mut dx = vec![0f32; x.len()];
                     // ∂x row by row, with ∂γ and ∂β side by side in the same sweep: [Σ ∂y·x̂ | Σ ∂y].
                     let sums = rows_and_sums(&mut dx, d, 2 * d, |row, dxr, acc| {
@@ -106,14 +120,8 @@ impl CustomOp3 for LayerNorm {
                         for (j, dxg) in dxr.chunks_mut(g).enumerate() {
                             let at = row * d + j * g;
                             let (xg, dyg, gm) = (&x[at..at + g], &dy[at..at + g], &gamma[j * g..][..g]);
-                            let (mean, inv) = (stats[2 * (row * groups + j)], stats[2 * (row * groups + j) + 1]);
-                            // a, b: the means of ∂y·γ and ∂y·γ·x̂ over the group.
-                            let (mut a, mut b) = (0f32, 0f32);
-                            for ((dv, gv), xv) in dyg.iter().zip(gm).zip(xg) {
-                                a += dv * gv;
-                                b += dv * gv * (xv - mean) * inv;
-                            }
-                            let (a, b) = (a / g as f32, b / g as f32);
+                            let seg = row * groups + j;
+                            let (mean, inv, a, b) = (stats[2 * seg], stats[2 * seg + 1], ab[2 * seg], ab[2 * seg + 1]);
                             for (((o, dv), gv), xv) in dxg.iter_mut().zip(dyg).zip(gm).zip(xg) {
                                 *o = (dv * gv - a - (xv - mean) * inv * b) * inv;
                             }
@@ -131,6 +139,63 @@ impl CustomOp3 for LayerNorm {
         let dev = x.device();
         Ok((Some(Tensor::from_vec(dx, x.shape(), dev)?), Some(Tensor::from_vec(dgamma, d, dev)?), Some(Tensor::from_vec(dbeta, d, dev)?)))
     }
+}
+
+/// Row groups normalised side by side: their sums run as SIDE independent chains, where one
+/// group's sum is a chain of dependent adds (its latency, not the adder's throughput, was
+/// the cost: the statistics were 6.6 % of a ViT-Tiny forward pass). Each sum is still added
+/// in element order, so the bits are those of one group at a time.
+const SIDE: usize = 8;
+
+/// Σ_k f(l, xs[l·g + k]) for each of the first `n` (≤ [`SIDE`]) groups l of `xs`, g values
+/// each, added side by side, each in element order from −0.0 (as `Iterator::sum`).
+#[inline(always)]
+fn side_sums(xs: &[f32], g: usize, n: usize, f: impl Fn(usize, f32) -> f32) -> [f32; SIDE] {
+    let mut acc = [-0.0f32; SIDE];
+    let xs = &xs[..n * g];
+    if n == SIDE {
+        for k in 0..g {
+            for (l, a) in acc.iter_mut().enumerate() {
+                *a += f(l, xs[l * g + k]);
+            }
+        }
+    } else {
+        for k in 0..g {
+            for (l, a) in acc[..n].iter_mut().enumerate() {
+                *a += f(l, xs[l * g + k]);
+            }
+        }
+    }
+    acc
+}
+
+/// For every row group (g values of x and ∂y, γ's group by its index mod `groups`), the
+/// means of ∂y·γ and of ∂y·γ·x̂, side by side as [a, b] per group: the backward pass's two
+/// reductions, SIDE groups at once ([`SIDE`]), each sum from 0 in element order.
+fn gradient_means(x: &[f32], dy: &[f32], gamma: &[f32], stats: &[f32], g: usize, groups: usize) -> Vec<f32> {
+    let segs = x.len() / g;
+    let mut ab = vec![0f32; 2 * segs];
+    let blocks = rows_per_task(segs.div_ceil(SIDE)); // blocks of SIDE groups per task
+    ab.par_chunks_mut(2 * SIDE * blocks).enumerate().for_each(|(task, abt)| {
+        for (n, abb) in abt.chunks_mut(2 * SIDE).enumerate() {
+            let s0 = (task * blocks + n) * SIDE;
+            let (mut a, mut b) = ([0f32; SIDE], [0f32; SIDE]);
+            let count = abb.len() / 2;
+            let at = |l: usize| ((s0 + l) * g, (s0 + l) % groups * g, stats[2 * (s0 + l)], stats[2 * (s0 + l) + 1]);
+            let lanes: [(usize, usize, f32, f32); SIDE] = std::array::from_fn(|l| if l < count { at(l) } else { (0, 0, 0.0, 0.0) });
+            for k in 0..g {
+                for (l, &(xo, go, mean, inv)) in lanes[..count].iter().enumerate() {
+                    let (dv, gv, xv) = (dy[xo + k], gamma[go + k], x[xo + k]);
+                    a[l] += dv * gv;
+                    b[l] += dv * gv * (xv - mean) * inv;
+                }
+            }
+            for (l, o) in abb.chunks_mut(2).enumerate() {
+                o.copy_from_slice(&[a[l] / g as f32, b[l] / g as f32]);
+            }
+        }
+    });
+    ab
 }
 
 #[cfg(test)]

@@ -20,7 +20,7 @@
 //! GELU, ∂y is first ∂y · GELU′(z) of the saved pre-activation z.
 
 use super::activation::{map_gradients, map_values, Kind};
-use super::packed::{matmul_threaded, View};
+use super::packed::{matmul_threaded_new, View};
 use super::{bias_gradient, fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use std::sync::OnceLock;
@@ -97,12 +97,7 @@ impl Linear {
 
     /// y = x·Wᵀ (+ b): the bias in every row first, then the product added to it.
     fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
-        let mut y = vec![0f32; self.rows * self.out];
-        if let Some(b) = b {
-            y.chunks_mut(self.out).for_each(|row| row.copy_from_slice(b));
-        }
-        let keep = if b.is_some() { 1.0 } else { 0.0 };
-        matmul_threaded(&mut y, keep, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
+        let y = matmul_threaded_new(b, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
         let Some(saved) = &self.gelu else { return y };
         let a = map_values(Kind::Gelu, &y);
         let _ = saved.set(y);
@@ -120,23 +115,13 @@ impl Linear {
                     let dz = match &self.gelu {
                         Some(saved) => {
                             let Some(z) = saved.get() else { bail!("linear: backward before forward") };
-                            let mut dz = vec![0f32; z.len()];
-                            map_gradients(Kind::Gelu, z, dy, &mut dz);
-                            Some(dz)
+                            Some(map_gradients(Kind::Gelu, z, dy))
                         }
                         None => None,
                     };
                     let dy = dz.as_deref().unwrap_or(dy);
-                    let dx = need_dx.then(|| {
-                        let mut dx = vec![0f32; rows * inp];
-                        matmul_threaded(&mut dx, 0.0, 1.0, View::new(dy, rows, out), View::new(w, out, inp));
-                        dx
-                    });
-                    let dw = need_dw.then(|| {
-                        let mut dw = vec![0f32; out * inp];
-                        matmul_threaded(&mut dw, 0.0, 1.0, View::new(dy, rows, out).t(), View::new(x, rows, inp));
-                        dw
-                    });
+                    let dx = need_dx.then(|| matmul_threaded_new(None, 1.0, View::new(dy, rows, out), View::new(w, out, inp)));
+                    let dw = need_dw.then(|| matmul_threaded_new(None, 1.0, View::new(dy, rows, out).t(), View::new(x, rows, inp)));
                     let db = need_db.then(|| bias_gradient(dy, rows, out));
                     Ok((dx, dw, db))
                 })

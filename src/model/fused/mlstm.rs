@@ -387,8 +387,7 @@ impl CustomOp2 for Chunkwise {
         let d = self.dims;
         let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
         let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::gather(&d, qkv, gates, head))).unzip();
-        let mut out = vec![0f32; d.b * d.s * d.nh * d.dh];
-        d.packed().scatter(&mut out, 1, d.dh, |head, _| &h[head][..]);
+        let out = d.packed().scatter(1, d.dh, |head, _| &h[head][..]);
         // A second forward pass through the same op cannot happen (one op per call).
         let _ = self.saved.set(saved);
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh))))
@@ -410,10 +409,8 @@ impl CustomOp2 for Chunkwise {
                 })
             })
         })?;
-        let mut dqkv = vec![0f32; qkv.elem_count()];
-        d.packed().scatter(&mut dqkv, 3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
-        let mut dgates = vec![0f32; gates.elem_count()];
-        d.packed().scatter(&mut dgates, 2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
+        let dqkv = d.packed().scatter(3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
+        let dgates = d.packed().scatter(2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
         Ok((Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?), Some(Tensor::from_vec(dgates, gates.shape(), gates.device())?)))
     }
 }

@@ -6,6 +6,12 @@
 //! norm's gradient summed over every row) run threaded instead of through candle's
 //! single-threaded strided reduction; on other devices the entry point falls back to the
 //! op composed from candle's own kernels.
+//!
+//! An output every element of which the op writes is allocated without a zero fill
+//! (`vec![0.0; n]` was a `memset` over every output, 4–6 % of a training step): products
+//! through `packed::matmul_new` / `matmul_threaded_new`, other writes through `MaybeUninit`
+//! into the vector's spare capacity, each beside a note of why every element is written.
+//! Outputs the op adds into (scattered gradients, running sums) keep their zeros.
 
 pub mod activation;
 pub mod attention;
@@ -45,17 +51,11 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
     }
 }
 
-/// The input gradient of a one-input op: `f(x, ∂y, ∂x)` fills ∂x (zeroed, x's shape) from the
-/// values of x and of the (made contiguous) output gradient.
-fn input_gradient(x: &Tensor, grad: &Tensor, f: impl FnOnce(&[f32], &[f32], &mut [f32])) -> Result<Option<Tensor>> {
+/// The input gradient of a one-input op: `f(x, ∂y)` gives ∂x (x's length) from the values of
+/// x and of the (made contiguous) output gradient.
+fn input_gradient(x: &Tensor, grad: &Tensor, f: impl FnOnce(&[f32], &[f32]) -> Vec<f32>) -> Result<Option<Tensor>> {
     let grad = grad.contiguous()?;
-    let dx = with_values(x, |x| {
-        with_values(&grad, |dy| {
-            let mut dx = vec![0f32; x.len()];
-            f(x, dy, &mut dx);
-            Ok(dx)
-        })
-    })?;
+    let dx = with_values(x, |x| with_values(&grad, |dy| Ok(f(x, dy))))?;
     Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
 }
 

@@ -38,25 +38,32 @@ impl Packed {
         out
     }
 
-    /// Writes every head's rows (`rows(head, part)`, (S, width) each) into a packed tensor,
-    /// one batch element per thread.
-    pub(super) fn scatter<'a>(&self, out: &mut [f32], parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) {
+    /// The packed (B, S, parts, NH, width) tensor of every head's rows (`rows(head, part)`,
+    /// (S, width) each), one batch element per thread, written straight into fresh memory.
+    pub(super) fn scatter<'a>(&self, parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) -> Vec<f32> {
         let slab = self.s * parts * self.nh * width;
-        if slab == 0 {
-            return;
-        }
-        out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
-            for h in 0..self.nh {
-                let head = b * self.nh + h;
-                for part in 0..parts {
-                    let src = rows(head, part);
-                    for t in 0..self.s {
-                        let at = self.offset(parts, width, h, t, part);
-                        o[at..at + width].copy_from_slice(&src[t * width..(t + 1) * width]);
+        let len = self.b * slab;
+        let mut out = Vec::with_capacity(len);
+        if slab > 0 {
+            out.spare_capacity_mut()[..len].par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
+                for h in 0..self.nh {
+                    let head = b * self.nh + h;
+                    for part in 0..parts {
+                        let src = rows(head, part);
+                        for t in 0..self.s {
+                            let at = self.offset(parts, width, h, t, part);
+                            o[at..at + width].iter_mut().zip(&src[t * width..(t + 1) * width]).for_each(|(o, v)| {
+                                o.write(*v);
+                            });
+                        }
                     }
                 }
-            }
-        });
+            });
+        }
+        // SAFETY: every element was written: in each batch element's slab the loops above
+        // cover all NH·parts·S rows of `width`, which is the whole slab.
+        unsafe { out.set_len(len) };
+        out
     }
 }
 
@@ -95,30 +102,78 @@ impl<'a> View<'a> {
 /// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs (dst is not read when
 /// keep = 0), single-threaded through the `gemm` crate: the threads are the heads.
 pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
-    product(dst, keep, scale, lhs, rhs, gemm::Parallelism::None);
+    assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
+    // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product.
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, gemm::Parallelism::None) }
 }
 
 /// [`matmul`] on rayon's threads, for a product with nothing else to run beside it (one
 /// step of a recurrence). `gemm` splits the output, never a dot product, so the result is
 /// the same bit for bit on any thread count.
 pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
-    product(dst, keep, scale, lhs, rhs, gemm::Parallelism::Rayon(rayon::current_num_threads()));
+    assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
+    // SAFETY: as in `matmul`.
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, threads()) }
 }
 
-fn product(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) {
+/// scale·lhs·rhs as a new row-major lhs.rows × rhs.cols matrix, single-threaded: the same
+/// values as [`matmul`] with keep = 0 into zeros, written by `gemm` straight into fresh
+/// memory instead of over a zero fill first (the fill is a memset of every output, 5–8 % of
+/// a training step when every product paid it).
+pub(super) fn matmul_new(scale: f32, lhs: View, rhs: View) -> Vec<f32> {
+    fresh(None, scale, lhs, rhs, gemm::Parallelism::None)
+}
+
+/// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
+/// matrix, on rayon's threads: [`matmul_threaded`] into fresh memory (see [`matmul_new`]).
+pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View) -> Vec<f32> {
+    fresh(start, scale, lhs, rhs, threads())
+}
+
+fn threads() -> gemm::Parallelism {
+    gemm::Parallelism::Rayon(rayon::current_num_threads())
+}
+
+fn fresh(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) -> Vec<f32> {
+    let (m, n) = (lhs.rows, rhs.cols);
+    let mut dst = Vec::<f32>::with_capacity(m * n);
+    let ptr = dst.as_mut_ptr();
+    if let Some(start) = start {
+        assert!(start.len() == n, "matmul start row");
+        for r in 0..m {
+            // SAFETY: row r of the m·n capacity; `start` is another allocation.
+            unsafe { std::ptr::copy_nonoverlapping(start.as_ptr(), ptr.add(r * n), n) };
+        }
+    }
+    // SAFETY: `product` writes every one of the m·n elements (gemm with dst not read writes
+    // scale·lhs·rhs into each, zeros when k = 0; with `start` it adds into the rows copied
+    // above), all inside the capacity, so they are initialised before the length is set.
+    unsafe {
+        product(ptr, if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, parallelism);
+        dst.set_len(m * n);
+    }
+    dst
+}
+
+/// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs, dst not read when keep = 0.
+///
+/// # Safety
+/// `dst` must be valid for writes (and, when keep ≠ 0, reads) of lhs.rows × rhs.cols floats
+/// and alias neither operand.
+unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    assert!(rhs.rows == k && lhs.fits() && rhs.fits() && dst.len() >= m * n, "matmul shapes");
+    assert!(rhs.rows == k && lhs.fits() && rhs.fits(), "matmul shapes");
     if m == 0 || n == 0 {
         return;
     }
-    // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`
-    // and every element it writes inside `dst`, which (a unique borrow) aliases neither.
+    // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`;
+    // the caller vouches for `dst`.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             keep != 0.0,
@@ -135,5 +190,33 @@ fn product(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View, paralle
             false,
             parallelism,
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fresh_products_are_written_in_full() {
+        // [[1, 2], [3, 4]] · [[5, 6], [7, 8]] = [[19, 22], [43, 50]]; with the right factor
+        // transposed, [[17, 23], [39, 53]], halved and [1, −1] added to each row.
+        let (a, b) = ([1f32, 2.0, 3.0, 4.0], [5f32, 6.0, 7.0, 8.0]);
+        assert_eq!(matmul_new(1.0, View::new(&a, 2, 2), View::new(&b, 2, 2)), [19.0, 22.0, 43.0, 50.0]);
+        assert_eq!(matmul_threaded_new(Some(&[1.0, -1.0]), 0.5, View::new(&a, 2, 2), View::new(&b, 2, 2).t()), [9.5, 10.5, 20.5, 25.5]);
+        assert_eq!(matmul_threaded_new(None, 1.0, View::new(&a, 2, 2), View::new(&b, 2, 2)), [19.0, 22.0, 43.0, 50.0]);
+        // An empty inner dimension: zeros, or the start row in every row.
+        assert_eq!(matmul_new(1.0, View::new(&[], 3, 0), View::new(&[], 0, 2)), [0.0; 6]);
+        assert_eq!(matmul_threaded_new(Some(&[1.0, 2.0]), 1.0, View::new(&[], 2, 0), View::new(&[], 0, 2)), [1.0, 2.0, 1.0, 2.0]);
+    }
+
+    #[test]
+    fn scatter_is_the_inverse_of_gather() {
+        // (B 2, S 3, parts 2, NH 2, width 2): every element distinct.
+        let p = Packed { b: 2, s: 3, nh: 2 };
+        let src: Vec<f32> = (0..2 * 3 * 2 * 2 * 2).map(|i| i as f32).collect();
+        let rows: Vec<Vec<Vec<f32>>> = (0..p.heads()).map(|h| (0..2).map(|part| p.gather(&src, 2, 2, h, part)).collect()).collect();
+        assert_eq!(rows[1][0], [2.0, 3.0, 10.0, 11.0, 18.0, 19.0]);
+        assert_eq!(p.scatter(2, 2, |h, part| &rows[h][part][..]), src);
     }
 }

@@ -111,8 +111,10 @@ impl CustomOp1 for MaxPool {
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (hw, opx) = (self.h * self.w, self.oh * self.ow);
-        input_gradient(x, grad, |x, dy, dx| {
+        input_gradient(x, grad, |x, dy| {
+            let mut dx = vec![0f32; x.len()];
             dx.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(dy.par_chunks(opx)).for_each(|((dp, xp), gp)| self.for_each_argmax(xp, |n, at| dp[at] += gp[n]));
+            dx
         })
     }
 }
