@@ -21,7 +21,7 @@
 //! the whole batch at once and differentiates through `conv_transpose2d`, a direct loop of dot
 //! products that took a quarter of ResNet-18's training step.
 
-use super::packed::{matmul, View};
+use super::packed::{matmul, matmul_into, View};
 use super::{fusable, sum_in_order, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -238,13 +238,14 @@ impl CustomOp2 for Conv {
         let (x, w) = (values(s1, l1)?, values(s2, l2)?);
         let (k, p, chw) = (self.k(), self.pixels(), self.c * self.h * self.w);
         let (g, op) = (self.group(), self.o * p);
-        let mut y = vec![0f32; self.b * op];
-        y.par_chunks_mut(g * op).enumerate().for_each(|(at, yg)| {
+        // Written straight into fresh memory (no zero fill first).
+        let mut y = Vec::with_capacity(self.b * op);
+        y.spare_capacity_mut()[..self.b * op].par_chunks_mut(g * op).enumerate().for_each(|(at, yg)| {
             SCRATCH.with_borrow_mut(|[cols, wide, _]| {
                 let n = yg.len() / op;
                 let col = self.columns_of(&x[at * g * chw..][..n * chw], n, cols);
                 if n == 1 {
-                    matmul(yg, 0.0, 1.0, View::new(w, self.o, k), View::new(col, k, p));
+                    matmul_into(yg, 1.0, View::new(w, self.o, k), View::new(col, k, p));
                     return;
                 }
                 // One product over the images side by side, then each image's rows back.
@@ -253,11 +254,16 @@ impl CustomOp2 for Conv {
                 matmul(wide, 0.0, 1.0, View::new(w, self.o, k), View::new(col, k, np));
                 for (i, image) in yg.chunks_mut(op).enumerate() {
                     for (o, row) in image.chunks_mut(p).enumerate() {
-                        row.copy_from_slice(&wide[o * np + i * p..][..p]);
+                        row.iter_mut().zip(&wide[o * np + i * p..][..p]).for_each(|(d, v)| {
+                            d.write(*v);
+                        });
                     }
                 }
             })
         });
+        // SAFETY: every image's O × P outputs were written, by the product (one image) or
+        // row by row from the product over the images side by side.
+        unsafe { y.set_len(self.b * op) };
         Ok((CpuStorage::F32(y), Shape::from((self.b, self.o, self.oh, self.ow))))
     }
 

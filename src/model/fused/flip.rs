@@ -37,15 +37,20 @@ struct Flip {
 impl Flip {
     fn apply(&self, x: &[f32]) -> Vec<f32> {
         let block = self.n * self.inner;
-        let mut y = vec![0f32; x.len()];
         if block == 0 {
-            return y;
+            return vec![0f32; x.len()];
         }
-        y.par_chunks_mut(block).zip(x.par_chunks(block)).for_each(|(yb, xb)| {
-            for (i, out) in yb.chunks_mut(self.inner.max(1)).enumerate() {
-                out.copy_from_slice(&xb[(self.n - 1 - i) * self.inner..][..self.inner]);
+        // Written straight into fresh memory (no zero fill first).
+        let mut y = Vec::with_capacity(x.len());
+        y.spare_capacity_mut()[..x.len()].par_chunks_mut(block).zip(x.par_chunks(block)).for_each(|(yb, xb)| {
+            for (i, out) in yb.chunks_mut(self.inner).enumerate() {
+                out.iter_mut().zip(&xb[(self.n - 1 - i) * self.inner..][..self.inner]).for_each(|(o, v)| {
+                    o.write(*v);
+                });
             }
         });
+        // SAFETY: every block of n rows of `inner` was written, each row from its mirror.
+        unsafe { y.set_len(x.len()) };
         y
     }
 }

@@ -4,6 +4,7 @@
 //! single-threaded small matrix products through the `gemm` crate (the threads are the heads).
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The leading sizes of a packed (B, S, parts, NH, width) tensor: batch, tokens, heads.
 #[derive(Debug, Clone, Copy)]
@@ -122,6 +123,16 @@ pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View,
 /// a training step when every product paid it).
 pub(super) fn matmul_new(scale: f32, lhs: View, rhs: View) -> Vec<f32> {
     fresh(None, scale, lhs, rhs, gemm::Parallelism::None)
+}
+
+/// scale·lhs·rhs written into `dst` (row-major, lhs.rows × rhs.cols, not yet initialised),
+/// single-threaded: [`matmul_new`] into a part of a larger fresh output.
+pub(super) fn matmul_into(dst: &mut [MaybeUninit<f32>], scale: f32, lhs: View, rhs: View) {
+    assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
+    // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product, and
+    // with keep = 0 gemm writes every element without reading any; MaybeUninit<f32> has
+    // f32's layout.
+    unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, gemm::Parallelism::None) }
 }
 
 /// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
