@@ -119,7 +119,7 @@ pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View,
 
 /// scale·lhs·rhs as a new row-major lhs.rows × rhs.cols matrix, single-threaded: the same
 /// values as [`matmul`] with keep = 0 into zeros, written by `gemm` straight into fresh
-/// memory instead of over a zero fill first (the fill is a memset of every output, 5–8 % of
+/// memory instead of over a zero fill first (the fill is a memset of every output, 4–6 % of
 /// a training step when every product paid it).
 pub(super) fn matmul_new(scale: f32, lhs: View, rhs: View) -> Vec<f32> {
     fresh(None, scale, lhs, rhs, gemm::Parallelism::None)
