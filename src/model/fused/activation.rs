@@ -10,7 +10,7 @@
 //! comparison, a cast and a product).
 
 use super::math::{erf, exp, sigmoid, vectorised};
-use super::{fusable, input_gradient, values};
+use super::{fusable, input_gradient, values, written};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -110,23 +110,16 @@ vectorised! {
 /// f(x) of every element, threaded over blocks of [`BLOCK`]: the op's forward, and the GELU
 /// inside [`super::linear::linear_gelu`].
 pub(super) fn map_values(kind: Kind, x: &[f32]) -> Vec<f32> {
-    // Written element by element into fresh memory: no zero fill first.
-    let mut y = Vec::with_capacity(x.len());
-    y.spare_capacity_mut()[..x.len()].par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(kind, xc, yc));
-    // SAFETY: each block of y was written in full: it zips with the block of x of its length.
-    unsafe { y.set_len(x.len()) };
-    y
+    // SAFETY: each block of y is written in full: it zips with the block of x of its length.
+    unsafe { written(x.len(), |y| y.par_chunks_mut(BLOCK).zip(x.par_chunks(BLOCK)).for_each(|(yc, xc)| values_of(kind, xc, yc))) }
 }
 
 /// ∂x = ∂y · f′(x) of every element (x and ∂y of one length), threaded over blocks of
 /// [`BLOCK`]: the op's backward, and the GELU's inside [`super::linear::linear_gelu`].
 pub(super) fn map_gradients(kind: Kind, x: &[f32], dy: &[f32]) -> Vec<f32> {
     assert_eq!(x.len(), dy.len(), "activation gradient lengths");
-    let mut dx = Vec::with_capacity(x.len());
-    dx.spare_capacity_mut()[..x.len()].par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(kind, &x[t * BLOCK..], &dy[t * BLOCK..], dc));
-    // SAFETY: each block of ∂x was written in full: x and ∂y run at least as far as it.
-    unsafe { dx.set_len(x.len()) };
-    dx
+    // SAFETY: each block of ∂x is written in full: x and ∂y run at least as far as it.
+    unsafe { written(x.len(), |dx| dx.par_chunks_mut(BLOCK).enumerate().for_each(|(t, dc)| gradients_of(kind, &x[t * BLOCK..], &dy[t * BLOCK..], dc))) }
 }
 
 /// The fused op.

@@ -10,7 +10,7 @@
 //! The composed form (a reduction over the batch and both image axes, then four broadcasts)
 //! went through candle's single-threaded strided reductions forward and backward.
 
-use super::{fusable, values, with_values};
+use super::{fusable, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -82,17 +82,18 @@ impl CustomOp3 for BatchNorm {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, gamma, beta) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(x.len());
-        y.spare_capacity_mut()[..x.len()].par_chunks_mut(self.plane).zip(x.par_chunks(self.plane)).enumerate().for_each(|(p, (yp, xp))| {
-            let ch = p % self.c;
-            let (m, s, g, b) = (self.mean[ch], self.inv[ch], gamma[ch], beta[ch]);
-            yp.iter_mut().zip(xp).for_each(|(o, v)| {
-                o.write((v - m) * s * g + b);
-            });
-        });
-        // SAFETY: every plane of y was written in full: it zips with x's plane of its length.
-        unsafe { y.set_len(x.len()) };
+        // SAFETY: every plane of y is written in full: it zips with x's plane of its length.
+        let y = unsafe {
+            written(x.len(), |y| {
+                y.par_chunks_mut(self.plane).zip(x.par_chunks(self.plane)).enumerate().for_each(|(p, (yp, xp))| {
+                    let ch = p % self.c;
+                    let (m, s, g, b) = (self.mean[ch], self.inv[ch], gamma[ch], beta[ch]);
+                    yp.iter_mut().zip(xp).for_each(|(o, v)| {
+                        o.write((v - m) * s * g + b);
+                    });
+                })
+            })
+        };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 

@@ -8,7 +8,7 @@
 //! the profile. Here ∂b = Σ_rows ∂y and ∂s = Σ_rows ∂y · x are summed threaded over row
 //! blocks; ∂x = ∂y (bias) or ∂y · s (scale).
 
-use super::{bias_gradient, column_sums, fusable, rows_per_task, values, with_values};
+use super::{bias_gradient, column_sums, fusable, rows_per_task, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
@@ -68,18 +68,19 @@ impl CustomOp2 for Channel {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, p) = (values(s1, l1)?, values(s2, l2)?);
         let c = p.len();
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(x.len());
         let per = rows_per_task(x.len() / c.max(1)) * c;
-        y.spare_capacity_mut()[..x.len()].par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
-            for (yr, xr) in yc.chunks_mut(c).zip(xc.chunks(c)) {
-                for ((o, v), q) in yr.iter_mut().zip(xr).zip(p) {
-                    o.write(self.combine(*v, *q));
-                }
-            }
-        });
-        // SAFETY: every row of c was written (x's length is a multiple of c, p has c values).
-        unsafe { y.set_len(x.len()) };
+        // SAFETY: every row of c is written (x's length is a multiple of c, p has c values).
+        let y = unsafe {
+            written(x.len(), |y| {
+                y.par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
+                    for (yr, xr) in yc.chunks_mut(c).zip(xc.chunks(c)) {
+                        for ((o, v), q) in yr.iter_mut().zip(xr).zip(p) {
+                            o.write(self.combine(*v, *q));
+                        }
+                    }
+                })
+            })
+        };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 

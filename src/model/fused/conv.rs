@@ -22,7 +22,7 @@
 //! products that took a quarter of ResNet-18's training step.
 
 use super::packed::{matmul, matmul_into, View};
-use super::{fusable, sum_in_order, values, with_values};
+use super::{fusable, sum_in_order, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -238,32 +238,33 @@ impl CustomOp2 for Conv {
         let (x, w) = (values(s1, l1)?, values(s2, l2)?);
         let (k, p, chw) = (self.k(), self.pixels(), self.c * self.h * self.w);
         let (g, op) = (self.group(), self.o * p);
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(self.b * op);
-        y.spare_capacity_mut()[..self.b * op].par_chunks_mut(g * op).enumerate().for_each(|(at, yg)| {
-            SCRATCH.with_borrow_mut(|[cols, wide, _]| {
-                let n = yg.len() / op;
-                let col = self.columns_of(&x[at * g * chw..][..n * chw], n, cols);
-                if n == 1 {
-                    matmul_into(yg, 1.0, View::new(w, self.o, k), View::new(col, k, p));
-                    return;
-                }
-                // One product over the images side by side, then each image's rows back.
-                let np = n * p;
-                let wide = room(wide, self.o * np);
-                matmul(wide, 0.0, 1.0, View::new(w, self.o, k), View::new(col, k, np));
-                for (i, image) in yg.chunks_mut(op).enumerate() {
-                    for (o, row) in image.chunks_mut(p).enumerate() {
-                        row.iter_mut().zip(&wide[o * np + i * p..][..p]).for_each(|(d, v)| {
-                            d.write(*v);
-                        });
-                    }
-                }
+        // SAFETY: every image's O × P outputs are written, by the product (one image) or row
+        // by row from the product over the images side by side.
+        let y = unsafe {
+            written(self.b * op, |y| {
+                y.par_chunks_mut(g * op).enumerate().for_each(|(at, yg)| {
+                    SCRATCH.with_borrow_mut(|[cols, wide, _]| {
+                        let n = yg.len() / op;
+                        let col = self.columns_of(&x[at * g * chw..][..n * chw], n, cols);
+                        if n == 1 {
+                            matmul_into(yg, 1.0, View::new(w, self.o, k), View::new(col, k, p));
+                            return;
+                        }
+                        // One product over the images side by side, then each image's rows back.
+                        let np = n * p;
+                        let wide = room(wide, self.o * np);
+                        matmul(wide, 0.0, 1.0, View::new(w, self.o, k), View::new(col, k, np));
+                        for (i, image) in yg.chunks_mut(op).enumerate() {
+                            for (o, row) in image.chunks_mut(p).enumerate() {
+                                row.iter_mut().zip(&wide[o * np + i * p..][..p]).for_each(|(d, v)| {
+                                    d.write(*v);
+                                });
+                            }
+                        }
+                    })
+                })
             })
-        });
-        // SAFETY: every image's O × P outputs were written, by the product (one image) or
-        // row by row from the product over the images side by side.
-        unsafe { y.set_len(self.b * op) };
+        };
         Ok((CpuStorage::F32(y), Shape::from((self.b, self.o, self.oh, self.ow))))
     }
 

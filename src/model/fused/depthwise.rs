@@ -13,7 +13,7 @@
 //! kept k² products of the whole activation for its backward (49 for ConvNeXt) and summed each
 //! tap's gradient through candle's single-threaded strided reduction.
 
-use super::{fusable, rows_and_sums, values, with_values};
+use super::{fusable, rows_and_sums, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -112,21 +112,22 @@ impl CustomOp3 for Depthwise {
         let (x, w, bias) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         let taps = self.taps(w);
         let row_len = self.w * self.c;
-        // Each row starts as the bias, written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(x.len());
-        y.spare_capacity_mut()[..x.len()].par_chunks_mut(row_len).enumerate().for_each(|(row, out)| {
-            out.chunks_mut(self.c).for_each(|o| {
-                o.iter_mut().zip(bias).for_each(|(o, b)| {
-                    o.write(*b);
-                });
-            });
-            // SAFETY: every element of the row was just written (W pixels of C bias values);
-            // MaybeUninit<f32> has f32's layout.
-            let out = unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
-            self.row(out, x, &taps, row / self.h, row % self.h, false);
-        });
-        // SAFETY: every row was written above.
-        unsafe { y.set_len(x.len()) };
+        // SAFETY: every row is written: first as the bias (W pixels of C values), then added into.
+        let y = unsafe {
+            written(x.len(), |y| {
+                y.par_chunks_mut(row_len).enumerate().for_each(|(row, out)| {
+                    out.chunks_mut(self.c).for_each(|o| {
+                        o.iter_mut().zip(bias).for_each(|(o, b)| {
+                            o.write(*b);
+                        });
+                    });
+                    // SAFETY: every element of the row was just written; MaybeUninit<f32> has
+                    // f32's layout.
+                    let out = &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]);
+                    self.row(out, x, &taps, row / self.h, row % self.h, false);
+                })
+            })
+        };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 

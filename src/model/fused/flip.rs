@@ -5,7 +5,7 @@
 //! backward scatters the gradient through `index_add` into a fresh zero tensor; a reversal is
 //! a permutation, so both directions are one threaded copy.
 
-use super::{fusable, values, with_values};
+use super::{fusable, values, with_values, written};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -40,18 +40,18 @@ impl Flip {
         if block == 0 {
             return vec![0f32; x.len()];
         }
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(x.len());
-        y.spare_capacity_mut()[..x.len()].par_chunks_mut(block).zip(x.par_chunks(block)).for_each(|(yb, xb)| {
-            for (i, out) in yb.chunks_mut(self.inner).enumerate() {
-                out.iter_mut().zip(&xb[(self.n - 1 - i) * self.inner..][..self.inner]).for_each(|(o, v)| {
-                    o.write(*v);
-                });
-            }
-        });
-        // SAFETY: every block of n rows of `inner` was written, each row from its mirror.
-        unsafe { y.set_len(x.len()) };
-        y
+        // SAFETY: every block of n rows of `inner` is written, each row from its mirror.
+        unsafe {
+            written(x.len(), |y| {
+                y.par_chunks_mut(block).zip(x.par_chunks(block)).for_each(|(yb, xb)| {
+                    for (i, out) in yb.chunks_mut(self.inner).enumerate() {
+                        out.iter_mut().zip(&xb[(self.n - 1 - i) * self.inner..][..self.inner]).for_each(|(o, v)| {
+                            o.write(*v);
+                        });
+                    }
+                })
+            })
+        }
     }
 }
 

@@ -7,7 +7,7 @@
 
 use super::activation::{Kind, BLOCK};
 use super::math::vectorised;
-use super::{fusable, values, with_values};
+use super::{fusable, values, with_values, written, written_pair};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -58,14 +58,15 @@ impl CustomOp2 for SiluGate {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (a, z) = (values(s1, l1)?, values(s2, l2)?);
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(a.len());
-        y.spare_capacity_mut()[..a.len()].par_chunks_mut(BLOCK).enumerate().for_each(|(t, yc)| {
-            let at = t * BLOCK;
-            gated(&a[at..], &z[at..], yc);
-        });
-        // SAFETY: every block of y was written in full: a and z (of y's length) run past it.
-        unsafe { y.set_len(a.len()) };
+        // SAFETY: every block of y is written in full: a and z (of y's length) run past it.
+        let y = unsafe {
+            written(a.len(), |y| {
+                y.par_chunks_mut(BLOCK).enumerate().for_each(|(t, yc)| {
+                    let at = t * BLOCK;
+                    gated(&a[at..], &z[at..], yc);
+                })
+            })
+        };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -74,19 +75,16 @@ impl CustomOp2 for SiluGate {
         let (da, dz) = with_values(a, |a| {
             with_values(z, |z| {
                 with_values(&grad, |dy| {
-                    let n = a.len();
-                    let (mut da, mut dz) = (Vec::with_capacity(n), Vec::with_capacity(n));
-                    da.spare_capacity_mut()[..n].par_chunks_mut(BLOCK).zip(dz.spare_capacity_mut()[..n].par_chunks_mut(BLOCK)).enumerate().for_each(|(t, (dac, dzc))| {
-                        let at = t * BLOCK;
-                        gate_gradients(&a[at..], &z[at..], &dy[at..], dac, dzc);
-                    });
-                    // SAFETY: every block of both was written in full: the two blocks have one
+                    // SAFETY: every block of both is written in full: the two blocks have one
                     // length, and a, z and ∂y (of that length) run past them.
-                    unsafe {
-                        da.set_len(n);
-                        dz.set_len(n);
-                    }
-                    Ok((da, dz))
+                    Ok(unsafe {
+                        written_pair(a.len(), a.len(), |da, dz| {
+                            da.par_chunks_mut(BLOCK).zip(dz.par_chunks_mut(BLOCK)).enumerate().for_each(|(t, (dac, dzc))| {
+                                let at = t * BLOCK;
+                                gate_gradients(&a[at..], &z[at..], &dy[at..], dac, dzc);
+                            })
+                        })
+                    })
                 })
             })
         })?;

@@ -11,7 +11,7 @@
 //! copied the input and the output through two transposes each and kept all four copies,
 //! a fifth of a ViL-T training step's memory.
 
-use super::{fusable, rows_and_sums, rows_per_task, values, with_values};
+use super::{fusable, rows_and_sums, rows_per_task, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -56,20 +56,21 @@ impl CustomOp3 for Headwise {
         let (x, w, b) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         let (bs, inner) = (self.bs, self.nb * self.bs);
         let per = rows_per_task(x.len() / inner) * inner;
-        // Written straight into fresh memory (no zero fill first).
-        let mut y = Vec::with_capacity(x.len());
-        y.spare_capacity_mut()[..x.len()].par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
-            for (yr, xr) in yc.chunks_mut(inner).zip(xc.chunks(inner)) {
-                // ViL's blocks of 4 with the width a constant: unrolled, no bounds checks.
-                match bs {
-                    4 => forward_row(4, w, b, yr, xr),
-                    _ => forward_row(bs, w, b, yr, xr),
-                }
-            }
-        });
-        // SAFETY: every row of `inner` was written (x's length is a multiple of it, bs divides
+        // SAFETY: every row of `inner` is written (x's length is a multiple of it, bs divides
         // it, and `forward_row` writes each of a row's blocks in full).
-        unsafe { y.set_len(x.len()) };
+        let y = unsafe {
+            written(x.len(), |y| {
+                y.par_chunks_mut(per).zip(x.par_chunks(per)).for_each(|(yc, xc)| {
+                    for (yr, xr) in yc.chunks_mut(inner).zip(xc.chunks(inner)) {
+                        // ViL's blocks of 4 with the width a constant: unrolled, no bounds checks.
+                        match bs {
+                            4 => forward_row(4, w, b, yr, xr),
+                            _ => forward_row(bs, w, b, yr, xr),
+                        }
+                    }
+                })
+            })
+        };
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 

@@ -13,7 +13,7 @@
 //! ([`composed`]), whose ∂γ, ∂β went through candle's single-threaded
 //! strided reduction (the largest item of a ViL-T training step's profile).
 
-use super::{fusable, rows_and_sums, rows_per_task, values, with_values};
+use super::{fusable, rows_and_sums, rows_per_task, values, with_values, written_pair};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -71,35 +71,32 @@ impl CustomOp3 for LayerNorm {
         let (d, g) = (self.width, self.group());
         let rows = x.len() / d;
         let per = rows_per_task(rows);
-        // y and the statistics are written straight into fresh memory (no zero fill first).
-        let (mut y, mut stats) = (Vec::with_capacity(x.len()), Vec::with_capacity(2 * rows * self.groups));
-        let (yu, su) = (&mut y.spare_capacity_mut()[..x.len()], &mut stats.spare_capacity_mut()[..2 * rows * self.groups]);
-        yu.par_chunks_mut(per * d).zip(su.par_chunks_mut(per * 2 * self.groups)).enumerate().for_each(|(task, (yc, sc))| {
-            let first = task * per * self.groups; // the task's first row group
-            let xc = &x[first * g..][..yc.len()];
-            for (n, ((xb, yb), sb)) in xc.chunks(SIDE * g).zip(yc.chunks_mut(SIDE * g)).zip(sc.chunks_mut(2 * SIDE)).enumerate() {
-                let segs = xb.len() / g;
-                let mean = side_sums(xb, g, segs, |_, v| v).map(|s| s / g as f32);
-                let var = side_sums(xb, g, segs, |l, v| (v - mean[l]) * (v - mean[l])).map(|s| s / g as f32);
-                for (l, ((xg, yg), st)) in xb.chunks(g).zip(yb.chunks_mut(g)).zip(sb.chunks_mut(2)).enumerate() {
-                    let j = (first + n * SIDE + l) % self.groups;
-                    let (mean, inv) = (mean[l], 1.0 / (var[l] + self.eps).sqrt());
-                    let (gg, bg) = (&gamma[j * g..][..g], &beta[j * g..][..g]);
-                    for (((o, v), gm), bt) in yg.iter_mut().zip(xg).zip(gg).zip(bg) {
-                        o.write((v - mean) * inv * gm + bt);
+        // SAFETY: every element of both is written: each task's rows of d, in blocks of SIDE
+        // groups of g (g divides d, so a block holds whole groups), and each group's pair of
+        // statistics.
+        let (y, stats) = unsafe {
+            written_pair(x.len(), 2 * rows * self.groups, |y, stats| {
+                y.par_chunks_mut(per * d).zip(stats.par_chunks_mut(per * 2 * self.groups)).enumerate().for_each(|(task, (yc, sc))| {
+                    let first = task * per * self.groups; // the task's first row group
+                    let xc = &x[first * g..][..yc.len()];
+                    for (n, ((xb, yb), sb)) in xc.chunks(SIDE * g).zip(yc.chunks_mut(SIDE * g)).zip(sc.chunks_mut(2 * SIDE)).enumerate() {
+                        let segs = xb.len() / g;
+                        let mean = side_sums(xb, g, segs, |_, v| v).map(|s| s / g as f32);
+                        let var = side_sums(xb, g, segs, |l, v| (v - mean[l]) * (v - mean[l])).map(|s| s / g as f32);
+                        for (l, ((xg, yg), st)) in xb.chunks(g).zip(yb.chunks_mut(g)).zip(sb.chunks_mut(2)).enumerate() {
+                            let j = (first + n * SIDE + l) % self.groups;
+                            let (mean, inv) = (mean[l], 1.0 / (var[l] + self.eps).sqrt());
+                            let (gg, bg) = (&gamma[j * g..][..g], &beta[j * g..][..g]);
+                            for (((o, v), gm), bt) in yg.iter_mut().zip(xg).zip(gg).zip(bg) {
+                                o.write((v - mean) * inv * gm + bt);
+                            }
+                            st[0].write(mean);
+                            st[1].write(inv);
+                        }
                     }
-                    st[0].write(mean);
-                    st[1].write(inv);
-                }
-            }
-        });
-        // SAFETY: every element of both was written: each task's rows of d, in blocks of
-        // SIDE groups of g (g divides d, so a block holds whole groups), and each group's pair
-        // of statistics.
-        unsafe {
-            y.set_len(x.len());
-            stats.set_len(2 * rows * self.groups);
-        }
+                })
+            })
+        };
         let _ = self.stats.set(stats);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -153,6 +150,7 @@ const SIDE: usize = 8;
 fn side_sums(xs: &[f32], g: usize, n: usize, f: impl Fn(usize, f32) -> f32) -> [f32; SIDE] {
     let mut acc = [-0.0f32; SIDE];
     let xs = &xs[..n * g];
+    // A full block with the lane count a constant (unrolled, the common case), else the tail.
     if n == SIDE {
         for k in 0..g {
             for (l, a) in acc.iter_mut().enumerate() {

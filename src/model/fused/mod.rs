@@ -9,8 +9,9 @@
 //!
 //! An output every element of which the op writes is allocated without a zero fill
 //! (`vec![0.0; n]` was a `memset` over every output, 4–6 % of a training step): products
-//! through `packed::matmul_new` / `matmul_threaded_new`, other writes through `MaybeUninit`
-//! into the vector's spare capacity, each beside a note of why every element is written.
+//! through `packed::matmul_new`, `matmul_threaded_new` and `matmul_into`, other writes through
+//! `MaybeUninit` into the storage `written` hands out, each call beside a note of why every
+//! element is written.
 //! Outputs the op adds into (scattered gradients, running sums) keep their zeros.
 
 pub mod activation;
@@ -33,6 +34,7 @@ pub mod pool;
 
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The values of a contiguous f32 CPU storage.
 fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
@@ -49,6 +51,32 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
         Storage::Cpu(cpu) => f(values(cpu, layout)?),
         _ => bail!("fused op: the fused kernel runs on the CPU"),
     }
+}
+
+/// A new vector of `len` floats, every one of them written by `fill` into the vector's
+/// uninitialised storage (through `MaybeUninit::write`, or by `gemm` with the destination
+/// unread): an output without the zero fill `vec![0.0; len]` would cost first.
+///
+/// # Safety
+/// `fill` must write every one of the `len` elements.
+unsafe fn written(len: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    // SAFETY: the caller's promise, passed on.
+    unsafe { written_pair(len, 0, |out, _| fill(out)).0 }
+}
+
+/// [`written`] for two outputs filled together (`a` and `b` floats long).
+///
+/// # Safety
+/// `fill` must write every element of both.
+unsafe fn written_pair(a: usize, b: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>], &mut [MaybeUninit<f32>])) -> (Vec<f32>, Vec<f32>) {
+    let (mut first, mut second) = (Vec::with_capacity(a), Vec::with_capacity(b));
+    fill(&mut first.spare_capacity_mut()[..a], &mut second.spare_capacity_mut()[..b]);
+    // SAFETY: the caller vouches that `fill` initialised all of both lengths.
+    unsafe {
+        first.set_len(a);
+        second.set_len(b);
+    }
+    (first, second)
 }
 
 /// The input gradient of a one-input op: `f(x, ∂y)` gives ∂x (x's length) from the values of

@@ -3,6 +3,7 @@
 //! linear layer), gathering one head's rows out of it and scattering them back, and
 //! single-threaded small matrix products through the `gemm` crate (the threads are the heads).
 
+use super::written;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -43,28 +44,29 @@ impl Packed {
     /// (S, width) each), one batch element per thread, written straight into fresh memory.
     pub(super) fn scatter<'a>(&self, parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) -> Vec<f32> {
         let slab = self.s * parts * self.nh * width;
-        let len = self.b * slab;
-        let mut out = Vec::with_capacity(len);
-        if slab > 0 {
-            out.spare_capacity_mut()[..len].par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
-                for h in 0..self.nh {
-                    let head = b * self.nh + h;
-                    for part in 0..parts {
-                        let src = rows(head, part);
-                        for t in 0..self.s {
-                            let at = self.offset(parts, width, h, t, part);
-                            o[at..at + width].iter_mut().zip(&src[t * width..(t + 1) * width]).for_each(|(o, v)| {
-                                o.write(*v);
-                            });
+        if slab == 0 {
+            return Vec::new();
+        }
+        // SAFETY: every element is written: in each batch element's slab the loops cover all
+        // NH·parts·S rows of `width`, which is the whole slab.
+        unsafe {
+            written(self.b * slab, |out| {
+                out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
+                    for h in 0..self.nh {
+                        let head = b * self.nh + h;
+                        for part in 0..parts {
+                            let src = rows(head, part);
+                            for t in 0..self.s {
+                                let at = self.offset(parts, width, h, t, part);
+                                o[at..at + width].iter_mut().zip(&src[t * width..(t + 1) * width]).for_each(|(o, v)| {
+                                    o.write(*v);
+                                });
+                            }
                         }
                     }
-                }
-            });
+                })
+            })
         }
-        // SAFETY: every element was written: in each batch element's slab the loops above
-        // cover all NH·parts·S rows of `width`, which is the whole slab.
-        unsafe { out.set_len(len) };
-        out
     }
 }
 
@@ -122,7 +124,8 @@ pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View,
 /// memory instead of over a zero fill first (the fill is a memset of every output, 4–6 % of
 /// a training step when every product paid it).
 pub(super) fn matmul_new(scale: f32, lhs: View, rhs: View) -> Vec<f32> {
-    fresh(None, scale, lhs, rhs, gemm::Parallelism::None)
+    // SAFETY: `matmul_into` writes every one of the product's elements.
+    unsafe { written(lhs.rows * rhs.cols, |dst| matmul_into(dst, scale, lhs, rhs)) }
 }
 
 /// scale·lhs·rhs written into `dst` (row-major, lhs.rows × rhs.cols, not yet initialised),
@@ -138,32 +141,27 @@ pub(super) fn matmul_into(dst: &mut [MaybeUninit<f32>], scale: f32, lhs: View, r
 /// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
 /// matrix, on rayon's threads: [`matmul_threaded`] into fresh memory (see [`matmul_new`]).
 pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View) -> Vec<f32> {
-    fresh(start, scale, lhs, rhs, threads())
+    let n = rhs.cols;
+    // SAFETY: every element is written: without `start` gemm writes scale·lhs·rhs into each
+    // (zeros when the inner dimension is empty); with it, each row is first written as
+    // `start` (n values, asserted) and the product added into it.
+    unsafe {
+        written(lhs.rows * n, |dst| {
+            if let Some(start) = start {
+                assert!(start.len() == n, "matmul start row");
+                dst.chunks_mut(n.max(1)).for_each(|row| {
+                    row.iter_mut().zip(start).for_each(|(d, v)| {
+                        d.write(*v);
+                    });
+                });
+            }
+            product(dst.as_mut_ptr().cast(), if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, threads());
+        })
+    }
 }
 
 fn threads() -> gemm::Parallelism {
     gemm::Parallelism::Rayon(rayon::current_num_threads())
-}
-
-fn fresh(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) -> Vec<f32> {
-    let (m, n) = (lhs.rows, rhs.cols);
-    let mut dst = Vec::<f32>::with_capacity(m * n);
-    let ptr = dst.as_mut_ptr();
-    if let Some(start) = start {
-        assert!(start.len() == n, "matmul start row");
-        for r in 0..m {
-            // SAFETY: row r of the m·n capacity; `start` is another allocation.
-            unsafe { std::ptr::copy_nonoverlapping(start.as_ptr(), ptr.add(r * n), n) };
-        }
-    }
-    // SAFETY: `product` writes every one of the m·n elements (gemm with dst not read writes
-    // scale·lhs·rhs into each, zeros when k = 0; with `start` it adds into the rows copied
-    // above), all inside the capacity, so they are initialised before the length is set.
-    unsafe {
-        product(ptr, if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, parallelism);
-        dst.set_len(m * n);
-    }
-    dst
 }
 
 /// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs, dst not read when keep = 0.
