@@ -15,7 +15,7 @@ use simgap::dataset::pairs::{sample, ClipMeta};
 use simgap::dataset::{self, config, Extras, Format, Job, Shard};
 use simgap::model::bilstm::BiLstm;
 use simgap::model::temporal::{ClipEncoder, MlstmClip};
-use simgap::train::clips::{init_seeded, train, trainable, SiameseConfig};
+use simgap::train::clips::{init_seeded, train, trainable, Plan, SiameseConfig};
 use simgap::workbench::junctions::set::{scene_text, Junction};
 use std::collections::HashMap;
 use std::path::Path;
@@ -56,7 +56,7 @@ fn pairs_per_second(kind: &str, frames: usize) -> f64 {
     init_seeded(&map, 1).unwrap();
     let config = SiameseConfig { epochs: 2, batch: 32, ..SiameseConfig::default() };
     let t = Instant::now();
-    train(net.as_ref(), trainable(&map), &data, &pairs, &config).unwrap();
+    train(net.as_ref(), trainable(&map), &data, &Plan::Shuffled(&pairs), &config).unwrap();
     (pairs.len() * config.epochs) as f64 / t.elapsed().as_secs_f64()
 }
 

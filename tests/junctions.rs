@@ -250,6 +250,8 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("seed = 3", "seed = 3\nlanes_typo = 1", "unknown field `lanes_typo`"),
         ("seed = 3", "seed = 3\narm_jitter_deg = 30", "arm_jitter_deg 30 (0 to 14)"),
         ("min = 1.01", "min = 1.01\n[end_to_end]\nmodels = [\"gru\"]", "end_to_end.models: `gru` is not one of temporal.models"),
+        ("min = 1.01", "min = 1.01\n[end_to_end]\ngroups = { junctions = 1, clips = 4 }", "end_to_end.groups: at least 2 junctions and 2 clips of each a step, not 1 and 4"),
+        ("spread_seeds = [5]", "spread_seeds = [5]\npositive_weight = 2.0\n[end_to_end]\ngroups = { junctions = 2, clips = 2 }", "it does not take [temporal] positive_weight"),
         ("method = \"bilstm\"", "method = \"mlstm-e2e\"", "method a temporal model"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nweight_decay = -0.1", "temporal.weight_decay: -0.1 is not in [0, 1)"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"best\"", "unknown variant `best`"),
@@ -286,8 +288,9 @@ fn real_clips_are_verified_and_retrieved_with_the_rendered_models() {
     assert!(err.contains("b2/1.png") && err.contains("cannot decode"), "{err}");
     assert!(!out.join("render-day-and-night").exists());
     // ... or, with skip_corrupt, is left out and listed.
-    // The BiLSTM trained end to end is measured on the real clips too, with its own encoder.
-    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\n")).unwrap();
+    // The BiLSTM trained end to end (in steps of both train junctions' 3 clips) is measured
+    // on the real clips too, with its own encoder.
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\ngroups = { junctions = 2, clips = 3 }\n")).unwrap();
     let r = junctions::run(&exp, &out, None, |_| {}).unwrap();
     let real = r.lighting[0].real.as_ref().expect("the real clips are measured");
     // Two junctions of two clips: 2 positives, and at ratio 1 two of the 4 negatives.

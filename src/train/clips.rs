@@ -4,6 +4,7 @@
 //! clips are per-frame features (T, F) of a frozen frame encoder, cached — the paper's
 //! greedy training.
 
+use super::clip_groups::Pool;
 use super::optim::{AdamW, AdamWConfig};
 use super::siamese::contrastive_pairs;
 use crate::dataset::pairs::Pair;
@@ -80,20 +81,55 @@ fn pair_distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[
     Ok(pair_distance(&a, &b)?)
 }
 
-/// Trains `net` (its parameters `vars`) on `pairs` of the clips `clips` (clip id →
-/// features (T, F)). Returns the mean loss of each epoch.
-pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
-    epochs(net, vars, clips, pairs, config, |_, _| Ok(()))
+/// How each epoch's steps are drawn from the training pairs.
+#[derive(Debug, Clone)]
+pub enum Plan<'a> {
+    /// Epoch e's shuffle of the pairs (from (seed, e)) cut into batches of
+    /// [`SiameseConfig::batch`], positives weighted by [`SiameseConfig::positive_weight`].
+    Shuffled(&'a [Pair]),
+    /// A few junctions' clips a step and every pair among them ([`Pool::steps`]), each step
+    /// weighing its positives by its own [`balance`]: the config's `batch` and
+    /// `positive_weight` are not read.
+    Groups(Pool<'a>),
+}
+
+impl Plan<'_> {
+    /// Epoch `epoch`'s steps.
+    pub fn steps(&self, config: &SiameseConfig, epoch: usize) -> Vec<Step> {
+        match self {
+            Plan::Shuffled(pairs) => {
+                let mut order: Vec<&Pair> = pairs.iter().collect();
+                order.shuffle(&mut stream(config.seed, epoch as u64, "siamese-order"));
+                order.chunks(config.batch.max(1)).map(|batch| Step { pairs: batch.iter().map(|p| (*p).clone()).collect(), positive_weight: config.positive_weight }).collect()
+            }
+            Plan::Groups(pool) => pool.steps(config.seed, epoch),
+        }
+    }
+
+    /// The pairs trained on over all of `config`'s epochs (a pair counted once per step
+    /// that holds it): what a pairs-per-second figure divides.
+    pub fn pairs(&self, config: &SiameseConfig) -> usize {
+        match self {
+            Plan::Shuffled(pairs) => pairs.len() * config.epochs,
+            Plan::Groups(_) => (0..config.epochs).map(|e| self.steps(config, e).iter().map(|s| s.pairs.len()).sum::<usize>()).sum(),
+        }
+    }
+}
+
+/// Trains `net` (its parameters `vars`) on the training pairs of `plan`, of the clips
+/// `clips` (clip id → features (T, F)). Returns the mean loss of each epoch.
+pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
+    epochs(net, vars, clips, plan, config, |_, _| Ok(()))
 }
 
 /// [`train`], scoring the model after every epoch with `score` (e.g. its validation AUC,
 /// computed by the caller: training knows nothing of evaluation) and keeping the weights of
 /// the best-scoring epoch — early stopping on validation, with every epoch still run so
 /// the scores of all are reported.
-pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig, mut score: impl FnMut(&dyn ClipEncoder) -> Result<f64, ModelError>) -> Result<Selected, ModelError> {
+pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut score: impl FnMut(&dyn ClipEncoder) -> Result<f64, ModelError>) -> Result<Selected, ModelError> {
     let (mut scores, mut best): (Vec<f64>, Option<(usize, Vec<Tensor>)>) = (Vec::new(), None);
     let kept = vars.clone();
-    let losses = epochs(net, vars, clips, pairs, config, |epoch, net| {
+    let losses = epochs(net, vars, clips, plan, config, |epoch, net| {
         let s = score(net)?;
         // The first epoch, or one that beats every earlier score (ties keep the earlier).
         if scores.iter().all(|b| s > *b) {
@@ -109,27 +145,43 @@ pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &
     Ok(Selected { losses, scores, epoch })
 }
 
-/// The epochs of [`train`], calling `after(epoch, net)` at the end of each.
-fn epochs(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, pairs: &[Pair], config: &SiameseConfig, mut after: impl FnMut(usize, &dyn ClipEncoder) -> Result<(), ModelError>) -> Result<Vec<f64>, ModelError> {
-    if pairs.is_empty() || config.batch == 0 {
+/// One optimiser step: its pairs and the weight of their positives in the loss.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    /// The pairs whose loss the step descends.
+    pub pairs: Vec<Pair>,
+    /// The weight of their positives in the contrastive loss.
+    pub positive_weight: f64,
+}
+
+/// Negatives / positives of `pairs`, at least 1 (1 without positives): the seed's weight
+/// of positive pairs, which balances the two in the loss.
+pub fn balance(pairs: &[Pair]) -> f64 {
+    let (pos, neg) = (pairs.iter().filter(|p| p.same).count(), pairs.iter().filter(|p| !p.same).count());
+    if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }
+}
+
+/// The epochs of training, each `plan`'s steps; `after(epoch, net)` is called at the end
+/// of each. Returns the mean loss of each epoch (over its pairs).
+fn epochs(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut after: impl FnMut(usize, &dyn ClipEncoder) -> Result<(), ModelError>) -> Result<Vec<f64>, ModelError> {
+    if matches!(plan, Plan::Shuffled(p) if p.is_empty() || config.batch == 0) {
         return Err(ModelError::Config("Siamese training needs pairs and a batch of at least one".into()));
     }
     let mut optimiser = AdamW::new(vars, AdamWConfig { weight_decay: config.weight_decay, ..AdamWConfig::default() })?;
     let device = clips.values().next().map(|t| t.device().clone()).unwrap_or(candle_core::Device::Cpu);
     let mut losses = Vec::with_capacity(config.epochs);
     for epoch in 0..config.epochs {
-        let mut order: Vec<&Pair> = pairs.iter().collect();
-        order.shuffle(&mut stream(config.seed, epoch as u64, "siamese-order"));
         let (mut sum, mut n) = (0.0, 0usize);
-        for batch in order.chunks(config.batch) {
-            let d = pair_distances(net, clips, batch)?;
+        for step in plan.steps(config, epoch).iter().filter(|s| !s.pairs.is_empty()) {
+            let batch: Vec<&Pair> = step.pairs.iter().collect();
+            let d = pair_distances(net, clips, &batch)?;
             let same = Tensor::from_vec(batch.iter().map(|p| if p.same { 1f32 } else { 0.0 }).collect::<Vec<_>>(), batch.len(), &device)?.to_dtype(d.dtype())?;
-            let loss = contrastive_pairs(&d, &same, config.margin, config.positive_weight)?;
+            let loss = contrastive_pairs(&d, &same, config.margin, step.positive_weight)?;
             sum += f64::from(loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?) * batch.len() as f64;
             n += batch.len();
             optimiser.step(&loss.backward()?, config.lr, None)?;
         }
-        losses.push(sum / n as f64);
+        losses.push(if n == 0 { 0.0 } else { sum / n as f64 });
         after(epoch, net)?;
     }
     Ok(losses)
@@ -190,7 +242,7 @@ pub fn distances(net: &dyn ClipEncoder, clips: &HashMap<u64, Tensor>, pairs: &[P
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::dataset::pairs::{sample, ClipMeta};
     use crate::eval::pairs::best_threshold;
@@ -202,7 +254,7 @@ mod tests {
     /// Two "junctions" whose clips hold the same frames in opposite orders (a ramp up and
     /// a ramp down, each frame a noisy one-hot of its step): no bag of frames tells them
     /// apart, the order does.
-    fn clips(n: usize, seed: u64) -> (Vec<ClipMeta>, HashMap<u64, Tensor>) {
+    pub(crate) fn clips(n: usize, seed: u64) -> (Vec<ClipMeta>, HashMap<u64, Tensor>) {
         use rand::Rng;
         let (frames, features) = (6, 6);
         let mut rng = stream(seed, 0, "toy-clips");
@@ -235,7 +287,7 @@ mod tests {
             let net: Box<dyn ClipEncoder> = if kind == "bilstm" { Box::new(BiLstm::new(vb, 6, 8).unwrap()) } else { Box::new(MlstmClip::new(vb, 6, 8).unwrap()) };
             let before = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
             let config = SiameseConfig { epochs: 25, lr: 1e-2, batch: 16, ..SiameseConfig::default() };
-            let losses = train(net.as_ref(), trainable(&map), &data, &train_pairs, &config).unwrap();
+            let losses = train(net.as_ref(), trainable(&map), &data, &Plan::Shuffled(&train_pairs), &config).unwrap();
             let after = best_threshold(&distances(net.as_ref(), &data, &test_pairs).unwrap(), &same).1;
             assert!(losses[losses.len() - 1] < 0.5 * losses[0], "{kind}: loss {losses:?}");
             assert!(after >= 0.95, "{kind}: held-out verification accuracy {before:.2} → {after:.2}");
@@ -260,7 +312,7 @@ mod tests {
         let (map, net) = fresh();
         let mut seen = Vec::new();
         let made_up = [0.2, 0.7, 0.7, 0.4];
-        let kept = train_selecting(&net, trainable(&map), &data, &pairs, &config, |net| {
+        let kept = train_selecting(&net, trainable(&map), &data, &Plan::Shuffled(&pairs), &config, |net| {
             seen.push(descriptors(net, &data, &ids).unwrap());
             Ok(made_up[seen.len() - 1])
         })
@@ -269,7 +321,7 @@ mod tests {
         assert_eq!(descriptors(&net, &data, &ids).unwrap(), seen[1]);
         assert_ne!(seen[1], seen[3], "the epochs' weights differ");
         let (map, plain) = fresh();
-        let losses = train(&plain, trainable(&map), &data, &pairs, &config).unwrap();
+        let losses = train(&plain, trainable(&map), &data, &Plan::Shuffled(&pairs), &config).unwrap();
         assert_eq!(losses, kept.losses);
         assert_eq!(descriptors(&plain, &data, &ids).unwrap(), seen[3]);
     }

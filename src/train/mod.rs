@@ -5,6 +5,7 @@
 //! optimiser state.
 
 pub mod adapt;
+pub mod clip_groups;
 pub mod clips;
 pub mod data;
 pub mod metric;

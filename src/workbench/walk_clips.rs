@@ -178,7 +178,7 @@ impl Workbench<'_> {
         self.stage("clips", &format!("train the walk clip model ({} train pairs)", train_pairs.len()), Stage::Clips, &hash, |d, log| {
             let map = VarMap::new();
             let net = build(&map)?;
-            let losses = clip_training::train(&net, clip_training::trainable(&map), &features, &train_pairs, &config)?;
+            let losses = clip_training::train(&net, clip_training::trainable(&map), &features, &clip_training::Plan::Shuffled(&train_pairs), &config)?;
             log(format!("  walk clips: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             std::fs::write(d.join("losses.json"), serde_json::to_string(&losses).expect("numbers")).map_err(|e| io(&d.join("losses.json"), e))?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))

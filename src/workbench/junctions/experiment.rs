@@ -4,6 +4,7 @@
 
 use super::set::JunctionSet;
 use crate::train::metric::MetricLoss;
+use crate::train::clip_groups::Groups;
 use crate::workbench::experiment::Header;
 use crate::workbench::WorkbenchError;
 use serde::{Deserialize, Serialize};
@@ -228,8 +229,14 @@ pub struct EndToEndSettings {
     pub lr: f64,
     /// Pairs per step: every clip of a step's pairs goes through the encoder once, so a
     /// batch of many pairs over few train clips costs little more than one of few pairs.
+    /// Not read with `groups`.
     #[serde(default = "default_e2e_batch")]
     pub batch: usize,
+    /// `groups = { junctions = P, clips = K }`: each step P train junctions' K clips and
+    /// every pair among them ([`crate::train::clip_groups`]) instead of `batch` shuffled
+    /// pairs — what keeps a step's images few when there are many train clips.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub groups: Option<Groups>,
 }
 
 fn default_e2e_epochs() -> usize {
@@ -355,6 +362,14 @@ impl JunctionsExperiment {
             only_temporal_models("end_to_end.models", &e.models, &exp.temporal.models).map_err(bad)?;
             if e.epochs == 0 || e.batch == 0 || e.lr.is_nan() || e.lr <= 0.0 {
                 return Err(bad("end_to_end: epochs, batch and lr must be positive".into()));
+            }
+            if let Some(g) = e.groups {
+                if g.junctions < 2 || g.clips < 2 {
+                    return Err(bad(format!("end_to_end.groups: at least 2 junctions and 2 clips of each a step, not {} and {}", g.junctions, g.clips)));
+                }
+                if exp.temporal.positive_weight.is_some() {
+                    return Err(bad("end_to_end.groups weighs each step's positives by its own balance: it does not take [temporal] positive_weight".into()));
+                }
             }
         }
         for g in &exp.gates {

@@ -24,7 +24,8 @@ use crate::eval::pairs::{best_threshold, euclidean, frame_vote_distance, retriev
 use crate::model::bilstm::BiLstm;
 use crate::model::temporal::{ClipEncoder, EndToEnd, FrameHead, MlstmClip};
 use crate::model::{self, ModelError};
-use crate::train::clips::{self as clip_training, SiameseConfig};
+use crate::train::clip_groups::Pool;
+use crate::train::clips::{self as clip_training, Plan, SiameseConfig};
 use crate::train::{self, Recipe};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -294,11 +295,11 @@ impl Run<'_> {
             let started = Instant::now();
             let vars = clip_training::trainable(&map);
             let losses = match t.select {
-                experiment::EpochSelection::Last => clip_training::train(net.as_ref(), vars, features, &train_pairs, &config)?,
+                experiment::EpochSelection::Last => clip_training::train(net.as_ref(), vars, features, &Plan::Shuffled(&train_pairs), &config)?,
                 experiment::EpochSelection::Validation => {
                     let val: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
                     let same: Vec<bool> = val.iter().map(|p| p.same).collect();
-                    let kept = clip_training::train_selecting(net.as_ref(), vars, features, &train_pairs, &config, |net| Ok(sweep(&clip_training::distances(net, features, &val)?, &same).1))?;
+                    let kept = clip_training::train_selecting(net.as_ref(), vars, features, &Plan::Shuffled(&train_pairs), &config, |net| Ok(sweep(&clip_training::distances(net, features, &val)?, &same).1))?;
                     log(format!("  {name}: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
                     write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
                     kept.losses
@@ -347,9 +348,16 @@ impl Run<'_> {
             let mut vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| !model::params::is_buffer(n) && !n.starts_with(head)).collect();
             vars.extend(clip_training::trainable(&map));
             let started = Instant::now();
-            let losses = clip_training::train(&EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() }, vars, &images, &train_pairs, &config)?;
-            log(format!("  {name}-e2e: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
-            write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: (train_pairs.len() * settings.epochs) as f64 })?;
+            let both = EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() };
+            let junction_of: HashMap<u64, usize> = clips.iter().map(|c| (c.id, c.junction)).collect();
+            let plan = match settings.groups {
+                None => Plan::Shuffled(&train_pairs),
+                Some(groups) => Plan::Groups(Pool::new(&junction_of, &train_pairs, groups)?),
+            };
+            let losses = clip_training::train(&both, vars, &images, &plan, &config)?;
+            let trained = plan.pairs(&config);
+            log(format!("  {name}-e2e: loss {:.4} → {:.4} ({trained} pairs)", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
+            write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: trained as f64 })?;
             write_json(&d.join("losses.json"), &losses)?;
             tuned.params().save(&d.join("encoder.safetensors"))?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
@@ -382,11 +390,11 @@ impl Run<'_> {
         let force = self.force(JunctionStage::Baseline);
         self.stages.run(&dir, &format!("train Siamese-CNN on frame pairs ({})", lighting.name), force, &hash, |d, log| {
             let frame_pairs: Vec<Pair> = pairs::sample(&metas, t.negatives_per_positive, Some(b.frame_pairs), t.seed).map_err(WorkbenchError::Experiment)?.into_iter().filter(|p| p.split == "train").collect();
-            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: balance(&frame_pairs), batch: t.batch, seed: t.seed, weight_decay: 0.0 };
+            let config = SiameseConfig { epochs: b.epochs, lr: t.lr, margin: t.margin, positive_weight: clip_training::balance(&frame_pairs), batch: t.batch, seed: t.seed, weight_decay: 0.0 };
             let map = VarMap::new();
             let head = FrameHead::new(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu), width, b.hidden, b.width).map_err(ModelError::from)?;
             clip_training::init_seeded(&map, t.seed)?;
-            let losses = clip_training::train(&head, clip_training::trainable(&map), &frames, &frame_pairs, &config)?;
+            let losses = clip_training::train(&head, clip_training::trainable(&map), &frames, &Plan::Shuffled(&frame_pairs), &config)?;
             log(format!("  Siamese-CNN: {} frame pairs, loss {:.4} → {:.4}", frame_pairs.len(), losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             write_json(&d.join("losses.json"), &losses)?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
@@ -443,18 +451,12 @@ fn write_encoder_manifest<'a>(dir: &Path, frames: impl Iterator<Item = EncoderFr
 }
 
 /// The clip models' contrastive weight of positive pairs: `[temporal] positive_weight`, or
-/// [`balance`] of their training pairs.
+/// [`clip_training::balance`] of their training pairs (the Siamese-CNN's frame pairs always
+/// take the balance: `positive_weight` is a setting of the clip models, not of the baseline).
 fn positive_weight(t: &experiment::TemporalSettings, train_pairs: &[Pair]) -> f64 {
-    t.positive_weight.unwrap_or_else(|| balance(train_pairs))
+    t.positive_weight.unwrap_or_else(|| clip_training::balance(train_pairs))
 }
 
-/// Negatives / positives of training pairs, at least 1 (1 without positives): the seed's
-/// weight of positive pairs. The Siamese-CNN's frame pairs always take it —
-/// `[temporal] positive_weight` is a setting of the clip models, not of the baseline.
-fn balance(train_pairs: &[Pair]) -> f64 {
-    let (pos, neg) = (train_pairs.iter().filter(|p| p.same).count(), train_pairs.iter().filter(|p| !p.same).count());
-    if pos == 0 { 1.0 } else { (neg as f64 / pos as f64).max(1.0) }
-}
 
 /// Each clip's frames as one tensor of images (T, 3, H, W) at the encoder's input size,
 /// normalised as in training (no augmentation): what [`EndToEnd`] reads.
