@@ -126,12 +126,6 @@ impl Vil {
         Ok(layer_norm(x, &gamma, &self.params.get(&format!("{prefix}.bias"))?, eps)?)
     }
 
-    /// The headwise (block-diagonal) projection y[h, o] = Σ_d x[h, d] · W[h, o, d] + b
-    /// (the fused op of [`fused::headwise`]).
-    fn headwise(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
-        Ok(fused::headwise::headwise(x, &self.params.get(&format!("{prefix}.weight"))?, &self.params.get(&format!("{prefix}.bias"))?)?)
-    }
-
     /// One sub-block: x + layer(norm(x)).
     fn sub_block(&self, x: &Tensor, prefix: &str) -> Result<Tensor, ModelError> {
         let c = &self.config;
@@ -139,15 +133,19 @@ impl Vil {
         let (inner, (gh, gw)) = (c.inner(), c.grid());
         let p = |s: &str| self.params.get(&format!("{prefix}.layer.{s}"));
         let h = self.residual_norm(x, &format!("{prefix}.norm"), EPS)?;
-        let up = linear(&h, &p("proj_up.weight")?, Some(&p("proj_up.bias")?))?;
-        let x_m = up.narrow(D::Minus1, 0, inner)?;
-        let z = up.narrow(D::Minus1, inner, inner)?;
+        // The up-projection's two halves as two products: x_m and z come out contiguous, and
+        // backward nothing pads their gradients back to the joint width (a narrow's
+        // backward), only the weight's halves.
+        let (w_up, b_up) = (p("proj_up.weight")?, p("proj_up.bias")?);
+        let half = |i: usize| linear(&h, &w_up.narrow(0, i * inner, inner)?, Some(&b_up.narrow(0, i * inner, inner)?));
+        let (x_m, z) = (half(0)?, half(1)?);
         let grid = x_m.reshape((bsz, gh, gw, inner))?;
         let x_c = silu(&fused::depthwise::depthwise(&grid, &p("conv.weight")?, &p("conv.bias")?, 3)?)?.reshape((bsz, n, inner))?;
-        let q = self.headwise(&x_c, &format!("{prefix}.layer.q_proj"))?;
-        let k = self.headwise(&x_c, &format!("{prefix}.layer.k_proj"))?;
-        let v = self.headwise(&x_m, &format!("{prefix}.layer.v_proj"))?;
-        let gates_in = Tensor::cat(&[&q, &k, &v], D::Minus1)?;
+        // [q | k | v] per token: q and k headwise from x_c, v from x_m, in one op.
+        let proj = |s: &str| [p(&format!("q_proj.{s}")), p(&format!("k_proj.{s}")), p(&format!("v_proj.{s}"))];
+        let ([wq, wk, wv], [bq, bk, bv]) = (proj("weight"), proj("bias"));
+        let packed = fused::qkv::pack([&wq?, &wk?, &wv?], [&bq?, &bk?, &bv?])?;
+        let gates_in = fused::qkv::qkv(&x_c, &x_m, &packed, QKV_BLOCK)?;
         let cell = |s: &str| self.params.get(&format!("{prefix}.layer.mlstm_cell.{s}"));
         // Both gates in one projection: (B, N, 2·NH), ĩ then f̃ per head.
         let gate_w = Tensor::cat(&[cell("igate.weight")?, cell("fgate.weight")?], 0)?;

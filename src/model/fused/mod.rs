@@ -23,7 +23,6 @@ pub mod depthwise;
 pub mod flip;
 pub mod gate;
 pub mod grn;
-pub mod headwise;
 pub mod layer_norm;
 pub mod linear;
 pub mod lstm;
@@ -31,6 +30,7 @@ mod math;
 pub mod mlstm;
 mod packed;
 pub mod pool;
+pub mod qkv;
 
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
