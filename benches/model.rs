@@ -89,7 +89,7 @@ fn gemm_table(peers: bool) {
 
 fn one(preset: &str) {
     let dev = Device::Cpu;
-    let mut m = model::build(preset, 1000, SIZE, 0, &dev).unwrap();
+    let m = model::build(preset, 1000, SIZE, 0, &dev).unwrap();
     let x = Tensor::randn(0f32, 1.0, (BATCH, 3, SIZE, SIZE), &dev).unwrap();
     let y = Tensor::from_vec((0..BATCH as u32).collect::<Vec<_>>(), BATCH, &dev).unwrap();
     let before = peak_rss_mib();

@@ -288,10 +288,20 @@ fn real_clips_are_verified_and_retrieved_with_the_rendered_models() {
     assert!(err.contains("b2/1.png") && err.contains("cannot decode"), "{err}");
     assert!(!out.join("render-day-and-night").exists());
     // ... or, with skip_corrupt, is left out and listed.
-    // The BiLSTM trained end to end (in steps of both train junctions' 3 clips) is measured
-    // on the real clips too, with its own encoder.
-    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 1\ngroups = { junctions = 2, clips = 3 }\n")).unwrap();
+    // The BiLSTM trained end to end (in steps of both train junctions' 3 clips, its epoch
+    // kept on validation) is measured on the real clips too, with its own encoder.
+    let exp = JunctionsExperiment::load(&experiment(dir.path(), "[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 2\ngroups = { junctions = 2, clips = 3 }\nselect = \"validation\"\n")).unwrap();
     let r = junctions::run(&exp, &out, None, |_| {}).unwrap();
+    let e2e: Vec<_> = r.lighting[0].rows.iter().filter(|r| r.method == "bilstm-e2e").collect();
+    assert_eq!(e2e.len(), 2, "both scenarios");
+    for row in e2e {
+        let kept = row.kept.as_ref().expect("the e2e row names its kept epoch");
+        assert_eq!(kept.val_auc.len(), 2);
+        assert!(kept.val_auc.iter().all(|a| (0.0..=1.0).contains(a)));
+        // The kept epoch is the best-scoring one, the earliest of ties.
+        let best = kept.val_auc.iter().cloned().fold(f64::MIN, f64::max);
+        assert_eq!(kept.epoch, 1 + kept.val_auc.iter().position(|a| *a == best).unwrap());
+    }
     let real = r.lighting[0].real.as_ref().expect("the real clips are measured");
     // Two junctions of two clips: 2 positives, and at ratio 1 two of the 4 negatives.
     assert_eq!((real.clips, real.junctions, real.pairs), (4, 2, [2, 2]));

@@ -46,7 +46,7 @@ fn loss(m: &dyn ImageModel, x: &Tensor, labels: &Tensor) -> Tensor {
 #[test]
 fn every_trainable_tensor_of_every_model_gets_a_gradient() {
     for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32)] {
-        let mut m = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
+        let m = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
         m.set_training(true);
         let x = input(4, size, 2);
         let labels = Tensor::new(&[0u32, 1, 2, 1], &Device::Cpu).unwrap();

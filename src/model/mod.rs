@@ -164,7 +164,9 @@ pub trait ImageModel: Send + Sync {
     /// `layers` stages/blocks (what fine-tuning freezes).
     fn freeze_prefixes(&self, layers: usize) -> Vec<String>;
     /// Switches train-time behaviour (batch statistics) on or off; most models have none.
-    fn set_training(&mut self, _training: bool) {}
+    /// Through `&self`, so a model borrowed by a training loop can be scored in between
+    /// (the end-to-end junction stage's per-epoch validation).
+    fn set_training(&self, _training: bool) {}
     /// Replaces every batch-norm layer's running statistics by the average of its batch
     /// means and unbiased variances over `batches` of images, each layer normalising with
     /// the batch's own statistics meanwhile (AdaBN, [`crate::train::adapt::adabn`]).

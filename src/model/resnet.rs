@@ -172,7 +172,7 @@ impl ImageModel for ResNet {
         out
     }
 
-    fn set_training(&mut self, training: bool) {
+    fn set_training(&self, training: bool) {
         self.training.store(training, Ordering::Relaxed);
     }
 

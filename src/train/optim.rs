@@ -149,7 +149,7 @@ mod tests {
     fn moments_keep_no_graph_between_steps() {
         // ResNet's gradients record how they were computed; moments built from them
         // without a detach chained every step's graph (memory grew ~19 MB per step).
-        let mut m = crate::model::build("resnet-micro", 3, 32, 1, &Device::Cpu).unwrap();
+        let m = crate::model::build("resnet-micro", 3, 32, 1, &Device::Cpu).unwrap();
         m.set_training(true);
         let mut opt = AdamW::new(m.params().trainable(), AdamWConfig::default()).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 3, 32, 32), &Device::Cpu).unwrap();

@@ -195,6 +195,14 @@ pub enum EpochSelection {
     Validation,
 }
 
+impl EpochSelection {
+    /// Whether it is the default, [`EpochSelection::Last`] (left out of stage hashes, so
+    /// files without the key keep their caches).
+    pub fn is_last(&self) -> bool {
+        *self == EpochSelection::Last
+    }
+}
+
 fn default_hidden() -> usize {
     250
 }
@@ -237,6 +245,10 @@ pub struct EndToEndSettings {
     /// pairs — what keeps a step's images few when there are many train clips.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub groups: Option<Groups>,
+    /// Which epoch is kept, as `[temporal] select`: `last`, or `validation` (the epoch
+    /// whose validation pairs, through the tuned encoder, score the best ROC AUC).
+    #[serde(default, skip_serializing_if = "EpochSelection::is_last")]
+    pub select: EpochSelection,
 }
 
 fn default_e2e_epochs() -> usize {

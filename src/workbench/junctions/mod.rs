@@ -335,17 +335,20 @@ impl Run<'_> {
         let force = self.force(JunctionStage::Temporal);
         let load_encoder = || train::load_run(&encoder.run, "last", &Device::Cpu).map(|(_, m)| m);
         self.stages.run(&dir, &format!("train {name} and the frame encoder end to end on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
-            let mut tuned = load_encoder()?;
+            let tuned = load_encoder()?;
             tuned.set_training(true);
             let mut map = VarMap::new();
             let net = clip_model(name, &map, width, t.hidden, t.seed)?;
             map.load(greedy_dir.join("weights.safetensors")).map_err(|e| io(&greedy_dir.join("weights.safetensors"), e))?;
             let used: std::collections::HashSet<u64> = train_pairs.iter().flat_map(|p| [p.clips.0, p.clips.1]).collect();
             let images = clip_images(clips.iter().filter(|c| used.contains(&c.id)), tuned.input_size())?;
-            // The encoder's weights less its classifier head (unused by the descriptor) and
-            // its batch-norm statistics, and the clip model's.
+            // The encoder's weights less its classifier head (unused by the descriptor), and
+            // the clip model's. Its batch-norm statistics ride along where an epoch is
+            // selected, so the kept epoch's come back with its weights: no gradient reaches
+            // them (training normalises with batch statistics), so the optimiser leaves them.
             let head = tuned.head_prefix();
-            let mut vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| !model::params::is_buffer(n) && !n.starts_with(head)).collect();
+            let keep_buffers = settings.select == experiment::EpochSelection::Validation;
+            let mut vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| (keep_buffers || !model::params::is_buffer(n)) && !n.starts_with(head)).collect();
             vars.extend(clip_training::trainable(&map));
             let started = Instant::now();
             let both = EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() };
@@ -354,7 +357,25 @@ impl Run<'_> {
                 None => Plan::Shuffled(&train_pairs),
                 Some(groups) => Plan::Groups(Pool::new(&junction_of, &train_pairs, groups)?),
             };
-            let losses = clip_training::train(&both, vars, &images, &plan, &config)?;
+            let losses = match settings.select {
+                experiment::EpochSelection::Last => clip_training::train(&both, vars, &images, &plan, &config)?,
+                experiment::EpochSelection::Validation => {
+                    let val: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
+                    let same: Vec<bool> = val.iter().map(|p| p.same).collect();
+                    let val_used: std::collections::HashSet<u64> = val.iter().flat_map(|p| [p.clips.0, p.clips.1]).collect();
+                    let val_images = clip_images(clips.iter().filter(|c| val_used.contains(&c.id)), tuned.input_size())?;
+                    // Scored with the encoder's running statistics, as it will be used.
+                    let kept = clip_training::train_selecting(&both, vars, &images, &plan, &config, |net| {
+                        tuned.set_training(false);
+                        let auc = clip_training::distances(net, &val_images, &val).map(|d| sweep(&d, &same).1);
+                        tuned.set_training(true);
+                        auc
+                    })?;
+                    log(format!("  {name}-e2e: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
+                    write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
+                    kept.losses
+                }
+            };
             let trained = plan.pairs(&config);
             log(format!("  {name}-e2e: loss {:.4} → {:.4} ({trained} pairs)", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
             write_json(&d.join("timing.json"), &Timing { seconds: started.elapsed().as_secs_f64(), count: trained as f64 })?;
@@ -368,7 +389,11 @@ impl Run<'_> {
         let mut map = VarMap::new();
         let net = clip_model(name, &map, width, t.hidden, t.seed)?;
         map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept: None }))
+        let kept = match settings.select {
+            experiment::EpochSelection::Validation => Some(read_json(&d.join("kept.json"))?),
+            experiment::EpochSelection::Last => None,
+        };
+        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept }))
     }
 
     /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
@@ -662,7 +687,9 @@ pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, m
                     let method = format!("{name}-e2e");
                     let (dv, dt) = val_test_distances(tuned_model.net.as_ref(), &tuned_features, &val, &test)?;
                     retrieved(&method, tuned_model.net.as_ref(), &tuned_features, &dt)?;
-                    rows.push(pair_row(&method, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), tuned_model.losses.clone()));
+                    let mut row = pair_row(&method, scenario, Some(0.5), (&dv, &labels(&val)), (&dt, &labels(&test), &relations), tuned_model.losses.clone());
+                    row.kept = tuned_model.kept;
+                    rows.push(row);
                     if scenario == Scenario::All {
                         for_real.push(Validated { method, net: Some(tuned_model.net), encoder: Some(tuned), val_distances: dv, val_same: labels(&val), losses: tuned_model.losses });
                     }

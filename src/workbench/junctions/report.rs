@@ -85,7 +85,8 @@ pub struct PairRow {
     /// The clip models' figures for each seed (`[temporal] seed`, then `spread_seeds`).
     #[serde(default)]
     pub spread: Vec<SeedFigures>,
-    /// The epoch whose weights the clip model kept, with `[temporal] select = "validation"`.
+    /// The epoch whose weights the clip model kept, with `select = "validation"` (`[temporal]`,
+    /// or `[end_to_end]` for an `-e2e` row).
     #[serde(default)]
     pub kept: Option<KeptEpoch>,
 }
@@ -329,7 +330,7 @@ pub fn markdown(r: &JunctionResults) -> String {
         }
         let kept: Vec<String> = l.rows.iter().filter_map(|r| r.kept.as_ref().map(|k| format!("{} ({}): epoch {} of {} (validation AUC {:.3}; after the last epoch {:.3})", r.method, r.scenario.title(), k.epoch, k.val_auc.len(), k.val_auc[k.epoch - 1], k.val_auc.last().copied().unwrap_or(f64::NAN)))).collect();
         if !kept.is_empty() {
-            s += &format!("\nEpochs kept on validation (`[temporal] select = \"validation\"`): {}.\n", kept.join("; "));
+            s += &format!("\nEpochs kept on validation (`select = \"validation\"` in `[temporal]`, or `[end_to_end]` for the `-e2e` rows): {}.\n", kept.join("; "));
         }
         s += "\nθ: the threshold that maximises validation accuracy (the seed fixes θ = 0.5 for its model and learns the Siamese-CNN's on validation; both are shown). The Siamese-CNN's distance is the share of a clip pair's n·m frame pairs not called same at θ = 0.5.\n";
         s += "\n### Recall per route relation (test positives, validated θ)\n\n| scenario | method | relation | positives | recognised |\n|---|---|---|---|---|\n";
