@@ -5,7 +5,7 @@
 
 use super::clips::{ClipData, Scenario};
 use super::experiment::{self, LightingSetting};
-use super::{clip_dir, clip_model, io, positive_weight, read_json, report, write_json, ClipModel, Encoder, Run, Timing, JunctionStage};
+use super::{clip_dir, clip_model, io, positive_weight, read_clip_model, report, write_json, ClipModel, Encoder, JunctionStage, Run, Timing};
 use crate::dataset::pairs::Pair;
 use crate::eval::pairs::sweep;
 use crate::model::temporal::EndToEnd;
@@ -86,14 +86,7 @@ impl Run<'_> {
         let d = self.stages.out.join(&dir);
         let mut tuned = load_encoder()?;
         model::weights::load(tuned.as_mut(), &d.join("encoder.safetensors"), model::weights::HeadFit::Exact)?;
-        let mut map = VarMap::new();
-        let net = clip_model(name, &map, width, t.hidden, t.seed)?;
-        map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        let kept = match settings.select {
-            experiment::EpochSelection::Validation => Some(read_json(&d.join("kept.json"))?),
-            experiment::EpochSelection::Last => None,
-        };
-        Ok((tuned, ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept }))
+        Ok((tuned, read_clip_model(&d, name, width, t, hash, settings.select)?))
     }
 }
 

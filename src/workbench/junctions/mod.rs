@@ -310,15 +310,7 @@ impl Run<'_> {
             write_json(&d.join("losses.json"), &losses)?;
             map.save(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))
         })?;
-        let d = self.stages.out.join(&dir);
-        let mut map = VarMap::new();
-        let net = clip_model(name, &map, width, t.hidden, t.seed)?;
-        map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
-        let kept = match t.select {
-            experiment::EpochSelection::Validation => Some(read_json(&d.join("kept.json"))?),
-            experiment::EpochSelection::Last => None,
-        };
-        Ok(ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept })
+        read_clip_model(&self.stages.out.join(&dir), name, width, t, hash, t.select)
     }
 
     /// Trains the Siamese-CNN head on frame pairs of the train junctions (cached).
@@ -398,6 +390,20 @@ fn write_encoder_manifest<'a>(dir: &Path, frames: impl Iterator<Item = EncoderFr
     }
     let path = dir.join("manifest.jsonl");
     std::fs::write(&path, text).map_err(|e| io(&path, e))
+}
+
+/// A clip model's stage folder `d` read back: its weights into a fresh `name` model (of
+/// `width` features and `t`'s hidden size), its losses and timing and, with `select =
+/// "validation"`, the epoch it kept.
+fn read_clip_model(d: &Path, name: &str, width: usize, t: &experiment::TemporalSettings, hash: String, select: experiment::EpochSelection) -> Result<ClipModel, WorkbenchError> {
+    let mut map = VarMap::new();
+    let net = clip_model(name, &map, width, t.hidden, t.seed)?;
+    map.load(d.join("weights.safetensors")).map_err(|e| io(&d.join("weights.safetensors"), e))?;
+    let kept = match select {
+        experiment::EpochSelection::Validation => Some(read_json(&d.join("kept.json"))?),
+        experiment::EpochSelection::Last => None,
+    };
+    Ok(ClipModel { net, hash, losses: read_json(&d.join("losses.json"))?, timing: read_json(&d.join("timing.json"))?, kept })
 }
 
 /// The clip models' contrastive weight of positive pairs: `[temporal] positive_weight`, or
