@@ -32,6 +32,17 @@ pub struct Groups {
     pub clips: usize,
 }
 
+impl Groups {
+    /// Refuses P or K below 2 (a step needs two junctions for its negatives and two clips
+    /// of a junction for its positives), saying which.
+    pub fn check(&self) -> Result<(), String> {
+        if self.junctions < 2 || self.clips < 2 {
+            return Err(format!("at least 2 junctions and 2 clips of each a step, not {} and {}", self.junctions, self.clips));
+        }
+        Ok(())
+    }
+}
+
 /// The clips of a pair list by junction and its positives: what [`Pool::steps`] draws from.
 #[derive(Debug, Clone)]
 pub struct Pool<'a> {
@@ -50,9 +61,7 @@ impl<'a> Pool<'a> {
     /// Errors when P or K is below 2, a clip has no junction, the pairs span two splits,
     /// or they hold fewer than two junctions.
     pub fn new(junction_of: &HashMap<u64, usize>, pairs: &'a [Pair], groups: Groups) -> Result<Self, ModelError> {
-        if groups.junctions < 2 || groups.clips < 2 {
-            return Err(ModelError::Config(format!("clip groups need at least 2 junctions and 2 clips of each, not {} and {}", groups.junctions, groups.clips)));
-        }
+        groups.check().map_err(|e| ModelError::Config(format!("clip groups need {e}")))?;
         let split = pairs.first().map(|p| p.split.clone()).unwrap_or_default();
         let mut by_junction: BTreeMap<usize, Vec<u64>> = BTreeMap::new();
         let mut positives = HashMap::new();

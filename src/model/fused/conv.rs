@@ -22,7 +22,7 @@
 //! products that took a quarter of ResNet-18's training step.
 
 use super::packed::{matmul, matmul_into, View};
-use super::{fusable, sum_in_order, values, with_values, written};
+use super::{fusable, sum_in_order, values, with_values, write_copy, written};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -256,9 +256,7 @@ impl CustomOp2 for Conv {
                         matmul(wide, 0.0, 1.0, View::new(w, self.o, k), View::new(col, k, np));
                         for (i, image) in yg.chunks_mut(op).enumerate() {
                             for (o, row) in image.chunks_mut(p).enumerate() {
-                                row.iter_mut().zip(&wide[o * np + i * p..][..p]).for_each(|(d, v)| {
-                                    d.write(*v);
-                                });
+                                write_copy(row, &wide[o * np + i * p..][..p]);
                             }
                         }
                     })

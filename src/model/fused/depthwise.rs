@@ -13,7 +13,7 @@
 //! kept k² products of the whole activation for its backward (49 for ConvNeXt) and summed each
 //! tap's gradient through candle's single-threaded strided reduction.
 
-use super::{fusable, rows_and_sums, values, with_values, written};
+use super::{fusable, rows_and_sums, values, with_values, write_copy, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -116,11 +116,7 @@ impl CustomOp3 for Depthwise {
         let y = unsafe {
             written(x.len(), |y| {
                 y.par_chunks_mut(row_len).enumerate().for_each(|(row, out)| {
-                    out.chunks_mut(self.c).for_each(|o| {
-                        o.iter_mut().zip(bias).for_each(|(o, b)| {
-                            o.write(*b);
-                        });
-                    });
+                    out.chunks_mut(self.c).for_each(|o| write_copy(o, bias));
                     // SAFETY: every element of the row was just written; MaybeUninit<f32> has
                     // f32's layout.
                     let out = &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]);

@@ -5,7 +5,7 @@
 //! backward scatters the gradient through `index_add` into a fresh zero tensor; a reversal is
 //! a permutation, so both directions are one threaded copy.
 
-use super::{fusable, values, with_values, written};
+use super::{fusable, values, with_values, write_copy, written};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -45,9 +45,7 @@ impl Flip {
             written(x.len(), |y| {
                 y.par_chunks_mut(block).zip(x.par_chunks(block)).for_each(|(yb, xb)| {
                     for (i, out) in yb.chunks_mut(self.inner).enumerate() {
-                        out.iter_mut().zip(&xb[(self.n - 1 - i) * self.inner..][..self.inner]).for_each(|(o, v)| {
-                            o.write(*v);
-                        });
+                        write_copy(out, &xb[(self.n - 1 - i) * self.inner..][..self.inner]);
                     }
                 })
             })

@@ -79,6 +79,15 @@ unsafe fn written_pair(a: usize, b: usize, fill: impl FnOnce(&mut [MaybeUninit<f
     (first, second)
 }
 
+/// Copies `src` into the start of uninitialised `dst` (`dst` at least as long), initialising
+/// those elements: `<[MaybeUninit<f32>]>::write_copy_of_slice`, which needs Rust 1.93 (the
+/// crate keeps 1.89).
+fn write_copy(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    dst[..src.len()].iter_mut().zip(src).for_each(|(d, v)| {
+        d.write(*v);
+    });
+}
+
 /// The input gradient of a one-input op: `f(x, ∂y)` gives ∂x (x's length) from the values of
 /// x and of the (made contiguous) output gradient.
 fn input_gradient(x: &Tensor, grad: &Tensor, f: impl FnOnce(&[f32], &[f32]) -> Vec<f32>) -> Result<Option<Tensor>> {

@@ -3,7 +3,7 @@
 //! linear layer), gathering one head's rows out of it and scattering them back, and
 //! single-threaded small matrix products through the `gemm` crate (the threads are the heads).
 
-use super::written;
+use super::{write_copy, written};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
@@ -58,9 +58,7 @@ impl Packed {
                             let src = rows(head, part);
                             for t in 0..self.s {
                                 let at = self.offset(parts, width, h, t, part);
-                                o[at..at + width].iter_mut().zip(&src[t * width..(t + 1) * width]).for_each(|(o, v)| {
-                                    o.write(*v);
-                                });
+                                write_copy(&mut o[at..at + width], &src[t * width..(t + 1) * width]);
                             }
                         }
                     }
@@ -149,11 +147,7 @@ pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, 
         written(lhs.rows * n, |dst| {
             if let Some(start) = start {
                 assert!(start.len() == n, "matmul start row");
-                dst.chunks_mut(n.max(1)).for_each(|row| {
-                    row.iter_mut().zip(start).for_each(|(d, v)| {
-                        d.write(*v);
-                    });
-                });
+                dst.chunks_mut(n.max(1)).for_each(|row| write_copy(row, start));
             }
             product(dst.as_mut_ptr().cast(), if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, threads());
         })

@@ -5,7 +5,7 @@
 
 use super::clips::{ClipData, Scenario};
 use super::experiment::{self, LightingSetting};
-use super::{clip_dir, clip_model, io, positive_weight, read_clip_model, report, write_json, ClipModel, Encoder, JunctionStage, Run, Timing};
+use super::{clip_dir, clip_model, io, positive_weight, read_clip_model, record_kept, write_json, ClipModel, Encoder, JunctionStage, Run, Timing};
 use crate::dataset::pairs::Pair;
 use crate::eval::pairs::sweep;
 use crate::model::temporal::EndToEnd;
@@ -52,10 +52,9 @@ impl Run<'_> {
             vars.extend(clip_training::trainable(&map));
             let started = Instant::now();
             let both = EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() };
-            let junction_of: HashMap<u64, usize> = clips.iter().map(|c| (c.id, c.junction)).collect();
             let plan = match settings.groups {
                 None => Plan::Shuffled(&train_pairs),
-                Some(groups) => Plan::Groups(Pool::new(&junction_of, &train_pairs, groups)?),
+                Some(groups) => Plan::Groups(Pool::new(&clips.iter().map(|c| (c.id, c.junction)).collect(), &train_pairs, groups)?),
             };
             let losses = match settings.select {
                 experiment::EpochSelection::Last => clip_training::train(&both, vars, &images, &plan, &config)?,
@@ -71,9 +70,7 @@ impl Run<'_> {
                         tuned.set_training(true);
                         auc
                     })?;
-                    log(format!("  {name}-e2e: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
-                    write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
-                    kept.losses
+                    record_kept(d, &format!("{name}-e2e"), kept, log)?
                 }
             };
             let trained = plan.pairs(&config);

@@ -376,9 +376,7 @@ impl JunctionsExperiment {
                 return Err(bad("end_to_end: epochs, batch and lr must be positive".into()));
             }
             if let Some(g) = e.groups {
-                if g.junctions < 2 || g.clips < 2 {
-                    return Err(bad(format!("end_to_end.groups: at least 2 junctions and 2 clips of each a step, not {} and {}", g.junctions, g.clips)));
-                }
+                g.check().map_err(|e| bad(format!("end_to_end.groups: {e}")))?;
                 if exp.temporal.positive_weight.is_some() {
                     return Err(bad("end_to_end.groups weighs each step's positives by its own balance: it does not take [temporal] positive_weight".into()));
                 }

@@ -300,9 +300,7 @@ impl Run<'_> {
                     let val: Vec<Pair> = pairs.iter().filter(|p| p.split == "val").cloned().collect();
                     let same: Vec<bool> = val.iter().map(|p| p.same).collect();
                     let kept = clip_training::train_selecting(net.as_ref(), vars, features, &Plan::Shuffled(&train_pairs), &config, |net| Ok(sweep(&clip_training::distances(net, features, &val)?, &same).1))?;
-                    log(format!("  {name}: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
-                    write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
-                    kept.losses
+                    record_kept(d, name, kept, log)?
                 }
             };
             log(format!("  {name}: loss {:.4} → {:.4}", losses.first().unwrap_or(&0.0), losses.last().unwrap_or(&0.0)));
@@ -390,6 +388,15 @@ fn write_encoder_manifest<'a>(dir: &Path, frames: impl Iterator<Item = EncoderFr
     }
     let path = dir.join("manifest.jsonl");
     std::fs::write(&path, text).map_err(|e| io(&path, e))
+}
+
+/// What an epoch-selecting training kept, logged (each epoch's validation AUC, the kept
+/// epoch) and written to the stage folder `d` as `kept.json` (read back by
+/// [`read_clip_model`]); returns each epoch's loss.
+fn record_kept(d: &Path, label: &str, kept: clip_training::Selected, log: &mut dyn FnMut(String)) -> Result<Vec<f64>, WorkbenchError> {
+    log(format!("  {label}: validation AUC per epoch {:?}: epoch {} kept", kept.scores.iter().map(|a| (a * 1000.0).round() / 1000.0).collect::<Vec<_>>(), kept.epoch + 1));
+    write_json(&d.join("kept.json"), &report::KeptEpoch { epoch: kept.epoch + 1, val_auc: kept.scores })?;
+    Ok(kept.losses)
 }
 
 /// A clip model's stage folder `d` read back: its weights into a fresh `name` model (of
