@@ -252,6 +252,7 @@ fn bad_junction_experiments_are_refused_with_the_file_and_field() {
         ("min = 1.01", "min = 1.01\n[end_to_end]\nmodels = [\"gru\"]", "end_to_end.models: `gru` is not one of temporal.models"),
         ("min = 1.01", "min = 1.01\n[end_to_end]\ngroups = { junctions = 1, clips = 4 }", "end_to_end.groups: at least 2 junctions and 2 clips of each a step, not 1 and 4"),
         ("spread_seeds = [5]", "spread_seeds = [5]\npositive_weight = 2.0\n[end_to_end]\ngroups = { junctions = 2, clips = 2 }", "it does not take [temporal] positive_weight"),
+        ("min = 1.01", "min = 1.01\n[end_to_end]\nencoder_lr = 0.0", "end_to_end: epochs, batch, lr and encoder_lr must be positive"),
         ("method = \"bilstm\"", "method = \"mlstm-e2e\"", "method a temporal model"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nweight_decay = -0.1", "temporal.weight_decay: -0.1 is not in [0, 1)"),
         ("spread_seeds = [5]", "spread_seeds = [5]\nselect = \"best\"", "unknown variant `best`"),
@@ -301,6 +302,31 @@ fn real_clips_are_verified_and_retrieved_with_the_rendered_models() {
         // The kept epoch is the best-scoring one, the earliest of ties.
         let best = kept.val_auc.iter().cloned().fold(f64::MIN, f64::max);
         assert_eq!(kept.epoch, 1 + kept.val_auc.iter().position(|a| *a == best).unwrap());
+    }
+    // Batch statistics (the default) move the encoder's running statistics; with
+    // `running_statistics` they stay the greedy encoder's bit for bit while its weights and
+    // batch-norm affines still train, and the slower encoder_lr moves its weights less.
+    let tensors = |p: &std::path::Path| candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+    let greedy = tensors(&out.join("encoder-day-and-night/run/last.safetensors"));
+    let tuned_file = out.join("temporal-day-and-night/all-bilstm-e2e/encoder.safetensors");
+    let moved = |a: &std::collections::HashMap<String, candle_core::Tensor>, name: &str| -> f32 {
+        (&a[name] - &greedy[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    };
+    let batch_stats = tensors(&tuned_file);
+    assert!(moved(&batch_stats, "bn1.running_mean") > 0.0, "batch statistics update the running mean");
+    let with_running = |extra: &str| {
+        let exp = JunctionsExperiment::load(&experiment(dir.path(), &format!("[real_clips]\ndata = \"real\"\nskip_corrupt = true\n[end_to_end]\nmodels = [\"bilstm\"]\nepochs = 2\ngroups = {{ junctions = 2, clips = 3 }}\nselect = \"validation\"\nrunning_statistics = true\n{extra}"))).unwrap();
+        junctions::run(&exp, &out, None, |_| {}).unwrap();
+        tensors(&tuned_file)
+    };
+    let running = with_running("");
+    for name in greedy.keys().filter(|n| n.contains("running_")) {
+        assert_eq!(moved(&running, name), 0.0, "{name} stays the greedy encoder's");
+    }
+    let slower = with_running("encoder_lr = 1e-6\n");
+    for name in ["conv1.weight", "bn1.weight"] {
+        assert!(moved(&running, name) > 0.0, "{name} trains");
+        assert!(moved(&slower, name) < moved(&running, name), "{name}: a slower encoder_lr moves it less");
     }
     let real = r.lighting[0].real.as_ref().expect("the real clips are measured");
     // Two junctions of two clips: 2 positives, and at ratio 1 two of the 4 negatives.

@@ -5,7 +5,7 @@
 //! greedy training.
 
 use super::clip_groups::Pool;
-use super::optim::{AdamW, AdamWConfig};
+use super::optim::{AdamW, AdamWConfig, Trainable};
 use super::siamese::contrastive_pairs;
 use crate::dataset::pairs::Pair;
 use crate::dataset::rng::stream;
@@ -116,19 +116,21 @@ impl Plan<'_> {
     }
 }
 
-/// Trains `net` (its parameters `vars`) on the training pairs of `plan`, of the clips
-/// `clips` (clip id → features (T, F)). Returns the mean loss of each epoch.
-pub fn train(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
-    epochs(net, vars, clips, plan, config, |_, _| Ok(()))
+/// Trains `net` (its parameters `vars`: a list, or [`Trainable`] groups at their own
+/// learning-rate multiples) on the training pairs of `plan`, of the clips `clips` (clip id
+/// → features (T, F)). Returns the mean loss of each epoch.
+pub fn train(net: &dyn ClipEncoder, vars: impl Into<Trainable>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig) -> Result<Vec<f64>, ModelError> {
+    epochs(net, vars.into(), clips, plan, config, |_, _| Ok(()))
 }
 
 /// [`train`], scoring the model after every epoch with `score` (e.g. its validation AUC,
 /// computed by the caller: training knows nothing of evaluation) and keeping the weights of
 /// the best-scoring epoch — early stopping on validation, with every epoch still run so
 /// the scores of all are reported.
-pub fn train_selecting(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut score: impl FnMut(&dyn ClipEncoder) -> Result<f64, ModelError>) -> Result<Selected, ModelError> {
+pub fn train_selecting(net: &dyn ClipEncoder, vars: impl Into<Trainable>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut score: impl FnMut(&dyn ClipEncoder) -> Result<f64, ModelError>) -> Result<Selected, ModelError> {
     let (mut scores, mut best): (Vec<f64>, Option<(usize, Vec<Tensor>)>) = (Vec::new(), None);
-    let kept = vars.clone();
+    let vars = vars.into();
+    let kept: Vec<(String, Var)> = vars.vars().cloned().collect();
     let losses = epochs(net, vars, clips, plan, config, |epoch, net| {
         let s = score(net)?;
         // The first epoch, or one that beats every earlier score (ties keep the earlier).
@@ -163,7 +165,7 @@ pub fn balance(pairs: &[Pair]) -> f64 {
 
 /// The epochs of training, each `plan`'s steps; `after(epoch, net)` is called at the end
 /// of each. Returns the mean loss of each epoch (over its pairs).
-fn epochs(net: &dyn ClipEncoder, vars: Vec<(String, Var)>, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut after: impl FnMut(usize, &dyn ClipEncoder) -> Result<(), ModelError>) -> Result<Vec<f64>, ModelError> {
+fn epochs(net: &dyn ClipEncoder, vars: Trainable, clips: &HashMap<u64, Tensor>, plan: &Plan, config: &SiameseConfig, mut after: impl FnMut(usize, &dyn ClipEncoder) -> Result<(), ModelError>) -> Result<Vec<f64>, ModelError> {
     if matches!(plan, Plan::Shuffled(p) if p.is_empty() || config.batch == 0) {
         return Err(ModelError::Config("Siamese training needs pairs and a batch of at least one".into()));
     }

@@ -250,7 +250,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         None => None,
     };
     let own = aligner.as_ref().and_then(|a| a.method.params()).map(|p| p.trainable()).unwrap_or_default();
-    let mut opt = AdamW::new(m.params().trainable().into_iter().chain(own).collect(), recipe.adamw)?;
+    let mut opt = AdamW::new(m.params().trainable().into_iter().chain(own).collect::<Vec<_>>(), recipe.adamw)?;
     let mut state = State { epoch: 0, step: 0, best: None };
     if resume && ckpt.join("state.json").exists() {
         let saved = read_recipe(run)?;

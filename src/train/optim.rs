@@ -1,6 +1,7 @@
 //! AdamW with two parameter groups (weight decay on weights, none on biases, norms and
-//! position embeddings), a warm-up + cosine learning-rate schedule, and gradient-norm
-//! clipping. Written here (not candle-nn's AdamW) so the moment estimates can be saved and
+//! position embeddings), optional learning-rate multiples per group of variables
+//! ([`Trainable`]: e.g. a pretrained encoder tuned slower than a new head), a warm-up +
+//! cosine learning-rate schedule, and gradient-norm clipping. Written here (not candle-nn's AdamW) so the moment estimates can be saved and
 //! restored: a resumed run continues bit for bit.
 
 use crate::model::ModelError;
@@ -34,12 +35,39 @@ pub fn decays(name: &str, rank: usize) -> bool {
     rank >= 2 && !name.contains("pos_embed") && !name.contains("cls_token") && !name.contains("norm")
 }
 
+/// The variables an optimiser updates, in groups that each train at their own multiple of
+/// the step's learning rate. A plain list of (name, variable) is one group at 1×.
+#[derive(Debug, Clone, Default)]
+pub struct Trainable {
+    groups: Vec<(Vec<(String, Var)>, f64)>,
+}
+
+impl Trainable {
+    /// Adds `vars`, trained at `lr_scale` × the step's learning rate.
+    pub fn with(mut self, vars: Vec<(String, Var)>, lr_scale: f64) -> Self {
+        self.groups.push((vars, lr_scale));
+        self
+    }
+
+    /// Every variable, group after group.
+    pub fn vars(&self) -> impl Iterator<Item = &(String, Var)> {
+        self.groups.iter().flat_map(|(vars, _)| vars)
+    }
+}
+
+impl From<Vec<(String, Var)>> for Trainable {
+    fn from(vars: Vec<(String, Var)>) -> Self {
+        Trainable::default().with(vars, 1.0)
+    }
+}
+
 struct Slot {
     name: String,
     var: Var,
     m: Tensor,
     v: Tensor,
     decay: bool,
+    lr_scale: f64,
 }
 
 /// The optimiser over a fixed list of trainable variables.
@@ -51,13 +79,17 @@ pub struct AdamW {
 }
 
 impl AdamW {
-    /// An optimiser for `vars` (name, variable), with zeroed moments.
-    pub fn new(vars: Vec<(String, Var)>, config: AdamWConfig) -> Result<Self, ModelError> {
+    /// An optimiser for `vars` (a list of (name, variable), or [`Trainable`] groups with
+    /// their learning-rate multiples), with zeroed moments.
+    pub fn new(vars: impl Into<Trainable>, config: AdamWConfig) -> Result<Self, ModelError> {
         let slots = vars
+            .into()
+            .groups
             .into_iter()
-            .map(|(name, var)| {
+            .flat_map(|(vars, lr_scale)| vars.into_iter().map(move |v| (v, lr_scale)))
+            .map(|((name, var), lr_scale)| {
                 let zeros = var.as_tensor().zeros_like()?;
-                Ok(Slot { decay: decays(&name, var.rank()), name, m: zeros.clone(), v: zeros, var })
+                Ok(Slot { decay: decays(&name, var.rank()), name, m: zeros.clone(), v: zeros, var, lr_scale })
             })
             .collect::<Result<Vec<_>, ModelError>>()?;
         Ok(AdamW { config, slots, step: 0 })
@@ -79,8 +111,9 @@ impl AdamW {
         Ok(sum.sqrt())
     }
 
-    /// One AdamW step at learning rate `lr`, with gradients scaled so that their global
-    /// norm is at most `clip` (when given). Returns the norm before clipping.
+    /// One AdamW step at learning rate `lr` (times each group's multiple), with gradients
+    /// scaled so that their global norm is at most `clip` (when given). Returns the norm
+    /// before clipping.
     pub fn step(&mut self, grads: &GradStore, lr: f64, clip: Option<f64>) -> Result<f64, ModelError> {
         let norm = self.grad_norm(grads)?;
         let scale = match clip {
@@ -92,6 +125,7 @@ impl AdamW {
         let (bc1, bc2) = (1.0 - beta1.powi(self.step as i32), 1.0 - beta2.powi(self.step as i32));
         for s in &mut self.slots {
             let Some(g) = grads.get(s.var.as_tensor()) else { continue };
+            let lr = lr * s.lr_scale;
             // Detached: a gradient that still records how it was computed (ResNet's do)
             // would chain every step's graph into the moments, growing memory each step.
             let g = (g.detach() * scale)?;
@@ -194,6 +228,23 @@ mod tests {
         assert!((w1[1] - (-2.0 * (1.0 - 0.001) - 0.01)).abs() < 1e-6, "{w1:?}");
         let b1 = b.as_tensor().to_vec1::<f32>().unwrap()[0];
         assert!((b1 - (0.5 - 0.01)).abs() < 1e-6, "biases get no decay: {b1}");
+    }
+
+    #[test]
+    fn each_group_steps_at_its_multiple_of_the_rate() {
+        let dev = Device::Cpu;
+        let slow = Var::from_tensor(&Tensor::new(&[1.0f32, 1.0], &dev).unwrap()).unwrap();
+        let fast = Var::from_tensor(&Tensor::new(&[1.0f32], &dev).unwrap()).unwrap();
+        let vars = Trainable::default().with(vec![("enc.bias".into(), slow.clone())], 0.1).with(vec![("head.bias".into(), fast.clone())], 1.0);
+        assert_eq!(vars.vars().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), ["enc.bias", "head.bias"]);
+        let mut opt = AdamW::new(vars, AdamWConfig { weight_decay: 0.0, ..Default::default() }).unwrap();
+        // loss = 2·slow0 − slow1 + 5·fast: Adam's first step moves each by lr·sign(g).
+        let loss = ((slow.as_tensor() * Tensor::new(&[2.0f32, -1.0], &dev).unwrap()).unwrap().sum_all().unwrap() + (fast.as_tensor() * 5.0).unwrap().sum_all().unwrap()).unwrap();
+        opt.step(&loss.backward().unwrap(), 0.01, None).unwrap();
+        let s = slow.as_tensor().to_vec1::<f32>().unwrap();
+        assert!((s[0] - (1.0 - 0.001)).abs() < 1e-6 && (s[1] - (1.0 + 0.001)).abs() < 1e-6, "slow group at 0.1 × 0.01: {s:?}");
+        let f = fast.as_tensor().to_vec1::<f32>().unwrap()[0];
+        assert!((f - (1.0 - 0.01)).abs() < 1e-6, "fast group at 0.01: {f}");
     }
 
     #[test]

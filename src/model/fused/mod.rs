@@ -139,15 +139,24 @@ fn bias_gradient(dy: &[f32], rows: usize, width: usize) -> Vec<f32> {
 /// (`width` sums) — an input's gradient and a parameter's in the same sweep. The same row
 /// blocks and block-order sum as [`column_sums`], hence the same bits.
 fn rows_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> Vec<f32> {
+    blocks_and_sums(out, row_len, width, |first, block, acc| {
+        for (r, o) in block.chunks_mut(row_len).enumerate() {
+            f(first + r, o, acc);
+        }
+    })
+}
+
+/// [`rows_and_sums`] a row block at a time: `f(first_row, out_rows, acc)` writes the block's
+/// rows and adds their shares into `acc`, in whatever loop order keeps its sums in
+/// registers (each sum must still take the rows in order, for the same bits).
+fn blocks_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> Vec<f32> {
     let per = rows_per_task(out.len() / row_len);
     let partials = out
         .par_chunks_mut(per * row_len)
         .enumerate()
         .map(|(task, chunk)| {
             let mut acc = vec![0f32; width];
-            for (r, o) in chunk.chunks_mut(row_len).enumerate() {
-                f(task * per + r, o, &mut acc);
-            }
+            f(task * per, chunk, &mut acc);
             acc
         })
         .collect();

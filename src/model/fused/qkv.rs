@@ -12,14 +12,14 @@
 //! and kept all the copies. Here the forward writes each row's three parts in place and
 //! the backward reads ∂y's parts where they lie; the graph keeps x_c and x_m alone.
 //!
-//! **Backward.** ∂x[h·bs + d] = Σ_o ∂y[h·bs + o] · W[h, o, d] row by row (x_c's from q's
+//! **Backward.** ∂x[h·bs + d] = Σ_o ∂y[h·bs + o] · W[h, o, d] for each row (x_c's from q's
 //! and k's parts, each summed from zero, then added); ∂W[h, o, d] = Σ_rows ∂y[h·bs + o] ·
 //! x[h·bs + d] and ∂b = Σ_rows ∂y, summed threaded over fixed row blocks.
 //!
 //! The weights travel as one vector (a `CustomOp3` has three inputs): W_q, W_k, W_v (each
 //! nb·bs·bs) then b_q, b_k, b_v (each nb·bs) — [`pack`].
 
-use super::{fusable, rows_and_sums, rows_per_task, values, with_values, written};
+use super::{blocks_and_sums, fusable, rows_per_task, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -39,7 +39,8 @@ pub fn qkv(x_c: &Tensor, x_m: &Tensor, packed: &Tensor, bs: usize) -> Result<Ten
     if x_c.dims() != x_m.dims() || bs == 0 || !inner.is_multiple_of(bs) || packed.dims() != [3 * inner * bs + 3 * inner] {
         bail!("qkv: x_c {:?} and x_m {:?} must match, with blocks of {bs} dividing their width and the packed weights of 3·(width·{bs} + width); got {:?}", x_c.dims(), x_m.dims(), packed.dims());
     }
-    if !fusable(&[x_c, x_m, packed]) {
+    // The fused backward keeps a block's sums in registers, for blocks of these sizes.
+    if !fusable(&[x_c, x_m, packed]) || ![1, 2, 3, 4, 8].contains(&bs) {
         return composed(x_c, x_m, packed, bs);
     }
     x_c.contiguous()?.apply_op3(&x_m.contiguous()?, packed, Qkv { nb: inner / bs, bs })
@@ -113,40 +114,35 @@ impl CustomOp3 for Qkv {
         let grad = grad.contiguous()?;
         let (bs, inner) = (self.bs, self.nb * self.bs);
         let wl = inner * bs;
-        let kernel = |w: &[f32], x: &[f32], g: &[f32], dr: &mut [f32], dw: &mut [f32]| match bs {
-            4 => backward_row(4, w, x, g, dr, dw),
-            _ => backward_row(bs, w, x, g, dr, dw),
-        };
         let (dxc, dxm, dp) = with_values(x_c, |xc| {
             with_values(x_m, |xm| {
                 with_values(packed, |p| {
                     with_values(&grad, |dy| {
                         let w = |part: usize| &p[part * wl..][..wl];
-                        // ∂x_c: q's part summed from zero into the row, k's into a scratch row
-                        // (the accumulator's tail, zeroed for each row), then added — as the
-                        // two separate ops' gradients and their sum. Accumulator: ∂W_q, ∂W_k,
-                        // ∂b_q, ∂b_k, scratch.
+                        // The rows of a block of ∂y (3·inner wide) from `first`, and its
+                        // part's columns from `part`.
+                        let dy_of = |first: usize, rows: usize| &dy[first * 3 * inner..][..rows * 3 * inner];
+                        // ∂x_c: q's part, then k's added (as the two separate ops' gradients
+                        // and their sum). Accumulator: ∂W_q, ∂W_k, ∂b_q, ∂b_k.
                         let mut dxc = vec![0f32; xc.len()];
-                        let qk = rows_and_sums(&mut dxc, inner, 2 * wl + 3 * inner, |r, dr, acc| {
-                            let (xr, gr) = (&xc[r * inner..][..inner], &dy[r * 3 * inner..][..3 * inner]);
-                            let (dw, rest) = acc.split_at_mut(2 * wl);
-                            let (db, scratch) = rest.split_at_mut(2 * inner);
-                            kernel(w(0), xr, &gr[..inner], dr, &mut dw[..wl]);
-                            scratch.fill(0.0);
-                            kernel(w(1), xr, &gr[inner..2 * inner], scratch, &mut dw[wl..]);
-                            dr.iter_mut().zip(scratch.iter()).for_each(|(d, s)| *d += s);
-                            db.iter_mut().zip(&gr[..2 * inner]).for_each(|(a, g)| *a += g);
+                        let qk = blocks_and_sums(&mut dxc, inner, 2 * wl + 2 * inner, |first, dx, acc| {
+                            let rows = dx.len() / inner;
+                            let (x, g) = (&xc[first * inner..][..rows * inner], dy_of(first, rows));
+                            let (dw, db) = acc.split_at_mut(2 * wl);
+                            let (dwq, dwk) = dw.split_at_mut(wl);
+                            let (dbq, dbk) = db.split_at_mut(inner);
+                            backward_block(bs, w(0), x, g, 0, dx, dwq, dbq, false);
+                            backward_block(bs, w(1), x, g, inner, dx, dwk, dbk, true);
                         });
                         // ∂x_m from v's part; accumulator ∂W_v, ∂b_v.
                         let mut dxm = vec![0f32; xm.len()];
-                        let v = rows_and_sums(&mut dxm, inner, wl + inner, |r, dr, acc| {
-                            let (xr, gr) = (&xm[r * inner..][..inner], &dy[r * 3 * inner + 2 * inner..][..inner]);
+                        let v = blocks_and_sums(&mut dxm, inner, wl + inner, |first, dx, acc| {
+                            let rows = dx.len() / inner;
                             let (dw, db) = acc.split_at_mut(wl);
-                            kernel(w(2), xr, gr, dr, dw);
-                            db.iter_mut().zip(gr).for_each(|(a, g)| *a += g);
+                            backward_block(bs, w(2), &xm[first * inner..][..rows * inner], dy_of(first, rows), 2 * inner, dx, dw, db, false);
                         });
                         // In `pack`'s order: ∂W_q, ∂W_k, ∂W_v, ∂b_q, ∂b_k, ∂b_v.
-                        let dp = [&qk[..2 * wl], &v[..wl], &qk[2 * wl..2 * wl + 2 * inner], &v[wl..]].concat();
+                        let dp = [&qk[..2 * wl], &v[..wl], &qk[2 * wl..], &v[wl..]].concat();
                         Ok((dxc, dxm, dp))
                     })
                 })
@@ -170,18 +166,59 @@ fn forward_row(bs: usize, w: &[f32], b: &[f32], yr: &mut [MaybeUninit<f32>], xr:
     }
 }
 
-/// One row of the backward pass: ∂x's row (`dr`) from ∂y's (`gr`), and this row's terms of ∂W
-/// added into `dwa` (nb·bs·bs, as W). Inlined as [`forward_row`], for the same reason.
-#[inline(always)]
-fn backward_row(bs: usize, w: &[f32], xr: &[f32], gr: &[f32], dr: &mut [f32], dwa: &mut [f32]) {
-    for (h, (db, gb)) in dr.chunks_exact_mut(bs).zip(gr.chunks_exact(bs)).enumerate() {
-        let (xb, wh, dwh) = (&xr[h * bs..][..bs], &w[h * bs * bs..][..bs * bs], &mut dwa[h * bs * bs..][..bs * bs]);
-        for (o, g) in gb.iter().enumerate() {
-            for d in 0..bs {
-                db[d] += g * wh[o * bs + d];
-                dwh[o * bs + d] += g * xb[d];
+/// One part's backward over a block of rows: ∂x (`dx`, rows of `inner`) from the part's
+/// columns of ∂y (rows of 3·inner from column `at`): ∂x[h·bs + d] = Σ_o ∂y[h·bs + o] ·
+/// W[h, o, d], written (or, with `add`, added to what `dx` holds); and the rows' terms of
+/// ∂W (`dw`, as W) and ∂b (`db`) added in. Blocks outermost, rows inside: a block's ∂W and
+/// ∂b sums and its weights stay in registers over the rows (row-outermost, every row
+/// loaded and stored all of them), and each sum still takes the rows in order.
+#[allow(clippy::too_many_arguments)]
+fn backward_block(bs: usize, w: &[f32], x: &[f32], dy: &[f32], at: usize, dx: &mut [f32], dw: &mut [f32], db: &mut [f32], add: bool) {
+    match bs {
+        1 => block_of::<1>(w, x, dy, at, dx, dw, db, add),
+        2 => block_of::<2>(w, x, dy, at, dx, dw, db, add),
+        3 => block_of::<3>(w, x, dy, at, dx, dw, db, add),
+        4 => block_of::<4>(w, x, dy, at, dx, dw, db, add),
+        8 => block_of::<8>(w, x, dy, at, dx, dw, db, add),
+        _ => unreachable!("qkv: blocks of {bs} take the composed form"),
+    }
+}
+
+/// [`backward_block`] for blocks of `N` (a constant, so the block's sums are registers).
+#[allow(clippy::too_many_arguments)]
+fn block_of<const N: usize>(w: &[f32], x: &[f32], dy: &[f32], at: usize, dx: &mut [f32], dw: &mut [f32], db: &mut [f32], add: bool) {
+    let inner = db.len();
+    let rows = x.len() / inner;
+    for h in 0..inner / N {
+        let (wh, dwh, dbh) = (&w[h * N * N..][..N * N], &mut dw[h * N * N..][..N * N], &mut db[h * N..][..N]);
+        let mut wt = [[0f32; N]; N];
+        let mut acc = [[0f32; N]; N];
+        for o in 0..N {
+            wt[o].copy_from_slice(&wh[o * N..][..N]);
+            acc[o].copy_from_slice(&dwh[o * N..][..N]);
+        }
+        let mut bias: [f32; N] = dbh.try_into().expect("a block of N");
+        for r in 0..rows {
+            let xb: &[f32; N] = x[r * inner + h * N..][..N].try_into().expect("a block of N");
+            let gb: &[f32; N] = dy[r * 3 * inner + at + h * N..][..N].try_into().expect("a block of N");
+            let mut s = [0f32; N];
+            for o in 0..N {
+                let g = gb[o];
+                for d in 0..N {
+                    s[d] += g * wt[o][d];
+                    acc[o][d] += g * xb[d];
+                }
+                bias[o] += g;
+            }
+            let out: &mut [f32; N] = (&mut dx[r * inner + h * N..][..N]).try_into().expect("a block of N");
+            for d in 0..N {
+                out[d] = if add { out[d] + s[d] } else { s[d] };
             }
         }
+        for o in 0..N {
+            dwh[o * N..][..N].copy_from_slice(&acc[o]);
+        }
+        dbh.copy_from_slice(&bias);
     }
 }
 

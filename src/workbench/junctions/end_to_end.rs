@@ -12,6 +12,7 @@ use crate::model::temporal::EndToEnd;
 use crate::model::{self, ModelError};
 use crate::train::clip_groups::Pool;
 use crate::train::clips::{self as clip_training, Plan, SiameseConfig};
+use crate::train::optim::Trainable;
 use crate::train;
 use crate::workbench::stage::hash_of;
 use crate::workbench::WorkbenchError;
@@ -28,7 +29,7 @@ impl Run<'_> {
     pub(super) fn end_to_end(&mut self, lighting: &LightingSetting, scenario: Scenario, name: &str, settings: &experiment::EndToEndSettings, encoder: &Encoder, greedy: &str, clips: &[ClipData], pairs: &[Pair], width: usize) -> Result<(Box<dyn model::ImageModel>, ClipModel), WorkbenchError> {
         let t = &self.exp.temporal;
         let train_pairs: Vec<Pair> = pairs.iter().filter(|p| p.split == "train").cloned().collect();
-        let config = SiameseConfig { epochs: settings.epochs, lr: settings.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: settings.batch, seed: t.seed, weight_decay: t.weight_decay };
+        let config = SiameseConfig { epochs: settings.epochs, lr: settings.lr, margin: t.margin, positive_weight: positive_weight(t, &train_pairs), batch: settings.batch, seed: settings.seed.unwrap_or(t.seed), weight_decay: t.weight_decay };
         let hash = hash_of(&serde_json::json!({"greedy": greedy, "encoder": encoder.hash, "end_to_end": settings}));
         let greedy_dir = self.stages.out.join(clip_dir(lighting, scenario, name));
         let dir = format!("{}-e2e", clip_dir(lighting, scenario, name));
@@ -36,7 +37,8 @@ impl Run<'_> {
         let load_encoder = || train::load_run(&encoder.run, "last", &Device::Cpu).map(|(_, m)| m);
         self.stages.run(&dir, &format!("train {name} and the frame encoder end to end on {} pairs ({}, {} train pairs)", scenario.title(), lighting.name, train_pairs.len()), force, &hash, |d, log| {
             let tuned = load_encoder()?;
-            tuned.set_training(true);
+            let training_mode = !settings.running_statistics;
+            tuned.set_training(training_mode);
             let mut map = VarMap::new();
             let net = clip_model(name, &map, width, t.hidden, t.seed)?;
             map.load(greedy_dir.join("weights.safetensors")).map_err(|e| io(&greedy_dir.join("weights.safetensors"), e))?;
@@ -44,12 +46,12 @@ impl Run<'_> {
             let images = clip_images(clips.iter().filter(|c| used.contains(&c.id)), tuned.input_size())?;
             // The encoder's weights less its classifier head (unused by the descriptor), and
             // the clip model's. Its batch-norm statistics ride along where an epoch is
-            // selected, so the kept epoch's come back with its weights: no gradient reaches
-            // them (training normalises with batch statistics), so the optimiser leaves them.
+            // selected and they move (batch statistics), so the kept epoch's come back with
+            // its weights: no gradient reaches them, so the optimiser leaves them.
             let head = tuned.head_prefix();
-            let keep_buffers = settings.select == experiment::EpochSelection::Validation;
-            let mut vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| (keep_buffers || !model::params::is_buffer(n)) && !n.starts_with(head)).collect();
-            vars.extend(clip_training::trainable(&map));
+            let keep_buffers = settings.select == experiment::EpochSelection::Validation && training_mode;
+            let encoder_vars: Vec<_> = tuned.params().trainable().into_iter().filter(|(n, _)| (keep_buffers || !model::params::is_buffer(n)) && !n.starts_with(head)).collect();
+            let vars = Trainable::default().with(encoder_vars, settings.encoder_lr.map_or(1.0, |e| e / settings.lr)).with(clip_training::trainable(&map), 1.0);
             let started = Instant::now();
             let both = EndToEnd { encoder: tuned.as_ref(), clip: net.as_ref() };
             let plan = match settings.groups {
@@ -67,7 +69,7 @@ impl Run<'_> {
                     let kept = clip_training::train_selecting(&both, vars, &images, &plan, &config, |net| {
                         tuned.set_training(false);
                         let auc = clip_training::distances(net, &val_images, &val).map(|d| sweep(&d, &same).1);
-                        tuned.set_training(true);
+                        tuned.set_training(training_mode);
                         auc
                     })?;
                     record_kept(d, &format!("{name}-e2e"), kept, log)?

@@ -235,6 +235,20 @@ pub struct EndToEndSettings {
     /// Adam's learning rate (both networks; lower than the greedy stages').
     #[serde(default = "default_e2e_lr")]
     pub lr: f64,
+    /// The frame encoder's own learning rate, where it should move slower than the clip
+    /// model (default: `lr`, the same for both).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder_lr: Option<f64>,
+    /// Tune the encoder with its batch norms on their running statistics (the encoder in
+    /// evaluation mode; their affine parameters still train) instead of each step's batch
+    /// statistics: the features then stay of the kind the greedy clip model was trained on
+    /// and validation scores.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub running_statistics: bool,
+    /// Seed of the pair order or the group draws (default: `[temporal] seed`). The start,
+    /// the greedy weights, stays the same, so other seeds give the spread of the tuning.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     /// Pairs per step: every clip of a step's pairs goes through the encoder once, so a
     /// batch of many pairs over few train clips costs little more than one of few pairs.
     /// Not read with `groups`.
@@ -372,8 +386,9 @@ impl JunctionsExperiment {
         only_temporal_models("temporal.spread_models", &exp.temporal.spread_models, &exp.temporal.models).map_err(bad)?;
         if let Some(e) = &exp.end_to_end {
             only_temporal_models("end_to_end.models", &e.models, &exp.temporal.models).map_err(bad)?;
-            if e.epochs == 0 || e.batch == 0 || e.lr.is_nan() || e.lr <= 0.0 {
-                return Err(bad("end_to_end: epochs, batch and lr must be positive".into()));
+            let positive = |v: f64| v.is_finite() && v > 0.0;
+            if e.epochs == 0 || e.batch == 0 || !positive(e.lr) || !e.encoder_lr.is_none_or(positive) {
+                return Err(bad("end_to_end: epochs, batch, lr and encoder_lr must be positive".into()));
             }
             if let Some(g) = e.groups {
                 g.check().map_err(|e| bad(format!("end_to_end.groups: {e}")))?;
