@@ -11,8 +11,9 @@
 //! its own process right after it, and the simgap / PyTorch ratios are printed;
 //! `SIMGAP_BENCH_ROUNDS=N` repeats each (simgap, PyTorch) pair N times and prints the
 //! median ratios with every round's (the figure to quote on a shared machine). First, the
-//! FLOP/s of candle's and PyTorch's matrix products on the shapes the models spend their
-//! time in (the ceiling each model's training can reach through the library).
+//! FLOP/s of candle's, simgap's own (`fused::linear`) and PyTorch's matrix products on the
+//! shapes the models spend their time in (the ceiling each model's training can reach
+//! through the library).
 
 use candle_core::{Device, Tensor, Var};
 use simgap::model::{self, fused};
@@ -59,6 +60,22 @@ fn gemm_gflops(m: usize, k: usize, n: usize) -> f64 {
     2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// simgap's FLOP/s for the same product through its own layer path, `fused::linear` (x (m ×
+/// k) · Wᵀ, W (n × k)): the product cut into one block per thread, each a single-threaded
+/// `gemm` call, where candle hands `gemm` the whole product on rayon's threads.
+fn linear_gflops(m: usize, k: usize, n: usize) -> f64 {
+    let dev = Device::Cpu;
+    let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+    let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+    let _ = fused::linear::linear(&x, &w, None).unwrap();
+    let reps = 10;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(fused::linear::linear(&x, &w, None).unwrap());
+    }
+    2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
 /// The matrix products the models spend their time in, (name, m, k, n): the library's
 /// ceiling for each model, timed against `torch.matmul` on the same shapes when PyTorch is
 /// installed.
@@ -71,7 +88,8 @@ const GEMM_SHAPES: [(&str, usize, usize, usize); 6] = [
     ("resnet18 layer4 conv, batch 16", 512, 4608, 784),
 ];
 
-/// Prints candle's and (where installed) PyTorch's FLOP/s on [`GEMM_SHAPES`].
+/// Prints candle's, simgap's layer path's and (where installed) PyTorch's FLOP/s on
+/// [`GEMM_SHAPES`].
 fn gemm_table(peers: bool) {
     let torch: Vec<Option<f64>> = if peers {
         let shapes: Vec<String> = GEMM_SHAPES.iter().map(|(_, m, k, n)| format!("{m}x{k}x{n}")).collect();
@@ -81,9 +99,9 @@ fn gemm_table(peers: bool) {
         vec![]
     };
     for (i, (name, m, k, n)) in GEMM_SHAPES.iter().enumerate() {
-        let ours = gemm_gflops(*m, *k, *n);
+        let (ours, split) = (gemm_gflops(*m, *k, *n), linear_gflops(*m, *k, *n));
         let theirs = torch.get(i).copied().flatten().map_or("null".into(), |t| format!("{t:.1}"));
-        println!("{{\"gemm\":\"{name}\",\"m\":{m},\"k\":{k},\"n\":{n},\"candle_gflops\":{ours:.1},\"torch_gflops\":{theirs}}}");
+        println!("{{\"gemm\":\"{name}\",\"m\":{m},\"k\":{k},\"n\":{n},\"candle_gflops\":{ours:.1},\"simgap_gflops\":{split:.1},\"torch_gflops\":{theirs}}}");
     }
 }
 

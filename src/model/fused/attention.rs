@@ -83,11 +83,10 @@ vectorised! {
 
 vectorised! {
     /// ∂S = P ∘ (∂P − rowsum(∂o ∘ o)) in place of ∂P (`ds`, n × n), from P (`p`) and one head's
-    /// output o and its gradient ∂o (n × dh each).
-    fn score_gradients(ds: &mut [f32], p: &[f32], o: &[f32], dout: &[f32], n: usize) {
-        let dh = o.len() / n.max(1);
+    /// output o and its gradient ∂o (n × dh each, read where they lie).
+    fn score_gradients(ds: &mut [f32], p: &[f32], o: View, dout: View, n: usize) {
         for (i, (dsr, pr)) in ds.chunks_mut(n.max(1)).zip(p.chunks(n.max(1))).enumerate() {
-            let d: f32 = o[i * dh..(i + 1) * dh].iter().zip(&dout[i * dh..(i + 1) * dh]).map(|(a, b)| a * b).sum();
+            let d: f32 = o.row(i).iter().zip(dout.row(i)).map(|(a, b)| a * b).sum();
             dsr.iter_mut().zip(pr).for_each(|(x, p)| *x = p * (*x - d));
         }
     }
@@ -105,15 +104,14 @@ impl Attention {
         1.0 / (self.dh as f32).sqrt()
     }
 
-    /// One head's q, k, v (N × dh each).
-    fn head(&self, qkv: &[f32], head: usize) -> [Vec<f32>; 3] {
-        [0, 1, 2].map(|part| self.p.gather(qkv, 3, self.dh, head, part))
+    /// One head's q, k, v (N × dh each), where they lie in the packed qkv tensor (no copies).
+    fn head<'a>(&self, qkv: &'a [f32], head: usize) -> [View<'a>; 3] {
+        [0, 1, 2].map(|part| self.p.view(qkv, 3, self.dh, head, part))
     }
 
     /// The scores q kᵀ/√dh (N × N).
-    fn scores(&self, q: &[f32], k: &[f32]) -> Vec<f32> {
-        let (n, dh) = (self.p.s, self.dh);
-        matmul_new(self.scale(), View::new(q, n, dh), View::new(k, n, dh).t())
+    fn scores(&self, q: View, k: View) -> Vec<f32> {
+        matmul_new(self.scale(), q, k.t())
     }
 }
 
@@ -129,10 +127,10 @@ impl CustomOp1 for Attention {
             .into_par_iter()
             .map(|head| {
                 let [q, k, v] = self.head(qkv, head);
-                let mut s = self.scores(&q, &k);
+                let mut s = self.scores(q, k);
                 let mut lse = vec![0f32; n];
                 softmax_rows(&mut s, &mut lse);
-                (matmul_new(1.0, View::new(&s, n, n), View::new(&v, n, dh)), lse)
+                (matmul_new(1.0, View::new(&s, n, n), v), lse)
             })
             .unzip();
         let out = self.p.scatter(1, dh, |head, _| &outs[head][..]);
@@ -151,15 +149,15 @@ impl CustomOp1 for Attention {
                         .into_par_iter()
                         .map(|head| {
                             let [q, k, v] = self.head(qkv, head);
-                            let (oh, dout) = (self.p.gather(o, 1, dh, head, 0), self.p.gather(g, 1, dh, head, 0));
+                            let (oh, dout) = (self.p.view(o, 1, dh, head, 0), self.p.view(g, 1, dh, head, 0));
                             // P recomputed from the scores and the saved log-sum-exp.
-                            let mut pm = self.scores(&q, &k);
+                            let mut pm = self.scores(q, k);
                             probabilities(&mut pm, &lses[head]);
-                            let dv = matmul_new(1.0, View::new(&pm, n, n).t(), View::new(&dout, n, dh));
-                            let mut ds = matmul_new(1.0, View::new(&dout, n, dh), View::new(&v, n, dh).t());
-                            score_gradients(&mut ds, &pm, &oh, &dout, n);
-                            let dq = matmul_new(self.scale(), View::new(&ds, n, n), View::new(&k, n, dh));
-                            let dk = matmul_new(self.scale(), View::new(&ds, n, n).t(), View::new(&q, n, dh));
+                            let dv = matmul_new(1.0, View::new(&pm, n, n).t(), dout);
+                            let mut ds = matmul_new(1.0, dout, v.t());
+                            score_gradients(&mut ds, &pm, oh, dout, n);
+                            let dq = matmul_new(self.scale(), View::new(&ds, n, n), k);
+                            let dk = matmul_new(self.scale(), View::new(&ds, n, n).t(), q);
                             [dq, dk, dv]
                         })
                         .collect())

@@ -139,24 +139,21 @@ fn decay(x: f64) -> f32 {
     }
 }
 
-/// dst row i = w(i) · src row i (rows of `width`, as many as dst holds).
-fn scale_rows(dst: &mut [f32], src: &[f32], width: usize, w: impl Fn(usize) -> f32) {
-    for (i, (d, s)) in dst.chunks_exact_mut(width).zip(src.chunks_exact(width)).enumerate() {
+/// dst row i = w(i) · src row i (dst row-major, as many rows as src holds).
+fn scale_rows(dst: &mut [f32], src: View, w: impl Fn(usize) -> f32) {
+    let (rows, width) = src.shape();
+    for (i, d) in dst.chunks_exact_mut(width).take(rows).enumerate() {
         let wi = w(i);
-        d.iter_mut().zip(s).for_each(|(d, s)| *d = wi * s);
+        d.iter_mut().zip(src.row(i)).for_each(|(d, s)| *d = wi * s);
     }
 }
 
-/// Rows [c₀, c₁) of a (S, width) matrix.
-fn rows(m: &[f32], width: usize, (c0, c1): (usize, usize)) -> &[f32] {
-    &m[c0 * width..c1 * width]
-}
-
-/// One head's inputs as contiguous (S, DH) rows, and its gate terms in f64.
-struct Head {
-    q: Vec<f32>,
-    k: Vec<f32>,
-    v: Vec<f32>,
+/// One head's inputs, q, k, v (S, DH) read where they lie in the packed qkv tensor (no
+/// copies: gathering them took ~2 % of a ViL-T training step), and its gate terms in f64.
+struct Head<'a> {
+    q: View<'a>,
+    k: View<'a>,
+    v: View<'a>,
     fgate: Vec<f32>,
     /// a_s = ĩ_s − F_s.
     a: Vec<f64>,
@@ -166,8 +163,8 @@ struct Head {
     neg_m: Vec<f64>,
 }
 
-impl Head {
-    fn gather(d: &Dims, qkv: &[f32], gates: &[f32], head: usize) -> Self {
+impl<'a> Head<'a> {
+    fn new(d: &Dims, qkv: &'a [f32], gates: &[f32], head: usize) -> Self {
         let igate = d.packed().gather(gates, 2, 1, head, 0);
         let fgate = d.packed().gather(gates, 2, 1, head, 1);
         let (mut a, mut prefix, mut neg_m) = (Vec::with_capacity(d.s), Vec::with_capacity(d.s), Vec::with_capacity(d.s));
@@ -181,7 +178,8 @@ impl Head {
             prefix.push(max);
             neg_m.push(-f_cum - max);
         }
-        Head { q: d.packed().gather(qkv, 3, d.dh, head, 0), k: d.packed().gather(qkv, 3, d.dh, head, 1), v: d.packed().gather(qkv, 3, d.dh, head, 2), fgate, a, prefix, neg_m }
+        let [q, k, v] = [0, 1, 2].map(|part| d.packed().view(qkv, 3, d.dh, head, part));
+        Head { q, k, v, fgate, a, prefix, neg_m }
     }
 
     /// The chunk's decay matrix from token c₀ (l × l): D_ij = e^{a_{c₀+j} − M_{c₀+i}} for
@@ -231,14 +229,14 @@ fn forward_head(d: &Dims, x: &Head) -> (Vec<f32>, Saved) {
     for c in 0..chunks {
         let r = d.range(c);
         let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
-        let (q, k, v) = (rows(&x.q, dh, r), rows(&x.k, dh, r), rows(&x.v, dh, r));
+        let (q, k, v) = (x.q.sub(r), x.k.sub(r), x.v.sub(r));
         let (cm, dm, scaled) = (&mut cm[..l * l], &mut dm[..l * l], &mut scaled[..l * dh]);
         // In the chunk: C = (Q Kᵀ/√DH) ∘ D, numerator C V, Σ_s C_ts.
-        matmul(cm, 0.0, tau, View::new(q, l, dh), View::new(k, l, dh).t());
+        matmul(cm, 0.0, tau, q, k.t());
         x.decay_matrix(dm, c0, l);
         cm.iter_mut().zip(dm.iter()).for_each(|(c, w)| *c *= w);
         let hc = &mut h[c0 * dh..c1 * dh];
-        matmul(hc, 0.0, 1.0, View::new(cm, l, l), View::new(v, l, dh));
+        matmul(hc, 0.0, 1.0, View::new(cm, l, l), v);
         let dc = &mut den[c0..c1];
         for (s, row) in dc.iter_mut().zip(cm.chunks_exact(l)) {
             *s = row.iter().sum();
@@ -246,7 +244,7 @@ fn forward_head(d: &Dims, x: &Head) -> (Vec<f32>, Saved) {
         if c > 0 {
             // Before the chunk, through the state: row i gains e^{μ_c − M_i}·q_iᵀ[C | n]/√DH.
             let mu = x.prefix[c0 - 1];
-            scale_rows(scaled, q, dh, |i| decay(mu - x.prefix[c0 + i]));
+            scale_rows(scaled, q, |i| decay(mu - x.prefix[c0 + i]));
             matmul(hc, 1.0, tau, View::new(scaled, l, dh), View::new(&c_state, dh, dh));
             for (s, row) in dc.iter_mut().zip(scaled.chunks_exact(dh)) {
                 *s += tau * dot(row, &n_state);
@@ -260,8 +258,8 @@ fn forward_head(d: &Dims, x: &Head) -> (Vec<f32>, Saved) {
             // The state at the next chunk's start, stabilised by μ_{c+1} = M_{c₁−1}.
             let mu_next = x.prefix[c1 - 1];
             let carry = if c > 0 { decay(x.prefix[c0 - 1] - mu_next) } else { 0.0 };
-            scale_rows(scaled, k, dh, |j| decay(x.a[c0 + j] - mu_next));
-            matmul(&mut c_state, carry, 1.0, View::new(scaled, l, dh).t(), View::new(v, l, dh));
+            scale_rows(scaled, k, |j| decay(x.a[c0 + j] - mu_next));
+            matmul(&mut c_state, carry, 1.0, View::new(scaled, l, dh).t(), v);
             for (e, n) in n_state.iter_mut().enumerate() {
                 *n = carry * *n + scaled.chunks_exact(dh).map(|row| row[e]).sum::<f32>();
             }
@@ -281,9 +279,9 @@ struct Grads {
     df: Vec<f32>,
 }
 
-/// One head's backward pass from its output h, the output's gradient `dh` (both (S, DH)) and
-/// what the forward pass saved.
-fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -> Grads {
+/// One head's backward pass from its output h, the output's gradient `dh` (both (S, DH), read
+/// where they lie in the (B, S, NH, DH) tensors) and what the forward pass saved.
+fn backward_head(d: &Dims, x: &Head, h: View, dh_out: View, saved: &Saved) -> Grads {
     let (dh, lmax, chunks) = (d.dh, d.chunk.min(d.s), d.chunks());
     let tau = (1.0 / (dh as f64).sqrt()) as f32;
     let (mut dq, mut dk, mut dv) = (vec![0f32; d.s * dh], vec![0f32; d.s * dh], vec![0f32; d.s * dh]);
@@ -295,7 +293,7 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
     for c in (0..chunks).rev() {
         let r = d.range(c);
         let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
-        let (q, k, v) = (rows(&x.q, dh, r), rows(&x.k, dh, r), rows(&x.v, dh, r));
+        let (q, k, v) = (x.q.sub(r), x.k.sub(r), x.v.sub(r));
         let (dnum, dden) = (&mut dnum[..l * dh], &mut dden[..l]);
         let (sm, gm, dm) = (&mut sm[..l * l], &mut gm[..l * l], &mut dm[..l * l]);
         let (tmp, scaled) = (&mut tmp[..l * dh], &mut scaled[..l * dh]);
@@ -303,9 +301,10 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
         for i in 0..l {
             let t = c0 + i;
             let (n, to_den) = x.norm(t, saved.den[t]);
-            let g = &dh_out[t * dh..(t + 1) * dh];
-            scale_rows(&mut dnum[i * dh..(i + 1) * dh], g, dh, |_| (1.0 / n) as f32);
-            let gh = dot(g, &h[t * dh..(t + 1) * dh]) as f64;
+            let g = dh_out.row(t);
+            let inv = (1.0 / n) as f32;
+            dnum[i * dh..(i + 1) * dh].iter_mut().zip(g).for_each(|(o, g)| *o = inv * g);
+            let gh = dot(g, h.row(t)) as f64;
             let sign = if saved.den[t] >= 0.0 { 1.0 } else { -1.0 };
             dden[i] = (-gh / n * to_den * sign) as f32;
             if to_den < 1.0 {
@@ -314,8 +313,8 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
             }
         }
         // In the chunk: C = S ∘ D, dS = (dnum Vᵀ + dden) ∘ D.
-        matmul(sm, 0.0, tau, View::new(q, l, dh), View::new(k, l, dh).t());
-        matmul(gm, 0.0, 1.0, View::new(dnum, l, dh), View::new(v, l, dh).t());
+        matmul(sm, 0.0, tau, q, k.t());
+        matmul(gm, 0.0, 1.0, View::new(dnum, l, dh), v.t());
         x.decay_matrix(dm, c0, l);
         for (i, ((s, g), dd)) in sm.chunks_exact_mut(l).zip(gm.chunks_exact_mut(l)).zip(dm.chunks_exact(l)).enumerate() {
             for ((s, g), dd) in s.iter_mut().zip(g.iter_mut()).zip(dd) {
@@ -324,19 +323,19 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
             }
         }
         let r_dh = c0 * dh..c1 * dh;
-        matmul(&mut dq[r_dh.clone()], 0.0, tau, View::new(gm, l, l), View::new(k, l, dh));
-        matmul(&mut dk[r_dh.clone()], 0.0, tau, View::new(gm, l, l).t(), View::new(q, l, dh));
+        matmul(&mut dq[r_dh.clone()], 0.0, tau, View::new(gm, l, l), k);
+        matmul(&mut dk[r_dh.clone()], 0.0, tau, View::new(gm, l, l).t(), q);
         matmul(&mut dv[r_dh.clone()], 0.0, 1.0, View::new(sm, l, l).t(), View::new(dnum, l, dh));
         if c + 1 < chunks {
             // The tokens after the chunk, through dC̄, dn̄ at its end.
             let mu_next = x.prefix[c1 - 1];
             let w = |j: usize| decay(x.a[c0 + j] - mu_next);
-            matmul(tmp, 0.0, 1.0, View::new(v, l, dh), View::new(&dc_bar, dh, dh).t());
+            matmul(tmp, 0.0, 1.0, v, View::new(&dc_bar, dh, dh).t());
             for (j, (o, t)) in dk[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
                 let wj = w(j);
                 o.iter_mut().zip(t).zip(&dn_bar).for_each(|((o, t), n)| *o += wj * (t + n));
             }
-            matmul(tmp, 0.0, 1.0, View::new(k, l, dh), View::new(&dc_bar, dh, dh));
+            matmul(tmp, 0.0, 1.0, k, View::new(&dc_bar, dh, dh));
             for (j, (o, t)) in dv[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
                 let wj = w(j);
                 o.iter_mut().zip(t).for_each(|(o, t)| *o += wj * t);
@@ -353,7 +352,7 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
                 o.iter_mut().zip(t).zip(n_prev).for_each(|((o, t), n)| *o += wi * (t + dden[i] * n));
             }
             let carry = if c + 1 < chunks { decay(mu - x.prefix[c1 - 1]) } else { 0.0 };
-            scale_rows(scaled, q, dh, w);
+            scale_rows(scaled, q, w);
             matmul(&mut dc_bar, carry, 1.0, View::new(scaled, l, dh).t(), View::new(dnum, l, dh));
             for (e, n) in dn_bar.iter_mut().enumerate() {
                 *n = carry * *n + scaled.chunks_exact(dh).zip(dden.iter()).map(|(row, g)| row[e] * g).sum::<f32>();
@@ -361,7 +360,7 @@ fn backward_head(d: &Dims, x: &Head, h: &[f32], dh_out: &[f32], saved: &Saved) -
         }
     }
     // Gates: ∂ĩ_s = k_s·∂k_s, ∂F_s −= ∂ĩ_s, ∂f̃_r = σ(−f̃_r)·Σ_{t≥r} ∂F_t.
-    let di: Vec<f32> = x.k.chunks_exact(dh).zip(dk.chunks_exact(dh)).map(|(k, g)| dot(k, g)).collect();
+    let di: Vec<f32> = dk.chunks_exact(dh).enumerate().map(|(t, g)| dot(x.k.row(t), g)).collect();
     let mut df = vec![0f32; d.s];
     let mut acc = 0f64;
     for t in (0..d.s).rev() {
@@ -386,7 +385,7 @@ impl CustomOp2 for Chunkwise {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = self.dims;
         let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
-        let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::gather(&d, qkv, gates, head))).unzip();
+        let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::new(&d, qkv, gates, head))).unzip();
         let out = d.packed().scatter(1, d.dh, |head, _| &h[head][..]);
         // A second forward pass through the same op cannot happen (one op per call).
         let _ = self.saved.set(saved);
@@ -403,7 +402,7 @@ impl CustomOp2 for Chunkwise {
                     with_values(&grad, |g| {
                         Ok((0..d.heads())
                             .into_par_iter()
-                            .map(|head| backward_head(&d, &Head::gather(&d, qkv, gates, head), &d.packed().gather(h, 1, d.dh, head, 0), &d.packed().gather(g, 1, d.dh, head, 0), &saved[head]))
+                            .map(|head| backward_head(&d, &Head::new(&d, qkv, gates, head), d.packed().view(h, 1, d.dh, head, 0), d.packed().view(g, 1, d.dh, head, 0), &saved[head]))
                             .collect())
                     })
                 })

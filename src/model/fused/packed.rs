@@ -30,6 +30,12 @@ impl Packed {
         (((b * self.s + t) * parts + part) * self.nh + h) * width
     }
 
+    /// One head's rows (S, width) of `part` where they lie in a packed tensor: no copy, rows
+    /// parts·NH·width floats apart.
+    pub(super) fn view<'a>(&self, src: &'a [f32], parts: usize, width: usize, head: usize, part: usize) -> View<'a> {
+        View::rows(&src[self.offset(parts, width, head, 0, part)..], self.s, width, parts * self.nh * width)
+    }
+
     /// One head's rows (S, width) of `part`, gathered from a packed tensor.
     pub(super) fn gather(&self, src: &[f32], parts: usize, width: usize, head: usize, part: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.s * width);
@@ -90,6 +96,22 @@ impl<'a> View<'a> {
         View { data, rows, cols, rs: row_stride, cs: 1 }
     }
 
+    /// (rows, columns).
+    pub(super) fn shape(&self) -> (usize, usize) {
+        (self.rows, self.cols)
+    }
+
+    /// Row i as a slice (a view whose rows are contiguous: not a transpose).
+    pub(super) fn row(&self, i: usize) -> &'a [f32] {
+        debug_assert!(self.cs == 1 && i < self.rows, "row of a view");
+        &self.data[i * self.rs..i * self.rs + self.cols]
+    }
+
+    /// Rows [r₀, r₁) (no copy).
+    pub(super) fn sub(&self, (r0, r1): (usize, usize)) -> Self {
+        View { data: &self.data[(r0 * self.rs).min(self.data.len())..], rows: r1 - r0, ..*self }
+    }
+
     /// The transpose (no copy).
     pub(super) fn t(self) -> Self {
         View { rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs, ..self }
@@ -105,16 +127,16 @@ impl<'a> View<'a> {
 pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
     assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
     // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product.
-    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, gemm::Parallelism::None) }
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, false) }
 }
 
 /// [`matmul`] on rayon's threads, for a product with nothing else to run beside it (one
-/// step of a recurrence). `gemm` splits the output, never a dot product, so the result is
-/// the same bit for bit on any thread count.
+/// step of a recurrence). The output is cut into one block per thread (see [`product`]),
+/// never a dot product, so the result is the same bit for bit on any thread count.
 pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
     assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
     // SAFETY: as in `matmul`.
-    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, threads()) }
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, true) }
 }
 
 /// scale·lhs·rhs as a new row-major lhs.rows × rhs.cols matrix, single-threaded: the same
@@ -133,7 +155,7 @@ pub(super) fn matmul_into(dst: &mut [MaybeUninit<f32>], scale: f32, lhs: View, r
     // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product, and
     // with keep = 0 gemm writes every element without reading any; MaybeUninit<f32> has
     // f32's layout.
-    unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, gemm::Parallelism::None) }
+    unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, false) }
 }
 
 /// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
@@ -149,26 +171,86 @@ pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, 
                 assert!(start.len() == n, "matmul start row");
                 dst.chunks_mut(n.max(1)).for_each(|row| write_copy(row, start));
             }
-            product(dst.as_mut_ptr().cast(), if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, threads());
+            product(dst.as_mut_ptr().cast(), if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, true);
         })
     }
 }
 
-fn threads() -> gemm::Parallelism {
-    gemm::Parallelism::Rayon(rayon::current_num_threads())
-}
+/// The least multiply-adds (m·n·k) for which [`product`] splits a threaded product: below
+/// it one call on one thread is quicker than waking the others.
+const SPLIT_WORK: usize = 1 << 18;
+
+/// Block edges for splitting the output: multiples of 16 (whole register tiles of `gemm`'s
+/// kernels) so that no block ends in a partial tile the undivided product would not have.
+const SPLIT_ALIGN: usize = 16;
+
+/// The shortest block along the split side, and the least length of the other side, for
+/// which every block takes the same path through `gemm` as the whole product: its general
+/// kernels, whose blocking of the inner dimension depends on k alone. Smaller blocks can
+/// fall into its small-matrix, matrix–vector or "horizontal" kernels, which sum in another
+/// order (gemm-common 0.19, `gemm_basic_generic`).
+const SPLIT_MIN_BLOCK: usize = 128;
+/// See [`SPLIT_MIN_BLOCK`]: with the other side at least 4, no block is a matrix–vector
+/// product or small enough (m·n ≤ 256) for the "horizontal" kernels.
+const SPLIT_MIN_OTHER: usize = 4;
 
 /// dst (row-major, lhs.rows × rhs.cols) = keep·dst + scale·lhs·rhs, dst not read when keep = 0.
+///
+/// Threaded, the output is cut along its longer side into one block per rayon thread and
+/// each block is one single-threaded `gemm` call, instead of handing `gemm` the whole
+/// product with `Parallelism::Rayon`. Each output element is still one dot product summed
+/// in the same order (with blocks as [`SPLIT_MIN_BLOCK`] says, `gemm`'s blocking of the
+/// inner dimension depends on k and the caches, not on the block's m or n; the tests check
+/// the bits), and on 2 cores the split runs ViT's and ViL's short-k layer products and their
+/// weight gradients 5–25 % faster than `gemm`'s own split (BENCHMARKS.md, session 23).
 ///
 /// # Safety
 /// `dst` must be valid for writes (and, when keep ≠ 0, reads) of lhs.rows × rhs.cols floats
 /// and alias neither operand.
-unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, parallelism: gemm::Parallelism) {
+unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, threaded: bool) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert!(rhs.rows == k && lhs.fits() && rhs.fits(), "matmul shapes");
     if m == 0 || n == 0 {
         return;
     }
+    let (side, other) = (m.max(n), m.min(n));
+    let parts = if threaded && m * n * k >= SPLIT_WORK && other >= SPLIT_MIN_OTHER { rayon::current_num_threads().min(side / SPLIT_MIN_BLOCK) } else { 1 };
+    if parts <= 1 {
+        // SAFETY: as promised by the caller, for the whole product.
+        return unsafe { block(dst, n, keep, scale, lhs, rhs) };
+    }
+    let by_rows = m >= n;
+    // Blocks of at least SPLIT_MIN_BLOCK (side ≥ parts · SPLIT_MIN_BLOCK); rounding the step up
+    // to SPLIT_ALIGN can leave the last block shorter, so it is folded into the one before.
+    let step = side.div_ceil(parts).next_multiple_of(SPLIT_ALIGN);
+    let blocks = if side % step != 0 && side % step < SPLIT_MIN_BLOCK { side / step } else { side.div_ceil(step) };
+    // The destination as an address, to share it with the threads: each writes (and reads)
+    // only its own block.
+    let at = dst as usize;
+    (0..blocks).into_par_iter().for_each(|i| {
+        let start = i * step;
+        let len = if i + 1 == blocks { side - start } else { step };
+        // SAFETY: blocks are disjoint rows (or columns) of dst, each inside the product that
+        // the caller vouches for; the sub-views stay inside their operands (`fits`).
+        unsafe {
+            if by_rows {
+                let lhs = View { data: &lhs.data[start * lhs.rs..], rows: len, ..lhs };
+                block((at as *mut f32).add(start * n), n, keep, scale, lhs, rhs);
+            } else {
+                let rhs = View { data: &rhs.data[start * rhs.cs..], cols: len, ..rhs };
+                block((at as *mut f32).add(start), n, keep, scale, lhs, rhs);
+            }
+        }
+    });
+}
+
+/// One single-threaded `gemm` call: dst (rows `dst_rs` floats apart) = keep·dst + scale·lhs·rhs.
+///
+/// # Safety
+/// As [`product`], with dst's rows `dst_rs` apart.
+unsafe fn block(dst: *mut f32, dst_rs: usize, keep: f32, scale: f32, lhs: View, rhs: View) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    assert!(rhs.rows == k && lhs.fits() && rhs.fits(), "matmul shapes");
     // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`;
     // the caller vouches for `dst`.
     unsafe {
@@ -178,7 +260,7 @@ unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, pa
             k,
             dst,
             1,
-            n as isize,
+            dst_rs as isize,
             keep != 0.0,
             lhs.data.as_ptr(),
             lhs.cs as isize,
@@ -191,7 +273,7 @@ unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, pa
             false,
             false,
             false,
-            parallelism,
+            gemm::Parallelism::None,
         );
     }
 }
@@ -211,6 +293,31 @@ mod tests {
         // An empty inner dimension: zeros, or the start row in every row.
         assert_eq!(matmul_new(1.0, View::new(&[], 3, 0), View::new(&[], 0, 2)), [0.0; 6]);
         assert_eq!(matmul_threaded_new(Some(&[1.0, 2.0]), 1.0, View::new(&[], 2, 0), View::new(&[], 0, 2)), [1.0, 2.0, 1.0, 2.0]);
+    }
+
+    #[test]
+    fn threaded_products_have_the_bits_of_one_call() {
+        // Split by rows (m ≥ n) and by columns, with transposed operands, an inner dimension
+        // long enough for gemm to block it, a short other side, keep = 0 and keep ≠ 0, on 3
+        // threads (blocks that do not divide the side evenly, a short last block folded into
+        // the one before; one product too small to split) — against one single-threaded call.
+        let values = |len: usize, mul: usize| -> Vec<f32> { (0..len).map(|i| ((i * mul) % 1009) as f32 / 1009.0 - 0.5).collect() };
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        for (m, k, n) in [(300, 70, 40), (40, 70, 300), (400, 1300, 65), (5, 90, 1000), (1000, 80, 4), (410, 30, 200), (97, 1300, 65)] {
+            let (a, b, start) = (values(m * k, 7919), values(k * n, 104_729), values(m * n, 31));
+            for (lhs, rhs) in [(View::new(&a, m, k), View::new(&b, k, n)), (View::new(&a, k, m).t(), View::new(&b, n, k).t())] {
+                for keep in [0.0, 0.5] {
+                    let (mut one, mut split) = (start.clone(), start.clone());
+                    matmul(&mut one, keep, 0.75, lhs, rhs);
+                    pool.install(|| matmul_threaded(&mut split, keep, 0.75, lhs, rhs));
+                    assert!(one.iter().zip(&split).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}×{k}×{n}, keep {keep}");
+                }
+            }
+            // And the value itself, for one element: row 1 · column 2.
+            let want: f64 = (0..k).map(|j| a[k + j] as f64 * b[j * n + 2] as f64).sum();
+            let got = pool.install(|| matmul_threaded_new(None, 1.0, View::new(&a, m, k), View::new(&b, k, n)))[n + 2];
+            assert!((got as f64 - want).abs() < 1e-4, "{got} vs {want}");
+        }
     }
 
     #[test]
