@@ -46,18 +46,23 @@ fn matmul_gflops() -> f64 {
     gemm_gflops(1024, 1024, 1024)
 }
 
-/// candle's FLOP/s for (m × k) · (k × n), f32, ten products after a warm-up.
+/// GFLOP/s of `product` (one (m × k) · (k × n) product a call), ten calls after a warm-up.
+fn product_gflops(m: usize, k: usize, n: usize, product: impl Fn() -> Tensor) -> f64 {
+    let _ = product();
+    let reps = 10;
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(product());
+    }
+    2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// candle's FLOP/s for (m × k) · (k × n), f32.
 fn gemm_gflops(m: usize, k: usize, n: usize) -> f64 {
     let dev = Device::Cpu;
     let a = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
     let b = Tensor::randn(0f32, 1.0, (k, n), &dev).unwrap();
-    let _ = a.matmul(&b).unwrap();
-    let reps = 10;
-    let t = Instant::now();
-    for _ in 0..reps {
-        std::hint::black_box(a.matmul(&b).unwrap());
-    }
-    2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+    product_gflops(m, k, n, || a.matmul(&b).unwrap())
 }
 
 /// simgap's FLOP/s for the same product through its own layer path, `fused::linear` (x (m ×
@@ -67,13 +72,7 @@ fn linear_gflops(m: usize, k: usize, n: usize) -> f64 {
     let dev = Device::Cpu;
     let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
     let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
-    let _ = fused::linear::linear(&x, &w, None).unwrap();
-    let reps = 10;
-    let t = Instant::now();
-    for _ in 0..reps {
-        std::hint::black_box(fused::linear::linear(&x, &w, None).unwrap());
-    }
-    2.0 * (m * k * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+    product_gflops(m, k, n, || fused::linear::linear(&x, &w, None).unwrap())
 }
 
 /// The matrix products the models spend their time in, (name, m, k, n): the library's

@@ -300,7 +300,8 @@ mod tests {
         // Split by rows (m ≥ n) and by columns, with transposed operands, an inner dimension
         // long enough for gemm to block it, a short other side, keep = 0 and keep ≠ 0, on 3
         // threads (blocks that do not divide the side evenly, a short last block folded into
-        // the one before; one product too small to split) — against one single-threaded call.
+        // the one before; one product too short (97 < 2 blocks of 128) to split) — against one
+        // single-threaded call.
         let values = |len: usize, mul: usize| -> Vec<f32> { (0..len).map(|i| ((i * mul) % 1009) as f32 / 1009.0 - 0.5).collect() };
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
         for (m, k, n) in [(300, 70, 40), (40, 70, 300), (400, 1300, 65), (5, 90, 1000), (1000, 80, 4), (410, 30, 200), (97, 1300, 65)] {
