@@ -19,7 +19,6 @@ use super::packed::{matmul_new, Packed, View};
 use super::{values, with_values};
 use candle_core::D;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 use std::sync::OnceLock;
 
 /// Attention over qkv (B, N, 3·H·dh) — a qkv linear layer's output, each token's q, k and v
@@ -123,18 +122,15 @@ impl CustomOp1 for Attention {
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = values(st, l)?;
         let (n, dh) = (self.p.s, self.dh);
-        let (outs, lses): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (0..self.p.heads())
-            .into_par_iter()
-            .map(|head| {
-                let [q, k, v] = self.head(qkv, head);
-                let mut s = self.scores(q, k);
-                let mut lse = vec![0f32; n];
-                softmax_rows(&mut s, &mut lse);
-                (matmul_new(1.0, View::new(&s, n, n), v), lse)
-            })
-            .unzip();
-        let out = self.p.scatter(1, dh, |head, _| &outs[head][..]);
-        let _ = self.lse.set(lses);
+        let head = |head| {
+            let [q, k, v] = self.head(qkv, head);
+            let mut s = self.scores(q, k);
+            let mut lse = vec![0f32; n];
+            softmax_rows(&mut s, &mut lse);
+            (matmul_new(1.0, View::new(&s, n, n), v), lse)
+        };
+        let (out, heads) = self.p.map_heads(1, dh, head, |(o, _), _| &o[..]);
+        let _ = self.lse.set(heads.into_iter().map(|(_, lse)| lse).collect());
         Ok((CpuStorage::F32(out), Shape::from((self.p.b, n, self.p.nh * dh))))
     }
 
@@ -142,29 +138,26 @@ impl CustomOp1 for Attention {
         let Some(lses) = self.lse.get() else { bail!("attention: backward before forward") };
         let grad = grad.contiguous()?;
         let (n, dh) = (self.p.s, self.dh);
-        let grads: Vec<[Vec<f32>; 3]> = with_values(qkv, |qkv| {
+        let dqkv = with_values(qkv, |qkv| {
             with_values(res, |o| {
                 with_values(&grad, |g| {
-                    Ok((0..self.p.heads())
-                        .into_par_iter()
-                        .map(|head| {
-                            let [q, k, v] = self.head(qkv, head);
-                            let (oh, dout) = (self.p.view(o, 1, dh, head, 0), self.p.view(g, 1, dh, head, 0));
-                            // P recomputed from the scores and the saved log-sum-exp.
-                            let mut pm = self.scores(q, k);
-                            probabilities(&mut pm, &lses[head]);
-                            let dv = matmul_new(1.0, View::new(&pm, n, n).t(), dout);
-                            let mut ds = matmul_new(1.0, dout, v.t());
-                            score_gradients(&mut ds, &pm, oh, dout, n);
-                            let dq = matmul_new(self.scale(), View::new(&ds, n, n), k);
-                            let dk = matmul_new(self.scale(), View::new(&ds, n, n).t(), q);
-                            [dq, dk, dv]
-                        })
-                        .collect())
+                    let head = |head| {
+                        let [q, k, v] = self.head(qkv, head);
+                        let (oh, dout) = (self.p.view(o, 1, dh, head, 0), self.p.view(g, 1, dh, head, 0));
+                        // P recomputed from the scores and the saved log-sum-exp.
+                        let mut pm = self.scores(q, k);
+                        probabilities(&mut pm, &lses[head]);
+                        let dv = matmul_new(1.0, View::new(&pm, n, n).t(), dout);
+                        let mut ds = matmul_new(1.0, dout, v.t());
+                        score_gradients(&mut ds, &pm, oh, dout, n);
+                        let dq = matmul_new(self.scale(), View::new(&ds, n, n), k);
+                        let dk = matmul_new(self.scale(), View::new(&ds, n, n).t(), q);
+                        [dq, dk, dv]
+                    };
+                    Ok(self.p.map_heads(3, dh, head, |g: &[Vec<f32>; 3], part| &g[part][..]).0)
                 })
             })
         })?;
-        let dqkv = self.p.scatter(3, dh, |head, part| &grads[head][part][..]);
         Ok(Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?))
     }
 }

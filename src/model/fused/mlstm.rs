@@ -37,10 +37,10 @@
 //! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`.
 
 use crate::model::mlstm;
+use super::math::{exp, vectorised};
 use super::packed::{matmul, Packed, View};
 use super::{values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 use std::sync::OnceLock;
 
 /// The default chunk length: 64 tokens (the `mlstm-kernels` default; ViL-T's 196 tokens
@@ -101,10 +101,6 @@ struct Dims {
 }
 
 impl Dims {
-    fn heads(&self) -> usize {
-        self.b * self.nh
-    }
-
     fn chunks(&self) -> usize {
         self.s.div_ceil(self.chunk)
     }
@@ -136,6 +132,20 @@ fn decay(x: f64) -> f32 {
         0.0
     } else {
         x.exp()
+    }
+}
+
+vectorised! {
+    /// out[j] = e^{a[j] − m} for decay exponents a[j] − m ≤ 0 (flushed to 0 below [`FLUSH`],
+    /// as [`decay`]), at the CPU's vector width: [`math::exp`](super::math) where `decay`
+    /// calls libm's `expf` one element at a time (1.9–2.7 % of a ViL-T training step, the
+    /// decay matrices of the forward and backward passes).
+    fn decay_row(out: &mut [f32], a: &[f64], m: f64) {
+        out.iter_mut().zip(a).for_each(|(o, a)| {
+            let x = (a - m) as f32;
+            let e = exp(x);
+            *o = if x < FLUSH { 0.0 } else { e };
+        });
     }
 }
 
@@ -186,10 +196,9 @@ impl<'a> Head<'a> {
     /// j ≤ i, 0 above the diagonal.
     fn decay_matrix(&self, out: &mut [f32], c0: usize, l: usize) {
         for (i, row) in out.chunks_exact_mut(l).enumerate() {
-            let m = self.prefix[c0 + i];
-            for (j, x) in row.iter_mut().enumerate() {
-                *x = if j <= i { decay(self.a[c0 + j] - m) } else { 0.0 };
-            }
+            let (lower, upper) = row.split_at_mut(i + 1);
+            decay_row(lower, &self.a[c0..=c0 + i], self.prefix[c0 + i]);
+            upper.fill(0.0);
         }
     }
 
@@ -385,10 +394,9 @@ impl CustomOp2 for Chunkwise {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = self.dims;
         let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
-        let (h, saved): (Vec<Vec<f32>>, Vec<Saved>) = (0..d.heads()).into_par_iter().map(|head| forward_head(&d, &Head::new(&d, qkv, gates, head))).unzip();
-        let out = d.packed().scatter(1, d.dh, |head, _| &h[head][..]);
+        let (out, heads) = d.packed().map_heads(1, d.dh, |head| forward_head(&d, &Head::new(&d, qkv, gates, head)), |(h, _), _| &h[..]);
         // A second forward pass through the same op cannot happen (one op per call).
-        let _ = self.saved.set(saved);
+        let _ = self.saved.set(heads.into_iter().map(|(_, saved)| saved).collect());
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh))))
     }
 
@@ -396,19 +404,16 @@ impl CustomOp2 for Chunkwise {
         let d = self.dims;
         let Some(saved) = self.saved.get() else { bail!("mlstm chunkwise: backward before forward") };
         let grad = grad.contiguous()?;
-        let grads: Vec<Grads> = with_values(qkv, |qkv| {
+        let (dqkv, grads) = with_values(qkv, |qkv| {
             with_values(gates, |gates| {
                 with_values(res, |h| {
                     with_values(&grad, |g| {
-                        Ok((0..d.heads())
-                            .into_par_iter()
-                            .map(|head| backward_head(&d, &Head::new(&d, qkv, gates, head), d.packed().view(h, 1, d.dh, head, 0), d.packed().view(g, 1, d.dh, head, 0), &saved[head]))
-                            .collect())
+                        let head = |head| backward_head(&d, &Head::new(&d, qkv, gates, head), d.packed().view(h, 1, d.dh, head, 0), d.packed().view(g, 1, d.dh, head, 0), &saved[head]);
+                        Ok(d.packed().map_heads(3, d.dh, head, |g: &Grads, part| [&g.dq[..], &g.dk[..], &g.dv[..]][part]))
                     })
                 })
             })
         })?;
-        let dqkv = d.packed().scatter(3, d.dh, |head, part| [&grads[head].dq[..], &grads[head].dk[..], &grads[head].dv[..]][part]);
         let dgates = d.packed().scatter(2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
         Ok((Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?), Some(Tensor::from_vec(dgates, gates.shape(), gates.device())?)))
     }

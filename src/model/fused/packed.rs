@@ -49,28 +49,48 @@ impl Packed {
     /// The packed (B, S, parts, NH, width) tensor of every head's rows (`rows(head, part)`,
     /// (S, width) each), one batch element per thread, written straight into fresh memory.
     pub(super) fn scatter<'a>(&self, parts: usize, width: usize, rows: impl Fn(usize, usize) -> &'a [f32] + Sync) -> Vec<f32> {
+        self.map_heads(parts, width, |head| (0..parts).map(|part| rows(head, part)).collect::<Vec<_>>(), |r, part| r[part]).0
+    }
+
+    /// Runs `head` for every head, one batch element per thread (its NH heads in order), and
+    /// writes the rows each result holds (`rows(result, part)`, (S, width) each) into the
+    /// packed (B, S, parts, NH, width) tensor as soon as the head is done, while they are
+    /// still in cache: the tensor and the results, in head order. (Scattered afterwards, the
+    /// rows came back from memory: the mLSTM op's scatters were most of the `memmove` of a
+    /// ViL-T training step.)
+    pub(super) fn map_heads<R: Send>(&self, parts: usize, width: usize, head: impl Fn(usize) -> R + Sync, rows: impl Fn(&R, usize) -> &[f32] + Sync) -> (Vec<f32>, Vec<R>) {
         let slab = self.s * parts * self.nh * width;
         if slab == 0 {
-            return Vec::new();
+            return (Vec::new(), (0..self.heads()).map(head).collect());
         }
+        let mut results = Vec::with_capacity(self.heads());
         // SAFETY: every element is written: in each batch element's slab the loops cover all
         // NH·parts·S rows of `width`, which is the whole slab.
-        unsafe {
+        let out = unsafe {
             written(self.b * slab, |out| {
-                out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| {
-                    for h in 0..self.nh {
-                        let head = b * self.nh + h;
-                        for part in 0..parts {
-                            let src = rows(head, part);
-                            for t in 0..self.s {
-                                let at = self.offset(parts, width, h, t, part);
-                                write_copy(&mut o[at..at + width], &src[t * width..(t + 1) * width]);
-                            }
-                        }
-                    }
-                })
+                let per_batch: Vec<Vec<R>> = out
+                    .par_chunks_mut(slab)
+                    .enumerate()
+                    .map(|(b, o)| {
+                        (0..self.nh)
+                            .map(|h| {
+                                let r = head(b * self.nh + h);
+                                for part in 0..parts {
+                                    let src = rows(&r, part);
+                                    for t in 0..self.s {
+                                        let at = self.offset(parts, width, h, t, part);
+                                        write_copy(&mut o[at..at + width], &src[t * width..(t + 1) * width]);
+                                    }
+                                }
+                                r
+                            })
+                            .collect()
+                    })
+                    .collect();
+                results.extend(per_batch.into_iter().flatten());
             })
-        }
+        };
+        (out, results)
     }
 }
 
