@@ -57,15 +57,36 @@ impl Packed {
     /// packed (B, S, parts, NH, width) tensor as soon as the head is done, while they are
     /// still in cache: the tensor and the results, in head order. (Scattered afterwards, the
     /// rows came back from memory: the mLSTM op's scatters were most of the `memmove` of a
-    /// ViL-T training step.)
-    pub(super) fn map_heads<R: Send>(&self, parts: usize, width: usize, head: impl Fn(usize) -> R + Sync, rows: impl Fn(&R, usize) -> &[f32] + Sync) -> (Vec<f32>, Vec<R>) {
+    /// ViL-T training step.) With fewer batch elements than threads (one image), the heads
+    /// run in parallel first and their rows are scattered after, as before.
+    pub(super) fn map_heads<R: Send + Sync>(&self, parts: usize, width: usize, head: impl Fn(usize) -> R + Sync, rows: impl Fn(&R, usize) -> &[f32] + Sync) -> (Vec<f32>, Vec<R>) {
         let slab = self.s * parts * self.nh * width;
         if slab == 0 {
             return (Vec::new(), (0..self.heads()).map(head).collect());
         }
+        // Head h's rows into its batch element's slab `o`.
+        let write = |o: &mut [MaybeUninit<f32>], h: usize, r: &R| {
+            for part in 0..parts {
+                let src = rows(r, part);
+                for t in 0..self.s {
+                    let at = self.offset(parts, width, h, t, part);
+                    write_copy(&mut o[at..at + width], &src[t * width..(t + 1) * width]);
+                }
+            }
+        };
+        if self.b < rayon::current_num_threads() {
+            let results: Vec<R> = (0..self.heads()).into_par_iter().map(&head).collect();
+            // SAFETY: every element is written: in each batch element's slab the loops cover
+            // all NH·parts·S rows of `width`, which is the whole slab.
+            let out = unsafe {
+                written(self.b * slab, |out| {
+                    out.par_chunks_mut(slab).enumerate().for_each(|(b, o)| (0..self.nh).for_each(|h| write(o, h, &results[b * self.nh + h])))
+                })
+            };
+            return (out, results);
+        }
         let mut results = Vec::with_capacity(self.heads());
-        // SAFETY: every element is written: in each batch element's slab the loops cover all
-        // NH·parts·S rows of `width`, which is the whole slab.
+        // SAFETY: as above, each batch element's slab is written whole by its NH heads.
         let out = unsafe {
             written(self.b * slab, |out| {
                 let per_batch: Vec<Vec<R>> = out
@@ -75,13 +96,7 @@ impl Packed {
                         (0..self.nh)
                             .map(|h| {
                                 let r = head(b * self.nh + h);
-                                for part in 0..parts {
-                                    let src = rows(&r, part);
-                                    for t in 0..self.s {
-                                        let at = self.offset(parts, width, h, t, part);
-                                        write_copy(&mut o[at..at + width], &src[t * width..(t + 1) * width]);
-                                    }
-                                }
+                                write(o, h, &r);
                                 r
                             })
                             .collect()
@@ -301,6 +316,31 @@ unsafe fn block(dst: *mut f32, dst_rs: usize, keep: f32, scale: f32, lhs: View, 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn map_heads_puts_every_row_where_the_layout_says_on_either_path() {
+        // Two batch elements of 3 tokens, 2 heads, 2 parts of width 4; head h's part p, row t,
+        // column j holds 1000h + 100p + 10t + j. One thread takes the per-batch path (2 ≥ 1
+        // batch elements), four the parallel heads then the scatter (2 < 4).
+        let p = Packed { b: 2, s: 3, nh: 2 };
+        let (parts, width) = (2, 4);
+        let head = |h: usize| (0..parts).map(|part| (0..p.s * width).map(|i| (1000 * h + 100 * part + 10 * (i / width) + i % width) as f32).collect::<Vec<_>>()).collect::<Vec<_>>();
+        for threads in [1, 4] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let (out, results) = pool.install(|| p.map_heads(parts, width, head, |r: &Vec<Vec<f32>>, part| &r[part][..]));
+            assert_eq!(results.len(), 4, "{threads} threads");
+            assert_eq!(results[3], head(3), "results in head order, {threads} threads");
+            for h in 0..p.heads() {
+                for part in 0..parts {
+                    for t in 0..p.s {
+                        let at = p.offset(parts, width, h, t, part);
+                        let want: Vec<f32> = (0..width).map(|j| (1000 * h + 100 * part + 10 * t + j) as f32).collect();
+                        assert_eq!(out[at..at + width], want[..], "head {h}, part {part}, row {t}, {threads} threads");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn fresh_products_are_written_in_full() {
