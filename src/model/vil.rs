@@ -150,10 +150,10 @@ impl Vil {
         // Both gates in one projection: (B, N, 2·NH), ĩ then f̃ per head.
         let gate_w = Tensor::cat(&[cell("igate.weight")?, cell("fgate.weight")?], 0)?;
         let gate_b = Tensor::cat(&[cell("igate.bias")?, cell("fgate.bias")?], 0)?;
-        let gates = linear(&gates_in, &gate_w, Some(&gate_b))?.reshape((bsz, n, 2, HEADS))?;
-        // The fused cell reads [q, k, v] per token as it is, (B, N, 3, NH, DH): no head transposes.
+        // The fused cell reads [q, k, v] per token as it is, (B, N, 3, NH, DH): no head
+        // transposes; it projects the gates from them itself (one consumer of qkv).
         let qkv = gates_in.reshape((bsz, n, 3, HEADS, inner / HEADS))?;
-        let hcell = fused::mlstm::chunkwise_packed(&qkv, &gates, fused::mlstm::CHUNK)?; // (B, N, NH, DH)
+        let hcell = fused::mlstm::chunkwise_gated(&qkv, &gate_w, &gate_b, fused::mlstm::CHUNK)?; // (B, N, NH, DH)
         // The per-head output norm: a LayerNorm over each head's channels, then one affine.
         let gamma = (cell("outnorm.weight")? + 1.0)?;
         let normed = fused::layer_norm::layer_norm(&hcell.reshape((bsz, n, inner))?, &gamma, &cell("outnorm.bias")?, HEADS, EPS_DEFAULT)?;

@@ -20,7 +20,7 @@
 //! GELU, ∂y is first ∂y · GELU′(z) of the saved pre-activation z.
 
 use super::activation::{map_gradients, map_values, Kind};
-use super::packed::{matmul_threaded_new, View};
+use super::packed::{matmul_threaded, matmul_threaded_new, View};
 use super::{bias_gradient, fusable, values, with_values};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use std::sync::OnceLock;
@@ -48,7 +48,7 @@ fn apply(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gelu: bool) -> Result<Tenso
         let y = composed(x, w, b)?;
         return if gelu { super::activation::gelu(&y) } else { Ok(y) };
     }
-    let op = Linear { rows: rows(x), inp, out, gelu: gelu.then(OnceLock::new) };
+    let op = Linear { layer: Rows { rows: rows(x), inp, out }, gelu: gelu.then(OnceLock::new) };
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -78,12 +78,52 @@ fn rows(x: &Tensor) -> usize {
     x.dims()[..x.rank() - 1].iter().product()
 }
 
-/// The fused op: `rows` rows of `inp` in, of `out` out; with a GELU after the layer, the
-/// forward pass leaves the pre-activation in `gelu`.
+/// A linear layer's products on raw row-major values: `rows` rows of `inp` in, of `out` out,
+/// W (out, in). The fused layer's own, and those of ops that fold a linear layer into
+/// theirs (the mLSTM cell's gate projection), so both compute the same bits.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Rows {
+    /// Rows of x and y (the product of x's leading dimensions).
+    pub(super) rows: usize,
+    /// Inputs per row.
+    pub(super) inp: usize,
+    /// Outputs per row.
+    pub(super) out: usize,
+}
+
+impl Rows {
+    /// y = x·Wᵀ (+ b): the bias in every row first, then the product added to it (threaded).
+    pub(super) fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
+        matmul_threaded_new(b, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t())
+    }
+
+    /// ∂x = ∂y·W as a new matrix.
+    pub(super) fn input_gradient(&self, dy: &[f32], w: &[f32]) -> Vec<f32> {
+        matmul_threaded_new(None, 1.0, View::new(dy, self.rows, self.out), View::new(w, self.out, self.inp))
+    }
+
+    /// dx += ∂y·W, into a gradient x already has from elsewhere: each element the same sum
+    /// as [`Rows::input_gradient`]'s, added once, as candle's accumulation of two gradients
+    /// would add it, without a second gradient tensor of x's size.
+    pub(super) fn add_input_gradient(&self, dx: &mut [f32], dy: &[f32], w: &[f32]) {
+        matmul_threaded(dx, 1.0, 1.0, View::new(dy, self.rows, self.out), View::new(w, self.out, self.inp));
+    }
+
+    /// ∂W = ∂yᵀ·x.
+    pub(super) fn weight_gradient(&self, dy: &[f32], x: &[f32]) -> Vec<f32> {
+        matmul_threaded_new(None, 1.0, View::new(dy, self.rows, self.out).t(), View::new(x, self.rows, self.inp))
+    }
+
+    /// ∂b = Σ_rows ∂y.
+    pub(super) fn bias_gradient(&self, dy: &[f32]) -> Vec<f32> {
+        bias_gradient(dy, self.rows, self.out)
+    }
+}
+
+/// The fused op: the layer's products; with a GELU after the layer, the forward pass leaves
+/// the pre-activation in `gelu`.
 struct Linear {
-    rows: usize,
-    inp: usize,
-    out: usize,
+    layer: Rows,
     gelu: Option<OnceLock<Vec<f32>>>,
 }
 
@@ -91,13 +131,13 @@ impl Linear {
     fn shape(&self, x: &Layout) -> Shape {
         let mut dims = x.dims().to_vec();
         let last = dims.len() - 1;
-        dims[last] = self.out;
+        dims[last] = self.layer.out;
         Shape::from(dims)
     }
 
-    /// y = x·Wᵀ (+ b): the bias in every row first, then the product added to it.
+    /// y = x·Wᵀ (+ b), then the GELU where there is one.
     fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
-        let y = matmul_threaded_new(b, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t());
+        let y = self.layer.forward(x, w, b);
         let Some(saved) = &self.gelu else { return y };
         let a = map_values(Kind::Gelu, &y);
         let _ = saved.set(y);
@@ -107,7 +147,6 @@ impl Linear {
     /// (∂x, ∂W, ∂b), each only where asked for.
     fn backward(&self, x: &Tensor, w: &Tensor, grad: &Tensor, [need_dx, need_dw, need_db]: [bool; 3]) -> Result<[Option<Tensor>; 3]> {
         let grad = grad.contiguous()?;
-        let (rows, inp, out) = (self.rows, self.inp, self.out);
         let (dx, dw, db) = with_values(x, |x| {
             with_values(w, |w| {
                 with_values(&grad, |dy| {
@@ -120,9 +159,9 @@ impl Linear {
                         None => None,
                     };
                     let dy = dz.as_deref().unwrap_or(dy);
-                    let dx = need_dx.then(|| matmul_threaded_new(None, 1.0, View::new(dy, rows, out), View::new(w, out, inp)));
-                    let dw = need_dw.then(|| matmul_threaded_new(None, 1.0, View::new(dy, rows, out).t(), View::new(x, rows, inp)));
-                    let db = need_db.then(|| bias_gradient(dy, rows, out));
+                    let dx = need_dx.then(|| self.layer.input_gradient(dy, w));
+                    let dw = need_dw.then(|| self.layer.weight_gradient(dy, x));
+                    let db = need_db.then(|| self.layer.bias_gradient(dy));
                     Ok((dx, dw, db))
                 })
             })
@@ -131,7 +170,7 @@ impl Linear {
         Ok([
             dx.map(|v| Tensor::from_vec(v, x.shape(), dev)).transpose()?,
             dw.map(|v| Tensor::from_vec(v, w.shape(), dev)).transpose()?,
-            db.map(|v| Tensor::from_vec(v, out, dev)).transpose()?,
+            db.map(|v| Tensor::from_vec(v, self.layer.out, dev)).transpose()?,
         ])
     }
 }

@@ -34,13 +34,16 @@
 //!
 //! **Layout.** The op reads ViL's own layout — q, k, v concatenated per token, (B, S, 3, NH, DH),
 //! gates (B, S, 2, NH) — and writes h as (B, S, NH, DH), so no head transposes are copied;
-//! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`.
+//! [`chunkwise`] takes the (B, NH, S, DH) layout of `mlstm::parallel`, and
+//! [`chunkwise_gated`] projects the gates from [q, k, v] itself (ViL's ĩ, f̃ layers), so that
+//! qkv has one consumer in the graph and one gradient.
 
 use crate::model::mlstm;
 use super::math::{exp, vectorised};
-use super::packed::{matmul, Packed, View};
-use super::{values, with_values};
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use super::linear::{self, Rows};
+use super::packed::{matmul, matmul_init, Packed, View};
+use super::{fusable, values, with_values, written};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use std::sync::OnceLock;
 
 /// The default chunk length: 64 tokens (the `mlstm-kernels` default; ViL-T's 196 tokens
@@ -70,16 +73,44 @@ pub fn chunkwise(q: &Tensor, k: &Tensor, v: &Tensor, igate: &Tensor, fgate: &Ten
 /// (B, S, NH, DH). f32 on the CPU runs the fused op; other devices fall back to
 /// [`mlstm::parallel`] built from candle's kernels.
 pub fn chunkwise_packed(qkv: &Tensor, gates: &Tensor, chunk: usize) -> Result<Tensor> {
-    let (b, s, parts, nh, dh) = qkv.dims5()?;
+    let d = dims(qkv, chunk)?;
     let (gb, gs, gparts, gnh) = gates.dims4()?;
-    if parts != 3 || gparts != 2 || (gb, gs, gnh) != (b, s, nh) || chunk == 0 {
-        bail!("mlstm chunkwise: qkv {:?} must be (B, S, 3, NH, DH), gates {:?} (B, S, 2, NH), chunk {chunk} ≥ 1", qkv.dims(), gates.dims());
+    if gparts != 2 || (gb, gs, gnh) != (d.b, d.s, d.nh) {
+        bail!("mlstm chunkwise: gates {:?} must be (B, S, 2, NH) for qkv {:?}", gates.dims(), qkv.dims());
     }
     if !qkv.device().is_cpu() {
         return unfused_packed(qkv, gates);
     }
-    let op = Chunkwise { dims: Dims { b, s, nh, dh, chunk }, saved: OnceLock::new() };
-    qkv.contiguous()?.apply_op2(&gates.contiguous()?, op)
+    qkv.contiguous()?.apply_op2(&gates.contiguous()?, Chunkwise::new(d))
+}
+
+/// The cell with its gate projection folded in: ĩ, f̃ = [q, k, v]·Wᵀ + b per token (W
+/// (2·NH, 3·NH·DH), ĩ's NH rows then f̃'s; b (2·NH)), as ViL computes them, then
+/// [`chunkwise_packed`] — one op. Why: as two ops qkv has two consumers, so candle's backward
+/// computes the projection's input gradient as a second tensor of qkv's size and adds the
+/// two (ViL-T: 1 152 floats a token, 3.6 M a sub-block); here the projection's gradient is
+/// added straight into the cell's. Every value and gradient has the bits of the two ops
+/// (`linear` and [`chunkwise_packed`]; tested).
+pub fn chunkwise_gated(qkv: &Tensor, w: &Tensor, b: &Tensor, chunk: usize) -> Result<Tensor> {
+    let d = dims(qkv, chunk)?;
+    let width = 3 * d.nh * d.dh;
+    if w.dims() != [2 * d.nh, width] || b.dims() != [2 * d.nh] {
+        bail!("mlstm chunkwise: the gate projection needs W (2·NH, 3·NH·DH) = ({}, {width}) and b ({}), got W {:?}, b {:?}", 2 * d.nh, 2 * d.nh, w.dims(), b.dims());
+    }
+    if !fusable(&[qkv, w, b]) {
+        let gates = linear::linear(&qkv.reshape((d.b, d.s, width))?, w, Some(b))?.reshape((d.b, d.s, 2, d.nh))?;
+        return chunkwise_packed(qkv, &gates, chunk);
+    }
+    qkv.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, Chunkwise::new(d))
+}
+
+/// The shapes of a call on qkv (B, S, 3, NH, DH) in chunks of `chunk` ≥ 1.
+fn dims(qkv: &Tensor, chunk: usize) -> Result<Dims> {
+    let (b, s, parts, nh, dh) = qkv.dims5()?;
+    if parts != 3 || chunk == 0 {
+        bail!("mlstm chunkwise: qkv {:?} must be (B, S, 3, NH, DH), chunk {chunk} ≥ 1", qkv.dims());
+    }
+    Ok(Dims { b, s, nh, dh, chunk })
 }
 
 /// The same cell on the same packed layout, composed from candle's ops: the heads copied
@@ -118,6 +149,11 @@ impl Dims {
     /// The packed layout of the op's tensors.
     fn packed(&self) -> Packed {
         Packed { b: self.b, s: self.s, nh: self.nh }
+    }
+
+    /// The gate projection's products: every token's [q, k, v] in, its 2·NH gates out.
+    fn projection(&self) -> Rows {
+        Rows { rows: self.b * self.s, inp: 3 * self.nh * self.dh, out: 2 * self.nh }
     }
 }
 
@@ -279,13 +315,19 @@ fn forward_head(d: &Dims, x: &Head) -> (Vec<f32>, Saved) {
     (h, Saved { den, states })
 }
 
-/// One head's gradients: ∂q, ∂k, ∂v (S, DH), ∂ĩ, ∂f̃ (S).
+/// One head's gradients: ∂q, ∂k, ∂v (S, DH each, one after the other), ∂ĩ, ∂f̃ (S).
 struct Grads {
-    dq: Vec<f32>,
-    dk: Vec<f32>,
-    dv: Vec<f32>,
+    dqkv: Vec<f32>,
     di: Vec<f32>,
     df: Vec<f32>,
+}
+
+impl Grads {
+    /// ∂q, ∂k or ∂v (part 0, 1, 2).
+    fn part(&self, part: usize) -> &[f32] {
+        let n = self.dqkv.len() / 3;
+        &self.dqkv[part * n..(part + 1) * n]
+    }
 }
 
 /// One head's backward pass from its output h, the output's gradient `dh` (both (S, DH), read
@@ -293,97 +335,139 @@ struct Grads {
 fn backward_head(d: &Dims, x: &Head, h: View, dh_out: View, saved: &Saved) -> Grads {
     let (dh, lmax, chunks) = (d.dh, d.chunk.min(d.s), d.chunks());
     let tau = (1.0 / (dh as f64).sqrt()) as f32;
-    let (mut dq, mut dk, mut dv) = (vec![0f32; d.s * dh], vec![0f32; d.s * dh], vec![0f32; d.s * dh]);
+    let n = d.s * dh;
     let mut dfc = vec![0f64; d.s]; // ∂F_t
     let (mut dc_bar, mut dn_bar) = (vec![0f32; dh * dh], vec![0f32; dh]);
     let (mut dnum, mut dden) = (vec![0f32; lmax * dh], vec![0f32; lmax]);
     let (mut sm, mut gm, mut dm) = (vec![0f32; lmax * lmax], vec![0f32; lmax * lmax], vec![0f32; lmax * lmax]);
     let (mut tmp, mut scaled) = (vec![0f32; lmax * dh], vec![0f32; lmax * dh]);
-    for c in (0..chunks).rev() {
-        let r = d.range(c);
-        let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
-        let (q, k, v) = (x.q.sub(r), x.k.sub(r), x.v.sub(r));
-        let (dnum, dden) = (&mut dnum[..l * dh], &mut dden[..l]);
-        let (sm, gm, dm) = (&mut sm[..l * l], &mut gm[..l * l], &mut dm[..l * l]);
-        let (tmp, scaled) = (&mut tmp[..l * dh], &mut scaled[..l * dh]);
-        // Per row: dnum = ∂h/(n + ε); dn = −∂h·h/(n + ε) to Σ C (times its sign) or to e^{−m}.
-        for i in 0..l {
-            let t = c0 + i;
-            let (n, to_den) = x.norm(t, saved.den[t]);
-            let g = dh_out.row(t);
-            let inv = (1.0 / n) as f32;
-            dnum[i * dh..(i + 1) * dh].iter_mut().zip(g).for_each(|(o, g)| *o = inv * g);
-            let gh = dot(g, h.row(t)) as f64;
-            let sign = if saved.den[t] >= 0.0 { 1.0 } else { -1.0 };
-            dden[i] = (-gh / n * to_den * sign) as f32;
-            if to_den < 1.0 {
-                // ∂e^{−m_t}/∂F_t = −e^{−m_t}, and e^{−m_t}/(n_t + ε) = 1/(1 + ε·e^{m_t}) here.
-                dfc[t] += (1.0 - to_den) * gh / (1.0 + EPS * (-x.neg_m[t]).exp());
+    // SAFETY: the chunks cover every token, and each chunk's rows of ∂q, ∂k, ∂v are first
+    // written whole by one product (`matmul_init`) before anything adds into them.
+    let dqkv = unsafe {
+        written(3 * n, |out| {
+            let (dq, rest) = out.split_at_mut(n);
+            let (dk, dv) = rest.split_at_mut(n);
+            for c in (0..chunks).rev() {
+                let r = d.range(c);
+                let (c0, c1, l) = (r.0, r.1, r.1 - r.0);
+                let (q, k, v) = (x.q.sub(r), x.k.sub(r), x.v.sub(r));
+                let (dnum, dden) = (&mut dnum[..l * dh], &mut dden[..l]);
+                let (sm, gm, dm) = (&mut sm[..l * l], &mut gm[..l * l], &mut dm[..l * l]);
+                let (tmp, scaled) = (&mut tmp[..l * dh], &mut scaled[..l * dh]);
+                // Per row: dnum = ∂h/(n + ε); dn = −∂h·h/(n + ε) to Σ C (times its sign) or to e^{−m}.
+                for i in 0..l {
+                    let t = c0 + i;
+                    let (n, to_den) = x.norm(t, saved.den[t]);
+                    let g = dh_out.row(t);
+                    let inv = (1.0 / n) as f32;
+                    dnum[i * dh..(i + 1) * dh].iter_mut().zip(g).for_each(|(o, g)| *o = inv * g);
+                    let gh = dot(g, h.row(t)) as f64;
+                    let sign = if saved.den[t] >= 0.0 { 1.0 } else { -1.0 };
+                    dden[i] = (-gh / n * to_den * sign) as f32;
+                    if to_den < 1.0 {
+                        // ∂e^{−m_t}/∂F_t = −e^{−m_t}, and e^{−m_t}/(n_t + ε) = 1/(1 + ε·e^{m_t}) here.
+                        dfc[t] += (1.0 - to_den) * gh / (1.0 + EPS * (-x.neg_m[t]).exp());
+                    }
+                }
+                // In the chunk: C = S ∘ D, dS = (dnum Vᵀ + dden) ∘ D.
+                matmul(sm, 0.0, tau, q, k.t());
+                matmul(gm, 0.0, 1.0, View::new(dnum, l, dh), v.t());
+                x.decay_matrix(dm, c0, l);
+                for (i, ((s, g), dd)) in sm.chunks_exact_mut(l).zip(gm.chunks_exact_mut(l)).zip(dm.chunks_exact(l)).enumerate() {
+                    for ((s, g), dd) in s.iter_mut().zip(g.iter_mut()).zip(dd) {
+                        *s *= dd;
+                        *g = (*g + dden[i]) * dd;
+                    }
+                }
+                let r_dh = c0 * dh..c1 * dh;
+                let dq = matmul_init(&mut dq[r_dh.clone()], tau, View::new(gm, l, l), k);
+                let dk = matmul_init(&mut dk[r_dh.clone()], tau, View::new(gm, l, l).t(), q);
+                let dv = matmul_init(&mut dv[r_dh], 1.0, View::new(sm, l, l).t(), View::new(dnum, l, dh));
+                if c + 1 < chunks {
+                    // The tokens after the chunk, through dC̄, dn̄ at its end.
+                    let mu_next = x.prefix[c1 - 1];
+                    let w = |j: usize| decay(x.a[c0 + j] - mu_next);
+                    matmul(tmp, 0.0, 1.0, v, View::new(&dc_bar, dh, dh).t());
+                    for (j, (o, t)) in dk.chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                        let wj = w(j);
+                        o.iter_mut().zip(t).zip(&dn_bar).for_each(|((o, t), n)| *o += wj * (t + n));
+                    }
+                    matmul(tmp, 0.0, 1.0, k, View::new(&dc_bar, dh, dh));
+                    for (j, (o, t)) in dv.chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                        let wj = w(j);
+                        o.iter_mut().zip(t).for_each(|(o, t)| *o += wj * t);
+                    }
+                }
+                if c > 0 {
+                    // The tokens before the chunk, through C⁽ᶜ⁾, n⁽ᶜ⁾; then dC̄, dn̄ move to its start.
+                    let (c_prev, n_prev) = saved.states[(c - 1) * d.state()..c * d.state()].split_at(dh * dh);
+                    let mu = x.prefix[c0 - 1];
+                    let w = |i: usize| tau * decay(mu - x.prefix[c0 + i]);
+                    matmul(tmp, 0.0, 1.0, View::new(dnum, l, dh), View::new(c_prev, dh, dh).t());
+                    for (i, (o, t)) in dq.chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
+                        let wi = w(i);
+                        o.iter_mut().zip(t).zip(n_prev).for_each(|((o, t), n)| *o += wi * (t + dden[i] * n));
+                    }
+                    let carry = if c + 1 < chunks { decay(mu - x.prefix[c1 - 1]) } else { 0.0 };
+                    scale_rows(scaled, q, w);
+                    matmul(&mut dc_bar, carry, 1.0, View::new(scaled, l, dh).t(), View::new(dnum, l, dh));
+                    for (e, n) in dn_bar.iter_mut().enumerate() {
+                        *n = carry * *n + scaled.chunks_exact(dh).zip(dden.iter()).map(|(row, g)| row[e] * g).sum::<f32>();
+                    }
+                }
             }
-        }
-        // In the chunk: C = S ∘ D, dS = (dnum Vᵀ + dden) ∘ D.
-        matmul(sm, 0.0, tau, q, k.t());
-        matmul(gm, 0.0, 1.0, View::new(dnum, l, dh), v.t());
-        x.decay_matrix(dm, c0, l);
-        for (i, ((s, g), dd)) in sm.chunks_exact_mut(l).zip(gm.chunks_exact_mut(l)).zip(dm.chunks_exact(l)).enumerate() {
-            for ((s, g), dd) in s.iter_mut().zip(g.iter_mut()).zip(dd) {
-                *s *= dd;
-                *g = (*g + dden[i]) * dd;
-            }
-        }
-        let r_dh = c0 * dh..c1 * dh;
-        matmul(&mut dq[r_dh.clone()], 0.0, tau, View::new(gm, l, l), k);
-        matmul(&mut dk[r_dh.clone()], 0.0, tau, View::new(gm, l, l).t(), q);
-        matmul(&mut dv[r_dh.clone()], 0.0, 1.0, View::new(sm, l, l).t(), View::new(dnum, l, dh));
-        if c + 1 < chunks {
-            // The tokens after the chunk, through dC̄, dn̄ at its end.
-            let mu_next = x.prefix[c1 - 1];
-            let w = |j: usize| decay(x.a[c0 + j] - mu_next);
-            matmul(tmp, 0.0, 1.0, v, View::new(&dc_bar, dh, dh).t());
-            for (j, (o, t)) in dk[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
-                let wj = w(j);
-                o.iter_mut().zip(t).zip(&dn_bar).for_each(|((o, t), n)| *o += wj * (t + n));
-            }
-            matmul(tmp, 0.0, 1.0, k, View::new(&dc_bar, dh, dh));
-            for (j, (o, t)) in dv[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
-                let wj = w(j);
-                o.iter_mut().zip(t).for_each(|(o, t)| *o += wj * t);
-            }
-        }
-        if c > 0 {
-            // The tokens before the chunk, through C⁽ᶜ⁾, n⁽ᶜ⁾; then dC̄, dn̄ move to its start.
-            let (c_prev, n_prev) = saved.states[(c - 1) * d.state()..c * d.state()].split_at(dh * dh);
-            let mu = x.prefix[c0 - 1];
-            let w = |i: usize| tau * decay(mu - x.prefix[c0 + i]);
-            matmul(tmp, 0.0, 1.0, View::new(dnum, l, dh), View::new(c_prev, dh, dh).t());
-            for (i, (o, t)) in dq[r_dh.clone()].chunks_exact_mut(dh).zip(tmp.chunks_exact(dh)).enumerate() {
-                let wi = w(i);
-                o.iter_mut().zip(t).zip(n_prev).for_each(|((o, t), n)| *o += wi * (t + dden[i] * n));
-            }
-            let carry = if c + 1 < chunks { decay(mu - x.prefix[c1 - 1]) } else { 0.0 };
-            scale_rows(scaled, q, w);
-            matmul(&mut dc_bar, carry, 1.0, View::new(scaled, l, dh).t(), View::new(dnum, l, dh));
-            for (e, n) in dn_bar.iter_mut().enumerate() {
-                *n = carry * *n + scaled.chunks_exact(dh).zip(dden.iter()).map(|(row, g)| row[e] * g).sum::<f32>();
-            }
-        }
-    }
+        })
+    };
     // Gates: ∂ĩ_s = k_s·∂k_s, ∂F_s −= ∂ĩ_s, ∂f̃_r = σ(−f̃_r)·Σ_{t≥r} ∂F_t.
-    let di: Vec<f32> = dk.chunks_exact(dh).enumerate().map(|(t, g)| dot(x.k.row(t), g)).collect();
+    let di: Vec<f32> = dqkv[n..2 * n].chunks_exact(dh).enumerate().map(|(t, g)| dot(x.k.row(t), g)).collect();
     let mut df = vec![0f32; d.s];
     let mut acc = 0f64;
     for t in (0..d.s).rev() {
         acc += dfc[t] - di[t] as f64;
         df[t] = (acc / (1.0 + (x.fgate[t] as f64).exp())) as f32;
     }
-    Grads { dq, dk, dv, di, df }
+    Grads { dqkv, di, df }
 }
 
-/// The fused op over (qkv (B, S, 3, NH, DH), gates (B, S, 2, NH)) → h (B, S, NH, DH). The
-/// forward pass leaves what the backward pass needs in `saved` (one op per call).
+/// The fused op over (qkv (B, S, 3, NH, DH), gates (B, S, 2, NH)) → h (B, S, NH, DH), or, as
+/// a three-input op, over (qkv, W, b) with the gates projected from qkv. The forward pass
+/// leaves what the backward pass needs in `saved` (one op per call).
 struct Chunkwise {
     dims: Dims,
     saved: OnceLock<Vec<Saved>>,
+    /// The gates the three-input op projected.
+    gates: OnceLock<Vec<f32>>,
+}
+
+impl Chunkwise {
+    fn new(dims: Dims) -> Self {
+        Chunkwise { dims, saved: OnceLock::new(), gates: OnceLock::new() }
+    }
+
+    fn forward(&self, qkv: &[f32], gates: &[f32]) -> (CpuStorage, Shape) {
+        let d = self.dims;
+        let (out, heads) = d.packed().map_heads(1, d.dh, |head| forward_head(&d, &Head::new(&d, qkv, gates, head)), |(h, _), _| &h[..]);
+        // A second forward pass through the same op cannot happen (one op per call).
+        let _ = self.saved.set(heads.into_iter().map(|(_, saved)| saved).collect());
+        (CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh)))
+    }
+
+    /// (∂qkv, ∂gates) in the packed layouts, from the output h (`res`) and its gradient.
+    fn backward(&self, qkv: &Tensor, gates: &[f32], res: &Tensor, grad: &Tensor) -> Result<(Vec<f32>, Vec<f32>)> {
+        let d = self.dims;
+        let Some(saved) = self.saved.get() else { bail!("mlstm chunkwise: backward before forward") };
+        let grad = grad.contiguous()?;
+        let (dqkv, grads) = with_values(qkv, |qkv| {
+            with_values(res, |h| {
+                with_values(&grad, |g| {
+                    let head = |head| backward_head(&d, &Head::new(&d, qkv, gates, head), d.packed().view(h, 1, d.dh, head, 0), d.packed().view(g, 1, d.dh, head, 0), &saved[head]);
+                    Ok(d.packed().map_heads(3, d.dh, head, |g: &Grads, part| g.part(part)))
+                })
+            })
+        })?;
+        let dgates = d.packed().scatter(2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
+        Ok((dqkv, dgates))
+    }
 }
 
 impl CustomOp2 for Chunkwise {
@@ -392,30 +476,45 @@ impl CustomOp2 for Chunkwise {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let d = self.dims;
-        let (qkv, gates) = (values(s1, l1)?, values(s2, l2)?);
-        let (out, heads) = d.packed().map_heads(1, d.dh, |head| forward_head(&d, &Head::new(&d, qkv, gates, head)), |(h, _), _| &h[..]);
-        // A second forward pass through the same op cannot happen (one op per call).
-        let _ = self.saved.set(heads.into_iter().map(|(_, saved)| saved).collect());
-        Ok((CpuStorage::F32(out), Shape::from((d.b, d.s, d.nh, d.dh))))
+        Ok(self.forward(values(s1, l1)?, values(s2, l2)?))
     }
 
     fn bwd(&self, qkv: &Tensor, gates: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let d = self.dims;
-        let Some(saved) = self.saved.get() else { bail!("mlstm chunkwise: backward before forward") };
-        let grad = grad.contiguous()?;
-        let (dqkv, grads) = with_values(qkv, |qkv| {
-            with_values(gates, |gates| {
-                with_values(res, |h| {
-                    with_values(&grad, |g| {
-                        let head = |head| backward_head(&d, &Head::new(&d, qkv, gates, head), d.packed().view(h, 1, d.dh, head, 0), d.packed().view(g, 1, d.dh, head, 0), &saved[head]);
-                        Ok(d.packed().map_heads(3, d.dh, head, |g: &Grads, part| [&g.dq[..], &g.dk[..], &g.dv[..]][part]))
-                    })
-                })
-            })
-        })?;
-        let dgates = d.packed().scatter(2, 1, |head, part| [&grads[head].di[..], &grads[head].df[..]][part]);
+        let (dqkv, dgates) = with_values(gates, |gates| self.backward(qkv, gates, res, grad))?;
         Ok((Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?), Some(Tensor::from_vec(dgates, gates.shape(), gates.device())?)))
+    }
+}
+
+impl CustomOp3 for Chunkwise {
+    fn name(&self) -> &'static str {
+        "mlstm-chunkwise-gated"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let qkv = values(s1, l1)?;
+        let gates = self.dims.projection().forward(qkv, values(s2, l2)?, Some(values(s3, l3)?));
+        let out = self.forward(qkv, &gates);
+        let _ = self.gates.set(gates);
+        Ok(out)
+    }
+
+    fn bwd(&self, qkv: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let Some(gates) = self.gates.get() else { bail!("mlstm chunkwise: backward before forward") };
+        let layer = self.dims.projection();
+        let (mut dqkv, dgates) = self.backward(qkv, gates, res, grad)?;
+        // The projection's input gradient straight into the cell's (qkv's only consumer).
+        with_values(w, |w| {
+            layer.add_input_gradient(&mut dqkv, &dgates, w);
+            Ok(())
+        })?;
+        let dw = if w.track_op() { Some(with_values(qkv, |x| Ok(layer.weight_gradient(&dgates, x)))?) } else { None };
+        let db = b.track_op().then(|| layer.bias_gradient(&dgates));
+        let dev = qkv.device();
+        Ok((
+            Some(Tensor::from_vec(dqkv, qkv.shape(), dev)?),
+            dw.map(|v| Tensor::from_vec(v, w.shape(), dev)).transpose()?,
+            db.map(|v| Tensor::from_vec(v, b.shape(), dev)).transpose()?,
+        ))
     }
 }
 
@@ -535,6 +634,32 @@ mod tests {
         for (name, g) in NAMES.iter().zip(gradients(fused_cell(c.chunk), &x, &w)) {
             assert_eq!(g.dims(), x[NAMES.iter().position(|n| n == name).unwrap()].dims());
             assert!(max_abs(&g) > 1e-3, "∂{name} is zero");
+        }
+    }
+
+    /// The cell with its gate projection folded in gives the bits of the projection and the
+    /// cell as two ops, forward and every gradient (qkv's two gradients added by candle there,
+    /// once into the cell's here), on shapes with S not a multiple of the chunk; and it
+    /// refuses a projection of the wrong shape.
+    #[test]
+    fn gated_cell_has_the_bits_of_the_projection_then_the_cell() {
+        for (n, &(b, s, nh, dh, chunk)) in [(2, 13, 3, 8, 4), (1, 70, 4, 12, 16), (3, 5, 2, 4, 8)].iter().enumerate() {
+            let seed = 700 + 10 * n as u64;
+            let x = [normal(&[b, s, 3, nh, dh], 1.0, 0.0, seed), normal(&[2 * nh, 3 * nh * dh], 0.3, 0.0, seed + 1), normal(&[2 * nh], 1.0, 1.0, seed + 2)];
+            let w = normal(&[b, s, nh, dh], 1.0, 0.0, seed + 3);
+            let gated = |x: &[Tensor]| chunkwise_gated(&x[0], &x[1], &x[2], chunk).unwrap();
+            let two_ops = |x: &[Tensor]| {
+                let gates = linear::linear(&x[0].reshape((b, s, 3 * nh * dh)).unwrap(), &x[1], Some(&x[2])).unwrap();
+                chunkwise_packed(&x[0], &gates.reshape((b, s, 2, nh)).unwrap(), chunk).unwrap()
+            };
+            let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(bits(&gated(&x)), bits(&two_ops(&x)), "h, case {n}");
+            for ((name, a), e) in ["qkv", "W", "b"].iter().zip(gradients(gated, &x, &w)).zip(gradients(two_ops, &x, &w)) {
+                assert!(max_abs(&a) > 1e-3, "∂{name} is zero, case {n}");
+                assert_eq!(bits(&a), bits(&e), "∂{name}, case {n}");
+            }
+            assert!(chunkwise_gated(&x[0], &x[1].narrow(1, 1, 3 * nh * dh - 1).unwrap(), &x[2], chunk).is_err());
+            assert!(chunkwise_gated(&x[0], &x[1], &x[2].narrow(0, 1, 2 * nh - 1).unwrap(), chunk).is_err());
         }
     }
 

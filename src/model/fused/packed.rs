@@ -193,6 +193,16 @@ pub(super) fn matmul_into(dst: &mut [MaybeUninit<f32>], scale: f32, lhs: View, r
     unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, false) }
 }
 
+/// [`matmul_into`], returning the product it wrote as floats (initialised now) for the caller
+/// to add more into: a gradient each row block of which one product writes first.
+pub(super) fn matmul_init<'a>(dst: &'a mut [MaybeUninit<f32>], scale: f32, lhs: View, rhs: View) -> &'a mut [f32] {
+    let n = lhs.rows * rhs.cols;
+    matmul_into(dst, scale, lhs, rhs);
+    // SAFETY: `matmul_into` wrote each of the first n elements (it asserts dst holds them),
+    // and MaybeUninit<f32> has f32's layout.
+    unsafe { &mut *(std::ptr::from_mut(&mut dst[..n]) as *mut [f32]) }
+}
+
 /// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
 /// matrix, on rayon's threads: [`matmul_threaded`] into fresh memory (see [`matmul_new`]).
 pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View) -> Vec<f32> {
