@@ -214,8 +214,10 @@ fn gradient_means(x: &[f32], dy: &[f32], gamma: &[f32], stats: &[f32], g: usize,
             let count = abb.len() / 2;
             let at = |l: usize| ((s0 + l) * g, (s0 + l) % groups * g, stats[2 * (s0 + l)], stats[2 * (s0 + l) + 1]);
             let lanes: [(usize, usize, f32, f32); SIDE] = std::array::from_fn(|l| if l < count { at(l) } else { (0, 0, 0.0, 0.0) });
+            // A full block through the AVX sums (`avx` is false off x86-64), else the loop below.
+            let vector = avx && count == SIDE;
             #[cfg(target_arch = "x86_64")]
-            if avx && count == SIDE {
+            if vector {
                 let dyr: [&[f32]; SIDE] = std::array::from_fn(|l| &dy[lanes[l].0..][..g]);
                 let xr: [&[f32]; SIDE] = std::array::from_fn(|l| &x[lanes[l].0..][..g]);
                 let gr: [&[f32]; SIDE] = std::array::from_fn(|l| &gamma[lanes[l].1..][..g]);
@@ -223,12 +225,13 @@ fn gradient_means(x: &[f32], dy: &[f32], gamma: &[f32], stats: &[f32], g: usize,
                 // SAFETY: `avx` says the CPU has AVX; eight rows of g each.
                 (a, b) = unsafe { avx::gradient_sums(&dyr, &gr, &xr, &mean, &inv) };
             }
-            let portable = !(cfg!(target_arch = "x86_64") && avx && count == SIDE);
-            for k in (0..g).filter(|_| portable) {
-                for (l, &(xo, go, mean, inv)) in lanes[..count].iter().enumerate() {
-                    let (dv, gv, xv) = (dy[xo + k], gamma[go + k], x[xo + k]);
-                    a[l] += dv * gv;
-                    b[l] += dv * gv * (xv - mean) * inv;
+            if !vector {
+                for k in 0..g {
+                    for (l, &(xo, go, mean, inv)) in lanes[..count].iter().enumerate() {
+                        let (dv, gv, xv) = (dy[xo + k], gamma[go + k], x[xo + k]);
+                        a[l] += dv * gv;
+                        b[l] += dv * gv * (xv - mean) * inv;
+                    }
                 }
             }
             for (l, o) in abb.chunks_mut(2).enumerate() {
