@@ -18,7 +18,11 @@ const BATCH: usize = 24;
 const SIZES: [u32; 3] = [128, 256, 512];
 
 fn setup() -> (Scene, Renderer) {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+    // From the working directory where it has the scene (cargo runs benches in the crate's
+    // root; deploy/gpu/check.sh runs a carried build in a checkout elsewhere), else from
+    // where the crate was built.
+    let shipped = Path::new("scenes/office_corridor.toml");
+    let path = if shipped.exists() { shipped.to_path_buf() } else { Path::new(env!("CARGO_MANIFEST_DIR")).join(shipped) };
     let scene = simgap::scene::load(&path).expect("the shipped scene loads");
     let gpu = simgap::render::device::open(None).expect("a Vulkan adapter (see README)");
     let renderer = Renderer::new(gpu, &scene).expect("renderer");

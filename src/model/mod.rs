@@ -178,12 +178,35 @@ pub trait ImageModel: Send + Sync {
 
 /// The device to train and evaluate on: the first CUDA GPU when built with the `cuda`
 /// feature and one is present, the CPU otherwise.
+///
+/// A `cuda` build loads CUDA's libraries when it first needs them (the vendored candle-core
+/// sets cudarc's `dynamic-loading`, `vendor/README.md`), so the same binary starts on a
+/// machine without them; cudarc panics on a library it cannot load, so the driver, cuBLAS
+/// and cuRAND (what a candle CUDA device opens) are looked for first, and when one is
+/// missing, or no GPU answers, the CPU is used and stderr says why, once.
 pub fn device() -> Device {
     #[cfg(feature = "cuda")]
-    if let Ok(d) = Device::cuda_if_available(0) {
-        return d;
+    match cuda_device() {
+        Ok(d) => return d,
+        Err(why) => {
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| eprintln!("simgap: built with CUDA, running on the CPU: {why}"));
+        }
     }
     Device::Cpu
+}
+
+/// The first CUDA GPU, or why there is none to use.
+#[cfg(feature = "cuda")]
+fn cuda_device() -> Result<Device, String> {
+    use candle_core::cuda_backend::cudarc::{cublas, curand, driver};
+    // SAFETY: each call only tries to open the library (dlopen) and keeps it if it loads.
+    let found = unsafe { [("the CUDA driver (libcuda)", driver::sys::is_culib_present()), ("cuBLAS (libcublas)", cublas::sys::is_culib_present()), ("cuRAND (libcurand)", curand::sys::is_culib_present())] };
+    if let Some((lib, _)) = found.iter().find(|(_, present)| !present) {
+        return Err(format!("{lib} was not found on the library path"));
+    }
+    // candle's CUDA errors carry a backtrace after their first line.
+    Device::new_cuda(0).map_err(|e| format!("no usable GPU 0: {}", e.to_string().lines().next().unwrap_or_default()))
 }
 
 /// Tunes glibc's allocator for tensor work: large blocks stay in the heap instead of being
