@@ -231,10 +231,13 @@ const SPLIT_ALIGN: usize = 16;
 
 /// The shortest block along the split side, and the least length of the other side, for
 /// which every block takes the same path through `gemm` as the whole product: its general
-/// kernels, whose blocking of the inner dimension depends on k alone. Smaller blocks can
-/// fall into its small-matrix, matrix–vector or "horizontal" kernels, which sum in another
-/// order (gemm-common 0.19, `gemm_basic_generic`).
-const SPLIT_MIN_BLOCK: usize = 128;
+/// kernels, whose blocking of the inner dimension depends on k (and the L1 cache) alone
+/// (gemm-common 0.19, `kernel_params`). Smaller blocks can fall into its small-matrix path
+/// (m ≤ 64 and n ≤ 64, which blocks k by 512), matrix–vector or "horizontal" kernels,
+/// which sum in another order (`gemm_basic_generic`). 80 is the least multiple of
+/// [`SPLIT_ALIGN`] above 64; it lets a 192-wide output split in two (ViT's 192 × 192
+/// weight gradients, 3152 deep, ran on one thread at 128).
+const SPLIT_MIN_BLOCK: usize = 80;
 /// See [`SPLIT_MIN_BLOCK`]: with the other side at least 4, no block is a matrix–vector
 /// product or small enough (m·n ≤ 256) for the "horizontal" kernels.
 const SPLIT_MIN_OTHER: usize = 4;
@@ -370,11 +373,12 @@ mod tests {
         // Split by rows (m ≥ n) and by columns, with transposed operands, an inner dimension
         // long enough for gemm to block it, a short other side, keep = 0 and keep ≠ 0, on 3
         // threads (blocks that do not divide the side evenly, a short last block folded into
-        // the one before; one product too short (97 < 2 blocks of 128) to split) — against one
-        // single-threaded call.
+        // the one before; one product too short (97 < 2 blocks of 80) to split; 192-row
+        // outputs in two blocks of 96, one beside a short side of 40, which blocks of 64
+        // would send to gemm's small-matrix path) — against one single-threaded call.
         let values = |len: usize, mul: usize| -> Vec<f32> { (0..len).map(|i| ((i * mul) % 1009) as f32 / 1009.0 - 0.5).collect() };
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
-        for (m, k, n) in [(300, 70, 40), (40, 70, 300), (400, 1300, 65), (5, 90, 1000), (1000, 80, 4), (410, 30, 200), (97, 1300, 65)] {
+        for (m, k, n) in [(300, 70, 40), (40, 70, 300), (400, 1300, 65), (5, 90, 1000), (1000, 80, 4), (410, 30, 200), (97, 1300, 65), (192, 3152, 192), (192, 1300, 40)] {
             let (a, b, start) = (values(m * k, 7919), values(k * n, 104_729), values(m * n, 31));
             for (lhs, rhs) in [(View::new(&a, m, k), View::new(&b, k, n)), (View::new(&a, k, m).t(), View::new(&b, n, k).t())] {
                 for keep in [0.0, 0.5] {
