@@ -26,6 +26,13 @@ fn train_steps(device: &Device, steps: usize) -> (Vec<f32>, Vec<f32>) {
 }
 
 #[test]
+fn the_product_picks_the_gpu() {
+    // What `simgap train` and the workbench run on: the GPU when its libraries load (the
+    // CUDA build opens them at run time; a missing one sends the product to the CPU).
+    assert!(simgap::model::device().is_cuda(), "simgap::model::device() chose the CPU on a GPU machine (stderr says why)");
+}
+
+#[test]
 fn vil_t_training_steps_on_the_gpu_match_the_cpu() {
     let gpu = Device::new_cuda(0).expect("a CUDA GPU (this test is built only with --features cuda)");
     let (cpu_losses, cpu_w) = train_steps(&Device::Cpu, 3);
