@@ -139,8 +139,7 @@ impl CustomOp3 for Depthwise {
                     // ∂x: the kernel mirrored over ∂y (p = k/2 makes the mirrored offsets the
                     // same), row by row, with ∂w (as k² × C taps) then ∂bias side by side in the
                     // same sweep over output rows.
-                    let mut dx = vec![0f32; x.len()];
-                    let sums = rows_and_sums(&mut dx, row_len, (kk + 1) * c, |row, out, acc| {
+                    let (dx, sums) = rows_and_sums(x.len(), row_len, (kk + 1) * c, |row, out, acc| {
                         let (b, i) = (row / self.h, row % self.h);
                         self.row(out, dy, &taps, b, i, true);
                         let dyr = &dy[row * row_len..][..row_len];

@@ -115,9 +115,8 @@ impl CustomOp3 for LayerNorm {
                 with_values(&grad, |dy| {
                     // a, b: the means of ∂y·γ and ∂y·γ·x̂ over each row group, SIDE groups at once.
                     let ab = gradient_means(x, dy, gamma, stats, g, groups, has_avx());
-                    let mut dx = vec![0f32; x.len()];
                     // ∂x row by row, with ∂γ and ∂β side by side in the same sweep: [Σ ∂y·x̂ | Σ ∂y].
-                    let sums = rows_and_sums(&mut dx, d, 2 * d, |row, dxr, acc| {
+                    let (dx, sums) = rows_and_sums(x.len(), d, 2 * d, |row, dxr, acc| {
                         let (dga, dbe) = acc.split_at_mut(d);
                         for (j, dxg) in dxr.chunks_mut(g).enumerate() {
                             let at = row * d + j * g;

@@ -135,11 +135,12 @@ fn bias_gradient(dy: &[f32], rows: usize, width: usize) -> Vec<f32> {
 }
 
 /// Row-wise outputs and per-column sums in one pass over the rows: `f(row, out_row, acc)`
-/// writes row `row` of `out` (rows of `row_len`) and adds that row's share into `acc`
-/// (`width` sums) — an input's gradient and a parameter's in the same sweep. The same row
-/// blocks and block-order sum as [`column_sums`], hence the same bits.
-fn rows_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> Vec<f32> {
-    blocks_and_sums(out, row_len, width, |first, block, acc| {
+/// writes row `row` of the output (`len` floats, rows of `row_len`, each zero when `f` gets
+/// it) and adds that row's share into `acc` (`width` sums) — an input's gradient and a
+/// parameter's in the same sweep. The same row blocks and block-order sum as
+/// [`column_sums`], hence the same bits. Returns (output, sums).
+fn rows_and_sums(len: usize, row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> (Vec<f32>, Vec<f32>) {
+    blocks_and_sums(len, row_len, width, |first, block, acc| {
         for (r, o) in block.chunks_mut(row_len).enumerate() {
             f(first + r, o, acc);
         }
@@ -149,18 +150,37 @@ fn rows_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize
 /// [`rows_and_sums`] a row block at a time: `f(first_row, out_rows, acc)` writes the block's
 /// rows and adds their shares into `acc`, in whatever loop order keeps its sums in
 /// registers (each sum must still take the rows in order, for the same bits).
-fn blocks_and_sums(out: &mut [f32], row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> Vec<f32> {
-    let per = rows_per_task(out.len() / row_len);
-    let partials = out
-        .par_chunks_mut(per * row_len)
-        .enumerate()
-        .map(|(task, chunk)| {
-            let mut acc = vec![0f32; width];
-            f(task * per, chunk, &mut acc);
-            acc
+///
+/// Each task zeroes its own block of the output just before `f` writes it, on its thread
+/// and while the block is in cache, instead of one `vec![0.0; len]` first: that fill was a
+/// single-threaded pass over the whole gradient out to memory, read back by `f` (the fills
+/// of ViL's q, k, v, LayerNorm and depthwise input gradients, ~1.8 % of a ViL-T training
+/// step's samples, `memset`).
+fn blocks_and_sums(len: usize, row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> (Vec<f32>, Vec<f32>) {
+    let per = rows_per_task(len / row_len);
+    let mut partials = Vec::new();
+    // SAFETY: the chunks cover the output, and each is filled with zeros before `f` sees it.
+    let out = unsafe {
+        written(len, |out| {
+            partials = out
+                .par_chunks_mut(per * row_len)
+                .enumerate()
+                .map(|(task, chunk)| {
+                    let mut acc = vec![0f32; width];
+                    f(task * per, zeroed(chunk), &mut acc);
+                    acc
+                })
+                .collect();
         })
-        .collect();
-    sum_in_order(partials, width)
+    };
+    (out, sum_in_order(partials, width))
+}
+
+/// `block` filled with zeros, as the floats it now holds.
+fn zeroed(block: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    block.fill(MaybeUninit::new(0.0));
+    // SAFETY: every element was just initialised, and MaybeUninit<f32> has f32's layout.
+    unsafe { &mut *(std::ptr::from_mut(block) as *mut [f32]) }
 }
 
 /// The sum of the row blocks' partial sums, in block order.

@@ -127,8 +127,7 @@ impl CustomOp3 for Qkv {
                         let dy_of = |first: usize, rows: usize| &dy[first * 3 * inner..][..rows * 3 * inner];
                         // ∂x_c: q's part, then k's added (as the two separate ops' gradients
                         // and their sum). Accumulator: ∂W_q, ∂W_k, ∂b_q, ∂b_k.
-                        let mut dxc = vec![0f32; xc.len()];
-                        let qk = blocks_and_sums(&mut dxc, inner, 2 * wl + 2 * inner, |first, dx, acc| {
+                        let (dxc, qk) = blocks_and_sums(xc.len(), inner, 2 * wl + 2 * inner, |first, dx, acc| {
                             let (dw, db) = acc.split_at_mut(2 * wl);
                             let (dwq, dwk) = dw.split_at_mut(wl);
                             let (dbq, dbk) = db.split_at_mut(inner);
@@ -139,8 +138,7 @@ impl CustomOp3 for Qkv {
                             }
                         });
                         // ∂x_m from v's part; accumulator ∂W_v, ∂b_v.
-                        let mut dxm = vec![0f32; xm.len()];
-                        let v = blocks_and_sums(&mut dxm, inner, wl + inner, |first, dx, acc| {
+                        let (dxm, v) = blocks_and_sums(xm.len(), inner, wl + inner, |first, dx, acc| {
                             let (dw, db) = acc.split_at_mut(wl);
                             for (t, dx) in in_tiles(first, dx, inner) {
                                 backward_block(bs, w(2), &xm[t * inner..][..dx.len()], dy_of(t, dx.len() / inner), 2 * inner, dx, dw, db, false);
