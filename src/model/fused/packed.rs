@@ -162,7 +162,7 @@ impl<'a> View<'a> {
 pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
     assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
     // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product.
-    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, false) }
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, false, None) }
 }
 
 /// [`matmul`] on rayon's threads, for a product with nothing else to run beside it (one
@@ -171,7 +171,7 @@ pub(super) fn matmul(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: Vie
 pub(super) fn matmul_threaded(dst: &mut [f32], keep: f32, scale: f32, lhs: View, rhs: View) {
     assert!(dst.len() >= lhs.rows * rhs.cols, "matmul shapes");
     // SAFETY: as in `matmul`.
-    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, true) }
+    unsafe { product(dst.as_mut_ptr(), keep, scale, lhs, rhs, true, None) }
 }
 
 /// scale·lhs·rhs as a new row-major lhs.rows × rhs.cols matrix, single-threaded: the same
@@ -190,7 +190,7 @@ pub(super) fn matmul_into(dst: &mut [MaybeUninit<f32>], scale: f32, lhs: View, r
     // SAFETY: dst (a unique borrow, aliasing neither operand) holds the whole product, and
     // with keep = 0 gemm writes every element without reading any; MaybeUninit<f32> has
     // f32's layout.
-    unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, false) }
+    unsafe { product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, false, None) }
 }
 
 /// [`matmul_into`], returning the product it wrote as floats (initialised now) for the caller
@@ -206,19 +206,11 @@ pub(super) fn matmul_init<'a>(dst: &'a mut [MaybeUninit<f32>], scale: f32, lhs: 
 /// `start` (rhs.cols values: a bias) in every row plus scale·lhs·rhs, as a new row-major
 /// matrix, on rayon's threads: [`matmul_threaded`] into fresh memory (see [`matmul_new`]).
 pub(super) fn matmul_threaded_new(start: Option<&[f32]>, scale: f32, lhs: View, rhs: View) -> Vec<f32> {
-    let n = rhs.cols;
+    assert!(start.is_none_or(|s| s.len() == rhs.cols), "matmul start row");
     // SAFETY: every element is written: without `start` gemm writes scale·lhs·rhs into each
-    // (zeros when the inner dimension is empty); with it, each row is first written as
-    // `start` (n values, asserted) and the product added into it.
-    unsafe {
-        written(lhs.rows * n, |dst| {
-            if let Some(start) = start {
-                assert!(start.len() == n, "matmul start row");
-                dst.chunks_mut(n.max(1)).for_each(|row| write_copy(row, start));
-            }
-            product(dst.as_mut_ptr().cast(), if start.is_some() { 1.0 } else { 0.0 }, scale, lhs, rhs, true);
-        })
-    }
+    // (zeros when the inner dimension is empty); with it, each block's rows are first written
+    // as `start` (n values, asserted) and the product added into them.
+    unsafe { written(lhs.rows * rhs.cols, |dst| product(dst.as_mut_ptr().cast(), 0.0, scale, lhs, rhs, true, start)) }
 }
 
 /// The least multiply-adds (m·n·k) for which [`product`] splits a threaded product: below
@@ -252,10 +244,15 @@ const SPLIT_MIN_OTHER: usize = 4;
 /// the bits), and on 2 cores the split runs ViT's and ViL's short-k layer products and their
 /// weight gradients 5–25 % faster than `gemm`'s own split (BENCHMARKS.md, session 23).
 ///
+/// With `start` (rhs.cols values), each block first sets its rows of dst to `start` (its
+/// columns of it) and adds the product to them (keep is then 1): the bias of a linear layer,
+/// written by the thread that computes the block just before its product reads it back,
+/// instead of a single-threaded pass over the whole output first.
+///
 /// # Safety
-/// `dst` must be valid for writes (and, when keep ≠ 0, reads) of lhs.rows × rhs.cols floats
-/// and alias neither operand.
-unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, threaded: bool) {
+/// `dst` must be valid for writes (and, when keep ≠ 0 and there is no `start`, reads) of
+/// lhs.rows × rhs.cols floats and alias neither operand.
+unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, threaded: bool, start: Option<&[f32]>) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert!(rhs.rows == k && lhs.fits() && rhs.fits(), "matmul shapes");
     if m == 0 || n == 0 {
@@ -265,7 +262,7 @@ unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, th
     let parts = if threaded && m * n * k >= SPLIT_WORK && other >= SPLIT_MIN_OTHER { rayon::current_num_threads().min(side / SPLIT_MIN_BLOCK) } else { 1 };
     if parts <= 1 {
         // SAFETY: as promised by the caller, for the whole product.
-        return unsafe { block(dst, n, keep, scale, lhs, rhs) };
+        return unsafe { block(dst, n, keep, scale, lhs, rhs, start) };
     }
     let by_rows = m >= n;
     // Blocks of at least SPLIT_MIN_BLOCK (side ≥ parts · SPLIT_MIN_BLOCK); rounding the step up
@@ -276,29 +273,40 @@ unsafe fn product(dst: *mut f32, keep: f32, scale: f32, lhs: View, rhs: View, th
     // only its own block.
     let at = dst as usize;
     (0..blocks).into_par_iter().for_each(|i| {
-        let start = i * step;
-        let len = if i + 1 == blocks { side - start } else { step };
+        let first = i * step;
+        let len = if i + 1 == blocks { side - first } else { step };
         // SAFETY: blocks are disjoint rows (or columns) of dst, each inside the product that
         // the caller vouches for; the sub-views stay inside their operands (`fits`).
         unsafe {
             if by_rows {
-                let lhs = View { data: &lhs.data[start * lhs.rs..], rows: len, ..lhs };
-                block((at as *mut f32).add(start * n), n, keep, scale, lhs, rhs);
+                let lhs = View { data: &lhs.data[first * lhs.rs..], rows: len, ..lhs };
+                block((at as *mut f32).add(first * n), n, keep, scale, lhs, rhs, start);
             } else {
-                let rhs = View { data: &rhs.data[start * rhs.cs..], cols: len, ..rhs };
-                block((at as *mut f32).add(start), n, keep, scale, lhs, rhs);
+                let rhs = View { data: &rhs.data[first * rhs.cs..], cols: len, ..rhs };
+                block((at as *mut f32).add(first), n, keep, scale, lhs, rhs, start.map(|s| &s[first..first + len]));
             }
         }
     });
 }
 
-/// One single-threaded `gemm` call: dst (rows `dst_rs` floats apart) = keep·dst + scale·lhs·rhs.
+/// One single-threaded `gemm` call: dst (rows `dst_rs` floats apart) = keep·dst + scale·lhs·rhs,
+/// or, with `start` (n values), each row set to `start` first and the product added.
 ///
 /// # Safety
 /// As [`product`], with dst's rows `dst_rs` apart.
-unsafe fn block(dst: *mut f32, dst_rs: usize, keep: f32, scale: f32, lhs: View, rhs: View) {
+unsafe fn block(dst: *mut f32, dst_rs: usize, keep: f32, scale: f32, lhs: View, rhs: View, start: Option<&[f32]>) {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     assert!(rhs.rows == k && lhs.fits() && rhs.fits(), "matmul shapes");
+    let keep = match start {
+        Some(s) => {
+            assert!(s.len() == n, "matmul start row");
+            // SAFETY: row i of the block (n floats from dst + i·dst_rs) lies in dst, which the
+            // caller vouches for, and `s` (a separate borrow) does not alias it.
+            (0..m).for_each(|i| unsafe { std::ptr::copy_nonoverlapping(s.as_ptr(), dst.add(i * dst_rs), n) });
+            1.0
+        }
+        None => keep,
+    };
     // SAFETY: the assertion keeps every element gemm reads inside `lhs.data` and `rhs.data`;
     // the caller vouches for `dst`.
     unsafe {
@@ -372,7 +380,7 @@ mod tests {
     fn threaded_products_have_the_bits_of_one_call() {
         // Split by rows (m ≥ n) and by columns, with transposed operands, an inner dimension
         // long enough for gemm to block it, a short other side, keep = 0 and keep ≠ 0, on 3
-        // threads (blocks that do not divide the side evenly, a short last block folded into
+        // threads, with a start row too (blocks that do not divide the side evenly, a short last block folded into
         // the one before; one product too short (97 < 2 blocks of 80) to split; 192-row
         // outputs in two blocks of 96, one beside a short side of 40, which blocks of 64
         // would send to gemm's small-matrix path) — against one single-threaded call.
@@ -387,6 +395,13 @@ mod tests {
                     pool.install(|| matmul_threaded(&mut split, keep, 0.75, lhs, rhs));
                     assert!(one.iter().zip(&split).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}×{k}×{n}, keep {keep}");
                 }
+                // A start row (a bias) written block by block: the bits of one call over a
+                // destination filled with it.
+                let row = &start[..n];
+                let mut one: Vec<f32> = row.iter().copied().cycle().take(m * n).collect();
+                matmul(&mut one, 1.0, 0.75, lhs, rhs);
+                let split = pool.install(|| matmul_threaded_new(Some(row), 0.75, lhs, rhs));
+                assert!(one.iter().zip(&split).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}×{k}×{n}, start row");
             }
             // And the value itself, for one element: row 1 · column 2.
             let want: f64 = (0..k).map(|j| a[k + j] as f64 * b[j * n + 2] as f64).sum();
