@@ -18,6 +18,7 @@
 //! them runs in the lanes of one vector, each 8 × 8 block of the rows transposed in registers
 //! (`avx`), with the portable loops' bits (tested).
 
+use super::math::has_avx;
 use super::{fusable, rows_and_sums, rows_per_task, values, with_values, written_pair};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
@@ -76,7 +77,7 @@ impl CustomOp3 for LayerNorm {
         let (d, g) = (self.width, self.group());
         let rows = x.len() / d;
         let per = rows_per_task(rows);
-        let avx = has_avx();
+        let avx = has_avx(); // once per call, outside the threaded loops
         // SAFETY: every element of both is written: each task's rows of d, in blocks of SIDE
         // groups of g (g divides d, so a block holds whole groups), and each group's pair of
         // statistics.
@@ -188,14 +189,6 @@ fn side_moments(xs: &[f32], g: usize, n: usize, avx: bool) -> ([f32; SIDE], [f32
     let mean = side_sums(xs, g, n, |_, v| v).map(|s| s / g as f32);
     let var = side_sums(xs, g, n, |l, v| (v - mean[l]) * (v - mean[l])).map(|s| s / g as f32);
     (mean, var)
-}
-
-/// Whether the AVX paths apply (checked once per call, outside the threaded loops).
-fn has_avx() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// For every row group (g values of x and ∂y, γ's group by its index mod `groups`), the

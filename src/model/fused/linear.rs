@@ -92,7 +92,8 @@ pub(super) struct Rows {
 }
 
 impl Rows {
-    /// y = x·Wᵀ (+ b): the bias in every row first, then the product added to it (threaded).
+    /// y = x·Wᵀ (+ b), threaded: each thread's block of rows starts as the bias and gets the
+    /// product added to it.
     pub(super) fn forward(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> Vec<f32> {
         matmul_threaded_new(b, 1.0, View::new(x, self.rows, self.inp), View::new(w, self.out, self.inp).t())
     }

@@ -77,6 +77,15 @@ pub(super) fn exp(x: f32) -> f32 {
     p * f32::from_bits(((ni + 127) as u32) << 23)
 }
 
+/// Whether the CPU has AVX, for the fused ops' hand-written AVX paths (`layer_norm`, `qkv`):
+/// `is_x86_feature_detected!`, a cached load after its first call; false off x86-64.
+pub(super) fn has_avx() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// erf(x) for f32 to an absolute error below 10⁻⁶ (Abramowitz & Stegun 7.1.26 with f32
 /// rounding: 6.6·10⁻⁷ measured), odd in x; NaN stays NaN.
 #[inline(always)]

@@ -154,8 +154,8 @@ fn rows_and_sums(len: usize, row_len: usize, width: usize, f: impl Fn(usize, &mu
 /// Each task zeroes its own block of the output just before `f` writes it, on its thread
 /// and while the block is in cache, instead of one `vec![0.0; len]` first: that fill was a
 /// single-threaded pass over the whole gradient out to memory, read back by `f` (the fills
-/// of ViL's q, k, v, LayerNorm and depthwise input gradients, ~1.8 % of a ViL-T training
-/// step's samples, `memset`).
+/// of ViL's q, k, v, LayerNorm and depthwise input gradients, most of the ~1.8 % of a ViL-T
+/// training step's samples in `memset`).
 fn blocks_and_sums(len: usize, row_len: usize, width: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync) -> (Vec<f32>, Vec<f32>) {
     let per = rows_per_task(len / row_len);
     let mut partials = Vec::new();

@@ -227,7 +227,7 @@ unsafe fn forward_row_avx(w: &[f32], wt: &[f32], b: &[f32], y: &mut [MaybeUninit
 /// are ViL's 4 and the CPU has AVX (`wt` from [`by_column`]), else [`forward_row`].
 fn project(bs: usize, w: &[f32], wt: &[f32], b: &[f32], y: &mut [MaybeUninit<f32>], x: &[f32]) {
     #[cfg(target_arch = "x86_64")]
-    if bs == AVX_BLOCK && std::arch::is_x86_feature_detected!("avx") {
+    if bs == AVX_BLOCK && super::math::has_avx() {
         // SAFETY: the CPU has AVX; the caller hands over one row of `inner` channels and
         // `wt` of 4·inner (by_column of the part's weights).
         unsafe { forward_row_avx(w, wt, b, y, x) };
@@ -261,7 +261,7 @@ fn in_tiles(first: usize, out: &mut [f32], row_len: usize) -> impl Iterator<Item
 #[allow(clippy::too_many_arguments)]
 fn backward_block(bs: usize, w: &[f32], x: &[f32], dy: &[f32], at: usize, dx: &mut [f32], dw: &mut [f32], db: &mut [f32], add: bool) {
     #[cfg(target_arch = "x86_64")]
-    if bs == AVX_BLOCK && std::arch::is_x86_feature_detected!("avx") {
+    if bs == AVX_BLOCK && super::math::has_avx() {
         // SAFETY: the CPU has AVX; the slices are one part's, as `block_of` takes them.
         unsafe { block_of4_avx(w, x, dy, at, dx, dw, db, add) };
         return;
