@@ -7,7 +7,8 @@
 //! `cargo bench --bench model` (figures recorded in BENCHMARKS.md). `SIMGAP_BENCH_MODELS`
 //! (comma-separated presets) limits the models. Where python3 has torch, timm and einops,
 //! each model's PyTorch peer (`benches/peers/torch_models.py`: the official VisionLSTM2
-//! from ../shared/ref/vision-lstm, timm's ViT-Tiny, ResNet-18 and ConvNeXt V2-Atto) runs in
+//! from ../shared/ref/vision-lstm, timm's ViT-Tiny, ResNet-18, ConvNeXt V2-Atto and
+//! `tf_efficientnet_lite0`, TensorFlow's "same" padding as simgap's) runs in
 //! its own process right after it, and the simgap / PyTorch ratios are printed;
 //! `SIMGAP_BENCH_ROUNDS=N` repeats each (simgap, PyTorch) pair N times and prints the
 //! median ratios with every round's (the figure to quote on a shared machine). First, the
@@ -27,13 +28,15 @@ const SIZE: usize = 224;
 const REPS: usize = 2;
 
 /// Forward multiply-accumulates per 224² image (published figures; FLOPs = 2 × MACs):
-/// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G, ConvNeXt V2-Atto 0.55 G.
+/// ViL-T 1.5 G (vil.md), ViT-Ti 1.26 G, ResNet-18 1.82 G, ConvNeXt V2-Atto 0.55 G,
+/// EfficientNet-Lite0 0.40 G (the TF release's 407 M).
 fn gmacs(preset: &str) -> f64 {
     match preset {
         "vil-t" => 1.5,
         "vit-tiny" => 1.26,
         "resnet18" => 1.82,
         "convnext-atto" => 0.55,
+        "efficientnet-lite0" => 0.407,
         _ => f64::NAN,
     }
 }
@@ -185,7 +188,7 @@ fn main() {
         one(&preset);
         return;
     }
-    let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18,convnext-atto".into());
+    let models = std::env::var("SIMGAP_BENCH_MODELS").unwrap_or_else(|_| "vil-t,vit-tiny,resnet18,convnext-atto,efficientnet-lite0".into());
     println!("batch {BATCH}, {SIZE}², 1000 classes, CPU ({} threads)", std::thread::available_parallelism().map_or(1, |n| n.get()));
     let peers = have_torch();
     if !peers {

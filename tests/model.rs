@@ -22,6 +22,13 @@ fn parameter_counts_are_exact() {
         ("vit-tiny", 224, 5_717_416),
         ("resnet18", 224, 11_689_512),
         ("convnext-atto", 224, 3_708_400),
+        // efficientnet_lite_pytorch's counts (the input size changes none of them).
+        ("efficientnet-lite0", 224, 4_652_008),
+        ("efficientnet-lite0", 160, 4_652_008),
+        ("efficientnet-lite1", 240, 5_416_680),
+        ("efficientnet-lite2", 260, 6_092_072),
+        ("efficientnet-lite3", 280, 8_197_096),
+        ("efficientnet-lite4", 300, 13_006_568),
     ] {
         let m = model::build(preset, 1000, size, 0, &Device::Cpu).unwrap();
         assert_eq!(m.params().count(), want, "{preset} at {size}²");
@@ -45,7 +52,7 @@ fn loss(m: &dyn ImageModel, x: &Tensor, labels: &Tensor) -> Tensor {
 
 #[test]
 fn every_trainable_tensor_of_every_model_gets_a_gradient() {
-    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32)] {
+    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32), ("efficientnet-micro", 32)] {
         let m = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
         m.set_training(true);
         let x = input(4, size, 2);
@@ -192,7 +199,7 @@ fn saved_weights_reload_to_identical_logits_and_official_names_load() {
 #[test]
 fn every_model_round_trips_through_safetensors() {
     let dir = tempfile::tempdir().unwrap();
-    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32)] {
+    for (preset, size) in [("vil-micro", 32), ("vit-micro", 32), ("resnet-micro", 32), ("convnext-micro", 32), ("efficientnet-micro", 32)] {
         let a = model::build(preset, 3, size, 1, &Device::Cpu).unwrap();
         let path = dir.path().join(format!("{preset}.safetensors"));
         a.params().save(&path).unwrap();
@@ -205,7 +212,7 @@ fn every_model_round_trips_through_safetensors() {
 
 #[test]
 fn forward_shapes_and_embeddings() {
-    for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64), ("convnext-micro", 64, 64)] {
+    for (preset, size, features) in [("vil-micro", 32, 64), ("vit-micro", 32, 32), ("resnet-micro", 64, 64), ("convnext-micro", 64, 64), ("efficientnet-micro", 64, 320)] {
         let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();
         let out = m.forward(&input(3, size, 1)).unwrap();
         assert_eq!(out.logits.dims(), [3, 5], "{preset}");
@@ -243,7 +250,7 @@ fn non_square_inputs_keep_their_aspect() {
     };
     // (preset, width, height, feature rows, feature columns): patch 8 for ViL and ViT, a
     // 1/32 stride for the CNNs.
-    for (preset, w, h, rows, cols) in [("vil-micro", 48, 32, 4, 6), ("vit-micro", 48, 32, 4, 6), ("resnet-micro", 96, 64, 2, 3), ("convnext-micro", 96, 64, 2, 3)] {
+    for (preset, w, h, rows, cols) in [("vil-micro", 48, 32, 4, 6), ("vit-micro", 48, 32, 4, 6), ("resnet-micro", 96, 64, 2, 3), ("convnext-micro", 96, 64, 2, 3), ("efficientnet-micro", 96, 64, 2, 3)] {
         let size = InputSize { width: w, height: h };
         let m = model::build(preset, 5, size, 0, &Device::Cpu).unwrap();
         assert_eq!(m.input_size(), size);

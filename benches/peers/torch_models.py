@@ -5,7 +5,8 @@
 
 PRESET is a simgap preset: vil-t is the official VisionLSTM2 (../shared/ref/vision-lstm on
 PYTHONPATH; ViL-T: dim 192, 12 block pairs, legacy norm), vit-tiny, resnet18 and
-convnext-atto are timm's vit_tiny_patch16_224, resnet18 and convnextv2_atto. Times REPS
+convnext-atto and efficientnet-lite0 are timm's vit_tiny_patch16_224, resnet18,
+convnextv2_atto and tf_efficientnet_lite0 (TF "same" padding, as simgap's). Times REPS
 inference passes and REPS training steps (forward, cross-entropy, backward, AdamW) after
 one warm-up each, on random input, with 2 threads as simgap's bench, and prints one JSON
 line: images/s and the process's peak resident memory. `gemm` times torch.matmul (ten
@@ -42,7 +43,7 @@ if preset == "vil-t":
 else:
     import timm
 
-    name = {"vit-tiny": "vit_tiny_patch16_224", "resnet18": "resnet18", "convnext-atto": "convnextv2_atto"}[preset]
+    name = {"vit-tiny": "vit_tiny_patch16_224", "resnet18": "resnet18", "convnext-atto": "convnextv2_atto", "efficientnet-lite0": "tf_efficientnet_lite0"}[preset]
     model = timm.create_model(name, num_classes=1000)
     peer = f"timm {name} (PyTorch)"
 x = torch.randn(batch, 3, size, size)

@@ -56,8 +56,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: bool,
     /// Start from these weights instead of random ones: a pretrained checkpoint from timm,
-    /// torchvision, the official ConvNeXt V2 or Vision-LSTM releases, or simgap
-    /// (.safetensors, .pth, .pt); a head for other classes is re-initialised.
+    /// torchvision, the official ConvNeXt V2 or Vision-LSTM releases, efficientnet_pytorch,
+    /// or simgap (.safetensors, .pth, .pt), or `imagenet` for the preset's ImageNet weights
+    /// that `./simgap.sh weights` installs; a head for other classes is re-initialised.
     #[arg(long)]
     pub init: Option<PathBuf>,
     /// Image-level domain adaptation of every training image towards unlabelled target

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 pub enum ModelAction {
     /// Parameter count of a preset, with a per-module breakdown.
     Info {
-        /// Preset: vil-t, vil-s, vil-b, vil-micro, vit-tiny, vit-micro, resnet18, resnet-micro, convnext-atto, convnext-micro.
+        /// Preset: vil-t, vil-s, vil-b, vil-micro, vit-tiny, vit-micro, resnet18, resnet-micro, convnext-atto, convnext-micro, efficientnet-lite0 … efficientnet-lite4, efficientnet-micro.
         preset: String,
         /// Output classes.
         #[arg(long, default_value_t = 1000)]
@@ -71,7 +71,7 @@ pub fn run(action: ModelAction) -> Result<()> {
                     continue;
                 }
                 let parts: Vec<&str> = name.split('.').collect();
-                let key = if parts.len() > 2 && (parts[0] == "blocks" || parts[0].starts_with("layer")) { format!("{}.{}", parts[0], parts[1]) } else { parts[0].to_string() };
+                let key = if parts.len() > 2 && (parts[0] == "blocks" || parts[0] == "_blocks" || parts[0].starts_with("layer")) { format!("{}.{}", parts[0], parts[1]) } else { parts[0].to_string() };
                 match groups.iter_mut().find(|(k, _)| *k == key) {
                     Some((_, n)) => *n += var.elem_count(),
                     None => groups.push((key, var.elem_count())),

@@ -8,7 +8,7 @@
 //!
 //! | source | naming | renamed |
 //! |---|---|---|
-//! | timm / torchvision ResNet, timm ViT, official ConvNeXt V2, released ViL | [`Naming::Native`] | no |
+//! | timm / torchvision ResNet, timm ViT, official ConvNeXt V2, released ViL, `efficientnet_pytorch` EfficientNet-Lite | [`Naming::Native`] | no |
 //! | raw ViL training checkpoints (`xlstm.blocks.N…`) | [`Naming::VilTraining`] | [`vil_released_name`] |
 //! | timm ConvNeXt V2 (`stem.0`, `stages.N.blocks.M.conv_dw`, `head.fc`) | [`Naming::TimmConvNext`] | yes, GRN reshaped |
 //! | torchvision `VisionTransformer` (`conv_proj`, `encoder.layers…`) | [`Naming::TorchvisionVit`] | yes |
@@ -58,12 +58,14 @@ pub enum Family {
     ResNet,
     /// ConvNeXt V2 (`convnext-*`).
     ConvNext,
+    /// EfficientNet-Lite (`efficientnet-*`), `efficientnet_pytorch` names.
+    EfficientNet,
 }
 
 impl Family {
     /// The family of a model preset.
     pub fn of_preset(preset: &str) -> Option<Family> {
-        [("vil-", Family::Vil), ("vit-", Family::Vit), ("resnet", Family::ResNet), ("convnext-", Family::ConvNext)].into_iter().find(|(p, _)| preset.starts_with(p)).map(|(_, f)| f)
+        [("vil-", Family::Vil), ("vit-", Family::Vit), ("resnet", Family::ResNet), ("convnext-", Family::ConvNext), ("efficientnet-", Family::EfficientNet)].into_iter().find(|(p, _)| preset.starts_with(p)).map(|(_, f)| f)
     }
 
     fn of_names<'a>(names: impl Iterator<Item = &'a String>) -> Option<Family> {
@@ -78,6 +80,8 @@ impl Family {
                     Some(Family::ResNet)
                 } else if n.starts_with("downsample_layers.0.0.") {
                     Some(Family::ConvNext)
+                } else if n.starts_with("_conv_stem.") {
+                    Some(Family::EfficientNet)
                 } else {
                     None
                 }
@@ -93,6 +97,7 @@ impl std::fmt::Display for Family {
             Family::Vit => "a ViT",
             Family::ResNet => "a ResNet",
             Family::ConvNext => "a ConvNeXt V2",
+            Family::EfficientNet => "an EfficientNet-Lite",
         })
     }
 }
@@ -113,10 +118,10 @@ pub struct Canonical {
 }
 
 impl Canonical {
-    /// The number of classes of the checkpoint's classification head (`head` or `fc`), if
-    /// it has one.
+    /// The number of classes of the checkpoint's classification head (`head`, `fc` or
+    /// `_fc`), if it has one.
     pub fn classes(&self) -> Option<usize> {
-        ["head.weight", "fc.weight"].iter().find_map(|n| self.tensors.get(*n)).and_then(|t| t.dims().first().copied())
+        ["head.weight", "fc.weight", "_fc.weight"].iter().find_map(|n| self.tensors.get(*n)).and_then(|t| t.dims().first().copied())
     }
 }
 

@@ -1,14 +1,20 @@
-//! Image models in candle behind one interface: Vision-LSTM ([`vil`]) and the baselines
-//! the seed paper compares it with ([`vit`], [`resnet`], [`convnext`]). Every model returns logits and
-//! a pooled embedding (for retrieval); parameters carry official checkpoint names.
+//! Image models in candle behind one interface: Vision-LSTM ([`vil`]), the baselines
+//! the seed paper compares it with ([`vit`], [`resnet`], [`convnext`]) and a pretrained
+//! backbone users start from ([`efficientnet`], whose ImageNet weights a PyPI package ships).
+//! Every model returns logits and a pooled embedding (for retrieval); parameters carry
+//! official checkpoint names.
 
 pub mod bilstm;
 pub mod checkpoint;
 pub mod convnext;
+pub mod efficientnet;
 pub mod fused;
 pub mod mlstm;
+pub mod norms;
 pub mod ops;
 pub mod params;
+pub mod pretrained;
+pub mod pickle;
 pub mod resnet;
 pub mod temporal;
 pub mod vil;
@@ -40,7 +46,8 @@ pub struct Output {
     /// The pooled features before the head (B, features), for retrieval.
     pub embedding: Tensor,
     /// The last spatial feature map (B, channels, rows, columns): a ViT's or ViL's final
-    /// patch tokens on their grid, a CNN's last stage. Place retrieval pools it into a
+    /// patch tokens on their grid, a CNN's last stage (EfficientNet: the output of its
+    /// configured feature block). Place retrieval pools it into a
     /// coarse grid that keeps where things are in the view.
     pub features: Tensor,
 }
@@ -211,21 +218,42 @@ fn cuda_device() -> Result<Device, String> {
 
 /// Tunes glibc's allocator for tensor work: large blocks stay in the heap instead of being
 /// `mmap`ed and returned on every free, whose fresh pages the kernel must zero (measured:
-/// ViL-T inference 3.3 → 5.4 images/s; see BENCHMARKS.md). Call once, early, from the
-/// binary; a no-op elsewhere than Linux/glibc.
+/// ViL-T inference 3.3 → 5.4 images/s; see BENCHMARKS.md), and the heap's free top is never
+/// handed back (`M_TRIM_THRESHOLD` at its largest: with 1 GiB, EfficientNet-Lite0's
+/// inference at batch 16 shrank and regrew the heap on every pass, 44 → 124 images/s, the
+/// peak resident memory unchanged). Call once, early, from the binary; a no-op elsewhere
+/// than Linux/glibc.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before heavy allocation.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         libc::mallopt(libc::M_TOP_PAD, 256 << 20);
     }
 }
 
 /// The model presets: `vil-t`, `vil-s`, `vil-b`, `vil-micro`, `vit-tiny`, `vit-micro`,
-/// `resnet18`, `resnet-micro`, `convnext-atto`, `convnext-micro`.
-pub const PRESETS: [&str; 10] = ["vil-t", "vil-s", "vil-b", "vil-micro", "vit-tiny", "vit-micro", "resnet18", "resnet-micro", "convnext-atto", "convnext-micro"];
+/// `resnet18`, `resnet-micro`, `convnext-atto`, `convnext-micro`, `efficientnet-lite0` …
+/// `efficientnet-lite4`, `efficientnet-micro`.
+pub const PRESETS: [&str; 16] = [
+    "vil-t",
+    "vil-s",
+    "vil-b",
+    "vil-micro",
+    "vit-tiny",
+    "vit-micro",
+    "resnet18",
+    "resnet-micro",
+    "convnext-atto",
+    "convnext-micro",
+    "efficientnet-lite0",
+    "efficientnet-lite1",
+    "efficientnet-lite2",
+    "efficientnet-lite3",
+    "efficientnet-lite4",
+    "efficientnet-micro",
+];
 
 /// Builds a preset for `classes` outputs at `size` input (a side or a [`InputSize`]),
 /// initialised from `seed`.
@@ -242,6 +270,9 @@ pub fn build(preset: &str, classes: usize, size: impl Into<InputSize>, seed: u64
     }
     if let Some(c) = convnext::ConvNextConfig::preset(preset, classes, size) {
         return Ok(Box::new(convnext::ConvNext::new(c, seed, device)?));
+    }
+    if let Some(c) = efficientnet::EfficientNetConfig::preset(preset, classes, size) {
+        return Ok(Box::new(efficientnet::EfficientNet::new(c, seed, device)?));
     }
     Err(ModelError::Config(format!("unknown model `{preset}` (presets: {})", PRESETS.join(", "))))
 }

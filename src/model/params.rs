@@ -134,17 +134,21 @@ impl Params {
     /// Overwrites parameter values from `tensors` (by name). Every parameter must be
     /// given, with its shape, unless `partial`; unknown names are errors either way.
     pub fn assign(&mut self, tensors: &BTreeMap<String, Tensor>, partial: bool, source: &str) -> Result<(), ModelError> {
+        // Everything is checked before anything is written: a checkpoint that does not fit
+        // leaves the model as it was.
         for (name, t) in tensors {
             let var = self.vars.get(name).ok_or_else(|| ModelError::Weights(format!("{source}: unexpected tensor `{name}` (the model has no such parameter)")))?;
             if var.dims() != t.dims() {
                 return Err(ModelError::Weights(format!("{source}: `{name}` has shape {:?}, the model expects {:?}", t.dims(), var.dims())));
             }
-            var.set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
         }
         if !partial {
             if let Some(missing) = self.vars.keys().find(|n| !tensors.contains_key(*n)) {
                 return Err(ModelError::Weights(format!("{source}: no tensor for parameter `{missing}`")));
             }
+        }
+        for (name, t) in tensors {
+            self.vars[name].set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
         }
         Ok(())
     }

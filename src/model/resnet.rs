@@ -4,14 +4,12 @@
 //! training (updating the running statistics), the running statistics otherwise.
 
 use super::fused::{self, activation::relu};
+use super::norms::{make as bn, BatchNorms};
 use super::ops::linear;
 use super::params::{Init, Params};
 use super::{ImageModel, InputSize, ModelError, Output};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
-use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Mutex;
 
 /// A ResNet configuration.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -43,15 +41,8 @@ pub struct ResNet {
     pub config: ResNetConfig,
     /// Parameters and BatchNorm buffers (torchvision names).
     pub params: Params,
-    training: AtomicBool,
-    /// While AdaBN re-estimates: per batch-norm layer, the sums of its batch means and
-    /// unbiased variances and the number of batches.
-    restat: Mutex<Option<BTreeMap<String, BatchSums>>>,
+    norms: BatchNorms,
 }
-
-/// One batch-norm layer's sums while AdaBN re-estimates: batch means, unbiased batch
-/// variances, batches.
-type BatchSums = (Tensor, Tensor, usize);
 
 const BN_EPS: f64 = 1e-5;
 const BN_MOMENTUM: f64 = 0.1;
@@ -59,14 +50,6 @@ const BN_MOMENTUM: f64 = 0.1;
 fn conv(p: &mut Params, name: &str, out: usize, inp: usize, k: usize) -> Result<(), ModelError> {
     // Kaiming normal, fan_out, ReLU gain (torchvision's ResNet init).
     p.make(&format!("{name}.weight"), &[out, inp, k, k], Init::Normal((2.0 / (out * k * k) as f32).sqrt()))?;
-    Ok(())
-}
-
-fn bn(p: &mut Params, name: &str, c: usize, zero_gamma: bool) -> Result<(), ModelError> {
-    p.make(&format!("{name}.weight"), &[c], if zero_gamma { Init::Zeros } else { Init::Ones })?;
-    p.make(&format!("{name}.bias"), &[c], Init::Zeros)?;
-    p.make(&format!("{name}.running_mean"), &[c], Init::Zeros)?;
-    p.make(&format!("{name}.running_var"), &[c], Init::Ones)?;
     Ok(())
 }
 
@@ -97,35 +80,11 @@ impl ResNet {
         }
         p.make("fc.weight", &[config.classes, w[3]], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
         p.make("fc.bias", &[config.classes], Init::Uniform(1.0 / (w[3] as f32).sqrt()))?;
-        Ok(ResNet { config, params: p, training: AtomicBool::new(false), restat: Mutex::new(None) })
+        Ok(ResNet { config, params: p, norms: BatchNorms::new(BN_EPS, BN_MOMENTUM) })
     }
 
     fn bn(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
-        let g = |s: &str| self.params.get(&format!("{name}.{s}"));
-        let c = x.dim(1)?;
-        let mut restat = self.restat.lock().expect("statistics lock");
-        // Batch statistics while re-estimating (AdaBN) or training an unfrozen layer; frozen
-        // layers (fine-tuning) keep their running statistics.
-        if restat.is_some() || (self.training.load(Ordering::Relaxed) && !self.params.is_frozen(&format!("{name}.weight"))) {
-            let (y, batch_mean, batch_var) = fused::batch_norm::batch_norm(x, &g("weight")?, &g("bias")?, BN_EPS)?;
-            let n = (x.elem_count() / c) as f64;
-            match restat.as_mut() {
-                // Re-estimation: summed per layer (unbiased variances), the running statistics untouched.
-                Some(acc) => {
-                    let unbiased = (batch_var * (n / (n - 1.0).max(1.0)))?;
-                    let entry = acc.entry(name.to_string()).or_insert((batch_mean.zeros_like()?, unbiased.zeros_like()?, 0));
-                    *entry = ((&entry.0 + batch_mean)?, (&entry.1 + unbiased)?, entry.2 + 1);
-                }
-                None => {
-                    let rm = ((g("running_mean")? * (1.0 - BN_MOMENTUM))? + (batch_mean * BN_MOMENTUM)?)?;
-                    let rv = ((g("running_var")? * (1.0 - BN_MOMENTUM))? + (batch_var * (BN_MOMENTUM * n / (n - 1.0).max(1.0)))?)?;
-                    self.params.set(&format!("{name}.running_mean"), &rm)?;
-                    self.params.set(&format!("{name}.running_var"), &rv)?;
-                }
-            }
-            return Ok(y);
-        }
-        Ok(fused::batch_norm::with_statistics(x, &g("running_mean")?, &g("running_var")?, &g("weight")?, &g("bias")?, BN_EPS)?)
+        self.norms.apply(&self.params, x, name)
     }
 
     fn conv(&self, x: &Tensor, name: &str, stride: usize, padding: usize) -> Result<Tensor, ModelError> {
@@ -173,18 +132,10 @@ impl ImageModel for ResNet {
     }
 
     fn set_training(&self, training: bool) {
-        self.training.store(training, Ordering::Relaxed);
+        self.norms.set_training(training);
     }
 
     fn reestimate_norms(&mut self, batches: &[Tensor]) -> Result<usize, ModelError> {
-        *self.restat.lock().expect("statistics lock") = Some(BTreeMap::new());
-        let passes: Result<Vec<_>, _> = batches.iter().map(|b| self.forward(b)).collect();
-        let sums = self.restat.lock().expect("statistics lock").take().unwrap_or_default();
-        passes?;
-        for (name, (mean, var, n)) in &sums {
-            self.params.set(&format!("{name}.running_mean"), &(mean / *n as f64)?)?;
-            self.params.set(&format!("{name}.running_var"), &(var / *n as f64)?)?;
-        }
-        Ok(sums.len())
+        self.norms.reestimate(&self.params, batches, |b| self.forward(b))
     }
 }

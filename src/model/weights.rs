@@ -15,8 +15,9 @@ use std::path::Path;
 const WRAPPERS: [&str; 3] = ["state_dict", "model", "module"];
 
 /// Reads a weights file with the names as stored: `.safetensors`, or a PyTorch
-/// checkpoint written by `torch.save` (zip format) holding a state dict at its top level
-/// or under one of `state_dict`, `model`, `module`.
+/// checkpoint written by `torch.save` (zip or legacy layout, read by [`super::pickle`],
+/// which executes nothing) holding a state dict at its top level or under one of
+/// `state_dict`, `model`, `module`.
 pub fn read(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>, ModelError> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     let raw: Vec<(String, Tensor)> = match ext {
@@ -25,23 +26,13 @@ pub fn read(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>, Mo
             if !path.is_file() {
                 return Err(ModelError::Weights(format!("{}: no such file", path.display())));
             }
-            let mut found = None;
-            let mut last_error = None;
-            for key in std::iter::once(None).chain(WRAPPERS.map(Some)) {
-                match candle_core::pickle::read_all_with_key(path, key) {
-                    Ok(v) if !v.is_empty() => {
-                        found = Some(v);
-                        break;
-                    }
-                    Ok(_) => {}
-                    Err(e) => last_error = Some(e),
-                }
+            // Our own restricted unpickler (super::pickle): it executes nothing and accepts
+            // only the globals that rebuild tensors and ordered dicts.
+            let entries = super::pickle::read_state_dict(path, &WRAPPERS, device)?;
+            if entries.is_empty() {
+                return Err(ModelError::Weights(format!("{}: no tensors found at the top level or under {} (a PyTorch checkpoint written by torch.save is expected)", path.display(), WRAPPERS.join(", "))));
             }
-            let entries = found.ok_or_else(|| {
-                let why = last_error.map(|e| format!(": {e}")).unwrap_or_default();
-                ModelError::Weights(format!("{}: no tensors found at the top level or under {} (a PyTorch checkpoint written by torch.save is expected){why}", path.display(), WRAPPERS.join(", ")))
-            })?;
-            entries.into_iter().map(|(n, t)| Ok((n, t.to_device(device)?))).collect::<Result<_, ModelError>>()?
+            entries
         }
         _ => return Err(ModelError::Weights(format!("{}: unknown weights format (expected .safetensors, .pth, .pt, .th or .bin)", path.display()))),
     };
@@ -189,7 +180,9 @@ pub fn assign(model: &mut dyn ImageModel, canonical: Canonical, path: &Path, hea
     if head == HeadFit::Exact && !fits {
         if let Some(t) = tensors.get(&format!("{prefix}weight")) {
             let want = &shapes[&format!("{prefix}weight")];
-            if t.dims() != want.as_slice() {
+            // Only a head for another class count gets this hint; other shape errors are
+            // named, tensor by tensor, when the parameters are assigned.
+            if t.dims() != want.as_slice() && t.dims().get(1..) == want.get(1..) {
                 return Err(ModelError::Weights(format!("{source}: `{prefix}weight` has shape {:?}, the model expects {want:?} (a head for {} classes, the model has {}; start from it with `--init` to re-initialise the head)", t.dims(), t.dims()[0], want[0])));
             }
         }

@@ -55,7 +55,8 @@ pub struct Recipe {
     /// Name prefixes of frozen parameters (fine-tuning).
     pub frozen: Vec<String>,
     /// Weights the run started from: a pretrained checkpoint (`simgap train --init`,
-    /// `[train] init`; any format `model::weights` reads) or, when fine-tuning, the run's
+    /// `[train] init`; any format `model::weights` reads, or `imagenet` for the preset's
+    /// installed ImageNet weights, `model::pretrained`) or, when fine-tuning, the run's
     /// best weights. A head for other classes is re-initialised from `seed`.
     pub init: Option<PathBuf>,
     /// A pose-supervised contrastive term on the pooled embedding or the grid descriptor
@@ -185,7 +186,7 @@ pub fn read_recipe(run: &Path) -> Result<Recipe, ModelError> {
 pub fn build_model(recipe: &Recipe, device: &Device) -> Result<(Box<dyn ImageModel>, Option<Loaded>), ModelError> {
     let mut m = model::build(&recipe.model, recipe.classes.len(), recipe.size, recipe.seed, device)?;
     let loaded = match &recipe.init {
-        Some(init) => Some(model::weights::load(m.as_mut(), init, HeadFit::Reinitialise)?),
+        Some(init) => Some(model::weights::load(m.as_mut(), &model::pretrained::resolve(init, &recipe.model)?, HeadFit::Reinitialise)?),
         None => None,
     };
     m.params_mut().freeze(&recipe.frozen);

@@ -309,7 +309,8 @@ pub struct TrainSettings {
     #[serde(default)]
     pub metric: Option<crate::train::metric::MetricLoss>,
     /// Pretrained weights the main model starts from instead of random ones (any checkpoint
-    /// `simgap model convert` reads; a head for other classes is re-initialised). The
+    /// `simgap model convert` reads, or `imagenet`: the preset's installed ImageNet weights,
+    /// `model::pretrained`; a head for other classes is re-initialised). The
     /// `[compare]` models start from random weights.
     #[serde(default)]
     pub init: Option<PathBuf>,
@@ -477,7 +478,7 @@ impl Experiment {
             r.data = base.join(&r.data);
         }
         if let Some(init) = &mut exp.train.init {
-            *init = base.join(&*init);
+            *init = crate::model::pretrained::resolve(init, &exp.train.model).map(|p| if p == *init { base.join(&p) } else { p }).map_err(|e| WorkbenchError::Experiment(format!("{}: train.init: {e}", path.display())))?;
         }
         if let Some(a) = &mut exp.train.adapt {
             a.target = base.join(&a.target);

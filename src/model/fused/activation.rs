@@ -1,4 +1,4 @@
-//! Element-wise activations, SiLU, exact GELU and ReLU, as one op each with a hand-written,
+//! Element-wise activations, SiLU, exact GELU, ReLU and ReLU6, as one op each with a hand-written,
 //! threaded backward.
 //!
 //! **Why.** candle's forward kernels for these run on one thread, and their backward is
@@ -7,7 +7,8 @@
 //! SiLU y = x·σ(x), y' = σ(x)·(1 + x·(1 − σ(x))); GELU y = x·Φ(x) with
 //! Φ(x) = (1 + erf(x/√2))/2, y' = Φ(x) + x·φ(x), φ the standard normal density; ReLU
 //! y = max(x, 0), y' = 1 where x > 0, else 0 (PyTorch's choice at 0; candle's backward is a
-//! comparison, a cast and a product).
+//! comparison, a cast and a product); ReLU6 y = min(max(x, 0), 6), y' = 1 where 0 < x < 6,
+//! else 0 (PyTorch's `hardtanh` backward; candle composes it from a `clamp`).
 
 use super::math::{erf, exp, sigmoid, vectorised};
 use super::{fusable, input_gradient, values, written};
@@ -34,12 +35,18 @@ pub fn relu(x: &Tensor) -> Result<Tensor> {
     apply(x, Kind::Relu)
 }
 
+/// ReLU6, min(max(x, 0), 6) (EfficientNet-Lite: bounded for quantisation).
+pub fn relu6(x: &Tensor) -> Result<Tensor> {
+    apply(x, Kind::Relu6)
+}
+
 /// Which activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum Kind {
     Silu,
     Gelu,
     Relu,
+    Relu6,
 }
 
 /// Elements per parallel task.
@@ -51,6 +58,7 @@ fn apply(x: &Tensor, kind: Kind) -> Result<Tensor> {
             Kind::Silu => x.silu(),
             Kind::Gelu => x.gelu_erf(),
             Kind::Relu => x.relu(),
+            Kind::Relu6 => x.clamp(0f32, 6f32),
         };
     }
     x.contiguous()?.apply_op1(Activation { kind })
@@ -66,6 +74,7 @@ impl Kind {
             Kind::Silu => x / (1.0 + exp(-x)),
             Kind::Gelu => x * cdf(x),
             Kind::Relu => x.max(0.0),
+            Kind::Relu6 => x.clamp(0.0, 6.0),
         }
     }
 
@@ -78,6 +87,7 @@ impl Kind {
             }
             Kind::Gelu => cdf(x) + x * INV_SQRT_2PI * exp(-0.5 * x * x),
             Kind::Relu => f32::from(x > 0.0),
+            Kind::Relu6 => f32::from(x > 0.0 && x < 6.0),
         }
     }
 }
@@ -133,6 +143,7 @@ impl CustomOp1 for Activation {
             Kind::Silu => "silu",
             Kind::Gelu => "gelu",
             Kind::Relu => "relu",
+            Kind::Relu6 => "relu6",
         }
     }
 
@@ -160,6 +171,8 @@ mod tests {
             check::against_composed(&|t| silu(&t[0]).unwrap(), &|t| t[0].silu().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("silu {len}"));
             check::against_composed(&|t| gelu(&t[0]).unwrap(), &|t| t[0].gelu_erf().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("gelu {len}"));
             check::against_composed(&|t| relu(&t[0]).unwrap(), &|t| t[0].relu().unwrap(), std::slice::from_ref(&x), &w, 16, &format!("relu {len}"));
+            let x6 = (&x * 3.0).unwrap();
+            check::against_composed(&|t| relu6(&t[0]).unwrap(), &|t| t[0].clamp(0f32, 6f32).unwrap(), std::slice::from_ref(&x6), &w, 16, &format!("relu6 {len}"));
         }
     }
 
@@ -195,5 +208,8 @@ mod tests {
         assert!((Kind::Gelu.derivative(1.0) - 1.083_315_4).abs() < 1e-6);
         assert_eq!(relu(&x).unwrap().to_vec1::<f32>().unwrap(), [0.0, 0.0, 1.0]);
         assert_eq!([-2.0, 0.0, 1.0].map(|v| Kind::Relu.derivative(v)), [0.0, 0.0, 1.0]);
+        let x = Tensor::new(&[-2f32, 0.0, 1.0, 6.0, 7.5], &candle_core::Device::Cpu).unwrap();
+        assert_eq!(relu6(&x).unwrap().to_vec1::<f32>().unwrap(), [0.0, 0.0, 1.0, 6.0, 6.0]);
+        assert_eq!([-2.0, 0.0, 1.0, 6.0, 7.5].map(|v| Kind::Relu6.derivative(v)), [0.0, 0.0, 1.0, 0.0, 0.0]);
     }
 }

@@ -9,10 +9,15 @@
 //! ∂x = γ/√(σ² + ε) · (∂y − Σ∂y/N − x̂ · Σ(∂y·x̂)/N), ∂γ = Σ ∂y·x̂, ∂β = Σ ∂y, per channel.
 //! The composed form (a reduction over the batch and both image axes, then four broadcasts)
 //! went through candle's single-threaded strided reductions forward and backward.
+//!
+//! **With fixed statistics** (the running ones: evaluation and frozen layers,
+//! [`with_statistics`]) y = (x − μ)/√(σ² + ε)·γ + β is one threaded pass, ∂x = ∂y·γ/√(σ² + ε)
+//! another.
 
 use super::{fusable, values, with_values, written};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Batch norm of x (B, C, H, W) with the batch's statistics and γ, β (C): returns y and the
 /// batch's per-channel mean and biased variance (C), detached (for the running statistics).
@@ -39,14 +44,34 @@ pub fn composed(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<(
     let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
     let centred = x.broadcast_sub(&mean.reshape((1, mean.dim(0)?, 1, 1))?)?;
     let var = centred.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?.flatten_all()?;
-    let y = with_statistics(x, &mean, &var, gamma, beta, eps)?;
+    let y = with_statistics_composed(x, &mean, &var, gamma, beta, eps)?;
     Ok((y, mean.detach(), var.detach()))
 }
 
-/// Batch norm of x (B, C, H, W) with given per-channel statistics mean and var (C) — the
-/// running statistics at evaluation, or the batch's own in [`composed`] — from candle's ops:
-/// (x − mean)/√(var + ε)·γ + β.
+/// Batch norm of x (B, C, H, W) with given per-channel statistics mean and var (C), the
+/// running statistics (evaluation, frozen layers): (x − mean)/√(var + ε)·γ + β, the
+/// statistics constants. f32 on the CPU runs the fused op (`Fixed`: the composed form's
+/// bits forward and for ∂x, one threaded pass each instead of four single-threaded
+/// broadcasts, measured as most of EfficientNet-Lite0's inference); other devices and
+/// dtypes the composed form.
 pub fn with_statistics(x: &Tensor, mean: &Tensor, var: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    let c = x.dim(1)?;
+    if [mean, var, gamma, beta].iter().any(|t| t.dims() != [c]) {
+        bail!("batch_norm: x {:?} (B, C, H, W) needs statistics, γ and β of C values, got {:?}, {:?}, {:?}, {:?}", x.dims(), mean.dims(), var.dims(), gamma.dims(), beta.dims());
+    }
+    if !fusable(&[x, mean, var, gamma, beta]) {
+        return with_statistics_composed(x, mean, var, gamma, beta, eps);
+    }
+    let (_, _, h, w) = x.dims4()?;
+    let mean = mean.detach().to_vec1::<f32>()?;
+    // √(var + ε) as candle computes it: var · 1 + ε in f32, then the f32 square root.
+    let root = var.detach().to_vec1::<f32>()?.iter().map(|v| (v * 1.0 + eps as f32).sqrt()).collect();
+    x.contiguous()?.apply_op3(gamma, beta, Fixed { c, plane: h * w, mean, root })
+}
+
+/// [`with_statistics`] from candle's ops (the fallback, the tests' reference, and the last
+/// step of [`composed`]).
+pub fn with_statistics_composed(x: &Tensor, mean: &Tensor, var: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
     let shape = (1, x.dim(1)?, 1, 1);
     let y = x.broadcast_sub(&mean.reshape(shape)?)?.broadcast_div(&(var + eps)?.sqrt()?.reshape(shape)?)?;
     y.broadcast_mul(&gamma.reshape(shape)?)?.broadcast_add(&beta.reshape(shape)?)
@@ -67,6 +92,14 @@ fn channel_stats(x: &[f32], b: usize, c: usize, plane: usize) -> Vec<(f64, f64)>
         .collect()
 }
 
+/// A new (B, C, plane) array from `x` of that layout, plane by plane in parallel: `f(channel,
+/// x's plane, the output plane)` must write every element of the output plane.
+fn map_planes(x: &[f32], c: usize, plane: usize, f: impl Fn(usize, &[f32], &mut [MaybeUninit<f32>]) + Sync) -> Vec<f32> {
+    // SAFETY: every plane of the output is written in full by `f` (its contract); the planes
+    // cover the output, as they zip with x's planes of the same length.
+    unsafe { written(x.len(), |y| y.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(p, (yp, xp))| f(p % c, xp, yp))) }
+}
+
 /// The fused op with the batch's statistics (μ and 1/√(σ² + ε) per channel).
 struct BatchNorm {
     c: usize,
@@ -82,18 +115,12 @@ impl CustomOp3 for BatchNorm {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, gamma, beta) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
-        // SAFETY: every plane of y is written in full: it zips with x's plane of its length.
-        let y = unsafe {
-            written(x.len(), |y| {
-                y.par_chunks_mut(self.plane).zip(x.par_chunks(self.plane)).enumerate().for_each(|(p, (yp, xp))| {
-                    let ch = p % self.c;
-                    let (m, s, g, b) = (self.mean[ch], self.inv[ch], gamma[ch], beta[ch]);
-                    yp.iter_mut().zip(xp).for_each(|(o, v)| {
-                        o.write((v - m) * s * g + b);
-                    });
-                })
-            })
-        };
+        let y = map_planes(x, self.c, self.plane, |ch, xp, yp| {
+            let (m, s, g, b) = (self.mean[ch], self.inv[ch], gamma[ch], beta[ch]);
+            yp.iter_mut().zip(xp).for_each(|(o, v)| {
+                o.write((v - m) * s * g + b);
+            });
+        });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -139,6 +166,80 @@ impl CustomOp3 for BatchNorm {
     }
 }
 
+/// The fused op with fixed statistics (μ and √(σ² + ε) per channel): the composed form's
+/// element operations in its order, ((x − μ)/√(σ² + ε))·γ + β forward and ∂x = (∂y·γ)/√(σ² + ε)
+/// backward, so both have its bits; ∂γ = Σ ∂y·x̂ and ∂β = Σ ∂y per channel in f64.
+struct Fixed {
+    c: usize,
+    plane: usize,
+    mean: Vec<f32>,
+    root: Vec<f32>,
+}
+
+impl CustomOp3 for Fixed {
+    fn name(&self) -> &'static str {
+        "batch-norm-fixed"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, gamma, beta) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let y = map_planes(x, self.c, self.plane, |ch, xp, yp| {
+            let (m, d, g, b) = (self.mean[ch], self.root[ch], gamma[ch], beta[ch]);
+            yp.iter_mut().zip(xp).for_each(|(o, v)| {
+                o.write((v - m) / d * g + b);
+            });
+        });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, gamma: &Tensor, beta: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (c, plane) = (self.c, self.plane);
+        let (need_dx, need_params) = (x.track_op(), gamma.track_op() || beta.track_op());
+        let (dx, sums) = with_values(x, |x| {
+            with_values(gamma, |gamma| {
+                with_values(&grad, |dy| {
+                    let b = x.len() / (c * plane);
+                    // Per channel: Σ ∂y and Σ ∂y·x̂, in f64.
+                    let sums: Vec<(f64, f64)> = if need_params {
+                        (0..c)
+                            .into_par_iter()
+                            .map(|ch| {
+                                let (m, d) = (self.mean[ch], self.root[ch]);
+                                (0..b).fold((0f64, 0f64), |(a, q), i| {
+                                    let at = (i * c + ch) * plane;
+                                    let (xp, dp) = (&x[at..at + plane], &dy[at..at + plane]);
+                                    let (sa, sq) = xp.iter().zip(dp).fold((0f64, 0f64), |(sa, sq), (v, g)| (sa + *g as f64, sq + (*g * ((v - m) / d)) as f64));
+                                    (a + sa, q + sq)
+                                })
+                            })
+                            .collect()
+                    } else {
+                        Vec::new()
+                    };
+                    let dx = need_dx.then(|| {
+                        map_planes(dy, c, plane, |ch, dp, dxp| {
+                            let (g, d) = (gamma[ch], self.root[ch]);
+                            dxp.iter_mut().zip(dp).for_each(|(o, v)| {
+                                o.write(v * g / d);
+                            });
+                        })
+                    });
+                    Ok((dx, sums))
+                })
+            })
+        })?;
+        let dev = x.device();
+        let dx = dx.map(|v| Tensor::from_vec(v, x.shape(), dev)).transpose()?;
+        let (dgamma, dbeta) = if need_params {
+            (Some(Tensor::from_vec(sums.iter().map(|s| s.1 as f32).collect::<Vec<_>>(), c, dev)?), Some(Tensor::from_vec(sums.iter().map(|s| s.0 as f32).collect::<Vec<_>>(), c, dev)?))
+        } else {
+            (None, None)
+        };
+        Ok((dx, dgamma, dbeta))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,6 +259,26 @@ mod tests {
             let (_, m, v) = batch_norm(&x, &g, &b, 1e-5).unwrap();
             let (_, m2, v2) = composed(&x, &g, &b, 1e-5).unwrap();
             assert!(check::rel(&m, &m2, 1.0) < 1e-5 && check::rel(&v, &v2, 1.0) < 1e-5, "{dims:?}: statistics");
+        }
+    }
+
+    #[test]
+    fn fixed_statistics_have_the_composed_bits_and_gradients() {
+        for (n, dims) in [[2usize, 3, 4, 5], [1, 2, 1, 1], [3, 4, 7, 6]].into_iter().enumerate() {
+            let c = dims[1];
+            let seed = 90 * n as u64 + 7;
+            let (x, g, b, w) = (normal(&dims, 2.0, 0.5, seed), normal(&[c], 0.5, 1.0, seed + 1), normal(&[c], 0.5, 0.0, seed + 2), normal(&dims, 1.0, 0.0, seed + 3));
+            let (m, v) = (normal(&[c], 0.3, 0.1, seed + 4), (normal(&[c], 0.2, 0.0, seed + 5).abs().unwrap() + 0.5).unwrap());
+            let fused = |t: &[Tensor]| with_statistics(&t[0], &m, &v, &t[1], &t[2], 1e-3).unwrap();
+            // (The finite differences evaluate it in f64.)
+            let reference = |t: &[Tensor]| with_statistics_composed(&t[0], &m.to_dtype(t[0].dtype()).unwrap(), &v.to_dtype(t[0].dtype()).unwrap(), &t[1], &t[2], 1e-3).unwrap();
+            check::against_composed(&fused, &reference, &[x.clone(), g.clone(), b.clone()], &w, 12, &format!("{dims:?}"));
+            // The same bits as the composed form forward and for ∂x (evaluation and frozen
+            // layers compute what they did before the op was fused).
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(flat(&fused(&[x.clone(), g.clone(), b.clone()])), flat(&reference(&[x.clone(), g.clone(), b.clone()])), "{dims:?}");
+            let only_x = |op: &dyn Fn(&[Tensor]) -> Tensor| flat(&check::gradients(&|t| op(&[t[0].clone(), g.clone(), b.clone()]), std::slice::from_ref(&x), &w)[0]);
+            assert_eq!(only_x(&fused), only_x(&reference), "{dims:?}: ∂x");
         }
     }
 

@@ -29,6 +29,7 @@ pub mod lstm;
 mod math;
 pub mod mlstm;
 mod packed;
+pub mod planar_depthwise;
 pub mod pool;
 pub mod qkv;
 
