@@ -89,12 +89,13 @@ fn flat(t: &Tensor) -> Vec<f32> {
 
 /// The foreign lists, the preset each loads into, how the test stores it, the naming
 /// simgap must recognise and how many weightless buffers it drops.
-const SOURCES: [(&str, &str, Format, &str, Naming, usize); 5] = [
+const SOURCES: [(&str, &str, Format, &str, Naming, usize); 6] = [
     ("timm-resnet18", "resnet18", Format::Pth("state_dict"), "", Naming::Native, 20),
     ("torchvision-resnet18", "resnet18", Format::Pth("none"), "", Naming::Native, 20),
     ("timm-convnextv2_atto", "convnext-atto", Format::Pth("model"), "", Naming::TimmConvNext, 0),
     ("timm-vit_tiny_patch16_224", "vit-tiny", Format::Safetensors, "", Naming::Native, 0),
     ("torchvision-vit_tiny", "vit-tiny", Format::Pth("none"), "module.", Naming::TorchvisionVit, 0),
+    ("timm-tf_efficientnet_lite0", "efficientnet-lite0", Format::Pth("state_dict"), "", Naming::TimmEfficientNet, 49),
 ];
 
 #[test]
@@ -272,7 +273,7 @@ fn torch_reference(dir: &Path) -> Option<Vec<(String, PathBuf)>> {
 fn logits_match_timm_and_torchvision_where_torch_is_installed() {
     let dir = tempfile::tempdir().unwrap();
     let Some(models) = torch_reference(dir.path()) else { return };
-    let preset_of = BTreeMap::from([("timm-resnet18", "resnet18"), ("torchvision-resnet18", "resnet18"), ("timm-convnextv2_atto", "convnext-atto"), ("timm-vit_tiny", "vit-tiny"), ("torchvision-vit_tiny", "vit-tiny")]);
+    let preset_of = BTreeMap::from([("timm-resnet18", "resnet18"), ("torchvision-resnet18", "resnet18"), ("timm-convnextv2_atto", "convnext-atto"), ("timm-vit_tiny", "vit-tiny"), ("torchvision-vit_tiny", "vit-tiny"), ("timm-tf_efficientnet_lite0", "efficientnet-lite0")]);
     assert_eq!(models.len(), preset_of.len());
     for (name, pth) in models {
         let io = weights::read(&dir.path().join(format!("{name}.io.safetensors")), &Device::Cpu).unwrap();

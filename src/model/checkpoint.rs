@@ -12,6 +12,7 @@
 //! | raw ViL training checkpoints (`xlstm.blocks.N…`) | [`Naming::VilTraining`] | [`vil_released_name`] |
 //! | timm ConvNeXt V2 (`stem.0`, `stages.N.blocks.M.conv_dw`, `head.fc`) | [`Naming::TimmConvNext`] | yes, GRN reshaped |
 //! | torchvision `VisionTransformer` (`conv_proj`, `encoder.layers…`) | [`Naming::TorchvisionVit`] | yes |
+//! | timm EfficientNet-Lite (`conv_stem`, `blocks.S.B.conv_dw`, `classifier`) | [`Naming::TimmEfficientNet`] | yes, blocks numbered in order |
 //!
 //! Buffers that carry no weights (BatchNorm's `num_batches_tracked`) are dropped, and a
 //! `module.` / `model.` prefix on every name (DistributedDataParallel, Lightning) is
@@ -34,6 +35,9 @@ pub enum Naming {
     /// torchvision's `VisionTransformer` names (`conv_proj`, `encoder.layers.encoder_layer_N`,
     /// `heads.head`).
     TorchvisionVit,
+    /// timm's EfficientNet names (`tf_efficientnet_lite0`, `efficientnet_lite0`: `conv_stem`,
+    /// `bn1`, `blocks.S.B.conv_dw` / `conv_pw` / `conv_pwl`, `conv_head`, `classifier`).
+    TimmEfficientNet,
 }
 
 impl std::fmt::Display for Naming {
@@ -43,6 +47,7 @@ impl std::fmt::Display for Naming {
             Naming::VilTraining => "raw Vision-LSTM training names",
             Naming::TimmConvNext => "timm ConvNeXt names",
             Naming::TorchvisionVit => "torchvision ViT names",
+            Naming::TimmEfficientNet => "timm EfficientNet names",
         })
     }
 }
@@ -154,9 +159,12 @@ pub fn canonical(raw: BTreeMap<String, Tensor>, source: &str) -> Result<Canonica
         Naming::TimmConvNext
     } else if kept.keys().any(|n| n.starts_with("xlstm.") || n.contains(".xlstm.") || n.starts_with("post_blocks_norm.")) {
         Naming::VilTraining
+    } else if has("conv_stem.") && has("blocks.0.0.conv_dw.") {
+        Naming::TimmEfficientNet
     } else {
         Naming::Native
     };
+    let blocks = TimmBlocks::of(kept.keys());
     let mut tensors = BTreeMap::new();
     for (name, t) in kept {
         let (to, t) = match naming {
@@ -164,6 +172,7 @@ pub fn canonical(raw: BTreeMap<String, Tensor>, source: &str) -> Result<Canonica
             Naming::VilTraining => (vil_released_name(&name), t),
             Naming::TimmConvNext => timm_convnext(&name, t)?,
             Naming::TorchvisionVit => (torchvision_vit(&name), t),
+            Naming::TimmEfficientNet => (blocks.rename(&name), t),
         };
         if tensors.insert(to.clone(), t).is_some() {
             return Err(ModelError::Weights(format!("{source}: two tensors map to `{to}` (the second is `{name}`)")));
@@ -271,6 +280,51 @@ fn torchvision_vit(name: &str) -> String {
     name.to_string()
 }
 
+/// timm's EfficientNet blocks, `blocks.S.B` (stage S, block B): their order (the
+/// `efficientnet_pytorch` index of each) and which are depthwise-separable (the first stage's,
+/// without an expansion: `conv_dw`, `bn1`, `conv_pw`, `bn2`) rather than inverted residuals
+/// (`conv_pw`, `bn1`, `conv_dw`, `bn2`, `conv_pwl`, `bn3`).
+struct TimmBlocks {
+    index: BTreeMap<(usize, usize), usize>,
+    separable: std::collections::BTreeSet<(usize, usize)>,
+}
+
+impl TimmBlocks {
+    /// The blocks the names mention.
+    fn of<'a>(names: impl Iterator<Item = &'a String>) -> Self {
+        let mut seen = BTreeMap::new();
+        for n in names {
+            if let Some((s, (b, layer))) = indexed(n, "blocks.").and_then(|(s, rest)| Some((s, indexed(rest, "")?))) {
+                let residual = seen.entry((s, b)).or_insert(false);
+                *residual |= layer.starts_with("conv_pwl.");
+            }
+        }
+        let index = seen.keys().enumerate().map(|(i, k)| (*k, i)).collect();
+        let separable = seen.iter().filter(|(_, residual)| !**residual).map(|(k, _)| *k).collect();
+        TimmBlocks { index, separable }
+    }
+
+    /// One timm EfficientNet name under `efficientnet_pytorch`'s (simgap's).
+    fn rename(&self, name: &str) -> String {
+        for (from, to) in [("conv_stem.", "_conv_stem."), ("bn1.", "_bn0."), ("conv_head.", "_conv_head."), ("bn2.", "_bn1."), ("classifier.", "_fc.")] {
+            if let Some(rest) = name.strip_prefix(from) {
+                return format!("{to}{rest}");
+            }
+        }
+        let Some((s, (b, layer))) = indexed(name, "blocks.").and_then(|(s, rest)| Some((s, indexed(rest, "")?))) else { return name.to_string() };
+        let Some(i) = self.index.get(&(s, b)) else { return name.to_string() };
+        let layers: &[(&str, &str)] = if self.separable.contains(&(s, b)) {
+            &[("conv_dw.", "_depthwise_conv."), ("bn1.", "_bn1."), ("conv_pw.", "_project_conv."), ("bn2.", "_bn2.")]
+        } else {
+            &[("conv_pw.", "_expand_conv."), ("bn1.", "_bn0."), ("conv_dw.", "_depthwise_conv."), ("bn2.", "_bn1."), ("conv_pwl.", "_project_conv."), ("bn3.", "_bn2.")]
+        };
+        match layers.iter().find_map(|(from, to)| layer.strip_prefix(from).map(|tail| format!("{to}{tail}"))) {
+            Some(l) => format!("_blocks.{i}.{l}"),
+            None => name.to_string(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -375,6 +429,52 @@ mod tests {
         assert_eq!(c.dropped, ["bn1.num_batches_tracked"]);
         assert_eq!(c.tensors.len(), 2);
         assert_eq!(c.classes(), Some(5));
+    }
+
+    #[test]
+    fn timm_efficientnet_names_number_the_blocks_in_order() {
+        let raw: BTreeMap<String, Tensor> = [
+            "conv_stem.weight",
+            "bn1.running_var",
+            "blocks.0.0.conv_dw.weight",
+            "blocks.0.0.bn2.bias",
+            "blocks.0.0.conv_pw.weight",
+            "blocks.1.0.conv_pw.weight",
+            "blocks.1.1.conv_pwl.weight",
+            "blocks.1.0.conv_pwl.weight",
+            "blocks.1.1.bn3.weight",
+            "blocks.10.0.bn1.bias",
+            "blocks.10.0.conv_pwl.weight",
+            "conv_head.weight",
+            "bn2.weight",
+            "classifier.weight",
+        ]
+        .into_iter()
+        .map(|n| (n.to_string(), zeros(&[4, 2])))
+        .collect();
+        let c = canonical(raw, "t").unwrap();
+        assert_eq!((c.naming, c.family), (Naming::TimmEfficientNet, Some(Family::EfficientNet)));
+        let names: Vec<&str> = c.tensors.keys().map(String::as_str).collect();
+        assert_eq!(
+            names,
+            [
+                "_blocks.0._bn2.bias",
+                "_blocks.0._depthwise_conv.weight",
+                "_blocks.0._project_conv.weight",
+                "_blocks.1._expand_conv.weight",
+                "_blocks.1._project_conv.weight",
+                "_blocks.2._bn2.weight",
+                "_blocks.2._project_conv.weight",
+                "_blocks.3._bn0.bias",
+                "_blocks.3._project_conv.weight",
+                "_bn0.running_var",
+                "_bn1.weight",
+                "_conv_head.weight",
+                "_conv_stem.weight",
+                "_fc.weight",
+            ]
+        );
+        assert_eq!(c.classes(), Some(4));
     }
 
     #[test]

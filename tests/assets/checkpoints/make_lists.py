@@ -2,7 +2,8 @@
 
 Each line: stored name, shape (comma-separated), dtype, and the simgap parameter the
 tensor must land on ('-' for buffers that carry no weights). Made with timm 1.0.31 and
-torchvision 0.29.2 (PyTorch 2.15, CPU):
+torchvision 0.29.2 (PyTorch 2.15, CPU); the EfficientNet list with timm 1.0.32 and PyPI's
+efficientnet_lite_pytorch 0.1.0 (PyTorch 2.16):
 
     python3 tests/assets/checkpoints/make_lists.py tests/assets/checkpoints
 
@@ -79,3 +80,15 @@ def tv_vit(k):
 
 
 write("torchvision-vit_tiny", tv.state_dict(), tv_vit)
+
+# timm's tf_efficientnet_lite0: its names in module order beside those of the reference
+# architecture of the PyPI weights (efficientnet_lite_pytorch, efficientnet_pytorch's names),
+# which list the same tensors in the same order (checked by shape, pair by pair).
+from efficientnet_lite_pytorch import EfficientNet
+
+sd = timm.create_model("tf_efficientnet_lite0").state_dict()
+ref = [k for k in EfficientNet.from_name("efficientnet-lite0").state_dict()]
+ref_sd = EfficientNet.from_name("efficientnet-lite0").state_dict()
+assert len(ref) == len(sd) and all(ref_sd[r].shape == v.shape for r, v in zip(ref, sd.values())), "the two layouts differ"
+to_ref = dict(zip(sd, ref))
+write("timm-tf_efficientnet_lite0", sd, lambda k: native(to_ref[k]))

@@ -20,6 +20,7 @@ models = {
     "torchvision-resnet18": torchvision.models.resnet18(num_classes=classes),
     "timm-convnextv2_atto": timm.create_model("convnextv2_atto", num_classes=classes),
     "timm-vit_tiny": timm.create_model("vit_tiny_patch16_224", num_classes=classes, img_size=size),
+    "timm-tf_efficientnet_lite0": timm.create_model("tf_efficientnet_lite0", num_classes=classes),
     "torchvision-vit_tiny": torchvision.models.VisionTransformer(image_size=size, patch_size=16, num_layers=12, num_heads=3, hidden_dim=192, mlp_dim=768, num_classes=classes),
 }
 for name, m in models.items():
