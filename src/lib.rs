@@ -10,4 +10,5 @@ pub mod render;
 pub mod scene;
 pub mod train;
 pub mod eval;
+pub mod twin;
 pub mod workbench;

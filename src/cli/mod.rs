@@ -6,6 +6,7 @@ mod learn;
 mod model;
 mod preview;
 mod sensor;
+mod twin;
 
 use crate::render;
 use crate::scene::{self, Pose, Scene};
@@ -110,6 +111,13 @@ pub enum Command {
         /// What to do.
         #[command(subcommand)]
         action: sensor::SensorAction,
+    },
+    /// Twin fidelity: `simgap twin score SCENE --real DIR --out OUT` renders the twin at
+    /// the poses of a real walk and scores it with frozen features.
+    Twin {
+        /// What to do.
+        #[command(subcommand)]
+        action: twin::TwinAction,
     },
     /// Compare two workbench results: `simgap report --compare OLD.json NEW.json`.
     Report {
@@ -254,6 +262,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sensor { action } => sensor::run(action),
+        Command::Twin { action } => twin::run(action, cli.adapter.as_deref()),
         Command::Report { compare } => {
             let read = |p: &PathBuf| -> Result<crate::workbench::Results> { serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a workbench metrics.json", p.display())) };
             let (old, new) = (read(&compare[0])?, read(&compare[1])?);

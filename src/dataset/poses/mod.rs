@@ -248,6 +248,16 @@ impl PoseSet {
         Ok(self)
     }
 
+    /// The nominal frames of a `walk` set ([`WalkSpec::nominal`]: the first forward
+    /// traversal at the middle of its height and offset ranges), each with its distance
+    /// along the path; None for other kinds.
+    pub fn nominal_walk(&self) -> Option<Vec<(Pose, f32)>> {
+        match &self.kind {
+            PoseSetKind::Walk(w) => Some(w.nominal()),
+            _ => None,
+        }
+    }
+
     /// Frame `index`: its class, pose, clip and split key, from `(seed, index)` only.
     pub fn frame(&self, seed: u64, index: u64, collider: &Collider) -> Result<FramePose, DatasetError> {
         let classes = self.classes();

@@ -56,6 +56,16 @@ impl WalkSpec {
         })
     }
 
+    /// The nominal walk: every frame of the first forward traversal, the height and the
+    /// sideways offset at the middle of their ranges, each with its distance along the path
+    /// (m) — where a recorded walk of photos is taken to have been, frame for frame
+    /// (twin fidelity, `crate::twin`).
+    pub fn nominal(&self) -> Vec<(crate::scene::Pose, f32)> {
+        let n = frames_along(length(&self.path), self.step);
+        let mid = |s: &Span| 0.5 * (s.0 + s.1);
+        (0..n).map(|i| i as f32 * self.step).map(|s| (camera_along(&self.path, s, mid(&self.lateral), mid(&self.height)), s)).collect()
+    }
+
     /// Frame `index` of the pose set `set` (this walk's): its traversal and direction, the
     /// traversal's height and lateral offset drawn from (seed, clip).
     pub(super) fn frame(&self, set: &PoseSet, seed: u64, index: u64, collider: &Collider, class_of: impl Fn(&str) -> usize) -> Result<FramePose, DatasetError> {

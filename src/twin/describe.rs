@@ -1,0 +1,63 @@
+//! Frozen descriptors of real frames and renders: nothing here is trained.
+
+use crate::eval::vpr;
+use crate::model::efficientnet::{EfficientNet, EfficientNetConfig};
+use crate::model::ops::{grid_descriptor, GRID_CELLS};
+use crate::model::{pretrained, weights, ImageModel, InputSize, ModelError};
+use candle_core::{Device, Tensor};
+use std::path::{Path, PathBuf};
+
+/// A frozen image descriptor, compared by cosine similarity.
+pub enum Descriptor {
+    /// HOG of the grey image at 64×48 (`eval::vpr::hog_descriptor`, the workbench's
+    /// baseline).
+    Hog,
+    /// The ImageNet EfficientNet-Lite0's feature map after one block, as a 4×4 grid of
+    /// unit-norm cell means (`model::ops::grid_descriptor`), the image resized to the
+    /// model's input.
+    Backbone(Box<EfficientNet>),
+}
+
+impl Descriptor {
+    /// EfficientNet-Lite0 with its installed ImageNet weights (`weights`: a checkpoint path,
+    /// or `imagenet` for the file `./simgap.sh weights` installs), its features taken after
+    /// block `block` (0–15; 12 is the preset's), inputs of `size`.
+    pub fn backbone(weights_path: &Path, block: usize, size: InputSize) -> Result<Self, ModelError> {
+        let mut config = EfficientNetConfig::preset("efficientnet-lite0", 1000, size).expect("a preset");
+        config.feature_block = block;
+        let mut m = EfficientNet::new(config, 0, &Device::Cpu)?;
+        let path = pretrained::resolve(weights_path, "efficientnet-lite0")?;
+        weights::load(&mut m, &path, weights::HeadFit::Exact)?;
+        Ok(Descriptor::Backbone(Box::new(m)))
+    }
+
+    /// A short name for tables and `metrics.json` keys (`hog`, `lite0_block12`).
+    pub fn name(&self) -> String {
+        match self {
+            Descriptor::Hog => "hog".into(),
+            Descriptor::Backbone(m) => format!("lite0_block{}", m.config.feature_block),
+        }
+    }
+
+    /// The descriptor of every image in `paths`, in order.
+    pub fn describe(&self, paths: &[PathBuf]) -> Result<Vec<Vec<f32>>, ModelError> {
+        match self {
+            Descriptor::Hog => paths.iter().map(|p| vpr::hog_descriptor(p, 64, 48).map_err(ModelError::Config)).collect(),
+            Descriptor::Backbone(m) => {
+                let size = m.input_size();
+                let mut out = Vec::with_capacity(paths.len());
+                let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(0);
+                for chunk in paths.chunks(16) {
+                    let mut values = Vec::with_capacity(chunk.len() * 3 * size.pixels());
+                    for p in chunk {
+                        values.extend(crate::train::data::load_image(p, size, None, &mut rng)?);
+                    }
+                    let x = Tensor::from_vec(values, (chunk.len(), 3, size.height, size.width), &Device::Cpu)?;
+                    let grid = grid_descriptor(&m.forward(&x)?.features, GRID_CELLS)?;
+                    out.extend(grid.to_vec2::<f32>()?);
+                }
+                Ok(out)
+            }
+        }
+    }
+}

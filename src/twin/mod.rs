@@ -1,0 +1,35 @@
+//! Twin fidelity: how much the digital twin looks like the place, measured without
+//! training. The twin is rendered at the pose of every frame of a real walk, real frames
+//! and renders are described by frozen features (HOG, and the ImageNet EfficientNet-Lite0's
+//! grid of a chosen block), and each real frame is placed by its nearest render: place
+//! top-1, within ±1 place, position error along the walk, and whether a frame's own-pose
+//! render is more similar to it than every other place's renders ([`score`]). A sheet of
+//! real frame | render | difference per place shows what differs ([`sheet`]).
+//!
+//! The room sits above evaluation and the models (it uses both) and below the workbench.
+
+pub mod describe;
+pub mod run;
+pub mod score;
+pub mod sheet;
+
+pub use describe::Descriptor;
+pub use run::{score_walk, TwinScore, WalkRequest};
+pub use score::{fidelity, Fidelity};
+
+/// What can go wrong scoring a twin.
+#[derive(Debug, thiserror::Error)]
+pub enum TwinError {
+    /// The scene or its pose sets.
+    #[error(transparent)]
+    Scene(#[from] crate::scene::SceneError),
+    /// Rendering.
+    #[error(transparent)]
+    Render(#[from] crate::render::RenderError),
+    /// The descriptor model or its weights.
+    #[error(transparent)]
+    Model(#[from] crate::model::ModelError),
+    /// Bad input: the message names the file or folder and the problem.
+    #[error("{0}")]
+    Input(String),
+}

@@ -1,0 +1,142 @@
+//! `simgap twin score`: the twin rendered at the poses of a real walk, scored by frozen
+//! descriptors, written as `twin.json`, `twin.md`, `sheet.png` and the renders.
+
+use super::score::{fidelity, Fidelity};
+use super::sheet::{middle_frames, sheet};
+use super::{Descriptor, TwinError};
+use crate::dataset::real::{decode_image, is_image};
+use crate::render::{Outputs, Renderer, View};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// What to score: a scene, its walk pose set and camera, a folder of real frames.
+pub struct WalkRequest<'a> {
+    /// The scene file (its `[[pose_sets]]` give the walk's poses).
+    pub scene: &'a Path,
+    /// A folder of the real walk's frames, in file-name order.
+    pub real: &'a Path,
+    /// The walk pose set (`kind = "walk"`); None: the scene's first walk set.
+    pub pose_set: Option<&'a str>,
+    /// The camera to render through; None: the pose set's, else the scene's default.
+    pub camera: Option<&'a str>,
+    /// Places the walk is cut into (12 for the corridor).
+    pub places: usize,
+    /// Where the renders and results go.
+    pub out: &'a Path,
+}
+
+/// The scores of one walk, one row per descriptor.
+#[derive(Debug, Clone, Serialize)]
+pub struct TwinScore {
+    /// The scene file.
+    pub scene: PathBuf,
+    /// The real frames' folder.
+    pub real: PathBuf,
+    /// The walk pose set used for the frames' poses.
+    pub pose_set: String,
+    /// The camera rendered through.
+    pub camera: String,
+    /// Fidelity per descriptor (`hog`, `lite0_block12` …).
+    pub descriptors: Vec<(String, Fidelity)>,
+}
+
+/// The real frames of `dir`, sorted by name, all of one size: an error names the folder
+/// when it has none and the first frame of another size.
+fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| TwinError::Input(format!("{}: cannot read the real frames' folder: {e}", dir.display())))?;
+    let mut frames: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| is_image(p)).collect();
+    frames.sort();
+    let first = frames.first().ok_or_else(|| TwinError::Input(format!("{}: no image frames (PNG, JPEG …) in the folder", dir.display())))?;
+    let size = image::image_dimensions(first).map_err(|e| TwinError::Input(format!("{}: {e}", first.display())))?;
+    for f in &frames[1..] {
+        let s = image::image_dimensions(f).map_err(|e| TwinError::Input(format!("{}: {e}", f.display())))?;
+        if s != size {
+            return Err(TwinError::Input(format!("{}: {}×{} pixels, but {} is {}×{}: a walk's frames must share one size", f.display(), s.0, s.1, first.display(), size.0, size.1)));
+        }
+    }
+    Ok(frames)
+}
+
+/// Renders the twin at the nominal pose of every real frame (real frame i of n at walk
+/// frame ⌊i·(m − 1)/(n − 1)⌉ of the pose set's m, the same frame when the counts agree),
+/// describes both with each of `descriptors` and scores them; writes `renders/`,
+/// `twin.json`, `twin.md` and `sheet.png` into `req.out`. `renderer` renders the scene.
+pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Descriptor], mut log: impl FnMut(String)) -> Result<TwinScore, TwinError> {
+    let scene = crate::scene::load(req.scene)?;
+    let config = crate::dataset::config::load(req.scene)?;
+    let set = match req.pose_set {
+        Some(name) => config.pose_sets.iter().find(|s| s.name == name).ok_or_else(|| TwinError::Input(format!("{}: no pose set named `{name}`", req.scene.display())))?,
+        None => config.pose_sets.iter().find(|s| s.nominal_walk().is_some()).ok_or_else(|| TwinError::Input(format!("{}: no walk pose set (`kind = \"walk\"`) to give the real frames' poses", req.scene.display())))?,
+    };
+    let walk = set.nominal_walk().ok_or_else(|| TwinError::Input(format!("{}: pose set `{}` is not a walk (`kind = \"walk\"`): it gives no frame-by-frame poses", req.scene.display(), set.name)))?;
+    let camera_name = req.camera.or(set.camera.as_deref());
+    let camera = match camera_name {
+        Some(name) => scene.camera(name).ok_or_else(|| TwinError::Input(format!("{}: no camera named `{name}`", req.scene.display())))?,
+        None => &scene.cameras[scene.default_camera],
+    };
+    let frames = real_frames(req.real)?;
+    let (n, m) = (frames.len(), walk.len());
+    let walk_index = |i: usize| if n <= 1 { 0 } else { ((i * (m - 1)) as f64 / (n - 1) as f64).round() as usize };
+    let renders_dir = req.out.join("renders");
+    std::fs::create_dir_all(&renders_dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", renders_dir.display())))?;
+    let mut along = Vec::with_capacity(n);
+    let mut render_paths = Vec::with_capacity(n);
+    for i in 0..n {
+        let (pose, s) = walk[walk_index(i)];
+        let frame = renderer.render(&View { pose, ..View::of(camera) }, Outputs::RGB)?;
+        let path = renders_dir.join(format!("{i:07}.png"));
+        let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
+        let partial = path.with_extension("png.partial");
+        img.save_with_format(&partial, image::ImageFormat::Png).and_then(|()| std::fs::rename(&partial, &path).map_err(image::ImageError::IoError)).map_err(|e| TwinError::Input(format!("{}: {e}", path.display())))?;
+        along.push(s);
+        render_paths.push(path);
+    }
+    log(format!("rendered the twin at {n} poses of `{}` through `{}`", set.name, camera.name));
+    let mut rows = Vec::new();
+    for d in descriptors {
+        let (real, rendered) = (d.describe(&frames)?, d.describe(&render_paths)?);
+        let f = fidelity(&real, &rendered, &along, req.places);
+        log(format!("{}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", d.name(), f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
+        rows.push((d.name(), f));
+    }
+    let pairs: Result<Vec<_>, TwinError> = middle_frames(n, req.places)
+        .into_iter()
+        .map(|i| {
+            let real = decode_image(&frames[i]).map_err(TwinError::Input)?.to_rgb8();
+            let render = decode_image(&render_paths[i]).map_err(TwinError::Input)?.to_rgb8();
+            Ok((real, render))
+        })
+        .collect();
+    let sheet_path = req.out.join("sheet.png");
+    sheet(&pairs?).save(&sheet_path).map_err(|e| TwinError::Input(format!("{}: {e}", sheet_path.display())))?;
+    let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set.name.clone(), camera: camera.name.clone(), descriptors: rows };
+    let json = serde_json::to_string_pretty(&score).expect("plain values");
+    write(&req.out.join("twin.json"), &json)?;
+    write(&req.out.join("twin.md"), &markdown(&score))?;
+    Ok(score)
+}
+
+/// `text` written to `path` through a temporary file (no half-written output).
+fn write(path: &Path, text: &str) -> Result<(), TwinError> {
+    let partial = path.with_extension("partial");
+    std::fs::write(&partial, text).and_then(|()| std::fs::rename(&partial, path)).map_err(|e| TwinError::Input(format!("{}: {e}", path.display())))
+}
+
+/// The scores as a Markdown table.
+pub fn markdown(s: &TwinScore) -> String {
+    let mut out = format!(
+        "# Twin fidelity\n\nScene `{}`, real frames `{}`, poses of `{}`, camera `{}`. Each real frame is placed by its nearest render (cosine similarity of frozen descriptors); chance is 1/places.\n\n| descriptor | frames | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        s.scene.display(),
+        s.real.display(),
+        s.pose_set,
+        s.camera
+    );
+    for (name, f) in &s.descriptors {
+        out += &format!(
+            "| {name} | {} | {:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3} |\n",
+            f.frames, f.place_top1, f.within_one_place, f.median_error_m, f.p90_error_m, f.own_render_first, f.mean_own_similarity, f.mean_best_other_similarity
+        );
+    }
+    out += "\n`sheet.png`: one row per place (its middle frame): real frame | render at its pose | difference.\n";
+    out
+}

@@ -1,0 +1,86 @@
+//! Twin fidelity (`simgap twin score`): a "real" walk that is the twin itself scores
+//! perfectly, a walk through another lens scores lower, and bad input is named.
+
+use std::path::Path;
+use std::process::Command;
+
+fn simgap(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_simgap")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap()
+}
+
+fn scene() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml").display().to_string()
+}
+
+fn fidelity(out: &Path, descriptor: &str) -> serde_json::Value {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("twin.json")).unwrap()).unwrap();
+    v["descriptors"].as_array().unwrap().iter().find(|d| d[0] == descriptor).unwrap_or_else(|| panic!("no {descriptor} in {v}"))[1].clone()
+}
+
+#[test]
+fn the_twin_as_its_own_real_walk_scores_perfectly_and_another_lens_does_not() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (first, second, third) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    // Any frames will do to render the twin's walk once: its renders then serve as the real walk.
+    let seed_frames = tmp.path().join("seed");
+    std::fs::create_dir_all(&seed_frames).unwrap();
+    for i in 0..111 {
+        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
+    }
+    let run = |real: &Path, out: &Path, extra: &[&str]| {
+        let mut args = vec!["twin", "score", &scene(), "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog-only"].into_iter().map(String::from).collect::<Vec<_>>();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(&args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run(&seed_frames, &first, &[]);
+    let f = fidelity(&first, "hog");
+    assert_eq!(f["frames"], 111);
+    // Black frames against the corridor: no structure to match.
+    assert!(f["own_render_first"].as_f64().unwrap() < 0.5, "{f}");
+    // The twin's own renders as the real walk: every frame finds its own render.
+    run(&first.join("renders"), &second, &[]);
+    let f = fidelity(&second, "hog");
+    assert_eq!((f["place_top1"].as_f64(), f["own_render_first"].as_f64(), f["median_error_m"].as_f64()), (Some(1.0), Some(1.0), Some(0.0)), "{f}");
+    assert!((f["mean_own_similarity"].as_f64().unwrap() - 1.0).abs() < 1e-6, "{f}");
+    // The same walk rendered through a narrower lens scores lower but still well above chance.
+    run(&first.join("renders"), &third, &["--camera", "pinhole_wide"]);
+    let f = fidelity(&third, "hog");
+    let top1 = f["place_top1"].as_f64().unwrap();
+    assert!(top1 < 1.0 && f["mean_own_similarity"].as_f64().unwrap() < 0.99, "{f}");
+    for file in ["twin.md", "sheet.png", "renders/0000110.png"] {
+        assert!(second.join(file).is_file(), "{file}");
+    }
+    let sheet = image::open(second.join("sheet.png")).unwrap();
+    assert_eq!((sheet.width(), sheet.height()), (3 * 160, 12 * 120));
+}
+
+#[test]
+fn bad_input_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let err = |real: &Path, extra: &[&str]| {
+        let mut args = vec!["twin".to_string(), "score".into(), scene(), "--real".into(), real.display().to_string(), "--out".into(), out.display().to_string(), "--hog-only".into()];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = simgap(&a);
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = err(&empty, &[]);
+    assert!(e.contains("empty") && e.contains("no image frames"), "{e}");
+    let mixed = tmp.path().join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    image::RgbImage::new(160, 120).save(mixed.join("0.png")).unwrap();
+    image::RgbImage::new(80, 60).save(mixed.join("1.png")).unwrap();
+    let e = err(&mixed, &[]);
+    assert!(e.contains("1.png") && e.contains("80×60") && e.contains("one size"), "{e}");
+    let e = err(&empty.join("missing"), &[]);
+    assert!(e.contains("missing") && e.contains("cannot read"), "{e}");
+    let e = err(&mixed, &["--poses", "places"]);
+    assert!(e.contains("`places` is not a walk"), "{e}");
+    let e = err(&mixed, &["--camera", "nope"]);
+    assert!(e.contains("no camera named `nope`"), "{e}");
+}
