@@ -79,8 +79,44 @@ fn bad_input_is_named() {
     assert!(e.contains("1.png") && e.contains("80×60") && e.contains("one size"), "{e}");
     let e = err(&empty.join("missing"), &[]);
     assert!(e.contains("missing") && e.contains("cannot read"), "{e}");
-    let e = err(&mixed, &["--poses", "places"]);
+    let good = tmp.path().join("good");
+    std::fs::create_dir_all(&good).unwrap();
+    for i in 0..2 {
+        image::RgbImage::new(160, 120).save(good.join(format!("{i}.png"))).unwrap();
+    }
+    let e = err(&good, &["--poses", "places"]);
     assert!(e.contains("`places` is not a walk"), "{e}");
-    let e = err(&mixed, &["--camera", "nope"]);
+    let e = err(&good, &["--camera", "nope"]);
     assert!(e.contains("no camera named `nope`"), "{e}");
+}
+
+#[test]
+fn a_camera_fit_recovers_a_known_perturbation() {
+    // A synthetic ground truth: the twin's walk rendered through a camera moved 0.3 m to the
+    // right and turned 5° left serves as the "real" walk; fitted from the twin's own camera
+    // (HOG objective, every 6th frame), the offsets come back.
+    let tmp = tempfile::tempdir().unwrap();
+    let seed_frames = tmp.path().join("seed");
+    std::fs::create_dir_all(&seed_frames).unwrap();
+    for i in 0..111 {
+        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
+    }
+    let lens = "\"focal_px\": 46.456036, \"cx\": 80.0, \"cy\": 60.0, \"fov_deg\": 185.0";
+    let zero = format!("{{\"lateral_m\": 0.0, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 0.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
+    let moved = format!("{{\"lateral_m\": 0.3, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 5.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
+    let truth = tmp.path().join("truth.json");
+    std::fs::write(&truth, format!("{{\"start\": {zero}, \"camera\": {moved}, \"objective\": [0.0, 0.0], \"steps\": [], \"evaluations\": 0}}")).unwrap();
+    let real = tmp.path().join("real");
+    let o = simgap(&["twin", "score", &scene(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only", "--fit", truth.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("fit");
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "6", "--rounds", "4"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let c = &fit["camera"];
+    let got = |k: &str| c[k].as_f64().unwrap();
+    assert!((got("lateral_m") - 0.3).abs() <= 0.1 && (got("yaw_deg") - 5.0).abs() <= 2.5, "{c}");
+    assert!(got("height_m").abs() <= 0.1 && got("pitch_deg").abs() <= 3.0 && (got("cx") - 80.0).abs() <= 3.0, "{c}");
+    let objective = fit["objective"].as_array().unwrap();
+    assert!(objective[1].as_f64().unwrap() > objective[0].as_f64().unwrap(), "{fit}");
 }

@@ -113,8 +113,12 @@ pub fn sad_similarity(a: &[f32], b: &[f32]) -> f64 {
 /// 2×2-cell blocks with stride one cell, L2-Hys normalised (clip 0.2). Compare with
 /// [`crate::eval::retrieval::cosine`].
 pub fn hog_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
-    let img = crate::dataset::real::decode_image(path)?.to_luma8();
-    let g = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
+    Ok(hog_of(&crate::dataset::real::decode_image(path)?, w, h))
+}
+
+/// [`hog_descriptor`] of an image already decoded.
+pub fn hog_of(img: &image::DynamicImage, w: u32, h: u32) -> Vec<f32> {
+    let g = image::imageops::resize(&img.to_luma8(), w, h, image::imageops::FilterType::Triangle);
     let (w, h) = (w as usize, h as usize);
     let px = |x: usize, y: usize| f32::from(g.get_pixel(x as u32, y as u32)[0]) / 255.0;
     let (cw, ch) = (w / 8, h / 8);
@@ -145,7 +149,7 @@ pub fn hog_descriptor(path: &Path, w: u32, h: u32) -> Result<Vec<f32>, String> {
             out.extend(block.iter().map(|v| v / norm));
         }
     }
-    Ok(out)
+    out
 }
 
 /// A published result on the VPR-Bench corridor set (R@1, AUC-PR), for the report.

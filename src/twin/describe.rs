@@ -1,6 +1,10 @@
 //! Frozen descriptors of real frames and renders: nothing here is trained.
 
+use crate::dataset::real::decode_image;
 use crate::eval::vpr;
+use crate::train::data::normalise;
+use image::imageops::FilterType;
+use image::RgbImage;
 use crate::model::efficientnet::{EfficientNet, EfficientNetConfig};
 use crate::model::ops::{grid_descriptor, GRID_CELLS};
 use crate::model::{pretrained, weights, ImageModel, InputSize, ModelError};
@@ -41,16 +45,22 @@ impl Descriptor {
 
     /// The descriptor of every image in `paths`, in order.
     pub fn describe(&self, paths: &[PathBuf]) -> Result<Vec<Vec<f32>>, ModelError> {
+        let images: Result<Vec<RgbImage>, ModelError> = paths.iter().map(|p| decode_image(p).map(|i| i.to_rgb8()).map_err(ModelError::Config)).collect();
+        self.describe_images(&images?)
+    }
+
+    /// The descriptor of every image, in order (the images a fit renders, never written).
+    pub fn describe_images(&self, images: &[RgbImage]) -> Result<Vec<Vec<f32>>, ModelError> {
         match self {
-            Descriptor::Hog => paths.iter().map(|p| vpr::hog_descriptor(p, 64, 48).map_err(ModelError::Config)).collect(),
+            Descriptor::Hog => Ok(images.iter().map(|i| vpr::hog_of(&image::DynamicImage::ImageRgb8(i.clone()), 64, 48)).collect()),
             Descriptor::Backbone(m) => {
                 let size = m.input_size();
-                let mut out = Vec::with_capacity(paths.len());
-                let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(0);
-                for chunk in paths.chunks(16) {
+                let mut out = Vec::with_capacity(images.len());
+                for chunk in images.chunks(16) {
                     let mut values = Vec::with_capacity(chunk.len() * 3 * size.pixels());
-                    for p in chunk {
-                        values.extend(crate::train::data::load_image(p, size, None, &mut rng)?);
+                    for img in chunk {
+                        // As `train::data::load_rgb` resizes a frame for a model.
+                        values.extend(normalise(&image::imageops::resize(img, size.width as u32, size.height as u32, FilterType::Triangle)));
                     }
                     let x = Tensor::from_vec(values, (chunk.len(), 3, size.height, size.width), &Device::Cpu)?;
                     let grid = grid_descriptor(&m.forward(&x)?.features, GRID_CELLS)?;

@@ -4,11 +4,14 @@
 //! grid of a chosen block), and each real frame is placed by its nearest render: place
 //! top-1, within ±1 place, position error along the walk, and whether a frame's own-pose
 //! render is more similar to it than every other place's renders ([`score`]). A sheet of
-//! real frame | render | difference per place shows what differs ([`sheet`]).
+//! real frame | render | difference per place shows what differs ([`sheet`]). The camera
+//! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), and scoring can use the
+//! fitted camera.
 //!
 //! The room sits above evaluation and the models (it uses both) and below the workbench.
 
 pub mod describe;
+pub mod fit;
 pub mod run;
 pub mod score;
 pub mod sheet;

@@ -6,27 +6,31 @@ use super::sheet::{middle_frames, sheet};
 use super::{Descriptor, TwinError};
 use crate::dataset::real::{decode_image, is_image};
 use crate::render::{Outputs, Renderer, View};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// What to score: a scene, its walk pose set and camera, a folder of real frames.
+/// What to score: a scene, its walk pose set and camera, the frames of a real walk.
 pub struct WalkRequest<'a> {
     /// The scene file (its `[[pose_sets]]` give the walk's poses).
     pub scene: &'a Path,
-    /// A folder of the real walk's frames, in file-name order.
+    /// Where the real frames come from, for the report (a folder).
     pub real: &'a Path,
+    /// The real walk's frames, in walk order ([`real_frames`] reads a folder's).
+    pub frames: &'a [PathBuf],
     /// The walk pose set (`kind = "walk"`); None: the scene's first walk set.
     pub pose_set: Option<&'a str>,
     /// The camera to render through; None: the pose set's, else the scene's default.
     pub camera: Option<&'a str>,
     /// Places the walk is cut into (12 for the corridor).
     pub places: usize,
+    /// A fitted camera to render through instead of the twin's ([`super::fit`]).
+    pub fit: Option<&'a super::fit::CameraFit>,
     /// Where the renders and results go.
     pub out: &'a Path,
 }
 
 /// The scores of one walk, one row per descriptor.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TwinScore {
     /// The scene file.
     pub scene: PathBuf,
@@ -36,13 +40,16 @@ pub struct TwinScore {
     pub pose_set: String,
     /// The camera rendered through.
     pub camera: String,
+    /// The fitted camera rendered through instead, if one was given.
+    #[serde(default)]
+    pub fit: Option<super::fit::CameraFit>,
     /// Fidelity per descriptor (`hog`, `lite0_block12` …).
     pub descriptors: Vec<(String, Fidelity)>,
 }
 
 /// The real frames of `dir`, sorted by name, all of one size: an error names the folder
 /// when it has none and the first frame of another size.
-fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
+pub fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
     let entries = std::fs::read_dir(dir).map_err(|e| TwinError::Input(format!("{}: cannot read the real frames' folder: {e}", dir.display())))?;
     let mut frames: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| is_image(p)).collect();
     frames.sort();
@@ -57,33 +64,66 @@ fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
     Ok(frames)
 }
 
+/// A walk of the twin: the pose set's name, its nominal frames (pose, distance along the
+/// walk in metres) and the camera to render through.
+pub struct Walk<'s> {
+    /// The walk pose set's name.
+    pub pose_set: String,
+    /// Its nominal frames ([`crate::dataset::poses::PoseSet::nominal_walk`]).
+    pub frames: Vec<(crate::scene::Pose, f32)>,
+    /// The camera.
+    pub camera: &'s crate::scene::CameraSpec,
+}
+
+/// The scene's walk pose set (by name, else its first walk set), its nominal frames, and
+/// the camera to render through (by name, else the set's, else the scene's default).
+pub fn walk_of<'s>(scene_path: &Path, scene: &'s crate::scene::Scene, pose_set: Option<&str>, camera: Option<&str>) -> Result<Walk<'s>, TwinError> {
+    let config = crate::dataset::config::load(scene_path)?;
+    let set = match pose_set {
+        Some(name) => config.pose_sets.iter().find(|s| s.name == name).ok_or_else(|| TwinError::Input(format!("{}: no pose set named `{name}`", scene_path.display())))?,
+        None => config.pose_sets.iter().find(|s| s.nominal_walk().is_some()).ok_or_else(|| TwinError::Input(format!("{}: no walk pose set (`kind = \"walk\"`) to give the real frames' poses", scene_path.display())))?,
+    };
+    let walk = set.nominal_walk().ok_or_else(|| TwinError::Input(format!("{}: pose set `{}` is not a walk (`kind = \"walk\"`): it gives no frame-by-frame poses", scene_path.display(), set.name)))?;
+    let cam = match camera.or(set.camera.as_deref()) {
+        Some(name) => scene.camera(name).ok_or_else(|| TwinError::Input(format!("{}: no camera named `{name}`", scene_path.display())))?,
+        None => &scene.cameras[scene.default_camera],
+    };
+    Ok(Walk { pose_set: set.name.clone(), frames: walk, camera: cam })
+}
+
+/// Real frame i of `n` at walk frame ⌊i·(m − 1)/(n − 1)⌉ of `m` (the same frame when the
+/// counts agree).
+pub fn walk_index(i: usize, n: usize, m: usize) -> usize {
+    if n <= 1 {
+        0
+    } else {
+        ((i * (m - 1)) as f64 / (n - 1) as f64).round() as usize
+    }
+}
+
 /// Renders the twin at the nominal pose of every real frame (real frame i of n at walk
 /// frame ⌊i·(m − 1)/(n − 1)⌉ of the pose set's m, the same frame when the counts agree),
 /// describes both with each of `descriptors` and scores them; writes `renders/`,
 /// `twin.json`, `twin.md` and `sheet.png` into `req.out`. `renderer` renders the scene.
 pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Descriptor], mut log: impl FnMut(String)) -> Result<TwinScore, TwinError> {
     let scene = crate::scene::load(req.scene)?;
-    let config = crate::dataset::config::load(req.scene)?;
-    let set = match req.pose_set {
-        Some(name) => config.pose_sets.iter().find(|s| s.name == name).ok_or_else(|| TwinError::Input(format!("{}: no pose set named `{name}`", req.scene.display())))?,
-        None => config.pose_sets.iter().find(|s| s.nominal_walk().is_some()).ok_or_else(|| TwinError::Input(format!("{}: no walk pose set (`kind = \"walk\"`) to give the real frames' poses", req.scene.display())))?,
-    };
-    let walk = set.nominal_walk().ok_or_else(|| TwinError::Input(format!("{}: pose set `{}` is not a walk (`kind = \"walk\"`): it gives no frame-by-frame poses", req.scene.display(), set.name)))?;
-    let camera_name = req.camera.or(set.camera.as_deref());
-    let camera = match camera_name {
-        Some(name) => scene.camera(name).ok_or_else(|| TwinError::Input(format!("{}: no camera named `{name}`", req.scene.display())))?,
-        None => &scene.cameras[scene.default_camera],
-    };
-    let frames = real_frames(req.real)?;
+    let Walk { pose_set: set_name, frames: walk, camera } = walk_of(req.scene, &scene, req.pose_set, req.camera)?;
+    let frames = req.frames;
+    if frames.is_empty() {
+        return Err(TwinError::Input(format!("{}: no real frames to score", req.real.display())));
+    }
     let (n, m) = (frames.len(), walk.len());
-    let walk_index = |i: usize| if n <= 1 { 0 } else { ((i * (m - 1)) as f64 / (n - 1) as f64).round() as usize };
     let renders_dir = req.out.join("renders");
     std::fs::create_dir_all(&renders_dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", renders_dir.display())))?;
     let mut along = Vec::with_capacity(n);
     let mut render_paths = Vec::with_capacity(n);
     for i in 0..n {
-        let (pose, s) = walk[walk_index(i)];
-        let frame = renderer.render(&View { pose, ..View::of(camera) }, Outputs::RGB)?;
+        let (pose, s) = walk[walk_index(i, n, m)];
+        let view = match req.fit {
+            Some(fit) => fit.view(&View::of(camera), &pose),
+            None => View { pose, ..View::of(camera) },
+        };
+        let frame = renderer.render(&view, Outputs::RGB)?;
         let path = renders_dir.join(format!("{i:07}.png"));
         let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
         let partial = path.with_extension("png.partial");
@@ -91,10 +131,10 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
         along.push(s);
         render_paths.push(path);
     }
-    log(format!("rendered the twin at {n} poses of `{}` through `{}`", set.name, camera.name));
+    log(format!("rendered the twin at {n} poses of `{set_name}` through `{}`{}", camera.name, if req.fit.is_some() { " (fitted)" } else { "" }));
     let mut rows = Vec::new();
     for d in descriptors {
-        let (real, rendered) = (d.describe(&frames)?, d.describe(&render_paths)?);
+        let (real, rendered) = (d.describe(frames)?, d.describe(&render_paths)?);
         let f = fidelity(&real, &rendered, &along, req.places);
         log(format!("{}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", d.name(), f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
         rows.push((d.name(), f));
@@ -109,7 +149,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
         .collect();
     let sheet_path = req.out.join("sheet.png");
     sheet(&pairs?).save(&sheet_path).map_err(|e| TwinError::Input(format!("{}: {e}", sheet_path.display())))?;
-    let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set.name.clone(), camera: camera.name.clone(), descriptors: rows };
+    let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set_name, camera: camera.name.clone(), fit: req.fit.copied(), descriptors: rows };
     let json = serde_json::to_string_pretty(&score).expect("plain values");
     write(&req.out.join("twin.json"), &json)?;
     write(&req.out.join("twin.md"), &markdown(&score))?;
@@ -125,11 +165,12 @@ fn write(path: &Path, text: &str) -> Result<(), TwinError> {
 /// The scores as a Markdown table.
 pub fn markdown(s: &TwinScore) -> String {
     let mut out = format!(
-        "# Twin fidelity\n\nScene `{}`, real frames `{}`, poses of `{}`, camera `{}`. Each real frame is placed by its nearest render (cosine similarity of frozen descriptors); chance is 1/places.\n\n| descriptor | frames | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# Twin fidelity\n\nScene `{}`, real frames `{}`, poses of `{}`, camera `{}`{}. Each real frame is placed by its nearest render (cosine similarity of frozen descriptors); chance is 1/places.\n\n| descriptor | frames | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         s.scene.display(),
         s.real.display(),
         s.pose_set,
-        s.camera
+        s.camera,
+        if s.fit.is_some() { " with the fitted camera" } else { "" }
     );
     for (name, f) in &s.descriptors {
         out += &format!(

@@ -1,9 +1,9 @@
 //! Real frames placed among the twin's renders by descriptor similarity.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What the nearest renders say about a walk of real frames.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fidelity {
     /// Real frames scored.
     pub frames: usize,

@@ -42,6 +42,48 @@ pub struct Experiment {
     /// clips rendered along the twin's walk, on the main model's frame features.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clips: Option<ClipCheck>,
+    /// `[twin]`: twin fidelity on the real walks (`crate::twin`), training-free.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub twin: Option<TwinCheck>,
+}
+
+/// `[twin]`: the twin rendered at the nominal poses of the walk pose set `pose_set` (the
+/// scene's first walk set when absent) through `camera` (the set's when absent), and each
+/// real frame of both walks placed among those renders by HOG and by the ImageNet
+/// EfficientNet-Lite0's 4×4 grid after `block` (`weights`: `imagenet`, or a checkpoint path
+/// relative to the experiment file) at `size`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TwinCheck {
+    /// The scene's walk pose set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_set: Option<String>,
+    /// The camera to render through.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    /// The pretrained descriptor's weights (`imagenet` by default).
+    #[serde(default = "TwinCheck::imagenet")]
+    pub weights: PathBuf,
+    /// The block the pretrained descriptor's grid pools (12 by default).
+    #[serde(default = "TwinCheck::block")]
+    pub block: usize,
+    /// The pretrained descriptor's input size (224×168 by default).
+    #[serde(default = "TwinCheck::size")]
+    pub size: crate::model::InputSize,
+}
+
+impl TwinCheck {
+    fn imagenet() -> PathBuf {
+        PathBuf::from(crate::model::pretrained::IMAGENET)
+    }
+
+    fn block() -> usize {
+        12
+    }
+
+    fn size() -> crate::model::InputSize {
+        crate::model::InputSize { width: 224, height: 168 }
+    }
 }
 
 /// `[clips]`: clips of `length` frames every `stride` frames, on renders of the walk pose
@@ -436,6 +478,10 @@ pub struct Gates {
     /// Minimum ROC area of the `[clips]` clip model on the real walk pairs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clips_auc: Option<f64>,
+    /// Minimum place top-1 of the query walk's frames among the `[twin]` renders, with the
+    /// pretrained descriptor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub twin_query_top1: Option<f64>,
     /// Minimum real Recall@1 with the grid descriptor of a `[[levers]]` row, the mean over
     /// its seeds, by lever name (`levers = { "histogram matching" = 0.3 }`).
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
@@ -482,6 +528,11 @@ impl Experiment {
         }
         if let Some(a) = &mut exp.train.adapt {
             a.target = base.join(&a.target);
+        }
+        if let Some(t) = &mut exp.twin {
+            if t.weights != Path::new(crate::model::pretrained::IMAGENET) {
+                t.weights = base.join(&t.weights);
+            }
         }
         if let Some(a) = &mut exp.train.align {
             a.target = base.join(&a.target);

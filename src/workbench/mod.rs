@@ -81,11 +81,13 @@ pub enum Stage {
     Finetune,
     /// The clip check on the real walks (`[clips]`).
     Clips,
+    /// Twin fidelity on the real walks (`[twin]`).
+    Twin,
 }
 
 impl Stage {
     /// Every stage, in order.
-    pub const ALL: [Stage; 8] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::Levers, Stage::HeldOut, Stage::Finetune, Stage::Clips];
+    pub const ALL: [Stage; 9] = [Stage::Render, Stage::Train, Stage::Compare, Stage::Ablation, Stage::Levers, Stage::HeldOut, Stage::Finetune, Stage::Clips, Stage::Twin];
 
     /// The name used on the command line.
     pub fn name(self) -> &'static str {
@@ -98,6 +100,7 @@ impl Stage {
             Stage::HeldOut => "held-out",
             Stage::Finetune => "finetune",
             Stage::Clips => "clips",
+            Stage::Twin => "twin",
         }
     }
 }
@@ -235,6 +238,10 @@ pub struct Results {
     /// The clip check on the real walks (`[clips]`).
     #[serde(default)]
     pub clips: Option<walk_clips::ClipFigures>,
+    /// Twin fidelity on the real walks (`[twin]`): the reference walk's scores, then the
+    /// query walk's.
+    #[serde(default)]
+    pub twin: Vec<crate::twin::TwinScore>,
 }
 
 impl Results {
@@ -439,6 +446,26 @@ struct WalkDescriptor {
     similarity: fn(&[f32], &[f32]) -> f64,
 }
 
+/// `[twin]`: both real walks scored against the twin rendered at their poses (renders and
+/// sheets under `OUT/twin/ref` and `OUT/twin/query`). Rendering and describing take seconds,
+/// so the stage runs every time instead of being cached.
+fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<Vec<crate::twin::TwinScore>, WorkbenchError> {
+    let twin_err = |e: crate::twin::TwinError| WorkbenchError::Experiment(format!("[twin]: {e}"));
+    let descriptors = [crate::twin::Descriptor::Hog, crate::twin::Descriptor::backbone(&t.weights, t.block, t.size).map_err(|e| WorkbenchError::Experiment(format!("[twin] weights: {e}")))?];
+    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
+    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let mut renderer = crate::render::Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let mut scores = Vec::new();
+    for (name, frames) in [("ref", &walks.references), ("query", &walks.queries)] {
+        let dir = out.join("twin").join(name);
+        let real = frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
+        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &real, frames, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &dir };
+        let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?;
+        scores.push(score);
+    }
+    Ok(scores)
+}
+
 /// The training-free descriptors of the walks, SAD (grey 32×24) then HOG (64×48, cosine),
 /// computed once for the baseline rows and the clip check.
 fn walk_descriptors(walks: &PlaceSet) -> Result<[WalkDescriptor; 2], WorkbenchError> {
@@ -517,6 +544,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         parameters: main.model.params().count(),
         init: train::InitRecord::read(&main.run_dir)?.map(|i| i.summary),
         clips: None,
+        twin: Vec::new(),
     };
     if !main_measured.predictions.embeddings.is_empty() {
         let target_embeddings = &main_measured.predictions.embeddings;
@@ -587,6 +615,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let after = wb.finetune(trained, Some(*seed), &target, &classes)?;
         results.after_seeds.push((*seed, after));
     }
+    if let (Some(t), Target::Walks { walks, .. }) = (&exp.twin, &target) {
+        results.twin = twin_fidelity(exp, t, walks, classes.len(), out, &mut log)?;
+    }
     // Gates.
     let g = &exp.gates;
     let mut gate = |name: &str, value: Option<f64>, min: Option<f64>| {
@@ -600,6 +631,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
+    let twin_query = results.twin.last().and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0")));
+    gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", twin_query.map(|(_, f)| f.place_top1), g.twin_query_top1);
     for (name, min) in &g.levers {
         let values: Vec<f64> = results.levers.iter().filter(|l| &l.name == name).flat_map(|l| l.runs.iter().filter_map(|r| r.target_grid_recall_at_1)).collect();
         let mean = (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64);

@@ -133,6 +133,23 @@ fn sequence_table(r: &Results) -> String {
     md + "\nA query here is matched with the frames before it on its walk, assuming both walks run the same way: temporal context, not single-image recognition, so these rows are not comparable with the published ones.\n\n"
 }
 
+/// Twin fidelity on the real walks (`[twin]`).
+fn twin_table(r: &Results) -> String {
+    let Some(first) = r.twin.first() else { return String::new() };
+    let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)
+
+| walk | descriptor | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |
+|---|---|---:|---:|---:|---:|---:|---:|---:|
+", first.pose_set, first.camera);
+    for (walk, s) in ["ref", "query"].iter().zip(&r.twin) {
+        for (name, f) in &s.descriptors {
+            md += &format!("| {walk} | {name} | {:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3} |\n", f.place_top1, f.within_one_place, f.median_error_m, f.p90_error_m, f.own_render_first, f.mean_own_similarity, f.mean_best_other_similarity);
+        }
+    }
+    md += "\nChance is one place in the walk's count. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";
+    md
+}
+
 /// The clip check on the real walks (`[clips]`).
 fn clips_table(r: &Results) -> String {
     let Some(c) = &r.clips else { return String::new() };
@@ -204,6 +221,7 @@ pub fn markdown(r: &Results) -> String {
             md += "\nRows centred per walk subtract each walk's mean descriptor before matching: no labels, but the whole walk at once (the published rows match single images).\n\n";
             md += &sequence_table(r);
             md += &clips_table(r);
+            md += &twin_table(r);
         }
         md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
@@ -373,7 +391,8 @@ fn samples_html(r: &Results) -> String {
 
 /// The self-contained HTML report.
 pub fn html(r: &Results) -> String {
-    page(&r.experiment, &markdown(r), &format!("<h2>Figures</h2>{}{}", figures_html(r), samples_html(r)))
+    let twin: String = if r.twin.is_empty() { String::new() } else { "<h3>Twin fidelity: real frame | render at its pose | difference, per place</h3><div class=\"grid\"><figure><img src=\"twin/ref/sheet.png\" alt=\"reference walk\"><figcaption>reference walk</figcaption></figure><figure><img src=\"twin/query/sheet.png\" alt=\"query walk\"><figcaption>query walk</figcaption></figure></div>".to_string() };
+    page(&r.experiment, &markdown(r), &format!("<h2>Figures</h2>{}{}{twin}", figures_html(r), samples_html(r)))
 }
 
 /// A self-contained HTML page: the Markdown report `md` (headings, tables, paragraphs)

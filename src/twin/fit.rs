@@ -1,0 +1,182 @@
+//! Fitting the twin's camera to a real walk by analysis-by-synthesis: the twin is rendered
+//! at the walk's poses with a candidate camera (offsets of the nominal poses and the
+//! fisheye's focal length, centre and field of view), the renders and the real frames are
+//! described by a frozen descriptor, and a coordinate search over the parameters maximises
+//! how well each real frame picks out its own-pose render among the others (a contrastive
+//! score, [`objective`]). Deterministic: the same frames, scene and start give the same
+//! steps.
+
+use super::score::cosine;
+use super::{Descriptor, TwinError};
+use crate::render::{Outputs, Renderer, View};
+use crate::scene::{Lens, Pose};
+use glam::{Quat, Vec3};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+/// A candidate camera relative to the twin's: offsets of every nominal walk pose (in the
+/// pose's own frame) and the lens.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraFit {
+    /// Sideways offset, to the camera's right (m).
+    pub lateral_m: f32,
+    /// Height offset (m).
+    pub height_m: f32,
+    /// Offset along the walk (m).
+    pub forward_m: f32,
+    /// Extra yaw (degrees, positive turns left).
+    pub yaw_deg: f32,
+    /// Extra pitch (degrees, positive looks up).
+    pub pitch_deg: f32,
+    /// Extra roll (degrees).
+    pub roll_deg: f32,
+    /// Fisheye focal length (pixels per radian; the circle's radius is f · fov/2).
+    pub focal_px: f32,
+    /// Image-circle centre, column (px).
+    pub cx: f32,
+    /// Image-circle centre, row (px).
+    pub cy: f32,
+    /// Field of view of the circle (degrees).
+    pub fov_deg: f32,
+}
+
+/// The parameters' names, in [`CameraFit::values`]' order.
+pub const PARAMETERS: [&str; 10] = ["lateral_m", "height_m", "forward_m", "yaw_deg", "pitch_deg", "roll_deg", "focal_px", "cx", "cy", "fov_deg"];
+
+/// The coordinate search's first steps, in [`PARAMETERS`]' order.
+const STEPS: [f32; 10] = [0.15, 0.1, 0.3, 5.0, 3.0, 2.0, 6.0, 3.0, 3.0, 10.0];
+
+impl CameraFit {
+    /// No offsets and the camera's own fisheye; None for another lens model.
+    pub fn of(view: &View) -> Option<Self> {
+        match view.intrinsics.lens {
+            Lens::Fisheye { f, cx, cy, fov_deg } => Some(CameraFit { lateral_m: 0.0, height_m: 0.0, forward_m: 0.0, yaw_deg: 0.0, pitch_deg: 0.0, roll_deg: 0.0, focal_px: f, cx, cy, fov_deg }),
+            _ => None,
+        }
+    }
+
+    /// The parameters as a vector.
+    pub fn values(&self) -> [f32; 10] {
+        [self.lateral_m, self.height_m, self.forward_m, self.yaw_deg, self.pitch_deg, self.roll_deg, self.focal_px, self.cx, self.cy, self.fov_deg]
+    }
+
+    fn from_values(v: [f32; 10]) -> Self {
+        CameraFit { lateral_m: v[0], height_m: v[1], forward_m: v[2], yaw_deg: v[3], pitch_deg: v[4], roll_deg: v[5], focal_px: v[6], cx: v[7], cy: v[8], fov_deg: v[9] }
+    }
+
+    /// The view of nominal pose `pose` through `base` with this camera.
+    pub fn view(&self, base: &View, pose: &Pose) -> View {
+        let right = pose.rotation * Vec3::X;
+        let forward = pose.rotation * Vec3::NEG_Z;
+        let position = pose.position + right * self.lateral_m + Vec3::Y * self.height_m + forward * self.forward_m;
+        let local: Quat = Pose::from_ypr_deg(Vec3::ZERO, self.yaw_deg, self.pitch_deg, self.roll_deg).rotation;
+        let mut intrinsics = base.intrinsics;
+        intrinsics.lens = Lens::Fisheye { f: self.focal_px, cx: self.cx, cy: self.cy, fov_deg: self.fov_deg };
+        View { pose: Pose { position, rotation: pose.rotation * local }, intrinsics, exposure_ev100: base.exposure_ev100 }
+    }
+}
+
+/// One step of the search, for the log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    /// Evaluations so far.
+    pub evaluation: usize,
+    /// The parameter moved (`start` for the first evaluation).
+    pub parameter: String,
+    /// Its new value.
+    pub value: f32,
+    /// The objective after the move ([`objective`]).
+    pub objective: f64,
+}
+
+/// What a fit found.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fitted {
+    /// The camera at the start (the twin's).
+    pub start: CameraFit,
+    /// The fitted camera.
+    pub camera: CameraFit,
+    /// The objective at the start and at the end.
+    pub objective: [f64; 2],
+    /// Every accepted move, in order.
+    pub steps: Vec<Step>,
+    /// Renders and descriptions made.
+    pub evaluations: usize,
+}
+
+/// The temperature of the objective's softmax over renders (cosine similarities).
+const TEMPERATURE: f64 = 0.02;
+
+/// How much each real frame looks like its own-pose render, and how well it picks that
+/// render out among all renders with `camera`: the mean over real frames i of
+/// s_ii + τ·log softmax_j(s_ij / τ)|_{j=i}, s the cosine similarity of descriptors, τ
+/// [`TEMPERATURE`] — the own similarity plus a soft margin s_ii − τ·log Σ_j e^{s_ij/τ} (≤ 0,
+/// near 0 once the own render stands clearly first). Measured on the real corridor
+/// (2026-12-24): the own similarity alone rose 0.481 → 0.532 on the reference walk while the
+/// held-out walk's place top-1 stayed at 0.135 (the renders grew alike to every frame, not
+/// to their own); the margin alone lifted that top-1 to 0.189 but saturates, so on a
+/// synthetic walk it stopped halfway to the true pose.
+fn objective(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[Vec<f32>], descriptor: &Descriptor, camera: &CameraFit) -> Result<f64, TwinError> {
+    let mut images = Vec::with_capacity(poses.len());
+    for pose in poses {
+        let f = renderer.render(&camera.view(base, pose), Outputs::RGB)?;
+        images.push(RgbImage::from_raw(f.width, f.height, f.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?);
+    }
+    let rendered = descriptor.describe_images(&images)?;
+    let mut total = 0.0;
+    for (i, r) in real.iter().enumerate() {
+        let logits: Vec<f64> = rendered.iter().map(|d| cosine(r, d) / TEMPERATURE).collect();
+        let top = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let norm = top + logits.iter().map(|l| (l - top).exp()).sum::<f64>().ln();
+        total += logits[i] * TEMPERATURE + TEMPERATURE * (logits[i] - norm);
+    }
+    Ok(total / real.len().max(1) as f64)
+}
+
+/// Fits the camera: `poses[i]` is real frame i's nominal pose, `real[i]` its descriptor by
+/// `descriptor` (at least two frames); `base` is the twin's view (a fisheye). A coordinate
+/// search from `base`:
+/// each round tries every parameter one step up and down and keeps the better move when
+/// it raises the objective; a round with no move halves every step; `rounds` rounds at
+/// most. `log` gets every accepted move.
+pub fn fit_camera(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[Vec<f32>], descriptor: &Descriptor, rounds: usize, mut log: impl FnMut(&Step)) -> Result<Fitted, TwinError> {
+    let start = CameraFit::of(base).ok_or_else(|| TwinError::Input("the camera fit needs a fisheye camera (`model = \"fisheye\"`)".into()))?;
+    let mut best = start;
+    let mut value = objective(renderer, base, poses, real, descriptor, &best)?;
+    let first = value;
+    let mut evaluations = 1;
+    let mut steps = vec![Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: value }];
+    log(&steps[0]);
+    let mut step = STEPS;
+    for _ in 0..rounds {
+        let mut moved = false;
+        for k in 0..PARAMETERS.len() {
+            let mut candidates = Vec::with_capacity(2);
+            for sign in [1.0f32, -1.0] {
+                let mut v = best.values();
+                v[k] += sign * step[k];
+                let c = CameraFit::from_values(v);
+                if c.focal_px <= 1.0 || c.fov_deg <= 10.0 || c.fov_deg > 360.0 {
+                    continue;
+                }
+                candidates.push((objective(renderer, base, poses, real, descriptor, &c)?, c));
+                evaluations += 1;
+            }
+            if let Some((o, c)) = candidates.into_iter().fold(None::<(f64, CameraFit)>, |acc, x| match acc {
+                Some(a) if a.0 >= x.0 => Some(a),
+                _ => Some(x),
+            }) {
+                if o > value {
+                    (value, best, moved) = (o, c, true);
+                    let s = Step { evaluation: evaluations, parameter: PARAMETERS[k].into(), value: c.values()[k], objective: o };
+                    log(&s);
+                    steps.push(s);
+                }
+            }
+        }
+        if !moved {
+            step.iter_mut().for_each(|s| *s *= 0.5);
+        }
+    }
+    Ok(Fitted { start, camera: best, objective: [first, value], steps, evaluations })
+}
