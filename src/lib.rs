@@ -1,7 +1,8 @@
 //! simgap: a synthetic-scene renderer and sim-to-real domain-gap workbench.
 //!
 //! Data flows one way: [`scene`] (scene files, builders, loaders) → [`render`] (headless
-//! wgpu renderer) → [`dataset`] → train → eval → report. `cli` is the command line.
+//! wgpu renderer) → [`dataset`] → model → train → eval → [`twin`] (twin fidelity, training-free)
+//! → workbench → report. `cli` is the command line.
 
 pub mod cli;
 pub mod dataset;

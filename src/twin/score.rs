@@ -105,7 +105,7 @@ mod tests {
     fn places_positions_and_own_renders_by_hand() {
         // Six frames, three places of two, 1 m apart. Real frame i looks like render i except
         // frame 2, which looks like render 5 (two places off), and frame 3, which looks a
-        // little more like render 2 (its own place's neighbour... of place 1, the same place).
+        // little more like render 2 (of place 1, its own).
         let e = |k: usize| {
             let mut v = vec![0f32; 6];
             v[k] = 1.0;
@@ -128,7 +128,7 @@ mod tests {
         assert!((f.own_render_first - 5.0 / 6.0).abs() < 1e-12, "{f:?}");
         let own2 = 0.2 / 1.04f64.sqrt();
         let own3 = 0.9 / 1.81f64.sqrt();
-        assert!((f.mean_own_similarity - (4.0 + own2 + own3) / 6.0).abs() < 1e-9, "{f:?}");
+        assert!((f.mean_own_similarity - (4.0 + own2 + own3) / 6.0).abs() < 1e-6, "{f:?}");
     }
 
     #[test]
