@@ -3,8 +3,30 @@
 use crate::model::InputSize;
 use crate::twin::{self, Descriptor, WalkRequest};
 use anyhow::{Context, Result};
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use std::path::PathBuf;
+
+/// What both `twin` commands take: the scene and its walk, the real frames, the output.
+#[derive(Debug, Args)]
+pub struct WalkArgs {
+    /// The scene file.
+    scene: PathBuf,
+    /// A folder of the real walk's frames (file-name order).
+    #[arg(long)]
+    real: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// The walk pose set giving the frames' poses (default: the scene's first walk set).
+    #[arg(long)]
+    poses: Option<String>,
+    /// The camera to render through, or to start the fit from (default: the pose set's).
+    #[arg(long)]
+    camera: Option<String>,
+    /// Places the walk is cut into.
+    #[arg(long, default_value_t = 12)]
+    places: usize,
+}
 
 /// `simgap twin ...`.
 #[derive(Debug, Subcommand)]
@@ -14,23 +36,9 @@ pub enum TwinAction {
     /// position error along the walk, own render first); writes twin.json, twin.md,
     /// sheet.png and the renders into OUT.
     Score {
-        /// The scene file.
-        scene: PathBuf,
-        /// A folder of the real walk's frames (file-name order).
-        #[arg(long)]
-        real: PathBuf,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// The walk pose set giving the frames' poses (default: the scene's first walk set).
-        #[arg(long)]
-        poses: Option<String>,
-        /// The camera to render through (default: the pose set's).
-        #[arg(long)]
-        camera: Option<String>,
-        /// Places the walk is cut into.
-        #[arg(long, default_value_t = 12)]
-        places: usize,
+        /// The scene, the real walk and where the results go.
+        #[command(flatten)]
+        walk: WalkArgs,
         /// EfficientNet-Lite0 weights for the pretrained descriptor: `imagenet` (the file
         /// `./simgap.sh weights` installs) or a checkpoint path.
         #[arg(long, default_value = "imagenet")]
@@ -49,36 +57,24 @@ pub enum TwinAction {
         fit: Option<PathBuf>,
     },
     /// Fit the twin's camera (pose offsets, fisheye focal length, centre and field of
-    /// view) to a real reference walk by analysis-by-synthesis, maximising the mean
-    /// similarity of each real frame to the render at its pose; writes OUT/fit.json and,
-    /// with --test, scores a held-out walk with the twin's and the fitted camera.
+    /// view) to a real reference walk by analysis-by-synthesis, maximising each real
+    /// frame's similarity to the render at its pose plus a soft margin over the other
+    /// renders; writes OUT/fit.json and, with --test, scores a held-out walk with the twin's
+    /// and the fitted camera.
     Fit {
-        /// The scene file.
-        scene: PathBuf,
-        /// The real reference walk's frames (never the held-out walk).
-        #[arg(long)]
-        real: PathBuf,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
+        /// The scene, the real reference walk (never the held-out walk) and where the
+        /// results go.
+        #[command(flatten)]
+        walk: WalkArgs,
         /// A held-out walk to score before and after the fit (e.g. the query walk).
         #[arg(long)]
         test: Option<PathBuf>,
-        /// The walk pose set giving the frames' poses (default: the scene's first walk set).
-        #[arg(long)]
-        poses: Option<String>,
-        /// The camera to start from (default: the pose set's).
-        #[arg(long)]
-        camera: Option<String>,
         /// Fit on every k-th real frame.
         #[arg(long, default_value_t = 3)]
         every: usize,
         /// Rounds of the coordinate search.
         #[arg(long, default_value_t = 6)]
         rounds: usize,
-        /// Places the walk is cut into (for the held-out scores).
-        #[arg(long, default_value_t = 12)]
-        places: usize,
         /// The descriptor the objective compares: the pretrained grid (default) or HOG.
         #[arg(long)]
         hog: bool,
@@ -91,7 +87,7 @@ pub enum TwinAction {
 /// Runs `simgap twin ...`.
 pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
     match action {
-        TwinAction::Score { scene, real, out, poses, camera, places, weights, block, size, hog_only, fit } => {
+        TwinAction::Score { walk: WalkArgs { scene, real, out, poses, camera, places }, weights, block, size, hog_only, fit } => {
             if places == 0 {
                 anyhow::bail!("--places must be at least 1");
             }
@@ -110,7 +106,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             println!("written: {}", out.display());
             Ok(())
         }
-        TwinAction::Fit { scene, real, out, test, poses, camera, every, rounds, places, hog, weights } => {
+        TwinAction::Fit { walk: WalkArgs { scene, real, out, poses, camera, places }, test, every, rounds, hog, weights } => {
             if every == 0 || places == 0 {
                 anyhow::bail!("--every and --places must be at least 1");
             }

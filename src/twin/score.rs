@@ -1,5 +1,6 @@
 //! Real frames placed among the twin's renders by descriptor similarity.
 
+pub use crate::eval::retrieval::cosine;
 use serde::{Deserialize, Serialize};
 
 /// What the nearest renders say about a walk of real frames.
@@ -25,21 +26,6 @@ pub struct Fidelity {
     pub mean_own_similarity: f64,
     /// Mean over real frames of the highest similarity to another place's render.
     pub mean_best_other_similarity: f64,
-}
-
-/// Cosine similarity of two vectors (0 when either is zero).
-pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
-    for (x, y) in a.iter().zip(b) {
-        ab += f64::from(*x) * f64::from(*y);
-        aa += f64::from(*x) * f64::from(*x);
-        bb += f64::from(*y) * f64::from(*y);
-    }
-    if aa == 0.0 || bb == 0.0 {
-        0.0
-    } else {
-        ab / (aa.sqrt() * bb.sqrt())
-    }
 }
 
 /// The place of frame `i` of `n` when a walk is cut into `places` equal parts, ⌊places·i/n⌋
