@@ -47,45 +47,16 @@ fn mean_cov(x: &[Vec<f32>]) -> (Vec<f64>, Matrix) {
     (mu, cov)
 }
 
-/// Eigenvalues and eigenvectors (columns) of a symmetric matrix (cyclic Jacobi).
-#[allow(clippy::needless_range_loop)]
+/// Eigenvalues and eigenvectors (columns) of a symmetric matrix: nalgebra's Householder
+/// tridiagonalisation and implicit QR, O(n³). (A cyclic Jacobi solver on rows of `Vec`s
+/// was here: on the 1280-wide embeddings of EfficientNet-Lite0 one Fréchet distance ran for
+/// minutes, 2026-12-24.)
 pub fn symmetric_eigen(m: &Matrix) -> (Vec<f64>, Matrix) {
     let n = m.len();
-    let mut a = m.clone();
-    let mut v: Matrix = (0..n).map(|i| (0..n).map(|j| f64::from(u8::from(i == j))).collect()).collect();
-    for _sweep in 0..100 {
-        let off: f64 = (0..n).flat_map(|i| (0..n).filter(move |j| *j != i).map(move |j| (i, j))).map(|(i, j)| a[i][j] * a[i][j]).sum();
-        if off < 1e-22 {
-            break;
-        }
-        for p in 0..n {
-            for q in p + 1..n {
-                if a[p][q].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let (c, s) = (1.0 / (t * t + 1.0).sqrt(), t / (t * t + 1.0).sqrt());
-                for k in 0..n {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..n {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for k in 0..n {
-                    let (vkp, vkq) = (v[k][p], v[k][q]);
-                    v[k][p] = c * vkp - s * vkq;
-                    v[k][q] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    ((0..n).map(|i| a[i][i]).collect(), v)
+    let dm = nalgebra::DMatrix::from_fn(n, n, |i, j| m[i][j]);
+    let e = dm.symmetric_eigen();
+    let vectors = (0..n).map(|i| (0..n).map(|j| e.eigenvectors[(i, j)]).collect()).collect();
+    (e.eigenvalues.iter().copied().collect(), vectors)
 }
 
 fn matmul(a: &Matrix, b: &Matrix) -> Matrix {
