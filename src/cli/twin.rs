@@ -110,7 +110,12 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             if every == 0 || places == 0 {
                 anyhow::bail!("--every and --places must be at least 1");
             }
-            let descriptor = if hog { Descriptor::Hog } else { Descriptor::backbone(&weights, 12, InputSize { width: 224, height: 168 })? };
+            // HOG, and the network once when the objective or the held-out scores need it.
+            let mut descriptors = vec![Descriptor::Hog];
+            if !hog || test.is_some() {
+                descriptors.push(Descriptor::backbone(&weights, 12, InputSize { width: 224, height: 168 })?);
+            }
+            let descriptor = &descriptors[if hog { 0 } else { 1 }];
             let s = crate::scene::load(&scene)?;
             let twin::run::Walk { frames: walk, camera: cam, .. } = twin::run::walk_of(&scene, &s, poses.as_deref(), camera.as_deref())?;
             let frames = twin::run::real_frames(&real)?;
@@ -120,7 +125,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             let real_desc = descriptor.describe(&chosen)?;
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
             let started = std::time::Instant::now();
-            let fitted = twin::fit::fit_camera(&mut renderer, &crate::render::View::of(cam), &poses_fit, &real_desc, &descriptor, rounds, |step| {
+            let fitted = twin::fit::fit_camera(&mut renderer, &crate::render::View::of(cam), &poses_fit, &real_desc, descriptor, rounds, |step| {
                 eprintln!("[{:>6.1} s] evaluation {}: {} = {:.3} → objective {:.4}", started.elapsed().as_secs_f64(), step.evaluation, step.parameter, step.value, step.objective)
             })?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -130,11 +135,10 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             println!("camera: {:?}", fitted.camera);
             if let Some(test) = test {
                 let test_frames = twin::run::real_frames(&test)?;
-                let all = [Descriptor::Hog, Descriptor::backbone(&weights, 12, InputSize { width: 224, height: 168 })?];
                 for (name, fit) in [("twin", None), ("fitted", Some(&fitted.camera))] {
                     let dir = out.join(format!("test-{name}"));
                     let req = WalkRequest { scene: &scene, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit, out: &dir };
-                    let score = twin::score_walk(&req, &mut renderer, &all, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
+                    let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
                     println!("{}", twin::run::markdown(&score));
                 }
             }

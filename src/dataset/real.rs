@@ -50,7 +50,8 @@ pub fn is_image(path: &Path) -> bool {
     image::ImageFormat::from_path(path).is_ok_and(|f| f.reading_enabled())
 }
 
-fn sorted_images(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
+/// The images directly in `dir` (by [`is_image`]), sorted by path.
+pub fn sorted_images(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| DatasetError::io(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))

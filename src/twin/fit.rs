@@ -162,10 +162,8 @@ pub fn fit_camera(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[
                 candidates.push((objective(renderer, base, poses, real, descriptor, &c)?, c));
                 evaluations += 1;
             }
-            if let Some((o, c)) = candidates.into_iter().fold(None::<(f64, CameraFit)>, |acc, x| match acc {
-                Some(a) if a.0 >= x.0 => Some(a),
-                _ => Some(x),
-            }) {
+            // The better of the two moves; the step up on a tie.
+            if let Some((o, c)) = candidates.into_iter().reduce(|a, x| if x.0 > a.0 { x } else { a }) {
                 if o > value {
                     (value, best, moved) = (o, c, true);
                     let s = Step { evaluation: evaluations, parameter: PARAMETERS[k].into(), value: c.values()[k], objective: o };

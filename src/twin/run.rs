@@ -4,7 +4,8 @@
 use super::score::{fidelity, Fidelity};
 use super::sheet::{middle_frames, sheet};
 use super::{Descriptor, TwinError};
-use crate::dataset::real::{decode_image, is_image};
+use crate::dataset::real::{decode_image, sorted_images};
+use crate::render::frame::write_atomic;
 use crate::render::{Outputs, Renderer, View};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -50,9 +51,7 @@ pub struct TwinScore {
 /// The real frames of `dir`, sorted by name, all of one size: an error names the folder
 /// when it has none and the first frame of another size.
 pub fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
-    let entries = std::fs::read_dir(dir).map_err(|e| TwinError::Input(format!("{}: cannot read the real frames' folder: {e}", dir.display())))?;
-    let mut frames: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| is_image(p)).collect();
-    frames.sort();
+    let frames = sorted_images(dir).map_err(|e| TwinError::Input(format!("cannot read the real frames' folder: {e}")))?;
     let first = frames.first().ok_or_else(|| TwinError::Input(format!("{}: no image frames (PNG, JPEG …) in the folder", dir.display())))?;
     let size = image::image_dimensions(first).map_err(|e| TwinError::Input(format!("{}: {e}", first.display())))?;
     for f in &frames[1..] {
@@ -116,7 +115,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     let renders_dir = req.out.join("renders");
     std::fs::create_dir_all(&renders_dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", renders_dir.display())))?;
     let mut along = Vec::with_capacity(n);
-    let mut render_paths = Vec::with_capacity(n);
+    let mut renders = Vec::with_capacity(n);
     for i in 0..n {
         let (pose, s) = walk[walk_index(i, n, m)];
         let view = match req.fit {
@@ -124,42 +123,30 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
             None => View { pose, ..View::of(camera) },
         };
         let frame = renderer.render(&view, Outputs::RGB)?;
-        let path = renders_dir.join(format!("{i:07}.png"));
         let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
-        let partial = path.with_extension("png.partial");
-        img.save_with_format(&partial, image::ImageFormat::Png).and_then(|()| std::fs::rename(&partial, &path).map_err(image::ImageError::IoError)).map_err(|e| TwinError::Input(format!("{}: {e}", path.display())))?;
+        let path = renders_dir.join(format!("{i:07}.png"));
+        write_atomic(&path, |f| img.write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other)).map_err(|e| TwinError::Input(e.to_string()))?;
         along.push(s);
-        render_paths.push(path);
+        renders.push(img);
     }
     log(format!("rendered the twin at {n} poses of `{set_name}` through `{}`{}", camera.name, if req.fit.is_some() { " (fitted)" } else { "" }));
+    // Each real frame decoded once, for every descriptor and the sheet.
+    let real: Vec<image::RgbImage> = frames.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
     for d in descriptors {
-        let (real, rendered) = (d.describe(frames)?, d.describe(&render_paths)?);
-        let f = fidelity(&real, &rendered, &along, req.places);
+        let f = fidelity(&d.describe_images(&real)?, &d.describe_images(&renders)?, &along, req.places);
         log(format!("{}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", d.name(), f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
         rows.push((d.name(), f));
     }
-    let pairs: Result<Vec<_>, TwinError> = middle_frames(n, req.places)
-        .into_iter()
-        .map(|i| {
-            let real = decode_image(&frames[i]).map_err(TwinError::Input)?.to_rgb8();
-            let render = decode_image(&render_paths[i]).map_err(TwinError::Input)?.to_rgb8();
-            Ok((real, render))
-        })
-        .collect();
+    let pairs: Vec<_> = middle_frames(n, req.places).into_iter().map(|i| (real[i].clone(), renders[i].clone())).collect();
     let sheet_path = req.out.join("sheet.png");
-    sheet(&pairs?).save(&sheet_path).map_err(|e| TwinError::Input(format!("{}: {e}", sheet_path.display())))?;
+    write_atomic(&sheet_path, |f| sheet(&pairs).write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other)).map_err(|e| TwinError::Input(e.to_string()))?;
     let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set_name, camera: camera.name.clone(), fit: req.fit.copied(), descriptors: rows };
     let json = serde_json::to_string_pretty(&score).expect("plain values");
-    write(&req.out.join("twin.json"), &json)?;
-    write(&req.out.join("twin.md"), &markdown(&score))?;
+    for (name, text) in [("twin.json", json), ("twin.md", markdown(&score))] {
+        write_atomic(&req.out.join(name), |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| TwinError::Input(e.to_string()))?;
+    }
     Ok(score)
-}
-
-/// `text` written to `path` through a temporary file (no half-written output).
-fn write(path: &Path, text: &str) -> Result<(), TwinError> {
-    let partial = path.with_extension("partial");
-    std::fs::write(&partial, text).and_then(|()| std::fs::rename(&partial, path)).map_err(|e| TwinError::Input(format!("{}: {e}", path.display())))
 }
 
 /// The scores as a Markdown table.
@@ -173,10 +160,7 @@ pub fn markdown(s: &TwinScore) -> String {
         if s.fit.is_some() { " with the fitted camera" } else { "" }
     );
     for (name, f) in &s.descriptors {
-        out += &format!(
-            "| {name} | {} | {:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3} |\n",
-            f.frames, f.place_top1, f.within_one_place, f.median_error_m, f.p90_error_m, f.own_render_first, f.mean_own_similarity, f.mean_best_other_similarity
-        );
+        out += &format!("| {name} | {} | {} |\n", f.frames, f.cells());
     }
     out += "\n`sheet.png`: one row per place (its middle frame): real frame | render at its pose | difference.\n";
     out

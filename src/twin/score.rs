@@ -28,6 +28,17 @@ pub struct Fidelity {
     pub mean_best_other_similarity: f64,
 }
 
+impl Fidelity {
+    /// Its figures as Markdown table cells, from place top-1 to the best other similarity
+    /// (the columns of `twin.md` and of the workbench report).
+    pub fn cells(&self) -> String {
+        format!(
+            "{:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3}",
+            self.place_top1, self.within_one_place, self.median_error_m, self.p90_error_m, self.own_render_first, self.mean_own_similarity, self.mean_best_other_similarity
+        )
+    }
+}
+
 /// The place of frame `i` of `n` when a walk is cut into `places` equal parts, ⌊places·i/n⌋
 /// (the workbench's convention for the real corridor).
 pub fn place_of(i: usize, n: usize, places: usize) -> usize {

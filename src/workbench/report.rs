@@ -136,14 +136,10 @@ fn sequence_table(r: &Results) -> String {
 /// Twin fidelity on the real walks (`[twin]`).
 fn twin_table(r: &Results) -> String {
     let Some(first) = r.twin.first() else { return String::new() };
-    let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)
-
-| walk | descriptor | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |
-|---|---|---:|---:|---:|---:|---:|---:|---:|
-", first.pose_set, first.camera);
+    let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)\n\n| walk | descriptor | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n", first.pose_set, first.camera);
     for (walk, s) in ["ref", "query"].iter().zip(&r.twin) {
         for (name, f) in &s.descriptors {
-            md += &format!("| {walk} | {name} | {:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3} |\n", f.place_top1, f.within_one_place, f.median_error_m, f.p90_error_m, f.own_render_first, f.mean_own_similarity, f.mean_best_other_similarity);
+            md += &format!("| {walk} | {name} | {} |\n", f.cells());
         }
     }
     md += "\nChance is one place in the walk's count. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";

@@ -100,6 +100,25 @@ fn map_planes(x: &[f32], c: usize, plane: usize, f: impl Fn(usize, &[f32], &mut 
     unsafe { written(x.len(), |y| y.par_chunks_mut(plane).zip(x.par_chunks(plane)).enumerate().for_each(|(p, (yp, xp))| f(p % c, xp, yp))) }
 }
 
+/// Per channel of a (B, C, plane) layout: (Σ ∂y, Σ ∂y·x̂) in f64, the batch's images in
+/// order, channels in parallel; `term(channel)` gives the function (x, ∂y) ↦ ∂y·x̂ of that
+/// channel, in the f32 operations of the op it serves (the gradient sums of γ and β).
+fn channel_sums<T: Fn(f32, f32) -> f32>(x: &[f32], dy: &[f32], c: usize, plane: usize, term: impl Fn(usize) -> T + Sync) -> Vec<(f64, f64)> {
+    let b = x.len() / (c * plane);
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let f = term(ch);
+            (0..b).fold((0f64, 0f64), |(a, q), i| {
+                let at = (i * c + ch) * plane;
+                let (xp, dp) = (&x[at..at + plane], &dy[at..at + plane]);
+                let (sa, sq) = xp.iter().zip(dp).fold((0f64, 0f64), |(sa, sq), (v, d)| (sa + *d as f64, sq + f(*v, *d) as f64));
+                (a + sa, q + sq)
+            })
+        })
+        .collect()
+}
+
 /// The fused op with the batch's statistics (μ and 1/√(σ² + ε) per channel).
 struct BatchNorm {
     c: usize,
@@ -130,21 +149,11 @@ impl CustomOp3 for BatchNorm {
         let (dx, dgamma, dbeta) = with_values(x, |x| {
             with_values(gamma, |gamma| {
                 with_values(&grad, |dy| {
-                    let b = x.len() / (c * plane);
-                    let n = (b * plane) as f64;
-                    // Per channel: Σ ∂y and Σ ∂y·x̂, in f64.
-                    let sums: Vec<(f64, f64)> = (0..c)
-                        .into_par_iter()
-                        .map(|ch| {
-                            let (m, s) = (self.mean[ch], self.inv[ch]);
-                            (0..b).fold((0f64, 0f64), |(a, q), i| {
-                                let at = (i * c + ch) * plane;
-                                let (xp, dp) = (&x[at..at + plane], &dy[at..at + plane]);
-                                let (sa, sq) = xp.iter().zip(dp).fold((0f64, 0f64), |(sa, sq), (v, d)| (sa + *d as f64, sq + (*d * (v - m) * s) as f64));
-                                (a + sa, q + sq)
-                            })
-                        })
-                        .collect();
+                    let n = (x.len() / c) as f64;
+                    let sums = channel_sums(x, dy, c, plane, |ch| {
+                        let (m, s) = (self.mean[ch], self.inv[ch]);
+                        move |v: f32, d: f32| d * (v - m) * s
+                    });
                     let mut dx = vec![0f32; x.len()];
                     dx.par_chunks_mut(plane).enumerate().for_each(|(p, dxp)| {
                         let ch = p % c;
@@ -199,21 +208,11 @@ impl CustomOp3 for Fixed {
         let (dx, sums) = with_values(x, |x| {
             with_values(gamma, |gamma| {
                 with_values(&grad, |dy| {
-                    let b = x.len() / (c * plane);
-                    // Per channel: Σ ∂y and Σ ∂y·x̂, in f64.
-                    let sums: Vec<(f64, f64)> = if need_params {
-                        (0..c)
-                            .into_par_iter()
-                            .map(|ch| {
-                                let (m, d) = (self.mean[ch], self.root[ch]);
-                                (0..b).fold((0f64, 0f64), |(a, q), i| {
-                                    let at = (i * c + ch) * plane;
-                                    let (xp, dp) = (&x[at..at + plane], &dy[at..at + plane]);
-                                    let (sa, sq) = xp.iter().zip(dp).fold((0f64, 0f64), |(sa, sq), (v, g)| (sa + *g as f64, sq + (*g * ((v - m) / d)) as f64));
-                                    (a + sa, q + sq)
-                                })
-                            })
-                            .collect()
+                    let sums = if need_params {
+                        channel_sums(x, dy, c, plane, |ch| {
+                            let (m, d) = (self.mean[ch], self.root[ch]);
+                            move |v: f32, g: f32| g * ((v - m) / d)
+                        })
                     } else {
                         Vec::new()
                     };
