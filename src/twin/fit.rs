@@ -3,7 +3,7 @@
 //! fisheye's focal length, centre and field of view), the renders and the real frames are
 //! described by a frozen descriptor, and a coordinate search over the parameters maximises
 //! how well each real frame picks out its own-pose render among the others (a contrastive
-//! score, [`objective`]). Deterministic: the same frames, scene and start give the same
+//! score, `objective`). Deterministic: the same frames, scene and start give the same
 //! steps.
 
 use super::score::cosine;
@@ -85,7 +85,7 @@ pub struct Step {
     pub parameter: String,
     /// Its new value.
     pub value: f32,
-    /// The objective after the move ([`objective`]).
+    /// The objective after the move (`objective`: own similarity plus a soft margin).
     pub objective: f64,
 }
 
