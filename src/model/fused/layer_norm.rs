@@ -237,8 +237,9 @@ fn gradient_means(x: &[f32], dy: &[f32], gamma: &[f32], stats: &[f32], g: usize,
 /// The row-group sums with eight groups in the lanes of an AVX vector: each 8 × 8 block of
 /// eight rows is transposed in registers so that vector j holds every row's element k + j,
 /// and the sums run down the rows' elements in order, with the portable loops' separate
-/// multiplies and adds — their bits. On the two vCPUs of sessions 23–25 the portable loops
-/// were scalar (eight rows read element by element, ~3 % of a ViL-T training step).
+/// multiplies and adds — their bits. On the two vCPUs (AMD EPYC, AVX2) measured on 2026-12-22
+/// (commits 5908622 to c466c98) the portable loops were scalar (eight rows read element by
+/// element, ~3 % of a ViL-T training step).
 #[cfg(target_arch = "x86_64")]
 mod avx {
     use super::SIDE;

@@ -242,7 +242,7 @@ const SPLIT_MIN_OTHER: usize = 4;
 /// in the same order (with blocks as [`SPLIT_MIN_BLOCK`] says, `gemm`'s blocking of the
 /// inner dimension depends on k and the caches, not on the block's m or n; the tests check
 /// the bits), and on 2 cores the split runs ViT's and ViL's short-k layer products and their
-/// weight gradients 5–25 % faster than `gemm`'s own split (BENCHMARKS.md, session 23).
+/// weight gradients 5–25 % faster than `gemm`'s own split (BENCHMARKS.md, 2026-12-22, commit 5908622).
 ///
 /// With `start` (rhs.cols values), each block first sets its rows of dst to `start` (its
 /// columns of it) and adds the product to them (keep is then 1): the bias of a linear layer,

@@ -19,7 +19,7 @@
 //! **Speed.** For ViL's blocks of 4 on a CPU with AVX, both passes take two blocks per
 //! 8-lane vector (`forward_row_avx`, `block_of4_avx`: the same bits as the portable loops,
 //! tested), and the backward passes over tiles of 4 rows that stay in L1 (BENCHMARKS.md,
-//! session 24: the forward was 6.75 % of a ViL-T training step as scalar dot products).
+//! 2026-12-22, commit 5d29acc: the forward was 6.75 % of a ViL-T training step as scalar dot products).
 //!
 //! The weights travel as one vector (a `CustomOp3` has three inputs): W_q, W_k, W_v (each
 //! nb·bs·bs) then b_q, b_k, b_v (each nb·bs) — [`pack`].
