@@ -30,6 +30,19 @@ fn same_view_twice_in_one_process_is_byte_identical() {
 }
 
 #[test]
+fn fewer_outputs_after_more_read_back_the_same_pixels() {
+    // A readback buffer sized for every output is kept for a later RGB-only frame; only
+    // the bytes that frame maps may be read (this failed with a wgpu validation error).
+    let scene = simgap::scene::load(&scenes_dir().join("office_corridor.toml")).unwrap();
+    let mut r = renderer(&scene);
+    let view = View { intrinsics: Intrinsics::pinhole_hfov(64, 48, 80.0), ..View::of(scene.camera("pinhole").unwrap()) };
+    let all = r.render(&view, Outputs::ALL).unwrap();
+    let rgb = r.render(&view, Outputs::RGB).unwrap();
+    assert_eq!(rgb.rgb, all.rgb);
+    assert!(rgb.depth.is_none() && rgb.instance.is_none());
+}
+
+#[test]
 fn same_view_in_two_processes_writes_identical_files() {
     let dir = tempfile::tempdir().unwrap();
     let scene = scenes_dir().join("office_corridor.toml");

@@ -182,6 +182,8 @@ struct Pending {
     done: mpsc::Receiver<Result<(), wgpu::BufferAsyncError>>,
     camera: CameraRecord,
     layout: [Option<(u64, u32)>; 4],
+    /// The bytes mapped: the slot's buffer may be larger (kept from a frame with more outputs).
+    mapped: u64,
     width: u32,
     height: u32,
 }
@@ -813,7 +815,7 @@ impl Renderer {
         buffer.slice(..t.readback_size).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        s.pending = Some(Pending { index, submission, done: rx, camera: CameraRecord::new(k, view.pose), layout: t.layout, width: k.width, height: k.height });
+        s.pending = Some(Pending { index, submission, done: rx, camera: CameraRecord::new(k, view.pose), layout: t.layout, mapped: t.readback_size, width: k.width, height: k.height });
         Ok(())
     }
 
@@ -829,7 +831,7 @@ impl Renderer {
         let buffer = self.ring[slot].buffer.as_ref().expect("pending slot has a buffer");
         let (w, h) = (p.width as usize, p.height as usize);
         let frame = {
-            let data = buffer.slice(..).get_mapped_range().map_err(|e| RenderError::Readback(e.to_string()))?;
+            let data = buffer.slice(..p.mapped).get_mapped_range().map_err(|e| RenderError::Readback(e.to_string()))?;
             let rows = |i: usize| -> Option<Vec<u8>> {
                 let (offset, bpr) = p.layout[i]?;
                 let mut out = Vec::with_capacity(w * h * 4);
