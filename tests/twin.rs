@@ -105,18 +105,61 @@ fn a_camera_fit_recovers_a_known_perturbation() {
     let zero = format!("{{\"lateral_m\": 0.0, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 0.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
     let moved = format!("{{\"lateral_m\": 0.3, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 5.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
     let truth = tmp.path().join("truth.json");
-    std::fs::write(&truth, format!("{{\"start\": {zero}, \"camera\": {moved}, \"objective\": [0.0, 0.0], \"steps\": [], \"evaluations\": 0}}")).unwrap();
+    std::fs::write(&truth, format!("{{\"scene\": \"\", \"real\": \"\", \"frames\": [], \"camera\": {{\"start\": {zero}, \"camera\": {moved}, \"objective\": [0.0, 0.0], \"steps\": [], \"evaluations\": 0}}, \"appearance\": null}}")).unwrap();
     let real = tmp.path().join("real");
     let o = simgap(&["twin", "score", &scene(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only", "--fit", truth.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = tmp.path().join("fit");
-    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "6", "--rounds", "4"]);
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "6", "--rounds", "4", "--parts", "camera"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
-    let c = &fit["camera"];
+    assert!(fit["appearance"].is_null() && !out.join("fitted.toml").exists(), "{fit}");
+    let c = &fit["camera"]["camera"];
     let got = |k: &str| c[k].as_f64().unwrap();
     assert!((got("lateral_m") - 0.3).abs() <= 0.1 && (got("yaw_deg") - 5.0).abs() <= 2.5, "{c}");
     assert!(got("height_m").abs() <= 0.1 && got("pitch_deg").abs() <= 3.0 && (got("cx") - 80.0).abs() <= 3.0, "{c}");
-    let objective = fit["objective"].as_array().unwrap();
+    let objective = fit["camera"]["objective"].as_array().unwrap();
     assert!(objective[1].as_f64().unwrap() > objective[0].as_f64().unwrap(), "{fit}");
+}
+
+#[test]
+fn an_appearance_fit_recovers_known_colours_and_writes_a_scene_that_loads() {
+    // A synthetic ground truth: a copy of the twin with an orange panel colour and darker
+    // plaster, written by `scene::rewrite` (comments kept, texture paths rebased), renders
+    // the "real" walk; the appearance fit from the twin recovers the two colours.
+    let tmp = tempfile::tempdir().unwrap();
+    let original = std::path::PathBuf::from(scene());
+    let text = std::fs::read_to_string(&original).unwrap();
+    let twin = simgap::scene::load(&original).unwrap();
+    let by_name = |name: &str| twin.materials.iter().find(|m| m.name == name).unwrap().clone();
+    let (mut panel, mut plaster) = (by_name("panel"), by_name("plaster"));
+    panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
+    plaster.base_color *= 0.6;
+    let perturbed = tmp.path().join("perturbed.toml");
+    let new = simgap::scene::rewrite::with_materials(&text, &original, &perturbed, &[panel.clone(), plaster.clone()]).unwrap();
+    assert!(new.contains("# A synthetic twin of the office corridor") && new.contains("branch_at = 24.0"), "the rest of the file is kept");
+    std::fs::write(&perturbed, &new).unwrap();
+    let loaded = simgap::scene::load(&perturbed).unwrap();
+    let near = |a: glam::Vec3, b: glam::Vec3, tol: f32| (a - b).abs().max_element() <= tol * b.max_element();
+    assert!(near(loaded.materials.iter().find(|m| m.name == "panel").unwrap().base_color, panel.base_color, 0.01));
+    assert_eq!(loaded.textures.len(), twin.textures.len());
+    let seed_frames = tmp.path().join("seed");
+    std::fs::create_dir_all(&seed_frames).unwrap();
+    for i in 0..111 {
+        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
+    }
+    let real = tmp.path().join("real");
+    let o = simgap(&["twin", "score", perturbed.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("fit");
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "4", "--parts", "appearance", "--updates", "6"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fitted = simgap::scene::load(&out.join("fitted.toml")).unwrap();
+    let got = |name: &str| fitted.materials.iter().find(|m| m.name == name).unwrap().base_color;
+    assert!(near(got("panel"), panel.base_color, 0.03), "panel {:?} for {:?}", got("panel"), panel.base_color);
+    assert!(near(got("plaster"), plaster.base_color, 0.03), "plaster {:?} for {:?}", got("plaster"), plaster.base_color);
+    assert!(near(got("carpet"), by_name("carpet").base_color, 0.05), "an unchanged material stays");
+    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let e = &fit["appearance"]["colour_error"];
+    assert!(e[1].as_f64().unwrap() < 0.05 * e[0].as_f64().unwrap(), "{e}");
 }

@@ -52,15 +52,17 @@ pub enum TwinAction {
         /// HOG only (no pretrained descriptor).
         #[arg(long)]
         hog_only: bool,
-        /// Render through the camera a `simgap twin fit` found (its `fit.json`).
+        /// Render through the camera a `simgap twin fit` found (its `fit.json`; its fitted
+        /// materials are in its `fitted.toml`, to pass as the scene).
         #[arg(long)]
         fit: Option<PathBuf>,
     },
-    /// Fit the twin's camera (pose offsets, fisheye focal length, centre and field of
-    /// view) to a real reference walk by analysis-by-synthesis, maximising each real
+    /// Fit the twin to a real reference walk by analysis-by-synthesis: the camera (pose
+    /// offsets, fisheye focal length, centre and field of view), maximising each real
     /// frame's similarity to the render at its pose plus a soft margin over the other
-    /// renders; writes OUT/fit.json and, with --test, scores a held-out walk with the twin's
-    /// and the fitted camera.
+    /// renders, then the materials' colours through the render's instance masks; writes
+    /// OUT/fit.json, OUT/fitted.toml (the scene with the fitted materials) and, with
+    /// --test, scores a held-out walk with the twin and with the fitted twin.
     Fit {
         /// The scene, the real reference walk (never the held-out walk) and where the
         /// results go.
@@ -72,9 +74,15 @@ pub enum TwinAction {
         /// Fit on every k-th real frame.
         #[arg(long, default_value_t = 3)]
         every: usize,
-        /// Rounds of the coordinate search.
+        /// Rounds of the camera's coordinate search.
         #[arg(long, default_value_t = 6)]
         rounds: usize,
+        /// Updates of the materials' colours.
+        #[arg(long, default_value_t = 6)]
+        updates: usize,
+        /// What to fit.
+        #[arg(long, value_delimiter = ',', default_value = "camera,appearance")]
+        parts: Vec<twin::run::Part>,
         /// The descriptor the objective compares: the pretrained grid (default) or HOG.
         #[arg(long)]
         hog: bool,
@@ -98,7 +106,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             let s = crate::scene::load(&scene)?;
             let frames = twin::run::real_frames(&real)?;
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
-            let fit = fit.map(|p| -> Result<twin::fit::CameraFit> { let f: twin::fit::Fitted = serde_json::from_str(&std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a `simgap twin fit` fit.json", p.display()))?; Ok(f.camera) }).transpose()?;
+            let fit = fit.map(|p| twin::fit::TwinFit::read(&p)).transpose()?.and_then(|f| f.camera).map(|c| c.camera);
             let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit: fit.as_ref(), out: &out };
             let started = std::time::Instant::now();
             let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
@@ -106,9 +114,9 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             println!("written: {}", out.display());
             Ok(())
         }
-        TwinAction::Fit { walk: WalkArgs { scene, real, out, poses, camera, places }, test, every, rounds, hog, weights } => {
-            if every == 0 || places == 0 {
-                anyhow::bail!("--every and --places must be at least 1");
+        TwinAction::Fit { walk: WalkArgs { scene, real, out, poses, camera, places }, test, every, rounds, updates, parts, hog, weights } => {
+            if places == 0 {
+                anyhow::bail!("--places must be at least 1");
             }
             // HOG, and the network once when the objective or the held-out scores need it.
             let mut descriptors = vec![Descriptor::Hog];
@@ -117,27 +125,25 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             }
             let descriptor = &descriptors[if hog { 0 } else { 1 }];
             let s = crate::scene::load(&scene)?;
-            let twin::run::Walk { frames: walk, camera: cam, .. } = twin::run::walk_of(&scene, &s, poses.as_deref(), camera.as_deref())?;
             let frames = twin::run::real_frames(&real)?;
-            let picked: Vec<usize> = (0..frames.len()).step_by(every).collect();
-            let poses_fit: Vec<crate::scene::Pose> = picked.iter().map(|&i| walk[twin::run::walk_index(i, frames.len(), walk.len())].0).collect();
-            let chosen: Vec<PathBuf> = picked.iter().map(|&i| frames[i].clone()).collect();
-            let real_desc = descriptor.describe(&chosen)?;
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
             let started = std::time::Instant::now();
-            let fitted = twin::fit::fit_camera(&mut renderer, &crate::render::View::of(cam), &poses_fit, &real_desc, descriptor, rounds, |step| {
-                eprintln!("[{:>6.1} s] evaluation {}: {} = {:.3} → objective {:.4}", started.elapsed().as_secs_f64(), step.evaluation, step.parameter, step.value, step.objective)
-            })?;
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let settings = twin::run::FitSettings { parts: twin::run::Parts::of(&parts), every, rounds, updates };
+            let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit: None, out: &out };
+            let result = twin::run::fit_walk(&req, &mut renderer, descriptor, settings, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
+            if let Some(c) = &result.camera {
+                println!("camera: {:?}", c.camera);
+            }
             let fit_path = out.join("fit.json");
-            crate::render::frame::write_atomic(&fit_path, |f| std::io::Write::write_all(f, serde_json::to_string_pretty(&fitted).expect("plain values").as_bytes())).with_context(|| format!("writing {}", fit_path.display()))?;
-            println!("fitted on {} of {} frames in {} evaluations ({:.0} s): objective {:.4} → {:.4}", picked.len(), frames.len(), fitted.evaluations, started.elapsed().as_secs_f64(), fitted.objective[0], fitted.objective[1]);
-            println!("camera: {:?}", fitted.camera);
+            let fitted_scene = result.appearance.is_some().then(|| out.join("fitted.toml"));
             if let Some(test) = test {
                 let test_frames = twin::run::real_frames(&test)?;
-                for (name, fit) in [("twin", None), ("fitted", Some(&fitted.camera))] {
+                let twin_materials = s.materials.clone();
+                let fitted_materials = result.appearance.as_ref().map(|a| a.apply(&s.materials));
+                for (name, fit, materials, scene_file) in [("twin", None, &twin_materials, &scene), ("fitted", result.camera.as_ref().map(|c| &c.camera), fitted_materials.as_ref().unwrap_or(&twin_materials), fitted_scene.as_ref().unwrap_or(&scene))] {
+                    renderer.set_materials(materials)?;
                     let dir = out.join(format!("test-{name}"));
-                    let req = WalkRequest { scene: &scene, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit, out: &dir };
+                    let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit, out: &dir };
                     let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
                     println!("{}", twin::run::markdown(&score));
                 }

@@ -17,6 +17,7 @@ pub mod medial;
 mod load;
 pub mod mesh;
 pub mod polygon;
+pub mod rewrite;
 mod schema;
 pub mod texgen;
 pub mod texture;

@@ -13,6 +13,7 @@ use crate::scene::{Lens, Pose};
 use glam::{Quat, Vec3};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// A candidate camera relative to the twin's: offsets of every nominal walk pose (in the
 /// pose's own frame) and the lens.
@@ -102,6 +103,44 @@ pub struct Fitted {
     pub steps: Vec<Step>,
     /// Renders and descriptions made.
     pub evaluations: usize,
+}
+
+/// What `simgap twin fit` found, as written to `fit.json`: the parts that were fitted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TwinFit {
+    /// The scene fitted.
+    pub scene: PathBuf,
+    /// The real walk's folder it was fitted to.
+    pub real: PathBuf,
+    /// The real frames used (indices in file-name order).
+    pub frames: Vec<usize>,
+    /// The camera fit, when the camera was fitted.
+    pub camera: Option<Fitted>,
+    /// The materials' fit, when the appearance was fitted (the scene with the fitted
+    /// values is written beside `fit.json` as `fitted.toml`).
+    pub appearance: Option<super::appearance::AppearanceFit>,
+}
+
+impl TwinFit {
+    /// Reads a `fit.json`; the error names the file.
+    pub fn read(path: &Path) -> Result<Self, TwinError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", path.display())))?;
+        serde_json::from_str(&text).map_err(|e| TwinError::Input(format!("{}: not a `simgap twin fit` fit.json: {e}", path.display())))
+    }
+
+    /// Writes it as `path`, atomically.
+    pub fn write(&self, path: &Path) -> Result<(), TwinError> {
+        let text = serde_json::to_string_pretty(self).expect("plain values");
+        crate::render::frame::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| TwinError::Input(format!("{}: cannot write: {e}", path.display())))
+    }
+}
+
+/// The view of nominal pose `pose` through `base`, moved by `camera` when there is one.
+pub fn view_of(camera: Option<&CameraFit>, base: &View, pose: &Pose) -> View {
+    match camera {
+        Some(c) => c.view(base, pose),
+        None => View { pose: *pose, ..*base },
+    }
 }
 
 /// The temperature of the objective's softmax over renders (cosine similarities).

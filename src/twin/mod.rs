@@ -5,11 +5,13 @@
 //! top-1, within ±1 place, position error along the walk, and whether a frame's own-pose
 //! render is more similar to it than every other place's renders ([`score`]). A sheet of
 //! real frame | render | difference per place shows what differs ([`sheet`]). The camera
-//! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), and scoring can use the
-//! fitted camera.
+//! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), the materials' colours
+//! through the render's instance masks ([`appearance`]; `scene::rewrite` writes them into a
+//! scene file), and scoring can use both.
 //!
 //! The room sits above evaluation and the models (it uses both) and below the workbench.
 
+pub mod appearance;
 pub mod describe;
 pub mod fit;
 pub mod run;

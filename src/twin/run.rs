@@ -5,6 +5,7 @@ use super::score::{fidelity, Fidelity};
 use super::sheet::{middle_frames, sheet};
 use super::{Descriptor, TwinError};
 use crate::dataset::real::{decode_image, sorted_images};
+use crate::eval::vpr::centred;
 use crate::render::frame::write_atomic;
 use crate::render::{Outputs, Renderer, View};
 use serde::{Deserialize, Serialize};
@@ -118,10 +119,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     let mut renders = Vec::with_capacity(n);
     for i in 0..n {
         let (pose, s) = walk[walk_index(i, n, m)];
-        let view = match req.fit {
-            Some(fit) => fit.view(&View::of(camera), &pose),
-            None => View { pose, ..View::of(camera) },
-        };
+        let view = super::fit::view_of(req.fit, &View::of(camera), &pose);
         let frame = renderer.render(&view, Outputs::RGB)?;
         let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
         let path = renders_dir.join(format!("{i:07}.png"));
@@ -134,9 +132,13 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     let real: Vec<image::RgbImage> = frames.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
     for d in descriptors {
-        let f = fidelity(&d.describe_images(&real)?, &d.describe_images(&renders)?, &along, req.places);
-        log(format!("{}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", d.name(), f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
-        rows.push((d.name(), f));
+        let (r, t) = (d.describe_images(&real)?, d.describe_images(&renders)?);
+        // As described, and each side less its own mean (what every real frame shares, and
+        // what every render shares: the domain, not the place).
+        for (name, f) in [(d.name(), fidelity(&r, &t, &along, req.places)), (format!("{}_centred", d.name()), fidelity(&centred(&r), &centred(&t), &along, req.places))] {
+            log(format!("{name}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
+            rows.push((name, f));
+        }
     }
     let pairs: Vec<_> = middle_frames(n, req.places).into_iter().map(|i| (real[i].clone(), renders[i].clone())).collect();
     let sheet_path = req.out.join("sheet.png");
@@ -164,4 +166,86 @@ pub fn markdown(s: &TwinScore) -> String {
     }
     out += "\n`sheet.png`: one row per place (its middle frame): real frame | render at its pose | difference.\n";
     out
+}
+
+/// A part of the twin [`fit_walk`] fits (`--parts`, `[twin] fit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Part {
+    /// Pose offsets and the fisheye lens ([`super::fit`]).
+    Camera,
+    /// The materials' base colours and lamps' luminance ([`super::appearance`]).
+    Appearance,
+}
+
+/// What to fit ([`fit_walk`]): the camera, the appearance, or both (camera first).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Parts {
+    /// Pose offsets and the fisheye lens.
+    pub camera: bool,
+    /// The materials' colours.
+    pub appearance: bool,
+}
+
+impl Parts {
+    /// The parts `list` names.
+    pub fn of(list: &[Part]) -> Self {
+        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance) }
+    }
+}
+
+/// How to fit: every `every`-th real frame, `rounds` rounds of the camera's search,
+/// `updates` updates of the materials.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitSettings {
+    /// The parts to fit.
+    pub parts: Parts,
+    /// Fit on every k-th real frame.
+    pub every: usize,
+    /// Rounds of the camera's coordinate search.
+    pub rounds: usize,
+    /// Updates of the materials.
+    pub updates: usize,
+}
+
+/// Fits the twin to the real walk of `req` (its reference walk: never the walk it is
+/// tested on) with `descriptor` as the camera's objective, and writes `fit.json` and, when
+/// the appearance is fitted, `fitted.toml` (the scene with the fitted materials) into
+/// `req.out`. `renderer` renders the scene; it is left with the fitted materials.
+pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descriptor, settings: FitSettings, mut log: impl FnMut(String)) -> Result<super::fit::TwinFit, TwinError> {
+    if settings.every == 0 {
+        return Err(TwinError::Input("fit on every k-th frame: k must be at least 1".into()));
+    }
+    let scene = crate::scene::load(req.scene)?;
+    let Walk { frames: walk, camera, .. } = walk_of(req.scene, &scene, req.pose_set, req.camera)?;
+    let n = req.frames.len();
+    if n < 2 {
+        return Err(TwinError::Input(format!("{}: a fit needs at least two real frames", req.real.display())));
+    }
+    let picked: Vec<usize> = (0..n).step_by(settings.every).collect();
+    let poses: Vec<crate::scene::Pose> = picked.iter().map(|&i| walk[walk_index(i, n, walk.len())].0).collect();
+    let chosen: Vec<PathBuf> = picked.iter().map(|&i| req.frames[i].clone()).collect();
+    let base = View::of(camera);
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None };
+    if settings.parts.camera {
+        let real = descriptor.describe(&chosen)?;
+        let fitted = super::fit::fit_camera(renderer, &base, &poses, &real, descriptor, settings.rounds, |step| log(format!("camera evaluation {}: {} = {:.3} → objective {:.4}", step.evaluation, step.parameter, step.value, step.objective)))?;
+        log(format!("camera fitted in {} evaluations: objective {:.4} → {:.4}", fitted.evaluations, fitted.objective[0], fitted.objective[1]));
+        result.camera = Some(fitted);
+    }
+    std::fs::create_dir_all(req.out).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", req.out.display())))?;
+    if settings.parts.appearance {
+        let views: Vec<View> = poses.iter().map(|p| super::fit::view_of(result.camera.as_ref().map(|c| &c.camera), &base, p)).collect();
+        let photos: Vec<image::RgbImage> = chosen.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
+        let fit = super::appearance::fit_appearance(renderer, &scene, &views, &photos, settings.updates, 50, &mut log)?;
+        let path = req.out.join("fitted.toml");
+        let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
+        let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(_, f)| f.pixels > 0).map(|(m, _)| m).collect();
+        let new = crate::scene::rewrite::with_materials(&text, req.scene, &path, &seen)?;
+        write_atomic(&path, |f| std::io::Write::write_all(f, new.as_bytes())).map_err(|e| TwinError::Input(format!("{}: cannot write: {e}", path.display())))?;
+        log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear); written {}", fit.colour_error[0], fit.colour_error[1], path.display()));
+        result.appearance = Some(fit);
+    }
+    result.write(&req.out.join("fit.json"))?;
+    Ok(result)
 }

@@ -70,6 +70,10 @@ pub struct TwinCheck {
     /// The pretrained descriptor's input size (224×168 by default).
     #[serde(default = "TwinCheck::size")]
     pub size: crate::model::InputSize,
+    /// Parts of the twin to fit to the reference walk (`["camera", "appearance"]`; none by
+    /// default); the query walk is then scored again with the fitted twin.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fit: Vec<crate::twin::run::Part>,
 }
 
 impl TwinCheck {

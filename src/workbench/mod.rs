@@ -238,8 +238,9 @@ pub struct Results {
     /// The clip check on the real walks (`[clips]`).
     #[serde(default)]
     pub clips: Option<walk_clips::ClipFigures>,
-    /// Twin fidelity on the real walks (`[twin]`): the reference walk's scores, then the
-    /// query walk's.
+    /// Twin fidelity on the real walks (`[twin]`): the reference walk's scores, the query
+    /// walk's, and, when `[twin] fit` names parts, the query walk's with the twin fitted on
+    /// the reference walk (`OUT/twin/fit/`).
     #[serde(default)]
     pub twin: Vec<crate::twin::TwinScore>,
 }
@@ -463,6 +464,19 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
         let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?;
         scores.push(score);
     }
+    if !t.fit.is_empty() {
+        // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
+        let fit_dir = out.join("twin").join("fit");
+        let real = |frames: &[PathBuf]| frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
+        let (ref_dir, query_dir) = (real(&walks.references), real(&walks.queries));
+        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &fit_dir };
+        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
+        let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
+        let scene_file = if fitted.appearance.is_some() { fit_dir.join("fitted.toml") } else { exp.render.scene.clone() };
+        let dir = out.join("twin").join("query-fitted");
+        let req = crate::twin::WalkRequest { scene: &scene_file, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: fitted.camera.as_ref().map(|c| &c.camera), out: &dir };
+        scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
+    }
     Ok(scores)
 }
 
@@ -631,7 +645,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
-    let twin_query = results.twin.last().and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0")));
+    let twin_query = results.twin.get(1).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0")));
     gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", twin_query.map(|(_, f)| f.place_top1), g.twin_query_top1);
     for (name, min) in &g.levers {
         let values: Vec<f64> = results.levers.iter().filter(|l| &l.name == name).flat_map(|l| l.runs.iter().filter_map(|r| r.target_grid_recall_at_1)).collect();

@@ -137,12 +137,15 @@ fn sequence_table(r: &Results) -> String {
 fn twin_table(r: &Results) -> String {
     let Some(first) = r.twin.first() else { return String::new() };
     let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)\n\n| walk | descriptor | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n", first.pose_set, first.camera);
-    for (walk, s) in ["ref", "query"].iter().zip(&r.twin) {
+    for (walk, s) in ["ref", "query", "query, twin fitted on ref"].iter().zip(&r.twin) {
         for (name, f) in &s.descriptors {
             md += &format!("| {walk} | {name} | {} |\n", f.cells());
         }
     }
-    md += "\nChance is one place in the walk's count. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";
+    md += "\nChance is one place in the walk's count; `_centred` rows: each side less its own mean over the walk. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";
+    if let Some(fitted) = r.twin.get(2) {
+        md += &format!("The fitted twin: {}{}; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet.\n\n", fitted.fit.map(|c| format!("camera {:.2} m right, {:.2} m up, {:.2} m along, yaw {:.1}°, pitch {:.1}°, roll {:.1}°, f {:.1} px/rad, centre ({:.1}, {:.1}), field {:.0}°", c.lateral_m, c.height_m, c.forward_m, c.yaw_deg, c.pitch_deg, c.roll_deg, c.focal_px, c.cx, c.cy, c.fov_deg)).unwrap_or_else(|| "the twin's camera".into()), if fitted.scene.ends_with("fitted.toml") { ", materials fitted (`twin/fit/fitted.toml`)" } else { "" });
+    }
     md
 }
 
