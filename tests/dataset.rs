@@ -53,7 +53,7 @@ fn p(dir: &Path) -> String {
 fn four_shards_merged_equal_one_run() {
     let tmp = tempfile::tempdir().unwrap();
     let (whole, parts, merged) = (tmp.path().join("whole"), tmp.path().join("parts"), tmp.path().join("merged"));
-    let common = ["--per-class", "2", "--size", "64x48", "--seed", "11", "--with", "depth,masks"];
+    let common = ["--per-class", "2", "--size", "64x48", "--seed", "11", "--with", "depth,masks,coco"];
     ok(&[&["render", &corridor(), "--out", &p(&whole)], &common[..]].concat());
     for i in 0..4 {
         ok(&[&["render", &corridor(), "--out", &p(&parts), "--shard", &format!("{i}/4")], &common[..]].concat());
@@ -67,6 +67,11 @@ fn four_shards_merged_equal_one_run() {
     let (a, b) = (files(&whole), files(&merged));
     assert_eq!(a.len(), 24 * 4, "rgb, depth, semantic and instance for 24 frames");
     assert!(a == b, "every file must be byte-identical");
+    // The COCO files, made again for the merged folder, are the unsharded run's.
+    for split in ["train", "val", "test"] {
+        let rel = format!("coco/instances_{split}.json");
+        assert!(std::fs::read(whole.join(&rel)).unwrap() == std::fs::read(merged.join(&rel)).unwrap(), "{rel} differs after the merge");
+    }
     let summary: Value = serde_json::from_str(&std::fs::read_to_string(merged.join("dataset.json")).unwrap()).unwrap();
     assert_eq!(summary["shards"], 4);
     assert_eq!(summary["counts"]["frames"], 24);
@@ -511,7 +516,7 @@ fn bad_dataset_input_is_a_clear_error_and_writes_nothing() {
         (&["--shard", "auto"], "JOB_COMPLETION_INDEX"),
         (&["--size", "0x10"], "8 to 4096"),
         (&["--splits", "0.5,0.5,0.5"], "sum to 1"),
-        (&["--with", "colour"], "depth, normals or masks"),
+        (&["--with", "colour"], "depth, normals, masks or coco"),
         (&["--profile", "missing.toml"], "missing.toml"),
     ];
     for (extra, expected) in cases {

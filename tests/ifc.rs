@@ -6,7 +6,8 @@
 //! fail with the file, the line and entity and the problem named; material names map to
 //! scene materials; space pose sets follow the centre lines of a T corridor written by the
 //! test; the shipped DigitalHub model reads with the counts its README lists, loads as a
-//! scene, renders without holes and gives its corridor pose sets from its spaces.
+//! scene, renders without holes, gives its corridor pose sets from its spaces and COCO
+//! annotations that carry GlobalIds; an import warning is coloured only on a terminal.
 
 mod common;
 use common::*;
@@ -222,7 +223,7 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
     let dir = out.path().join("ds");
     let scene = scenes_dir().join("digitalhub.toml");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_simgap"))
-        .args(["render", scene.to_str().unwrap(), "--poses", "corridor", "--per-class", "1", "--size", "64x48", "--with", "masks", "--out", dir.to_str().unwrap()])
+        .args(["render", scene.to_str().unwrap(), "--poses", "corridor", "--per-class", "1", "--size", "64x48", "--with", "masks,coco", "--out", dir.to_str().unwrap()])
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
         .output()
         .unwrap();
@@ -251,6 +252,21 @@ fn a_training_set_from_the_digitalhub_traces_pixels_to_globalids() {
         }
     }
     assert!(seen > 1000, "{seen} labelled pixels");
+    // The COCO annotations carry each instance's element name and its GlobalId.
+    let mut annotated = 0;
+    for split in ["train", "val", "test"] {
+        let coco: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join(format!("coco/instances_{split}.json"))).unwrap()).unwrap();
+        for a in coco["annotations"].as_array().unwrap() {
+            let e = by_id[&a["instance_id"].as_u64().unwrap()];
+            let name = e["name"].as_str().unwrap();
+            assert_eq!(a["element"].as_str().unwrap(), name);
+            assert_eq!(a["category_id"], e["class_id"]);
+            let global_id = a["ifc_global_id"].as_str().unwrap_or_else(|| panic!("{name}: no ifc_global_id"));
+            assert!(global_id.len() == 22 && name.ends_with(&format!(" {global_id}")), "{name}: {global_id}");
+            annotated += 1;
+        }
+    }
+    assert!(annotated > 21 * 5, "{annotated} annotations over 21 corridor frames");
     // Inside the building every ray hits something: no hole in walls, floors or ceilings
     // (and the ground floor is there to see over the gallery's railing).
     assert_eq!(holes, 0, "{holes} pixels see through the building");
@@ -689,4 +705,46 @@ fn the_digitalhub_storeys_have_no_coplanar_faces() {
     let found = coplanar_overlaps(&model.products);
     let total: f64 = found.iter().map(|f| f.0).sum();
     assert!(total < 0.01, "{total:.3} m² of coplanar faces (z-fighting), largest: {:?}", &found[..found.len().min(8)]);
+}
+
+/// Warnings (here: an IFC element that does not mesh) go to stderr without ANSI colour
+/// when stderr is a pipe or a file; on a terminal they are coloured unless `NO_COLOR` is
+/// set (checked through `script`'s pseudo-terminal where util-linux provides it).
+#[test]
+fn warnings_are_coloured_only_on_a_terminal() {
+    let twin = "#52=IFCWALL('3vB2YO$MX4xv5uCqZZG05y',$,'Wall B',$,$,#51,#60,$,$);\n#91=IFCRELVOIDSELEMENT('2b7Nq1aXv1OhV0n9l1tPq4',$,$,$,#52,#80);\nENDSEC;";
+    let t = TempScene::new("[scene]\nname = \"twin\"\n\n[[ifc]]\npath = \"twin.ifc\"\n\n[[cameras]]\nname = \"c\"\nresolution = [16, 16]\nhfov_deg = 60\nposition = [0.0, 1.5, 5.0]\n");
+    write(t.dir.path(), "twin.ifc", &WALL.replacen("ENDSEC;\nEND-ISO", &format!("{twin}\nEND-ISO"), 1));
+    let bin = env!("CARGO_BIN_EXE_simgap");
+    let scene = t.path.to_str().unwrap();
+    for no_color in [None, Some(""), Some("1")] {
+        let mut cmd = std::process::Command::new(bin);
+        cmd.args(["scene", "check", scene]).env_remove("NO_COLOR");
+        if let Some(v) = no_color {
+            cmd.env("NO_COLOR", v);
+        }
+        let out = cmd.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("1 IfcWall without geometry"), "the duplicated wall warns: {err}");
+        assert!(!out.stderr.contains(&0x1b), "NO_COLOR={no_color:?}: an escape in piped stderr: {err:?}");
+    }
+    // On a pseudo-terminal: coloured, and plain again with NO_COLOR.
+    if std::process::Command::new("script").arg("--version").output().is_err() {
+        eprintln!("no `script` (util-linux): the terminal half is skipped");
+        return;
+    }
+    let on_terminal = |no_color: Option<&str>| {
+        let mut cmd = std::process::Command::new("script");
+        cmd.args(["-qec", &format!("'{bin}' scene check '{scene}'"), "/dev/null"]).env_remove("NO_COLOR");
+        if let Some(v) = no_color {
+            cmd.env("NO_COLOR", v);
+        }
+        let out = cmd.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stdout).contains("1 IfcWall without geometry"), "{}", String::from_utf8_lossy(&out.stdout));
+        out.stdout.contains(&0x1b)
+    };
+    assert!(on_terminal(None), "a terminal gets colour");
+    assert!(!on_terminal(Some("1")), "NO_COLOR=1 turns it off");
 }

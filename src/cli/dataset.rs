@@ -44,7 +44,9 @@ pub struct RenderArgs {
     /// Render workers, each with its own device.
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
-    /// Outputs besides RGB, comma-separated: depth, normals, masks.
+    /// Outputs besides RGB, comma-separated: depth, normals, masks, coco (COCO instance
+    /// annotations made from the masks, `coco/instances_<split>.json`; needs masks:
+    /// `--with masks,coco`).
     #[arg(long = "with", value_delimiter = ',')]
     pub with: Vec<String>,
     /// Train, val and test fractions.
@@ -122,9 +124,13 @@ pub fn render(args: RenderArgs, adapter: Option<String>) -> Result<()> {
             "depth" => extras.depth = true,
             "normals" => extras.normals = true,
             "masks" => extras.masks = true,
+            "coco" => extras.coco = true,
             "" => {}
-            other => bail!("--with {other}: expected depth, normals or masks"),
+            other => bail!("--with {other}: expected depth, normals, masks or coco"),
         }
+    }
+    if extras.coco && !extras.masks {
+        bail!("--with coco: COCO annotations are made from the instance and semantic masks; ask for them too (--with masks,coco)");
     }
     let splits: [f32; 3] = args.splits.as_slice().try_into().map_err(|_| anyhow::anyhow!("--splits takes three fractions (train,val,test), got {}", args.splits.len()))?;
     if splits.iter().any(|f| !(0.0..=1.0).contains(f)) || (splits.iter().sum::<f32>() - 1.0).abs() > 1e-3 {
@@ -152,6 +158,9 @@ pub fn render(args: RenderArgs, adapter: Option<String>) -> Result<()> {
     println!("{}: {} frames rendered ({} kept from before) in {:.1} s, {fps:.1} frames/s", outcome.dir.display(), outcome.rendered, outcome.kept, outcome.seconds);
     println!("  classes: {}", outcome.counts.per_class.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
     println!("  splits:  {}", outcome.counts.per_split.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
+    if !outcome.coco.is_empty() {
+        println!("  coco:    {}", outcome.coco.iter().map(|c| format!("{} ({} images, {} annotations)", c.path, c.images, c.annotations)).collect::<Vec<_>>().join(", "));
+    }
     Ok(())
 }
 

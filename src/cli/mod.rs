@@ -187,7 +187,8 @@ pub fn parse_pose(s: &str) -> Result<Pose, String> {
 pub fn main() -> ExitCode {
     quiet_vulkan_loader();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let ansi = colour(std::io::IsTerminal::is_terminal(&std::io::stderr()), std::env::var_os("NO_COLOR").as_deref());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).init();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
@@ -196,6 +197,13 @@ pub fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Whether warnings and log lines on stderr carry ANSI colour: only when stderr is a
+/// terminal and `NO_COLOR` is unset or empty (<https://no-color.org>), so a log file or a
+/// pipe gets plain text.
+pub fn colour(stderr_is_terminal: bool, no_color: Option<&std::ffi::OsStr>) -> bool {
+    stderr_is_terminal && no_color.is_none_or(|v| v.is_empty())
 }
 
 /// The Vulkan loader prints `error: XDG_RUNTIME_DIR is invalid` (harmless) when that
@@ -325,3 +333,18 @@ fn print_summary(s: &Scene) {
     println!("  classes:   {}", per_class.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", "));
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::colour;
+    use std::ffi::OsStr;
+
+    #[test]
+    fn colour_only_on_a_terminal_without_no_color() {
+        assert!(colour(true, None));
+        assert!(colour(true, Some(OsStr::new(""))), "an empty NO_COLOR is unset");
+        assert!(!colour(true, Some(OsStr::new("1"))));
+        assert!(!colour(false, None), "a file or a pipe gets no escapes");
+        assert!(!colour(false, Some(OsStr::new("1"))));
+    }
+}

@@ -1,5 +1,6 @@
 //! Joining shard folders into one dataset: the same configuration in each, every frame
-//! exactly once, files linked (or copied) into place, one sorted manifest.
+//! exactly once, files linked (or copied) into place, one sorted manifest, and the COCO
+//! annotations made again for the whole (when the run wrote them).
 
 use super::manifest::{self, Record};
 use super::run::{write_atomic_text, write_manifest, write_summary};
@@ -87,5 +88,11 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<manifest::Counts, DatasetEr
     }
     let summary: manifest::Summary = serde_json::from_str(&std::fs::read_to_string(dirs[0].join(manifest::SUMMARY)).map_err(|e| DatasetError::io(&dirs[0].join(manifest::SUMMARY), e))?).map_err(|e| DatasetError::Output(format!("{}: {e}", dirs[0].join(manifest::SUMMARY).display())))?;
     write_manifest(out, &merged)?;
+    // COCO files are made again from the merged folder's masks (each shard's covers its
+    // own frames only); the same bytes as one unsharded run's.
+    let config_value: serde_json::Value = serde_json::from_str(&config_text).map_err(|e| DatasetError::Output(format!("{}: {e}", dirs[0].join(manifest::RUN).display())))?;
+    if config_value["extras"]["coco"].as_bool() == Some(true) {
+        super::coco::write(out)?;
+    }
     write_summary(out, manifest::Counts::of(&merged), summary.config, summary.split_rule, dirs.len() as u32)
 }

@@ -1,9 +1,11 @@
 //! Training sets from scene files: pose sets, seeded domain randomisation, the sensor
-//! model, writers (folder and webdataset), manifests, shards, merge and resume.
+//! model, writers (folder and webdataset), manifests, COCO annotations, shards, merge and
+//! resume.
 //!
 //! Reads what `scene` and `render` produce; nothing here reaches further down the chain.
 //! Frame `i` of a dataset depends only on `(seed, i)` (see [`rng`]).
 
+pub mod coco;
 pub mod collide;
 pub mod config;
 pub mod manifest;

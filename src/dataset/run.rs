@@ -33,6 +33,11 @@ pub struct Extras {
     pub normals: bool,
     /// `masks/` (semantic and instance 16-bit PNGs).
     pub masks: bool,
+    /// `coco/instances_<split>.json`: COCO instance annotations made from the masks at the
+    /// end of the run (needs `masks`; see [`super::coco`]). Left out of `run.json` when off,
+    /// so the configuration of a dataset without it reads as before.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub coco: bool,
 }
 
 /// Everything that decides the content of a dataset (hashed into `run.json`).
@@ -117,6 +122,8 @@ pub struct Outcome {
     pub seconds: f64,
     /// Adapter name.
     pub adapter: String,
+    /// The COCO files written (empty without `coco`).
+    pub coco: Vec<super::coco::Written>,
 }
 
 /// The statement of the split rule written to `dataset.json`.
@@ -358,6 +365,9 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
         msaa: job.msaa,
         max_tar_bytes: job.max_tar_bytes,
     };
+    if cfg.extras.coco && !cfg.extras.masks {
+        return Err(DatasetError::Output("COCO annotations are made from the instance and semantic masks: ask for the masks too".into()));
+    }
     let config = config_json(&cfg)?;
     let dir = if job.shard.count > 1 { job.out.join(job.shard.folder()) } else { job.out.clone() };
     let kept = prepare_dir(&dir, &config, job.resume)?;
@@ -415,6 +425,9 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
         return Err(DatasetError::Output(format!("{} of {} frames were rendered; the workers stopped early", written, pending.len())));
     }
     let counts = finish_manifest(&dir, kept.len())?;
+    // From the masks on disk, after every frame and before dataset.json marks the folder
+    // finished: the annotations cover exactly the kept and the new frames.
+    let coco = if cfg.extras.coco { super::coco::write(&dir)? } else { Vec::new() };
     write_summary(&dir, counts.clone(), config, split_rule(&cfg.pose_set, cfg.splits), 1)?;
-    Ok(Outcome { dir, rendered: written, kept: kept.len() as u64, counts, seconds: started.elapsed().as_secs_f64(), adapter: adapter.into_inner().unwrap_or_else(|p| p.into_inner()) })
+    Ok(Outcome { dir, rendered: written, kept: kept.len() as u64, counts, seconds: started.elapsed().as_secs_f64(), adapter: adapter.into_inner().unwrap_or_else(|p| p.into_inner()), coco })
 }

@@ -555,6 +555,7 @@ impl Ctx {
             }
         }
         for p in model.products {
+            let element = p.element_name(name);
             let mut surfaces = Vec::with_capacity(p.parts.len());
             for part in p.parts {
                 let key = part.style.map(|s| [s.color.x.to_bits(), s.color.y.to_bits(), s.color.z.to_bits(), s.opacity.to_bits()]);
@@ -577,7 +578,7 @@ impl Ctx {
                 mesh.transform(transform);
                 surfaces.push((material, mesh));
             }
-            out.push(self, def.span(), format!("{name}.{}#{} {}", p.ifc_class, p.id, p.global_id), p.class, surfaces)?;
+            out.push(self, def.span(), element, p.class, surfaces)?;
         }
         if let Some(lamps) = &d.lamps {
             let l = lamps.get_ref();

@@ -154,6 +154,25 @@ impl Product {
     pub fn triangle_count(&self) -> usize {
         self.parts.iter().map(|p| p.mesh.triangle_count()).sum()
     }
+
+    /// The name of the scene element this product becomes under the scene file's
+    /// `prefix` (`ifc[0]`): `ifc[0].IfcWall#123 <GlobalId>`, its class, STEP id and
+    /// GlobalId, so a pixel of the instance masks traces back to the user's model;
+    /// [`global_id_of`] reads the GlobalId back.
+    pub fn element_name(&self, prefix: &str) -> String {
+        format!("{prefix}.{}#{} {}", self.ifc_class, self.id, self.global_id)
+    }
+}
+
+/// The IFC GlobalId in the name of a scene element made from an IFC product
+/// ([`Product::element_name`]: `ifc[k].IfcClass#id GlobalId`); `None` for any other
+/// element, or where the file gave the product no GlobalId.
+pub fn global_id_of(element_name: &str) -> Option<&str> {
+    let rest = element_name.strip_prefix("ifc[")?;
+    let (head, global_id) = rest.split_once(' ')?;
+    let (_, step_id) = head.rsplit_once('#')?;
+    let valid = !step_id.is_empty() && step_id.bytes().all(|b| b.is_ascii_digit()) && head.contains("].");
+    (valid && !global_id.is_empty() && !global_id.contains(char::is_whitespace)).then_some(global_id)
 }
 
 /// One representation item of an element (or one material layer of it): its mesh, the
@@ -640,5 +659,22 @@ pub fn default_material(file: &str, class: SemanticClass) -> super::Material {
         uv_scale: Vec2::ONE,
         uv_offset: Vec2::ZERO,
         opacity,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn global_ids_read_back_from_element_names() {
+        let p = Product { id: 123, ifc_class: "IfcWall".into(), global_id: "2O2Fr$t4X7Zf8NOew3FLOH".into(), name: "Wall A".into(), class: SemanticClass::Wall, storey: None, parts: Vec::new() };
+        let name = p.element_name("ifc[0]");
+        assert_eq!(name, "ifc[0].IfcWall#123 2O2Fr$t4X7Zf8NOew3FLOH");
+        assert_eq!(global_id_of(&name), Some("2O2Fr$t4X7Zf8NOew3FLOH"));
+        assert_eq!(global_id_of(&Product { global_id: String::new(), ..p }.element_name("ifc[1]")), None, "no GlobalId in the file");
+        for other in ["walls[0]", "corridor[0].door[3]", "distractor0", "ifc[0].IfcWall#12x 2O2Fr", "ifc 2O2Fr"] {
+            assert_eq!(global_id_of(other), None, "{other}");
+        }
     }
 }
