@@ -29,7 +29,8 @@ ensure_vulkan() {
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q mesa-vulkan-drivers libvulkan1
 }
 
-# The webdataset test reads simgap's tar shards with the Python `webdataset` package.
+# Two tests read simgap's output with Python packages: the webdataset test its tar shards
+# (`webdataset`), the COCO test its annotations (`pycocotools`).
 ensure_webdataset() {
     if ! command -v python3 >/dev/null; then
         local sudo=""
@@ -37,11 +38,14 @@ ensure_webdataset() {
         $sudo apt-get update -q
         DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q python3 python3-pip
     fi
-    if ! python3 -c 'import webdataset' 2>/dev/null; then
-        echo "simgap: installing the Python webdataset package (used by one test)" >&2
-        python3 -m pip install --quiet webdataset 2>/dev/null ||
-            python3 -m pip install --quiet --break-system-packages webdataset
-    fi
+    local package
+    for package in webdataset pycocotools; do
+        if ! python3 -c "import $package" 2>/dev/null; then
+            echo "simgap: installing the Python $package package (used by one test)" >&2
+            python3 -m pip install --quiet "$package" 2>/dev/null ||
+                python3 -m pip install --quiet --break-system-packages "$package"
+        fi
+    done
 }
 
 # The report test opens report.html in headless Chromium (Debian's `chromium` package).
