@@ -3,6 +3,7 @@
 //! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose).
 
 pub mod gap;
+pub mod localise;
 pub mod metrics;
 pub mod pairs;
 pub mod predict;

@@ -255,8 +255,61 @@ pub struct Ablation {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Compare {
-    /// Model presets trained with the `[train]` recipe besides the main one.
-    pub models: Vec<String>,
+    /// Models trained besides the main one on the same renders.
+    pub models: Vec<CompareModel>,
+}
+
+/// A `[compare]` model: a preset name, trained with the `[train]` recipe, or a table that
+/// also sets its own input size, epochs, batch, learning rate and warm-up (a network
+/// trained from scratch beside a pretrained main model needs its own recipe). It starts
+/// from random weights either way.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum CompareModel {
+    /// `"vil-micro"`.
+    Preset(String),
+    /// `{ model = "vil-micro", size = 64, epochs = 20, lr = 2e-3 }`.
+    Own {
+        /// The model preset.
+        model: String,
+        /// Its input size (the main recipe's when absent).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        size: Option<crate::model::InputSize>,
+        /// Its epochs.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        epochs: Option<u64>,
+        /// Its batch size.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        batch: Option<usize>,
+        /// Its peak learning rate.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        lr: Option<f64>,
+        /// Its warm-up epochs.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        warmup_epochs: Option<u64>,
+    },
+}
+
+impl CompareModel {
+    /// The model preset.
+    pub fn model(&self) -> &str {
+        match self {
+            CompareModel::Preset(m) | CompareModel::Own { model: m, .. } => m,
+        }
+    }
+
+    /// Its recipe: `main`'s with this model, random initial weights and its own settings.
+    pub fn recipe(&self, main: &crate::train::Recipe) -> crate::train::Recipe {
+        let mut r = crate::train::Recipe { model: self.model().to_string(), init: None, ..main.clone() };
+        if let CompareModel::Own { size, epochs, batch, lr, warmup_epochs, .. } = self {
+            r.size = size.unwrap_or(r.size);
+            r.epochs = epochs.unwrap_or(r.epochs);
+            r.batch = batch.unwrap_or(r.batch);
+            r.lr = lr.unwrap_or(r.lr);
+            r.warmup_epochs = warmup_epochs.unwrap_or(r.warmup_epochs).min(r.epochs);
+        }
+        r
+    }
 }
 
 /// `[experiment]`.

@@ -16,7 +16,8 @@ impl Workbench<'_> {
     /// every k-th reference frame trains and the query walk tests; on a labelled set,
     /// every k-th photo of each class trains and the others test. `seed` names a spread
     /// run's model (its own folders, `finetune-NN-seed-S`); None is the main model.
-    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
+    /// `map`: the renders the query walk is localised against.
+    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: &[Sample]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
         let mut after = Vec::new();
         for &fraction in &self.exp.finetune.fractions {
             let step = (1.0 / fraction).round().max(1.0) as usize;
@@ -59,7 +60,7 @@ impl Workbench<'_> {
             let (_, tuned) = train::load_run(&run, "last", &model::device())?;
             (self.stages.log)(format!("evaluate after {label}"));
             let measured = match target {
-                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true)?,
+                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true, map)?,
                 _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
             };
             after.push((fraction, measured.walks.expect("real targets give real figures")));

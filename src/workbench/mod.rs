@@ -130,6 +130,11 @@ pub struct RealFigures {
     /// embeddings and of the grid descriptors (walks only).
     #[serde(default)]
     pub vpr_sequence: Option<[VprFigures; 2]>,
+    /// The query walk localised against the twin: each frame placed by its nearest render
+    /// of the map (the test renders, else the synthetic test split) by grid descriptor
+    /// (walks only).
+    #[serde(default)]
+    pub localisation: Option<crate::eval::localise::Localisation>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -567,8 +572,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         results.scatter = gap::principal_2d(&both).into_iter().enumerate().map(|(i, pc)| ScatterPoint { domain: if i < n { "synthetic" } else { target.domain() }.to_string(), pc }).collect();
     }
     // The comparison: each `[compare]` model on the same renders with the same recipe.
-    for other in &exp.compare.models {
-        let r = Recipe { model: other.clone(), init: None, ..recipe.clone() };
+    for entry in &exp.compare.models {
+        let (other, r) = (entry.model(), entry.recipe(&recipe));
         let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
         results.comparison.push(row_of(other, None, &trained, &on)?.0);
     }
@@ -601,7 +606,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let mut walk_baselines = None;
     if let Target::Walks { walks, .. } = &target {
         let (untrained, _) = train::build_model(&recipe, &model::device())?;
-        results.untrained = target.measure(untrained.as_ref(), &classes, false)?.walks;
+        results.untrained = target.measure(untrained.as_ref(), &classes, false, on.map())?.walks;
         let descriptors = walk_descriptors(walks)?;
         let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks, &descriptors);
         results.sad_baseline = Some(sad);
@@ -621,12 +626,12 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
             results.pose_retrieval = Some(crate::eval::Retrieval::of(&queries, &refs.embeddings, |q, r| samples[posed[q]].label == renders[r].label, Some((&qp, &rp))));
         }
     }
-    results.after = wb.finetune(&main, None, &target, &classes)?;
+    results.after = wb.finetune(&main, None, &target, &classes, on.map())?;
     if let (Some(c), Target::Walks { walks, .. }, Some(descriptors)) = (&exp.clips, &target, &walk_baselines) {
         results.clips = Some(wb.walk_clips(c, &main, walks, descriptors)?);
     }
     for (seed, trained) in &spread_models {
-        let after = wb.finetune(trained, Some(*seed), &target, &classes)?;
+        let after = wb.finetune(trained, Some(*seed), &target, &classes, on.map())?;
         results.after_seeds.push((*seed, after));
     }
     if let (Some(t), Target::Walks { walks, .. }) = (&exp.twin, &target) {

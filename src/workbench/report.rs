@@ -102,6 +102,67 @@ fn headline_block(r: &Results) -> String {
     md + "\n"
 }
 
+/// One run's figures by the three protocols of the real walks.
+struct Protocols {
+    top1: Option<f64>,
+    macro_f1: Option<f64>,
+    twin_top1: Option<f64>,
+    twin_within_one: Option<f64>,
+    pooled: Option<f64>,
+    grid: Option<f64>,
+    grid_auc: Option<f64>,
+}
+
+impl Protocols {
+    fn of(f: &super::RealFigures) -> Self {
+        let at1 = |v: &Option<crate::eval::vpr::VprFigures>| v.as_ref().map(|v| v.recall_at[0]);
+        Protocols {
+            top1: Some(f.classification.top1),
+            macro_f1: Some(f.classification.macro_f1),
+            twin_top1: f.localisation.as_ref().map(|l| l.top1),
+            twin_within_one: f.localisation.as_ref().map(|l| l.within_one),
+            pooled: at1(&f.vpr),
+            grid: at1(&f.vpr_grid),
+            grid_auc: f.vpr_grid.as_ref().map(|v| v.auc_pr),
+        }
+    }
+
+    fn of_row(c: &ModelRow) -> Self {
+        Protocols {
+            top1: c.target.as_ref().map(|t| t.top1),
+            macro_f1: c.target.as_ref().map(|t| t.macro_f1),
+            twin_top1: c.target_localisation.as_ref().map(|l| l.top1),
+            twin_within_one: c.target_localisation.as_ref().map(|l| l.within_one),
+            pooled: c.target_recall_at_1,
+            grid: c.target_grid_recall_at_1,
+            grid_auc: c.target_grid_auc_pr,
+        }
+    }
+}
+
+/// The three protocols on the real walks in one table, mean ± sd over the main model's
+/// seeds: (1) place classification of real frames, (2) localisation of the query walk
+/// against the twin's renders by nearest render, (3) real-to-real retrieval — for the
+/// control (the network at its initial weights), renders only, and after each fine-tuning.
+fn protocols_table(r: &Results) -> String {
+    let Some(b) = r.before.as_ref().filter(|b| b.vpr.is_some()) else { return String::new() };
+    let mut groups: Vec<(String, Vec<Protocols>)> = Vec::new();
+    if let Some(u) = &r.untrained {
+        groups.push((if r.init.is_some() { "the network at its initial weights (control)" } else { "the network untrained (control)" }.to_string(), vec![Protocols::of(u)]));
+    }
+    groups.push(("renders only".to_string(), std::iter::once(Protocols::of(b)).chain(r.spread.iter().map(Protocols::of_row)).collect()));
+    for (k, (fraction, a)) in r.after.iter().enumerate() {
+        let seeds = r.after_seeds.iter().filter_map(|(_, after)| after.get(k)).map(|(_, f)| Protocols::of(f));
+        groups.push((format!("fine-tuned on {:.0} % of ref", fraction * 100.0), std::iter::once(Protocols::of(a)).chain(seeds).collect()));
+    }
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier; (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) macro F1 | (2) place top-1 | (2) within ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    for (name, runs) in &groups {
+        let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+    }
+    md + "\nChance: one place in the number of places for (1) and (2).\n\n"
+}
+
 /// Sequence matching on the walks, its own protocol: every descriptor (the model's pooled
 /// and grid descriptors before and after fine-tuning, the untrained control, SAD, HOG) with
 /// SeqSLAM-style matching, beside its single-image Recall@1.
@@ -189,6 +250,7 @@ pub fn markdown(r: &Results) -> String {
     let mut md = format!("# Workbench: {}\n\nTarget: {}. Model parameters: {}. Config hash `{}`{}.\n\n", r.experiment, r.target, r.parameters, &r.config_hash[..16], r.git_revision.as_deref().map_or(String::new(), |g| format!(", revision `{}`", &g[..g.len().min(12)])));
     md += &format!("Initialised from: {}.\n\n", r.init.as_deref().unwrap_or("random weights (seeded)"));
     md += &headline_block(r);
+    md += &protocols_table(r);
     md += &classification_table("Synthetic test split (unseen 1 m cells of the training render)", &r.synthetic_test);
     if let Some(t) = &r.test_renders {
         md += &classification_table("Test renders (the training profile, a new render seed)", t);
@@ -237,7 +299,7 @@ pub fn markdown(r: &Results) -> String {
     let g1 = |c: &ModelRow| recall(c.target_grid_recall_at_1);
     let c1 = |c: &ModelRow| recall(c.target_grid_centred_recall_at_1);
     if r.comparison.len() > 1 {
-        md += &format!("## Model comparison (same renders, same recipe)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        md += &format!("## Model comparison (same renders; the main recipe, or a `[compare]` entry's own size, epochs and learning rate)\n\n| model | parameters | train img/s | synthetic top-1 | synthetic F1 | {target} top-1 | {target} P | {target} R | {target} F1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for c in &r.comparison {
             md += &format!("| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", c.model, c.parameters, c.train_images_per_s, pct(c.synthetic.top1), pct(c.synthetic.macro_f1), cell(c, |x| x.top1), cell(c, |x| x.macro_precision), cell(c, |x| x.macro_recall), cell(c, |x| x.macro_f1), r1(c), g1(c), c1(c));
         }
@@ -467,6 +529,10 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             out.push(("real Recall@1, 4×4 grid centred per walk (before)".into(), v.recall_at[0]));
         }
         out.push(("real classification top-1 (before)".into(), b.classification.top1));
+        if let Some(l) = &b.localisation {
+            out.push(("real localisation against the twin, place top-1 (before)".into(), l.top1));
+            out.push(("real localisation against the twin, within ±1 place (before)".into(), l.within_one));
+        }
     }
     if let Some(p) = &r.pose_retrieval {
         out.extend(p.median_position_error_m.map(|v| ("real pose retrieval: median position error (m)".to_string(), v)));
@@ -476,6 +542,9 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             out.push((format!("real Recall@1 (after {:.0} %)", f * 100.0), v.recall_at[0]));
         }
         out.push((format!("real classification top-1 (after {:.0} %)", f * 100.0), a.classification.top1));
+        if let Some(l) = &a.localisation {
+            out.push((format!("real localisation against the twin, place top-1 (after {:.0} %)", f * 100.0), l.top1));
+        }
     }
     if let Some(h) = &r.held_out {
         out.push(("held-out synthetic top-1".into(), h.top1));

@@ -58,6 +58,9 @@ pub struct ModelRow {
     /// Training curves (per epoch).
     #[serde(default)]
     pub training: Vec<train::EpochMetrics>,
+    /// The query walk localised against the twin's renders ([`RealFigures::localisation`]).
+    #[serde(default)]
+    pub target_localisation: Option<crate::eval::localise::Localisation>,
     /// What real data its training saw beside the renders (`none`, or the adaptation
     /// method and its unlabelled frames); `None` in results written before it was kept.
     #[serde(default)]
@@ -76,12 +79,24 @@ pub(super) struct EvalSet<'a> {
     pub(super) target: &'a Target,
 }
 
+impl EvalSet<'_> {
+    /// The renders the real walk is localised against: the test renders, else the
+    /// synthetic test split.
+    pub(super) fn map(&self) -> &[Sample] {
+        if self.test_renders.is_empty() {
+            self.synthetic
+        } else {
+            self.test_renders
+        }
+    }
+}
+
 /// The table row of a trained model, with what it predicted on the synthetic test split
 /// and its figures on the target.
 pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on: &EvalSet) -> Result<(ModelRow, Predictions, Measured, Option<Classification>), WorkbenchError> {
     let (classes, target) = (on.classes, on.target);
     let p = evaluation::predict(trained.model.as_ref(), on.synthetic)?;
-    let measured = target.measure(trained.model.as_ref(), classes, false)?;
+    let measured = target.measure(trained.model.as_ref(), classes, false, on.map())?;
     let test_renders = if on.test_renders.is_empty() {
         None
     } else {
@@ -109,6 +124,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         domain_gap,
         training: trained.curves.clone(),
         real_data: Some(trained.real_data.clone()),
+        target_localisation: measured.walks.as_ref().and_then(|w| w.localisation.clone()),
     };
     Ok((row, p, measured, test_renders))
 }

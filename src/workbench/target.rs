@@ -74,7 +74,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -83,7 +83,9 @@ impl Target {
     /// gives the VPR figures of the queries against the references, from the pooled
     /// embeddings and from the grid descriptors, and the place classification of every frame or, with `queries_only`,
     /// of the query walk.
-    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool) -> Result<Measured, WorkbenchError> {
+    /// `map` (labelled renders, e.g. the test renders) is the twin the query walk is also
+    /// localised against ([`crate::eval::localise`]; skipped when empty).
+    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, map: &[Sample]) -> Result<Measured, WorkbenchError> {
         match self {
             Target::Walks { walks, places } => {
                 let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), *places), split: "test".into(), pose: None }).collect::<Vec<_>>();
@@ -97,7 +99,14 @@ impl Target {
                     compare(queries, refs, evaluation::retrieval::cosine, &walks.matches)
                 };
                 let start = if queries_only { nr } else { 0 };
+                let localisation = if map.is_empty() {
+                    None
+                } else {
+                    let r = evaluation::predict(m, map)?;
+                    Some(crate::eval::localise::localise(&p.grids[nr..], &p.truth[nr..], &r.grids, &r.truth))
+                };
                 let figures = RealFigures {
+                    localisation,
                     vpr: Some(retrieval(&p.embeddings, vpr::match_walks)),
                     vpr_grid: Some(retrieval(&p.grids, vpr::match_walks)),
                     vpr_grid_centred: Some(retrieval(&p.grids, vpr::match_walks_centred)),
