@@ -84,6 +84,17 @@ fn corrupt_meshes_are_reported() {
 }
 
 #[test]
+fn a_gltf_attribute_naming_a_missing_accessor_is_an_error_not_a_panic() {
+    // Found by tests/fuzz.rs: gltf-json 1.4 panics validating a POSITION accessor index out
+    // of range (here the file has no `accessors` at all).
+    let gltf = br#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}]}"#;
+    let t = TempScene::new(&format!("{GOOD}\n[[meshes]]\npath = \"square.gltf\"\n"));
+    std::fs::write(t.file("square.gltf"), gltf).unwrap();
+    let e = load_error(&t);
+    assert!(e.contains("square.gltf") && e.contains("attributes.POSITION is accessor 0, but the file has 0"), "{e}");
+}
+
+#[test]
 fn self_intersecting_polygon() {
     let extra = "\n[[slabs]]\npolygon = [[0, 0], [4, 4], [4, 0], [0, 4]]\nelevation = 0\nmaterial = \"grey\"\n";
     let e = error_of(extra);

@@ -74,7 +74,39 @@ fn gltf_image(path: &Path, index: usize, data: &gltf::image::Data) -> Result<Tex
     Ok(Texture { path: path.with_file_name(format!("{}#image{index}", path.file_name().unwrap_or_default().to_string_lossy())), image })
 }
 
+/// gltf-json 1.4's validation indexes the accessors with a primitive's `POSITION` before it
+/// checks that index, and panics on one out of range (found by `tests/fuzz.rs`): checked
+/// here first, on the JSON of a `.gltf` or of a `.glb`'s first chunk.
+fn check_attribute_indices(path: &Path) -> Result<(), SceneError> {
+    let bytes = std::fs::read(path).map_err(|e| SceneError::file(path, format!("cannot read: {e}")))?;
+    let json: &[u8] = if bytes.starts_with(b"glTF") {
+        match gltf::binary::Glb::from_slice(&bytes) {
+            Ok(glb) => return check_json(path, &glb.json),
+            Err(e) => return Err(SceneError::file(path, format!("not a valid glTF 2.0 file: {e}"))),
+        }
+    } else {
+        &bytes
+    };
+    check_json(path, json)
+}
+
+fn check_json(path: &Path, json: &[u8]) -> Result<(), SceneError> {
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(json) else { return Ok(()) }; // gltf names the syntax error
+    let accessors = v.get("accessors").and_then(|a| a.as_array()).map_or(0, Vec::len);
+    for (m, mesh) in v.get("meshes").and_then(|m| m.as_array()).into_iter().flatten().enumerate() {
+        for (k, prim) in mesh.get("primitives").and_then(|p| p.as_array()).into_iter().flatten().enumerate() {
+            for (name, index) in prim.get("attributes").and_then(|a| a.as_object()).into_iter().flatten() {
+                if index.as_u64().is_some_and(|i| i >= accessors as u64) {
+                    return Err(SceneError::file(path, format!("not a valid glTF 2.0 file: meshes[{m}].primitives[{k}].attributes.{name} is accessor {index}, but the file has {accessors}")));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 fn load_gltf(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
+    check_attribute_indices(path)?;
     let (doc, buffers, images) = gltf::import(path).map_err(|e| SceneError::file(path, format!("not a valid glTF 2.0 file: {e}")))?;
     let file_name = path.file_name().unwrap_or_default().to_string_lossy().to_string();
     let mut material_ids: HashMap<Option<usize>, usize> = HashMap::new();
