@@ -54,6 +54,15 @@ pub enum Command {
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
+        /// Also write one contact-sheet PNG here: a row per camera (the scene's first
+        /// `--sheet-rows`), columns RGB | depth (near bright) | semantic mask | instance
+        /// mask, every tile scaled to the rows' common height. Its folder must exist (or be
+        /// `--out`).
+        #[arg(long, value_name = "FILE.png")]
+        sheet: Option<PathBuf>,
+        /// How many cameras (the scene's first, in file order) the contact sheet shows.
+        #[arg(long, value_name = "N", default_value_t = preview::SHEET_ROWS, requires = "sheet", value_parser = clap::value_parser!(u32).range(1..=64))]
+        sheet_rows: u32,
     },
     /// Render a training set from a scene file: poses, randomisation, sensor model,
     /// manifest; sharded, resumable.
@@ -235,7 +244,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ifc { action } => ifc::run(action),
         Command::Preview(args) => preview::preview(args, cli.adapter.as_deref()),
-        Command::Previews { scene, out } => preview::previews(&scene, &out, cli.adapter.as_deref()),
+        Command::Previews { scene, out, sheet, sheet_rows } => preview::previews(&scene, &out, sheet.as_deref(), sheet_rows as usize, cli.adapter.as_deref()),
         Command::Render(args) => dataset::render(args, cli.adapter),
         Command::Merge { dirs, out } => dataset::merge(&dirs, &out),
         Command::Model { action } => model::run(action),
