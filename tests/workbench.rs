@@ -545,3 +545,22 @@ fn the_clip_check_measures_a_rendered_walk_clip_model_on_the_real_walk_pairs() {
     assert!(log.iter().any(|l| l.starts_with("render walk clips: cached")) && log.iter().any(|l| l.starts_with("train the walk clip model") && l.contains("cached")), "{log:?}");
     assert_eq!(again.clips, r.clips);
 }
+
+#[test]
+fn report_compare_fails_on_a_stated_regression() {
+    let old = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/metrics-small.json");
+    let tmp = tempfile::tempdir().unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&old).unwrap()).unwrap();
+    let top1 = v["synthetic_test"]["top1"].as_f64().unwrap();
+    v["synthetic_test"]["top1"] = serde_json::json!(top1 - 0.1);
+    let new = tmp.path().join("new.json");
+    std::fs::write(&new, v.to_string()).unwrap();
+    let run = |args: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_simgap")).args(["report", "--compare"]).arg(&old).arg(&new).args(args).output().unwrap();
+    assert!(run(&[]).status.success(), "without --fail-on-drop a comparison only reports");
+    assert!(run(&["--fail-on-drop", "0.2"]).status.success());
+    let o = run(&["--fail-on-drop", "0.05"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("synthetic test top-1") && e.contains("worse by 0.1000"), "{e}");
+    let o = run(&["--fail-on-drop=-1"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--fail-on-drop must be"));
+}

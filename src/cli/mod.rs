@@ -133,6 +133,10 @@ pub enum Command {
         /// The two metrics.json files, old then new.
         #[arg(long, num_args = 2, required = true, value_names = ["OLD", "NEW"])]
         compare: Vec<PathBuf>,
+        /// Exit non-zero when a headline figure got worse by more than this (a fall, or a
+        /// rise of an error or a domain gap), naming each; e.g. 0.05 in a user's CI.
+        #[arg(long, value_name = "DELTA")]
+        fail_on_drop: Option<f64>,
     },
     /// Regenerate the procedural textures shipped in `textures/`.
     Textures {
@@ -280,10 +284,19 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Sensor { action } => sensor::run(action),
         Command::Twin { action } => twin::run(action, cli.adapter.as_deref()),
-        Command::Report { compare } => {
+        Command::Report { compare, fail_on_drop } => {
             let read = |p: &PathBuf| -> Result<crate::workbench::Results> { serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not a workbench metrics.json", p.display())) };
             let (old, new) = (read(&compare[0])?, read(&compare[1])?);
             println!("{}", crate::workbench::report::compare(&old, &new));
+            if let Some(tolerance) = fail_on_drop {
+                if !(tolerance >= 0.0) {
+                    anyhow::bail!("--fail-on-drop must be a number ≥ 0, not {tolerance}");
+                }
+                let worse = crate::workbench::report::regressions(&old, &new, tolerance);
+                if !worse.is_empty() {
+                    anyhow::bail!("{} figure(s) of {} got worse than {}:\n  {}", worse.len(), compare[1].display(), compare[0].display(), worse.join("\n  "));
+                }
+            }
             Ok(())
         }
         Command::Workbench { experiment, out, force, from } if crate::workbench::experiment::Header::kind_of(&experiment)? == "junctions" => {

@@ -575,9 +575,47 @@ pub fn compare(old: &Results, new: &Results) -> String {
     md
 }
 
+/// Whether a lower value of the [`headline`] figure `name` is better (errors and gaps).
+fn lower_is_better(name: &str) -> bool {
+    name.contains("error") || name.starts_with("domain gap")
+}
+
+/// The figures of [`headline`] that got worse from `old` to `new` by more than `tolerance`
+/// (fell, or rose for an error or a gap), each as a line naming it and both values; a
+/// figure missing from `new` counts as worse.
+pub fn regressions(old: &Results, new: &Results, tolerance: f64) -> Vec<String> {
+    let b = headline(new);
+    headline(old)
+        .into_iter()
+        .filter_map(|(name, x)| match b.iter().find(|(m, _)| *m == name).map(|(_, y)| *y) {
+            None => Some(format!("{name}: {x:.4} → missing")),
+            Some(y) => {
+                let worse = if lower_is_better(&name) { y - x } else { x - y };
+                (worse > tolerance).then(|| format!("{name}: {x:.4} → {y:.4} (worse by {worse:.4}, more than {tolerance})"))
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::mean_sd;
+
+    #[test]
+    fn regressions_by_hand() {
+        let old: super::Results = serde_json::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/metrics-small.json")).unwrap()).unwrap();
+        let mut new = old.clone();
+        assert!(super::regressions(&old, &new, 0.0).is_empty());
+        new.synthetic_test.top1 -= 0.05;
+        new.domain_gap.as_mut().unwrap().frechet -= 1.0; // lower gap: better
+        let r = super::regressions(&old, &new, 0.02);
+        assert_eq!(r.len(), 1, "{r:?}");
+        assert!(r[0].starts_with("synthetic test top-1") && r[0].contains("worse by 0.0500"), "{r:?}");
+        assert!(super::regressions(&old, &new, 0.06).is_empty());
+        new.domain_gap.as_mut().unwrap().frechet += 3.0; // a gap 2 above the old: worse
+        let r = super::regressions(&old, &new, 0.06);
+        assert!(r.len() == 1 && r[0].starts_with("domain gap: Fréchet") && r[0].contains("worse by 2.0000"), "{r:?}");
+    }
 
     #[test]
     fn mean_and_sample_standard_deviation() {
