@@ -289,7 +289,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let (old, new) = (read(&compare[0])?, read(&compare[1])?);
             println!("{}", crate::workbench::report::compare(&old, &new));
             if let Some(tolerance) = fail_on_drop {
-                if !(tolerance >= 0.0) {
+                if tolerance.is_nan() || tolerance < 0.0 {
                     anyhow::bail!("--fail-on-drop must be a number ≥ 0, not {tolerance}");
                 }
                 let worse = crate::workbench::report::regressions(&old, &new, tolerance);
