@@ -1,5 +1,6 @@
 //! Training: a micro ViL learns the corridor's orientation classes from a rendered set;
-//! a killed run resumes bit for bit; fine-tuning leaves frozen layers bit-identical.
+//! a killed run resumes bit for bit (SIGKILL at random points included), a damaged last
+//! checkpoint is found by its hashes and the one before it resumes; fine-tuning leaves frozen layers bit-identical.
 
 use simgap::model::Params;
 use simgap::train::{self, data::ImageSet, Recipe};
@@ -82,13 +83,91 @@ fn a_killed_run_resumes_bit_for_bit() {
     train::train(&r, killed.path(), true, |_, _, _| {}, |_| {}).unwrap();
     assert!(bytes(&straight.path().join("last.safetensors")) == bytes(&killed.path().join("last.safetensors")), "resumed weights must be bit-identical");
     assert!(bytes(&straight.path().join("checkpoint/optimizer.safetensors")) == bytes(&killed.path().join("checkpoint/optimizer.safetensors")));
-    let strip = |p: &Path| std::fs::read_to_string(p.join("metrics.jsonl")).unwrap().lines().map(|l| {
+    assert_eq!(metrics_without_timings(straight.path()), metrics_without_timings(killed.path()));
+}
+
+/// The metrics of a run without its timings.
+fn metrics_without_timings(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().map(|l| {
         let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
         v.as_object_mut().unwrap().remove("images_per_s");
         v.as_object_mut().unwrap().remove("seconds");
         v
-    }).collect::<Vec<_>>();
-    assert_eq!(strip(straight.path()), strip(killed.path()));
+    }).collect()
+}
+
+#[test]
+fn sigkill_at_random_points_then_resume_ends_bit_for_bit() {
+    // `simgap train` killed with SIGKILL at seeded random moments (mid-epoch, mid-checkpoint
+    // write when the draw falls there), resumed each time, ends with the weights, optimiser
+    // and metrics of an uninterrupted run.
+    use rand::{Rng, SeedableRng};
+    let data = rendered(8, 32);
+    let args = |out: &Path| -> Vec<String> {
+        ["train", "--data", data.to_str().unwrap(), "--model", "vil-micro", "--epochs", "5", "--size", "32", "--lr", "2e-3", "--warmup", "1", "--no-flip", "--seed", "1", "--out", out.to_str().unwrap()].into_iter().map(String::from).collect()
+    };
+    let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let started = std::time::Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(args(straight.path())).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let full = started.elapsed().as_millis() as u64;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+    let mut kills = 0;
+    for attempt in 0..6 {
+        let mut a = args(killed.path());
+        if attempt > 0 {
+            a.push("--resume".into());
+        }
+        let mut child = Command::new(env!("CARGO_BIN_EXE_simgap")).args(&a).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(rng.random_range(full / 10..full.max(20) * 2 / 3)));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL
+            kills += 1;
+        }
+        child.wait().unwrap();
+    }
+    assert!(kills >= 3, "only {kills} of 6 runs were still running when killed");
+    let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(args(killed.path())).arg("--resume").output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for file in ["last.safetensors", "best.safetensors", "checkpoint/optimizer.safetensors", "checkpoint/weights.safetensors"] {
+        assert!(bytes(&straight.path().join(file)) == bytes(&killed.path().join(file)), "{file} after {kills} kills must be bit-identical");
+    }
+    assert_eq!(metrics_without_timings(straight.path()), metrics_without_timings(killed.path()));
+}
+
+#[test]
+fn a_damaged_last_checkpoint_is_found_and_the_one_before_resumes() {
+    let data = rendered(8, 32);
+    let r = recipe(&data, 32, 4);
+    let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
+    // Stopped in epoch 4: checkpoints after epochs 3 (checkpoint/) and 2 (checkpoint.prev/).
+    let stop = |run: &Path| {
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            train::train(&r, run, false, |epoch, done, _| assert!(!(epoch == 4 && done == 1), "killed"), |_| {}).unwrap();
+        }));
+        assert!(outcome.is_err());
+    };
+    stop(killed.path());
+    let weights = killed.path().join("checkpoint/weights.safetensors");
+    let mut b = bytes(&weights);
+    let at = b.len() - 5;
+    b[at] ^= 0x10; // one bit of a weight: still a readable safetensors file
+    std::fs::write(&weights, &b).unwrap();
+    train::train(&r, killed.path(), true, |_, _, _| {}, |_| {}).unwrap();
+    assert!(bytes(&straight.path().join("last.safetensors")) == bytes(&killed.path().join("last.safetensors")), "resumed from epoch 2, bit-identical");
+    assert_eq!(metrics_without_timings(straight.path()), metrics_without_timings(killed.path()));
+    // Both damaged: a clear error naming the files.
+    let again = tempfile::tempdir().unwrap();
+    stop(again.path());
+    for dir in ["checkpoint", "checkpoint.prev"] {
+        let p = again.path().join(dir).join("optimizer.safetensors");
+        let mut b = bytes(&p);
+        b.truncate(b.len() / 2);
+        std::fs::write(&p, &b).unwrap();
+    }
+    let e = train::train(&r, again.path(), true, |_, _, _| {}, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("no complete checkpoint") && e.contains("checkpoint.prev/optimizer.safetensors") && e.contains("SHA-256"), "{e}");
 }
 
 /// A folder of unlabelled "target" frames unlike the renders (warm gradients).

@@ -137,6 +137,62 @@ pub struct State {
     pub step: u64,
     /// Best validation accuracy so far and its epoch.
     pub best: Option<(f64, u64)>,
+    /// SHA-256 of each file of the checkpoint beside this record (name → hex), checked on
+    /// resume; empty in the record a run starts from.
+    #[serde(default)]
+    pub files: std::collections::BTreeMap<String, String>,
+}
+
+/// The checkpoint folders of a run, newest first: `checkpoint/` and the one before it,
+/// `checkpoint.prev/`. A checkpoint is written whole into `checkpoint.next/` and then
+/// renamed into place (the last becoming `checkpoint.prev/`), so a kill at any point leaves
+/// at least one complete checkpoint, and a corrupt one is found by its hashes.
+const CHECKPOINTS: [&str; 2] = ["checkpoint", "checkpoint.prev"];
+
+/// The state of checkpoint folder `dir` when every file it lists has its hash; why not
+/// otherwise.
+fn verified(dir: &Path) -> Result<State, String> {
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| format!("{}: {e}", sp.display()))?;
+    let state: State = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", sp.display()))?;
+    if state.files.is_empty() {
+        return Err(format!("{}: lists no files (written before checkpoints were hashed)", sp.display()));
+    }
+    for (name, hash) in &state.files {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        if crate::dataset::manifest::sha256_hex(&bytes) != *hash {
+            return Err(format!("{}: its SHA-256 differs from the one state.json recorded (a damaged or half-written file)", path.display()));
+        }
+    }
+    Ok(state)
+}
+
+/// The newest complete checkpoint of `run` (folder and state); None when there is none
+/// at all; an error naming every damaged one when none is complete. A damaged newest
+/// checkpoint with a complete one before it is reported and skipped.
+fn latest_checkpoint(run: &Path) -> Result<Option<(PathBuf, State)>, ModelError> {
+    let mut problems = Vec::new();
+    for name in CHECKPOINTS {
+        let dir = run.join(name);
+        if !dir.join("state.json").exists() {
+            continue;
+        }
+        match verified(&dir) {
+            Ok(state) => {
+                for p in &problems {
+                    tracing::warn!("{p}; resuming from the checkpoint before it ({}, epoch {})", dir.display(), state.epoch);
+                }
+                return Ok(Some((dir, state)));
+            }
+            Err(e) => problems.push(e),
+        }
+    }
+    if problems.is_empty() {
+        Ok(None)
+    } else {
+        Err(ModelError::Config(format!("no complete checkpoint to resume from: {}", problems.join("; "))))
+    }
 }
 
 /// Label-smoothed cross-entropy from log-softmax (differentiable).
@@ -240,7 +296,6 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         return Err(ModelError::Config(format!("{}: no training images", recipe.data.display())));
     }
     std::fs::create_dir_all(run).map_err(|e| io(run, e))?;
-    let ckpt = run.join("checkpoint");
     let (mut m, loaded) = build_model(recipe, &device)?;
     if let Some(l) = &loaded {
         tracing::info!("initialised from {l}");
@@ -252,14 +307,14 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     };
     let own = aligner.as_ref().and_then(|a| a.method.params()).map(|p| p.trainable()).unwrap_or_default();
     let mut opt = AdamW::new(m.params().trainable().into_iter().chain(own).collect::<Vec<_>>(), recipe.adamw)?;
-    let mut state = State { epoch: 0, step: 0, best: None };
-    if resume && ckpt.join("state.json").exists() {
+    let mut state = State { epoch: 0, step: 0, best: None, files: Default::default() };
+    let found = if resume { latest_checkpoint(run)? } else { None };
+    if let Some((ckpt, saved_state)) = found {
         let saved = read_recipe(run)?;
         if saved != *recipe {
             return Err(ModelError::Config(format!("{}: --resume with a different recipe (see recipe.json)", run.display())));
         }
-        let sp = ckpt.join("state.json");
-        state = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| io(&sp, e))?).map_err(|e| io(&sp, e))?;
+        state = saved_state;
         model::weights::load(m.as_mut(), &ckpt.join("weights.safetensors"), HeadFit::Exact)?;
         if let Some(p) = aligner.as_mut().and_then(|a| a.method.params_mut()) {
             let path = ckpt.join("align.safetensors");
@@ -338,15 +393,27 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             state.best = Some((score, epoch));
             m.params().save(&run.join("best.safetensors"))?;
         }
-        // The checkpoint: weights, optimiser moments, then the state record last (the
-        // record names a complete checkpoint; a kill before it leaves the previous one).
-        std::fs::create_dir_all(&ckpt).map_err(|e| io(&ckpt, e))?;
-        m.params().save(&ckpt.join("weights.safetensors"))?;
-        opt.save(&ckpt.join("optimizer.safetensors"))?;
+        // The checkpoint, whole, into checkpoint.next/ (weights, optimiser moments, the
+        // aligner, then the record with their hashes), then renamed into place.
+        let next = run.join("checkpoint.next");
+        let _ = std::fs::remove_dir_all(&next);
+        std::fs::create_dir_all(&next).map_err(|e| io(&next, e))?;
+        m.params().save(&next.join("weights.safetensors"))?;
+        opt.save(&next.join("optimizer.safetensors"))?;
         if let Some(a) = &aligner {
-            adapt::align::save(a, &ckpt.join("align.safetensors"))?;
+            adapt::align::save(a, &next.join("align.safetensors"))?;
         }
-        write_json(&ckpt.join("state.json"), &state)?;
+        state.files = ["weights.safetensors", "optimizer.safetensors", "align.safetensors"]
+            .into_iter()
+            .filter_map(|name| std::fs::read(next.join(name)).ok().map(|b| (name.to_string(), crate::dataset::manifest::sha256_hex(&b))))
+            .collect();
+        write_json(&next.join("state.json"), &state)?;
+        let (ckpt, prev) = (run.join(CHECKPOINTS[0]), run.join(CHECKPOINTS[1]));
+        if ckpt.exists() {
+            let _ = std::fs::remove_dir_all(&prev);
+            std::fs::rename(&ckpt, &prev).map_err(|e| io(&prev, e))?;
+        }
+        std::fs::rename(&next, &ckpt).map_err(|e| io(&ckpt, e))?;
         let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
         writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
         on_epoch(&metrics);
