@@ -4,6 +4,10 @@
 # When every pod has succeeded, join the shards:
 #   simgap merge /data/corridor-v1/shard-* --out /data/corridor-v1-merged
 # Frame i depends only on (seed, i): any shard count gives the same dataset.
+# The image: `sudo deploy/image/build.sh` writes target/image/simgap-<version>.oci.tar
+# (Debian 12, lavapipe, simgap, the shipped scenes in /opt/simgap); push it to your
+# registry and name it below:
+#   skopeo copy oci-archive:target/image/simgap-0.1.0.oci.tar docker://registry.example.com/simgap:0.1.0
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -18,7 +22,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: render
-          image: registry.example.com/simgap:latest   # an image with simgap and Mesa's lavapipe (or a GPU driver)
+          image: registry.example.com/simgap:0.1.0   # deploy/image/build.sh's image, pushed (above)
           command: ["simgap", "render", "/scenes/office_corridor.toml",
                     "--poses", "places", "--per-class", "360", "--size", "512x512",
                     "--seed", "1", "--shard", "auto", "--resume", "--jobs", "2",

@@ -5,6 +5,10 @@
 #   sbatch deploy/slurm/render.sbatch
 # then, when all tasks are done:
 #   simgap merge "$OUT"/shard-* --out "$OUT-merged"
+# With simgap installed on the nodes this runs as is; with the image of
+# deploy/image/build.sh instead, convert it once for Apptainer/Singularity
+#   apptainer build simgap.sif oci-archive://target/image/simgap-0.1.0.oci.tar
+# and set SIMGAP="apptainer exec simgap.sif simgap" before sbatch.
 #SBATCH --job-name=simgap-render
 #SBATCH --array=0-7
 #SBATCH --cpus-per-task=4
@@ -16,5 +20,6 @@ set -euo pipefail
 SCENE=${SCENE:-scenes/office_corridor.toml}
 OUT=${OUT:-datasets/corridor-v1}
 export LP_NUM_THREADS=${SLURM_CPUS_PER_TASK:-2}
-srun simgap render "$SCENE" --poses places --per-class 360 --size 512x512 --seed 1 \
+SIMGAP=${SIMGAP:-simgap}
+srun $SIMGAP render "$SCENE" --poses places --per-class 360 --size 512x512 --seed 1 \
     --shard auto --resume --jobs 2 --with depth,masks --format webdataset --out "$OUT"
