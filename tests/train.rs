@@ -2,43 +2,12 @@
 //! a killed run resumes bit for bit (SIGKILL at random points included), a damaged last
 //! checkpoint is found by its hashes and the one before it resumes; fine-tuning leaves frozen layers bit-identical.
 
+mod common;
+use common::{micro_recipe as recipe, rendered_orientations as rendered};
 use simgap::model::Params;
-use simgap::train::{self, data::ImageSet, Recipe};
-use std::path::{Path, PathBuf};
+use simgap::train::{self, data::ImageSet};
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
-
-/// Renders the corridor's `orientations` pose set once (5 classes) at `size`².
-fn rendered(per_class: u32, size: u32) -> PathBuf {
-    static DIRS: OnceLock<std::sync::Mutex<std::collections::HashMap<(u32, u32), PathBuf>>> = OnceLock::new();
-    let dirs = DIRS.get_or_init(Default::default);
-    let mut map = dirs.lock().unwrap();
-    map.entry((per_class, size))
-        .or_insert_with(|| {
-            let dir = std::env::temp_dir().join(format!("simgap-train-test-{}-{per_class}-{size}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&dir);
-            let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
-            let out = Command::new(env!("CARGO_BIN_EXE_simgap"))
-                .args(["render", scene.to_str().unwrap(), "--poses", "orientations", "--per-class", &per_class.to_string(), "--size", &format!("{size}x{size}"), "--seed", "3", "--out"])
-                .arg(&dir)
-                .output()
-                .unwrap();
-            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-            dir
-        })
-        .clone()
-}
-
-fn recipe(data: &Path, size: usize, epochs: u64) -> Recipe {
-    let set = ImageSet::open(data).unwrap();
-    let mut r = Recipe::paper("vil-micro", set.classes, size, data.to_path_buf());
-    r.epochs = epochs;
-    r.warmup_epochs = 1;
-    r.lr = 2e-3;
-    r.augment.flip = false; // flips would swap left and right orientations
-    r.seed = 1;
-    r
-}
 
 #[test]
 fn a_micro_vil_learns_orientations_well_above_chance() {

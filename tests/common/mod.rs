@@ -85,3 +85,39 @@ pub fn mean_luma(frame: &Frame) -> f32 {
 pub fn scenes_dir() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes"))
 }
+
+/// Renders the corridor's `orientations` pose set once (5 classes) at `size`².
+pub fn rendered_orientations(per_class: u32, size: u32) -> PathBuf {
+    use std::process::Command;
+    use std::sync::OnceLock;
+    static DIRS: OnceLock<std::sync::Mutex<std::collections::HashMap<(u32, u32), PathBuf>>> = OnceLock::new();
+    let dirs = DIRS.get_or_init(Default::default);
+    let mut map = dirs.lock().unwrap();
+    map.entry((per_class, size))
+        .or_insert_with(|| {
+            let dir = std::env::temp_dir().join(format!("simgap-train-test-{}-{per_class}-{size}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+            let out = Command::new(env!("CARGO_BIN_EXE_simgap"))
+                .args(["render", scene.to_str().unwrap(), "--poses", "orientations", "--per-class", &per_class.to_string(), "--size", &format!("{size}x{size}"), "--seed", "3", "--out"])
+                .arg(&dir)
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            dir
+        })
+        .clone()
+}
+
+/// The micro-ViL recipe the training tests share: `epochs` epochs at `size`², lr 2e-3, no
+/// flips (they would swap left and right orientations), seed 1.
+pub fn micro_recipe(data: &Path, size: usize, epochs: u64) -> simgap::train::Recipe {
+    let set = simgap::train::data::ImageSet::open(data).unwrap();
+    let mut r = simgap::train::Recipe::paper("vil-micro", set.classes, size, data.to_path_buf());
+    r.epochs = epochs;
+    r.warmup_epochs = 1;
+    r.lr = 2e-3;
+    r.augment.flip = false; // flips would swap left and right orientations
+    r.seed = 1;
+    r
+}
