@@ -564,3 +564,50 @@ fn report_compare_fails_on_a_stated_regression() {
     let o = run(&["--fail-on-drop=-1"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--fail-on-drop must be"));
 }
+
+#[test]
+fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
+    // `simgap workbench` killed with SIGKILL three times at seeded random moments, then run
+    // again: it resumes at the stage it was in and ends with the figures and weights of an
+    // uninterrupted run.
+    use rand::{Rng, SeedableRng};
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    experiment(tmp.path(), real.to_str().unwrap(), 1);
+    let exp = tmp.path().join("exp.toml");
+    let run = |out: &Path| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_simgap"));
+        c.arg("workbench").arg(&exp).arg("--out").arg(out).env("XDG_RUNTIME_DIR", std::env::temp_dir());
+        c
+    };
+    let (straight, killed) = (tmp.path().join("straight"), tmp.path().join("killed"));
+    let started = std::time::Instant::now();
+    let o = run(&straight).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let full = started.elapsed().as_millis() as u64;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+    let mut kills = 0;
+    for _ in 0..3 {
+        let mut child = run(&killed).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(rng.random_range(full / 5..full * 3 / 4)));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL
+            kills += 1;
+        }
+        child.wait().unwrap();
+    }
+    assert!(kills >= 2, "only {kills} of 3 runs were still running when killed");
+    let o = run(&killed).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Every headline figure equal both ways (no figure worse by more than 0 either way).
+    for (a, b) in [(&straight, &killed), (&killed, &straight)] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_simgap")).args(["report", "--fail-on-drop", "0", "--compare"]).arg(a.join("metrics.json")).arg(b.join("metrics.json")).output().unwrap();
+        assert!(o.status.success(), "after {kills} kills: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    for file in ["train/run/last.safetensors", "train/run/best.safetensors"] {
+        let (a, b) = (straight.join(file), killed.join(file));
+        assert!(a.is_file(), "{}", a.display());
+        assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "{file} must be bit-identical after {kills} kills");
+    }
+}
