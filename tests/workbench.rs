@@ -463,30 +463,51 @@ fn labelled_real_photos_with_poses() {
     assert!(err.contains("kitchen") && err.contains("labels.csv"), "{err}");
 }
 
-#[test]
-fn main_model_starts_from_a_pretrained_checkpoint_and_the_report_says_so() {
+/// A tiny "ImageNet" resnet-micro checkpoint as timm writes it (1000 classes, BatchNorm's
+/// weightless counters beside the statistics) in `dir`, and an experiment file starting its
+/// main model from it with `train_extra` in `[train]`: (the network, checkpoint, experiment).
+fn pretrained_experiment(dir: &Path, train_extra: &str) -> (Box<dyn simgap::model::ImageModel>, std::path::PathBuf, std::path::PathBuf) {
     use candle_core::{Device, Tensor};
-    let tmp = tempfile::tempdir().unwrap();
-    let real = tmp.path().join("real");
+    let real = dir.join("real");
     fake_walks(&real);
-    // An "ImageNet" checkpoint as timm writes it: 1000 classes, BatchNorm's weightless
-    // counters beside the statistics.
     let pretrained = simgap::model::build("resnet-micro", 1000, 32, 42, &Device::Cpu).unwrap();
     let mut tensors: std::collections::HashMap<String, Tensor> = pretrained.params().all().iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
     for n in pretrained.params().all().keys().filter(|n| n.ends_with(".running_mean")) {
         tensors.insert(n.replace("running_mean", "num_batches_tracked"), Tensor::new(10i64, &Device::Cpu).unwrap());
     }
-    let ckpt = tmp.path().join("resnet-micro-in1k.safetensors");
+    let ckpt = dir.join("resnet-micro-in1k.safetensors");
     candle_core::safetensors::save(&tensors, &ckpt).unwrap();
     let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
-    // A learning rate so small that the trained weights are the checkpoint's.
     let text = format!(
-        "[experiment]\nname = \"pretrained\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 2\nsize = [48, 36]\n[train]\nmodel = \"resnet-micro\"\nsize = 32\nepochs = 1\nlr = 1e-20\ninit = \"resnet-micro-in1k.safetensors\"\n[real]\ndata = \"{}\"\nplaces = 12\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n",
+        "[experiment]\nname = \"pretrained\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 2\nsize = [48, 36]\n[train]\nmodel = \"resnet-micro\"\nsize = 32\nepochs = 1\n{train_extra}init = \"resnet-micro-in1k.safetensors\"\n[real]\ndata = \"{}\"\nplaces = 12\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n",
         scene.display(),
         real.display()
     );
-    let path = tmp.path().join("exp.toml");
+    let path = dir.join("exp.toml");
     std::fs::write(&path, text).unwrap();
+    (pretrained, ckpt, path)
+}
+
+#[test]
+fn train_freeze_keeps_the_pretrained_lower_layers_while_the_rest_learns() {
+    use candle_core::Device;
+    let tmp = tempfile::tempdir().unwrap();
+    let (pretrained, _, path) = pretrained_experiment(tmp.path(), "lr = 1e-2\nfreeze = 1\n");
+    let out = tmp.path().join("out");
+    workbench::run(&Experiment::load(&path).unwrap(), &out, None, |_| {}).unwrap();
+    let last = simgap::model::weights::read(&out.join("train/run/last.safetensors"), &Device::Cpu).unwrap();
+    let diff = |name: &str| (&last[name] - pretrained.params().all()[name].as_tensor()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert_eq!(diff("conv1.weight"), 0.0, "the stem is frozen");
+    assert_eq!(diff("layer1.0.conv1.weight"), 0.0, "the first stage is frozen");
+    assert!(diff("layer2.0.conv1.weight") > 0.0, "the second stage trains");
+}
+
+#[test]
+fn main_model_starts_from_a_pretrained_checkpoint_and_the_report_says_so() {
+    use candle_core::Device;
+    let tmp = tempfile::tempdir().unwrap();
+    // A learning rate so small that the trained weights are the checkpoint's.
+    let (pretrained, ckpt, path) = pretrained_experiment(tmp.path(), "lr = 1e-20\n");
     let exp = Experiment::load(&path).unwrap();
     let out = tmp.path().join("out");
     let r = workbench::run(&exp, &out, None, |_| {}).unwrap();

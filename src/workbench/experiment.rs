@@ -424,6 +424,11 @@ pub struct TrainSettings {
     /// `adabn`; the target folder relative to the experiment file and never the query walk).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub align: Option<crate::train::adapt::align::AlignConfig>,
+    /// Layers kept frozen while training on the renders, as `[finetune] freeze` counts them
+    /// (the stem / patch embedding and the first `freeze` stages or blocks; a pretrained
+    /// start keeps what ImageNet learned there); none by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub freeze: Option<usize>,
 }
 
 /// `[train] weights`: which weights of a training run are measured.

@@ -307,6 +307,10 @@ fn recipe_of(t: &TrainSettings, classes: &[String], data: PathBuf) -> Result<Rec
     recipe.init = t.init.clone();
     recipe.adapt = t.adapt.clone();
     recipe.align = t.align.clone();
+    if let Some(k) = t.freeze {
+        let (m, _) = train::build_model(&Recipe { init: None, ..recipe.clone() }, &model::device())?;
+        recipe.frozen = m.freeze_prefixes(k);
+    }
     Ok(recipe)
 }
 
