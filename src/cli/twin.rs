@@ -134,13 +134,11 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             if let Some(c) = &result.camera {
                 println!("camera: {:?}", c.camera);
             }
-            let fit_path = out.join("fit.json");
-            let fitted_scene = result.appearance.is_some().then(|| out.join("fitted.toml"));
             if let Some(test) = test {
                 let test_frames = twin::run::real_frames(&test)?;
                 let twin_materials = s.materials.clone();
                 let fitted_materials = result.appearance.as_ref().map(|a| a.apply(&s.materials));
-                for (name, fit, materials, scene_file) in [("twin", None, &twin_materials, &scene), ("fitted", result.camera.as_ref().map(|c| &c.camera), fitted_materials.as_ref().unwrap_or(&twin_materials), fitted_scene.as_ref().unwrap_or(&scene))] {
+                for (name, fit, materials, scene_file) in [("twin", None, &twin_materials, &scene), ("fitted", result.camera.as_ref().map(|c| &c.camera), fitted_materials.as_ref().unwrap_or(&twin_materials), result.fitted_scene.as_ref().unwrap_or(&scene))] {
                     renderer.set_materials(materials)?;
                     let dir = out.join(format!("test-{name}"));
                     let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit, out: &dir };
@@ -148,7 +146,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
                     println!("{}", twin::run::markdown(&score));
                 }
             }
-            println!("written: {}", fit_path.display());
+            println!("written: {}", out.join("fit.json").display());
             Ok(())
         }
     }

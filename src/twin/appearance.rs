@@ -92,6 +92,14 @@ struct Sums {
     error: f64,
 }
 
+impl Sums {
+    /// Material `m`'s mean real and rendered linear colour in channel `c` over its samples.
+    fn means(&self, m: usize, c: usize) -> (f64, f64) {
+        let k = self.counts[m][c].max(1) as f64;
+        (self.real[m][c] / k, self.render[m][c] / k)
+    }
+}
+
 /// Renders every view with instance ids and pairs the pixels (see the module's docs).
 fn pair(renderer: &mut Renderer, views: &[View], real: &[RgbImage], table: &[Option<usize>], materials: usize) -> Result<Sums, TwinError> {
     let mut s = Sums { real: vec![[0.0; 3]; materials], render: vec![[0.0; 3]; materials], counts: vec![[0; 3]; materials], pixels: vec![0; materials], error: 0.0 };
@@ -164,7 +172,7 @@ pub fn fit_appearance(renderer: &mut Renderer, scene: &Scene, views: &[View], re
             let emits = mat.emissive.max_element() > 0.0;
             let value = if emits { &mut mat.emissive } else { &mut mat.base_color };
             for c in 0..3 {
-                let (b, y, t) = (value[c], s.render[m][c] / s.counts[m][c].max(1) as f64, s.real[m][c] / s.counts[m][c].max(1) as f64);
+                let (b, (t, y)) = (value[c], s.means(m, c));
                 if s.counts[m][c] == 0 || y <= 1e-9 {
                     continue;
                 }
@@ -191,14 +199,13 @@ pub fn fit_appearance(renderer: &mut Renderer, scene: &Scene, views: &[View], re
         .zip(&current)
         .enumerate()
         .map(|(m, (a, b))| {
-            let k = |c: usize| s.counts[m][c].max(1) as f64;
             MaterialFit {
                 name: a.name.clone(),
                 pixels: s.pixels[m],
                 base_color: [a.base_color.to_array(), b.base_color.to_array()],
                 emissive: [a.emissive.to_array(), b.emissive.to_array()],
-                real_mean: std::array::from_fn(|c| (s.real[m][c] / k(c)) as f32),
-                render_mean: std::array::from_fn(|c| (s.render[m][c] / k(c)) as f32),
+                real_mean: std::array::from_fn(|c| s.means(m, c).0 as f32),
+                render_mean: std::array::from_fn(|c| s.means(m, c).1 as f32),
             }
         })
         .collect();

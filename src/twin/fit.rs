@@ -116,9 +116,12 @@ pub struct TwinFit {
     pub frames: Vec<usize>,
     /// The camera fit, when the camera was fitted.
     pub camera: Option<Fitted>,
-    /// The materials' fit, when the appearance was fitted (the scene with the fitted
-    /// values is written beside `fit.json` as `fitted.toml`).
+    /// The materials' fit, when the appearance was fitted.
     pub appearance: Option<super::appearance::AppearanceFit>,
+    /// The scene file with the fitted materials written in (`fitted.toml` beside
+    /// `fit.json`), when the appearance was fitted.
+    #[serde(default)]
+    pub fitted_scene: Option<PathBuf>,
 }
 
 impl TwinFit {
@@ -131,7 +134,7 @@ impl TwinFit {
     /// Writes it as `path`, atomically.
     pub fn write(&self, path: &Path) -> Result<(), TwinError> {
         let text = serde_json::to_string_pretty(self).expect("plain values");
-        crate::render::frame::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| TwinError::Input(format!("{}: cannot write: {e}", path.display())))
+        super::write_file(path, |f| std::io::Write::write_all(f, text.as_bytes()))
     }
 }
 

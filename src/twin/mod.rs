@@ -22,6 +22,12 @@ pub use describe::Descriptor;
 pub use run::{score_walk, TwinScore, WalkRequest};
 pub use score::{fidelity, Fidelity};
 
+/// Writes `path` atomically through `write` ([`crate::render::frame::write_atomic`]); the
+/// error names the file.
+fn write_file(path: &std::path::Path, write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>) -> Result<(), TwinError> {
+    crate::render::frame::write_atomic(path, write).map_err(|e| TwinError::Input(format!("{}: cannot write: {e}", path.display())))
+}
+
 /// What can go wrong scoring a twin.
 #[derive(Debug, thiserror::Error)]
 pub enum TwinError {

@@ -6,7 +6,6 @@ use super::sheet::{middle_frames, sheet};
 use super::{Descriptor, TwinError};
 use crate::dataset::real::{decode_image, sorted_images};
 use crate::eval::vpr::centred;
-use crate::render::frame::write_atomic;
 use crate::render::{Outputs, Renderer, View};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -123,7 +122,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
         let frame = renderer.render(&view, Outputs::RGB)?;
         let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
         let path = renders_dir.join(format!("{i:07}.png"));
-        write_atomic(&path, |f| img.write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other)).map_err(|e| TwinError::Input(e.to_string()))?;
+        super::write_file(&path, |f| img.write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other))?;
         along.push(s);
         renders.push(img);
     }
@@ -142,11 +141,11 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     }
     let pairs: Vec<_> = middle_frames(n, req.places).into_iter().map(|i| (real[i].clone(), renders[i].clone())).collect();
     let sheet_path = req.out.join("sheet.png");
-    write_atomic(&sheet_path, |f| sheet(&pairs).write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other)).map_err(|e| TwinError::Input(e.to_string()))?;
+    super::write_file(&sheet_path, |f| sheet(&pairs).write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other))?;
     let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set_name, camera: camera.name.clone(), fit: req.fit.copied(), descriptors: rows };
     let json = serde_json::to_string_pretty(&score).expect("plain values");
     for (name, text) in [("twin.json", json), ("twin.md", markdown(&score))] {
-        write_atomic(&req.out.join(name), |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| TwinError::Input(e.to_string()))?;
+        super::write_file(&req.out.join(name), |f| std::io::Write::write_all(f, text.as_bytes()))?;
     }
     Ok(score)
 }
@@ -224,11 +223,12 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     }
     let picked: Vec<usize> = (0..n).step_by(settings.every).collect();
     let poses: Vec<crate::scene::Pose> = picked.iter().map(|&i| walk[walk_index(i, n, walk.len())].0).collect();
-    let chosen: Vec<PathBuf> = picked.iter().map(|&i| req.frames[i].clone()).collect();
+    // The chosen frames, decoded once for the camera's objective and the materials.
+    let photos: Vec<image::RgbImage> = picked.iter().map(|&i| decode_image(&req.frames[i]).map(|img| img.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let base = View::of(camera);
-    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None };
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, fitted_scene: None };
     if settings.parts.camera {
-        let real = descriptor.describe(&chosen)?;
+        let real = descriptor.describe_images(&photos)?;
         let fitted = super::fit::fit_camera(renderer, &base, &poses, &real, descriptor, settings.rounds, |step| log(format!("camera evaluation {}: {} = {:.3} → objective {:.4}", step.evaluation, step.parameter, step.value, step.objective)))?;
         log(format!("camera fitted in {} evaluations: objective {:.4} → {:.4}", fitted.evaluations, fitted.objective[0], fitted.objective[1]));
         result.camera = Some(fitted);
@@ -236,15 +236,15 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     std::fs::create_dir_all(req.out).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", req.out.display())))?;
     if settings.parts.appearance {
         let views: Vec<View> = poses.iter().map(|p| super::fit::view_of(result.camera.as_ref().map(|c| &c.camera), &base, p)).collect();
-        let photos: Vec<image::RgbImage> = chosen.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
         let fit = super::appearance::fit_appearance(renderer, &scene, &views, &photos, settings.updates, 50, &mut log)?;
         let path = req.out.join("fitted.toml");
         let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
         let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(_, f)| f.pixels > 0).map(|(m, _)| m).collect();
         let new = crate::scene::rewrite::with_materials(&text, req.scene, &path, &seen)?;
-        write_atomic(&path, |f| std::io::Write::write_all(f, new.as_bytes())).map_err(|e| TwinError::Input(format!("{}: cannot write: {e}", path.display())))?;
+        super::write_file(&path, |f| std::io::Write::write_all(f, new.as_bytes()))?;
         log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear); written {}", fit.colour_error[0], fit.colour_error[1], path.display()));
         result.appearance = Some(fit);
+        result.fitted_scene = Some(path);
     }
     result.write(&req.out.join("fit.json"))?;
     Ok(result)

@@ -466,9 +466,11 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
     let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
     let mut renderer = crate::render::Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
     let mut scores = Vec::new();
+    // The folder a walk's frames lie in, for the records.
+    let folder_of = |frames: &[PathBuf]| frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
     for (name, frames) in [("ref", &walks.references), ("query", &walks.queries)] {
         let dir = out.join("twin").join(name);
-        let real = frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
+        let real = folder_of(frames);
         let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &real, frames, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &dir };
         let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?;
         scores.push(score);
@@ -476,12 +478,11 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
     if !t.fit.is_empty() {
         // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
         let fit_dir = out.join("twin").join("fit");
-        let real = |frames: &[PathBuf]| frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
-        let (ref_dir, query_dir) = (real(&walks.references), real(&walks.queries));
+        let (ref_dir, query_dir) = (folder_of(&walks.references), folder_of(&walks.queries));
         let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &fit_dir };
         let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
-        let scene_file = if fitted.appearance.is_some() { fit_dir.join("fitted.toml") } else { exp.render.scene.clone() };
+        let scene_file = fitted.fitted_scene.clone().unwrap_or_else(|| exp.render.scene.clone());
         let dir = out.join("twin").join("query-fitted");
         let req = crate::twin::WalkRequest { scene: &scene_file, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: fitted.camera.as_ref().map(|c| &c.camera), out: &dir };
         scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
