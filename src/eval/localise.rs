@@ -2,7 +2,7 @@
 //! descriptor space — no classifier, the labelled renders are the map. What a user with a
 //! BIM model and a camera asks of a twin: which place does this photo show?
 
-use super::retrieval::cosine;
+use super::retrieval::rank;
 use super::vpr::centred;
 use serde::{Deserialize, Serialize};
 
@@ -25,28 +25,27 @@ pub struct Localisation {
     pub centred_within_one: f64,
 }
 
-/// The label of each frame's nearest render.
+/// The label of each frame's nearest render (cosine similarity, the first on a tie).
 fn nearest(frames: &[Vec<f32>], renders: &[Vec<f32>], labels: &[usize]) -> Vec<usize> {
-    frames
-        .iter()
-        .map(|f| {
-            let best = renders.iter().enumerate().map(|(j, r)| (cosine(f, r), j)).fold((f64::NEG_INFINITY, 0), |a, x| if x.0 > a.0 { x } else { a });
-            labels[best.1]
-        })
-        .collect()
+    frames.iter().map(|f| labels[rank(f, renders)[0]]).collect()
 }
 
-/// Places `frames` (true places `truth`) among `renders` (places `labels`).
+/// Places `frames` (true places `truth`) among `renders` (places `labels`); no renders
+/// place nothing (every figure 0).
 pub fn localise(frames: &[Vec<f32>], truth: &[usize], renders: &[Vec<f32>], labels: &[usize]) -> Localisation {
+    let mut l = Localisation { frames: frames.len(), renders: renders.len(), top1: 0.0, within_one: 0.0, centred_top1: 0.0, centred_within_one: 0.0 };
+    if renders.is_empty() {
+        return l;
+    }
     let n = frames.len().max(1) as f64;
     let score = |found: Vec<usize>| {
         let exact = found.iter().zip(truth).filter(|(a, b)| a == b).count() as f64 / n;
         let near = found.iter().zip(truth).filter(|(a, b)| a.abs_diff(**b) <= 1).count() as f64 / n;
         (exact, near)
     };
-    let (top1, within_one) = if renders.is_empty() { (0.0, 0.0) } else { score(nearest(frames, renders, labels)) };
-    let (centred_top1, centred_within_one) = if renders.is_empty() { (0.0, 0.0) } else { score(nearest(&centred(frames), &centred(renders), labels)) };
-    Localisation { frames: frames.len(), renders: renders.len(), top1, within_one, centred_top1, centred_within_one }
+    (l.top1, l.within_one) = score(nearest(frames, renders, labels));
+    (l.centred_top1, l.centred_within_one) = score(nearest(&centred(frames), &centred(renders), labels));
+    l
 }
 
 #[cfg(test)]

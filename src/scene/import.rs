@@ -76,18 +76,13 @@ fn gltf_image(path: &Path, index: usize, data: &gltf::image::Data) -> Result<Tex
 
 /// gltf-json 1.4's validation indexes the accessors with a primitive's `POSITION` before it
 /// checks that index, and panics on one out of range (found by `tests/fuzz.rs`): checked
-/// here first, on the JSON of a `.gltf` or of a `.glb`'s first chunk.
-fn check_attribute_indices(path: &Path) -> Result<(), SceneError> {
-    let bytes = std::fs::read(path).map_err(|e| SceneError::file(path, format!("cannot read: {e}")))?;
-    let json: &[u8] = if bytes.starts_with(b"glTF") {
-        match gltf::binary::Glb::from_slice(&bytes) {
-            Ok(glb) => return check_json(path, &glb.json),
-            Err(e) => return Err(SceneError::file(path, format!("not a valid glTF 2.0 file: {e}"))),
-        }
-    } else {
-        &bytes
-    };
-    check_json(path, json)
+/// here first, on the JSON of a `.gltf` or of a `.glb`'s first chunk (`bytes`: the file).
+fn check_attribute_indices(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
+    if bytes.starts_with(b"glTF") {
+        let glb = gltf::binary::Glb::from_slice(bytes).map_err(|e| SceneError::file(path, format!("not a valid glTF 2.0 file: {e}")))?;
+        return check_json(path, &glb.json);
+    }
+    check_json(path, bytes)
 }
 
 fn check_json(path: &Path, json: &[u8]) -> Result<(), SceneError> {
@@ -106,8 +101,15 @@ fn check_json(path: &Path, json: &[u8]) -> Result<(), SceneError> {
 }
 
 fn load_gltf(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
-    check_attribute_indices(path)?;
-    let (doc, buffers, images) = gltf::import(path).map_err(|e| SceneError::file(path, format!("not a valid glTF 2.0 file: {e}")))?;
+    // The file read once: checked, parsed, then its buffers and images resolved beside it
+    // (what `gltf::import` does from the path).
+    let bytes = std::fs::read(path).map_err(|e| SceneError::file(path, format!("cannot read: {e}")))?;
+    check_attribute_indices(path, &bytes)?;
+    let invalid = |e: gltf::Error| SceneError::file(path, format!("not a valid glTF 2.0 file: {e}"));
+    let gltf::Gltf { document: doc, blob } = gltf::Gltf::from_slice(&bytes).map_err(invalid)?;
+    let base = path.parent().unwrap_or(Path::new("./"));
+    let buffers = gltf::import_buffers(&doc, Some(base), blob).map_err(invalid)?;
+    let images = gltf::import_images(&doc, Some(base), &buffers).map_err(invalid)?;
     let file_name = path.file_name().unwrap_or_default().to_string_lossy().to_string();
     let mut material_ids: HashMap<Option<usize>, usize> = HashMap::new();
     let mut surfaces: Vec<Surface> = Vec::new();

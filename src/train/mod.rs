@@ -400,13 +400,19 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
         std::fs::create_dir_all(&next).map_err(|e| io(&next, e))?;
         m.params().save(&next.join("weights.safetensors"))?;
         opt.save(&next.join("optimizer.safetensors"))?;
-        if let Some(a) = &aligner {
+        let mut written = vec!["weights.safetensors", "optimizer.safetensors"];
+        // The aligner's own parameters, for a method that has any (DANN's classifier).
+        if let Some(a) = aligner.as_ref().filter(|a| a.method.params().is_some()) {
             adapt::align::save(a, &next.join("align.safetensors"))?;
+            written.push("align.safetensors");
         }
-        state.files = ["weights.safetensors", "optimizer.safetensors", "align.safetensors"]
+        state.files = written
             .into_iter()
-            .filter_map(|name| std::fs::read(next.join(name)).ok().map(|b| (name.to_string(), crate::dataset::manifest::sha256_hex(&b))))
-            .collect();
+            .map(|name| {
+                let path = next.join(name);
+                std::fs::read(&path).map(|b| (name.to_string(), crate::dataset::manifest::sha256_hex(&b))).map_err(|e| io(&path, e))
+            })
+            .collect::<Result<_, _>>()?;
         write_json(&next.join("state.json"), &state)?;
         let (ckpt, prev) = (run.join(CHECKPOINTS[0]), run.join(CHECKPOINTS[1]));
         if ckpt.exists() {

@@ -17,7 +17,7 @@ impl Workbench<'_> {
     /// every k-th photo of each class trains and the others test. `seed` names a spread
     /// run's model (its own folders, `finetune-NN-seed-S`); None is the main model.
     /// `map`: the renders the query walk is localised against.
-    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: &[Sample]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
+    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: super::target::Map) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
         let mut after = Vec::new();
         for &fraction in &self.exp.finetune.fractions {
             let step = (1.0 / fraction).round().max(1.0) as usize;

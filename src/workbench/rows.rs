@@ -1,7 +1,7 @@
 //! One trained model's row of the workbench tables ([`ModelRow`]) and how it is
 //! measured: on the synthetic test split, the test renders and the target.
 
-use super::target::{Measured, Target};
+use super::target::{Map, Measured, Target};
 use super::{train, Factor, RealFigures, Trained, WorkbenchError};
 use crate::eval::vpr::VprFigures;
 use crate::eval::gap::{self, GapFigures};
@@ -82,12 +82,8 @@ pub(super) struct EvalSet<'a> {
 impl EvalSet<'_> {
     /// The renders the real walk is localised against: the test renders, else the
     /// synthetic test split.
-    pub(super) fn map(&self) -> &[Sample] {
-        if self.test_renders.is_empty() {
-            self.synthetic
-        } else {
-            self.test_renders
-        }
+    pub(super) fn map(&self) -> Map<'_> {
+        Map::Renders(if self.test_renders.is_empty() { self.synthetic } else { self.test_renders })
     }
 }
 
@@ -96,13 +92,10 @@ impl EvalSet<'_> {
 pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on: &EvalSet) -> Result<(ModelRow, Predictions, Measured, Option<Classification>), WorkbenchError> {
     let (classes, target) = (on.classes, on.target);
     let p = evaluation::predict(trained.model.as_ref(), on.synthetic)?;
-    let measured = target.measure(trained.model.as_ref(), classes, false, on.map())?;
-    let test_renders = if on.test_renders.is_empty() {
-        None
-    } else {
-        let t = evaluation::predict(trained.model.as_ref(), on.test_renders)?;
-        Some(Classification::of(classes, &t.truth, &t.predicted))
-    };
+    let t = if on.test_renders.is_empty() { None } else { Some(evaluation::predict(trained.model.as_ref(), on.test_renders)?) };
+    // The map the real walk is localised against ([`EvalSet::map`]), already described.
+    let measured = target.measure(trained.model.as_ref(), classes, false, Map::Described(t.as_ref().unwrap_or(&p)))?;
+    let test_renders = t.map(|t| Classification::of(classes, &t.truth, &t.predicted));
     let domain_gap = (!measured.predictions.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
     let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
     let speed = if trained.curves.is_empty() { 0.0 } else { trained.curves.iter().map(|e| e.images_per_s).sum::<f64>() / trained.curves.len() as f64 };

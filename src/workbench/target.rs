@@ -29,6 +29,16 @@ pub(super) enum Target {
     Absent,
 }
 
+/// The labelled renders the real query walk is localised against: to be described by the
+/// measured model, or already described by it (a caller that predicted them anyway).
+#[derive(Clone, Copy)]
+pub(super) enum Map<'a> {
+    /// Renders the model has not yet described.
+    Renders(&'a [Sample]),
+    /// The model's predictions on them.
+    Described(&'a Predictions),
+}
+
 /// One model's figures on the target.
 pub(super) struct Measured {
     /// Retrieval and classification on the walks, or classification of labelled photos.
@@ -85,7 +95,7 @@ impl Target {
     /// of the query walk.
     /// `map` (labelled renders, e.g. the test renders) is the twin the query walk is also
     /// localised against ([`crate::eval::localise`]; skipped when empty).
-    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, map: &[Sample]) -> Result<Measured, WorkbenchError> {
+    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, map: Map) -> Result<Measured, WorkbenchError> {
         match self {
             Target::Walks { walks, places } => {
                 let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), *places), split: "test".into(), pose: None }).collect::<Vec<_>>();
@@ -99,12 +109,16 @@ impl Target {
                     compare(queries, refs, evaluation::retrieval::cosine, &walks.matches)
                 };
                 let start = if queries_only { nr } else { 0 };
-                let localisation = if map.is_empty() {
-                    None
-                } else {
-                    let r = evaluation::predict(m, map)?;
-                    Some(crate::eval::localise::localise(&p.grids[nr..], &p.truth[nr..], &r.grids, &r.truth))
+                let described;
+                let map = match map {
+                    Map::Renders([]) => None,
+                    Map::Renders(renders) => {
+                        described = evaluation::predict(m, renders)?;
+                        Some(&described)
+                    }
+                    Map::Described(r) => Some(r).filter(|r| !r.grids.is_empty()),
                 };
+                let localisation = map.map(|r| crate::eval::localise::localise(&p.grids[nr..], &p.truth[nr..], &r.grids, &r.truth));
                 let figures = RealFigures {
                     localisation,
                     vpr: Some(retrieval(&p.embeddings, vpr::match_walks)),
