@@ -5,7 +5,7 @@
 //! fails with ENOSPC); its own test binary, as the limit holds for the whole process.
 
 mod common;
-use common::{micro_recipe, rendered_orientations};
+use common::{micro_recipe, rendered_orientations, train_stopped_in_epoch};
 use simgap::train;
 
 fn limit_file_size(bytes: u64) {
@@ -24,10 +24,7 @@ fn a_full_disk_during_a_checkpoint_leaves_the_previous_one_and_resumes_bit_for_b
     let (straight, full) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
     // Two epochs with room (stopped in the third), then no room for a weights file.
-    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        train::train(&r, full.path(), false, |epoch, done, _| assert!(!(epoch == 3 && done == 1), "stopped"), |_| {}).unwrap();
-    }));
-    assert!(outcome.is_err());
+    train_stopped_in_epoch(&r, full.path(), 3);
     let weights = std::fs::metadata(full.path().join("checkpoint/weights.safetensors")).unwrap().len();
     limit_file_size(weights / 2);
     let e = train::train(&r, full.path(), true, |_, _, _| {}, |_| {}).unwrap_err().to_string();

@@ -3,7 +3,7 @@
 //! checkpoint is found by its hashes and the one before it resumes; fine-tuning leaves frozen layers bit-identical.
 
 mod common;
-use common::{micro_recipe as recipe, rendered_orientations as rendered};
+use common::{micro_recipe as recipe, rendered_orientations as rendered, sigkill_at_random_moments, train_stopped_in_epoch};
 use simgap::model::Params;
 use simgap::train::{self, data::ImageSet};
 use std::path::Path;
@@ -42,10 +42,7 @@ fn a_killed_run_resumes_bit_for_bit() {
     let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
     // Stop in the middle of epoch 2 (a panic unwinds like a kill after epoch 1's checkpoint).
-    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        train::train(&r, killed.path(), false, |epoch, done, _| assert!(!(epoch == 2 && done == 1), "killed"), |_| {}).unwrap();
-    }));
-    assert!(outcome.is_err());
+    train_stopped_in_epoch(&r, killed.path(), 2);
     let state: train::State = serde_json::from_str(&std::fs::read_to_string(killed.path().join("checkpoint/state.json")).unwrap()).unwrap();
     assert_eq!(state.epoch, 1);
     assert!(train::train(&r, killed.path(), false, |_, _, _| {}, |_| {}).is_err(), "a run folder is not reused without --resume");
@@ -70,7 +67,6 @@ fn sigkill_at_random_points_then_resume_ends_bit_for_bit() {
     // `simgap train` killed with SIGKILL at seeded random moments (mid-epoch, mid-checkpoint
     // write when the draw falls there), resumed each time, ends with the weights, optimiser
     // and metrics of an uninterrupted run.
-    use rand::{Rng, SeedableRng};
     let data = rendered(8, 32);
     let args = |out: &Path| -> Vec<String> {
         ["train", "--data", data.to_str().unwrap(), "--model", "vil-micro", "--epochs", "5", "--size", "32", "--lr", "2e-3", "--warmup", "1", "--no-flip", "--seed", "1", "--out", out.to_str().unwrap()].into_iter().map(String::from).collect()
@@ -80,21 +76,14 @@ fn sigkill_at_random_points_then_resume_ends_bit_for_bit() {
     let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(args(straight.path())).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let full = started.elapsed().as_millis() as u64;
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-    let mut kills = 0;
-    for attempt in 0..6 {
-        let mut a = args(killed.path());
+    let kills = sigkill_at_random_moments(6, full / 10..full.max(20) * 2 / 3, 7, |attempt| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_simgap"));
+        c.args(args(killed.path()));
         if attempt > 0 {
-            a.push("--resume".into());
+            c.arg("--resume");
         }
-        let mut child = Command::new(env!("CARGO_BIN_EXE_simgap")).args(&a).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(rng.random_range(full / 10..full.max(20) * 2 / 3)));
-        if child.try_wait().unwrap().is_none() {
-            child.kill().unwrap(); // SIGKILL
-            kills += 1;
-        }
-        child.wait().unwrap();
-    }
+        c
+    });
     assert!(kills >= 3, "only {kills} of 6 runs were still running when killed");
     let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(args(killed.path())).arg("--resume").output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -111,12 +100,7 @@ fn a_damaged_last_checkpoint_is_found_and_the_one_before_resumes() {
     let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
     // Stopped in epoch 4: checkpoints after epochs 3 (checkpoint/) and 2 (checkpoint.prev/).
-    let stop = |run: &Path| {
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            train::train(&r, run, false, |epoch, done, _| assert!(!(epoch == 4 && done == 1), "killed"), |_| {}).unwrap();
-        }));
-        assert!(outcome.is_err());
-    };
+    let stop = |run: &Path| train_stopped_in_epoch(&r, run, 4);
     stop(killed.path());
     let weights = killed.path().join("checkpoint/weights.safetensors");
     let mut b = bytes(&weights);
@@ -177,10 +161,7 @@ fn feature_level_terms_join_the_loss_and_a_dann_run_resumes_bit_for_bit() {
     r.align = align(AlignMethod::Dann, target.path());
     let (straight, killed) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     train::train(&r, straight.path(), false, |_, _, _| {}, |_| {}).unwrap();
-    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        train::train(&r, killed.path(), false, |epoch, done, _| assert!(!(epoch == 2 && done == 1), "killed"), |_| {}).unwrap();
-    }));
-    assert!(outcome.is_err());
+    train_stopped_in_epoch(&r, killed.path(), 2);
     assert!(killed.path().join("checkpoint/align.safetensors").exists());
     train::train(&r, killed.path(), true, |_, _, _| {}, |_| {}).unwrap();
     assert!(bytes(&straight.path().join("last.safetensors")) == bytes(&killed.path().join("last.safetensors")), "resumed weights must be bit-identical");

@@ -2,6 +2,7 @@
 //! setting reruns only its dependants, the report holds every table, real data without
 //! the layout or with corrupt files is handled as the experiment says.
 
+mod common;
 use simgap::workbench::{self, experiment::Experiment, Stage};
 use std::path::Path;
 
@@ -591,7 +592,6 @@ fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
     // `simgap workbench` killed with SIGKILL three times at seeded random moments, then run
     // again: it resumes at the stage it was in and ends with the figures and weights of an
     // uninterrupted run.
-    use rand::{Rng, SeedableRng};
     let tmp = tempfile::tempdir().unwrap();
     let real = tmp.path().join("real");
     fake_walks(&real);
@@ -607,17 +607,7 @@ fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
     let o = run(&straight).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let full = started.elapsed().as_millis() as u64;
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-    let mut kills = 0;
-    for _ in 0..3 {
-        let mut child = run(&killed).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(rng.random_range(full / 5..full * 3 / 4)));
-        if child.try_wait().unwrap().is_none() {
-            child.kill().unwrap(); // SIGKILL
-            kills += 1;
-        }
-        child.wait().unwrap();
-    }
+    let kills = common::sigkill_at_random_moments(3, full / 5..full * 3 / 4, 11, |_| run(&killed));
     assert!(kills >= 2, "only {kills} of 3 runs were still running when killed");
     let o = run(&killed).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

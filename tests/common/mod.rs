@@ -121,3 +121,31 @@ pub fn micro_recipe(data: &Path, size: usize, epochs: u64) -> simgap::train::Rec
     r.seed = 1;
     r
 }
+
+/// Trains `recipe` into `run` and stops it in the middle of epoch `epoch`: a panic from the
+/// step callback unwinds like a kill after epoch `epoch − 1`'s checkpoint.
+pub fn train_stopped_in_epoch(recipe: &simgap::train::Recipe, run: &Path, epoch: u64) {
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        simgap::train::train(recipe, run, false, |e, done, _| assert!(!(e == epoch && done == 1), "stopped"), |_| {}).unwrap();
+    }));
+    assert!(outcome.is_err(), "the run ended before epoch {epoch}");
+}
+
+/// Runs `runs` commands made by `command` (given the attempt number) one after the other,
+/// each killed with SIGKILL after a delay drawn from `delay_ms` by a generator seeded with
+/// `seed` unless it has ended by then; returns how many were killed.
+pub fn sigkill_at_random_moments(runs: usize, delay_ms: std::ops::Range<u64>, seed: u64, mut command: impl FnMut(usize) -> std::process::Command) -> usize {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut kills = 0;
+    for attempt in 0..runs {
+        let mut child = command(attempt).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(rng.random_range(delay_ms.clone())));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL
+            kills += 1;
+        }
+        child.wait().unwrap();
+    }
+    kills
+}
