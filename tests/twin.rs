@@ -90,36 +90,100 @@ fn bad_input_is_named() {
     assert!(e.contains("no camera named `nope`"), "{e}");
 }
 
+/// The corridor twin with its `fisheye` camera mounted at `mount` on the rig and its
+/// image circle centred at `centre`, written by `scene::rewrite` beside `dir`'s files.
+fn moved_camera(dir: &Path, mount: simgap::scene::Pose, centre: (f32, f32)) -> std::path::PathBuf {
+    let original = std::path::PathBuf::from(scene());
+    let twin = simgap::scene::load(&original).unwrap();
+    let mut camera = twin.camera("fisheye").unwrap().clone();
+    camera.mount = mount;
+    if let simgap::scene::Lens::Fisheye { cx, cy, .. } = &mut camera.intrinsics.lens {
+        (*cx, *cy) = centre;
+    }
+    let path = dir.join("moved.toml");
+    let text = simgap::scene::rewrite::rewrite(&std::fs::read_to_string(&original).unwrap(), &original, &path, &simgap::scene::rewrite::camera_edits(&camera), "a test's twin").unwrap();
+    assert!(text.starts_with("# a test's twin\n") && text.contains("# A synthetic twin of the office corridor"), "the header first, the rest kept");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
 #[test]
-fn a_camera_fit_recovers_a_known_perturbation() {
-    // A synthetic ground truth: the twin's walk rendered through a camera moved 0.3 m to the
-    // right and turned 5° left serves as the "real" walk; fitted from the twin's own camera
-    // (HOG objective, every 6th frame), the offsets come back.
+fn a_mounted_camera_renders_from_the_rig_pose_followed_by_its_mount() {
+    // The same pose set rendered through the twin's camera and through a copy mounted 0.2 m
+    // right, 0.1 m up and 0.3 m ahead, turned (4°, −2°, 1°): every frame's camera pose is
+    // the rig's pose followed by the mount, and the rewritten camera loads as written.
+    let tmp = tempfile::tempdir().unwrap();
+    let mount = simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.2, 0.1, -0.3), 4.0, -2.0, 1.0);
+    let moved = moved_camera(tmp.path(), mount, (74.0, 57.0));
+    let loaded = simgap::scene::load(&moved).unwrap();
+    let cam = loaded.camera("fisheye").unwrap();
+    assert!((cam.mount.position - mount.position).length() < 1e-3 && cam.mount.rotation.dot(mount.rotation).abs() > 1.0 - 1e-6, "{:?}", cam.mount);
+    let twin = simgap::scene::load(Path::new(&scene())).unwrap();
+    match (cam.intrinsics.lens, twin.camera("fisheye").unwrap().intrinsics.lens) {
+        (simgap::scene::Lens::Fisheye { f, cx, cy, fov_deg }, simgap::scene::Lens::Fisheye { f: f0, fov_deg: fov0, .. }) => {
+            assert!((f - f0).abs() < 1e-2 && (fov_deg - fov0).abs() < 1e-3 && (cx, cy) == (74.0, 57.0), "{f} {cx} {cy} {fov_deg}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let render = |scene: &str, out: &Path| {
+        let o = simgap(&["render", scene, "--poses", "places", "--per-class", "1", "--size", "40x30", "--profile", "none", "--seed", "3", "--out", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(out.join("manifest.jsonl")).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).collect::<Vec<_>>()
+    };
+    let (a, b) = (render(&scene(), &tmp.path().join("a")), render(moved.to_str().unwrap(), &tmp.path().join("b")));
+    assert_eq!(a.len(), 12);
+    let pose = |r: &serde_json::Value| {
+        let v = |k: &str| r["pose"][k].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<_>>();
+        simgap::scene::Pose { position: glam::Vec3::from_slice(&v("position")), rotation: glam::Quat::from_slice(&v("quaternion_xyzw")) }
+    };
+    for (ra, rb) in a.iter().zip(&b) {
+        let (rig, got) = (pose(ra), pose(rb));
+        let want = rig.then(&mount);
+        assert!((got.position - want.position).length() < 1e-4 && got.rotation.dot(want.rotation).abs() > 1.0 - 1e-6, "{got:?} for {want:?}");
+    }
+}
+
+#[test]
+fn a_camera_fit_recovers_a_known_perturbation_and_writes_it_into_the_scene() {
+    // A synthetic ground truth: the twin's walk rendered through its camera mounted 0.3 m to
+    // the right and turned 5° left serves as the "real" walk; fitted from the twin's own
+    // camera (HOG objective, every 6th frame), the offsets come back, and the fitted scene
+    // (the mount and lens written into its camera) matches the walk better than the twin.
     let tmp = tempfile::tempdir().unwrap();
     let seed_frames = tmp.path().join("seed");
     std::fs::create_dir_all(&seed_frames).unwrap();
     for i in 0..111 {
         image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
     }
-    let lens = "\"focal_px\": 46.456036, \"cx\": 80.0, \"cy\": 60.0, \"fov_deg\": 185.0";
-    let zero = format!("{{\"lateral_m\": 0.0, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 0.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
-    let moved = format!("{{\"lateral_m\": 0.3, \"height_m\": 0.0, \"forward_m\": 0.0, \"yaw_deg\": 5.0, \"pitch_deg\": 0.0, \"roll_deg\": 0.0, {lens}}}");
-    let truth = tmp.path().join("truth.json");
-    std::fs::write(&truth, format!("{{\"scene\": \"\", \"real\": \"\", \"frames\": [], \"camera\": {{\"start\": {zero}, \"camera\": {moved}, \"objective\": [0.0, 0.0], \"steps\": [], \"evaluations\": 0}}, \"appearance\": null}}")).unwrap();
+    let moved = moved_camera(tmp.path(), simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.3, 0.0, 0.0), 5.0, 0.0, 0.0), (80.0, 60.0));
     let real = tmp.path().join("real");
-    let o = simgap(&["twin", "score", &scene(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only", "--fit", truth.to_str().unwrap()]);
+    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = tmp.path().join("fit");
     let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "6", "--rounds", "4", "--parts", "camera"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
-    assert!(fit["appearance"].is_null() && !out.join("fitted.toml").exists(), "{fit}");
+    assert!(fit["appearance"].is_null(), "{fit}");
     let c = &fit["camera"]["camera"];
-    let got = |k: &str| c[k].as_f64().unwrap();
+    let got = |k: &str| c[k].as_f64().unwrap() as f32;
     assert!((got("lateral_m") - 0.3).abs() <= 0.1 && (got("yaw_deg") - 5.0).abs() <= 2.5, "{c}");
     assert!(got("height_m").abs() <= 0.1 && got("pitch_deg").abs() <= 3.0 && (got("cx") - 80.0).abs() <= 3.0, "{c}");
     let objective = fit["camera"]["objective"].as_array().unwrap();
     assert!(objective[1].as_f64().unwrap() > objective[0].as_f64().unwrap(), "{fit}");
+    // The fitted scene carries the fit: its camera's mount is the fitted offsets.
+    let fitted = simgap::scene::load(&out.join("fitted.toml")).unwrap();
+    let mount = fitted.camera("fisheye").unwrap().mount;
+    let want = simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(got("lateral_m"), got("height_m"), -got("forward_m")), got("yaw_deg"), got("pitch_deg"), got("roll_deg"));
+    assert!((mount.position - want.position).length() < 1e-3 && mount.rotation.dot(want.rotation).abs() > 1.0 - 1e-6, "{mount:?}");
+    assert!(std::fs::read_to_string(out.join("fitted.toml")).unwrap().starts_with("# `"), "a header says what made the file");
+    // Scored as a plain scene, the fitted twin matches the walk better than the twin.
+    let own = |scene_file: &str, dir: &str| {
+        let o = simgap(&["twin", "score", scene_file, "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join(dir).to_str().unwrap(), "--hog-only"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        fidelity(&tmp.path().join(dir), "hog")["mean_own_similarity"].as_f64().unwrap()
+    };
+    let (before, after) = (own(&scene(), "twin-score"), own(out.join("fitted.toml").to_str().unwrap(), "fitted-score"));
+    assert!(after > before + 0.02, "own similarity {before} → {after}");
 }
 
 #[test]
@@ -136,7 +200,8 @@ fn an_appearance_fit_recovers_known_colours_and_writes_a_scene_that_loads() {
     panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
     plaster.base_color *= 0.6;
     let perturbed = tmp.path().join("perturbed.toml");
-    let new = simgap::scene::rewrite::with_materials(&text, &original, &perturbed, &[panel.clone(), plaster.clone()]).unwrap();
+    let edits = simgap::scene::rewrite::material_edits(&[panel.clone(), plaster.clone()]);
+    let new = simgap::scene::rewrite::rewrite(&text, &original, &perturbed, &edits, "").unwrap();
     assert!(new.contains("# A synthetic twin of the office corridor") && new.contains("branch_at = 24.0"), "the rest of the file is kept");
     std::fs::write(&perturbed, &new).unwrap();
     let loaded = simgap::scene::load(&perturbed).unwrap();

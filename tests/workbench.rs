@@ -358,6 +358,7 @@ fn every_shipped_experiment_file_loads() {
         ("[[levers]]\nname = \"i\"\ntrain = { align = { method = \"coral\", target = \"x\", weight = -1.0 } }\n", "lever `i`: train.align.weight = -1: needs a finite weight ≥ 0"),
         ("[[levers]]\nname = \"j\"\ntrain = { align = { method = \"mmd\", target = \"x\" } }\n", "lever `j`: train: unknown variant `mmd`"),
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
+        ("[[levers]]\nname = \"k\"\nrender = { pose_set = \"walk\" }\n", "lever `k`: `pose_set` cannot change in a lever"),
     ] {
         // The default experiment has its own [test_renders]: replaced, not repeated.
         let text = match extra.strip_prefix("[test_renders]\n") {
@@ -369,6 +370,19 @@ fn every_shipped_experiment_file_loads() {
         let err = Experiment::load(&bad.path().join("y.toml")).unwrap_err().to_string();
         assert!(err.contains("y.toml") && err.contains(expect), "{expect}: {err}");
     }
+    // A lever may render another scene of the place (a fitted twin), named relative to the
+    // experiment file; the main recipe keeps its own.
+    std::fs::write(bad.path().join("w.toml"), format!("{default}\n[[levers]]\nname = \"fitted\"\nrender = {{ scene = \"fitted/twin.toml\" }}\n")).unwrap();
+    let exp = Experiment::load(&bad.path().join("w.toml")).unwrap();
+    let (render, _) = exp.levers[0].apply(&exp.render, &exp.train).unwrap();
+    assert_eq!((render.scene, render.pose_set.as_str()), (bad.path().join("fitted/twin.toml"), exp.render.pose_set.as_str()));
+    assert!(exp.render.scene.ends_with("scenes/office_corridor.toml"));
+    // A distillation needs epochs, a batch and a learning rate.
+    let text = default.replacen("lr = 2e-3 }]", "lr = 2e-3, distill = { epochs = 0 } }]", 1);
+    assert_ne!(text, default);
+    std::fs::write(bad.path().join("v.toml"), text).unwrap();
+    let err = Experiment::load(&bad.path().join("v.toml")).unwrap_err().to_string();
+    assert!(err.contains("v.toml") && err.contains("`vil-micro`: distill needs epochs ≥ 1"), "{err}");
     let crop = default.replacen("flip = false", "flip = false\ncrop = [0, 1]", 1);
     std::fs::write(bad.path().join("z.toml"), crop).unwrap();
     let err = Experiment::load(&bad.path().join("z.toml")).unwrap_err().to_string();

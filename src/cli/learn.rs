@@ -257,3 +257,87 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     println!("{}: top-1 {:.4}, macro P {:.4} R {:.4} F1 {:.4} on {} images", a.out.display(), metrics.top1, metrics.macro_precision, metrics.macro_recall, metrics.macro_f1, metrics.samples);
     Ok(())
 }
+
+/// `simgap distill` flags.
+#[derive(Debug, Args)]
+pub struct DistillArgs {
+    /// A rendered training set whose `train` split the student sees (repeatable).
+    #[arg(long)]
+    pub renders: Vec<PathBuf>,
+    /// A folder of unlabelled real frames the student also sees (repeatable; never the
+    /// walk a model is then tested on).
+    #[arg(long)]
+    pub real: Vec<PathBuf>,
+    /// The student's model preset.
+    #[arg(long, default_value = "vil-micro")]
+    pub student: String,
+    /// The student's input size.
+    #[arg(long, default_value = "64")]
+    pub size: model::InputSize,
+    /// The teacher: EfficientNet-Lite0 weights, `imagenet` (the file `./simgap.sh weights`
+    /// installs) or a checkpoint path.
+    #[arg(long, default_value = "imagenet")]
+    pub teacher: PathBuf,
+    /// The teacher block whose output the grid describes (0–15).
+    #[arg(long, default_value_t = 12)]
+    pub teacher_block: usize,
+    /// The teacher's input size.
+    #[arg(long, default_value = "224x168")]
+    pub teacher_size: model::InputSize,
+    /// Epochs.
+    #[arg(long, default_value_t = 30)]
+    pub epochs: u64,
+    /// Batch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Peak learning rate (AdamW, warm-up, cosine).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Warm-up epochs.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: u64,
+    /// Seed (initialisation, order).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run folder: `student.safetensors` at the end, to pass to `simgap train --init`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run in OUT from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// Runs `simgap distill`.
+pub fn distill(a: DistillArgs) -> Result<()> {
+    if a.teacher_block > 15 {
+        bail!("--teacher-block {}: EfficientNet-Lite0 has blocks 0 to 15", a.teacher_block);
+    }
+    if a.lr.is_nan() || a.lr <= 0.0 {
+        bail!("--lr must be positive");
+    }
+    let mut images = Vec::new();
+    for d in &a.renders {
+        images.extend(ImageSet::open(d)?.split("train").into_iter().map(|s| s.path));
+    }
+    for d in &a.real {
+        images.extend(crate::dataset::real::sorted_images(d)?);
+    }
+    let recipe = train::distill::DistillRecipe {
+        student: a.student,
+        size: a.size,
+        teacher: a.teacher,
+        teacher_block: a.teacher_block,
+        teacher_size: a.teacher_size,
+        images,
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        warmup_epochs: a.warmup,
+        seed: a.seed,
+    };
+    let n = recipe.images.len();
+    eprintln!("distilling {} from EfficientNet-Lite0 block {} on {n} images", recipe.student, recipe.teacher_block);
+    let state = train::distill::distill(&recipe, &a.out, a.resume, |e| eprintln!("epoch {}: cell cosine {:.4}, lr {:.2e}, {:.1} s", e.epoch, e.cosine, e.lr, e.seconds))?;
+    println!("{} epochs; student weights: {}", state.epoch, a.out.join("student.safetensors").display());
+    Ok(())
+}

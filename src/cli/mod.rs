@@ -84,6 +84,10 @@ pub enum Command {
     },
     /// Train a model on a rendered training set (or an ImageFolder tree).
     Train(learn::TrainArgs),
+    /// Distil a student network (ViL) from the frozen ImageNet EfficientNet-Lite0: it
+    /// learns to reproduce the teacher's 4×4 grid of block features on renders and
+    /// unlabelled real frames; its weights then start `simgap train --init`.
+    Distill(learn::DistillArgs),
     /// Fine-tune a trained run on a little (real) data with its lower layers frozen.
     Finetune(learn::FinetuneArgs),
     /// Classification metrics (and embeddings) of a run on a dataset split.
@@ -253,6 +257,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Merge { dirs, out } => dataset::merge(&dirs, &out),
         Command::Model { action } => model::run(action),
         Command::Train(args) => learn::train(args),
+        Command::Distill(args) => learn::distill(args),
         Command::Finetune(args) => learn::finetune(args),
         Command::Eval(args) => learn::eval(args),
         Command::Import { data, skip_corrupt } => {

@@ -52,16 +52,13 @@ pub enum TwinAction {
         /// HOG only (no pretrained descriptor).
         #[arg(long)]
         hog_only: bool,
-        /// Render through the camera a `simgap twin fit` found (its `fit.json`; its fitted
-        /// materials are in its `fitted.toml`, to pass as the scene).
-        #[arg(long)]
-        fit: Option<PathBuf>,
     },
     /// Fit the twin to a real reference walk by analysis-by-synthesis: the camera (pose
     /// offsets, fisheye focal length, centre and field of view), maximising each real
     /// frame's similarity to the render at its pose plus a soft margin over the other
     /// renders, then the materials' colours through the render's instance masks; writes
-    /// OUT/fit.json, OUT/fitted.toml (the scene with the fitted materials) and, with
+    /// OUT/fit.json, OUT/fitted.toml (the scene with the fitted camera and materials
+    /// written in: score or render it as any scene) and, with
     /// --test, scores a held-out walk with the twin and with the fitted twin.
     Fit {
         /// The scene, the real reference walk (never the held-out walk) and where the
@@ -95,7 +92,7 @@ pub enum TwinAction {
 /// Runs `simgap twin ...`.
 pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
     match action {
-        TwinAction::Score { walk: WalkArgs { scene, real, out, poses, camera, places }, weights, block, size, hog_only, fit } => {
+        TwinAction::Score { walk: WalkArgs { scene, real, out, poses, camera, places }, weights, block, size, hog_only } => {
             if places == 0 {
                 anyhow::bail!("--places must be at least 1");
             }
@@ -106,8 +103,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             let s = crate::scene::load(&scene)?;
             let frames = twin::run::real_frames(&real)?;
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
-            let fit = fit.map(|p| twin::fit::TwinFit::read(&p)).transpose()?.and_then(|f| f.camera).map(|c| c.camera);
-            let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit: fit.as_ref(), out: &out };
+            let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &out };
             let started = std::time::Instant::now();
             let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
             println!("{}", twin::run::markdown(&score));
@@ -129,7 +125,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
             let started = std::time::Instant::now();
             let settings = twin::run::FitSettings { parts: twin::run::Parts::of(&parts), every, rounds, updates };
-            let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit: None, out: &out };
+            let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &out };
             let result = twin::run::fit_walk(&req, &mut renderer, descriptor, settings, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
             if let Some(c) = &result.camera {
                 println!("camera: {:?}", c.camera);
@@ -138,10 +134,10 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
                 let test_frames = twin::run::real_frames(&test)?;
                 let twin_materials = s.materials.clone();
                 let fitted_materials = result.appearance.as_ref().map(|a| a.apply(&s.materials));
-                for (name, fit, materials, scene_file) in [("twin", None, &twin_materials, &scene), ("fitted", result.camera.as_ref().map(|c| &c.camera), fitted_materials.as_ref().unwrap_or(&twin_materials), result.fitted_scene.as_ref().unwrap_or(&scene))] {
+                for (name, materials, scene_file) in [("twin", &twin_materials, &scene), ("fitted", fitted_materials.as_ref().unwrap_or(&twin_materials), &result.fitted_scene)] {
                     renderer.set_materials(materials)?;
                     let dir = out.join(format!("test-{name}"));
-                    let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, fit, out: &dir };
+                    let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &dir };
                     let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
                     println!("{}", twin::run::markdown(&score));
                 }

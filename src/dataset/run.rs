@@ -354,7 +354,7 @@ pub fn render(job: Job, mut progress: impl FnMut(u64, u64)) -> Result<Outcome, D
         simgap_version: env!("CARGO_PKG_VERSION"),
         scene: scene.source.clone(),
         scene_sha256: manifest::sha256_hex(job.scene_text.as_bytes()),
-        pose_set: job.pose_set,
+        pose_set: job.pose_set.mounted(camera.mount),
         profile: job.profile,
         seed: job.seed,
         intrinsics,

@@ -198,6 +198,19 @@ fn conv(p: &mut Params, name: &str, out: usize, per_group: usize, k: usize, grou
 }
 
 impl EfficientNet {
+    /// The ImageNet EfficientNet-Lite0, frozen in use, with its features taken after block
+    /// `block` (0–15; 12 is the preset's) at inputs of `size`: the frozen descriptor of twin
+    /// fidelity and the teacher of distillation. `weights_path` is a checkpoint or
+    /// `imagenet` (the file `./simgap.sh weights` installs, [`super::pretrained`]).
+    pub fn lite0_at_block(weights_path: &std::path::Path, block: usize, size: InputSize) -> Result<Self, ModelError> {
+        let mut config = EfficientNetConfig::preset("efficientnet-lite0", 1000, size).expect("a preset");
+        config.feature_block = block;
+        let mut m = EfficientNet::new(config, 0, &Device::Cpu)?;
+        let path = super::pretrained::resolve(weights_path, "efficientnet-lite0")?;
+        super::weights::load(&mut m, &path, super::weights::HeadFit::Exact)?;
+        Ok(m)
+    }
+
     /// A freshly initialised model.
     pub fn new(config: EfficientNetConfig, seed: u64, device: &Device) -> Result<Self, ModelError> {
         if config.input.width.min(config.input.height) < 32 || config.classes == 0 {

@@ -26,6 +26,13 @@ pub const GRID_CELLS: usize = 4;
 /// L2-normalised, concatenated row-major into (B, cells²·C). Unlike the pooled embedding
 /// it keeps where in the view things are, as SAD and HOG do.
 pub fn grid_descriptor(features: &Tensor, cells: usize) -> Result<Tensor> {
+    grid_descriptor_mapped(features, cells, |cell| Ok(cell.clone()))
+}
+
+/// [`grid_descriptor`] with `map` applied to each cell's mean feature (B, C) before it is
+/// normalised: a learned projection of a student's cells into a teacher's feature space
+/// (`crate::train::distill`). Differentiable through `map`.
+pub fn grid_descriptor_mapped(features: &Tensor, cells: usize, map: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
     let (_, _, h, w) = features.dims4()?;
     // Band k of n: [⌊k·n/cells⌋, ⌊(k+1)·n/cells⌋), at least one row or column wide.
     let band = |k: usize, n: usize| {
@@ -38,7 +45,7 @@ pub fn grid_descriptor(features: &Tensor, cells: usize) -> Result<Tensor> {
         for j in 0..cells {
             let (c0, c1) = band(j, w);
             let cell = features.narrow(2, r0, r1 - r0)?.narrow(3, c0, c1 - c0)?.mean(3)?.mean(2)?;
-            parts.push(unit_rows(&cell)?);
+            parts.push(unit_rows(&map(&cell)?)?);
         }
     }
     Tensor::cat(&parts, 1)

@@ -38,6 +38,20 @@ impl Pose {
         Self { position: eye, rotation }
     }
 
+    /// This pose followed by `local`, a pose in this pose's own frame (a camera mounted on
+    /// a rig: `local` offsets the camera from the rig's pose).
+    pub fn then(&self, local: &Pose) -> Pose {
+        Pose { position: self.position + self.rotation * local.position, rotation: self.rotation * local.rotation }
+    }
+
+    /// The identity: no offset, no turn.
+    pub const IDENTITY: Pose = Pose { position: Vec3::ZERO, rotation: Quat::IDENTITY };
+
+    /// Whether this is exactly [`Pose::IDENTITY`] (an unmounted camera).
+    pub fn is_identity(&self) -> bool {
+        *self == Pose::IDENTITY
+    }
+
     /// The 4×4 world-from-camera matrix.
     pub fn world_from_camera(&self) -> Mat4 {
         Mat4::from_rotation_translation(self.rotation, self.position)

@@ -317,7 +317,11 @@ impl Ctx {
             (Some(t), _) => Pose::look_at(position, v3(t)),
             (None, ypr_deg) => Pose { position, rotation: ypr(ypr_deg.as_ref()) },
         };
-        Ok(CameraSpec { name: c.name.clone(), intrinsics: Intrinsics { width: w, height: h, lens }, pose, exposure_ev100: c.exposure_ev100.map(|n| n.0).unwrap_or(9.0) })
+        let mount = Pose { position: c.mount_offset_m.as_ref().map_or(Vec3::ZERO, v3), rotation: ypr(c.mount_ypr_deg.as_ref()) };
+        if mount.position.length() > 100.0 {
+            return Err(self.err(def.span(), &field("mount_offset_m"), "a camera mount further than 100 m from its rig is not a mount"));
+        }
+        Ok(CameraSpec { name: c.name.clone(), intrinsics: Intrinsics { width: w, height: h, lens }, pose, exposure_ev100: c.exposure_ev100.map(|n| n.0).unwrap_or(9.0), mount })
     }
 
     fn lights(&self, defs: &[Spanned<schema::LightDef>]) -> Result<(Vec<Light>, Ambient), SceneError> {

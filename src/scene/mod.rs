@@ -228,6 +228,11 @@ pub struct CameraSpec {
     pub pose: Pose,
     /// Exposure value at ISO 100; pixel value = luminance / (1.2 · 2^ev100) before tone mapping.
     pub exposure_ev100: f32,
+    /// Where the camera sits on the rig whose poses a pose set draws, in the rig pose's own
+    /// frame (`mount_offset_m`, `mount_ypr_deg`; identity by default): every pose set that
+    /// renders through this camera renders from `pose.then(mount)`. A camera fitted to a
+    /// real walk (`simgap twin fit`) records its offset from the walk here.
+    pub mount: Pose,
 }
 
 /// A loaded, validated scene: geometry, materials, lights and cameras.

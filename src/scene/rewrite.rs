@@ -1,11 +1,12 @@
-//! Writing a scene file with some materials' values replaced (a twin fitted to photos),
+//! Writing a scene file with some materials' and cameras' values replaced (a twin fitted
+//! to photos),
 //! keeping everything else as written: comments, order, the other tables. The text is
 //! edited in place at the spans the TOML parser reports, and relative paths to files that
 //! exist (textures, meshes, IFC models, pose CSVs, texture pools) are rebased so the new
 //! file can live in another folder. The result is loaded back before it is returned.
 
 use super::color::linear_to_srgb;
-use super::{Material, SceneError};
+use super::{CameraSpec, Lens, Material, SceneError};
 use std::ops::Range;
 use std::path::{Component, Path, PathBuf};
 use toml::de::{DeTable, DeValue};
@@ -55,35 +56,26 @@ fn rebase(value: &Spanned<DeValue>, dir: &Path, to_dir: &Path, edits: &mut Vec<(
     }
 }
 
-/// The text of the scene file `path` (its contents `text`) rewritten to be saved as `to`:
-/// each of `materials` (by name, the fitted values of the file's materials) gets its base
-/// colour and emitted luminance written (`base_color`, and `emissive_color` /
-/// `emissive_nits` for a material that emits), and relative file paths are rebased from
-/// `path`'s folder to `to`'s (which must exist). Errors name the file: text that does not
-/// parse, a material the file does not define, or a result that does not load.
-pub fn with_materials(text: &str, path: &Path, to: &Path, materials: &[Material]) -> Result<String, SceneError> {
-    let doc = DeTable::parse(text).map_err(|e| SceneError::file(path, format!("not TOML: {}", e.message())))?;
-    let canon = |p: &Path| std::fs::canonicalize(p).map_err(|e| SceneError::file(p, format!("cannot resolve the folder: {e}")));
-    let dir = canon(path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")))?;
-    let to_dir = canon(to.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")))?;
-    let mut edits: Vec<(Range<usize>, String)> = Vec::new();
-    for v in doc.get_ref().values() {
-        rebase(v, &dir, &to_dir, &mut edits);
-    }
-    let defs: Vec<&DeTable> = match doc.get_ref().get("materials").map(Spanned::get_ref) {
-        Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { Some(t) } else { None }).collect(),
-        _ => Vec::new(),
-    };
+/// One value to write into a scene file: key `key` of the `[[table]]` entry whose `name`
+/// is `name`, as TOML text (`value`). A key the entry lacks is added after its `name`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Edit {
+    /// The array of tables (`materials`, `cameras`).
+    pub table: &'static str,
+    /// The entry's `name`.
+    pub name: String,
+    /// The key to set.
+    pub key: &'static str,
+    /// Its new value, as TOML.
+    pub value: String,
+}
+
+/// The edits that write each of `materials` (the fitted values of the file's materials,
+/// by name): base colour, and emitted colour and luminance for a material that emits.
+pub fn material_edits(materials: &[Material]) -> Vec<Edit> {
+    let mut out = Vec::new();
     for m in materials {
-        let def = defs
-            .iter()
-            .find(|t| matches!(t.get("name").map(Spanned::get_ref), Some(DeValue::String(s)) if s.as_ref() == m.name))
-            .ok_or_else(|| SceneError::file(path, format!("no `[[materials]]` named `{}` to write the fitted values into", m.name)))?;
-        let name_end = def.get("name").expect("found by name").span().end;
-        let mut set = |key: &str, value: String| match def.get(key) {
-            Some(v) => edits.push((v.span(), value)),
-            None => edits.push((name_end..name_end, format!("\n{key} = {value}"))),
-        };
+        let mut set = |key: &'static str, value: String| out.push(Edit { table: "materials", name: m.name.clone(), key, value });
         set("base_color", triple(m.base_color.to_array().map(linear_to_srgb)));
         let nits = m.emissive.max_element();
         if nits > 0.0 {
@@ -91,10 +83,81 @@ pub fn with_materials(text: &str, path: &Path, to: &Path, materials: &[Material]
             set("emissive_nits", format!("{nits:.3}"));
         }
     }
-    edits.sort_by_key(|(r, _)| std::cmp::Reverse(r.start));
+    out
+}
+
+/// The edits that write `camera`'s lens and mount into its `[[cameras]]` entry: a fisheye's
+/// `fov_deg`, `circle_px` (the diameter, f · fov) and `principal_px`, a pinhole's or a
+/// radtan's `focal_px` and `principal_px` (and `distortion`), and `mount_offset_m` /
+/// `mount_ypr_deg`.
+pub fn camera_edits(camera: &CameraSpec) -> Vec<Edit> {
+    let mut out = Vec::new();
+    let mut set = |key: &'static str, value: String| out.push(Edit { table: "cameras", name: camera.name.clone(), key, value });
+    let pair = |a: f32, b: f32| format!("[{a:.3}, {b:.3}]");
+    match camera.intrinsics.lens {
+        Lens::Fisheye { f, cx, cy, fov_deg } => {
+            set("fov_deg", format!("{fov_deg:.3}"));
+            set("circle_px", format!("{:.3}", f * fov_deg.to_radians()));
+            set("principal_px", pair(cx, cy));
+        }
+        Lens::Pinhole { fx, fy, cx, cy } => {
+            set("focal_px", pair(fx, fy));
+            set("principal_px", pair(cx, cy));
+        }
+        Lens::RadTan { fx, fy, cx, cy, k1, k2, p1, p2 } => {
+            set("focal_px", pair(fx, fy));
+            set("principal_px", pair(cx, cy));
+            set("distortion", format!("[{k1}, {k2}, {p1}, {p2}]"));
+        }
+    }
+    let (y, p, r) = camera.mount.ypr_deg();
+    set("mount_offset_m", triple(camera.mount.position.to_array()));
+    set("mount_ypr_deg", triple([y, p, r]));
+    out
+}
+
+/// The text of the scene file `path` (its contents `text`) rewritten to be saved as `to`:
+/// every edit of `edits` applied ([`material_edits`], [`camera_edits`]), relative file
+/// paths rebased from `path`'s folder to `to`'s (which must exist), and `header` (one
+/// comment line per line; may be empty) put first. Errors name the file: text that does
+/// not parse, an entry the file does not define, or a result that does not load.
+pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str) -> Result<String, SceneError> {
+    let doc = DeTable::parse(text).map_err(|e| SceneError::file(path, format!("not TOML: {}", e.message())))?;
+    let canon = |p: &Path| std::fs::canonicalize(p).map_err(|e| SceneError::file(p, format!("cannot resolve the folder: {e}")));
+    let dir = canon(path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")))?;
+    let to_dir = canon(to.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")))?;
+    let mut spans: Vec<(Range<usize>, String)> = Vec::new();
+    for v in doc.get_ref().values() {
+        rebase(v, &dir, &to_dir, &mut spans);
+    }
+    for e in edits {
+        let defs: Vec<&DeTable> = match doc.get_ref().get(e.table).map(Spanned::get_ref) {
+            Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { Some(t) } else { None }).collect(),
+            _ => Vec::new(),
+        };
+        let def = defs
+            .iter()
+            .find(|t| matches!(t.get("name").map(Spanned::get_ref), Some(DeValue::String(s)) if s.as_ref() == e.name))
+            .ok_or_else(|| SceneError::file(path, format!("no `[[{}]]` named `{}` to write the fitted values into", e.table, e.name)))?;
+        match def.get(e.key) {
+            Some(v) => spans.push((v.span(), e.value.clone())),
+            None => {
+                let name_end = def.get("name").expect("found by name").span().end;
+                spans.push((name_end..name_end, format!("\n{} = {}", e.key, e.value)));
+            }
+        }
+    }
+    // Later spans first, so earlier ones stay where the parser put them; of insertions at
+    // one place the last goes in first, so they read in the edits' order.
+    let mut spans: Vec<(usize, (Range<usize>, String))> = spans.into_iter().enumerate().collect();
+    spans.sort_by_key(|(i, (r, _))| (std::cmp::Reverse(r.start), std::cmp::Reverse(*i)));
     let mut out = text.to_string();
-    for (range, value) in edits {
+    for (_, (range, value)) in spans {
         out.replace_range(range, &value);
+    }
+    if !header.is_empty() {
+        let lines: String = header.lines().map(|l| if l.is_empty() { "#\n".to_string() } else { format!("# {l}\n") }).collect();
+        out = lines + &out;
     }
     super::load_str(&out, to)?;
     Ok(out)

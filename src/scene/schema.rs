@@ -115,6 +115,8 @@ pub struct CameraDef {
     pub ypr_deg: Option<N3>,
     pub look_at: Option<N3>,
     pub exposure_ev100: Option<Num>,
+    pub mount_offset_m: Option<N3>,
+    pub mount_ypr_deg: Option<N3>,
 }
 
 /// `[[lights]]`; `kind` is sun, ambient, point or spot.

@@ -8,6 +8,7 @@ pub mod adapt;
 pub mod clip_groups;
 pub mod clips;
 pub mod data;
+pub mod distill;
 pub mod metric;
 pub mod optim;
 pub mod siamese;
@@ -193,6 +194,29 @@ fn latest_checkpoint(run: &Path) -> Result<Option<(PathBuf, State)>, ModelError>
     } else {
         Err(ModelError::Config(format!("no complete checkpoint to resume from: {}", problems.join("; "))))
     }
+}
+
+/// Writes a checkpoint of `run` whole: `write` puts its files into `checkpoint.next/` and
+/// names them, `state` is recorded with their hashes, and the folder is renamed into place,
+/// the checkpoint before it becoming `checkpoint.prev/` ([`CHECKPOINTS`]).
+fn save_checkpoint(run: &Path, state: &mut State, write: impl FnOnce(&Path) -> Result<Vec<&'static str>, ModelError>) -> Result<(), ModelError> {
+    let next = run.join("checkpoint.next");
+    let _ = std::fs::remove_dir_all(&next);
+    std::fs::create_dir_all(&next).map_err(|e| io(&next, e))?;
+    state.files = write(&next)?
+        .into_iter()
+        .map(|name| {
+            let path = next.join(name);
+            std::fs::read(&path).map(|b| (name.to_string(), crate::dataset::manifest::sha256_hex(&b))).map_err(|e| io(&path, e))
+        })
+        .collect::<Result<_, _>>()?;
+    write_json(&next.join("state.json"), state)?;
+    let (ckpt, prev) = (run.join(CHECKPOINTS[0]), run.join(CHECKPOINTS[1]));
+    if ckpt.exists() {
+        let _ = std::fs::remove_dir_all(&prev);
+        std::fs::rename(&ckpt, &prev).map_err(|e| io(&prev, e))?;
+    }
+    std::fs::rename(&next, &ckpt).map_err(|e| io(&ckpt, e))
 }
 
 /// Label-smoothed cross-entropy from log-softmax (differentiable).
@@ -393,33 +417,17 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             state.best = Some((score, epoch));
             m.params().save(&run.join("best.safetensors"))?;
         }
-        // The checkpoint, whole, into checkpoint.next/ (weights, optimiser moments, the
-        // aligner, then the record with their hashes), then renamed into place.
-        let next = run.join("checkpoint.next");
-        let _ = std::fs::remove_dir_all(&next);
-        std::fs::create_dir_all(&next).map_err(|e| io(&next, e))?;
-        m.params().save(&next.join("weights.safetensors"))?;
-        opt.save(&next.join("optimizer.safetensors"))?;
-        let mut written = vec!["weights.safetensors", "optimizer.safetensors"];
-        // The aligner's own parameters, for a method that has any (DANN's classifier).
-        if let Some(a) = aligner.as_ref().filter(|a| a.method.params().is_some()) {
-            adapt::align::save(a, &next.join("align.safetensors"))?;
-            written.push("align.safetensors");
-        }
-        state.files = written
-            .into_iter()
-            .map(|name| {
-                let path = next.join(name);
-                std::fs::read(&path).map(|b| (name.to_string(), crate::dataset::manifest::sha256_hex(&b))).map_err(|e| io(&path, e))
-            })
-            .collect::<Result<_, _>>()?;
-        write_json(&next.join("state.json"), &state)?;
-        let (ckpt, prev) = (run.join(CHECKPOINTS[0]), run.join(CHECKPOINTS[1]));
-        if ckpt.exists() {
-            let _ = std::fs::remove_dir_all(&prev);
-            std::fs::rename(&ckpt, &prev).map_err(|e| io(&prev, e))?;
-        }
-        std::fs::rename(&next, &ckpt).map_err(|e| io(&ckpt, e))?;
+        save_checkpoint(run, &mut state, |next| {
+            m.params().save(&next.join("weights.safetensors"))?;
+            opt.save(&next.join("optimizer.safetensors"))?;
+            let mut written = vec!["weights.safetensors", "optimizer.safetensors"];
+            // The aligner's own parameters, for a method that has any (DANN's classifier).
+            if let Some(a) = aligner.as_ref().filter(|a| a.method.params().is_some()) {
+                adapt::align::save(a, &next.join("align.safetensors"))?;
+                written.push("align.safetensors");
+            }
+            Ok(written)
+        })?;
         let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
         writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
         on_epoch(&metrics);

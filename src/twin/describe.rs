@@ -5,9 +5,9 @@ use crate::eval::vpr;
 use crate::train::data::normalise;
 use image::imageops::FilterType;
 use image::RgbImage;
-use crate::model::efficientnet::{EfficientNet, EfficientNetConfig};
+use crate::model::efficientnet::EfficientNet;
 use crate::model::ops::{grid_descriptor, GRID_CELLS};
-use crate::model::{pretrained, weights, ImageModel, InputSize, ModelError};
+use crate::model::{ImageModel, InputSize, ModelError};
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
 
@@ -27,12 +27,7 @@ impl Descriptor {
     /// or `imagenet` for the file `./simgap.sh weights` installs), its features taken after
     /// block `block` (0–15; 12 is the preset's), inputs of `size`.
     pub fn backbone(weights_path: &Path, block: usize, size: InputSize) -> Result<Self, ModelError> {
-        let mut config = EfficientNetConfig::preset("efficientnet-lite0", 1000, size).expect("a preset");
-        config.feature_block = block;
-        let mut m = EfficientNet::new(config, 0, &Device::Cpu)?;
-        let path = pretrained::resolve(weights_path, "efficientnet-lite0")?;
-        weights::load(&mut m, &path, weights::HeadFit::Exact)?;
-        Ok(Descriptor::Backbone(Box::new(m)))
+        Ok(Descriptor::Backbone(Box::new(EfficientNet::lite0_at_block(weights_path, block, size)?)))
     }
 
     /// A short name for tables and `metrics.json` keys (`hog`, `lite0_block12`).

@@ -10,7 +10,7 @@ use super::score::cosine;
 use super::{Descriptor, TwinError};
 use crate::render::{Outputs, Renderer, View};
 use crate::scene::{Lens, Pose};
-use glam::{Quat, Vec3};
+use glam::Vec3;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -56,6 +56,20 @@ impl CameraFit {
         }
     }
 
+    /// `camera`'s mount on the rig (as offsets) and fisheye lens: what a twin renders
+    /// through, relative to the nominal rig poses; None for another lens model.
+    pub fn of_camera(camera: &crate::scene::CameraSpec) -> Option<Self> {
+        let start = Self::of(&View::of(camera))?;
+        let (yaw_deg, pitch_deg, roll_deg) = camera.mount.ypr_deg();
+        let p = camera.mount.position;
+        Some(CameraFit { lateral_m: p.x, height_m: p.y, forward_m: -p.z, yaw_deg, pitch_deg, roll_deg, ..start })
+    }
+
+    /// One line for reports: the mount's offsets and the lens.
+    pub fn summary(&self) -> String {
+        format!("{:.2} m right, {:.2} m up, {:.2} m along, yaw {:.1}°, pitch {:.1}°, roll {:.1}°, f {:.1} px/rad, centre ({:.1}, {:.1}), field {:.0}°", self.lateral_m, self.height_m, self.forward_m, self.yaw_deg, self.pitch_deg, self.roll_deg, self.focal_px, self.cx, self.cy, self.fov_deg)
+    }
+
     /// The parameters as a vector.
     pub fn values(&self) -> [f32; 10] {
         [self.lateral_m, self.height_m, self.forward_m, self.yaw_deg, self.pitch_deg, self.roll_deg, self.focal_px, self.cx, self.cy, self.fov_deg]
@@ -65,15 +79,32 @@ impl CameraFit {
         CameraFit { lateral_m: v[0], height_m: v[1], forward_m: v[2], yaw_deg: v[3], pitch_deg: v[4], roll_deg: v[5], focal_px: v[6], cx: v[7], cy: v[8], fov_deg: v[9] }
     }
 
-    /// The view of nominal pose `pose` through `base` with this camera.
+    /// The pose offsets as a mount in the nominal pose's own frame
+    /// ([`crate::scene::CameraSpec::mount`]): right, up and forward, then the turn.
+    pub fn mount(&self) -> Pose {
+        Pose::from_ypr_deg(Vec3::new(self.lateral_m, self.height_m, -self.forward_m), self.yaw_deg, self.pitch_deg, self.roll_deg)
+    }
+
+    /// The fisheye lens.
+    pub fn lens(&self) -> Lens {
+        Lens::Fisheye { f: self.focal_px, cx: self.cx, cy: self.cy, fov_deg: self.fov_deg }
+    }
+
+    /// The view of nominal pose `pose` through `base` with this camera: from
+    /// `pose.then(mount)`, through [`CameraFit::lens`].
     pub fn view(&self, base: &View, pose: &Pose) -> View {
-        let right = pose.rotation * Vec3::X;
-        let forward = pose.rotation * Vec3::NEG_Z;
-        let position = pose.position + right * self.lateral_m + Vec3::Y * self.height_m + forward * self.forward_m;
-        let local: Quat = Pose::from_ypr_deg(Vec3::ZERO, self.yaw_deg, self.pitch_deg, self.roll_deg).rotation;
         let mut intrinsics = base.intrinsics;
-        intrinsics.lens = Lens::Fisheye { f: self.focal_px, cx: self.cx, cy: self.cy, fov_deg: self.fov_deg };
-        View { pose: Pose { position, rotation: pose.rotation * local }, intrinsics, exposure_ev100: base.exposure_ev100 }
+        intrinsics.lens = self.lens();
+        View { pose: pose.then(&self.mount()), intrinsics, exposure_ev100: base.exposure_ev100 }
+    }
+
+    /// `camera` with this fit written in: its lens, and its mount followed by this one
+    /// (the nominal poses the fit moved were already mounted).
+    pub fn applied_to(&self, camera: &crate::scene::CameraSpec) -> crate::scene::CameraSpec {
+        let mut out = camera.clone();
+        out.intrinsics.lens = self.lens();
+        out.mount = camera.mount.then(&self.mount());
+        out
     }
 }
 
@@ -118,31 +149,17 @@ pub struct TwinFit {
     pub camera: Option<Fitted>,
     /// The materials' fit, when the appearance was fitted.
     pub appearance: Option<super::appearance::AppearanceFit>,
-    /// The scene file with the fitted materials written in (`fitted.toml` beside
-    /// `fit.json`), when the appearance was fitted.
-    #[serde(default)]
-    pub fitted_scene: Option<PathBuf>,
+    /// The scene file with the fitted parts written in (`fitted.toml` beside `fit.json`):
+    /// the walk camera's lens and mount, the materials' colours. Scoring or rendering it
+    /// is scoring or rendering the fitted twin.
+    pub fitted_scene: PathBuf,
 }
 
 impl TwinFit {
-    /// Reads a `fit.json`; the error names the file.
-    pub fn read(path: &Path) -> Result<Self, TwinError> {
-        let text = std::fs::read_to_string(path).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", path.display())))?;
-        serde_json::from_str(&text).map_err(|e| TwinError::Input(format!("{}: not a `simgap twin fit` fit.json: {e}", path.display())))
-    }
-
     /// Writes it as `path`, atomically.
     pub fn write(&self, path: &Path) -> Result<(), TwinError> {
         let text = serde_json::to_string_pretty(self).expect("plain values");
         super::write_file(path, |f| std::io::Write::write_all(f, text.as_bytes()))
-    }
-}
-
-/// The view of nominal pose `pose` through `base`, moved by `camera` when there is one.
-pub fn view_of(camera: Option<&CameraFit>, base: &View, pose: &Pose) -> View {
-    match camera {
-        Some(c) => c.view(base, pose),
-        None => View { pose: *pose, ..*base },
     }
 }
 

@@ -24,8 +24,6 @@ pub struct WalkRequest<'a> {
     pub camera: Option<&'a str>,
     /// Places the walk is cut into (12 for the corridor).
     pub places: usize,
-    /// A fitted camera to render through instead of the twin's ([`super::fit`]).
-    pub fit: Option<&'a super::fit::CameraFit>,
     /// Where the renders and results go.
     pub out: &'a Path,
 }
@@ -41,9 +39,9 @@ pub struct TwinScore {
     pub pose_set: String,
     /// The camera rendered through.
     pub camera: String,
-    /// The fitted camera rendered through instead, if one was given.
-    #[serde(default)]
-    pub fit: Option<super::fit::CameraFit>,
+    /// The camera's mount on the walk's rig (as offsets) and its lens, as rendered; None
+    /// for a camera that is not a fisheye.
+    pub rendered: Option<super::fit::CameraFit>,
     /// Fidelity per descriptor (`hog`, `lite0_block12` …).
     pub descriptors: Vec<(String, Fidelity)>,
 }
@@ -68,7 +66,8 @@ pub fn real_frames(dir: &Path) -> Result<Vec<PathBuf>, TwinError> {
 pub struct Walk<'s> {
     /// The walk pose set's name.
     pub pose_set: String,
-    /// Its nominal frames ([`crate::dataset::poses::PoseSet::nominal_walk`]).
+    /// Its nominal frames ([`crate::dataset::poses::PoseSet::nominal_walk`]), each pose
+    /// followed by the camera's mount.
     pub frames: Vec<(crate::scene::Pose, f32)>,
     /// The camera.
     pub camera: &'s crate::scene::CameraSpec,
@@ -82,12 +81,13 @@ pub fn walk_of<'s>(scene_path: &Path, scene: &'s crate::scene::Scene, pose_set: 
         Some(name) => config.pose_sets.iter().find(|s| s.name == name).ok_or_else(|| TwinError::Input(format!("{}: no pose set named `{name}`", scene_path.display())))?,
         None => config.pose_sets.iter().find(|s| s.nominal_walk().is_some()).ok_or_else(|| TwinError::Input(format!("{}: no walk pose set (`kind = \"walk\"`) to give the real frames' poses", scene_path.display())))?,
     };
-    let walk = set.nominal_walk().ok_or_else(|| TwinError::Input(format!("{}: pose set `{}` is not a walk (`kind = \"walk\"`): it gives no frame-by-frame poses", scene_path.display(), set.name)))?;
     let cam = match camera.or(set.camera.as_deref()) {
         Some(name) => scene.camera(name).ok_or_else(|| TwinError::Input(format!("{}: no camera named `{name}`", scene_path.display())))?,
         None => &scene.cameras[scene.default_camera],
     };
-    Ok(Walk { pose_set: set.name.clone(), frames: walk, camera: cam })
+    // The rig's nominal poses, each followed by the camera's mount.
+    let frames = set.clone().mounted(cam.mount).nominal_walk().ok_or_else(|| TwinError::Input(format!("{}: pose set `{}` is not a walk (`kind = \"walk\"`): it gives no frame-by-frame poses", scene_path.display(), set.name)))?;
+    Ok(Walk { pose_set: set.name.clone(), frames, camera: cam })
 }
 
 /// Real frame i of `n` at walk frame ⌊i·(m − 1)/(n − 1)⌉ of `m` (the same frame when the
@@ -118,7 +118,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     let mut renders = Vec::with_capacity(n);
     for i in 0..n {
         let (pose, s) = walk[walk_index(i, n, m)];
-        let view = super::fit::view_of(req.fit, &View::of(camera), &pose);
+        let view = View { pose, ..View::of(camera) };
         let frame = renderer.render(&view, Outputs::RGB)?;
         let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
         let path = renders_dir.join(format!("{i:07}.png"));
@@ -126,7 +126,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
         along.push(s);
         renders.push(img);
     }
-    log(format!("rendered the twin at {n} poses of `{set_name}` through `{}`{}", camera.name, if req.fit.is_some() { " (fitted)" } else { "" }));
+    log(format!("rendered the twin at {n} poses of `{set_name}` through `{}`", camera.name));
     // Each real frame decoded once, for every descriptor and the sheet.
     let real: Vec<image::RgbImage> = frames.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
@@ -142,7 +142,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     let pairs: Vec<_> = middle_frames(n, req.places).into_iter().map(|i| (real[i].clone(), renders[i].clone())).collect();
     let sheet_path = req.out.join("sheet.png");
     super::write_file(&sheet_path, |f| sheet(&pairs).write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-    let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set_name, camera: camera.name.clone(), fit: req.fit.copied(), descriptors: rows };
+    let score = TwinScore { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), pose_set: set_name, camera: camera.name.clone(), rendered: super::fit::CameraFit::of_camera(camera), descriptors: rows };
     let json = serde_json::to_string_pretty(&score).expect("plain values");
     for (name, text) in [("twin.json", json), ("twin.md", markdown(&score))] {
         super::write_file(&req.out.join(name), |f| std::io::Write::write_all(f, text.as_bytes()))?;
@@ -158,7 +158,7 @@ pub fn markdown(s: &TwinScore) -> String {
         s.real.display(),
         s.pose_set,
         s.camera,
-        if s.fit.is_some() { " with the fitted camera" } else { "" }
+        s.rendered.map(|c| format!(" ({})", c.summary())).unwrap_or_default()
     );
     for (name, f) in &s.descriptors {
         out += &format!("| {name} | {} | {} |\n", f.frames, f.cells());
@@ -208,9 +208,10 @@ pub struct FitSettings {
 }
 
 /// Fits the twin to the real walk of `req` (its reference walk: never the walk it is
-/// tested on) with `descriptor` as the camera's objective, and writes `fit.json` and, when
-/// the appearance is fitted, `fitted.toml` (the scene with the fitted materials) into
-/// `req.out`. `renderer` renders the scene; it is left with the fitted materials.
+/// tested on) with `descriptor` as the camera's objective, and writes `fit.json` and
+/// `fitted.toml` (the scene with the fitted parts written in: the walk camera's lens and
+/// mount, the materials' colours) into `req.out`. `renderer` renders the scene; it is left
+/// with the fitted materials.
 pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descriptor, settings: FitSettings, mut log: impl FnMut(String)) -> Result<super::fit::TwinFit, TwinError> {
     if settings.every == 0 {
         return Err(TwinError::Input("fit on every k-th frame: k must be at least 1".into()));
@@ -226,26 +227,39 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     // The chosen frames, decoded once for the camera's objective and the materials.
     let photos: Vec<image::RgbImage> = picked.iter().map(|&i| decode_image(&req.frames[i]).map(|img| img.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let base = View::of(camera);
-    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, fitted_scene: None };
+    let path = req.out.join("fitted.toml");
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, fitted_scene: path.clone() };
+    let mut edits = Vec::new();
     if settings.parts.camera {
         let real = descriptor.describe_images(&photos)?;
         let fitted = super::fit::fit_camera(renderer, &base, &poses, &real, descriptor, settings.rounds, |step| log(format!("camera evaluation {}: {} = {:.3} → objective {:.4}", step.evaluation, step.parameter, step.value, step.objective)))?;
         log(format!("camera fitted in {} evaluations: objective {:.4} → {:.4}", fitted.evaluations, fitted.objective[0], fitted.objective[1]));
+        edits.extend(crate::scene::rewrite::camera_edits(&fitted.camera.applied_to(camera)));
         result.camera = Some(fitted);
     }
     std::fs::create_dir_all(req.out).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", req.out.display())))?;
     if settings.parts.appearance {
-        let views: Vec<View> = poses.iter().map(|p| super::fit::view_of(result.camera.as_ref().map(|c| &c.camera), &base, p)).collect();
+        let views: Vec<View> = poses.iter().map(|p| result.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p))).collect();
         let fit = super::appearance::fit_appearance(renderer, &scene, &views, &photos, settings.updates, 50, &mut log)?;
-        let path = req.out.join("fitted.toml");
-        let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
         let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(_, f)| f.pixels > 0).map(|(m, _)| m).collect();
-        let new = crate::scene::rewrite::with_materials(&text, req.scene, &path, &seen)?;
-        super::write_file(&path, |f| std::io::Write::write_all(f, new.as_bytes()))?;
-        log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear); written {}", fit.colour_error[0], fit.colour_error[1], path.display()));
+        edits.extend(crate::scene::rewrite::material_edits(&seen));
+        log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear)", fit.colour_error[0], fit.colour_error[1]));
         result.appearance = Some(fit);
-        result.fitted_scene = Some(path);
     }
+    let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
+    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
+    let header = format!(
+        "`{}` fitted to the real walk `{}` (one frame in {}: {} frames) by `simgap twin fit` (simgap {}): {}.\nfit.json beside this file holds every step. Generated: edit the original, not this file.",
+        req.scene.display(),
+        req.real.display(),
+        settings.every,
+        result.frames.len(),
+        env!("CARGO_PKG_VERSION"),
+        fitted_parts.join(" and ")
+    );
+    let new = crate::scene::rewrite::rewrite(&text, req.scene, &path, &edits, &header)?;
+    super::write_file(&path, |f| std::io::Write::write_all(f, new.as_bytes()))?;
+    log(format!("written {}", path.display()));
     result.write(&req.out.join("fit.json"))?;
     Ok(result)
 }

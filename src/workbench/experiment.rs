@@ -159,8 +159,10 @@ pub struct TestRenders {
 pub struct Lever {
     /// Row name in the report; also names its stage folders.
     pub name: String,
-    /// `[render]` keys to change: `profile`, `per_class`, `size`, `camera` (not `seed`: the same
-    /// seed keeps the same 1 m cells of positions in the test split for every row).
+    /// `[render]` keys to change: `scene` (another file of the same place, e.g. the twin
+    /// `simgap twin fit` fitted; relative to the experiment file), `profile`, `per_class`,
+    /// `size`, `camera` (not `pose_set` or `seed`: the same pose set and seed keep the same
+    /// 1 m cells of positions in the test split for every row).
     #[serde(default)]
     pub render: toml::Table,
     /// `[train]` keys to change (any but `seed`, `spread_seeds` and `init`).
@@ -172,7 +174,7 @@ impl Lever {
     /// The lever's `[render]` and `[train]` settings: the experiment's with its keys
     /// replaced. Unknown keys and wrong types are errors naming the lever.
     pub fn apply(&self, render: &Render, train: &TrainSettings) -> Result<(Render, TrainSettings), String> {
-        for (table, fixed) in [(&self.render, &["scene", "pose_set", "seed"][..]), (&self.train, &["seed", "spread_seeds", "init"][..])] {
+        for (table, fixed) in [(&self.render, &["pose_set", "seed"][..]), (&self.train, &["seed", "spread_seeds", "init"][..])] {
             if let Some(k) = table.keys().find(|k| fixed.contains(&k.as_str())) {
                 return Err(format!("lever `{}`: `{k}` cannot change in a lever", self.name));
             }
@@ -182,8 +184,7 @@ impl Lever {
             table.extend(changes.clone());
             table.try_into().map_err(|e: toml::de::Error| format!("lever `{lever}`: {section}: {}", e.message().trim()))
         }
-        let mut r = merged(render, &self.render, &self.name, "render")?;
-        r.scene = render.scene.clone();
+        let r = merged(render, &self.render, &self.name, "render")?;
         let mut t = merged(train, &self.train, &self.name, "train")?;
         t.init = train.init.clone();
         if let Some(c) = t.crop {
@@ -287,7 +288,46 @@ pub enum CompareModel {
         /// Its warm-up epochs.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         warmup_epochs: Option<u64>,
+        /// Distil it from the frozen ImageNet EfficientNet-Lite0 first
+        /// ([`crate::train::distill`]), then train it on the renders from the distilled
+        /// weights (its row: `MODEL, distilled`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        distill: Option<DistillSettings>,
     },
+}
+
+/// `distill = { epochs = 60, lr = 1e-3, real = true }` of a `[compare]` model: the student
+/// learns the teacher's 4×4 grid after block 12 at 224×168 (twin fidelity's descriptor)
+/// on the main render's training split and, with `real`, the reference walk's frames,
+/// unlabelled (never the query walk).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DistillSettings {
+    /// Epochs.
+    pub epochs: u64,
+    /// Peak learning rate.
+    #[serde(default = "DistillSettings::default_lr")]
+    pub lr: f64,
+    /// Batch size.
+    #[serde(default = "DistillSettings::default_batch")]
+    pub batch: usize,
+    /// Whether the reference walk's frames join the renders (unlabelled).
+    #[serde(default = "DistillSettings::default_real")]
+    pub real: bool,
+}
+
+impl DistillSettings {
+    fn default_lr() -> f64 {
+        1e-3
+    }
+
+    fn default_batch() -> usize {
+        32
+    }
+
+    fn default_real() -> bool {
+        true
+    }
 }
 
 impl CompareModel {
@@ -295,6 +335,14 @@ impl CompareModel {
     pub fn model(&self) -> &str {
         match self {
             CompareModel::Preset(m) | CompareModel::Own { model: m, .. } => m,
+        }
+    }
+
+    /// Its distillation, when it has one.
+    pub fn distill(&self) -> Option<DistillSettings> {
+        match self {
+            CompareModel::Own { distill, .. } => *distill,
+            CompareModel::Preset(_) => None,
         }
     }
 
@@ -599,8 +647,12 @@ impl Experiment {
         if let Some(a) = &mut exp.train.align {
             a.target = base.join(&a.target);
         }
-        // A lever's adaptation targets are relative to the experiment file too.
+        // A lever's scene and adaptation targets are relative to the experiment file too.
         for lever in &mut exp.levers {
+            if let Some(toml::Value::String(s)) = lever.render.get("scene") {
+                let resolved = base.join(s).to_string_lossy().into_owned();
+                lever.render.insert("scene".into(), toml::Value::String(resolved));
+            }
             for key in ["adapt", "align"] {
                 if let Some(toml::Value::Table(a)) = lever.train.get_mut(key) {
                     if let Some(toml::Value::String(t)) = a.get("target") {
@@ -626,6 +678,11 @@ impl Experiment {
             check_train_settings(&exp, &t, &format!("lever `{}`: train.", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
+            }
+        }
+        for m in &exp.compare.models {
+            if let Some(d) = m.distill().filter(|d| d.epochs == 0 || d.batch == 0 || !(d.lr > 0.0 && d.lr.is_finite())) {
+                return Err(WorkbenchError::Experiment(format!("{}: [compare] `{}`: distill needs epochs ≥ 1, batch ≥ 1 and a positive lr (got {}, {}, {})", path.display(), m.model(), d.epochs, d.batch, d.lr)));
             }
         }
         if let Some(name) = exp.gates.levers.keys().find(|n| !exp.levers.iter().any(|l| &l.name == *n)) {

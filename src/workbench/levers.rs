@@ -36,8 +36,8 @@ impl Workbench<'_> {
                 (self.out.join("render/data"), main_render_hash.to_string())
             } else {
                 // Levers with the same render settings share the first one's render.
-                let spec = RenderSpec::of(&render);
-                let dir = renders.entry(self.render_hash(&spec)).or_insert_with(|| format!("render-lever-{slug}")).clone();
+                let spec = RenderSpec { scene: (render.scene != exp.render.scene).then_some(render.scene.as_path()), ..RenderSpec::of(&render) };
+                let dir = renders.entry(self.render_hash(&spec)?).or_insert_with(|| format!("render-lever-{slug}")).clone();
                 let (_, hash) = self.render(&dir, &format!("render lever {}", lever.name), Stage::Levers, &spec)?;
                 (self.out.join(dir).join("data"), hash)
             };

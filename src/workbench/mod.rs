@@ -282,12 +282,15 @@ struct RenderSpec<'a> {
     /// `per_class`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pose_set: Option<&'a str>,
+    /// Another scene file of the place (a lever's fitted twin; None: `[render] scene`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scene: Option<&'a Path>,
 }
 
 impl<'a> RenderSpec<'a> {
     /// The `[render]` settings as they are.
     fn of(render: &'a experiment::Render) -> Self {
-        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: render.camera.as_deref(), size: render.size, pose_set: None }
+        RenderSpec { profile: render.profile.as_deref(), per_class: render.per_class, seed: render.seed, without: None, camera: render.camera.as_deref(), size: render.size, pose_set: None, scene: None }
     }
 }
 
@@ -339,8 +342,9 @@ struct Workbench<'a> {
     scene_hash: String,
     /// The experiment's resolved settings.
     settings: serde_json::Value,
-    /// SHA-256 of `[train] init`, the checkpoint the main recipe starts from.
-    init_hash: Option<String>,
+    /// The stage hash or SHA-256 of each checkpoint a recipe may start from: `[train]
+    /// init`, the distilled students.
+    init_hashes: std::collections::BTreeMap<PathBuf, String>,
 }
 
 impl Workbench<'_> {
@@ -351,14 +355,19 @@ impl Workbench<'_> {
         self.stages.run(dir, label, force, hash, work)
     }
 
-    /// The stage hash of a render: the `[render]` settings, the scene file and the variant.
-    fn render_hash(&self, spec: &RenderSpec) -> String {
-        hash_of(&serde_json::json!({"render": self.settings["render"], "scene": self.scene_hash, "spec": spec}))
+    /// The stage hash of a render: the `[render]` settings, the scene file and the variant
+    /// (with another scene file's contents when it names one).
+    fn render_hash(&self, spec: &RenderSpec) -> Result<String, WorkbenchError> {
+        let mut key = serde_json::json!({"render": self.settings["render"], "scene": self.scene_hash, "spec": spec});
+        if let Some(path) = spec.scene {
+            key["other_scene"] = serde_json::Value::String(dataset::manifest::sha256_hex(&std::fs::read(path).map_err(|e| io(path, e))?));
+        }
+        Ok(hash_of(&key))
     }
 
     /// Renders a variant of the pose set into `out/<dir>/data`; returns the set and its hash.
     fn render(&mut self, dir: &str, label: &str, kind: Stage, spec: &RenderSpec) -> Result<(ImageSet, String), WorkbenchError> {
-        let hash = self.render_hash(spec);
+        let hash = self.render_hash(spec)?;
         let exp = self.exp;
         self.stage(dir, label, kind, &hash, |d, _| render_set(exp, spec, &d.join("data")))?;
         Ok((ImageSet::open(&self.out.join(dir).join("data"))?, hash))
@@ -369,7 +378,7 @@ impl Workbench<'_> {
     fn train(&mut self, dir: &str, label: &str, kind: Stage, recipe: &Recipe, render_hash: &str, weights: experiment::Weights) -> Result<Trained, WorkbenchError> {
         // The weights a recipe starts from count by content, not only by path (a recipe
         // starts from `[train] init` or from random weights).
-        let init = recipe.init.as_ref().and(self.init_hash.as_ref());
+        let init = recipe.init.as_ref().and_then(|p| self.init_hashes.get(p));
         let hash = hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe, "init": init}));
         self.stage(dir, label, kind, &hash, |d, log| {
             let progress = |m: &train::EpochMetrics| log(format!("  {label}: epoch {}: loss {:.4}, train acc {:.3}, val acc {}", m.epoch, m.train_loss, m.train_acc, m.val_acc.map_or("-".into(), |v| format!("{v:.3}"))));
@@ -381,6 +390,38 @@ impl Workbench<'_> {
         let curves = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
         let real_data = recipe.real_data_seen();
         Ok(Trained { model, curves, hash, run_dir, real_data })
+    }
+
+    /// Distils `recipe`'s model from the frozen ImageNet EfficientNet-Lite0 on `set`'s
+    /// training split and `real` frames (unlabelled) into `out/distill-<model>/run`
+    /// ([`train::distill`]); returns the student's weights, whose stage hash recipes
+    /// starting from them count.
+    fn distill(&mut self, recipe: &Recipe, d: experiment::DistillSettings, set: &ImageSet, real: &[PathBuf], render_hash: &str) -> Result<PathBuf, WorkbenchError> {
+        let images = set.split("train").into_iter().map(|s| s.path).chain(real.iter().cloned()).collect();
+        let distill = train::distill::DistillRecipe {
+            student: recipe.model.clone(),
+            size: recipe.size,
+            teacher: PathBuf::from(model::pretrained::IMAGENET),
+            teacher_block: 12,
+            teacher_size: model::InputSize { width: 224, height: 168 },
+            images,
+            epochs: d.epochs,
+            batch: d.batch,
+            lr: d.lr,
+            warmup_epochs: 1,
+            seed: recipe.seed,
+        };
+        let teacher = model::pretrained::resolve(&distill.teacher, "efficientnet-lite0")?;
+        let teacher_hash = dataset::manifest::sha256_hex(&std::fs::read(&teacher).map_err(|e| io(&teacher, e))?);
+        let hash = hash_of(&serde_json::json!({"render": render_hash, "distill": distill, "teacher": teacher_hash}));
+        let (dir, label) = (format!("distill-{}", recipe.model), format!("distill {}", recipe.model));
+        self.stage(&dir, &label, Stage::Compare, &hash, |d, log| {
+            train::distill::distill(&distill, &d.join("run"), false, |e| log(format!("  {label}: epoch {}: cell cosine {:.4}", e.epoch, e.cosine)))?;
+            Ok(())
+        })?;
+        let student = self.out.join(dir).join("run").join("student.safetensors");
+        self.init_hashes.insert(student.clone(), hash);
+        Ok(student)
     }
 
     /// The target: the real photos when `[real]` names a folder or CSV that exists (walks
@@ -411,7 +452,7 @@ impl Workbench<'_> {
         let Some(h) = &exp.held_out else {
             return Ok((Target::Absent, format!("no real data found ({missing}); figures are synthetic only")));
         };
-        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: exp.render.camera.as_deref(), size: exp.render.size, pose_set: None };
+        let spec = RenderSpec { profile: Some(&h.profile), per_class: h.per_class, seed: h.seed, without: None, camera: exp.render.camera.as_deref(), size: exp.render.size, pose_set: None, scene: None };
         let (set, _) = self.render("held-out", "render held-out domain", Stage::HeldOut, &spec)?;
         Ok((Target::Renders(set), format!("no real data found ({missing}); target: a held-out synthetic domain (profile `{}`, seed {}) — a synthetic-to-synthetic gap, not a real one", h.profile, h.seed)))
     }
@@ -419,14 +460,15 @@ impl Workbench<'_> {
 
 /// Renders the experiment's pose set as `spec` says into `out`.
 fn render_set(exp: &Experiment, spec: &RenderSpec, out: &Path) -> Result<(), WorkbenchError> {
-    let scene_text = std::fs::read_to_string(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?;
-    let scene = crate::scene::load(&exp.render.scene)?;
-    let cfg = config::load(&exp.render.scene)?;
-    let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(spec.pose_set.unwrap_or(&exp.render.pose_set)), "pose set", &exp.render.scene)?.clone();
+    let scene_file = spec.scene.unwrap_or(&exp.render.scene);
+    let scene_text = std::fs::read_to_string(scene_file).map_err(|e| io(scene_file, e))?;
+    let scene = crate::scene::load(scene_file)?;
+    let cfg = config::load(scene_file)?;
+    let set = config::pick(&cfg.pose_sets, |s| &s.name, Some(spec.pose_set.unwrap_or(&exp.render.pose_set)), "pose set", scene_file)?.clone();
     let mut set = if spec.pose_set.is_some() { set } else { set.with_per_class(spec.per_class).map_err(WorkbenchError::Experiment)? };
     let mut profile = match spec.profile {
         None | Some("none") => None,
-        Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", &exp.render.scene)?.clone()),
+        Some(name) => Some(config::pick(&cfg.profiles, |p| &p.name, Some(name), "profile", scene_file)?.clone()),
     };
     if let Some(camera) = spec.camera {
         set.camera = Some(camera.to_string());
@@ -471,7 +513,7 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
     for (name, frames) in [("ref", &walks.references), ("query", &walks.queries)] {
         let dir = out.join("twin").join(name);
         let real = folder_of(frames);
-        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &real, frames, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &dir };
+        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &real, frames, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
         let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?;
         scores.push(score);
     }
@@ -479,12 +521,11 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
         // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
         let fit_dir = out.join("twin").join("fit");
         let (ref_dir, query_dir) = (folder_of(&walks.references), folder_of(&walks.queries));
-        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: None, out: &fit_dir };
+        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &fit_dir };
         let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
-        let scene_file = fitted.fitted_scene.clone().unwrap_or_else(|| exp.render.scene.clone());
         let dir = out.join("twin").join("query-fitted");
-        let req = crate::twin::WalkRequest { scene: &scene_file, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, fit: fitted.camera.as_ref().map(|c| &c.camera), out: &dir };
+        let req = crate::twin::WalkRequest { scene: &fitted.fitted_scene, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
         scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
     }
     Ok(scores)
@@ -512,14 +553,14 @@ fn baselines(walks: &PlaceSet, descriptors: &[WalkDescriptor; 2]) -> [[VprFigure
 /// Runs the experiment into `out`; `from` reruns that stage and every later one even when
 /// cached; `log` receives progress lines.
 pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMut(String)) -> Result<Results, WorkbenchError> {
-    let init_hash = match &exp.train.init {
-        Some(p) => Some(dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| WorkbenchError::Experiment(format!("train.init: {}: {e} (download the checkpoint first; see the experiment file)", p.display())))?)),
-        None => None,
-    };
+    let mut init_hashes = std::collections::BTreeMap::new();
+    if let Some(p) = &exp.train.init {
+        init_hashes.insert(p.clone(), dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| WorkbenchError::Experiment(format!("train.init: {}: {e} (download the checkpoint first; see the experiment file)", p.display())))?));
+    }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
-    let mut wb = Workbench { exp, out, from, stages: Stages::new(out, &mut log), scene_hash, settings: settings.clone(), init_hash };
+    let mut wb = Workbench { exp, out, from, stages: Stages::new(out, &mut log), scene_hash, settings: settings.clone(), init_hashes };
     // Render and train the main model.
     let main_spec = RenderSpec::of(&exp.render);
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
@@ -578,9 +619,20 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     }
     // The comparison: each `[compare]` model on the same renders with the same recipe.
     for entry in &exp.compare.models {
-        let (other, r) = (entry.model(), entry.recipe(&recipe));
-        let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
-        results.comparison.push(row_of(other, None, &trained, &on)?.0);
+        let (other, mut r) = (entry.model(), entry.recipe(&recipe));
+        let Some(d) = entry.distill() else {
+            let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
+            results.comparison.push(row_of(other, None, &trained, &on)?.0);
+            continue;
+        };
+        let references = match &target {
+            Target::Walks { walks, .. } if d.real => walks.references.clone(),
+            _ => Vec::new(),
+        };
+        r.init = Some(wb.distill(&r, d, &set, &references, &render_hash)?);
+        let mut trained = wb.train(&format!("train-{other}-distilled"), &format!("train {other}, distilled"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
+        trained.real_data = if references.is_empty() { "none (distilled on renders)".into() } else { "ref walk, unlabelled (distillation)".into() };
+        results.comparison.push(row_of(&format!("{other}, distilled"), None, &trained, &on)?.0);
     }
     // The spread: the main recipe with other seeds (initialisation, order, augmentation).
     // Kept for fine-tuning when `[finetune] every_seed`.

@@ -205,7 +205,7 @@ fn twin_table(r: &Results) -> String {
     }
     md += "\nChance is one place in the walk's count; `_centred` rows: each side less its own mean over the walk. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";
     if let Some(fitted) = r.twin.get(2) {
-        md += &format!("The fitted twin: {}{}; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet.\n\n", fitted.fit.map(|c| format!("camera {:.2} m right, {:.2} m up, {:.2} m along, yaw {:.1}°, pitch {:.1}°, roll {:.1}°, f {:.1} px/rad, centre ({:.1}, {:.1}), field {:.0}°", c.lateral_m, c.height_m, c.forward_m, c.yaw_deg, c.pitch_deg, c.roll_deg, c.focal_px, c.cx, c.cy, c.fov_deg)).unwrap_or_else(|| "the twin's camera".into()), if fitted.scene.ends_with("fitted.toml") { ", materials fitted (`twin/fit/fitted.toml`)" } else { "" });
+        md += &format!("The fitted twin (`twin/fit/fitted.toml`; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet): camera {}.\n\n", fitted.rendered.map(|c| c.summary()).unwrap_or_else(|| "not a fisheye".into()));
     }
     md
 }

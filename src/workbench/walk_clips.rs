@@ -107,7 +107,7 @@ impl Workbench<'_> {
     /// Runs the clip check with the main model's features.
     /// `descriptors`: the walks' training-free descriptors (SAD, HOG) of the baseline rows.
     pub(super) fn walk_clips(&mut self, c: &ClipCheck, main: &Trained, walks: &PlaceSet, descriptors: &[WalkDescriptor; 2]) -> Result<ClipFigures, WorkbenchError> {
-        let spec = RenderSpec { profile: Some(&c.profile), per_class: 0, seed: c.seed, without: None, camera: self.exp.render.camera.as_deref(), size: self.exp.render.size, pose_set: Some(&c.pose_set) };
+        let spec = RenderSpec { profile: Some(&c.profile), per_class: 0, seed: c.seed, without: None, camera: self.exp.render.camera.as_deref(), size: self.exp.render.size, pose_set: Some(&c.pose_set), scene: None };
         let (_, render_hash) = self.render("render-clips", "render walk clips", Stage::Clips, &spec)?;
         let data = self.out.join("render-clips/data");
         // Rendered clips: `length` frames every `stride` within each traversal.

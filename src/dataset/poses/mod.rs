@@ -58,6 +58,11 @@ pub struct PoseSet {
     pub split_cell: f32,
     /// What generates the poses.
     pub kind: PoseSetKind,
+    /// The mount of the camera the set renders through ([`crate::scene::CameraSpec::mount`],
+    /// set by [`PoseSet::mounted`]; the identity as read): every frame's pose is the drawn
+    /// rig pose followed by it, and a draw is free when the mounted camera is.
+    #[serde(skip_serializing_if = "Pose::is_identity")]
+    pub mount: Pose,
 }
 
 /// The pose generators.
@@ -176,6 +181,7 @@ impl PoseSet {
             clearance: common.clearance.map_or(Ok(0.15), |c| if (0.0..=10.0).contains(&c) { Ok(c as f32) } else { Err(src.err(sp, &f("clearance"), "must be in [0, 10] m")) })?,
             split_cell: common.split_cell.map_or(Ok(1.0), |c| if c > 0.0 && c <= 1e4 { Ok(c as f32) } else { Err(src.err(sp, &f("split_cell"), "must be in (0, 10000] m")) })?,
             kind,
+            mount: Pose::IDENTITY,
         };
         let n = set.len();
         if n == 0 || n > MAX_FRAMES {
@@ -253,13 +259,25 @@ impl PoseSet {
     /// along the path; None for other kinds.
     pub fn nominal_walk(&self) -> Option<Vec<(Pose, f32)>> {
         match &self.kind {
-            PoseSetKind::Walk(w) => Some(w.nominal()),
+            PoseSetKind::Walk(w) => Some(w.nominal().into_iter().map(|(pose, s)| (pose.then(&self.mount), s)).collect()),
             _ => None,
         }
     }
 
+    /// This set rendering through a camera with `mount` on the rig.
+    pub fn mounted(self, mount: Pose) -> Self {
+        PoseSet { mount, ..self }
+    }
+
     /// Frame `index`: its class, pose, clip and split key, from `(seed, index)` only.
     pub fn frame(&self, seed: u64, index: u64, collider: &Collider) -> Result<FramePose, DatasetError> {
+        let mut frame = self.rig_frame(seed, index, collider)?;
+        frame.pose = frame.pose.then(&self.mount);
+        Ok(frame)
+    }
+
+    /// Frame `index` with the rig's pose, before the camera's mount.
+    fn rig_frame(&self, seed: u64, index: u64, collider: &Collider) -> Result<FramePose, DatasetError> {
         let classes = self.classes();
         let class_of = |name: &str| classes.iter().position(|c| c == name).unwrap_or(0);
         let mut rng = stream(seed, index, "pose");
@@ -297,7 +315,7 @@ impl PoseSet {
     /// Frame `index` only names the frame in errors.
     pub(super) fn draw_free(&self, rng: &mut Pcg64, index: u64, collider: &Collider, draw: &dyn Fn(&mut Pcg64) -> Option<(Pose, serde_json::Value)>) -> Result<(Pose, serde_json::Value, u32), DatasetError> {
         for attempt in 0..MAX_ATTEMPTS {
-            if let Some((pose, drawn)) = draw(rng).filter(|(pose, _)| collider.is_free(pose.position, self.clearance)) {
+            if let Some((pose, drawn)) = draw(rng).filter(|(pose, _)| collider.is_free(pose.then(&self.mount).position, self.clearance)) {
                 return Ok((pose, drawn, attempt));
             }
         }
