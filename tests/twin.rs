@@ -200,7 +200,7 @@ fn an_appearance_fit_recovers_known_colours_and_writes_a_scene_that_loads() {
     panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
     plaster.base_color *= 0.6;
     let perturbed = tmp.path().join("perturbed.toml");
-    let edits = simgap::scene::rewrite::material_edits(&[panel.clone(), plaster.clone()]);
+    let edits = simgap::scene::rewrite::material_edits(&text, &[panel.clone(), plaster.clone()]);
     let new = simgap::scene::rewrite::rewrite(&text, &original, &perturbed, &edits, "").unwrap();
     assert!(new.contains("# A synthetic twin of the office corridor") && new.contains("branch_at = 24.0"), "the rest of the file is kept");
     std::fs::write(&perturbed, &new).unwrap();
@@ -227,4 +227,54 @@ fn an_appearance_fit_recovers_known_colours_and_writes_a_scene_that_loads() {
     let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
     let e = &fit["appearance"]["colour_error"];
     assert!(e[1].as_f64().unwrap() < 0.05 * e[0].as_f64().unwrap(), "{e}");
+}
+
+#[test]
+fn the_twin_commands_work_on_an_ifc_scene() {
+    // A user's BIM model and a walk of photos: the DigitalHub IFC model's walk rendered
+    // through its fisheye mounted 0.25 m right and turned 4° left, with the walls' colour
+    // (a material the IFC import makes, not one the file defines) turned orange, serves as
+    // the "real" walk; the camera and the appearance fitted from the model come back.
+    let tmp = tempfile::tempdir().unwrap();
+    let original = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/digitalhub.toml");
+    let text = std::fs::read_to_string(&original).unwrap();
+    let model = simgap::scene::load(&original).unwrap();
+    let mut uses = std::collections::HashMap::new();
+    for e in model.elements.iter().filter(|e| e.class == simgap::scene::SemanticClass::Wall) {
+        for (m, _) in &e.surfaces {
+            *uses.entry(*m).or_insert(0usize) += 1;
+        }
+    }
+    let (&wall, _) = uses.iter().max_by_key(|(m, n)| (**n, std::cmp::Reverse(**m))).unwrap();
+    let mut orange = model.materials[wall].clone();
+    orange.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
+    let mut camera = model.camera("fisheye").unwrap().clone();
+    camera.mount = simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.25, 0.0, 0.0), 4.0, 0.0, 0.0);
+    let moved = tmp.path().join("moved.toml");
+    let mut edits = simgap::scene::rewrite::camera_edits(&camera);
+    edits.extend(simgap::scene::rewrite::material_edits(&text, std::slice::from_ref(&orange)));
+    std::fs::write(&moved, simgap::scene::rewrite::rewrite(&text, &original, &moved, &edits, "").unwrap()).unwrap();
+    let perturbed = simgap::scene::load(&moved).unwrap();
+    let got = perturbed.materials.iter().find(|m| m.name == orange.name).unwrap().base_color;
+    assert!((got - orange.base_color).abs().max_element() < 0.01, "the appended material replaces the one the import makes: {got}");
+    assert_eq!(perturbed.materials.len(), model.materials.len(), "replaced, not added beside it");
+    let seed_frames = tmp.path().join("seed");
+    std::fs::create_dir_all(&seed_frames).unwrap();
+    for i in 0..18 {
+        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
+    }
+    let real = tmp.path().join("real");
+    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("fit");
+    let o = simgap(&["twin", "fit", original.to_str().unwrap(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "3", "--rounds", "3", "--updates", "5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let c = &fit["camera"]["camera"];
+    let param = |k: &str| c[k].as_f64().unwrap();
+    assert!((param("lateral_m") - 0.25).abs() <= 0.1 && (param("yaw_deg") - 4.0).abs() <= 2.5, "{c}");
+    let fitted = simgap::scene::load(&out.join("fitted.toml")).unwrap();
+    let wall_colour = fitted.materials.iter().find(|m| m.name == orange.name).unwrap().base_color;
+    assert!((wall_colour - orange.base_color).abs().max_element() <= 0.05 * orange.base_color.max_element(), "walls {wall_colour} for {}", orange.base_color);
+    assert!((fitted.camera("fisheye").unwrap().mount.position.x - param("lateral_m") as f32).abs() < 1e-3);
 }

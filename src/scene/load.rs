@@ -514,7 +514,8 @@ impl Ctx {
     /// (`ifc[k].IfcWall#123 <GlobalId>`), with its semantic class; each part's material is
     /// the scene material the `materials` table gives its IfcMaterial's name (the longest
     /// matching glob, case ignored), else its class, else the file's surface style for it
-    /// (colour, transparency) with its class's finish, else its class's default.
+    /// (colour, transparency) with its class's finish, else its class's default; a material
+    /// made so is replaced by the file's `[[materials]]` entry of the same name, if any.
     /// Every `IfcLightFixture` gets a point lamp under it; `[ifc.lamps]` adds a grid over
     /// named spaces.
     fn add_ifc(&mut self, out: &mut Collect, def: &Spanned<schema::IfcDef>, name: &str) -> Result<(), SceneError> {
@@ -575,7 +576,12 @@ impl Ctx {
                             m.base_color = style.color;
                             m.opacity = style.opacity;
                         }
-                        self.add_material(m, None)
+                        // A `[[materials]]` entry of the file named like a material made
+                        // here replaces it (a twin whose IFC colours were fitted to photos).
+                        match self.material_ids.get(&m.name) {
+                            Some(&id) => id,
+                            None => self.add_material(m, None),
+                        }
                     }),
                 };
                 let mut mesh = part.mesh;

@@ -56,31 +56,62 @@ fn rebase(value: &Spanned<DeValue>, dir: &Path, to_dir: &Path, edits: &mut Vec<(
     }
 }
 
-/// One value to write into a scene file: key `key` of the `[[table]]` entry whose `name`
-/// is `name`, as TOML text (`value`). A key the entry lacks is added after its `name`.
+/// One change to a scene file.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Edit {
-    /// The array of tables (`materials`, `cameras`).
-    pub table: &'static str,
-    /// The entry's `name`.
-    pub name: String,
-    /// The key to set.
-    pub key: &'static str,
-    /// Its new value, as TOML.
-    pub value: String,
+pub enum Edit {
+    /// Key `key` of the `[[table]]` entry whose `name` is `name` set to `value` (TOML
+    /// text); a key the entry lacks is added after its `name`.
+    Set {
+        /// The array of tables (`materials`, `cameras`).
+        table: &'static str,
+        /// The entry's `name`.
+        name: String,
+        /// The key to set.
+        key: &'static str,
+        /// Its new value, as TOML.
+        value: String,
+    },
+    /// A new `[[table]]` entry appended at the end of the file (`body`: its `key = value`
+    /// lines).
+    Append {
+        /// The array of tables.
+        table: &'static str,
+        /// Its lines.
+        body: String,
+    },
 }
 
-/// The edits that write each of `materials` (the fitted values of the file's materials,
-/// by name): base colour, and emitted colour and luminance for a material that emits.
-pub fn material_edits(materials: &[Material]) -> Vec<Edit> {
+/// The names of the `[[table]]` entries of scene text `text` (none when it does not parse:
+/// [`rewrite`] reports that).
+fn defined(text: &str, table: &str) -> Vec<String> {
+    let Ok(doc) = DeTable::parse(text) else { return Vec::new() };
+    match doc.get_ref().get(table).map(Spanned::get_ref) {
+        Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { t.get("name").and_then(|n| if let DeValue::String(s) = n.get_ref() { Some(s.to_string()) } else { None }) } else { None }).collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// The edits that write each of `materials` (the fitted values of the scene's materials,
+/// by name) into scene text `text`: base colour, and emitted colour and luminance for a
+/// material that emits. A material the file does not define (one an IFC import made) gets
+/// a `[[materials]]` entry of its own, which the import then uses in its place: its base
+/// colour, roughness, metalness, opacity and emission (not a texture: imports make none).
+pub fn material_edits(text: &str, materials: &[Material]) -> Vec<Edit> {
+    let defined = defined(text, "materials");
     let mut out = Vec::new();
     for m in materials {
-        let mut set = |key: &'static str, value: String| out.push(Edit { table: "materials", name: m.name.clone(), key, value });
-        set("base_color", triple(m.base_color.to_array().map(linear_to_srgb)));
         let nits = m.emissive.max_element();
+        let mut values = vec![("base_color", triple(m.base_color.to_array().map(linear_to_srgb)))];
         if nits > 0.0 {
-            set("emissive_color", triple((m.emissive / nits).to_array().map(linear_to_srgb)));
-            set("emissive_nits", format!("{nits:.3}"));
+            values.push(("emissive_color", triple((m.emissive / nits).to_array().map(linear_to_srgb))));
+            values.push(("emissive_nits", format!("{nits:.3}")));
+        }
+        if defined.contains(&m.name) {
+            out.extend(values.into_iter().map(|(key, value)| Edit::Set { table: "materials", name: m.name.clone(), key, value }));
+        } else {
+            values.extend([("roughness", format!("{:.3}", m.roughness)), ("metallic", format!("{:.3}", m.metallic)), ("opacity", format!("{:.3}", m.opacity))]);
+            let body = std::iter::once(format!("name = {}", quoted(&m.name))).chain(values.into_iter().map(|(k, v)| format!("{k} = {v}"))).collect::<Vec<_>>().join("\n");
+            out.push(Edit::Append { table: "materials", body });
         }
     }
     out
@@ -92,7 +123,7 @@ pub fn material_edits(materials: &[Material]) -> Vec<Edit> {
 /// `mount_ypr_deg`.
 pub fn camera_edits(camera: &CameraSpec) -> Vec<Edit> {
     let mut out = Vec::new();
-    let mut set = |key: &'static str, value: String| out.push(Edit { table: "cameras", name: camera.name.clone(), key, value });
+    let mut set = |key: &'static str, value: String| out.push(Edit::Set { table: "cameras", name: camera.name.clone(), key, value });
     let pair = |a: f32, b: f32| format!("[{a:.3}, {b:.3}]");
     match camera.intrinsics.lens {
         Lens::Fisheye { f, cx, cy, fov_deg } => {
@@ -130,20 +161,28 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
     for v in doc.get_ref().values() {
         rebase(v, &dir, &to_dir, &mut spans);
     }
+    let mut appended = String::new();
     for e in edits {
-        let defs: Vec<&DeTable> = match doc.get_ref().get(e.table).map(Spanned::get_ref) {
+        let (table, name, key, value) = match e {
+            Edit::Set { table, name, key, value } => (table, name, key, value),
+            Edit::Append { table, body } => {
+                appended += &format!("\n[[{table}]]\n{body}\n");
+                continue;
+            }
+        };
+        let defs: Vec<&DeTable> = match doc.get_ref().get(*table).map(Spanned::get_ref) {
             Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { Some(t) } else { None }).collect(),
             _ => Vec::new(),
         };
         let def = defs
             .iter()
-            .find(|t| matches!(t.get("name").map(Spanned::get_ref), Some(DeValue::String(s)) if s.as_ref() == e.name))
-            .ok_or_else(|| SceneError::file(path, format!("no `[[{}]]` named `{}` to write the fitted values into", e.table, e.name)))?;
-        match def.get(e.key) {
-            Some(v) => spans.push((v.span(), e.value.clone())),
+            .find(|t| matches!(t.get("name").map(Spanned::get_ref), Some(DeValue::String(s)) if s.as_ref() == name))
+            .ok_or_else(|| SceneError::file(path, format!("no `[[{table}]]` named `{name}` to write the fitted values into")))?;
+        match def.get(*key) {
+            Some(v) => spans.push((v.span(), value.clone())),
             None => {
                 let name_end = def.get("name").expect("found by name").span().end;
-                spans.push((name_end..name_end, format!("\n{} = {}", e.key, e.value)));
+                spans.push((name_end..name_end, format!("\n{key} = {value}")));
             }
         }
     }
@@ -154,6 +193,9 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
     let mut out = text.to_string();
     for (_, (range, value)) in spans {
         out.replace_range(range, &value);
+    }
+    if !appended.is_empty() {
+        out = format!("{}\n\n# Materials an import made, with the fitted values (each replaces the one made).{appended}", out.trim_end());
     }
     if !header.is_empty() {
         let lines: String = header.lines().map(|l| if l.is_empty() { "#\n".to_string() } else { format!("# {l}\n") }).collect();

@@ -227,6 +227,7 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     // The chosen frames, decoded once for the camera's objective and the materials.
     let photos: Vec<image::RgbImage> = picked.iter().map(|&i| decode_image(&req.frames[i]).map(|img| img.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let base = View::of(camera);
+    let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
     let path = req.out.join("fitted.toml");
     let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, fitted_scene: path.clone() };
     let mut edits = Vec::new();
@@ -242,11 +243,10 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
         let views: Vec<View> = poses.iter().map(|p| result.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p))).collect();
         let fit = super::appearance::fit_appearance(renderer, &scene, &views, &photos, settings.updates, 50, &mut log)?;
         let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(_, f)| f.pixels > 0).map(|(m, _)| m).collect();
-        edits.extend(crate::scene::rewrite::material_edits(&seen));
+        edits.extend(crate::scene::rewrite::material_edits(&text, &seen));
         log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear)", fit.colour_error[0], fit.colour_error[1]));
         result.appearance = Some(fit);
     }
-    let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
     let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
     let header = format!(
         "`{}` fitted to the real walk `{}` (one frame in {}: {} frames) by `simgap twin fit` (simgap {}): {}.\nfit.json beside this file holds every step. Generated: edit the original, not this file.",
