@@ -378,11 +378,11 @@ fn every_shipped_experiment_file_loads() {
     assert_eq!((render.scene, render.pose_set.as_str()), (bad.path().join("fitted/twin.toml"), exp.render.pose_set.as_str()));
     assert!(exp.render.scene.ends_with("scenes/office_corridor.toml"));
     // A distillation needs epochs, a batch and a learning rate.
-    let text = default.replacen("lr = 2e-3 }]", "lr = 2e-3, distill = { epochs = 0 } }]", 1);
+    let text = default.replacen("lr = 1e-3 }]", "lr = 1e-3, distill = { epochs = 0 } }]", 1);
     assert_ne!(text, default);
     std::fs::write(bad.path().join("v.toml"), text).unwrap();
     let err = Experiment::load(&bad.path().join("v.toml")).unwrap_err().to_string();
-    assert!(err.contains("v.toml") && err.contains("`vil-micro`: distill needs epochs ≥ 1"), "{err}");
+    assert!(err.contains("v.toml") && err.contains("`vil-t`: distill needs epochs ≥ 1"), "{err}");
     let crop = default.replacen("flip = false", "flip = false\ncrop = [0, 1]", 1);
     std::fs::write(bad.path().join("z.toml"), crop).unwrap();
     let err = Experiment::load(&bad.path().join("z.toml")).unwrap_err().to_string();
