@@ -636,3 +636,33 @@ fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
         assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "{file} must be bit-identical after {kills} kills");
     }
 }
+
+#[test]
+fn a_lever_renders_another_scene_of_the_place() {
+    // A lever that renders the twin fitted to the reference walk (its camera mounted 0.6 m
+    // right of the rig): its own render from that scene file, through the fitted camera.
+    let tmp = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let fitted = root.join("scenes/fitted/camera/fitted.toml");
+    let text = format!(
+        "[experiment]\nname = \"fitted\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 1\nsize = [48, 36]\n[train]\nmodel = \"vil-micro\"\nsize = 32\nepochs = 1\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n[[levers]]\nname = \"fitted twin\"\nrender = {{ scene = \"{}\" }}\n",
+        root.join("scenes/office_corridor.toml").display(),
+        fitted.display()
+    );
+    std::fs::write(tmp.path().join("exp.toml"), text).unwrap();
+    let exp = Experiment::load(&tmp.path().join("exp.toml")).unwrap();
+    let out = tmp.path().join("out");
+    let r = workbench::run(&exp, &out, None, |_| {}).unwrap();
+    assert_eq!((r.levers.len(), r.levers[0].runs.len()), (1, 1));
+    let run = |dir: &str| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(out.join(dir).join("data/run.json")).unwrap()).unwrap() };
+    let (main, lever) = (run("render"), run("render-lever-fitted-twin"));
+    assert!(main["scene"].as_str().unwrap().ends_with("office_corridor.toml"), "{}", main["scene"]);
+    assert!(lever["scene"].as_str().unwrap().ends_with("fitted/camera/fitted.toml"), "{}", lever["scene"]);
+    let first_pose = |dir: &str| -> serde_json::Value {
+        let line = std::fs::read_to_string(out.join(dir).join("data/manifest.jsonl")).unwrap().lines().next().unwrap().to_string();
+        serde_json::from_str::<serde_json::Value>(&line).unwrap()["pose"]["position"].clone()
+    };
+    let (a, b) = (first_pose("render"), first_pose("render-lever-fitted-twin"));
+    let x = |v: &serde_json::Value| v[0].as_f64().unwrap();
+    assert!(x(&b) - x(&a) > 0.3, "the fitted camera sits right of the rig: {a} → {b}");
+}
