@@ -206,6 +206,10 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(md.contains(&md_spread), "{md_spread} in\n{md}");
     assert!(md.contains(&md_lever), "{md_lever} in\n{md}");
     assert!(md.contains("| FDA | train.adapt = {") && md.contains("| FDA to unlabelled real/ref |"), "{md}");
+    // The three protocols list the `[compare]` model beside the main one, with its figures.
+    let other = &r.comparison[1];
+    let row = format!("| resnet-micro beside it, renders only | 1 | {:.3} |", other.target.as_ref().unwrap().top1);
+    assert!(md.contains(&row), "{row} in\n{md}");
     // The headline: the better single-image descriptor against the control, SAD and HybridNet.
     let best = before.vpr.as_ref().unwrap().recall_at[0].max(before.vpr_grid.as_ref().unwrap().recall_at[0]);
     let sad_line = format!("- against raw pixels (SAD of 32×24): {best:.3} vs {:.3} ({:+.3})", sad.recall_at[0], best - sad.recall_at[0]);
@@ -665,4 +669,44 @@ fn a_lever_renders_another_scene_of_the_place() {
     let (a, b) = (first_pose("render"), first_pose("render-lever-fitted-twin"));
     let x = |v: &serde_json::Value| v[0].as_f64().unwrap();
     assert!(x(&b) - x(&a) > 0.3, "the fitted camera sits right of the rig: {a} → {b}");
+}
+
+#[test]
+fn the_twin_section_measures_the_descriptor_blocks_training_free() {
+    // `[twin] blocks`: each block of a frozen Lite0 (random weights, saved as a checkpoint:
+    // the measurement needs no ImageNet file) as the grid descriptor's layer, scored on the
+    // fake walks: real-to-real retrieval by hand against eval::vpr, and the query walk's
+    // fidelity among the twin's renders.
+    let tmp = tempfile::tempdir().unwrap();
+    let real = tmp.path().join("real");
+    fake_walks(&real);
+    let m = simgap::model::build("efficientnet-lite0", 1000, simgap::model::InputSize { width: 64, height: 48 }, 5, &candle_core::Device::Cpu).unwrap();
+    let weights = tmp.path().join("lite0.safetensors");
+    m.params().save(&weights).unwrap();
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml");
+    let text = format!(
+        "[experiment]\nname = \"blocks\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 1\nsize = [48, 36]\n[train]\nmodel = \"vil-micro\"\nsize = 32\nepochs = 1\n[real]\ndata = \"{}\"\nplaces = 12\n[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n[twin]\npose_set = \"walk\"\nweights = \"{}\"\nsize = [64, 48]\nblocks = [10, 12]\n",
+        scene.display(),
+        real.display(),
+        weights.display()
+    );
+    std::fs::write(tmp.path().join("exp.toml"), text).unwrap();
+    let exp = Experiment::load(&tmp.path().join("exp.toml")).unwrap();
+    let out = tmp.path().join("out");
+    let r = workbench::run(&exp, &out, None, |_| {}).unwrap();
+    assert_eq!(r.descriptor_blocks.iter().map(|b| b.block).collect::<Vec<_>>(), vec![10, 12]);
+    let walks = simgap::dataset::real::PlaceSet::open(&real, simgap::dataset::real::OnCorrupt::Fail).unwrap();
+    for b in &r.descriptor_blocks {
+        let d = simgap::twin::Descriptor::backbone(&weights, b.block, simgap::model::InputSize { width: 64, height: 48 }).unwrap();
+        let (q, refs) = (d.describe(&walks.queries).unwrap(), d.describe(&walks.references).unwrap());
+        let want = simgap::eval::vpr::match_walks(&q, &refs, simgap::eval::retrieval::cosine, &walks.matches);
+        assert_eq!(b.grid, want, "block {}", b.block);
+        assert_eq!(b.twin.frames, 24);
+        // The fake walks are flat colours per place, one reference frame per query frame:
+        // every query finds its own place's frames.
+        assert!(b.grid.recall_at[0] > 0.9, "block {}: {}", b.block, b.grid.recall_at[0]);
+    }
+    assert_ne!(r.descriptor_blocks[0].twin.mean_own_similarity, r.descriptor_blocks[1].twin.mean_own_similarity, "two blocks, two descriptors");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Descriptor block (training-free") && md.contains(&format!("| 12 | {:.3} |", r.descriptor_blocks[1].grid.recall_at[0])), "{md}");
 }

@@ -74,6 +74,10 @@ pub struct TwinCheck {
     /// default); the query walk is then scored again with the fitted twin.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fit: Vec<crate::twin::run::Part>,
+    /// Blocks of the frozen network to measure as the descriptor's layer, training-free:
+    /// real-to-real grid retrieval and the query walk's fidelity with each (none by default).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub blocks: Vec<usize>,
 }
 
 impl TwinCheck {

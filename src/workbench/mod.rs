@@ -248,6 +248,24 @@ pub struct Results {
     /// the reference walk (`OUT/twin/fit/`).
     #[serde(default)]
     pub twin: Vec<crate::twin::TwinScore>,
+    /// The frozen network's blocks as the descriptor's layer (`[twin] blocks`).
+    #[serde(default)]
+    pub descriptor_blocks: Vec<BlockRow>,
+}
+
+/// One block of the frozen pretrained network as the descriptor's layer, training-free:
+/// the query walk retrieved against the reference walk by its 4×4 grid (as described and
+/// centred per walk), and the query walk placed among the twin's renders by it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlockRow {
+    /// The block (0–15) whose output the grid pools.
+    pub block: usize,
+    /// Real-to-real retrieval with the grid.
+    pub grid: VprFigures,
+    /// The same, each walk less its mean descriptor.
+    pub grid_centred: VprFigures,
+    /// The query walk's fidelity against the twin's renders at its poses.
+    pub twin: crate::twin::Fidelity,
 }
 
 impl Results {
@@ -504,9 +522,7 @@ struct WalkDescriptor {
 fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<Vec<crate::twin::TwinScore>, WorkbenchError> {
     let twin_err = |e: crate::twin::TwinError| WorkbenchError::Experiment(format!("[twin]: {e}"));
     let descriptors = [crate::twin::Descriptor::Hog, crate::twin::Descriptor::backbone(&t.weights, t.block, t.size).map_err(|e| WorkbenchError::Experiment(format!("[twin] weights: {e}")))?];
-    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
-    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
-    let mut renderer = crate::render::Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let mut renderer = twin_renderer(exp)?;
     let mut scores = Vec::new();
     // The folder a walk's frames lie in, for the records.
     let folder_of = |frames: &[PathBuf]| frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
@@ -529,6 +545,39 @@ fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, 
         scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
     }
     Ok(scores)
+}
+
+/// A renderer of the experiment's scene, for the twin's training-free measurements.
+fn twin_renderer(exp: &Experiment) -> Result<crate::render::Renderer, WorkbenchError> {
+    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
+    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    crate::render::Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))
+}
+
+/// Each of `[twin] blocks` of the frozen network as the descriptor's layer, training-free
+/// (`OUT/twin/blocks/`): real-to-real retrieval of the walks by its grid, and the query
+/// walk's fidelity against the twin's renders at its poses.
+fn descriptor_blocks(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<Vec<BlockRow>, WorkbenchError> {
+    if t.blocks.is_empty() {
+        return Ok(Vec::new());
+    }
+    let twin_err = |e: crate::twin::TwinError| WorkbenchError::Experiment(format!("[twin] blocks: {e}"));
+    let descriptors: Vec<crate::twin::Descriptor> = t.blocks.iter().map(|&b| crate::twin::Descriptor::backbone(&t.weights, b, t.size)).collect::<Result<_, _>>().map_err(|e| WorkbenchError::Experiment(format!("[twin] blocks: {e}")))?;
+    let mut renderer = twin_renderer(exp)?;
+    let query_dir = walks.queries.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
+    let dir = out.join("twin").join("blocks");
+    let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
+    let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin blocks: {line}"))).map_err(twin_err)?;
+    let mut rows = Vec::new();
+    for (d, &block) in descriptors.iter().zip(&t.blocks) {
+        let describe = |paths: &[PathBuf]| d.describe(paths).map_err(|e| WorkbenchError::Experiment(format!("[twin] blocks: {e}")));
+        let (q, r) = (describe(&walks.queries)?, describe(&walks.references)?);
+        let twin = score.descriptors.iter().find(|(name, _)| *name == d.name()).map(|(_, f)| f.clone()).expect("scored with every descriptor");
+        let row = BlockRow { block, grid: vpr::match_walks(&q, &r, evaluation::retrieval::cosine, &walks.matches), grid_centred: vpr::match_walks_centred(&q, &r, evaluation::retrieval::cosine, &walks.matches), twin };
+        log(format!("block {block}: real R@1 grid {:.3} (centred {:.3}), twin query top-1 {:.3}", row.grid.recall_at[0], row.grid_centred.recall_at[0], row.twin.place_top1));
+        rows.push(row);
+    }
+    Ok(rows)
 }
 
 /// The training-free descriptors of the walks, SAD (grey 32×24) then HOG (64×48, cosine),
@@ -610,6 +659,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         init: train::InitRecord::read(&main.run_dir)?.map(|i| i.summary),
         clips: None,
         twin: Vec::new(),
+        descriptor_blocks: Vec::new(),
     };
     if !main_measured.predictions.embeddings.is_empty() {
         let target_embeddings = &main_measured.predictions.embeddings;
@@ -693,6 +743,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     }
     if let (Some(t), Target::Walks { walks, .. }) = (&exp.twin, &target) {
         results.twin = twin_fidelity(exp, t, walks, classes.len(), out, &mut log)?;
+        results.descriptor_blocks = descriptor_blocks(exp, t, walks, classes.len(), out, &mut log)?;
     }
     // Gates.
     let g = &exp.gates;

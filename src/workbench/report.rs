@@ -143,7 +143,8 @@ impl Protocols {
 /// The three protocols on the real walks in one table, mean ± sd over the main model's
 /// seeds: (1) place classification of real frames, (2) localisation of the query walk
 /// against the twin's renders by nearest render, (3) real-to-real retrieval — for the
-/// control (the network at its initial weights), renders only, and after each fine-tuning.
+/// control (the network at its initial weights), renders only, after each fine-tuning, and
+/// each `[compare]` model beside it (one seed).
 fn protocols_table(r: &Results) -> String {
     let Some(b) = r.before.as_ref().filter(|b| b.vpr.is_some()) else { return String::new() };
     let mut groups: Vec<(String, Vec<Protocols>)> = Vec::new();
@@ -154,6 +155,10 @@ fn protocols_table(r: &Results) -> String {
     for (k, (fraction, a)) in r.after.iter().enumerate() {
         let seeds = r.after_seeds.iter().filter_map(|(_, after)| after.get(k)).map(|(_, f)| Protocols::of(f));
         groups.push((format!("fine-tuned on {:.0} % of ref", fraction * 100.0), std::iter::once(Protocols::of(a)).chain(seeds).collect()));
+    }
+    // The `[compare]` models beside the main one (the seed paper's ViL), renders only.
+    for c in r.comparison.iter().skip(1) {
+        groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
     let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier; (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) macro F1 | (2) place top-1 | (2) within ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
@@ -208,6 +213,18 @@ fn twin_table(r: &Results) -> String {
         md += &format!("The fitted twin (`twin/fit/fitted.toml`; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet): camera {}.\n\n", fitted.rendered.map(|c| c.summary()).unwrap_or_else(|| "not a fisheye".into()));
     }
     md
+}
+
+/// The frozen network's blocks as the descriptor's layer (`[twin] blocks`).
+fn blocks_table(r: &Results) -> String {
+    if r.descriptor_blocks.is_empty() {
+        return String::new();
+    }
+    let mut md = "## Descriptor block (training-free: the frozen pretrained network's 4×4 grid after each block)\n\n| block | real R@1 grid | AUC-PR grid | R@1 grid centred | twin: query place top-1 | within ±1 place |\n|---:|---:|---:|---:|---:|---:|\n".to_string();
+    for b in &r.descriptor_blocks {
+        md += &format!("| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n", b.block, b.grid.recall_at[0], b.grid.auc_pr, b.grid_centred.recall_at[0], b.twin.place_top1, b.twin.within_one_place);
+    }
+    md + "\nThe real rows retrieve the query walk against the reference walk; the twin rows place each query frame among the twin's renders at the walk's poses (`twin/blocks/`).\n\n"
 }
 
 /// The clip check on the real walks (`[clips]`).
@@ -283,6 +300,7 @@ pub fn markdown(r: &Results) -> String {
             md += &sequence_table(r);
             md += &clips_table(r);
             md += &twin_table(r);
+            md += &blocks_table(r);
         }
         md += &format!("## Place classification on the real photos{}\n\n| model | frames | top-1 | macro P | macro R | macro F1 |\n|---|---|---:|---:|---:|---:|\n", if b.vpr.is_some() { format!(" (classes by frame index: frame i of an n-frame walk is place ⌊{}·i/n⌋)", r.synthetic_test.per_class.len()) } else { String::new() });
         let crow = |name: &str, f: &super::RealFigures| format!("| {name} | {} | {} | {} | {} | {} |\n", f.classified, pct(f.classification.top1), pct(f.classification.macro_precision), pct(f.classification.macro_recall), pct(f.classification.macro_f1));
