@@ -12,6 +12,17 @@ fn scene() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/office_corridor.toml").display().to_string()
 }
 
+/// `n` black 160×120 frames in `dir/seed`: any frames will do to render a twin's walk
+/// once (`simgap twin score` writes its renders), which then serve as a "real" walk.
+fn black_frames(dir: &Path, n: usize) -> std::path::PathBuf {
+    let seed = dir.join("seed");
+    std::fs::create_dir_all(&seed).unwrap();
+    for i in 0..n {
+        image::RgbImage::new(160, 120).save(seed.join(format!("{i:04}.png"))).unwrap();
+    }
+    seed
+}
+
 fn fidelity(out: &Path, descriptor: &str) -> serde_json::Value {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("twin.json")).unwrap()).unwrap();
     v["descriptors"].as_array().unwrap().iter().find(|d| d[0] == descriptor).unwrap_or_else(|| panic!("no {descriptor} in {v}"))[1].clone()
@@ -22,11 +33,7 @@ fn the_twin_as_its_own_real_walk_scores_perfectly_and_another_lens_does_not() {
     let tmp = tempfile::tempdir().unwrap();
     let (first, second, third) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
     // Any frames will do to render the twin's walk once: its renders then serve as the real walk.
-    let seed_frames = tmp.path().join("seed");
-    std::fs::create_dir_all(&seed_frames).unwrap();
-    for i in 0..111 {
-        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
-    }
+    let seed_frames = black_frames(tmp.path(), 111);
     let run = |real: &Path, out: &Path, extra: &[&str]| {
         let mut args = vec!["twin", "score", &scene(), "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog-only"].into_iter().map(String::from).collect::<Vec<_>>();
         args.extend(extra.iter().map(|s| s.to_string()));
@@ -150,11 +157,7 @@ fn a_camera_fit_recovers_a_known_perturbation_and_writes_it_into_the_scene() {
     // camera (HOG objective, every 6th frame), the offsets come back, and the fitted scene
     // (the mount and lens written into its camera) matches the walk better than the twin.
     let tmp = tempfile::tempdir().unwrap();
-    let seed_frames = tmp.path().join("seed");
-    std::fs::create_dir_all(&seed_frames).unwrap();
-    for i in 0..111 {
-        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
-    }
+    let seed_frames = black_frames(tmp.path(), 111);
     let moved = moved_camera(tmp.path(), simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.3, 0.0, 0.0), 5.0, 0.0, 0.0), (80.0, 60.0));
     let real = tmp.path().join("real");
     let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
@@ -208,11 +211,7 @@ fn an_appearance_fit_recovers_known_colours_and_writes_a_scene_that_loads() {
     let near = |a: glam::Vec3, b: glam::Vec3, tol: f32| (a - b).abs().max_element() <= tol * b.max_element();
     assert!(near(loaded.materials.iter().find(|m| m.name == "panel").unwrap().base_color, panel.base_color, 0.01));
     assert_eq!(loaded.textures.len(), twin.textures.len());
-    let seed_frames = tmp.path().join("seed");
-    std::fs::create_dir_all(&seed_frames).unwrap();
-    for i in 0..111 {
-        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
-    }
+    let seed_frames = black_frames(tmp.path(), 111);
     let real = tmp.path().join("real");
     let o = simgap(&["twin", "score", perturbed.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -258,11 +257,7 @@ fn the_twin_commands_work_on_an_ifc_scene() {
     let got = perturbed.materials.iter().find(|m| m.name == orange.name).unwrap().base_color;
     assert!((got - orange.base_color).abs().max_element() < 0.01, "the appended material replaces the one the import makes: {got}");
     assert_eq!(perturbed.materials.len(), model.materials.len(), "replaced, not added beside it");
-    let seed_frames = tmp.path().join("seed");
-    std::fs::create_dir_all(&seed_frames).unwrap();
-    for i in 0..18 {
-        image::RgbImage::new(160, 120).save(seed_frames.join(format!("{i:04}.png"))).unwrap();
-    }
+    let seed_frames = black_frames(tmp.path(), 18);
     let real = tmp.path().join("real");
     let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
