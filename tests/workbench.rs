@@ -381,6 +381,12 @@ fn every_shipped_experiment_file_loads() {
     let (render, _) = exp.levers[0].apply(&exp.render, &exp.train).unwrap();
     assert_eq!((render.scene, render.pose_set.as_str()), (bad.path().join("fitted/twin.toml"), exp.render.pose_set.as_str()));
     assert!(exp.render.scene.ends_with("scenes/office_corridor.toml"));
+    // Two [compare] entries of one model and kind would share a stage folder.
+    let text = default.replacen("lr = 1e-3 }]", "lr = 1e-3 }, { model = \"vil-t\", size = 64, lr = 3e-4 }]", 1);
+    assert_ne!(text, default);
+    std::fs::write(bad.path().join("u.toml"), text).unwrap();
+    let err = Experiment::load(&bad.path().join("u.toml")).unwrap_err().to_string();
+    assert!(err.contains("u.toml") && err.contains("[compare] has two entries for `vil-t`"), "{err}");
     // A distillation needs epochs, a batch and a learning rate.
     let text = default.replacen("lr = 1e-3 }]", "lr = 1e-3, distill = { epochs = 0 } }]", 1);
     assert_ne!(text, default);

@@ -684,7 +684,13 @@ impl Experiment {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));
             }
         }
+        let mut folders = std::collections::HashSet::new();
         for m in &exp.compare.models {
+            // Each entry trains into `train-MODEL` (`train-MODEL-distilled`): two sharing one
+            // would overwrite each other's cached stage on every run.
+            if !folders.insert((m.model(), m.distill().is_some())) {
+                return Err(WorkbenchError::Experiment(format!("{}: [compare] has two {}entries for `{}`; they would share one stage folder (measure the other recipe as its own experiment)", path.display(), if m.distill().is_some() { "distilled " } else { "" }, m.model())));
+            }
             if let Some(d) = m.distill().filter(|d| d.epochs == 0 || d.batch == 0 || !(d.lr > 0.0 && d.lr.is_finite())) {
                 return Err(WorkbenchError::Experiment(format!("{}: [compare] `{}`: distill needs epochs ≥ 1, batch ≥ 1 and a positive lr (got {}, {}, {})", path.display(), m.model(), d.epochs, d.batch, d.lr)));
             }
