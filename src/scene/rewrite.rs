@@ -81,14 +81,20 @@ pub enum Edit {
     },
 }
 
+/// The `[[table]]` entries of a parsed scene file, each with its `name` (when it has one).
+fn entries<'d>(doc: &'d DeTable<'d>, table: &str) -> Vec<(Option<&'d str>, &'d DeTable<'d>)> {
+    let Some(DeValue::Array(a)) = doc.get(table).map(Spanned::get_ref) else { return Vec::new() };
+    a.iter()
+        .filter_map(|v| if let DeValue::Table(t) = v.get_ref() { Some(t) } else { None })
+        .map(|t| (t.get("name").and_then(|n| if let DeValue::String(s) = n.get_ref() { Some(s.as_ref()) } else { None }), t))
+        .collect()
+}
+
 /// The names of the `[[table]]` entries of scene text `text` (none when it does not parse:
 /// [`rewrite`] reports that).
 fn defined(text: &str, table: &str) -> Vec<String> {
     let Ok(doc) = DeTable::parse(text) else { return Vec::new() };
-    match doc.get_ref().get(table).map(Spanned::get_ref) {
-        Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { t.get("name").and_then(|n| if let DeValue::String(s) = n.get_ref() { Some(s.to_string()) } else { None }) } else { None }).collect(),
-        _ => Vec::new(),
-    }
+    entries(doc.get_ref(), table).into_iter().filter_map(|(name, _)| name.map(str::to_string)).collect()
 }
 
 /// The edits that write each of `materials` (the fitted values of the scene's materials,
@@ -170,13 +176,9 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
                 continue;
             }
         };
-        let defs: Vec<&DeTable> = match doc.get_ref().get(*table).map(Spanned::get_ref) {
-            Some(DeValue::Array(a)) => a.iter().filter_map(|v| if let DeValue::Table(t) = v.get_ref() { Some(t) } else { None }).collect(),
-            _ => Vec::new(),
-        };
-        let def = defs
-            .iter()
-            .find(|t| matches!(t.get("name").map(Spanned::get_ref), Some(DeValue::String(s)) if s.as_ref() == name))
+        let def = entries(doc.get_ref(), table)
+            .into_iter()
+            .find_map(|(n, t)| (n == Some(name.as_str())).then_some(t))
             .ok_or_else(|| SceneError::file(path, format!("no `[[{table}]]` named `{name}` to write the fitted values into")))?;
         match def.get(*key) {
             Some(v) => spans.push((v.span(), value.clone())),

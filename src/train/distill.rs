@@ -14,7 +14,7 @@
 
 use super::data::{batches, Sample};
 use super::optim::{cosine_lr, AdamW, AdamWConfig};
-use super::{io, latest_checkpoint, save_checkpoint, write_json, State};
+use super::{append_line, io, keep_epochs, latest_checkpoint, save_checkpoint, write_json, State};
 use crate::model::efficientnet::EfficientNet;
 use crate::model::ops::{grid_descriptor, grid_descriptor_mapped, linear, GRID_CELLS};
 use crate::model::params::Init;
@@ -22,7 +22,6 @@ use crate::model::weights::HeadFit;
 use crate::model::{self, ImageModel, InputSize, ModelError, Params};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Everything that decides a distillation run (saved as `RUN/distill.json`).
@@ -136,8 +135,7 @@ pub fn distill(recipe: &DistillRecipe, run: &Path, resume: bool, mut on_epoch: i
     }
     // Keep only the lines of completed epochs (a killed run may have written one more).
     let metrics_path = run.join("distill.jsonl");
-    let kept: String = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter(|l| serde_json::from_str::<DistillEpoch>(l).is_ok_and(|e| e.epoch <= state.epoch)).map(|l| format!("{l}\n")).collect();
-    std::fs::write(&metrics_path, kept).map_err(|e| io(&metrics_path, e))?;
+    keep_epochs(&metrics_path, state.epoch, |e: &DistillEpoch| e.epoch)?;
     let steps_per_epoch = samples.len().div_ceil(recipe.batch) as u64;
     let (total, warmup) = (steps_per_epoch * recipe.epochs, steps_per_epoch * recipe.warmup_epochs.min(recipe.epochs));
     for epoch in state.epoch + 1..=recipe.epochs {
@@ -163,8 +161,7 @@ pub fn distill(recipe: &DistillRecipe, run: &Path, resume: bool, mut on_epoch: i
             Ok(vec!["student.safetensors", "map.safetensors", "optimizer.safetensors"])
         })?;
         let line = DistillEpoch { epoch, cosine: cosine_sum / seen as f64, lr, seconds: started.elapsed().as_secs_f64() };
-        let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
-        writeln!(f, "{}", serde_json::to_string(&line).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
+        append_line(&metrics_path, &line)?;
         on_epoch(&line);
     }
     student.params().save(&run.join("student.safetensors"))?;

@@ -196,6 +196,19 @@ fn latest_checkpoint(run: &Path) -> Result<Option<(PathBuf, State)>, ModelError>
     }
 }
 
+/// Keeps the lines of the JSON-lines file `path` (absent: none) whose record (read as `T`)
+/// is of an epoch up to `last`: a killed run may have written one more than its checkpoint.
+fn keep_epochs<T: serde::de::DeserializeOwned>(path: &Path, last: u64, epoch: impl Fn(&T) -> u64) -> Result<(), ModelError> {
+    let kept: String = std::fs::read_to_string(path).unwrap_or_default().lines().filter(|l| serde_json::from_str::<T>(l).is_ok_and(|e| epoch(&e) <= last)).map(|l| format!("{l}\n")).collect();
+    std::fs::write(path, kept).map_err(|e| io(path, e))
+}
+
+/// Appends `record` as one line to the JSON-lines file `path`.
+fn append_line(path: &Path, record: &impl Serialize) -> Result<(), ModelError> {
+    let mut f = std::fs::OpenOptions::new().append(true).create(true).open(path).map_err(|e| io(path, e))?;
+    writeln!(f, "{}", serde_json::to_string(record).map_err(|e| io(path, e))?).map_err(|e| io(path, e))
+}
+
 /// Writes a checkpoint of `run` whole: `write` puts its files into `checkpoint.next/` and
 /// names them, `state` is recorded with their hashes, and the folder is renamed into place,
 /// the checkpoint before it becoming `checkpoint.prev/` ([`CHECKPOINTS`]).
@@ -360,8 +373,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
     }
     // Keep only the metrics of completed epochs (a killed run may have written one more).
     let metrics_path = run.join("metrics.jsonl");
-    let kept: Vec<String> = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter(|l| serde_json::from_str::<EpochMetrics>(l).is_ok_and(|e| e.epoch <= state.epoch)).map(str::to_string).collect();
-    std::fs::write(&metrics_path, kept.iter().map(|l| format!("{l}\n")).collect::<String>()).map_err(|e| io(&metrics_path, e))?;
+    keep_epochs(&metrics_path, state.epoch, |e: &EpochMetrics| e.epoch)?;
     let steps_per_epoch = train_set.len().div_ceil(recipe.batch) as u64;
     let total = steps_per_epoch * recipe.epochs;
     let warmup = steps_per_epoch * recipe.warmup_epochs;
@@ -428,8 +440,7 @@ pub fn train(recipe: &Recipe, run: &Path, resume: bool, mut progress: impl FnMut
             }
             Ok(written)
         })?;
-        let mut f = std::fs::OpenOptions::new().append(true).create(true).open(&metrics_path).map_err(|e| io(&metrics_path, e))?;
-        writeln!(f, "{}", serde_json::to_string(&metrics).map_err(|e| io(&metrics_path, e))?).map_err(|e| io(&metrics_path, e))?;
+        append_line(&metrics_path, &metrics)?;
         on_epoch(&metrics);
     }
     // A method that changes the trained model (AdaBN) changes both kept weights.

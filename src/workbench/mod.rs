@@ -6,6 +6,7 @@
 //! its inputs (and of the stages it depends on), so a rerun redoes only what changed.
 
 pub mod experiment;
+mod compare;
 mod finetune;
 pub mod junctions;
 mod levers;
@@ -14,6 +15,7 @@ pub mod report;
 mod rows;
 mod stage;
 mod target;
+pub mod twin;
 mod walk_clips;
 
 use crate::dataset::real::{LabelledSet, PlaceSet};
@@ -250,22 +252,7 @@ pub struct Results {
     pub twin: Vec<crate::twin::TwinScore>,
     /// The frozen network's blocks as the descriptor's layer (`[twin] blocks`).
     #[serde(default)]
-    pub descriptor_blocks: Vec<BlockRow>,
-}
-
-/// One block of the frozen pretrained network as the descriptor's layer, training-free:
-/// the query walk retrieved against the reference walk by its 4×4 grid (as described and
-/// centred per walk), and the query walk placed among the twin's renders by it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BlockRow {
-    /// The block (0–15) whose output the grid pools.
-    pub block: usize,
-    /// Real-to-real retrieval with the grid.
-    pub grid: VprFigures,
-    /// The same, each walk less its mean descriptor.
-    pub grid_centred: VprFigures,
-    /// The query walk's fidelity against the twin's renders at its poses.
-    pub twin: crate::twin::Fidelity,
+    pub descriptor_blocks: Vec<twin::BlockRow>,
 }
 
 impl Results {
@@ -410,38 +397,6 @@ impl Workbench<'_> {
         Ok(Trained { model, curves, hash, run_dir, real_data })
     }
 
-    /// Distils `recipe`'s model from the frozen ImageNet EfficientNet-Lite0 on `set`'s
-    /// training split and `real` frames (unlabelled) into `out/distill-<model>/run`
-    /// ([`train::distill`]); returns the student's weights, whose stage hash recipes
-    /// starting from them count.
-    fn distill(&mut self, recipe: &Recipe, d: experiment::DistillSettings, set: &ImageSet, real: &[PathBuf], render_hash: &str) -> Result<PathBuf, WorkbenchError> {
-        let images = set.split("train").into_iter().map(|s| s.path).chain(real.iter().cloned()).collect();
-        let distill = train::distill::DistillRecipe {
-            student: recipe.model.clone(),
-            size: recipe.size,
-            teacher: PathBuf::from(model::pretrained::IMAGENET),
-            teacher_block: 12,
-            teacher_size: model::InputSize { width: 224, height: 168 },
-            images,
-            epochs: d.epochs,
-            batch: d.batch,
-            lr: d.lr,
-            warmup_epochs: 1,
-            seed: recipe.seed,
-        };
-        let teacher = model::pretrained::resolve(&distill.teacher, "efficientnet-lite0")?;
-        let teacher_hash = dataset::manifest::sha256_hex(&std::fs::read(&teacher).map_err(|e| io(&teacher, e))?);
-        let hash = hash_of(&serde_json::json!({"render": render_hash, "distill": distill, "teacher": teacher_hash}));
-        let (dir, label) = (format!("distill-{}", recipe.model), format!("distill {}", recipe.model));
-        self.stage(&dir, &label, Stage::Compare, &hash, |d, log| {
-            train::distill::distill(&distill, &d.join("run"), false, |e| log(format!("  {label}: epoch {}: cell cosine {:.4}", e.epoch, e.cosine)))?;
-            Ok(())
-        })?;
-        let student = self.out.join(dir).join("run").join("student.safetensors");
-        self.init_hashes.insert(student.clone(), hash);
-        Ok(student)
-    }
-
     /// The target: the real photos when `[real]` names a folder or CSV that exists (walks
     /// or a labelled set), else the held-out synthetic domain when `[held_out]` is set.
     fn target(&mut self, classes: &[String]) -> Result<(Target, String), WorkbenchError> {
@@ -514,70 +469,6 @@ struct WalkDescriptor {
     queries: Vec<Vec<f32>>,
     references: Vec<Vec<f32>>,
     similarity: fn(&[f32], &[f32]) -> f64,
-}
-
-/// `[twin]`: both real walks scored against the twin rendered at their poses (renders and
-/// sheets under `OUT/twin/ref` and `OUT/twin/query`). Rendering and describing take seconds,
-/// so the stage runs every time instead of being cached.
-fn twin_fidelity(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<Vec<crate::twin::TwinScore>, WorkbenchError> {
-    let twin_err = |e: crate::twin::TwinError| WorkbenchError::Experiment(format!("[twin]: {e}"));
-    let descriptors = [crate::twin::Descriptor::Hog, crate::twin::Descriptor::backbone(&t.weights, t.block, t.size).map_err(|e| WorkbenchError::Experiment(format!("[twin] weights: {e}")))?];
-    let mut renderer = twin_renderer(exp)?;
-    let mut scores = Vec::new();
-    // The folder a walk's frames lie in, for the records.
-    let folder_of = |frames: &[PathBuf]| frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
-    for (name, frames) in [("ref", &walks.references), ("query", &walks.queries)] {
-        let dir = out.join("twin").join(name);
-        let real = folder_of(frames);
-        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &real, frames, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
-        let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?;
-        scores.push(score);
-    }
-    if !t.fit.is_empty() {
-        // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
-        let fit_dir = out.join("twin").join("fit");
-        let (ref_dir, query_dir) = (folder_of(&walks.references), folder_of(&walks.queries));
-        let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &fit_dir };
-        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
-        let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
-        let dir = out.join("twin").join("query-fitted");
-        let req = crate::twin::WalkRequest { scene: &fitted.fitted_scene, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
-        scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
-    }
-    Ok(scores)
-}
-
-/// A renderer of the experiment's scene, for the twin's training-free measurements.
-fn twin_renderer(exp: &Experiment) -> Result<crate::render::Renderer, WorkbenchError> {
-    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
-    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
-    crate::render::Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))
-}
-
-/// Each of `[twin] blocks` of the frozen network as the descriptor's layer, training-free
-/// (`OUT/twin/blocks/`): real-to-real retrieval of the walks by its grid, and the query
-/// walk's fidelity against the twin's renders at its poses.
-fn descriptor_blocks(exp: &Experiment, t: &experiment::TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<Vec<BlockRow>, WorkbenchError> {
-    if t.blocks.is_empty() {
-        return Ok(Vec::new());
-    }
-    let twin_err = |e: crate::twin::TwinError| WorkbenchError::Experiment(format!("[twin] blocks: {e}"));
-    let descriptors: Vec<crate::twin::Descriptor> = t.blocks.iter().map(|&b| crate::twin::Descriptor::backbone(&t.weights, b, t.size)).collect::<Result<_, _>>().map_err(|e| WorkbenchError::Experiment(format!("[twin] blocks: {e}")))?;
-    let mut renderer = twin_renderer(exp)?;
-    let query_dir = walks.queries.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf();
-    let dir = out.join("twin").join("blocks");
-    let req = crate::twin::WalkRequest { scene: &exp.render.scene, real: &query_dir, frames: &walks.queries, pose_set: t.pose_set.as_deref(), camera: t.camera.as_deref(), places, out: &dir };
-    let score = crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin blocks: {line}"))).map_err(twin_err)?;
-    let mut rows = Vec::new();
-    for (d, &block) in descriptors.iter().zip(&t.blocks) {
-        let describe = |paths: &[PathBuf]| d.describe(paths).map_err(|e| WorkbenchError::Experiment(format!("[twin] blocks: {e}")));
-        let (q, r) = (describe(&walks.queries)?, describe(&walks.references)?);
-        let twin = score.descriptors.iter().find(|(name, _)| *name == d.name()).map(|(_, f)| f.clone()).expect("scored with every descriptor");
-        let row = BlockRow { block, grid: vpr::match_walks(&q, &r, evaluation::retrieval::cosine, &walks.matches), grid_centred: vpr::match_walks_centred(&q, &r, evaluation::retrieval::cosine, &walks.matches), twin };
-        log(format!("block {block}: real R@1 grid {:.3} (centred {:.3}), twin query top-1 {:.3}", row.grid.recall_at[0], row.grid_centred.recall_at[0], row.twin.place_top1));
-        rows.push(row);
-    }
-    Ok(rows)
 }
 
 /// The training-free descriptors of the walks, SAD (grey 32×24) then HOG (64×48, cosine),
@@ -667,23 +558,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         let n = synthetic_pred.embeddings.len();
         results.scatter = gap::principal_2d(&both).into_iter().enumerate().map(|(i, pc)| ScatterPoint { domain: if i < n { "synthetic" } else { target.domain() }.to_string(), pc }).collect();
     }
-    // The comparison: each `[compare]` model on the same renders with the same recipe.
-    for entry in &exp.compare.models {
-        let (other, mut r) = (entry.model(), entry.recipe(&recipe));
-        let Some(d) = entry.distill() else {
-            let trained = wb.train(&format!("train-{other}"), &format!("train {other}"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
-            results.comparison.push(row_of(other, None, &trained, &on)?.0);
-            continue;
-        };
-        let references = match &target {
-            Target::Walks { walks, .. } if d.real => walks.references.clone(),
-            _ => Vec::new(),
-        };
-        r.init = Some(wb.distill(&r, d, &set, &references, &render_hash)?);
-        let mut trained = wb.train(&format!("train-{other}-distilled"), &format!("train {other}, distilled"), Stage::Compare, &r, &render_hash, exp.train.weights)?;
-        trained.real_data = if references.is_empty() { "none (distilled on renders)".into() } else { "ref walk, unlabelled (distillation)".into() };
-        results.comparison.push(row_of(&format!("{other}, distilled"), None, &trained, &on)?.0);
-    }
+    // The comparison: each `[compare]` model on the same renders.
+    results.comparison.extend(wb.compare(&recipe, &set, &render_hash, &target, &on)?);
     // The spread: the main recipe with other seeds (initialisation, order, augmentation).
     // Kept for fine-tuning when `[finetune] every_seed`.
     let mut spread_models = Vec::new();
@@ -742,8 +618,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         results.after_seeds.push((*seed, after));
     }
     if let (Some(t), Target::Walks { walks, .. }) = (&exp.twin, &target) {
-        results.twin = twin_fidelity(exp, t, walks, classes.len(), out, &mut log)?;
-        results.descriptor_blocks = descriptor_blocks(exp, t, walks, classes.len(), out, &mut log)?;
+        (results.twin, results.descriptor_blocks) = twin::measure(exp, t, walks, classes.len(), out, &mut log)?;
     }
     // Gates.
     let g = &exp.gates;

@@ -1,0 +1,90 @@
+//! `[twin]`: the twin's fidelity on the real walks, training-free (`crate::twin`): both
+//! walks scored against the twin rendered at their poses, each `blocks` entry of the frozen
+//! network measured as the descriptor's layer, and, with `fit`, the twin fitted to the
+//! reference walk and the query walk scored again with it. Rendering and describing take
+//! seconds to a minute, so the stage runs every time instead of being cached.
+
+use super::experiment::{Experiment, TwinCheck};
+use super::WorkbenchError;
+use crate::dataset::real::PlaceSet;
+use crate::eval::retrieval::cosine;
+use crate::eval::vpr::{self, VprFigures};
+use crate::render::Renderer;
+use crate::twin::{Descriptor, TwinError, TwinScore, WalkRequest};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// One block of the frozen pretrained network as the descriptor's layer, training-free:
+/// the query walk retrieved against the reference walk by its 4×4 grid (as described and
+/// centred per walk), and the query walk placed among the twin's renders by it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlockRow {
+    /// The block (0–15) whose output the grid pools.
+    pub block: usize,
+    /// Real-to-real retrieval with the grid.
+    pub grid: VprFigures,
+    /// The same, each walk less its mean descriptor.
+    pub grid_centred: VprFigures,
+    /// The query walk's fidelity against the twin's renders at its poses.
+    pub twin: crate::twin::Fidelity,
+}
+
+/// The folder a walk's frames lie in, for the records.
+fn folder_of(frames: &[PathBuf]) -> PathBuf {
+    frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf()
+}
+
+/// Runs `[twin]` into `OUT/twin/`: the scores of the reference walk, of the query walk and,
+/// with `fit`, of the query walk through the twin fitted on the reference walk; and the
+/// `blocks` rows. One renderer of the experiment's scene serves every part; the blocks are
+/// measured before the fit, which leaves the renderer with the fitted materials.
+pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<(Vec<TwinScore>, Vec<BlockRow>), WorkbenchError> {
+    let twin_err = |e: TwinError| WorkbenchError::Experiment(format!("[twin]: {e}"));
+    let descriptors = [Descriptor::Hog, Descriptor::backbone(&t.weights, t.block, t.size).map_err(|e| WorkbenchError::Experiment(format!("[twin] weights: {e}")))?];
+    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
+    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let mut renderer = Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let (ref_dir, query_dir) = (folder_of(&walks.references), folder_of(&walks.queries));
+    let (pose_set, camera) = (t.pose_set.as_deref(), t.camera.as_deref());
+    let mut scores = Vec::new();
+    for (name, real, frames) in [("ref", &ref_dir, &walks.references), ("query", &query_dir, &walks.queries)] {
+        let dir = out.join("twin").join(name);
+        let req = WalkRequest { scene: &exp.render.scene, real, frames, pose_set, camera, places, out: &dir };
+        scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin {name}: {line}"))).map_err(twin_err)?);
+    }
+    let blocks_dir = out.join("twin").join("blocks");
+    let req = WalkRequest { scene: &exp.render.scene, real: &query_dir, frames: &walks.queries, pose_set, camera, places, out: &blocks_dir };
+    let blocks = descriptor_blocks(t, walks, &mut renderer, &req, log)?;
+    if !t.fit.is_empty() {
+        // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
+        let fit_dir = out.join("twin").join("fit");
+        let req = WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set, camera, places, out: &fit_dir };
+        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
+        let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
+        let dir = out.join("twin").join("query-fitted");
+        let req = WalkRequest { scene: &fitted.fitted_scene, real: &query_dir, frames: &walks.queries, pose_set, camera, places, out: &dir };
+        scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
+    }
+    Ok((scores, blocks))
+}
+
+/// Each of `[twin] blocks` of the frozen network as the descriptor's layer, training-free
+/// (`req`: the query walk, into `OUT/twin/blocks/`): real-to-real retrieval of the walks by
+/// its grid, and the query walk's fidelity against the twin's renders at its poses.
+fn descriptor_blocks(t: &TwinCheck, walks: &PlaceSet, renderer: &mut Renderer, req: &WalkRequest, log: &mut impl FnMut(String)) -> Result<Vec<BlockRow>, WorkbenchError> {
+    if t.blocks.is_empty() {
+        return Ok(Vec::new());
+    }
+    let err = |e: &dyn std::fmt::Display| WorkbenchError::Experiment(format!("[twin] blocks: {e}"));
+    let descriptors: Vec<Descriptor> = t.blocks.iter().map(|&b| Descriptor::backbone(&t.weights, b, t.size)).collect::<Result<_, _>>().map_err(|e| err(&e))?;
+    let score = crate::twin::score_walk(req, renderer, &descriptors, |line| log(format!("twin blocks: {line}"))).map_err(|e| err(&e))?;
+    let mut rows = Vec::new();
+    for (d, &block) in descriptors.iter().zip(&t.blocks) {
+        let (q, r) = (d.describe(&walks.queries).map_err(|e| err(&e))?, d.describe(&walks.references).map_err(|e| err(&e))?);
+        let twin = score.descriptors.iter().find(|(name, _)| *name == d.name()).map(|(_, f)| f.clone()).expect("scored with every descriptor");
+        let row = BlockRow { block, grid: vpr::match_walks(&q, &r, cosine, &walks.matches), grid_centred: vpr::match_walks_centred(&q, &r, cosine, &walks.matches), twin };
+        log(format!("block {block}: real R@1 grid {:.3} (centred {:.3}), twin query top-1 {:.3}", row.grid.recall_at[0], row.grid_centred.recall_at[0], row.twin.place_top1));
+        rows.push(row);
+    }
+    Ok(rows)
+}
