@@ -273,3 +273,87 @@ fn the_twin_commands_work_on_an_ifc_scene() {
     assert!((wall_colour - orange.base_color).abs().max_element() <= 0.05 * orange.base_color.max_element(), "walls {wall_colour} for {}", orange.base_color);
     assert!((fitted.camera("fisheye").unwrap().mount.position.x - param("lateral_m") as f32).abs() < 1e-3);
 }
+
+/// Mean |a − b| (8-bit, over channels) of two walks' frames `0000000.png` …, over the
+/// pixels where both show something (inside the image circle); `frames` picks which.
+fn pixel_error(a: &Path, b: &Path, frames: impl Iterator<Item = usize>) -> f64 {
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for i in frames {
+        let (x, y) = (image::open(a.join(format!("{i:07}.png"))).unwrap().to_rgb8(), image::open(b.join(format!("{i:07}.png"))).unwrap().to_rgb8());
+        for (p, q) in x.pixels().zip(y.pixels()) {
+            if p.0.iter().all(|&c| c < 10) || q.0.iter().all(|&c| c < 10) {
+                continue;
+            }
+            sum += p.0.iter().zip(q.0).map(|(&u, v)| f64::from(u.abs_diff(v))).sum::<f64>() / 3.0;
+            count += 1;
+        }
+    }
+    sum / count.max(1) as f64
+}
+
+#[test]
+fn a_texture_fit_bakes_the_walks_photos_onto_the_twin_and_renders_them_at_unseen_poses() {
+    // A synthetic ground truth: a copy of the twin whose walls are wood and whose panels
+    // are orange renders the "real" walk; photo textures baked from every other frame onto
+    // the plain twin must bring its renders close to the real frames, at the poses baked
+    // from and at the ones between them.
+    let tmp = tempfile::tempdir().unwrap();
+    let original = std::path::PathBuf::from(scene());
+    let text = std::fs::read_to_string(&original).unwrap();
+    let twin = simgap::scene::load(&original).unwrap();
+    let mut panel = twin.materials.iter().find(|m| m.name == "panel").unwrap().clone();
+    panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
+    let edits = simgap::scene::rewrite::material_edits(&text, &[panel]);
+    let wooden = text.replace("\"../textures/plaster.png\"", "\"../textures/wood.png\"");
+    assert_ne!(wooden, text);
+    let perturbed = tmp.path().join("perturbed.toml");
+    let new = simgap::scene::rewrite::rewrite(&wooden, &original, &perturbed, &edits, "").unwrap();
+    std::fs::write(&perturbed, new).unwrap();
+    let seed_frames = black_frames(tmp.path(), 111);
+    let score = |scene: &str, real: &Path, out: &Path| {
+        let o = simgap(&["twin", "score", scene, "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog-only"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (real, plain) = (tmp.path().join("real"), tmp.path().join("plain"));
+    score(perturbed.to_str().unwrap(), &seed_frames, &real);
+    score(&scene(), &real.join("renders"), &plain);
+    // The reference walk: every other frame (frame i of 56 sits at walk frame 2i).
+    let reference = tmp.path().join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    for i in 0..56 {
+        std::fs::copy(real.join("renders").join(format!("{:07}.png", 2 * i)), reference.join(format!("{i:07}.png"))).unwrap();
+    }
+    let out = tmp.path().join("fit");
+    let o = simgap(&["twin", "fit", &scene(), "--real", reference.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--parts", "texture", "--tile-m", "4"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fitted_scene = out.join("fitted.toml");
+    let fitted = simgap::scene::load(&fitted_scene).unwrap();
+    assert!(fitted.materials.iter().filter(|m| m.photo).count() >= 20, "photo materials in the fitted scene");
+    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let t = &fit["texture"];
+    assert_eq!(t["frames"], 56, "{t}");
+    assert!(t["tiles"][1].as_u64().unwrap() > 20 && t["seen"].as_f64().unwrap() > 0.2, "{t}");
+    let baked = tmp.path().join("baked");
+    score(fitted_scene.to_str().unwrap(), &real.join("renders"), &baked);
+    let (real_renders, plain_renders, baked_renders) = (real.join("renders"), plain.join("renders"), baked.join("renders"));
+    for (name, frames) in [("baked-from poses", (0..111).step_by(2).collect::<Vec<_>>()), ("poses between them", (1..111).step_by(2).collect())] {
+        let (before, after) = (pixel_error(&real_renders, &plain_renders, frames.iter().copied()), pixel_error(&real_renders, &baked_renders, frames.iter().copied()));
+        assert!(after < 0.4 * before, "{name}: mean |real − render| {before:.2} with the plain twin, {after:.2} with photo textures");
+    }
+    // The scene guards its atlas: a changed atlas or page is refused, naming it.
+    let atlas = out.join("photo-texture/atlas.json");
+    let good = std::fs::read_to_string(&atlas).unwrap();
+    std::fs::write(&atlas, good.replace("\"tile_m\": 4.0", "\"tile_m\": 4.5")).unwrap();
+    let e = simgap::scene::load(&fitted_scene).unwrap_err().to_string();
+    assert!(e.contains("photo_texture.sha256") && e.contains("atlas.json"), "{e}");
+    std::fs::write(&atlas, &good).unwrap();
+    let page = out.join("photo-texture/page000.png");
+    image::RgbaImage::new(512, 512).save(&page).unwrap();
+    let e = simgap::scene::load(&fitted_scene).unwrap_err().to_string();
+    assert!(e.contains("page000.png") && e.contains("changed"), "{e}");
+    // Baking onto a scene that has photo textures is refused.
+    let o = simgap(&["twin", "fit", perturbed.to_str().unwrap(), "--real", reference.to_str().unwrap(), "--out", tmp.path().join("again").to_str().unwrap(), "--hog", "--parts", "texture"]);
+    assert!(o.status.success(), "a scene without photo textures bakes: {}", String::from_utf8_lossy(&o.stderr));
+    let o = simgap(&["twin", "fit", tmp.path().join("again/fitted.toml").to_str().unwrap(), "--real", reference.to_str().unwrap(), "--out", tmp.path().join("twice").to_str().unwrap(), "--hog", "--parts", "texture"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already has photo textures"), "{}", String::from_utf8_lossy(&o.stderr));
+}

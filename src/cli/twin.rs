@@ -77,9 +77,12 @@ pub enum TwinAction {
         /// Updates of the materials' colours.
         #[arg(long, default_value_t = 6)]
         updates: usize,
-        /// What to fit.
+        /// What to fit (`camera`, `appearance`, `texture`; fitted in that order).
         #[arg(long, value_delimiter = ',', default_value = "camera,appearance")]
         parts: Vec<twin::run::Part>,
+        /// Side of a photo-texture tile in metres (`--parts texture`).
+        #[arg(long, default_value_t = 4.0)]
+        tile_m: f32,
         /// The descriptor the objective compares: the pretrained grid (default) or HOG.
         #[arg(long)]
         hog: bool,
@@ -110,7 +113,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             println!("written: {}", out.display());
             Ok(())
         }
-        TwinAction::Fit { walk: WalkArgs { scene, real, out, poses, camera, places }, test, every, rounds, updates, parts, hog, weights } => {
+        TwinAction::Fit { walk: WalkArgs { scene, real, out, poses, camera, places }, test, every, rounds, updates, parts, tile_m, hog, weights } => {
             if places == 0 {
                 anyhow::bail!("--places must be at least 1");
             }
@@ -124,7 +127,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             let frames = twin::run::real_frames(&real)?;
             let mut renderer = super::preview::open_renderer(&s, adapter)?;
             let started = std::time::Instant::now();
-            let settings = twin::run::FitSettings { parts: twin::run::Parts::of(&parts), every, rounds, updates };
+            let settings = twin::run::FitSettings { parts: twin::run::Parts::of(&parts), every, rounds, updates, tile_m };
             let req = WalkRequest { scene: &scene, real: &real, frames: &frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &out };
             let result = twin::run::fit_walk(&req, &mut renderer, descriptor, settings, |line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
             if let Some(c) = &result.camera {
@@ -132,13 +135,14 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             }
             if let Some(test) = test {
                 let test_frames = twin::run::real_frames(&test)?;
-                let twin_materials = s.materials.clone();
-                let fitted_materials = result.appearance.as_ref().map(|a| a.apply(&s.materials));
-                for (name, materials, scene_file) in [("twin", &twin_materials, &scene), ("fitted", fitted_materials.as_ref().unwrap_or(&twin_materials), &result.fitted_scene)] {
-                    renderer.set_materials(materials)?;
+                // The twin as it was, then the fitted scene as a user would load it.
+                renderer.set_materials(&s.materials)?;
+                let fitted = crate::scene::load(&result.fitted_scene)?;
+                let mut fitted_renderer = crate::render::Renderer::new(crate::render::device::open(adapter)?, &fitted)?;
+                for (name, r, scene_file) in [("twin", &mut renderer, &scene), ("fitted", &mut fitted_renderer, &result.fitted_scene)] {
                     let dir = out.join(format!("test-{name}"));
                     let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &dir };
-                    let score = twin::score_walk(&req, &mut renderer, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
+                    let score = twin::score_walk(&req, r, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;
                     println!("{}", twin::run::markdown(&score));
                 }
             }

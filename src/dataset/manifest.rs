@@ -3,7 +3,6 @@
 
 use super::DatasetError;
 use serde::{Deserialize, Serialize};
-use sha2::Digest;
 use std::collections::BTreeMap;
 use std::io::BufRead;
 use std::path::Path;
@@ -113,10 +112,7 @@ pub struct Record {
     pub tar_end: Option<u64>,
 }
 
-/// Hex SHA-256 of `bytes`.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use crate::scene::photo_texture::sha256_hex;
 
 /// Reads a manifest, skipping a last line cut short by a kill (no trailing newline or
 /// not valid JSON). Any other bad line is an error naming its line number.

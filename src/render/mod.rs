@@ -9,6 +9,7 @@ pub mod lens;
 pub mod occlusion;
 pub mod gpu_scene;
 mod renderer;
+pub mod tone;
 
 pub use device::{list_adapters, Gpu};
 pub use frame::{CameraRecord, Frame, Outputs};

@@ -187,6 +187,7 @@ fn load_gltf(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
                         emissive: Vec3::from(mat.emissive_factor()) * 1000.0,
                         uv_scale: Vec2::ONE,
                         opacity: if mat.alpha_mode() == gltf::material::AlphaMode::Blend { a.clamp(0.01, 1.0) } else { 1.0 },
+                        photo: false,
                     };
                     let id = ctx.add_material(material, tex);
                     material_ids.insert(mat.index(), id);
@@ -246,6 +247,7 @@ fn load_obj(path: &Path, ctx: &mut Ctx) -> Result<Vec<Surface>, SceneError> {
                     emissive: Vec3::ZERO,
                     uv_scale: Vec2::ONE,
                     opacity: src.and_then(|s| s.dissolve).unwrap_or(1.0).clamp(0.01, 1.0),
+                    photo: false,
                 };
                 let id = ctx.add_material(material, tex);
                 ids.insert(mesh.material_id, id);

@@ -62,6 +62,9 @@ pub fn load_str(text: &str, path: &Path) -> Result<Scene, SceneError> {
         let built = junction::build(j.get_ref(), &ctx, j.span(), &format!("junction[{k}]"))?;
         out.add_built(&ctx, j.span(), built)?;
     }
+    if let Some(def) = &file.photo_texture {
+        ctx.photo_texture(def.get_ref(), &mut out.elements)?;
+    }
     lights.append(&mut out.lights);
     let lamp_count = lights.iter().filter(|l| !matches!(l, Light::Sun { .. })).count();
     if lamp_count > MAX_LIGHTS {
@@ -182,6 +185,36 @@ impl Ctx {
         SceneError { file: self.file.clone(), line: Some(self.lines.line(span.start)), field: Some(field.to_string()), message: message.into() }
     }
 
+    /// Applies `[photo_texture]` ([`super::photo_texture`]) to the elements: the atlas file
+    /// must exist and hash as the scene says, its pages as the atlas says.
+    fn photo_texture(&mut self, def: &schema::PhotoTextureDef, elements: &mut [Element]) -> Result<(), SceneError> {
+        let path = self.dir.join(def.atlas.get_ref());
+        let bytes = std::fs::read(&path).map_err(|e| self.err(def.atlas.span(), "photo_texture.atlas", format!("cannot read {}: {e}", path.display())))?;
+        let sha = super::photo_texture::sha256_hex(&bytes);
+        if sha != *def.sha256.get_ref() {
+            return Err(self.err(def.sha256.span(), "photo_texture.sha256", format!("{} has SHA-256 {sha}, not the {} this scene was written with: it changed since (fit the twin again)", path.display(), def.sha256.get_ref())));
+        }
+        let atlas: super::photo_texture::Atlas = serde_json::from_slice(&bytes).map_err(|e| SceneError { file: path.clone(), line: Some(e.line()), field: None, message: format!("not a photo-texture atlas: {e}") })?;
+        atlas.validate().map_err(|m| SceneError::file(&path, m))?;
+        let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let mut pages = Vec::with_capacity(atlas.pages.len());
+        for (k, page) in atlas.pages.iter().enumerate() {
+            let file = dir.join(&page.file);
+            let bytes = std::fs::read(&file).map_err(|e| SceneError::file(&path, format!("pages[{k}]: cannot read {}: {e}", file.display())))?;
+            if super::photo_texture::sha256_hex(&bytes) != page.sha256 {
+                return Err(SceneError::file(&file, format!("pages[{k}] of {} changed since the atlas was written (SHA-256 differs): fit the twin again", path.display())));
+            }
+            let tex = texture::load_bytes(&file, &bytes)?;
+            if (tex.image.width(), tex.image.height()) != (super::photo_texture::PAGE_PX, super::photo_texture::PAGE_PX) {
+                return Err(SceneError::file(&file, format!("a photo-texture page must be {0}×{0} pixels, not {1}×{2}", super::photo_texture::PAGE_PX, tex.image.width(), tex.image.height())));
+            }
+            self.textures.push(tex);
+            pages.push(self.textures.len() - 1);
+        }
+        super::photo_texture::apply(&atlas, &pages, elements, &mut self.materials);
+        Ok(())
+    }
+
     /// Resolves a material name used by `field` of the entry at `span`.
     pub fn material(&self, name: &str, span: Range<usize>, field: &str) -> Result<MaterialId, SceneError> {
         self.material_ids.get(name).copied().ok_or_else(|| {
@@ -256,6 +289,7 @@ impl Ctx {
                 emissive: m.emissive_color.as_ref().map(srgb3).unwrap_or(Vec3::ONE) * nits,
                 uv_scale: m.uv_scale.as_ref().map(v2).unwrap_or(Vec2::ONE),
                 opacity: self.unit(&m.opacity, 1.0, 0.01, 1.0, &f("opacity"))?,
+                photo: false,
             };
             self.material_ids.insert(material.name.clone(), self.materials.len());
             self.materials.push(material);

@@ -16,6 +16,7 @@ pub mod junction;
 pub mod medial;
 mod load;
 pub mod mesh;
+pub mod photo_texture;
 pub mod polygon;
 pub mod rewrite;
 mod schema;
@@ -147,6 +148,9 @@ pub struct Material {
     pub uv_offset: Vec2,
     /// Opacity in (0, 1]; below 1 the surface is blended (glass).
     pub opacity: f32,
+    /// A photo texture's piece ([`photo_texture`]): its UVs address a slot of an atlas
+    /// page, so randomisation never moves them or swaps its texture.
+    pub photo: bool,
 }
 
 /// One renderable object: a wall, a slab, a door leaf, an imported mesh...

@@ -79,6 +79,16 @@ pub enum Edit {
         /// Its lines.
         body: String,
     },
+    /// A `[table]` (not an array's entry) put at the end of the file, after a comment
+    /// line; the file must not have one already.
+    Table {
+        /// The table's name (`photo_texture`).
+        table: &'static str,
+        /// A comment saying what it is (one line, without `#`).
+        comment: String,
+        /// Its `key = value` lines.
+        body: String,
+    },
 }
 
 /// The `[[table]]` entries of a parsed scene file, each with its `name` (when it has one).
@@ -167,12 +177,19 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
     for v in doc.get_ref().values() {
         rebase(v, &dir, &to_dir, &mut spans);
     }
-    let mut appended = String::new();
+    let (mut appended, mut tables) = (String::new(), String::new());
     for e in edits {
         let (table, name, key, value) = match e {
             Edit::Set { table, name, key, value } => (table, name, key, value),
             Edit::Append { table, body } => {
                 appended += &format!("\n[[{table}]]\n{body}\n");
+                continue;
+            }
+            Edit::Table { table, comment, body } => {
+                if doc.get_ref().contains_key(*table) {
+                    return Err(SceneError::file(path, format!("the scene has a `[{table}]` already: write the new one into the scene it came from")));
+                }
+                tables += &format!("\n\n# {comment}\n[{table}]\n{body}\n");
                 continue;
             }
         };
@@ -198,6 +215,9 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
     }
     if !appended.is_empty() {
         out = format!("{}\n\n# Materials an import made, with the fitted values (each replaces the one made).{appended}", out.trim_end());
+    }
+    if !tables.is_empty() {
+        out = format!("{}{tables}", out.trim_end());
     }
     if !header.is_empty() {
         let lines: String = header.lines().map(|l| if l.is_empty() { "#\n".to_string() } else { format!("# {l}\n") }).collect();

@@ -65,6 +65,7 @@ pub struct SceneFile {
     pub corridor: Vec<Spanned<super::corridor::CorridorDef>>,
     #[serde(default)]
     pub junction: Vec<Spanned<super::junction::JunctionDef>>,
+    pub photo_texture: Option<Spanned<PhotoTextureDef>>,
     /// Training-set pose sets: read and validated by `dataset::config`, skipped here.
     #[serde(rename = "pose_sets")]
     pub _pose_sets: Option<de::IgnoredAny>,
@@ -81,6 +82,15 @@ pub struct Header {
     pub default_camera: Option<Spanned<String>>,
     /// sRGB colour shown where no geometry is hit.
     pub background: Option<N3>,
+}
+
+/// `[photo_texture]`: the atlas a twin fit baked from a real walk
+/// (`super::photo_texture`), and the SHA-256 it had when the scene was written.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhotoTextureDef {
+    pub atlas: Spanned<String>,
+    pub sha256: Spanned<String>,
 }
 
 /// `[[materials]]`. Colours are sRGB-encoded [0, 1] (as a colour picker gives them).

@@ -8,17 +8,13 @@
 //! base colour: the tone curve compresses bright colours, glass blends). Channels clipped
 //! at white in either image are left out. Deterministic: no random draw.
 
-use super::TwinError;
+use super::{TwinError, BORDER};
 use crate::render::{Outputs, Renderer, View};
 use crate::scene::color::srgb_to_linear;
 use crate::scene::{Material, Scene};
 use glam::Vec3;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-
-/// Real pixels darker than this (8-bit, every channel) are outside the real lens's image
-/// circle (its dark border) and pair with nothing.
-const BORDER: u8 = 10;
 
 /// An 8-bit channel at or above this is clipped at white: it says nothing of the colour.
 const CLIPPED: u8 = 254;

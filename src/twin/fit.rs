@@ -149,6 +149,9 @@ pub struct TwinFit {
     pub camera: Option<Fitted>,
     /// The materials' fit, when the appearance was fitted.
     pub appearance: Option<super::appearance::AppearanceFit>,
+    /// The photo-texture bake, when the texture was fitted.
+    #[serde(default)]
+    pub texture: Option<super::texture::TextureFit>,
     /// The scene file with the fitted parts written in (`fitted.toml` beside `fit.json`):
     /// the walk camera's lens and mount, the materials' colours. Scoring or rendering it
     /// is scoring or rendering the fitted twin.

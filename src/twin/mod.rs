@@ -17,10 +17,15 @@ pub mod fit;
 pub mod run;
 pub mod score;
 pub mod sheet;
+pub mod texture;
 
 pub use describe::Descriptor;
 pub use run::{score_walk, TwinScore, WalkRequest};
 pub use score::{fidelity, Fidelity};
+
+/// Real pixels darker than this (8-bit, every channel) are outside the real lens's image
+/// circle (its dark border): they pair with nothing and colour nothing.
+const BORDER: u8 = 10;
 
 /// Writes `path` atomically through `write` ([`crate::render::frame::write_atomic`]); the
 /// error names the file.

@@ -175,26 +175,31 @@ pub enum Part {
     Camera,
     /// The materials' base colours and lamps' luminance ([`super::appearance`]).
     Appearance,
+    /// Photo textures baked from every frame of the walk ([`super::texture`]).
+    Texture,
 }
 
-/// What to fit ([`fit_walk`]): the camera, the appearance, or both (camera first).
+/// What to fit ([`fit_walk`]), in this order: the camera, the appearance, the texture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Parts {
     /// Pose offsets and the fisheye lens.
     pub camera: bool,
     /// The materials' colours.
     pub appearance: bool,
+    /// Photo textures.
+    pub texture: bool,
 }
 
 impl Parts {
     /// The parts `list` names.
     pub fn of(list: &[Part]) -> Self {
-        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance) }
+        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture) }
     }
 }
 
-/// How to fit: every `every`-th real frame, `rounds` rounds of the camera's search,
-/// `updates` updates of the materials.
+/// How to fit: every `every`-th real frame (the texture reads every frame), `rounds`
+/// rounds of the camera's search, `updates` updates of the materials, photo-texture tiles
+/// of `tile_m` metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitSettings {
     /// The parts to fit.
@@ -205,6 +210,8 @@ pub struct FitSettings {
     pub rounds: usize,
     /// Updates of the materials.
     pub updates: usize,
+    /// Side of a photo-texture tile (m).
+    pub tile_m: f32,
 }
 
 /// Fits the twin to the real walk of `req` (its reference walk: never the walk it is
@@ -227,9 +234,11 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     // The chosen frames, decoded once for the camera's objective and the materials.
     let photos: Vec<image::RgbImage> = picked.iter().map(|&i| decode_image(&req.frames[i]).map(|img| img.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
     let base = View::of(camera);
+    // The fitted camera's view of nominal pose `p` (the twin's before the camera is fitted).
+    let view_of = |fit: &super::fit::TwinFit, p: &crate::scene::Pose| fit.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p));
     let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
     let path = req.out.join("fitted.toml");
-    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, fitted_scene: path.clone() };
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, texture: None, fitted_scene: path.clone() };
     let mut edits = Vec::new();
     if settings.parts.camera {
         let real = descriptor.describe_images(&photos)?;
@@ -240,14 +249,27 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     }
     std::fs::create_dir_all(req.out).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", req.out.display())))?;
     if settings.parts.appearance {
-        let views: Vec<View> = poses.iter().map(|p| result.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p))).collect();
+        let views: Vec<View> = poses.iter().map(|p| view_of(&result, p)).collect();
         let fit = super::appearance::fit_appearance(renderer, &scene, &views, &photos, settings.updates, 50, &mut log)?;
-        let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(_, f)| f.pixels > 0).map(|(m, _)| m).collect();
+        let seen: Vec<crate::scene::Material> = fit.apply(&scene.materials).into_iter().zip(&fit.materials).filter(|(m, f)| f.pixels > 0 && !m.photo).map(|(m, _)| m).collect();
         edits.extend(crate::scene::rewrite::material_edits(&text, &seen));
         log(format!("materials fitted: mean |real − render| {:.4} → {:.4} (linear)", fit.colour_error[0], fit.colour_error[1]));
         result.appearance = Some(fit);
     }
-    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
+    if settings.parts.texture {
+        // Every frame of the walk: more views of each surface average out people, glare and
+        // the nominal poses' error.
+        let frames: Vec<(View, image::RgbImage)> = req.frames.iter().enumerate().map(|(i, f)| Ok((view_of(&result, &walk[walk_index(i, n, walk.len())].0), decode_image(f).map(|img| img.to_rgb8()).map_err(TwinError::Input)?))).collect::<Result<_, TwinError>>()?;
+        let current = result.appearance.as_ref().map_or_else(|| scene.materials.clone(), |a| a.apply(&scene.materials));
+        let fit = super::texture::bake(renderer, &scene, &current, &frames, settings.tile_m, &req.out.join("photo-texture"), &mut log)?;
+        edits.push(crate::scene::rewrite::Edit::Table {
+            table: "photo_texture",
+            comment: format!("Photo textures baked from the {n} frames of {} (the atlas's SHA-256 guards it).", req.real.display()),
+            body: format!("atlas = \"photo-texture/atlas.json\"\nsha256 = \"{}\"", fit.sha256),
+        });
+        result.texture = Some(fit);
+    }
+    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours"), (settings.parts.texture, "photo textures")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
     let header = format!(
         "`{}` fitted to the real walk `{}` (one frame in {}: {} frames) by `simgap twin fit` (simgap {}): {}.\nfit.json beside this file holds every step. Generated: edit the original, not this file.",
         req.scene.display(),

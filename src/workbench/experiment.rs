@@ -413,6 +413,12 @@ pub struct Render {
     /// Dataset seed.
     #[serde(default)]
     pub seed: u64,
+    /// Parts of the twin fitted to the `[real]` reference walk before rendering
+    /// (`["texture"]`, `["appearance", "texture"]`; not `camera`, which needs the
+    /// descriptor: fit it with `simgap twin fit` and name its `fitted.toml` as `scene`).
+    /// The renders come from the fitted scene; the query walk stays the test.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fit: Vec<crate::twin::run::Part>,
 }
 
 /// `[train]`.
@@ -596,6 +602,9 @@ pub struct Gates {
     /// pretrained descriptor.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub twin_query_top1: Option<f64>,
+    /// The same through the twin `[twin] fit` fitted to the reference walk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub twin_query_fitted_top1: Option<f64>,
     /// Minimum real Recall@1 with the grid descriptor of a `[[levers]]` row, the mean over
     /// its seeds, by lever name (`levers = { "histogram matching" = 0.3 }`).
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
@@ -676,9 +685,18 @@ impl Experiment {
             crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
         check_train_settings(&exp, &exp.train, "[train] ").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+        // `[render] fit` fits what needs no descriptor (the camera's search does).
+        let fit_check = |r: &Render, what: &str| {
+            if r.fit.contains(&crate::twin::run::Part::Camera) {
+                return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `camera` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display())));
+            }
+            Ok(())
+        };
+        fit_check(&exp.render, "[render] ")?;
         let mut slugs = std::collections::HashSet::new();
         for lever in &exp.levers {
-            let (_, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            let (r, t) = lever.apply(&exp.render, &exp.train).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+            fit_check(&r, &format!("lever `{}`: render.", lever.name))?;
             check_train_settings(&exp, &t, &format!("lever `{}`: train.", lever.name)).map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
             if !slugs.insert(lever.slug()) {
                 return Err(WorkbenchError::Experiment(format!("{}: two levers named like `{}`", path.display(), lever.name)));

@@ -32,11 +32,13 @@ impl Workbench<'_> {
         for lever in &exp.levers {
             let (render, train) = lever.apply(&exp.render, &exp.train).map_err(WorkbenchError::Experiment)?;
             let slug = lever.slug();
+            let fitted = self.fitted(&render)?;
             let (data, render_hash) = if render == exp.render {
                 (self.out.join("render/data"), main_render_hash.to_string())
             } else {
                 // Levers with the same render settings share the first one's render.
-                let spec = RenderSpec { scene: (render.scene != exp.render.scene).then_some(render.scene.as_path()), ..RenderSpec::of(&render) };
+                let scene = fitted.as_deref().or((render.scene != exp.render.scene).then_some(render.scene.as_path()));
+                let spec = RenderSpec { scene, ..RenderSpec::of(&render) };
                 let dir = renders.entry(self.render_hash(&spec)?).or_insert_with(|| format!("render-lever-{slug}")).clone();
                 let (_, hash) = self.render(&dir, &format!("render lever {}", lever.name), Stage::Levers, &spec)?;
                 (self.out.join(dir).join("data"), hash)
@@ -49,6 +51,9 @@ impl Workbench<'_> {
                 let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash, train.weights)?;
                 let mut row = row_of(&train.model, None, &trained, on)?.0;
                 row.seed = Some(seed);
+                if render.fit.contains(&crate::twin::run::Part::Texture) {
+                    row.real_data = Some(super::with_photo_textures(row.real_data.as_deref()));
+                }
                 runs.push(row);
             }
             rows.push(LeverRow { name: lever.name.clone(), changes: lever.changes(), runs });

@@ -141,6 +141,11 @@ pub struct RealFigures {
     pub classification: Classification,
     /// Which frames were classified.
     pub classified: String,
+    /// Place classification of the query walk alone (walks only): the walk nothing of the
+    /// twin or the training was built from, which a twin textured from the reference walk
+    /// needs to be judged by.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub query_classification: Option<Classification>,
 }
 
 /// One image of the report's grid of synthetic and target samples.
@@ -299,6 +304,16 @@ impl<'a> RenderSpec<'a> {
     }
 }
 
+/// What real data a model trained on photo-textured renders saw beside `other` (its
+/// adaptation's, `none` for none): the reference walk's pixels, without their places.
+fn with_photo_textures(other: Option<&str>) -> String {
+    let photo = "the reference walk's pixels as photo textures (not its places)";
+    match other {
+        None | Some("none") => photo.to_string(),
+        Some(o) => format!("{o}; {photo}"),
+    }
+}
+
 /// The training recipe of `[train]` settings on the renders in `data`.
 fn recipe_of(t: &TrainSettings, classes: &[String], data: PathBuf) -> Result<Recipe, WorkbenchError> {
     let mut recipe = Recipe::paper(&t.model, classes.to_vec(), t.size, data);
@@ -368,6 +383,25 @@ impl Workbench<'_> {
             key["other_scene"] = serde_json::Value::String(dataset::manifest::sha256_hex(&std::fs::read(path).map_err(|e| io(path, e))?));
         }
         Ok(hash_of(&key))
+    }
+
+    /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
+    /// reference walk into `out/fit-PARTS/` ([`twin::fitted_scene`]); None for the scene
+    /// as it is.
+    fn fitted(&mut self, render: &experiment::Render) -> Result<Option<PathBuf>, WorkbenchError> {
+        if render.fit.is_empty() {
+            return Ok(None);
+        }
+        let exp = self.exp;
+        let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)).ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
+        let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
+        let parts: Vec<String> = render.fit.iter().map(|p| serde_json::to_value(p).expect("plain").as_str().unwrap_or_default().to_string()).collect();
+        let scene_sha = dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| io(&render.scene, e))?);
+        let key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
+        let hash = hash_of(&key);
+        let dir = if render.scene == exp.render.scene { format!("fit-{}", parts.join("-")) } else { format!("fit-{}-{}", parts.join("-"), &hash[..8]) };
+        self.stage(&dir, &format!("fit the twin ({})", parts.join(", ")), Stage::Render, &hash, |d, log| twin::fit_scene(exp, render, &walks, d, log))?;
+        Ok(Some(self.out.join(dir).join("fitted.toml")))
     }
 
     /// Renders a variant of the pose set into `out/<dir>/data`; returns the set and its hash.
@@ -502,7 +536,8 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
     let mut wb = Workbench { exp, out, from, stages: Stages::new(out, &mut log), scene_hash, settings: settings.clone(), init_hashes };
     // Render and train the main model.
-    let main_spec = RenderSpec::of(&exp.render);
+    let main_fitted = wb.fitted(&exp.render)?;
+    let main_spec = RenderSpec { scene: main_fitted.as_deref(), ..RenderSpec::of(&exp.render) };
     let (set, render_hash) = wb.render("render", "render", Stage::Render, &main_spec)?;
     let classes = set.classes.clone();
     let recipe = recipe_of(&exp.train, &classes, out.join("render/data"))?;
@@ -519,7 +554,10 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let (target, description) = wb.target(&classes)?;
     (wb.stages.log)(format!("target: {description}"));
     let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, classes: &classes, target: &target };
-    let (main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
+    let (mut main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
+    if exp.render.fit.contains(&crate::twin::run::Part::Texture) {
+        main_row.real_data = Some(with_photo_textures(main_row.real_data.as_deref()));
+    }
     let mut results = Results {
         experiment: exp.experiment.name.clone(),
         config_hash: hash_of(&settings),
@@ -633,8 +671,9 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
-    let twin_query = results.twin.get(1).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0")));
-    gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", twin_query.map(|(_, f)| f.place_top1), g.twin_query_top1);
+    let lite0 = |k: usize| results.twin.get(k).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0"))).map(|(_, f)| f.place_top1);
+    gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", lite0(1), g.twin_query_top1);
+    gate("twin fidelity through the fitted twin: query frames' place top-1 (pretrained grid)", lite0(2), g.twin_query_fitted_top1);
     for (name, min) in &g.levers {
         let values: Vec<f64> = results.levers.iter().filter(|l| &l.name == name).flat_map(|l| l.runs.iter().filter_map(|r| r.target_grid_recall_at_1)).collect();
         let mean = (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64);

@@ -40,8 +40,8 @@ fn levers_table(r: &Results, target: &str) -> String {
     let seeds = 1 + r.spread.len();
     let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
 
-| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
-|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} top-1, query walk | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
+|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 ", if seeds == 1 { "" } else { "s" });
     let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
     let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
@@ -49,10 +49,11 @@ fn levers_table(r: &Results, target: &str) -> String {
         let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
         let seen = runs.first().and_then(|c| c.real_data.clone()).unwrap_or_else(|| "–".into());
         md += &format!(
-            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
+            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
             col(&|c| Some(c.synthetic.top1)),
             col(&|c| c.test_renders_top1),
             col(&|c| c.target.as_ref().map(|t| t.top1)),
+            col(&|c| c.target_query.as_ref().map(|t| t.top1)),
             col(&|c| c.target_recall_at_1),
             col(&|c| c.target_grid_recall_at_1),
             col(&|c| c.target_grid_centred_recall_at_1),
@@ -105,6 +106,7 @@ fn headline_block(r: &Results) -> String {
 /// One run's figures by the three protocols of the real walks.
 struct Protocols {
     top1: Option<f64>,
+    query_top1: Option<f64>,
     macro_f1: Option<f64>,
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
@@ -118,6 +120,7 @@ impl Protocols {
         let at1 = |v: &Option<crate::eval::vpr::VprFigures>| v.as_ref().map(|v| v.recall_at[0]);
         Protocols {
             top1: Some(f.classification.top1),
+            query_top1: f.query_classification.as_ref().map(|c| c.top1),
             macro_f1: Some(f.classification.macro_f1),
             twin_top1: f.localisation.as_ref().map(|l| l.top1),
             twin_within_one: f.localisation.as_ref().map(|l| l.within_one),
@@ -130,6 +133,7 @@ impl Protocols {
     fn of_row(c: &ModelRow) -> Self {
         Protocols {
             top1: c.target.as_ref().map(|t| t.top1),
+            query_top1: c.target_query.as_ref().map(|t| t.top1),
             macro_f1: c.target.as_ref().map(|t| t.macro_f1),
             twin_top1: c.target_localisation.as_ref().map(|l| l.top1),
             twin_within_one: c.target_localisation.as_ref().map(|l| l.within_one),
@@ -160,10 +164,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier; (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) macro F1 | (2) place top-1 | (2) within ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier; (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (2) place top-1 | (2) within ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }

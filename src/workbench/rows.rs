@@ -24,6 +24,10 @@ pub struct ModelRow {
     /// Classification of the target (every real frame, or the held-out synthetic domain).
     #[serde(alias = "real")]
     pub target: Option<Classification>,
+    /// Classification of the query walk alone, when the target is the real walks
+    /// ([`RealFigures::query_classification`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_query: Option<Classification>,
     /// Real Recall@1 (renders only) with the pooled embedding, when the target is the
     /// real walks.
     #[serde(alias = "real_recall_at_1")]
@@ -105,6 +109,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         parameters: trained.model.params().count(),
         synthetic: Classification::of(classes, &p.truth, &p.predicted),
         target: measured.classification().cloned(),
+        target_query: measured.walks.as_ref().and_then(|w| w.query_classification.clone()),
         target_recall_at_1: recall_at_1(|w| &w.vpr),
         target_grid_recall_at_1: recall_at_1(|w| &w.vpr_grid),
         target_grid_centred_recall_at_1: recall_at_1(|w| &w.vpr_grid_centred),

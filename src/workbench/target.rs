@@ -84,7 +84,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()) }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()), query_classification: None }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -127,6 +127,7 @@ impl Target {
                     vpr_sequence: Some([retrieval(&p.embeddings, vpr::match_walks_sequence), retrieval(&p.grids, vpr::match_walks_sequence)]),
                     classification: Classification::of(classes, &p.truth[start..], &p.predicted[start..]),
                     classified: if queries_only { "query walk (held out)" } else { "every ref and query frame" }.to_string(),
+                    query_classification: Some(Classification::of(classes, &p.truth[nr..], &p.predicted[nr..])),
                 };
                 Ok(Measured { walks: Some(figures), held_out: None, samples, predictions: p, first_classified: start })
             }

@@ -59,13 +59,36 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
         // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
         let fit_dir = out.join("twin").join("fit");
         let req = WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set, camera, places, out: &fit_dir };
-        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6 };
+        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6, tile_m: 4.0 };
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
+        // The fitted scene as a user would load it (photo textures change its geometry).
+        drop(renderer);
+        let scene = crate::scene::load(&fitted.fitted_scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
+        let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+        let mut renderer = Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
         let dir = out.join("twin").join("query-fitted");
         let req = WalkRequest { scene: &fitted.fitted_scene, real: &query_dir, frames: &walks.queries, pose_set, camera, places, out: &dir };
         scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
     }
     Ok((scores, blocks))
+}
+
+/// Fits `render.scene` to the reference walk of `walks` (`render.fit`'s parts, not the
+/// camera) into `dir` (`fit.json`, `fitted.toml` and its photo textures), through the
+/// `[twin]` pose set and camera when the experiment has one.
+pub(super) fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, walks: &PlaceSet, dir: &Path, log: &mut dyn FnMut(String)) -> Result<(), WorkbenchError> {
+    // `Experiment::load` refuses the camera here (its search needs the descriptor).
+    let parts = crate::twin::run::Parts { camera: false, ..crate::twin::run::Parts::of(&render.fit) };
+    let err = |e: &dyn std::fmt::Display| WorkbenchError::Experiment(format!("[render] fit: {e}"));
+    let scene = crate::scene::load(&render.scene).map_err(|e| err(&e))?;
+    let gpu = crate::render::device::open(None).map_err(|e| err(&e))?;
+    let mut renderer = Renderer::new(gpu, &scene).map_err(|e| err(&e))?;
+    let real = folder_of(&walks.references);
+    let (pose_set, camera) = exp.twin.as_ref().map_or((None, None), |t| (t.pose_set.as_deref(), t.camera.as_deref()));
+    let req = WalkRequest { scene: &render.scene, real: &real, frames: &walks.references, pose_set, camera, places: 1, out: dir };
+    let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 0, updates: 6, tile_m: 4.0 };
+    crate::twin::run::fit_walk(&req, &mut renderer, &Descriptor::Hog, settings, |line| log(format!("fit: {line}"))).map_err(|e| err(&e))?;
+    Ok(())
 }
 
 /// Each of `[twin] blocks` of the frozen network as the descriptor's layer, training-free

@@ -43,19 +43,22 @@ impl Randomizer {
         for mat in materials.iter_mut().take(self.distractor_material) {
             let hsv = [m.hue_deg.sample(rng), m.saturation.sample(rng), m.value.sample(rng)];
             let roughness = m.roughness.sample(rng);
-            let swap = mat.texture.is_some() && rng.random::<f32>() < m.texture_swap && self.texture_names.len() > 1;
-            let texture = swap.then(|| rng.random_range(0..self.texture_names.len()));
+            let swap = mat.texture.is_some() && rng.random::<f32>() < m.texture_swap && self.swap_pool.len() > 1;
+            let texture = swap.then(|| rng.random_range(0..self.swap_pool.len()));
             let uv = [m.uv_offset.sample(rng), m.uv_offset.sample(rng), m.uv_scale.sample(rng)];
+            // A photo texture's UVs address its atlas slot: the draws are made (so every
+            // other material's stay the same) but neither moves nor swaps it.
+            let (texture, uv) = if mat.photo { (None, [0.0, 0.0, 1.0]) } else { (texture, uv) };
             if mat.emissive.max_element() <= 0.0 {
                 mat.base_color = shift_hsv(mat.base_color, hsv[0], hsv[1], hsv[2]);
             }
             mat.roughness = (mat.roughness * roughness).clamp(0.03, 1.0);
             if let Some(t) = texture {
-                mat.texture = Some(t);
+                mat.texture = Some(self.swap_pool[t].0);
             }
             mat.uv_offset = Vec2::new(uv[0], uv[1]);
             mat.uv_scale *= uv[2];
-            out.push(MaterialDraw { material: mat.name.clone(), hsv, roughness, texture: texture.map(|t| self.texture_names[t].clone()), uv });
+            out.push(MaterialDraw { material: mat.name.clone(), hsv, roughness, texture: texture.map(|t| self.swap_pool[t].1.clone()), uv });
         }
         out
     }
@@ -64,6 +67,28 @@ impl Randomizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn photo_textures_are_never_moved_or_swapped_nor_lent_to_other_materials() {
+        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/t.toml"));
+        let mats: String = [("a", "plaster"), ("b", "wood"), ("c", "carpet")].iter().map(|(n, t)| format!("[[materials]]\nname = \"{n}\"\ntexture = \"../textures/{t}.png\"\n")).collect();
+        let text = format!("[scene]\nname = \"t\"\n{mats}[[cameras]]\nname = \"c\"\nmodel = \"pinhole\"\nresolution = [8, 8]\nhfov_deg = 90\nposition = [0, 1.5, 0]\n[[randomization]]\nname = \"p\"\n[randomization.materials]\ntexture_swap = 1.0\nuv_offset = [0, 1]\nuv_scale = [0.5, 2]\n");
+        let mut scene = crate::scene::load_str(&text, path).unwrap();
+        // Material b as a photo texture's piece reads texture 1 (its atlas page).
+        scene.materials[1].photo = true;
+        let profile = crate::dataset::config::parse(&text, path).unwrap().profiles.remove(0);
+        let r = Randomizer::new(&mut scene, profile).unwrap();
+        let mut swapped = 0;
+        for index in 0..40 {
+            let f = r.draw(5, index, crate::scene::Pose::IDENTITY, None);
+            let (a, b) = (&f.materials[0], &f.materials[1]);
+            assert_eq!((b.texture, b.uv_offset, b.uv_scale), (Some(1), Vec2::ZERO, Vec2::ONE), "frame {index}");
+            assert_ne!(a.texture, Some(1), "frame {index}: the page is not in the swap pool");
+            swapped += usize::from(a.texture == Some(2));
+            assert!(a.uv_offset != Vec2::ZERO, "other materials still move");
+        }
+        assert!(swapped > 5 && swapped < 35, "{swapped} of 40 swaps to the other texture");
+    }
 
     #[test]
     fn hsv_shift_keeps_grey_grey_and_rotates_hue() {

@@ -43,7 +43,9 @@ pub struct Randomizer {
     profile: Profile,
     base_lighting: Lighting,
     base_materials: Vec<Material>,
-    texture_names: Vec<String>,
+    /// The textures a material may be swapped to (index into the scene's, file name):
+    /// every one but the photo-texture pages.
+    swap_pool: Vec<(usize, String)>,
     /// Index of the first distractor material.
     distractor_material: usize,
     /// Next free instance id (distractors take the ids from here on).
@@ -77,7 +79,7 @@ impl Randomizer {
         let distractor_material = scene.materials.len();
         if profile.distractors.is_some() {
             for k in 0..DISTRACTOR_MATERIALS {
-                scene.materials.push(Material { name: format!("distractor{k}"), base_color: Vec3::splat(0.5), texture: None, roughness: 0.6, metallic: 0.0, emissive: Vec3::ZERO, uv_scale: Vec2::ONE, uv_offset: Vec2::ZERO, opacity: 1.0 });
+                scene.materials.push(Material { name: format!("distractor{k}"), base_color: Vec3::splat(0.5), texture: None, roughness: 0.6, metallic: 0.0, emissive: Vec3::ZERO, uv_scale: Vec2::ONE, uv_offset: Vec2::ZERO, opacity: 1.0, photo: false });
             }
         }
         let floor_like = [SemanticClass::Floor, SemanticClass::Road, SemanticClass::Sidewalk];
@@ -97,7 +99,13 @@ impl Randomizer {
         }
         Ok(Randomizer {
             base_lighting: Lighting::of(scene),
-            texture_names: scene.textures.iter().map(|t| t.path.file_name().map_or_else(|| t.path.display().to_string(), |n| n.to_string_lossy().into_owned())).collect(),
+            swap_pool: scene
+                .textures
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| !scene.materials.iter().any(|m| m.photo && m.texture == Some(*k)))
+                .map(|(k, t)| (k, t.path.file_name().map_or_else(|| t.path.display().to_string(), |n| n.to_string_lossy().into_owned())))
+                .collect(),
             distractor_material,
             first_instance: scene.elements.iter().map(|e| e.instance).max().unwrap_or(0).saturating_add(1),
             floors,

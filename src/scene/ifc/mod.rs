@@ -659,6 +659,7 @@ pub fn default_material(file: &str, class: SemanticClass) -> super::Material {
         uv_scale: Vec2::ONE,
         uv_offset: Vec2::ZERO,
         opacity,
+        photo: false,
     }
 }
 
