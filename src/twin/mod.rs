@@ -7,7 +7,9 @@
 //! real frame | render | difference per place shows what differs ([`sheet`]). The camera
 //! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), the materials' colours
 //! through the render's instance masks ([`appearance`]; `scene::rewrite` writes them into a
-//! scene file), and scoring can use both.
+//! scene file), and the walk's photos are baked onto the twin's surfaces as photo textures
+//! ([`texture`], `crate::scene::photo_texture`); a fitted scene scores, renders and trains
+//! as any other.
 //!
 //! The room sits above evaluation and the models (it uses both) and below the workbench.
 
