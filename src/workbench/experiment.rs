@@ -352,7 +352,8 @@ impl CompareModel {
 
     /// Its recipe: `main`'s with this model, random initial weights and its own settings.
     pub fn recipe(&self, main: &crate::train::Recipe) -> crate::train::Recipe {
-        let mut r = crate::train::Recipe { model: self.model().to_string(), init: None, ..main.clone() };
+        // Every layer trains: the main recipe's frozen prefixes name the main model's layers.
+        let mut r = crate::train::Recipe { model: self.model().to_string(), init: None, frozen: Vec::new(), ..main.clone() };
         if let CompareModel::Own { size, epochs, batch, lr, warmup_epochs, .. } = self {
             r.size = size.unwrap_or(r.size);
             r.epochs = epochs.unwrap_or(r.epochs);
