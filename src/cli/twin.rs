@@ -138,7 +138,7 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
                 // The twin as it was, then the fitted scene as a user would load it.
                 renderer.set_materials(&s.materials)?;
                 let fitted = crate::scene::load(&result.fitted_scene)?;
-                let mut fitted_renderer = crate::render::Renderer::new(crate::render::device::open(adapter)?, &fitted)?;
+                let mut fitted_renderer = super::preview::open_renderer(&fitted, adapter)?;
                 for (name, r, scene_file) in [("twin", &mut renderer, &scene), ("fitted", &mut fitted_renderer, &result.fitted_scene)] {
                     let dir = out.join(format!("test-{name}"));
                     let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &dir };

@@ -146,9 +146,7 @@ pub struct Atlas {
 impl Atlas {
     /// Checks its numbers: an error says which.
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.tile_m.is_finite() && self.tile_m >= 0.05 && self.tile_m <= 100.0) {
-            return Err(format!("tile_m = {} must be in [0.05, 100] metres", self.tile_m));
-        }
+        check_tile_m(self.tile_m)?;
         let mut seen = std::collections::HashSet::new();
         for (k, t) in self.tiles.iter().enumerate() {
             if t.key.chart.axis > 2 || t.key.chart.facing.abs() != 1 {
@@ -163,6 +161,14 @@ impl Atlas {
         }
         Ok(())
     }
+}
+
+/// Checks a tile side: finite, 0.05 to 100 metres.
+pub fn check_tile_m(tile_m: f32) -> Result<(), String> {
+    if !(tile_m.is_finite() && (0.05..=100.0).contains(&tile_m)) {
+        return Err(format!("tile_m = {tile_m} must be in [0.05, 100] metres"));
+    }
+    Ok(())
 }
 
 /// Hex SHA-256 of `bytes` (what the atlas records of its pages, and the scene of its atlas).
@@ -245,8 +251,10 @@ fn clip(poly: &[Corner], side: impl Fn(&Corner) -> f32) -> Vec<Corner> {
     out
 }
 
-/// Appends polygon `poly` (a convex fan) to `mesh`.
+/// Appends polygon `poly` (a convex fan) to `mesh` (white vertex colours filled in first
+/// where the mesh had none, as [`Mesh::append`] does).
 fn push_fan(mesh: &mut Mesh, poly: &[Corner]) {
+    mesh.colors.resize(mesh.positions.len(), Vec4::ONE);
     let base = mesh.positions.len() as u32;
     for c in poly {
         mesh.positions.push(c.position);
@@ -282,7 +290,7 @@ pub fn apply(atlas: &Atlas, page_textures: &[usize], elements: &mut [Element], m
         for (material, mesh) in std::mem::take(&mut element.surfaces) {
             if !takes_photo(&materials[material]) {
                 let k = target(&mut surfaces, material);
-                append_mesh(&mut surfaces[k].1, &mesh);
+                surfaces[k].1.append(&mesh);
                 continue;
             }
             for t in mesh.indices.chunks_exact(3) {
@@ -333,17 +341,6 @@ pub fn apply(atlas: &Atlas, page_textures: &[usize], elements: &mut [Element], m
 
 fn corner(mesh: &Mesh, i: usize) -> Corner {
     Corner { position: mesh.positions[i], normal: mesh.normals[i], uv: mesh.uvs[i], color: mesh.colors.get(i).copied().unwrap_or(Vec4::ONE) }
-}
-
-/// Appends all of `from` to `to` (vertex colours filled with white where one side has
-/// none).
-fn append_mesh(to: &mut Mesh, from: &Mesh) {
-    let base = to.positions.len() as u32;
-    to.positions.extend(&from.positions);
-    to.normals.extend(&from.normals);
-    to.uvs.extend(&from.uvs);
-    to.colors.extend((0..from.positions.len()).map(|i| from.colors.get(i).copied().unwrap_or(Vec4::ONE)));
-    to.indices.extend(from.indices.iter().map(|i| i + base));
 }
 
 /// Twice the area of a planar polygon.

@@ -190,6 +190,18 @@ pub struct Parts {
     pub texture: bool,
 }
 
+impl Part {
+    /// Its name in experiment files and on the command line (`camera`, `appearance`,
+    /// `texture`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::Camera => "camera",
+            Part::Appearance => "appearance",
+            Part::Texture => "texture",
+        }
+    }
+}
+
 impl Parts {
     /// The parts `list` names.
     pub fn of(list: &[Part]) -> Self {
@@ -284,4 +296,17 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     log(format!("written {}", path.display()));
     result.write(&req.out.join("fit.json"))?;
     Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Part;
+
+    #[test]
+    fn a_parts_name_is_how_experiment_files_and_the_command_line_spell_it() {
+        for p in [Part::Camera, Part::Appearance, Part::Texture] {
+            assert_eq!(serde_json::to_value(p).unwrap(), p.name());
+            assert_eq!(<Part as clap::ValueEnum>::from_str(p.name(), false), Ok(p));
+        }
+    }
 }

@@ -99,16 +99,18 @@ impl Sampled<'_> {
     }
 }
 
+/// The linear colour of 8-bit sRGB `c` (its first three channels).
+fn linear(c: &[u8]) -> Vec3 {
+    Vec3::new(srgb_to_linear(f32::from(c[0]) / 255.0), srgb_to_linear(f32::from(c[1]) / 255.0), srgb_to_linear(f32::from(c[2]) / 255.0))
+}
+
 /// The linear colour of `img` at continuous pixel position `px` (pixel centres at +0.5).
 fn bilinear(img: &RgbImage, px: Vec2) -> Vec3 {
     let (w, h) = (img.width() as i64, img.height() as i64);
     let q = px - Vec2::splat(0.5);
     let (x0, y0) = (q.x.floor() as i64, q.y.floor() as i64);
     let (fx, fy) = (q.x - x0 as f32, q.y - y0 as f32);
-    let at = |x: i64, y: i64| {
-        let c = img.get_pixel(x.clamp(0, w - 1) as u32, y.clamp(0, h - 1) as u32).0;
-        Vec3::new(srgb_to_linear(f32::from(c[0]) / 255.0), srgb_to_linear(f32::from(c[1]) / 255.0), srgb_to_linear(f32::from(c[2]) / 255.0))
-    };
+    let at = |x: i64, y: i64| linear(&img.get_pixel(x.clamp(0, w - 1) as u32, y.clamp(0, h - 1) as u32).0);
     at(x0, y0).lerp(at(x0 + 1, y0), fx).lerp(at(x0, y0 + 1).lerp(at(x0 + 1, y0 + 1), fx), fy)
 }
 
@@ -191,32 +193,22 @@ pub fn bake(renderer: &mut Renderer, scene: &Scene, current: &[Material], walk: 
     if scene.materials.iter().any(|m| m.photo) {
         return Err(TwinError::Input(format!("{}: the scene already has photo textures (`[photo_texture]`): bake from the scene they were baked on", scene.source.display())));
     }
-    if !(tile_m.is_finite() && (0.05..=100.0).contains(&tile_m)) {
-        return Err(TwinError::Input(format!("tile size {tile_m} m: must be in [0.05, 100]")));
-    }
+    photo_texture::check_tile_m(tile_m).map_err(TwinError::Input)?;
     let keys: Vec<TileKey> = photo_texture::tiles_of(&scene.elements, &scene.materials, tile_m).into_iter().collect();
     // The twin with every material white and untextured (emission kept): the light it
     // renders each pixel with.
     let white: Vec<Material> = current.iter().map(|m| Material { base_color: Vec3::ONE, texture: None, ..m.clone() }).collect();
     renderer.set_materials(&white)?;
+    let rendered: Result<Vec<_>, _> = walk.iter().map(|(view, _)| renderer.render(view, Outputs { depth: true, ..Outputs::RGB })).collect();
+    renderer.set_materials(current)?;
     let mut frames = Vec::with_capacity(walk.len());
-    for (view, photo) in walk {
-        let f = renderer.render(view, Outputs { depth: true, ..Outputs::RGB });
-        let f = match f {
-            Ok(f) => f,
-            Err(e) => {
-                renderer.set_materials(current)?;
-                return Err(e.into());
-            }
-        };
+    for ((view, photo), f) in walk.iter().zip(rendered?) {
         if (photo.width(), photo.height()) != (f.width, f.height) {
-            renderer.set_materials(current)?;
             return Err(TwinError::Input(format!("the real frames are {}×{} but the twin renders {}×{}: bake at the frames' size", photo.width(), photo.height(), f.width, f.height)));
         }
-        let white = f.rgb.chunks_exact(3).map(|c| aces_inverse3(Vec3::new(srgb_to_linear(f32::from(c[0]) / 255.0), srgb_to_linear(f32::from(c[1]) / 255.0), srgb_to_linear(f32::from(c[2]) / 255.0)))).collect();
+        let white = f.rgb.chunks_exact(3).map(|c| aces_inverse3(linear(c))).collect();
         frames.push(Sampled { camera_from_world: view.pose.world_from_camera().inverse(), position: view.pose.position, view: *view, depth: f.depth.expect("asked for depth"), white, photo });
     }
-    renderer.set_materials(current)?;
     log(format!("rendered the white twin at {} frames; baking {} tiles of {tile_m} m", frames.len(), keys.len()));
     let baked: Vec<Option<(Vec<Vec3>, usize)>> = keys.par_iter().map(|&k| bake_tile(k, tile_m, &frames)).collect();
     std::fs::create_dir_all(dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", dir.display())))?;

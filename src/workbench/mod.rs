@@ -386,7 +386,7 @@ impl Workbench<'_> {
     }
 
     /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
-    /// reference walk into `out/fit-PARTS/` ([`twin::fitted_scene`]); None for the scene
+    /// reference walk into `out/fit-PARTS/` ([`twin::fit_scene`]); None for the scene
     /// as it is.
     fn fitted(&mut self, render: &experiment::Render) -> Result<Option<PathBuf>, WorkbenchError> {
         if render.fit.is_empty() {
@@ -395,7 +395,7 @@ impl Workbench<'_> {
         let exp = self.exp;
         let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)).ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
         let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
-        let parts: Vec<String> = render.fit.iter().map(|p| serde_json::to_value(p).expect("plain").as_str().unwrap_or_default().to_string()).collect();
+        let parts: Vec<&str> = render.fit.iter().map(|p| p.name()).collect();
         let scene_sha = dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| io(&render.scene, e))?);
         let key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
         let hash = hash_of(&key);

@@ -29,6 +29,13 @@ pub struct BlockRow {
     pub twin: crate::twin::Fidelity,
 }
 
+/// A renderer of the scene file `path` as a user would load it; errors begin with `what`.
+fn renderer_of(path: &Path, what: &str) -> Result<Renderer, WorkbenchError> {
+    let err = |e: &dyn std::fmt::Display| WorkbenchError::Experiment(format!("{what}: {e}"));
+    let scene = crate::scene::load(path).map_err(|e| err(&e))?;
+    Renderer::new(crate::render::device::open(None).map_err(|e| err(&e))?, &scene).map_err(|e| err(&e))
+}
+
 /// The folder a walk's frames lie in, for the records.
 fn folder_of(frames: &[PathBuf]) -> PathBuf {
     frames.first().and_then(|f| f.parent()).unwrap_or(Path::new("")).to_path_buf()
@@ -36,14 +43,13 @@ fn folder_of(frames: &[PathBuf]) -> PathBuf {
 
 /// Runs `[twin]` into `OUT/twin/`: the scores of the reference walk, of the query walk and,
 /// with `fit`, of the query walk through the twin fitted on the reference walk; and the
-/// `blocks` rows. One renderer of the experiment's scene serves every part; the blocks are
-/// measured before the fit, which leaves the renderer with the fitted materials.
+/// `blocks` rows. One renderer of the experiment's scene serves the walks, the blocks and
+/// the fit (the blocks before the fit, which leaves it with the fitted materials); the
+/// fitted scene is scored through a renderer of its own, loaded from its file.
 pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places: usize, out: &Path, log: &mut impl FnMut(String)) -> Result<(Vec<TwinScore>, Vec<BlockRow>), WorkbenchError> {
     let twin_err = |e: TwinError| WorkbenchError::Experiment(format!("[twin]: {e}"));
     let descriptors = [Descriptor::Hog, Descriptor::backbone(&t.weights, t.block, t.size).map_err(|e| WorkbenchError::Experiment(format!("[twin] weights: {e}")))?];
-    let scene = crate::scene::load(&exp.render.scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
-    let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
-    let mut renderer = Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+    let mut renderer = renderer_of(&exp.render.scene, "[twin]")?;
     let (ref_dir, query_dir) = (folder_of(&walks.references), folder_of(&walks.queries));
     let (pose_set, camera) = (t.pose_set.as_deref(), t.camera.as_deref());
     let mut scores = Vec::new();
@@ -63,9 +69,7 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
         // The fitted scene as a user would load it (photo textures change its geometry).
         drop(renderer);
-        let scene = crate::scene::load(&fitted.fitted_scene).map_err(|e| WorkbenchError::Experiment(e.to_string()))?;
-        let gpu = crate::render::device::open(None).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
-        let mut renderer = Renderer::new(gpu, &scene).map_err(|e| WorkbenchError::Experiment(format!("[twin]: {e}")))?;
+        let mut renderer = renderer_of(&fitted.fitted_scene, "[twin]")?;
         let dir = out.join("twin").join("query-fitted");
         let req = WalkRequest { scene: &fitted.fitted_scene, real: &query_dir, frames: &walks.queries, pose_set, camera, places, out: &dir };
         scores.push(crate::twin::score_walk(&req, &mut renderer, &descriptors, |line| log(format!("twin query, fitted: {line}"))).map_err(twin_err)?);
@@ -79,15 +83,12 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
 pub(super) fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, walks: &PlaceSet, dir: &Path, log: &mut dyn FnMut(String)) -> Result<(), WorkbenchError> {
     // `Experiment::load` refuses the camera here (its search needs the descriptor).
     let parts = crate::twin::run::Parts { camera: false, ..crate::twin::run::Parts::of(&render.fit) };
-    let err = |e: &dyn std::fmt::Display| WorkbenchError::Experiment(format!("[render] fit: {e}"));
-    let scene = crate::scene::load(&render.scene).map_err(|e| err(&e))?;
-    let gpu = crate::render::device::open(None).map_err(|e| err(&e))?;
-    let mut renderer = Renderer::new(gpu, &scene).map_err(|e| err(&e))?;
+    let mut renderer = renderer_of(&render.scene, "[render] fit")?;
     let real = folder_of(&walks.references);
     let (pose_set, camera) = exp.twin.as_ref().map_or((None, None), |t| (t.pose_set.as_deref(), t.camera.as_deref()));
     let req = WalkRequest { scene: &render.scene, real: &real, frames: &walks.references, pose_set, camera, places: 1, out: dir };
     let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 0, updates: 6, tile_m: 4.0 };
-    crate::twin::run::fit_walk(&req, &mut renderer, &Descriptor::Hog, settings, |line| log(format!("fit: {line}"))).map_err(|e| err(&e))?;
+    crate::twin::run::fit_walk(&req, &mut renderer, &Descriptor::Hog, settings, |line| log(format!("fit: {line}"))).map_err(|e| WorkbenchError::Experiment(format!("[render] fit: {e}")))?;
     Ok(())
 }
 
