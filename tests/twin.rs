@@ -280,15 +280,41 @@ fn pixel_error(a: &Path, b: &Path, frames: impl Iterator<Item = usize>) -> f64 {
     let (mut sum, mut count) = (0.0f64, 0usize);
     for i in frames {
         let (x, y) = (image::open(a.join(format!("{i:07}.png"))).unwrap().to_rgb8(), image::open(b.join(format!("{i:07}.png"))).unwrap().to_rgb8());
-        for (p, q) in x.pixels().zip(y.pixels()) {
-            if p.0.iter().all(|&c| c < 10) || q.0.iter().all(|&c| c < 10) {
-                continue;
-            }
-            sum += p.0.iter().zip(q.0).map(|(&u, v)| f64::from(u.abs_diff(v))).sum::<f64>() / 3.0;
-            count += 1;
-        }
+        let (s, c) = abs_difference(&x, &y);
+        (sum, count) = (sum + s, count + c);
     }
     sum / count.max(1) as f64
+}
+
+/// The sum of |a − b| (8-bit, mean over channels) of two frames over the pixels where both
+/// show something (inside the image circle), and how many pixels that is.
+fn abs_difference(a: &image::RgbImage, b: &image::RgbImage) -> (f64, usize) {
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        if p.0.iter().all(|&c| c < 10) || q.0.iter().all(|&c| c < 10) {
+            continue;
+        }
+        sum += p.0.iter().zip(q.0).map(|(&u, v)| f64::from(u.abs_diff(v))).sum::<f64>() / 3.0;
+        count += 1;
+    }
+    (sum, count)
+}
+
+/// A copy of the corridor twin whose walls are wood and whose panels are orange, as
+/// `dir/perturbed.toml`: the place a synthetic "real" walk is rendered in.
+fn wooden_twin(dir: &Path) -> std::path::PathBuf {
+    let original = std::path::PathBuf::from(scene());
+    let text = std::fs::read_to_string(&original).unwrap();
+    let twin = simgap::scene::load(&original).unwrap();
+    let mut panel = twin.materials.iter().find(|m| m.name == "panel").unwrap().clone();
+    panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
+    let edits = simgap::scene::rewrite::material_edits(&text, &[panel]);
+    let wooden = text.replace("\"../textures/plaster.png\"", "\"../textures/wood.png\"");
+    assert_ne!(wooden, text);
+    let perturbed = dir.join("perturbed.toml");
+    let new = simgap::scene::rewrite::rewrite(&wooden, &original, &perturbed, &edits, "").unwrap();
+    std::fs::write(&perturbed, new).unwrap();
+    perturbed
 }
 
 #[test]
@@ -298,17 +324,7 @@ fn a_texture_fit_bakes_the_walks_photos_onto_the_twin_and_renders_them_at_unseen
     // the plain twin must bring its renders close to the real frames, at the poses baked
     // from and at the ones between them.
     let tmp = tempfile::tempdir().unwrap();
-    let original = std::path::PathBuf::from(scene());
-    let text = std::fs::read_to_string(&original).unwrap();
-    let twin = simgap::scene::load(&original).unwrap();
-    let mut panel = twin.materials.iter().find(|m| m.name == "panel").unwrap().clone();
-    panel.base_color = glam::Vec3::new(0.60, 0.25, 0.05);
-    let edits = simgap::scene::rewrite::material_edits(&text, &[panel]);
-    let wooden = text.replace("\"../textures/plaster.png\"", "\"../textures/wood.png\"");
-    assert_ne!(wooden, text);
-    let perturbed = tmp.path().join("perturbed.toml");
-    let new = simgap::scene::rewrite::rewrite(&wooden, &original, &perturbed, &edits, "").unwrap();
-    std::fs::write(&perturbed, new).unwrap();
+    let perturbed = wooden_twin(tmp.path());
     let seed_frames = black_frames(tmp.path(), 111);
     let score = |scene: &str, real: &Path, out: &Path| {
         let o = simgap(&["twin", "score", scene, "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog-only"]);
@@ -356,4 +372,83 @@ fn a_texture_fit_bakes_the_walks_photos_onto_the_twin_and_renders_them_at_unseen
     assert!(o.status.success(), "a scene without photo textures bakes: {}", String::from_utf8_lossy(&o.stderr));
     let o = simgap(&["twin", "fit", tmp.path().join("again/fitted.toml").to_str().unwrap(), "--real", reference.to_str().unwrap(), "--out", tmp.path().join("twice").to_str().unwrap(), "--hog", "--parts", "texture"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already has photo textures"), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// Renders `scene` at `views` into `dir/0000000.png` …
+fn render_walk(scene: &Path, views: &[simgap::render::View], dir: &Path) -> Vec<image::RgbImage> {
+    let loaded = simgap::scene::load(scene).unwrap();
+    let mut renderer = simgap::render::Renderer::new(simgap::render::device::open(None).unwrap(), &loaded).unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    views
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let f = renderer.render(v, simgap::render::Outputs::RGB).unwrap();
+            let img = image::RgbImage::from_raw(f.width, f.height, f.rgb).unwrap();
+            img.save(dir.join(format!("{i:07}.png"))).unwrap();
+            img
+        })
+        .collect()
+}
+
+/// Mean |a − b| (8-bit, over channels) of two frames, inside both image circles.
+fn frame_error(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+    let (sum, count) = abs_difference(a, b);
+    sum / count.max(1) as f64
+}
+
+#[test]
+fn a_trajectory_fit_recovers_each_frames_pose_and_bakes_sharper_textures() {
+    // A synthetic ground truth: the wooden copy of the twin renders a "real" walk whose
+    // camera turns and sways off the nominal poses, frame by frame, by known amounts. Fitted
+    // onto the plain twin, the trajectory must find those turns, and the textures baked from
+    // the fitted poses must reproduce the frames better than those baked from the nominal
+    // poses.
+    let tmp = tempfile::tempdir().unwrap();
+    let perturbed = wooden_twin(tmp.path());
+    let plain = std::path::PathBuf::from(scene());
+    let twin = simgap::scene::load(&plain).unwrap();
+    let walk = simgap::twin::run::walk_of(&plain, &twin, None, None).unwrap();
+    let base = simgap::render::View::of(walk.camera);
+    let start = simgap::twin::fit::CameraFit::of(&base).unwrap();
+    // 23 frames along the walk (every fifth walk frame, 1.75 m apart), yawed by up to ±8° and
+    // moved sideways by up to ±0.2 m.
+    let n = 23;
+    let truth: Vec<simgap::twin::fit::CameraFit> = (0..n).map(|i| simgap::twin::fit::CameraFit { yaw_deg: 8.0 * (0.9 * i as f32).sin(), lateral_m: 0.2 * (0.55 * i as f32 + 1.0).sin(), ..start }).collect();
+    let views: Vec<simgap::render::View> = truth.iter().enumerate().map(|(i, c)| c.view(&base, &walk.frames[simgap::twin::run::walk_index(i, n, walk.frames.len())].0)).collect();
+    let reference = tmp.path().join("reference");
+    let real = render_walk(&perturbed, &views, &reference);
+    let fit = |parts: &str| {
+        let out = tmp.path().join(parts);
+        let o = simgap(&["twin", "fit", &scene(), "--real", reference.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--parts", parts]);
+        assert!(o.status.success(), "{parts}: {}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let (texture, trajectory) = (fit("texture"), fit("texture,trajectory"));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(trajectory.join("fit.json")).unwrap()).unwrap();
+    let t = &json["trajectory"];
+    let fitted: Vec<f64> = t["frames"].as_array().unwrap().iter().map(|c| c["yaw_deg"].as_f64().unwrap()).collect();
+    assert_eq!(fitted.len(), n, "{t}");
+    let true_yaw: Vec<f64> = truth.iter().map(|c| f64::from(c.yaw_deg)).collect();
+    let error = fitted.iter().zip(&true_yaw).map(|(f, y)| (f - y).abs()).sum::<f64>() / n as f64;
+    let size = true_yaw.iter().map(|y| y.abs()).sum::<f64>() / n as f64;
+    eprintln!("yaw: mean |fitted − true| {error:.2}° against turns of {size:.2}° on average");
+    assert!(error < 0.5 * size, "yaw recovered to within {error:.2}° on average, the turns average {size:.2}°: {fitted:?}");
+    // Every pass raises the similarity of frames and renders.
+    let passes = t["similarity"].as_array().unwrap();
+    assert_eq!(passes.len(), simgap::twin::trajectory::PASSES, "{t}");
+    for p in passes {
+        assert!(p[1].as_f64().unwrap() > p[0].as_f64().unwrap(), "similarity {p}");
+    }
+    // Both bakes rendered at the true poses, against the real frames.
+    let mean_error = |out: &Path| {
+        let renders = render_walk(&out.join("fitted.toml"), &views, &out.join("at-truth"));
+        renders.iter().zip(&real).map(|(r, q)| frame_error(r, q)).sum::<f64>() / n as f64
+    };
+    let (nominal, fitted_poses) = (mean_error(&texture), mean_error(&trajectory));
+    eprintln!("mean |real − render| at the true poses: {nominal:.2} baked from the nominal poses, {fitted_poses:.2} from the fitted ones");
+    assert!(fitted_poses < 0.9 * nominal, "mean |real − render| at the true poses: {nominal:.2} baked from the nominal poses, {fitted_poses:.2} from the fitted ones");
+    // The trajectory alone is refused: it is fitted against photo textures.
+    let o = simgap(&["twin", "fit", &scene(), "--real", reference.to_str().unwrap(), "--out", tmp.path().join("alone").to_str().unwrap(), "--hog", "--parts", "trajectory"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("fit `texture` with it"), "{}", String::from_utf8_lossy(&o.stderr));
 }

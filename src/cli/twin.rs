@@ -71,13 +71,15 @@ pub enum TwinAction {
         /// Fit on every k-th real frame.
         #[arg(long, default_value_t = 3)]
         every: usize,
-        /// Rounds of the camera's coordinate search.
+        /// Rounds of the camera's coordinate search, and of each frame's (`trajectory`).
         #[arg(long, default_value_t = 6)]
         rounds: usize,
         /// Updates of the materials' colours.
         #[arg(long, default_value_t = 6)]
         updates: usize,
-        /// What to fit (`camera`, `appearance`, `texture`; fitted in that order).
+        /// What to fit (`camera`, `appearance`, `trajectory`, `texture`; fitted in that
+        /// order; `trajectory` fits every frame's pose against a first bake of the texture
+        /// and bakes again from the fitted poses, so it needs `texture`).
         #[arg(long, value_delimiter = ',', default_value = "camera,appearance")]
         parts: Vec<twin::run::Part>,
         /// Side of a photo-texture tile in metres (`--parts texture`).

@@ -152,6 +152,10 @@ pub struct TwinFit {
     /// The photo-texture bake, when the texture was fitted.
     #[serde(default)]
     pub texture: Option<super::texture::TextureFit>,
+    /// The walk's poses fitted frame by frame, when the trajectory was fitted (the bake is
+    /// then from them).
+    #[serde(default)]
+    pub trajectory: Option<super::trajectory::TrajectoryFit>,
     /// The scene file with the fitted parts written in (`fitted.toml` beside `fit.json`):
     /// the walk camera's lens and mount, the materials' colours. Scoring or rendering it
     /// is scoring or rendering the fitted twin.

@@ -8,7 +8,8 @@
 //! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), the materials' colours
 //! through the render's instance masks ([`appearance`]; `scene::rewrite` writes them into a
 //! scene file), and the walk's photos are baked onto the twin's surfaces as photo textures
-//! ([`texture`], `crate::scene::photo_texture`); a fitted scene scores, renders and trains
+//! ([`texture`], `crate::scene::photo_texture`), from the walk's poses fitted frame by frame
+//! against a first bake ([`trajectory`]); a fitted scene scores, renders and trains
 //! as any other.
 //!
 //! The room sits above evaluation and the models (it uses both) and below the workbench.
@@ -20,6 +21,7 @@ pub mod run;
 pub mod score;
 pub mod sheet;
 pub mod texture;
+pub mod trajectory;
 
 pub use describe::Descriptor;
 pub use run::{score_walk, TwinScore, WalkRequest};

@@ -177,9 +177,13 @@ pub enum Part {
     Appearance,
     /// Photo textures baked from every frame of the walk ([`super::texture`]).
     Texture,
+    /// Every frame's pose, fitted against a first bake of the photo textures; the textures
+    /// are then baked again from the fitted poses ([`super::trajectory`]; needs `texture`).
+    Trajectory,
 }
 
-/// What to fit ([`fit_walk`]), in this order: the camera, the appearance, the texture.
+/// What to fit ([`fit_walk`]), in this order: the camera, the appearance, the trajectory
+/// and the texture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Parts {
     /// Pose offsets and the fisheye lens.
@@ -188,16 +192,19 @@ pub struct Parts {
     pub appearance: bool,
     /// Photo textures.
     pub texture: bool,
+    /// The walk's poses frame by frame (with `texture` only).
+    pub trajectory: bool,
 }
 
 impl Part {
     /// Its name in experiment files and on the command line (`camera`, `appearance`,
-    /// `texture`).
+    /// `texture`, `trajectory`).
     pub fn name(self) -> &'static str {
         match self {
             Part::Camera => "camera",
             Part::Appearance => "appearance",
             Part::Texture => "texture",
+            Part::Trajectory => "trajectory",
         }
     }
 }
@@ -205,12 +212,12 @@ impl Part {
 impl Parts {
     /// The parts `list` names.
     pub fn of(list: &[Part]) -> Self {
-        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture) }
+        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture), trajectory: list.contains(&Part::Trajectory) }
     }
 }
 
-/// How to fit: every `every`-th real frame (the texture reads every frame), `rounds`
-/// rounds of the camera's search, `updates` updates of the materials, photo-texture tiles
+/// How to fit: every `every`-th real frame (the texture and the trajectory read every
+/// frame), `rounds` rounds of the camera's search and of each frame's, `updates` updates of the materials, photo-texture tiles
 /// of `tile_m` metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitSettings {
@@ -218,7 +225,7 @@ pub struct FitSettings {
     pub parts: Parts,
     /// Fit on every k-th real frame.
     pub every: usize,
-    /// Rounds of the camera's coordinate search.
+    /// Rounds of the camera's coordinate search, and of each frame's in the trajectory's.
     pub rounds: usize,
     /// Updates of the materials.
     pub updates: usize,
@@ -235,6 +242,9 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     if settings.every == 0 {
         return Err(TwinError::Input("fit on every k-th frame: k must be at least 1".into()));
     }
+    if settings.parts.trajectory && !settings.parts.texture {
+        return Err(TwinError::Input("the trajectory is fitted against photo textures baked from the walk: fit `texture` with it".into()));
+    }
     let scene = crate::scene::load(req.scene)?;
     let Walk { frames: walk, camera, .. } = walk_of(req.scene, &scene, req.pose_set, req.camera)?;
     let n = req.frames.len();
@@ -250,7 +260,7 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     let view_of = |fit: &super::fit::TwinFit, p: &crate::scene::Pose| fit.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p));
     let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
     let path = req.out.join("fitted.toml");
-    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, texture: None, fitted_scene: path.clone() };
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, texture: None, trajectory: None, fitted_scene: path.clone() };
     let mut edits = Vec::new();
     if settings.parts.camera {
         let real = descriptor.describe_images(&photos)?;
@@ -271,17 +281,45 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     if settings.parts.texture {
         // Every frame of the walk: more views of each surface average out people, glare and
         // the nominal poses' error.
-        let frames: Vec<(View, image::RgbImage)> = req.frames.iter().enumerate().map(|(i, f)| Ok((view_of(&result, &walk[walk_index(i, n, walk.len())].0), decode_image(f).map(|img| img.to_rgb8()).map_err(TwinError::Input)?))).collect::<Result<_, TwinError>>()?;
+        let mut frames: Vec<(View, image::RgbImage)> = req.frames.iter().enumerate().map(|(i, f)| Ok((view_of(&result, &walk[walk_index(i, n, walk.len())].0), decode_image(f).map(|img| img.to_rgb8()).map_err(TwinError::Input)?))).collect::<Result<_, TwinError>>()?;
         let current = result.appearance.as_ref().map_or_else(|| scene.materials.clone(), |a| a.apply(&scene.materials));
-        let fit = super::texture::bake(renderer, &scene, &current, &frames, settings.tile_m, &req.out.join("photo-texture"), &mut log)?;
-        edits.push(crate::scene::rewrite::Edit::Table {
+        let photo_table = |sha256: &str, poses: &str| crate::scene::rewrite::Edit::Table {
             table: "photo_texture",
-            comment: format!("Photo textures baked from the {n} frames of {} (the atlas's SHA-256 guards it).", req.real.display()),
-            body: format!("atlas = \"photo-texture/atlas.json\"\nsha256 = \"{}\"", fit.sha256),
-        });
+            comment: format!("Photo textures baked from the {n} frames of {} at {poses} (the atlas's SHA-256 guards it).", req.real.display()),
+            body: format!("atlas = \"photo-texture/atlas.json\"\nsha256 = \"{sha256}\""),
+        };
+        if settings.parts.trajectory {
+            // Each pass bakes from the poses so far, as a scene of its own
+            // (`trajectory/passK/`, kept for the record), and fits every frame's pose
+            // against it, starting where the last pass left it.
+            let nominal = frames.clone();
+            let mut fit: Option<super::trajectory::TrajectoryFit> = None;
+            for k in 0..super::trajectory::PASSES {
+                let dir = req.out.join("trajectory").join(format!("pass{k}"));
+                let baked = super::texture::bake(renderer, &scene, &current, &frames, settings.tile_m, &dir.join("photo-texture"), &mut log)?;
+                let pass = dir.join("twin.toml");
+                let poses = if k == 0 { "their nominal poses" } else { "the poses the last pass fitted" };
+                let pass_edits: Vec<_> = edits.iter().cloned().chain([photo_table(&baked.sha256, poses)]).collect();
+                let new = crate::scene::rewrite::rewrite(&text, req.scene, &pass, &pass_edits, &format!("The twin with photo textures baked from {poses}: what pass {k} of `simgap twin fit` fits each frame's pose against."))?;
+                super::write_file(&pass, |f| std::io::Write::write_all(f, new.as_bytes()))?;
+                let mut against = Renderer::new(crate::render::device::open(None)?, &crate::scene::load(&pass)?)?;
+                let (views, this) = super::trajectory::fit_trajectory(&mut against, &nominal, fit.as_ref().map(|f| f.frames.as_slice()), settings.rounds, &mut log)?;
+                frames.iter_mut().zip(views).for_each(|((v, _), f)| *v = f);
+                fit = Some(match fit {
+                    None => this,
+                    Some(mut all) => {
+                        all.similarity.extend(this.similarity);
+                        super::trajectory::TrajectoryFit { similarity: all.similarity, evaluations: all.evaluations + this.evaluations, ..this }
+                    }
+                });
+            }
+            result.trajectory = fit;
+        }
+        let fit = super::texture::bake(renderer, &scene, &current, &frames, settings.tile_m, &req.out.join("photo-texture"), &mut log)?;
+        edits.push(photo_table(&fit.sha256, if settings.parts.trajectory { "their fitted poses" } else { "the walk's poses" }));
         result.texture = Some(fit);
     }
-    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours"), (settings.parts.texture, "photo textures")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
+    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours"), (settings.parts.texture && !settings.parts.trajectory, "photo textures"), (settings.parts.trajectory, "photo textures from the walk's poses fitted frame by frame")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
     let header = format!(
         "`{}` fitted to the real walk `{}` (one frame in {}: {} frames) by `simgap twin fit` (simgap {}): {}.\nfit.json beside this file holds every step. Generated: edit the original, not this file.",
         req.scene.display(),
@@ -304,7 +342,7 @@ mod tests {
 
     #[test]
     fn a_parts_name_is_how_experiment_files_and_the_command_line_spell_it() {
-        for p in [Part::Camera, Part::Appearance, Part::Texture] {
+        for p in [Part::Camera, Part::Appearance, Part::Texture, Part::Trajectory] {
             assert_eq!(serde_json::to_value(p).unwrap(), p.name());
             assert_eq!(<Part as clap::ValueEnum>::from_str(p.name(), false), Ok(p));
         }

@@ -415,7 +415,8 @@ pub struct Render {
     #[serde(default)]
     pub seed: u64,
     /// Parts of the twin fitted to the `[real]` reference walk before rendering
-    /// (`["texture"]`, `["appearance", "texture"]`; not `camera`, which needs the
+    /// (`["texture"]`, `["appearance", "texture"]`, `["texture", "trajectory"]`; not
+    /// `camera`, which needs the
     /// descriptor: fit it with `simgap twin fit` and name its `fitted.toml` as `scene`).
     /// The renders come from the fitted scene; the query walk stays the test.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -690,6 +691,9 @@ impl Experiment {
         let fit_check = |r: &Render, what: &str| {
             if r.fit.contains(&crate::twin::run::Part::Camera) {
                 return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `camera` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display())));
+            }
+            if r.fit.contains(&crate::twin::run::Part::Trajectory) && !r.fit.contains(&crate::twin::run::Part::Texture) {
+                return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `trajectory` is fitted against photo textures: add `texture`", path.display())));
             }
             Ok(())
         };

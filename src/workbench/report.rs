@@ -110,6 +110,8 @@ struct Protocols {
     macro_f1: Option<f64>,
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
+    /// (2) with each side less its own mean (what every real frame shares, and every render).
+    twin_centred: [Option<f64>; 2],
     pooled: Option<f64>,
     grid: Option<f64>,
     grid_auc: Option<f64>,
@@ -124,6 +126,7 @@ impl Protocols {
             macro_f1: Some(f.classification.macro_f1),
             twin_top1: f.localisation.as_ref().map(|l| l.top1),
             twin_within_one: f.localisation.as_ref().map(|l| l.within_one),
+            twin_centred: [f.localisation.as_ref().map(|l| l.centred_top1), f.localisation.as_ref().map(|l| l.centred_within_one)],
             pooled: at1(&f.vpr),
             grid: at1(&f.vpr_grid),
             grid_auc: f.vpr_grid.as_ref().map(|v| v.auc_pr),
@@ -137,6 +140,7 @@ impl Protocols {
             macro_f1: c.target.as_ref().map(|t| t.macro_f1),
             twin_top1: c.target_localisation.as_ref().map(|l| l.top1),
             twin_within_one: c.target_localisation.as_ref().map(|l| l.within_one),
+            twin_centred: [c.target_localisation.as_ref().map(|l| l.centred_top1), c.target_localisation.as_ref().map(|l| l.centred_within_one)],
             pooled: c.target_recall_at_1,
             grid: c.target_grid_recall_at_1,
             grid_auc: c.target_grid_auc_pr,
@@ -164,10 +168,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier; (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (2) place top-1 | (2) within ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }

@@ -87,7 +87,8 @@ pub(super) fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment:
     let real = folder_of(&walks.references);
     let (pose_set, camera) = exp.twin.as_ref().map_or((None, None), |t| (t.pose_set.as_deref(), t.camera.as_deref()));
     let req = WalkRequest { scene: &render.scene, real: &real, frames: &walks.references, pose_set, camera, places: 1, out: dir };
-    let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 0, updates: 6, tile_m: 4.0 };
+    // Six rounds of each frame's search when the trajectory is fitted.
+    let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 6, updates: 6, tile_m: 4.0 };
     crate::twin::run::fit_walk(&req, &mut renderer, &Descriptor::Hog, settings, |line| log(format!("fit: {line}"))).map_err(|e| WorkbenchError::Experiment(format!("[render] fit: {e}")))?;
     Ok(())
 }
