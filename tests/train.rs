@@ -3,7 +3,7 @@
 //! checkpoint is found by its hashes and the one before it resumes; fine-tuning leaves frozen layers bit-identical.
 
 mod common;
-use common::{micro_recipe as recipe, rendered_orientations as rendered, sigkill_at_random_moments, train_stopped_in_epoch};
+use common::{micro_recipe as recipe, rendered_orientations as rendered, sigkill_after_progress, train_stopped_in_epoch};
 use simgap::model::Params;
 use simgap::train::{self, data::ImageSet};
 use std::path::Path;
@@ -76,7 +76,10 @@ fn sigkill_at_random_points_then_resume_ends_bit_for_bit() {
     let o = Command::new(env!("CARGO_BIN_EXE_simgap")).args(args(straight.path())).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let full = started.elapsed().as_millis() as u64;
-    let kills = sigkill_at_random_moments(6, full / 10..full.max(20) * 2 / 3, 7, |attempt| {
+    // Each run is killed within an epoch's time of finishing one more epoch (mid-epoch, or
+    // mid-checkpoint write when the draw falls there): five epochs give room for four kills.
+    let epochs_logged = || std::fs::read_to_string(killed.path().join("metrics.jsonl")).map_or(0, |t| t.lines().count());
+    let kills = sigkill_after_progress(6, 0..(full / 5).max(5), 7, Some(&epochs_logged), |attempt| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_simgap"));
         c.args(args(killed.path()));
         if attempt > 0 {

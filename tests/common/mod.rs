@@ -134,12 +134,26 @@ pub fn train_stopped_in_epoch(recipe: &simgap::train::Recipe, run: &Path, epoch:
 /// Runs `runs` commands made by `command` (given the attempt number) one after the other,
 /// each killed with SIGKILL after a delay drawn from `delay_ms` by a generator seeded with
 /// `seed` unless it has ended by then; returns how many were killed.
-pub fn sigkill_at_random_moments(runs: usize, delay_ms: std::ops::Range<u64>, seed: u64, mut command: impl FnMut(usize) -> std::process::Command) -> usize {
+pub fn sigkill_at_random_moments(runs: usize, delay_ms: std::ops::Range<u64>, seed: u64, command: impl FnMut(usize) -> std::process::Command) -> usize {
+    sigkill_after_progress(runs, delay_ms, seed, None, command)
+}
+
+/// [`sigkill_at_random_moments`], the delay counted from when `progress` (a count of
+/// finished work the run writes, e.g. epochs logged) has risen since the command started, or
+/// from the start with None: a killed run then always has made progress, and the kill does
+/// not depend on how fast this machine is at the moment.
+pub fn sigkill_after_progress(runs: usize, delay_ms: std::ops::Range<u64>, seed: u64, progress: Option<&dyn Fn() -> usize>, mut command: impl FnMut(usize) -> std::process::Command) -> usize {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let mut kills = 0;
     for attempt in 0..runs {
+        let before = progress.map(|p| p());
         let mut child = command(attempt).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        if let (Some(p), Some(before)) = (progress, before) {
+            while p() <= before && child.try_wait().unwrap().is_none() {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        }
         std::thread::sleep(std::time::Duration::from_millis(rng.random_range(delay_ms.clone())));
         if child.try_wait().unwrap().is_none() {
             child.kill().unwrap(); // SIGKILL
