@@ -302,7 +302,8 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
                 let pass_edits: Vec<_> = edits.iter().cloned().chain([photo_table(&baked.sha256, poses)]).collect();
                 let new = crate::scene::rewrite::rewrite(&text, req.scene, &pass, &pass_edits, &format!("The twin with photo textures baked from {poses}: what pass {k} of `simgap twin fit` fits each frame's pose against."))?;
                 super::write_file(&pass, |f| std::io::Write::write_all(f, new.as_bytes()))?;
-                let mut against = Renderer::new(crate::render::device::open(None)?, &crate::scene::load(&pass)?)?;
+                // On the adapter `renderer` renders on.
+                let mut against = Renderer::new(crate::render::device::open(Some(&renderer.adapter().name))?, &crate::scene::load(&pass)?)?;
                 let (views, this) = super::trajectory::fit_trajectory(&mut against, &nominal, fit.as_ref().map(|f| f.frames.as_slice()), settings.rounds, &mut log)?;
                 frames.iter_mut().zip(views).for_each(|((v, _), f)| *v = f);
                 fit = Some(match fit {
