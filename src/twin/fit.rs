@@ -75,7 +75,8 @@ impl CameraFit {
         [self.lateral_m, self.height_m, self.forward_m, self.yaw_deg, self.pitch_deg, self.roll_deg, self.focal_px, self.cx, self.cy, self.fov_deg]
     }
 
-    fn from_values(v: [f32; 10]) -> Self {
+    /// The camera of a vector in [`CameraFit::values`]' order.
+    pub(super) fn from_values(v: [f32; 10]) -> Self {
         CameraFit { lateral_m: v[0], height_m: v[1], forward_m: v[2], yaw_deg: v[3], pitch_deg: v[4], roll_deg: v[5], focal_px: v[6], cx: v[7], cy: v[8], fov_deg: v[9] }
     }
 

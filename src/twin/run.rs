@@ -210,6 +210,15 @@ impl Part {
 }
 
 impl Parts {
+    /// Whether these parts can be fitted together: the trajectory is fitted against photo
+    /// textures, so it needs `texture`.
+    pub fn check(&self) -> Result<(), String> {
+        if self.trajectory && !self.texture {
+            return Err("the trajectory is fitted against photo textures baked from the walk: fit `texture` with it".into());
+        }
+        Ok(())
+    }
+
     /// The parts `list` names.
     pub fn of(list: &[Part]) -> Self {
         Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture), trajectory: list.contains(&Part::Trajectory) }
@@ -242,9 +251,7 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     if settings.every == 0 {
         return Err(TwinError::Input("fit on every k-th frame: k must be at least 1".into()));
     }
-    if settings.parts.trajectory && !settings.parts.texture {
-        return Err(TwinError::Input("the trajectory is fitted against photo textures baked from the walk: fit `texture` with it".into()));
-    }
+    settings.parts.check().map_err(TwinError::Input)?;
     let scene = crate::scene::load(req.scene)?;
     let Walk { frames: walk, camera, .. } = walk_of(req.scene, &scene, req.pose_set, req.camera)?;
     let n = req.frames.len();
@@ -308,10 +315,7 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
                 frames.iter_mut().zip(views).for_each(|((v, _), f)| *v = f);
                 fit = Some(match fit {
                     None => this,
-                    Some(mut all) => {
-                        all.similarity.extend(this.similarity);
-                        super::trajectory::TrajectoryFit { similarity: all.similarity, evaluations: all.evaluations + this.evaluations, ..this }
-                    }
+                    Some(earlier) => earlier.then(this),
                 });
             }
             result.trajectory = fit;

@@ -49,6 +49,15 @@ pub struct TrajectoryFit {
     pub evaluations: usize,
 }
 
+impl TrajectoryFit {
+    /// This fit followed by a later pass `next`: its frames, both passes' similarities, the
+    /// renders of both.
+    pub fn then(mut self, next: TrajectoryFit) -> TrajectoryFit {
+        self.similarity.extend(next.similarity);
+        TrajectoryFit { similarity: self.similarity, evaluations: self.evaluations + next.evaluations, ..next }
+    }
+}
+
 /// A frame reduced for comparison: luminance at half resolution, and where the real image
 /// circle shows something (every pixel of the 2×2 block brighter than the border).
 struct Half {
@@ -108,7 +117,9 @@ fn offsets(c: &CameraFit) -> [f32; 6] {
 
 /// `c` with its pose offsets set to `o`.
 fn with_offsets(c: CameraFit, o: [f32; 6]) -> CameraFit {
-    CameraFit { lateral_m: o[0], height_m: o[1], forward_m: o[2], yaw_deg: o[3], pitch_deg: o[4], roll_deg: o[5], ..c }
+    let mut v = c.values();
+    v[..6].copy_from_slice(&o);
+    CameraFit::from_values(v)
 }
 
 /// Renders `candidates` of one frame (offsets from `nominal`) and returns each one's

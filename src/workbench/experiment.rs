@@ -692,10 +692,7 @@ impl Experiment {
             if r.fit.contains(&crate::twin::run::Part::Camera) {
                 return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `camera` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display())));
             }
-            if r.fit.contains(&crate::twin::run::Part::Trajectory) && !r.fit.contains(&crate::twin::run::Part::Texture) {
-                return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `trajectory` is fitted against photo textures: add `texture`", path.display())));
-            }
-            Ok(())
+            crate::twin::run::Parts::of(&r.fit).check().map_err(|e| WorkbenchError::Experiment(format!("{}: {what}fit: {e}", path.display())))
         };
         fit_check(&exp.render, "[render] ")?;
         let mut slugs = std::collections::HashSet::new();
