@@ -69,6 +69,17 @@ impl Classification {
             confusion,
         }
     }
+
+    /// The fraction predicted within one class of the truth (classes numbered along a walk:
+    /// the place or a neighbouring one), from the confusion matrix.
+    pub fn within_one(&self) -> f64 {
+        let near: usize = self.confusion.iter().enumerate().flat_map(|(t, row)| row.iter().enumerate().filter(move |(p, _)| p.abs_diff(t) <= 1).map(|(_, n)| n)).sum();
+        if self.samples == 0 {
+            0.0
+        } else {
+            near as f64 / self.samples as f64
+        }
+    }
 }
 
 #[cfg(test)]
@@ -93,6 +104,10 @@ mod tests {
         assert!((m.macro_recall - (2.0 / 3.0 + 0.5 + 1.0) / 3.0).abs() < 1e-12);
         assert!((m.macro_f1 - (0.8 + 0.5 + 2.0 / 3.0) / 3.0).abs() < 1e-12);
         assert_eq!(m.per_class[0].support, 3);
+        // Within one class: all but none here (the two misses are one class off) …
+        assert_eq!(m.within_one(), 1.0);
+        // … and two of three when one miss is two classes off.
+        assert!((Classification::of(&classes, &[0, 2, 1], &[2, 2, 1]).within_one() - 2.0 / 3.0).abs() < 1e-12);
     }
 
     #[test]

@@ -1,12 +1,15 @@
 //! Evaluation: classification metrics (the seed paper's Tables 4–6: top-1 accuracy, macro
 //! precision, recall and F1, per-class figures, confusion matrix) and embedding retrieval
-//! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose).
+//! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose),
+//! and classification of real frames by the centred class means of labelled renders
+//! ([`prototypes`]).
 
 pub mod gap;
 pub mod localise;
 pub mod metrics;
 pub mod pairs;
 pub mod predict;
+pub mod prototypes;
 pub mod retrieval;
 pub mod sequence;
 pub mod vpr;

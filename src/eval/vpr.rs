@@ -86,10 +86,15 @@ pub fn match_walks_centred(queries: &[Vec<f32>], references: &[Vec<f32>], simila
 /// as the camera's sideways offset), leaving what tells places apart. It needs no labels
 /// but uses the whole walk at once, so the report gives it beside the single-image rows.
 pub fn centred(descriptors: &[Vec<f32>]) -> Vec<Vec<f32>> {
-    let Some(first) = descriptors.first() else { return Vec::new() };
-    let n = descriptors.len() as f32;
-    let mean: Vec<f32> = (0..first.len()).map(|j| descriptors.iter().map(|d| d[j]).sum::<f32>() / n).collect();
+    let mean = mean(descriptors);
     descriptors.iter().map(|d| d.iter().zip(&mean).map(|(v, m)| v - m).collect()).collect()
+}
+
+/// The mean of the descriptors (all of one length; empty for none), summed in `f64`.
+pub fn mean(descriptors: &[Vec<f32>]) -> Vec<f32> {
+    let Some(first) = descriptors.first() else { return Vec::new() };
+    let n = descriptors.len() as f64;
+    (0..first.len()).map(|j| (descriptors.iter().map(|d| d[j] as f64).sum::<f64>() / n) as f32).collect()
 }
 
 /// The SAD descriptor of an image: grey, resized to `w × h`, normalised to zero mean and

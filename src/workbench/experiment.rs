@@ -597,6 +597,10 @@ pub struct Gates {
     pub real_top1: Option<f64>,
     /// Minimum top-1 on the `[test_renders]`.
     pub test_renders_top1: Option<f64>,
+    /// Minimum query-walk top-1 before fine-tuning by the class means of the test renders,
+    /// centred on the reference walk ([`crate::eval::prototypes`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_class_means_top1: Option<f64>,
     /// Minimum ROC area of the `[clips]` clip model on the real walk pairs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clips_auc: Option<f64>,

@@ -137,6 +137,10 @@ pub struct RealFigures {
     /// (walks only).
     #[serde(default)]
     pub localisation: Option<crate::eval::localise::Localisation>,
+    /// The query walk classified by the class means of the model's grid descriptors of the
+    /// map's renders, each domain centred ([`crate::eval::prototypes`]; walks only).
+    #[serde(default)]
+    pub prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -670,6 +674,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real Recall@1 after fine-tuning (largest fraction)", results.after.last().and_then(|a| a.1.vpr.as_ref()).map(|v| v.recall_at[0]), g.real_recall_at_1_after);
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
+    gate("real query walk by the renders' class means, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).map(|p| p.by_reference.top1), g.real_class_means_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
     let lite0 = |k: usize| results.twin.get(k).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0"))).map(|(_, f)| f.place_top1);
     gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", lite0(1), g.twin_query_top1);

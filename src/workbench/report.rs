@@ -40,8 +40,8 @@ fn levers_table(r: &Results, target: &str) -> String {
     let seeds = 1 + r.spread.len();
     let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
 
-| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} top-1, query walk | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
-|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} top-1, query walk | {target} class means top-1, query walk | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
+|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 ", if seeds == 1 { "" } else { "s" });
     let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
     let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
@@ -49,11 +49,12 @@ fn levers_table(r: &Results, target: &str) -> String {
         let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
         let seen = runs.first().and_then(|c| c.real_data.clone()).unwrap_or_else(|| "–".into());
         md += &format!(
-            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
+            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
             col(&|c| Some(c.synthetic.top1)),
             col(&|c| c.test_renders_top1),
             col(&|c| c.target.as_ref().map(|t| t.top1)),
             col(&|c| c.target_query.as_ref().map(|t| t.top1)),
+            col(&|c| c.target_prototypes.as_ref().map(|p| p.by_reference.top1)),
             col(&|c| c.target_recall_at_1),
             col(&|c| c.target_grid_recall_at_1),
             col(&|c| c.target_grid_centred_recall_at_1),
@@ -108,6 +109,9 @@ struct Protocols {
     top1: Option<f64>,
     query_top1: Option<f64>,
     macro_f1: Option<f64>,
+    /// (1) by the renders' centred class means ([`crate::eval::prototypes`]): the query
+    /// walk's top-1 and within ±1 centred on the reference walk, and top-1 centred on itself.
+    prototypes: [Option<f64>; 3],
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
     /// (2) with each side less its own mean (what every real frame shares, and every render).
@@ -124,6 +128,7 @@ impl Protocols {
             top1: Some(f.classification.top1),
             query_top1: f.query_classification.as_ref().map(|c| c.top1),
             macro_f1: Some(f.classification.macro_f1),
+            prototypes: prototype_cells(&f.prototypes),
             twin_top1: f.localisation.as_ref().map(|l| l.top1),
             twin_within_one: f.localisation.as_ref().map(|l| l.within_one),
             twin_centred: [f.localisation.as_ref().map(|l| l.centred_top1), f.localisation.as_ref().map(|l| l.centred_within_one)],
@@ -138,6 +143,7 @@ impl Protocols {
             top1: c.target.as_ref().map(|t| t.top1),
             query_top1: c.target_query.as_ref().map(|t| t.top1),
             macro_f1: c.target.as_ref().map(|t| t.macro_f1),
+            prototypes: prototype_cells(&c.target_prototypes),
             twin_top1: c.target_localisation.as_ref().map(|l| l.top1),
             twin_within_one: c.target_localisation.as_ref().map(|l| l.within_one),
             twin_centred: [c.target_localisation.as_ref().map(|l| l.centred_top1), c.target_localisation.as_ref().map(|l| l.centred_within_one)],
@@ -145,6 +151,14 @@ impl Protocols {
             grid: c.target_grid_recall_at_1,
             grid_auc: c.target_grid_auc_pr,
         }
+    }
+}
+
+/// The [`Protocols::prototypes`] cells of a run's prototype classification.
+fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 3] {
+    match p {
+        Some(p) => [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1)],
+        None => [None; 3],
     }
 }
 
@@ -168,10 +182,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; `eval::prototypes`); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }
@@ -559,6 +573,10 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             out.push(("real localisation against the twin, place top-1 (before)".into(), l.top1));
             out.push(("real localisation against the twin, within ±1 place (before)".into(), l.within_one));
         }
+        if let Some(p) = &b.prototypes {
+            out.push(("real query walk by the renders' class means, top-1 (before)".into(), p.by_reference.top1));
+            out.push(("real query walk by the renders' class means, within ±1 place (before)".into(), p.by_reference.within_one()));
+        }
     }
     if let Some(p) = &r.pose_retrieval {
         out.extend(p.median_position_error_m.map(|v| ("real pose retrieval: median position error (m)".to_string(), v)));
@@ -570,6 +588,9 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
         out.push((format!("real classification top-1 (after {:.0} %)", f * 100.0), a.classification.top1));
         if let Some(l) = &a.localisation {
             out.push((format!("real localisation against the twin, place top-1 (after {:.0} %)", f * 100.0), l.top1));
+        }
+        if let Some(p) = &a.prototypes {
+            out.push((format!("real query walk by the renders' class means, top-1 (after {:.0} %)", f * 100.0), p.by_reference.top1));
         }
     }
     if let Some(h) = &r.held_out {

@@ -65,6 +65,10 @@ pub struct ModelRow {
     /// The query walk localised against the twin's renders ([`RealFigures::localisation`]).
     #[serde(default)]
     pub target_localisation: Option<crate::eval::localise::Localisation>,
+    /// The query walk classified by the class means of the map's renders
+    /// ([`RealFigures::prototypes`]).
+    #[serde(default)]
+    pub target_prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
     /// What real data its training saw beside the renders (`none`, or the adaptation
     /// method and its unlabelled frames); `None` in results written before it was kept.
     #[serde(default)]
@@ -123,6 +127,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         training: trained.curves.clone(),
         real_data: Some(trained.real_data.clone()),
         target_localisation: measured.walks.as_ref().and_then(|w| w.localisation.clone()),
+        target_prototypes: measured.walks.as_ref().and_then(|w| w.prototypes.clone()),
     };
     Ok((row, p, measured, test_renders))
 }

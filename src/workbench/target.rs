@@ -5,6 +5,7 @@
 
 use super::{RealFigures, SampleView, WorkbenchError};
 use crate::dataset::real::PlaceSet;
+use crate::eval::prototypes::PrototypeFigures;
 use crate::eval::vpr;
 use crate::eval::{self as evaluation, Classification, Predictions};
 use crate::model::ImageModel;
@@ -84,7 +85,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()), query_classification: None }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, prototypes: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()), query_classification: None }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -119,8 +120,12 @@ impl Target {
                     Map::Described(r) => Some(r).filter(|r| !r.grids.is_empty()),
                 };
                 let localisation = map.map(|r| crate::eval::localise::localise(&p.grids[nr..], &p.truth[nr..], &r.grids, &r.truth));
+                // The query walk classified by the map's class means, the real side centred
+                // on the reference walk (unlabelled) and on the query walk itself.
+                let prototypes = map.map(|r| PrototypeFigures::of(classes, &r.grids, &r.truth, &p.grids[..nr], &p.grids[nr..], &p.truth[nr..]));
                 let figures = RealFigures {
                     localisation,
+                    prototypes,
                     vpr: Some(retrieval(&p.embeddings, vpr::match_walks)),
                     vpr_grid: Some(retrieval(&p.grids, vpr::match_walks)),
                     vpr_grid_centred: Some(retrieval(&p.grids, vpr::match_walks_centred)),
