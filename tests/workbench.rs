@@ -152,7 +152,16 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert_eq!((means.by_reference.samples, means.by_walk.samples), (24, 24), "the query walk, both centrings");
     assert_eq!(r.comparison[0].target_prototypes.as_ref(), Some(means));
     assert!(r.comparison.iter().chain(&r.spread).all(|c| c.target_prototypes.is_some()) && control.prototypes.is_some());
-    assert!(r.after[0].1.prototypes.is_some(), "and after fine-tuning");
+    let tuned = r.after[0].1.prototypes.as_ref().expect("and after fine-tuning");
+    let [with_real] = &tuned.with_real[..] else { panic!("fine-tuned: the labelled reference frames make class means") };
+    assert_eq!((with_real.frames, with_real.joined.samples, with_real.real_only.samples), (12, 24, 24), "every other reference frame (50 %), the query walk classified");
+    assert!(means.with_real.is_empty(), "renders only: no real label");
+    // The control: the same labelled frames' class means, without render or training.
+    let control_means = control.prototypes.as_ref().expect("the control's class means");
+    assert_eq!(control_means.with_real.iter().map(|w| w.frames).collect::<Vec<_>>(), [12], "one set per fraction");
+    // The fake walks' frames depend on the place alone: each query frame is the image of a
+    // labelled reference frame of its place, so the real class means place every one.
+    assert_eq!(with_real.real_only.top1, 1.0, "{:?}", with_real.real_only.confusion);
     let gate = r.gates.iter().find(|g| g.0.starts_with("real query walk by the renders' class means")).expect("the class-means gate");
     assert_eq!(gate.1, means.by_reference.top1, "the strict figure is gated");
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
@@ -225,7 +234,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(md.contains(&sad_line) && md.contains(&format!("- against the best published row (HybridNet): {best:.3} vs 0.901")), "{sad_line} in\n{md}");
     assert!(md.find("## Headline").unwrap() < md.find("## Synthetic test split").unwrap(), "the report opens with the headline");
     assert!(md.contains("## Headline: renders only, single-image Recall@1") && md.contains(&format!("This model, trained on renders only: {best:.3}")), "{md}");
-    for table in ["## Fine-tuning over 2 seeds", "| 50 % of ref |", "## Sequence matching (own protocol", "| this model, renders only, 4×4 feature grid |", "HOG of 64×48 pixels, cosine (training-free) |", "AUC-PR grid", "R@1 grid, sequences", "training time", "| CORAL to unlabelled real/ref |", "## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "(1) class means top-1", "class means top-1, query walk", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Fine-tuning over 2 seeds", "| 50 % of ref |", "## Sequence matching (own protocol", "| this model, renders only, 4×4 feature grid |", "HOG of 64×48 pixels, cosine (training-free) |", "AUC-PR grid", "R@1 grid, sequences", "training time", "| CORAL to unlabelled real/ref |", "## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "(1) class means top-1", "(1) labelled real frames' class means alone", "(control), class means of 12 labelled ref frames |", "class means top-1, query walk", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

@@ -14,17 +14,21 @@
 //! walk is classified ([`PrototypeFigures::by_reference`], never the walk being classified)
 //! or the classified walk's own ([`PrototypeFigures::by_walk`], transductive: every frame
 //! of the walk is seen, unlabelled, before any is classified).
+//!
+//! After fine-tuning on a few labelled real frames, those frames make class means of their
+//! own (centred on the reference walk's mean), classified by alone and joined with the
+//! renders' ([`Prototypes::joined`]: each class the unit mean of the two domains' means),
+//! so that what the renders add to a little real data is measured by the same classifier.
 
 use super::metrics::Classification;
 use super::vpr::mean;
 use serde::{Deserialize, Serialize};
 
-/// The centred class means of labelled renders.
+/// Unit-length class means of unit-length centred descriptors.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Prototypes {
-    /// The renders' mean descriptor, taken from every render before the class means.
-    render_mean: Vec<f32>,
-    /// One unit-length mean per class, None for a class without renders (never predicted).
+    /// One unit-length mean per class, None for a class without descriptors (never
+    /// predicted).
     means: Vec<Option<Vec<f32>>>,
 }
 
@@ -44,25 +48,43 @@ fn unit_centred(v: &[f32], centre: &[f32]) -> Vec<f32> {
 }
 
 impl Prototypes {
-    /// The prototypes of `renders` (descriptors, all of one length) with labels `labels`
-    /// (each below `classes`).
-    pub fn of(renders: &[Vec<f32>], labels: &[usize], classes: usize) -> Self {
-        let render_mean = mean(renders);
+    /// The class means of `vectors` (descriptors, all of one length) with labels `labels`
+    /// (each below `classes`), every vector less `centre` and scaled to unit length first.
+    pub fn of(vectors: &[Vec<f32>], labels: &[usize], classes: usize, centre: &[f32]) -> Self {
         let mut sums: Vec<Option<Vec<f32>>> = vec![None; classes];
-        for (v, &l) in renders.iter().zip(labels) {
-            let u = unit_centred(v, &render_mean);
+        for (v, &l) in vectors.iter().zip(labels) {
+            let u = unit_centred(v, centre);
             match &mut sums[l] {
                 Some(s) => s.iter_mut().zip(&u).for_each(|(a, b)| *a += b),
                 slot => *slot = Some(u),
             }
         }
-        let means = sums.into_iter().map(|s| s.map(unit)).collect();
-        Prototypes { render_mean, means }
+        Prototypes { means: sums.into_iter().map(|s| s.map(unit)).collect() }
     }
 
-    /// The class of each of `frames` (descriptors of the renders' length), each less
-    /// `centre` (a real mean, [`mean`](super::vpr::mean)): the class mean of largest cosine similarity, the
-    /// first on a tie; class 0 when there are no prototypes.
+    /// The prototypes of labelled renders, centred on the renders' own mean.
+    pub fn of_renders(renders: &[Vec<f32>], labels: &[usize], classes: usize) -> Self {
+        Self::of(renders, labels, classes, &mean(renders))
+    }
+
+    /// Each class of `self` and `other` (prototypes of two domains, of one class count)
+    /// the unit-length mean of the two, or the one that has the class.
+    pub fn joined(&self, other: &Prototypes) -> Self {
+        let means = self
+            .means
+            .iter()
+            .zip(&other.means)
+            .map(|(a, b)| match (a, b) {
+                (Some(a), Some(b)) => Some(unit(a.iter().zip(b).map(|(x, y)| x + y).collect())),
+                (a, b) => a.clone().or_else(|| b.clone()),
+            })
+            .collect();
+        Prototypes { means }
+    }
+
+    /// The class of each of `frames` (descriptors of the prototypes' length), each less
+    /// `centre` (a real mean, [`mean`](super::vpr::mean)): the class mean of largest
+    /// cosine similarity, the first on a tie; class 0 when there are no prototypes.
     pub fn classify(&self, frames: &[Vec<f32>], centre: &[f32]) -> Vec<usize> {
         frames
             .iter()
@@ -81,11 +103,18 @@ impl Prototypes {
             })
             .collect()
     }
+}
 
-    /// The renders' mean the prototypes were centred on.
-    pub fn render_mean(&self) -> &[f32] {
-        &self.render_mean
-    }
+/// The walk classified with the class means of labelled real frames (those a model was
+/// fine-tuned on), centred on the reference walk's mean.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WithReal {
+    /// How many labelled real frames made class means.
+    pub frames: usize,
+    /// By the real frames' class means joined with the renders' ([`Prototypes::joined`]).
+    pub joined: Classification,
+    /// By the real frames' class means alone: what the renders add is `joined` less this.
+    pub real_only: Classification,
 }
 
 /// A walk classified by the prototypes of a model's descriptors of labelled renders.
@@ -96,14 +125,31 @@ pub struct PrototypeFigures {
     pub by_reference: Classification,
     /// The real frames centred on the classified walk's own mean (transductive).
     pub by_walk: Classification,
+    /// With the class means of labelled reference frames, one entry per labelled set (a
+    /// fine-tuned model: the frames it was fine-tuned on; the control: each fraction's);
+    /// empty when no real frame was labelled.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub with_real: Vec<WithReal>,
 }
 
 impl PrototypeFigures {
     /// Classifies `walk` (true classes `truth`) by the prototypes of `renders` (classes
-    /// `labels`), centred once on `reference`'s mean and once on the walk's own.
-    pub fn of(classes: &[String], renders: &[Vec<f32>], labels: &[usize], reference: &[Vec<f32>], walk: &[Vec<f32>], truth: &[usize]) -> Self {
-        let p = Prototypes::of(renders, labels, classes.len());
-        PrototypeFigures { by_reference: Classification::of(classes, truth, &p.classify(walk, &mean(reference))), by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))) }
+    /// `labels`), centred once on `reference`'s mean and once on the walk's own; and, for
+    /// each set in `labelled` (frames of `reference` with their classes: index, class), by
+    /// the set's class means alone and joined with the renders', centred on `reference`'s
+    /// mean.
+    pub fn of(classes: &[String], renders: &[Vec<f32>], labels: &[usize], reference: &[Vec<f32>], labelled: &[Vec<(usize, usize)>], walk: &[Vec<f32>], truth: &[usize]) -> Self {
+        let p = Prototypes::of_renders(renders, labels, classes.len());
+        let centre = mean(reference);
+        let with_real = labelled
+            .iter()
+            .map(|set| {
+                let (frames, real_labels): (Vec<Vec<f32>>, Vec<usize>) = set.iter().map(|&(i, c)| (reference[i].clone(), c)).unzip();
+                let real = Prototypes::of(&frames, &real_labels, classes.len(), &centre);
+                WithReal { frames: frames.len(), joined: Classification::of(classes, truth, &p.joined(&real).classify(walk, &centre)), real_only: Classification::of(classes, truth, &real.classify(walk, &centre)) }
+            })
+            .collect();
+        PrototypeFigures { by_reference: Classification::of(classes, truth, &p.classify(walk, &centre)), by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))), with_real }
     }
 }
 
@@ -116,8 +162,8 @@ mod tests {
         // Renders of class 0 at (3, 1) and (3, 3), of class 1 at (1, 1) and (1, 3): mean
         // (2, 2); centred they are (1, ∓1) and (−1, ∓1), class means along +x and −x.
         let renders = vec![vec![3.0, 1.0], vec![3.0, 3.0], vec![1.0, 1.0], vec![1.0, 3.0]];
-        let p = Prototypes::of(&renders, &[0, 0, 1, 1], 3);
-        assert_eq!(p.render_mean(), &[2.0, 2.0]);
+        assert_eq!(mean(&renders), vec![2.0, 2.0]);
+        let p = Prototypes::of_renders(&renders, &[0, 0, 1, 1], 3);
         assert_eq!(p.means[0].as_deref(), Some(&[1.0f32, 0.0][..]));
         assert_eq!(p.means[1].as_deref(), Some(&[-1.0f32, 0.0][..]));
         assert_eq!(p.means[2], None);
@@ -140,9 +186,34 @@ mod tests {
         // its own the frame at (1, 0) reads as class b.
         let reference = vec![vec![1.0, 0.0], vec![-1.0, 0.0]];
         let walk = vec![vec![3.0, 0.0], vec![1.0, 0.0]];
-        let f = PrototypeFigures::of(&classes, &renders, &[0, 1], &reference, &walk, &[0, 0]);
+        let f = PrototypeFigures::of(&classes, &renders, &[0, 1], &reference, &[], &walk, &[0, 0]);
         assert_eq!(f.by_reference.top1, 1.0);
         assert_eq!(f.by_walk.top1, 0.5);
         assert_eq!(f.by_walk.confusion, vec![vec![1, 1], vec![0, 0]]);
+        assert!(f.with_real.is_empty(), "no labelled real frame");
+    }
+
+    #[test]
+    fn labelled_real_frames_make_class_means_alone_and_joined() {
+        let classes: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
+        // Renders: class a at (1, 0), b at (−1, 0), c at (0, 1); their mean is (0, 1/3), so
+        // centred a is (0.949, −0.316), b (−0.949, −0.316), c (0, 1).
+        let renders = vec![vec![1.0, 0.0], vec![-1.0, 0.0], vec![0.0, 1.0]];
+        // The reference walk, mean (0, 0); its frame 0, at (1, 0), is labelled b: the real
+        // class b points along +x, and joined with the renders' b it is
+        // unit(0.051, −0.316) = (0.160, −0.987).
+        let reference = vec![vec![1.0, 0.0], vec![-1.0, 0.0]];
+        // Two query frames of class b: (−1, 0) and (0.2, −1) (unit: (0.196, −0.981)).
+        let walk = vec![vec![-1.0, 0.0], vec![0.2, -1.0]];
+        let f = PrototypeFigures::of(&classes, &renders, &[0, 1, 2], &reference, &[vec![(0, 1)]], &walk, &[1, 1]);
+        // Renders alone: (−1, 0) is b (cosine 0.949); (0.2, −1) is a (0.496 against b's 0.124).
+        assert_eq!(f.by_reference.confusion, vec![vec![0, 0, 0], vec![1, 1, 0], vec![0, 0, 0]]);
+        let [w] = &f.with_real[..] else { panic!("one labelled set: {:?}", f.with_real) };
+        assert_eq!(w.frames, 1);
+        // The real class means alone hold b only: every frame is b.
+        assert_eq!(w.real_only.top1, 1.0);
+        // Joined: (−1, 0) now has cosine −0.160 with b and 0 with c, so it is c; (0.2, −1)
+        // has 0.999 with b.
+        assert_eq!(w.joined.confusion, vec![vec![0, 0, 0], vec![0, 1, 1], vec![0, 0, 0]]);
     }
 }

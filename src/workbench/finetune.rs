@@ -10,6 +10,29 @@ use crate::model;
 use crate::train::data::Sample;
 use std::path::PathBuf;
 
+/// The reference frames (indices of `n`) that fine-tuning on `fraction` of the walk
+/// labels: every k-th, k = 1 / `fraction` rounded.
+pub(super) fn labelled_references(n: usize, fraction: f64) -> Vec<usize> {
+    (0..n).step_by(fraction_step(fraction)).collect()
+}
+
+/// Every how many frames or photos fine-tuning on `fraction` takes one.
+fn fraction_step(fraction: f64) -> usize {
+    (1.0 / fraction).round().max(1.0) as usize
+}
+
+/// What fine-tuning on one fraction learns from and is measured on.
+struct Split {
+    /// The labelled photos it trains on (path, class).
+    chosen: Vec<(PathBuf, usize)>,
+    /// The held-out rest of a labelled set (empty on the walks, where the query walk tests).
+    rest: Vec<Sample>,
+    /// What the labelled photos are drawn from, for the log.
+    of: &'static str,
+    /// On the walks, the labelled reference frames' indices.
+    seen: Vec<usize>,
+}
+
 impl Workbench<'_> {
     /// Fine-tunes the main model on each `[finetune]` fraction of the real photos, with the
     /// lower layers frozen, and measures it on what it did not see ("after"): on the walks,
@@ -20,9 +43,12 @@ impl Workbench<'_> {
     pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: super::target::Map) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
         let mut after = Vec::new();
         for &fraction in &self.exp.finetune.fractions {
-            let step = (1.0 / fraction).round().max(1.0) as usize;
-            let (chosen, rest, of): (Vec<(PathBuf, usize)>, Vec<Sample>, &str) = match target {
-                Target::Walks { walks, places } => (walks.references.iter().enumerate().filter(|(i, _)| i % step == 0).map(|(i, p)| (p.clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect(), Vec::new(), "ref"),
+            let step = fraction_step(fraction);
+            let Split { chosen, rest, of, seen } = match target {
+                Target::Walks { walks, places } => {
+                    let seen = labelled_references(walks.references.len(), fraction);
+                    Split { chosen: seen.iter().map(|&i| (walks.references[i].clone(), PlaceSet::place_of(i, walks.references.len(), *places))).collect(), rest: Vec::new(), of: "ref", seen }
+                }
                 Target::Labelled(samples) => {
                     let mut seen = vec![0usize; classes.len()];
                     let (mut chosen, mut rest) = (Vec::new(), Vec::new());
@@ -34,7 +60,7 @@ impl Workbench<'_> {
                         }
                         seen[s.label] += 1;
                     }
-                    (chosen, rest, "the real photos")
+                    Split { chosen, rest, of: "the real photos", seen: Vec::new() }
                 }
                 Target::Renders(_) | Target::Absent => return Ok(after),
             };
@@ -60,7 +86,7 @@ impl Workbench<'_> {
             let (_, tuned) = train::load_run(&run, "last", &model::device())?;
             (self.stages.log)(format!("evaluate after {label}"));
             let measured = match target {
-                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true, map)?,
+                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true, std::slice::from_ref(&seen), map)?,
                 _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
             };
             after.push((fraction, measured.walks.expect("real targets give real figures")));

@@ -631,7 +631,10 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     let mut walk_baselines = None;
     if let Target::Walks { walks, .. } = &target {
         let (untrained, _) = train::build_model(&recipe, &model::device())?;
-        results.untrained = target.measure(untrained.as_ref(), &classes, false, on.map())?.walks;
+        // The control with each fine-tuning fraction's labelled reference frames as class
+        // means: what a little real data gives without any render or training.
+        let labelled: Vec<Vec<usize>> = exp.finetune.fractions.iter().map(|&f| finetune::labelled_references(walks.references.len(), f)).collect();
+        results.untrained = target.measure(untrained.as_ref(), &classes, false, &labelled, on.map())?.walks;
         let descriptors = walk_descriptors(walks)?;
         let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks, &descriptors);
         results.sad_baseline = Some(sad);

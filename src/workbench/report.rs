@@ -104,14 +104,16 @@ fn headline_block(r: &Results) -> String {
     md + "\n"
 }
 
-/// One run's figures by the three protocols of the real walks.
+/// One run's figures by the three protocols of the real walks (None: not measured).
+#[derive(Default)]
 struct Protocols {
     top1: Option<f64>,
     query_top1: Option<f64>,
     macro_f1: Option<f64>,
     /// (1) by the renders' centred class means ([`crate::eval::prototypes`]): the query
-    /// walk's top-1 and within ±1 centred on the reference walk, and top-1 centred on itself.
-    prototypes: [Option<f64>; 3],
+    /// walk's top-1 and within ±1 centred on the reference walk, top-1 centred on itself,
+    /// and (fine-tuned) top-1 with the labelled real frames' class means joined and alone.
+    prototypes: [Option<f64>; 5],
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
     /// (2) with each side less its own mean (what every real frame shares, and every render).
@@ -155,10 +157,13 @@ impl Protocols {
 }
 
 /// The [`Protocols::prototypes`] cells of a run's prototype classification.
-fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 3] {
+fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 5] {
     match p {
-        Some(p) => [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1)],
-        None => [None; 3],
+        Some(p) => {
+            let real = p.with_real.first();
+            [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1), real.map(|w| w.joined.top1), real.map(|w| w.real_only.top1)]
+        }
+        None => [None; 5],
     }
 }
 
@@ -171,7 +176,19 @@ fn protocols_table(r: &Results) -> String {
     let Some(b) = r.before.as_ref().filter(|b| b.vpr.is_some()) else { return String::new() };
     let mut groups: Vec<(String, Vec<Protocols>)> = Vec::new();
     if let Some(u) = &r.untrained {
-        groups.push((if r.init.is_some() { "the network at its initial weights (control)" } else { "the network untrained (control)" }.to_string(), vec![Protocols::of(u)]));
+        let control = if r.init.is_some() { "the network at its initial weights (control)" } else { "the network untrained (control)" };
+        // Its labelled-frame cells have rows of their own below.
+        let mut figures = Protocols::of(u);
+        figures.prototypes[3..].fill(None);
+        groups.push((control.to_string(), vec![figures]));
+        // The control with each fraction's labelled reference frames as class means alone:
+        // only their two cells.
+        for w in u.prototypes.iter().flat_map(|p| &p.with_real) {
+            let mut cells = Protocols::default();
+            cells.prototypes[3] = Some(w.joined.top1);
+            cells.prototypes[4] = Some(w.real_only.top1);
+            groups.push((format!("{control}, class means of {} labelled ref frames", w.frames), vec![cells]));
+        }
     }
     groups.push(("renders only".to_string(), std::iter::once(Protocols::of(b)).chain(r.spread.iter().map(Protocols::of_row)).collect()));
     for (k, (fraction, a)) in r.after.iter().enumerate() {
@@ -182,10 +199,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; `eval::prototypes`); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders' and alone); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means with the labelled real frames | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.prototypes[3]), col(&|p| p.prototypes[4]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }
@@ -578,6 +595,12 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             out.push(("real query walk by the renders' class means, within ±1 place (before)".into(), p.by_reference.within_one()));
         }
     }
+    if let Some(u) = &r.untrained {
+        for w in u.prototypes.iter().flat_map(|p| &p.with_real) {
+            out.push((format!("control: real query walk by the class means of renders and {} labelled ref frames, top-1", w.frames), w.joined.top1));
+            out.push((format!("control: real query walk by {} labelled ref frames' class means alone, top-1", w.frames), w.real_only.top1));
+        }
+    }
     if let Some(p) = &r.pose_retrieval {
         out.extend(p.median_position_error_m.map(|v| ("real pose retrieval: median position error (m)".to_string(), v)));
     }
@@ -591,6 +614,10 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
         }
         if let Some(p) = &a.prototypes {
             out.push((format!("real query walk by the renders' class means, top-1 (after {:.0} %)", f * 100.0), p.by_reference.top1));
+            for w in &p.with_real {
+                out.push((format!("real query walk by the class means of renders and labelled real frames, top-1 (after {:.0} %)", f * 100.0), w.joined.top1));
+                out.push((format!("real query walk by the labelled real frames' class means alone, top-1 (after {:.0} %)", f * 100.0), w.real_only.top1));
+            }
         }
     }
     if let Some(h) = &r.held_out {

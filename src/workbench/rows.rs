@@ -102,7 +102,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
     let p = evaluation::predict(trained.model.as_ref(), on.synthetic)?;
     let t = if on.test_renders.is_empty() { None } else { Some(evaluation::predict(trained.model.as_ref(), on.test_renders)?) };
     // The map the real walk is localised against ([`EvalSet::map`]), already described.
-    let measured = target.measure(trained.model.as_ref(), classes, false, Map::Described(t.as_ref().unwrap_or(&p)))?;
+    let measured = target.measure(trained.model.as_ref(), classes, false, &[], Map::Described(t.as_ref().unwrap_or(&p)))?;
     let test_renders = t.map(|t| Classification::of(classes, &t.truth, &t.predicted));
     let domain_gap = (!measured.predictions.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
     let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);

@@ -95,8 +95,11 @@ impl Target {
     /// embeddings and from the grid descriptors, and the place classification of every frame or, with `queries_only`,
     /// of the query walk.
     /// `map` (labelled renders, e.g. the test renders) is the twin the query walk is also
-    /// localised against ([`crate::eval::localise`]; skipped when empty).
-    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, map: Map) -> Result<Measured, WorkbenchError> {
+    /// localised against ([`crate::eval::localise`]; skipped when empty) and classified by
+    /// the class means of ([`crate::eval::prototypes`]); `labelled`: sets of reference
+    /// frames (indices) whose labels are known, each of which makes class means of its own
+    /// (a fine-tuned model: the frames it was fine-tuned on; the control: each fraction's).
+    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, labelled: &[Vec<usize>], map: Map) -> Result<Measured, WorkbenchError> {
         match self {
             Target::Walks { walks, places } => {
                 let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), *places), split: "test".into(), pose: None }).collect::<Vec<_>>();
@@ -121,8 +124,10 @@ impl Target {
                 };
                 let localisation = map.map(|r| crate::eval::localise::localise(&p.grids[nr..], &p.truth[nr..], &r.grids, &r.truth));
                 // The query walk classified by the map's class means, the real side centred
-                // on the reference walk (unlabelled) and on the query walk itself.
-                let prototypes = map.map(|r| PrototypeFigures::of(classes, &r.grids, &r.truth, &p.grids[..nr], &p.grids[nr..], &p.truth[nr..]));
+                // on the reference walk (unlabelled) and on the query walk itself; and by
+                // the labelled reference frames' class means.
+                let seen: Vec<Vec<(usize, usize)>> = labelled.iter().map(|set| set.iter().map(|&i| (i, p.truth[i])).collect()).collect();
+                let prototypes = map.map(|r| PrototypeFigures::of(classes, &r.grids, &r.truth, &p.grids[..nr], &seen, &p.grids[nr..], &p.truth[nr..]));
                 let figures = RealFigures {
                     localisation,
                     prototypes,
