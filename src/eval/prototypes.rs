@@ -21,6 +21,7 @@
 //! so that what the renders add to a little real data is measured by the same classifier.
 
 use super::metrics::Classification;
+use super::retrieval::cosine;
 use super::vpr::mean;
 use serde::{Deserialize, Serialize};
 
@@ -84,22 +85,15 @@ impl Prototypes {
 
     /// The class of each of `frames` (descriptors of the prototypes' length), each less
     /// `centre` (a real mean, [`mean`](super::vpr::mean)): the class mean of largest
-    /// cosine similarity, the first on a tie; class 0 when there are no prototypes.
+    /// cosine similarity ([`cosine`]), the first on a tie; class 0 when there are no
+    /// prototypes.
     pub fn classify(&self, frames: &[Vec<f32>], centre: &[f32]) -> Vec<usize> {
         frames
             .iter()
             .map(|f| {
-                let u = unit_centred(f, centre);
-                let mut best = (0, f32::NEG_INFINITY);
-                for (c, m) in self.means.iter().enumerate() {
-                    if let Some(m) = m {
-                        let s: f32 = u.iter().zip(m).map(|(a, b)| a * b).sum();
-                        if s > best.1 {
-                            best = (c, s);
-                        }
-                    }
-                }
-                best.0
+                let u: Vec<f32> = f.iter().zip(centre).map(|(a, c)| a - c).collect();
+                let similarities = self.means.iter().enumerate().filter_map(|(c, m)| m.as_ref().map(|m| (c, cosine(&u, m))));
+                similarities.fold((0, f64::NEG_INFINITY), |best, (c, s)| if s > best.1 { (c, s) } else { best }).0
             })
             .collect()
     }
