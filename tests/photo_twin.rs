@@ -68,6 +68,19 @@ fn a_lever_renders_the_twin_with_photo_textures_baked_from_the_reference_walk() 
     let exp = Experiment::load(&tmp.path().join("no-real.toml")).unwrap();
     let e = workbench::run(&exp, &tmp.path().join("out2"), None, |_| {}).unwrap_err().to_string();
     assert!(e.contains("[render] fit") && e.contains("[real]"), "{e}");
+    // A reference walk that is not there (a machine without the real data): the scene
+    // renders as written, the main model and the lever alike, and the target says so.
+    std::fs::write(tmp.path().join("absent.toml"), text("fit = [\"texture\"]\n", "[real]\ndata = \"/nonexistent/realdata\"\nplaces = 12\n")).unwrap();
+    let exp = Experiment::load(&tmp.path().join("absent.toml")).unwrap();
+    let out3 = tmp.path().join("out3");
+    let r = workbench::run(&exp, &out3, None, |_| {}).unwrap();
+    assert!(r.target.contains("no real data") && r.target.contains("`[render] fit` skipped"), "{}", r.target);
+    assert!(!out3.join("fit-texture").exists() && r.before.is_none() && r.twin.is_empty());
+    for dir in ["render", "render-lever-photo"].into_iter().filter(|d| out3.join(d).exists()) {
+        let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out3.join(dir).join("data/run.json")).unwrap()).unwrap();
+        assert!(run["scene"].as_str().unwrap().ends_with("scenes/office_corridor.toml"), "{dir}: {}", run["scene"]);
+    }
+    assert!(r.levers[0].runs[0].real_data.as_deref().is_none_or(|d| !d.contains("photo textures")), "{:?}", r.levers[0].runs[0].real_data);
     // The camera is not fitted there: refused on load, naming the lever.
     std::fs::write(tmp.path().join("camera.toml"), text("", "").replace("fit = [\"texture\"] }", "fit = [\"camera\"] }")).unwrap();
     let e = Experiment::load(&tmp.path().join("camera.toml")).unwrap_err().to_string();

@@ -150,6 +150,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     // The query walk classified by the test renders' class means, for every model.
     let means = before.prototypes.as_ref().expect("the query walk by the test renders' class means");
     assert_eq!((means.by_reference.samples, means.by_walk.samples), (24, 24), "the query walk, both centrings");
+    assert_eq!(means.self_labelled.as_ref().map(|c| c.samples), Some(24), "and self-labelled on the reference walk");
     assert_eq!(r.comparison[0].target_prototypes.as_ref(), Some(means));
     assert!(r.comparison.iter().chain(&r.spread).all(|c| c.target_prototypes.is_some()) && control.prototypes.is_some());
     let tuned = r.after[0].1.prototypes.as_ref().expect("and after fine-tuning");
@@ -162,6 +163,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     // The fake walks' frames depend on the place alone: each query frame is the image of a
     // labelled reference frame of its place, so the real class means place every one.
     assert_eq!(with_real.real_only.top1, 1.0, "{:?}", with_real.real_only.confusion);
+    assert_eq!(with_real.joined_self_labelled.as_ref().map(|c| c.samples), Some(24), "and self-labelled on the rest of the reference walk");
     let gate = r.gates.iter().find(|g| g.0.starts_with("real query walk by the renders' class means")).expect("the class-means gate");
     assert_eq!(gate.1, means.by_reference.top1, "the strict figure is gated");
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
@@ -234,7 +236,7 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     assert!(md.contains(&sad_line) && md.contains(&format!("- against the best published row (HybridNet): {best:.3} vs 0.901")), "{sad_line} in\n{md}");
     assert!(md.find("## Headline").unwrap() < md.find("## Synthetic test split").unwrap(), "the report opens with the headline");
     assert!(md.contains("## Headline: renders only, single-image Recall@1") && md.contains(&format!("This model, trained on renders only: {best:.3}")), "{md}");
-    for table in ["## Fine-tuning over 2 seeds", "| 50 % of ref |", "## Sequence matching (own protocol", "| this model, renders only, 4×4 feature grid |", "HOG of 64×48 pixels, cosine (training-free) |", "AUC-PR grid", "R@1 grid, sequences", "training time", "| CORAL to unlabelled real/ref |", "## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "(1) class means top-1", "(1) labelled real frames' class means alone", "(control), class means of 12 labelled ref frames |", "class means top-1, query walk", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
+    for table in ["## Fine-tuning over 2 seeds", "| 50 % of ref |", "## Sequence matching (own protocol", "| this model, renders only, 4×4 feature grid |", "HOG of 64×48 pixels, cosine (training-free) |", "AUC-PR grid", "R@1 grid, sequences", "training time", "| CORAL to unlabelled real/ref |", "## Run-to-run spread", "## Synthetic test split", "## Test renders", "## Levers", "| main recipe | none |", "## Place retrieval", "HybridNet (VPR-Bench, published)", "SAD of 32×24", "4×4 feature grid", "4×4 feature grid, centred per walk", "HOG of 64×48 pixels, cosine, centred per walk", "R@1 grid centred", "(1) class means top-1", "Real place classification of the held-out query walk", "- by the class means of the renders: ", "(1) class means self-labelled on ref", "(1) with the labelled real frames, self-labelled on ref", "(1) labelled real frames' class means alone", "(control), class means of 12 labelled ref frames |", "class means top-1, query walk", "untrained (random weights)", "## Place classification", "place ⌊12·i/n⌋", "real P | real R", "## Model comparison", "## Ablation", "| without fisheye |", "## Domain gap", "## Training", "## Gates"] {
         assert!(md.contains(table), "report.md lacks {table}");
     }
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();

@@ -83,6 +83,34 @@ impl Prototypes {
         Prototypes { means }
     }
 
+    /// The prototypes adapted to real `frames` (less `centre`) by self-labelling: each frame
+    /// labelled by the nearest class mean — of `self` joined with the class means of the
+    /// `known` frames (index into `frames`, class: labelled frames, which keep their class
+    /// throughout) — the class means of all frames so labelled joined with `self`'s
+    /// ([`Prototypes::joined`]), and the frames labelled again by the joined means, until
+    /// no label changes or after `rounds` rounds. `self` stays the anchor of every round (a
+    /// class mean moves at most halfway to its real frames), and a class no frame is
+    /// labelled with keeps its own mean. Returns the adapted prototypes and the frames'
+    /// labels they were made from.
+    pub fn self_labelled(&self, frames: &[Vec<f32>], known: &[(usize, usize)], centre: &[f32], rounds: usize) -> (Self, Vec<usize>) {
+        let classes = self.means.len();
+        let keep_known = |labels: &mut Vec<usize>| known.iter().for_each(|&(i, c)| labels[i] = c);
+        let (known_frames, known_labels): (Vec<Vec<f32>>, Vec<usize>) = known.iter().map(|&(i, c)| (frames[i].clone(), c)).unzip();
+        let mut adapted = self.joined(&Prototypes::of(&known_frames, &known_labels, classes, centre));
+        let mut labels = adapted.classify(frames, centre);
+        keep_known(&mut labels);
+        for _ in 0..rounds {
+            adapted = self.joined(&Prototypes::of(frames, &labels, classes, centre));
+            let mut next = adapted.classify(frames, centre);
+            keep_known(&mut next);
+            if next == labels {
+                break;
+            }
+            labels = next;
+        }
+        (adapted, labels)
+    }
+
     /// The class of each of `frames` (descriptors of the prototypes' length), each less
     /// `centre` (a real mean, [`mean`](super::vpr::mean)): the class mean of largest
     /// cosine similarity ([`cosine`]), the first on a tie; class 0 when there are no
@@ -109,7 +137,17 @@ pub struct WithReal {
     pub joined: Classification,
     /// By the real frames' class means alone: what the renders add is `joined` less this.
     pub real_only: Classification,
+    /// By the renders' class means self-labelled on the whole reference walk, its labelled
+    /// frames keeping their classes ([`Prototypes::self_labelled`]): the labelled frames
+    /// and the unlabelled rest of the walk together. None in figures written before it was
+    /// measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joined_self_labelled: Option<Classification>,
 }
+
+/// The most rounds of [`Prototypes::self_labelled`] in [`PrototypeFigures`] (the real
+/// corridor's walks settle within a few).
+pub const SELF_LABEL_ROUNDS: usize = 10;
 
 /// A walk classified by the prototypes of a model's descriptors of labelled renders.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -119,6 +157,12 @@ pub struct PrototypeFigures {
     pub by_reference: Classification,
     /// The real frames centred on the classified walk's own mean (transductive).
     pub by_walk: Classification,
+    /// As [`by_reference`](Self::by_reference), by the prototypes adapted to the unlabelled
+    /// reference walk ([`Prototypes::self_labelled`], [`SELF_LABEL_ROUNDS`]): feature-level
+    /// adaptation that sees neither a real label nor the classified walk. None in figures
+    /// written before it was measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub self_labelled: Option<Classification>,
     /// With the class means of labelled reference frames, one entry per labelled set (a
     /// fine-tuned model: the frames it was fine-tuned on; the control: each fraction's);
     /// empty when no real frame was labelled.
@@ -131,7 +175,7 @@ impl PrototypeFigures {
     /// `labels`), centred once on `reference`'s mean and once on the walk's own; and, for
     /// each set in `labelled` (frames of `reference` with their classes: index, class), by
     /// the set's class means alone and joined with the renders', centred on `reference`'s
-    /// mean.
+    /// mean; and by the renders' prototypes self-labelled on `reference`.
     pub fn of(classes: &[String], renders: &[Vec<f32>], labels: &[usize], reference: &[Vec<f32>], labelled: &[Vec<(usize, usize)>], walk: &[Vec<f32>], truth: &[usize]) -> Self {
         let p = Prototypes::of_renders(renders, labels, classes.len());
         let centre = mean(reference);
@@ -140,10 +184,18 @@ impl PrototypeFigures {
             .map(|set| {
                 let (frames, real_labels): (Vec<Vec<f32>>, Vec<usize>) = set.iter().map(|&(i, c)| (reference[i].clone(), c)).unzip();
                 let real = Prototypes::of(&frames, &real_labels, classes.len(), &centre);
-                WithReal { frames: frames.len(), joined: Classification::of(classes, truth, &p.joined(&real).classify(walk, &centre)), real_only: Classification::of(classes, truth, &real.classify(walk, &centre)) }
+                let joined = p.joined(&real);
+                let adapted = p.self_labelled(reference, set, &centre, SELF_LABEL_ROUNDS).0;
+                WithReal {
+                    frames: frames.len(),
+                    joined: Classification::of(classes, truth, &joined.classify(walk, &centre)),
+                    real_only: Classification::of(classes, truth, &real.classify(walk, &centre)),
+                    joined_self_labelled: Some(Classification::of(classes, truth, &adapted.classify(walk, &centre))),
+                }
             })
             .collect();
-        PrototypeFigures { by_reference: Classification::of(classes, truth, &p.classify(walk, &centre)), by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))), with_real }
+        let self_labelled = Classification::of(classes, truth, &p.self_labelled(reference, &[], &centre, SELF_LABEL_ROUNDS).0.classify(walk, &centre));
+        PrototypeFigures { by_reference: Classification::of(classes, truth, &p.classify(walk, &centre)), by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))), self_labelled: Some(self_labelled), with_real }
     }
 }
 
@@ -188,6 +240,35 @@ mod tests {
     }
 
     #[test]
+    fn self_labelling_on_the_reference_walk_turns_the_class_means_towards_the_real_frames() {
+        let classes: Vec<String> = ["a", "b"].iter().map(|s| s.to_string()).collect();
+        // Renders: a at (1, 0), b at (−1, 0) (mean 0). The reference walk, mean 0, has a
+        // frame at (0.6, 0.8) — nearest a — and one at (−0.6, −0.8) — nearest b: the real
+        // class means turn by 53°. Joined, a is unit(1.6, 0.8) = (0.894, 0.447) and b its
+        // negative; labelled again by those, the frames keep their labels: one round.
+        let renders = vec![vec![1.0, 0.0], vec![-1.0, 0.0]];
+        let reference = vec![vec![0.6, 0.8], vec![-0.6, -0.8]];
+        let p = Prototypes::of_renders(&renders, &[0, 1], 2);
+        let (adapted, labels) = p.self_labelled(&reference, &[], &[0.0, 0.0], SELF_LABEL_ROUNDS);
+        assert_eq!(labels, vec![0, 1]);
+        let a = adapted.means[0].as_ref().unwrap();
+        assert!((a[0] - 0.894_427).abs() < 1e-5 && (a[1] - 0.447_214).abs() < 1e-5, "{a:?}");
+        // Query frames (−0.1, 1) of a and (0.1, −1) of b: the renders' means give each the
+        // other class (cosine −0.1 / 1.005 with a), the adapted ones the right one
+        // (0.358 against −0.358).
+        let walk = vec![vec![-0.1, 1.0], vec![0.1, -1.0]];
+        let f = PrototypeFigures::of(&classes, &renders, &[0, 1], &reference, &[], &walk, &[0, 1]);
+        assert_eq!(f.by_reference.top1, 0.0);
+        assert_eq!(f.self_labelled.as_ref().unwrap().top1, 1.0);
+        // Without real frames nearer one class than the other nothing moves: a class no
+        // frame is labelled with keeps the renders' mean.
+        let (same, labels) = p.self_labelled(&[vec![0.9, 0.0]], &[], &[0.0, 0.0], SELF_LABEL_ROUNDS);
+        assert_eq!(labels, vec![0]);
+        assert_eq!(same.means[1], p.means[1]);
+        assert_eq!(same.means[0], p.means[0], "(0.9, 0) points along a's own mean");
+    }
+
+    #[test]
     fn labelled_real_frames_make_class_means_alone_and_joined() {
         let classes: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
         // Renders: class a at (1, 0), b at (−1, 0), c at (0, 1); their mean is (0, 1/3), so
@@ -209,5 +290,14 @@ mod tests {
         // Joined: (−1, 0) now has cosine −0.160 with b and 0 with c, so it is c; (0.2, −1)
         // has 0.999 with b.
         assert_eq!(w.joined.confusion, vec![vec![0, 0, 0], vec![0, 1, 1], vec![0, 0, 0]]);
+        // Self-labelled on the reference walk with frame 0 kept as b: frame 1, (−1, 0), is c
+        // by the joined means (0 against b's −0.160), so the real c is (−1, 0) and the
+        // adapted c unit(−1, 1); b is the joined b again. Frame 1 stays c: one round, and
+        // the query frames come out as joined.
+        let (adapted, labels) = Prototypes::of_renders(&renders, &[0, 1, 2], 3).self_labelled(&reference, &[(0, 1)], &[0.0, 0.0], SELF_LABEL_ROUNDS);
+        assert_eq!(labels, vec![1, 2]);
+        let c = adapted.means[2].as_ref().unwrap();
+        assert!((c[0] + std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-5 && (c[1] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-5, "{c:?}");
+        assert_eq!(w.joined_self_labelled.as_ref().unwrap().confusion, w.joined.confusion);
     }
 }

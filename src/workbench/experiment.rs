@@ -601,6 +601,10 @@ pub struct Gates {
     /// centred on the reference walk ([`crate::eval::prototypes`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_class_means_top1: Option<f64>,
+    /// The same by those class means self-labelled on the unlabelled reference walk
+    /// ([`crate::eval::prototypes::Prototypes::self_labelled`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_class_means_self_labelled_top1: Option<f64>,
     /// Minimum ROC area of the `[clips]` clip model on the real walk pairs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clips_auc: Option<f64>,

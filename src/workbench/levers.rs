@@ -51,7 +51,7 @@ impl Workbench<'_> {
                 let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash, train.weights)?;
                 let mut row = row_of(&train.model, None, &trained, on)?.0;
                 row.seed = Some(seed);
-                if render.fit.contains(&crate::twin::run::Part::Texture) {
+                if fitted.is_some() && render.fit.contains(&crate::twin::run::Part::Texture) {
                     row.real_data = Some(super::with_photo_textures(row.real_data.as_deref()));
                 }
                 runs.push(row);

@@ -391,13 +391,19 @@ impl Workbench<'_> {
 
     /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
     /// reference walk into `out/fit-PARTS/` ([`twin::fit_scene`]); None for the scene
-    /// as it is.
+    /// as it is — also when `[real]` names a walk that is not there, as on a machine
+    /// without the real data, where every real stage is skipped too (logged; the report's
+    /// target says so).
     fn fitted(&mut self, render: &experiment::Render) -> Result<Option<PathBuf>, WorkbenchError> {
         if render.fit.is_empty() {
             return Ok(None);
         }
         let exp = self.exp;
-        let real = exp.real.as_ref().filter(|r| PlaceSet::detect(&r.data)).ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
+        let real = exp.real.as_ref().ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
+        if !PlaceSet::detect(&real.data) {
+            (self.stages.log)(format!("fit the twin: skipped, no reference walk at {} (ref/, query/, ground_truth.csv); the scene renders as written", real.data.display()));
+            return Ok(None);
+        }
         let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
         let parts: Vec<&str> = render.fit.iter().map(|p| p.name()).collect();
         let scene_sha = dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| io(&render.scene, e))?);
@@ -555,11 +561,14 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         None => Vec::new(),
     };
     // The target, read (and every image decoded) once.
-    let (target, description) = wb.target(&classes)?;
+    let (target, mut description) = wb.target(&classes)?;
+    if main_fitted.is_none() && !exp.render.fit.is_empty() {
+        description += "; `[render] fit` skipped without the reference walk: trained on the scene as written";
+    }
     (wb.stages.log)(format!("target: {description}"));
     let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, classes: &classes, target: &target };
     let (mut main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
-    if exp.render.fit.contains(&crate::twin::run::Part::Texture) {
+    if main_fitted.is_some() && exp.render.fit.contains(&crate::twin::run::Part::Texture) {
         main_row.real_data = Some(with_photo_textures(main_row.real_data.as_deref()));
     }
     let mut results = Results {
@@ -678,6 +687,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("real classification top-1 before fine-tuning", results.before.as_ref().map(|b| b.classification.top1), g.real_top1);
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     gate("real query walk by the renders' class means, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).map(|p| p.by_reference.top1), g.real_class_means_top1);
+    gate("real query walk by the renders' class means self-labelled on ref, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).and_then(|p| p.self_labelled.as_ref()).map(|c| c.top1), g.real_class_means_self_labelled_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
     let lite0 = |k: usize| results.twin.get(k).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0"))).map(|(_, f)| f.place_top1);
     gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", lite0(1), g.twin_query_top1);

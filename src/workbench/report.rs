@@ -101,6 +101,46 @@ fn headline_block(r: &Results) -> String {
     if let Some(p) = CORRIDOR_PUBLISHED.iter().max_by(|a, b| a.recall_at_1.total_cmp(&b.recall_at_1)) {
         md += &line(&format!("the best published row ({})", p.method), p.recall_at_1);
     }
+    md + "\n" + &classification_headline(r, b)
+}
+
+/// The headline's real place classification of the held-out query walk by the renders'
+/// class means (`eval::prototypes`), strict and self-labelled on the reference walk, and
+/// after each fine-tuning with the labelled frames: mean ± sd over the main model's seeds,
+/// each set against the control measured the same way, said plainly.
+fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
+    use crate::eval::prototypes::{PrototypeFigures, WithReal};
+    let Some(first) = &b.prototypes else { return String::new() };
+    let renders: Vec<&PrototypeFigures> = std::iter::once(first).chain(r.spread.iter().filter_map(|c| c.target_prototypes.as_ref())).collect();
+    let control = r.untrained.as_ref().and_then(|u| u.prototypes.as_ref());
+    // "v against the control's c (above / within the spread of / below it)".
+    let against = |v: &[f64], c: Option<f64>| {
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+        let verdict = |c: f64| if mean - sd > c { "above it" } else if mean + sd < c { "below it" } else if sd > 0.0 { "within the spread" } else { "level with it" };
+        match c {
+            Some(c) => format!("{} against the control's {c:.3} ({})", mean_sd(v), verdict(c)),
+            None => mean_sd(v),
+        }
+    };
+    let of = |f: &dyn Fn(&PrototypeFigures) -> Option<f64>| renders.iter().filter_map(|p| f(p)).collect::<Vec<_>>();
+    let mut md = format!("Real place classification of the held-out query walk, top-1 over {} seed(s) (chance {:.3}; the seed paper: 91.25 % from renders only, 97.23 % after 10–20 % real):\n\n", renders.len(), 1.0 / first.by_reference.confusion.len().max(1) as f64);
+    md += &format!("- by the class means of the renders: {}\n", against(&of(&|p| Some(p.by_reference.top1)), control.map(|c| c.by_reference.top1)));
+    let self_labelled = of(&|p| p.self_labelled.as_ref().map(|c| c.top1));
+    if !self_labelled.is_empty() {
+        md += &format!("- the same, self-labelled on the unlabelled reference walk: {}\n", against(&self_labelled, control.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)));
+    }
+    md += &format!("- by the network's head: {}\n", mean_sd(&std::iter::once(b.query_classification.as_ref().unwrap_or(&b.classification).top1).chain(r.spread.iter().filter_map(|c| c.target_query.as_ref().or(c.target.as_ref()).map(|t| t.top1))).collect::<Vec<_>>()));
+    for (k, (fraction, a)) in r.after.iter().enumerate() {
+        let tuned: Vec<&WithReal> = std::iter::once(a).chain(r.after_seeds.iter().filter_map(|(_, after)| after.get(k).map(|(_, f)| f))).filter_map(|f| f.prototypes.as_ref().and_then(|p| p.with_real.first())).collect();
+        let Some(w) = tuned.first() else { continue };
+        let theirs = control.and_then(|c| c.with_real.iter().find(|c| c.frames == w.frames));
+        let values: Vec<f64> = tuned.iter().filter_map(|w| w.joined_self_labelled.as_ref().map(|c| c.top1)).collect();
+        if !values.is_empty() {
+            md += &format!("- fine-tuned on {:.0} % of ref ({} labelled frames), their class means joined with the renders' and self-labelled on the rest of the walk: {}\n", fraction * 100.0, w.frames, against(&values, theirs.and_then(|c| c.joined_self_labelled.as_ref()).map(|c| c.top1)));
+        }
+    }
     md + "\n"
 }
 
@@ -112,8 +152,10 @@ struct Protocols {
     macro_f1: Option<f64>,
     /// (1) by the renders' centred class means ([`crate::eval::prototypes`]): the query
     /// walk's top-1 and within ±1 centred on the reference walk, top-1 centred on itself,
-    /// and (fine-tuned) top-1 with the labelled real frames' class means joined and alone.
-    prototypes: [Option<f64>; 5],
+    /// top-1 self-labelled on the reference walk, and (fine-tuned) top-1 with the labelled
+    /// real frames' class means joined, joined and self-labelled on the reference walk, and
+    /// alone.
+    prototypes: [Option<f64>; 7],
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
     /// (2) with each side less its own mean (what every real frame shares, and every render).
@@ -157,13 +199,13 @@ impl Protocols {
 }
 
 /// The [`Protocols::prototypes`] cells of a run's prototype classification.
-fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 5] {
+fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 7] {
     match p {
         Some(p) => {
             let real = p.with_real.first();
-            [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1), real.map(|w| w.joined.top1), real.map(|w| w.real_only.top1)]
+            [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1), p.self_labelled.as_ref().map(|c| c.top1), real.map(|w| w.joined.top1), real.and_then(|w| w.joined_self_labelled.as_ref()).map(|c| c.top1), real.map(|w| w.real_only.top1)]
         }
-        None => [None; 5],
+        None => [None; 7],
     }
 }
 
@@ -179,14 +221,15 @@ fn protocols_table(r: &Results) -> String {
         let control = if r.init.is_some() { "the network at its initial weights (control)" } else { "the network untrained (control)" };
         // Its labelled-frame cells have rows of their own below.
         let mut figures = Protocols::of(u);
-        figures.prototypes[3..].fill(None);
+        figures.prototypes[4..].fill(None);
         groups.push((control.to_string(), vec![figures]));
         // The control with each fraction's labelled reference frames as class means alone:
         // only their two cells.
         for w in u.prototypes.iter().flat_map(|p| &p.with_real) {
             let mut cells = Protocols::default();
-            cells.prototypes[3] = Some(w.joined.top1);
-            cells.prototypes[4] = Some(w.real_only.top1);
+            cells.prototypes[4] = Some(w.joined.top1);
+            cells.prototypes[5] = w.joined_self_labelled.as_ref().map(|c| c.top1);
+            cells.prototypes[6] = Some(w.real_only.top1);
             groups.push((format!("{control}, class means of {} labelled ref frames", w.frames), vec![cells]));
         }
     }
@@ -199,10 +242,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders' and alone); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means with the labelled real frames | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; self-labelled on ref: the class means joined with those of the unlabelled reference walk labelled by them, until the labels settle; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders', joined and self-labelled on the rest of the reference walk, and alone); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means self-labelled on ref | (1) class means with the labelled real frames | (1) with the labelled real frames, self-labelled on ref | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.prototypes[3]), col(&|p| p.prototypes[4]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.prototypes[3]), col(&|p| p.prototypes[4]), col(&|p| p.prototypes[5]), col(&|p| p.prototypes[6]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }
@@ -249,7 +292,7 @@ fn twin_table(r: &Results) -> String {
     }
     md += "\nChance is one place in the walk's count; `_centred` rows: each side less its own mean over the walk. `twin/ref/sheet.png` and `twin/query/sheet.png`: real frame | render at its pose | difference, one row per place.\n\n";
     if let Some(fitted) = r.twin.get(2) {
-        md += &format!("The fitted twin (`twin/fit/fitted.toml`; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet): camera {}.\n\n", fitted.rendered.map(|c| c.summary()).unwrap_or_else(|| "not a fisheye".into()));
+        md += &format!("The fitted twin (`twin/fit/fitted.toml`; `twin/fit/fit.json` holds every step, `twin/query-fitted/sheet.png` its sheet), rendered through the camera (as fitted, or the scene's when `[twin] fit` leaves it): {}.\n\n", fitted.rendered.map(|c| c.summary()).unwrap_or_else(|| "not a fisheye".into()));
     }
     md
 }
@@ -593,12 +636,14 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
         if let Some(p) = &b.prototypes {
             out.push(("real query walk by the renders' class means, top-1 (before)".into(), p.by_reference.top1));
             out.push(("real query walk by the renders' class means, within ±1 place (before)".into(), p.by_reference.within_one()));
+            out.extend(p.self_labelled.as_ref().map(|c| ("real query walk by the renders' class means self-labelled on ref, top-1 (before)".to_string(), c.top1)));
         }
     }
     if let Some(u) = &r.untrained {
         for w in u.prototypes.iter().flat_map(|p| &p.with_real) {
             out.push((format!("control: real query walk by the class means of renders and {} labelled ref frames, top-1", w.frames), w.joined.top1));
             out.push((format!("control: real query walk by {} labelled ref frames' class means alone, top-1", w.frames), w.real_only.top1));
+            out.extend(w.joined_self_labelled.as_ref().map(|c| (format!("control: real query walk by the class means of renders and {} labelled ref frames, self-labelled on ref, top-1", w.frames), c.top1)));
         }
     }
     if let Some(p) = &r.pose_retrieval {
@@ -617,6 +662,7 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             for w in &p.with_real {
                 out.push((format!("real query walk by the class means of renders and labelled real frames, top-1 (after {:.0} %)", f * 100.0), w.joined.top1));
                 out.push((format!("real query walk by the labelled real frames' class means alone, top-1 (after {:.0} %)", f * 100.0), w.real_only.top1));
+                out.extend(w.joined_self_labelled.as_ref().map(|c| (format!("real query walk by the class means of renders and labelled real frames, self-labelled on ref, top-1 (after {:.0} %)", f * 100.0), c.top1)));
             }
         }
     }
