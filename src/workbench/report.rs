@@ -40,8 +40,8 @@ fn levers_table(r: &Results, target: &str) -> String {
     let seeds = 1 + r.spread.len();
     let mut md = format!("## Levers: recipe variants, mean ± sd over {seeds} seed{} each
 
-| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} top-1, query walk | {target} class means top-1, query walk | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
-|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
+| lever | changes | real data seen | synthetic test top-1 | test renders top-1 | {target} top-1 | {target} top-1, query walk | {target} class means top-1, query walk | {target} class means self-labelled on ref, query walk | {target} R@1 | {target} R@1 grid | {target} R@1 grid centred | {target} AUC-PR grid | {target} R@1 grid, sequences | domain classifier | FD | KID | train img/s | training time |
+|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|
 ", if seeds == 1 { "" } else { "s" });
     let base: Vec<ModelRow> = std::iter::once(main.clone()).chain(r.spread.iter().cloned()).collect();
     let rows = std::iter::once(("main recipe", "none", &base)).chain(r.levers.iter().map(|l| (l.name.as_str(), l.changes.as_str(), &l.runs)));
@@ -49,12 +49,13 @@ fn levers_table(r: &Results, target: &str) -> String {
         let col = |f: &dyn Fn(&ModelRow) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
         let seen = runs.first().and_then(|c| c.real_data.clone()).unwrap_or_else(|| "–".into());
         md += &format!(
-            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
+            "| {name} | {changes} | {seen} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} s |\n",
             col(&|c| Some(c.synthetic.top1)),
             col(&|c| c.test_renders_top1),
             col(&|c| c.target.as_ref().map(|t| t.top1)),
             col(&|c| c.target_query.as_ref().map(|t| t.top1)),
             col(&|c| c.target_prototypes.as_ref().map(|p| p.by_reference.top1)),
+            col(&|c| c.target_prototypes.as_ref().and_then(|p| p.self_labelled.as_ref()).map(|c| c.top1)),
             col(&|c| c.target_recall_at_1),
             col(&|c| c.target_grid_recall_at_1),
             col(&|c| c.target_grid_centred_recall_at_1),
