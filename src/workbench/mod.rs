@@ -389,31 +389,6 @@ impl Workbench<'_> {
         Ok(hash_of(&key))
     }
 
-    /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
-    /// reference walk into `out/fit-PARTS/` ([`twin::fit_scene`]); None for the scene
-    /// as it is — also when `[real]` names a walk that is not there, as on a machine
-    /// without the real data, where every real stage is skipped too (logged; the report's
-    /// target says so).
-    fn fitted(&mut self, render: &experiment::Render) -> Result<Option<PathBuf>, WorkbenchError> {
-        if render.fit.is_empty() {
-            return Ok(None);
-        }
-        let exp = self.exp;
-        let real = exp.real.as_ref().ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
-        if !PlaceSet::detect(&real.data) {
-            (self.stages.log)(format!("fit the twin: skipped, no reference walk at {} (ref/, query/, ground_truth.csv); the scene renders as written", real.data.display()));
-            return Ok(None);
-        }
-        let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
-        let parts: Vec<&str> = render.fit.iter().map(|p| p.name()).collect();
-        let scene_sha = dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| io(&render.scene, e))?);
-        let key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
-        let hash = hash_of(&key);
-        let dir = if render.scene == exp.render.scene { format!("fit-{}", parts.join("-")) } else { format!("fit-{}-{}", parts.join("-"), &hash[..8]) };
-        self.stage(&dir, &format!("fit the twin ({})", parts.join(", ")), Stage::Render, &hash, |d, log| twin::fit_scene(exp, render, &walks, d, log))?;
-        Ok(Some(self.out.join(dir).join("fitted.toml")))
-    }
-
     /// Renders a variant of the pose set into `out/<dir>/data`; returns the set and its hash.
     fn render(&mut self, dir: &str, label: &str, kind: Stage, spec: &RenderSpec) -> Result<(ImageSet, String), WorkbenchError> {
         let hash = self.render_hash(spec)?;

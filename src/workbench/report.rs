@@ -17,14 +17,21 @@ fn mean_sd(v: &[f64]) -> String {
     mean_sd_to(v, 3)
 }
 
+/// The mean and sample standard deviation of `v` (sd 0 for one value; NaN for none).
+fn mean_and_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+    (mean, sd)
+}
+
 /// [`mean_sd`] to `decimals` decimals.
 fn mean_sd_to(v: &[f64], decimals: usize) -> String {
     match v.len() {
         0 => "–".to_string(),
         1 => format!("{:.decimals$}", v[0]),
-        n => {
-            let mean = v.iter().sum::<f64>() / n as f64;
-            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
+        _ => {
+            let (mean, sd) = mean_and_sd(v);
             format!("{mean:.decimals$} ± {sd:.decimals$}")
         }
     }
@@ -116,9 +123,7 @@ fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
     let control = r.untrained.as_ref().and_then(|u| u.prototypes.as_ref());
     // "v against the control's c (above / within the spread of / below it)".
     let against = |v: &[f64], c: Option<f64>| {
-        let n = v.len() as f64;
-        let mean = v.iter().sum::<f64>() / n;
-        let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+        let (mean, sd) = mean_and_sd(v);
         let verdict = |c: f64| if mean - sd > c { "above it" } else if mean + sd < c { "below it" } else if sd > 0.0 { "within the spread" } else { "level with it" };
         match c {
             Some(c) => format!("{} against the control's {c:.3} ({})", mean_sd(v), verdict(c)),

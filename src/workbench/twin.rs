@@ -2,7 +2,9 @@
 //! walks scored against the twin rendered at their poses, each `blocks` entry of the frozen
 //! network measured as the descriptor's layer, and, with `fit`, the twin fitted to the
 //! reference walk and the query walk scored again with it. Rendering and describing take
-//! seconds to a minute, so the stage runs every time instead of being cached.
+//! seconds to a minute, so the stage runs every time instead of being cached. Also the
+//! `[render] fit` stage (`Workbench::fitted`): the scene fitted to the reference walk
+//! before its training set is rendered, cached like any stage.
 
 use super::experiment::{Experiment, TwinCheck};
 use super::WorkbenchError;
@@ -77,10 +79,37 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
     Ok((scores, blocks))
 }
 
+impl super::Workbench<'_> {
+    /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
+    /// reference walk into `out/fit-PARTS/` ([`fit_scene`]); None for the scene
+    /// as it is — also when `[real]` names a walk that is not there, as on a machine
+    /// without the real data, where every real stage is skipped too (logged; the report's
+    /// target says so).
+    pub(super) fn fitted(&mut self, render: &super::experiment::Render) -> Result<Option<PathBuf>, WorkbenchError> {
+        if render.fit.is_empty() {
+            return Ok(None);
+        }
+        let exp = self.exp;
+        let real = exp.real.as_ref().ok_or_else(|| WorkbenchError::Experiment("[render] fit: the twin is fitted to the reference walk of [real], which this experiment does not have".into()))?;
+        if !PlaceSet::detect(&real.data) {
+            (self.stages.log)(format!("fit the twin: skipped, no reference walk at {} (ref/, query/, ground_truth.csv); the scene renders as written", real.data.display()));
+            return Ok(None);
+        }
+        let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
+        let parts: Vec<&str> = render.fit.iter().map(|p| p.name()).collect();
+        let scene_sha = crate::dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| super::io(&render.scene, e))?);
+        let key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
+        let hash = super::stage::hash_of(&key);
+        let dir = if render.scene == exp.render.scene { format!("fit-{}", parts.join("-")) } else { format!("fit-{}-{}", parts.join("-"), &hash[..8]) };
+        self.stage(&dir, &format!("fit the twin ({})", parts.join(", ")), super::Stage::Render, &hash, |d, log| fit_scene(exp, render, &walks, d, log))?;
+        Ok(Some(self.out.join(dir).join("fitted.toml")))
+    }
+}
+
 /// Fits `render.scene` to the reference walk of `walks` (`render.fit`'s parts, not the
 /// camera) into `dir` (`fit.json`, `fitted.toml` and its photo textures), through the
 /// `[twin]` pose set and camera when the experiment has one.
-pub(super) fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, walks: &PlaceSet, dir: &Path, log: &mut dyn FnMut(String)) -> Result<(), WorkbenchError> {
+fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, walks: &PlaceSet, dir: &Path, log: &mut dyn FnMut(String)) -> Result<(), WorkbenchError> {
     // `Experiment::load` refuses the camera here (its search needs the descriptor).
     let parts = crate::twin::run::Parts { camera: false, ..crate::twin::run::Parts::of(&render.fit) };
     let mut renderer = renderer_of(&render.scene, "[render] fit")?;
