@@ -631,6 +631,13 @@ fn report_compare_fails_on_a_stated_regression() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--fail-on-drop must be"));
 }
 
+/// How many stages under `dir` have finished: the `stage.json` records the stage cache
+/// writes last.
+fn stage_records(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    entries.flatten().map(|e| if e.file_type().is_ok_and(|t| t.is_dir()) { stage_records(&e.path()) } else { usize::from(e.file_name() == "stage.json") }).sum()
+}
+
 #[test]
 fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
     // `simgap workbench` killed with SIGKILL three times at seeded random moments, then run
@@ -651,7 +658,12 @@ fn a_workbench_killed_at_random_points_resumes_to_the_same_results() {
     let o = run(&straight).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let full = started.elapsed().as_millis() as u64;
-    let kills = common::sigkill_at_random_moments(3, full / 5..full * 3 / 4, 11, |_| run(&killed));
+    // Each run is killed within a short while of finishing one more stage of its own (the
+    // kill timed from the killed run's progress, not from another run's wall time, which a
+    // resumed run no longer needs): three runs, each past one more stage, leave room for
+    // at least two kills.
+    let stages_done = || stage_records(&killed);
+    let kills = common::sigkill_after_progress(3, 0..(full / 8).max(5), 11, Some(&stages_done), |_| run(&killed));
     assert!(kills >= 2, "only {kills} of 3 runs were still running when killed");
     let o = run(&killed).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
