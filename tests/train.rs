@@ -318,3 +318,56 @@ fn the_contrastive_term_joins_the_loss_and_needs_poses() {
     let err = train::train(&r, run.path(), false, |_, _, _| {}, |_| {}).unwrap_err().to_string();
     assert!(err.contains("needs a pose"), "{err}");
 }
+
+#[test]
+fn interpolation_to_the_start_blends_the_body_and_keeps_the_trained_head() {
+    // A vil-micro trained one epoch from a saved start, then measured at α 1, 0.5 and 0
+    // of the way from that start: every body tensor is the hand blend of the two, the head
+    // the trained one.
+    let data = rendered(2, 32);
+    let tmp = tempfile::tempdir().unwrap();
+    let set = ImageSet::open(&data).unwrap();
+    let start = simgap::model::build("vil-micro", set.classes.len(), 32, 9, &simgap::model::device()).unwrap();
+    let ckpt = tmp.path().join("start.safetensors");
+    start.params().save(&ckpt).unwrap();
+    let mut r = recipe(&data, 32, 1);
+    r.init = Some(ckpt.clone());
+    train::train(&r, &tmp.path().join("run"), false, |_, _, _| {}, |_| {}).unwrap();
+    let load = || train::load_run(&tmp.path().join("run"), "last", &simgap::model::device()).unwrap().1;
+    let values = |m: &dyn simgap::model::ImageModel| -> std::collections::BTreeMap<String, Vec<f32>> { m.params().all().iter().map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())).collect() };
+    let (trained, begun) = (values(load().as_ref()), values(start.as_ref()));
+    let head = load().head_prefix();
+    let moved = trained.keys().filter(|n| !n.starts_with(head) && trained[*n] != begun[*n]).count();
+    assert!(moved > 0, "one epoch moved the body");
+    for alpha in [1.0f32, 0.5, 0.0] {
+        let m = load();
+        train::interpolate_to_start(m.as_ref(), &r, alpha as f64).unwrap();
+        for (name, got) in values(m.as_ref()) {
+            let want: Vec<f32> = if name.starts_with(head) { trained[&name].clone() } else { trained[&name].iter().zip(&begun[&name]).map(|(t, s)| (1.0 - alpha) * s + alpha * t).collect() };
+            assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-6 * (1.0 + w.abs())), "α {alpha}: {name}");
+        }
+    }
+    // A random start has nothing to go back to.
+    let e = train::interpolate_to_start(load().as_ref(), &recipe(&data, 32, 1), 0.5).unwrap_err().to_string();
+    assert!(e.contains("needs pretrained start weights"), "{e}");
+    // `simgap model interpolate` writes the same blend as one safetensors file.
+    let cli = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_simgap")).arg("model").arg("interpolate").arg(tmp.path().join("run")).args(args).output().unwrap();
+    let out = tmp.path().join("half.safetensors");
+    let o = cli(&["--alpha", "0.5", "--weights", "last", "--to", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let written = Params::read_safetensors(&out, &simgap::model::device()).unwrap();
+    let m = load();
+    train::interpolate_to_start(m.as_ref(), &r, 0.5).unwrap();
+    for (name, want) in values(m.as_ref()) {
+        assert_eq!(written[&name].flatten_all().unwrap().to_vec1::<f32>().unwrap(), want, "{name}");
+    }
+    // Bad input: a weight outside [0, 1], an output that is not safetensors — an error
+    // naming it and no file.
+    for (args, expect, file) in [(["--alpha", "1.5"], "interpolation weight 1.5 is not in [0, 1]", "bad.safetensors"), (["--alpha", "0.5"], "the output must be a .safetensors file", "bad.bin")] {
+        let to = tmp.path().join(file);
+        let o = cli(&[args[0], args[1], "--to", to.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(expect), "{err}");
+        assert!(!to.exists());
+    }
+}

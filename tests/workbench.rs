@@ -92,7 +92,11 @@ train = {{ crop = [1, 1] }}
 name = "More renders, last epoch"
 render = {{ per_class = 4 }}
 train = {{ crop = [1, 1], weights = "last" }}
-{}"#,
+{}
+[[levers]]
+name = "Main runs, last epoch"
+train = {{ weights = "last" }}
+"#,
         scene.display(),
         if Path::new(real).join("ref").is_dir() { "levers = { CORAL = 0.0 }" } else { "" },
         // With walks to adapt to, an FDA lever towards the unlabelled reference walk.
@@ -167,8 +171,13 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let gate = r.gates.iter().find(|g| g.0.starts_with("real query walk by the renders' class means")).expect("the class-means gate");
     assert_eq!(gate.1, means.by_reference.top1, "the strict figure is gated");
     // The lever: its own render (4 per class), no cropping, both seeds of the main recipe.
-    assert_eq!(r.levers.len(), 4);
+    assert_eq!(r.levers.len(), 5);
     let lever = &r.levers[0];
+    // A lever with the main recipe measures the main runs (here their last weights):
+    // nothing trained again.
+    assert!(log.iter().any(|l| l.starts_with("train lever Main runs, last epoch seed 0: cached")), "{log:?}");
+    assert!(log.iter().any(|l| l.starts_with("train lever Main runs, last epoch seed 5: cached")), "{log:?}");
+    assert!(!out.join("train-lever-main-runs--last-epoch-seed-0").exists() && !out.join("train-lever-main-runs--last-epoch-seed-5").exists());
     // The second lever measures the same runs' last weights: no render or training of its own.
     assert!(log.iter().any(|l| l.starts_with("train lever More renders, last epoch seed 5: cached")), "{log:?}");
     assert!(!out.join("render-lever-more-renders--last-epoch").exists() && !out.join("train-lever-more-renders--last-epoch-seed-0").exists());
@@ -383,6 +392,7 @@ fn every_shipped_experiment_file_loads() {
         ("[[levers]]\nname = \"j\"\ntrain = { align = { method = \"mmd\", target = \"x\" } }\n", "lever `j`: train: unknown variant `mmd`"),
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
         ("[[levers]]\nname = \"k\"\nrender = { pose_set = \"walk\" }\n", "lever `k`: `pose_set` cannot change in a lever"),
+        ("[[levers]]\nname = \"l\"\ntrain = { interpolate = 1.5 }\n", "lever `l`: train.interpolate = 1.5: the weight of the trained weights must lie in [0, 1]"),
     ] {
         // The default experiment has its own [test_renders]: replaced, not repeated.
         let text = match extra.strip_prefix("[test_renders]\n") {
@@ -417,6 +427,15 @@ fn every_shipped_experiment_file_loads() {
     std::fs::write(bad.path().join("z.toml"), crop).unwrap();
     let err = Experiment::load(&bad.path().join("z.toml")).unwrap_err().to_string();
     assert!(err.contains("z.toml: [train] crop = [0, 1]: needs 0 < lo"), "{err}");
+    // Interpolated weights are measured by levers, and only from a pretrained start.
+    std::fs::write(bad.path().join("i.toml"), default.replacen("flip = false", "flip = false\ninterpolate = 0.5", 1)).unwrap();
+    let err = Experiment::load(&bad.path().join("i.toml")).unwrap_err().to_string();
+    assert!(err.contains("i.toml: [train] interpolate is a lever setting"), "{err}");
+    let random_start = default.lines().filter(|l| !l.starts_with("init = ")).collect::<Vec<_>>().join("\n");
+    assert_ne!(random_start, default);
+    std::fs::write(bad.path().join("j.toml"), format!("{random_start}\n[[levers]]\nname = \"wise\"\ntrain = {{ interpolate = 0.5 }}\n")).unwrap();
+    let err = Experiment::load(&bad.path().join("j.toml")).unwrap_err().to_string();
+    assert!(err.contains("j.toml: lever `wise`: train.interpolate needs [train] init"), "{err}");
 }
 
 /// Headless Chromium, when installed (`SIMGAP_REQUIRE_BROWSER=1`, set by `simgap.sh test`

@@ -1,4 +1,5 @@
-//! `simgap model info`, `simgap model forward` and `simgap model convert`.
+//! `simgap model info`, `simgap model forward`, `simgap model convert` and `simgap model
+//! interpolate`.
 
 use crate::model::checkpoint::Family;
 use crate::model::{self, weights};
@@ -56,6 +57,24 @@ pub enum ModelAction {
         /// Classes for `--preset` (default: the checkpoint head's).
         #[arg(long)]
         classes: Option<usize>,
+    },
+    /// Writes a finished training run's weights moved back towards the pretrained weights it
+    /// started from (its recipe's `init`): `(1 − alpha)·init + alpha·trained`, the trained
+    /// head kept (WiSE-FT weight-space ensembling), as one safetensors file that `--init`,
+    /// `model forward` and `train --init` read.
+    Interpolate {
+        /// The training run's folder (its recipe.json and weights).
+        run: PathBuf,
+        /// The trained weights' share, in [0, 1] (1: the trained weights, 0: the start's
+        /// under the trained head).
+        #[arg(long)]
+        alpha: f64,
+        /// Which of the run's weights: `best` or `last`.
+        #[arg(long, default_value = "best", value_parser = ["best", "last"])]
+        weights: String,
+        /// Output `.safetensors`.
+        #[arg(long)]
+        to: PathBuf,
     },
 }
 
@@ -128,6 +147,17 @@ pub fn run(action: ModelAction) -> Result<()> {
                 }
             }
             println!("{}", to.display());
+            Ok(())
+        }
+        ModelAction::Interpolate { run, alpha, weights, to } => {
+            if to.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+                bail!("{}: the output must be a .safetensors file", to.display());
+            }
+            let (recipe, m) = crate::train::load_run(&run, &weights, &Device::Cpu).with_context(|| format!("{}: not a finished training run", run.display()))?;
+            crate::train::interpolate_to_start(m.as_ref(), &recipe, alpha).with_context(|| format!("{}", run.display()))?;
+            m.params().save(&to)?;
+            let start = recipe.init.as_ref().map_or(String::new(), |p| p.display().to_string());
+            println!("{}: (1 − {alpha})·{start} + {alpha}·{}'s {weights} weights, the head as trained", to.display(), run.display());
             Ok(())
         }
     }

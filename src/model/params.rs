@@ -153,6 +153,27 @@ impl Params {
         Ok(())
     }
 
+    /// Moves every parameter whose name does not start with `keep` (the head, which the
+    /// start has none of for these classes) to `(1 − alpha)·start + alpha·self`: the
+    /// weight-space ensemble of a trained network with the weights its training started
+    /// from (WiSE-FT, Wortsman et al., CVPR 2022), BatchNorm running statistics included.
+    /// `alpha` 1 keeps the trained weights, 0 the start's. `start` must hold every such
+    /// name with its shape; nothing is written unless all of them do.
+    pub fn interpolate_from(&self, start: &Params, alpha: f64, keep: &str) -> Result<(), ModelError> {
+        let moved: Vec<(&String, &Var)> = self.vars.iter().filter(|(n, _)| !n.starts_with(keep)).collect();
+        for (name, var) in &moved {
+            let s = start.vars.get(*name).ok_or_else(|| ModelError::Weights(format!("interpolation: the start has no parameter `{name}`")))?;
+            if s.dims() != var.dims() {
+                return Err(ModelError::Weights(format!("interpolation: `{name}` has shape {:?} in the start, {:?} here", s.dims(), var.dims())));
+            }
+        }
+        for (name, var) in moved {
+            let blended = ((start.vars[name].as_tensor() * (1.0 - alpha))? + (var.as_tensor() * alpha)?)?;
+            var.set(&blended)?;
+        }
+        Ok(())
+    }
+
     /// Writes every parameter to a safetensors file (atomically).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let map: std::collections::HashMap<String, Tensor> = self.vars.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
@@ -163,5 +184,45 @@ impl Params {
     pub fn read_safetensors(path: &Path, device: &Device) -> Result<BTreeMap<String, Tensor>, ModelError> {
         let map = candle_core::safetensors::load(path, device).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
         Ok(map.into_iter().collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(values: &[(&str, [f32; 2])]) -> Params {
+        let mut p = Params::new(0, &Device::Cpu);
+        for (name, v) in values {
+            p.make(name, &[2], Init::Zeros).unwrap();
+            p.set(name, &Tensor::new(v, &Device::Cpu).unwrap()).unwrap();
+        }
+        p
+    }
+
+    fn value(p: &Params, name: &str) -> Vec<f32> {
+        p.all()[name].as_tensor().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn interpolation_moves_all_but_the_kept_prefix_towards_the_start() {
+        let trained = params(&[("body.w", [1.0, 3.0]), ("bn.running_var", [2.0, 2.0]), ("head.w", [5.0, 7.0])]);
+        let start = params(&[("body.w", [3.0, -1.0]), ("bn.running_var", [4.0, 0.0]), ("head.w", [0.0, 0.0])]);
+        trained.interpolate_from(&start, 0.25, "head.").unwrap();
+        // 0.75·start + 0.25·trained, by hand.
+        assert_eq!(value(&trained, "body.w"), [2.5, 0.0]);
+        assert_eq!(value(&trained, "bn.running_var"), [3.5, 0.5]);
+        assert_eq!(value(&trained, "head.w"), [5.0, 7.0]);
+        trained.interpolate_from(&start, 1.0, "head.").unwrap();
+        assert_eq!(value(&trained, "body.w"), [2.5, 0.0]);
+    }
+
+    #[test]
+    fn a_start_that_does_not_fit_changes_nothing() {
+        let trained = params(&[("a", [1.0, 1.0]), ("b", [1.0, 1.0])]);
+        let start = params(&[("a", [0.0, 0.0])]);
+        let e = trained.interpolate_from(&start, 0.5, "head.").unwrap_err().to_string();
+        assert!(e.contains("no parameter `b`"), "{e}");
+        assert_eq!(value(&trained, "a"), [1.0, 1.0]);
     }
 }

@@ -286,6 +286,23 @@ pub fn build_model(recipe: &Recipe, device: &Device) -> Result<(Box<dyn ImageMod
     Ok((m, loaded))
 }
 
+/// Weight-space ensembling (WiSE-FT): moves `model`, trained by `recipe`, to
+/// `(1 − alpha)·start + alpha·trained` where start is the pretrained `init` the recipe
+/// starts from, the head kept as trained ([`crate::model::Params::interpolate_from`]).
+/// Training on renders narrows a pretrained network to what tells renders apart; part of
+/// the way back keeps more of what the start knew of real photos. A recipe without `init`
+/// (random start) is an error.
+pub fn interpolate_to_start(model: &dyn ImageModel, recipe: &Recipe, alpha: f64) -> Result<(), ModelError> {
+    if recipe.init.is_none() {
+        return Err(ModelError::Weights(format!("interpolating {} towards its start needs pretrained start weights (`init`): a random start has nothing to keep", recipe.model)));
+    }
+    if !(0.0..=1.0).contains(&alpha) {
+        return Err(ModelError::Weights(format!("interpolation weight {alpha} is not in [0, 1]")));
+    }
+    let (start, _) = build_model(recipe, &model.params().device().clone())?;
+    model.params().interpolate_from(start.params(), alpha, model.head_prefix())
+}
+
 /// The model of the finished run in `run` with its `weights` (`best` or `last`), and the
 /// run's recipe.
 pub fn load_run(run: &Path, weights: &str, device: &Device) -> Result<(Recipe, Box<dyn ImageModel>), ModelError> {

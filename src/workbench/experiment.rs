@@ -489,6 +489,12 @@ pub struct TrainSettings {
     /// start keeps what ImageNet learned there); none by default.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub freeze: Option<usize>,
+    /// A lever setting: measure each run's weights moved back towards the pretrained start,
+    /// `(1 − α)·init + α·trained` with the trained head (WiSE-FT,
+    /// [`crate::train::interpolate_to_start`]); α in [0, 1]. The runs are the same as
+    /// without it (cached and shared), only what is measured changes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interpolate: Option<f64>,
 }
 
 /// `[train] weights`: which weights of a training run are measured.
@@ -626,6 +632,14 @@ pub struct Gates {
 /// reference walk or other unlabelled frames, never the query walk or a folder holding it
 /// (the query walk is what is measured). Errors start with `prefix` (`[train] `, or `lever `x`: train.`).
 fn check_train_settings(exp: &Experiment, train: &TrainSettings, prefix: &str) -> Result<(), String> {
+    if let Some(a) = train.interpolate {
+        if !(0.0..=1.0).contains(&a) {
+            return Err(format!("{prefix}interpolate = {a}: the weight of the trained weights must lie in [0, 1]"));
+        }
+        if train.init.is_none() {
+            return Err(format!("{prefix}interpolate needs [train] init (the pretrained weights to interpolate towards)"));
+        }
+    }
     if let Some(m) = &train.metric {
         m.validate("metric").map_err(|e| format!("{prefix}{e}"))?;
     }
@@ -695,6 +709,11 @@ impl Experiment {
             crate::train::data::Augment::crop_of(c).map_err(|e| WorkbenchError::Experiment(format!("{}: [train] {e}", path.display())))?;
         }
         check_train_settings(&exp, &exp.train, "[train] ").map_err(|e| WorkbenchError::Experiment(format!("{}: {e}", path.display())))?;
+        if exp.train.interpolate.is_some() {
+            // The main model is fine-tuned and its stages keyed by its run: only levers
+            // measure interpolated weights.
+            return Err(WorkbenchError::Experiment(format!("{}: [train] interpolate is a lever setting (`[[levers]] train = {{ interpolate = 0.5 }}`): the main model is the trained one", path.display())));
+        }
         // `[render] fit` fits what needs no descriptor (the camera's search does).
         let fit_check = |r: &Render, what: &str| {
             if r.fit.contains(&crate::twin::run::Part::Camera) {

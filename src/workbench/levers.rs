@@ -27,7 +27,13 @@ impl Workbench<'_> {
         let mut rows = Vec::new();
         // Levers that differ only in which weights they measure share their runs: the
         // first lever's folder for each (render, recipe) is cached and loaded again.
-        let mut folders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
+        // The main recipe's own runs count among them, under the stages that trained them (a
+        // lever that only measures other weights, e.g. `interpolate`, trains nothing, and
+        // `--from levers` does not retrain the main model).
+        let mut folders: std::collections::HashMap<String, (String, Stage)> = std::iter::once((main.seed, "train".to_string(), Stage::Train))
+            .chain(exp.train.spread_seeds.iter().map(|&s| (s, format!("train-seed-{s}"), Stage::Compare)))
+            .map(|(seed, dir, stage)| (super::hash_of(&serde_json::json!({"render": main_render_hash, "recipe": Recipe { seed, ..main.clone() }})), (dir, stage)))
+            .collect();
         let mut renders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
         for lever in &exp.levers {
             let (render, train) = lever.apply(&exp.render, &exp.train).map_err(WorkbenchError::Experiment)?;
@@ -47,8 +53,11 @@ impl Workbench<'_> {
             for seed in std::iter::once(main.seed).chain(exp.train.spread_seeds.iter().copied()) {
                 let recipe = Recipe { seed, ..recipe_of(&train, &main.classes, data.clone())? };
                 let key = super::hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
-                let dir = folders.entry(key).or_insert_with(|| format!("train-lever-{slug}-seed-{seed}")).clone();
-                let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), Stage::Levers, &recipe, &render_hash, train.weights)?;
+                let (dir, stage) = folders.entry(key).or_insert_with(|| (format!("train-lever-{slug}-seed-{seed}"), Stage::Levers)).clone();
+                let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), stage, &recipe, &render_hash, train.weights)?;
+                if let Some(alpha) = train.interpolate {
+                    crate::train::interpolate_to_start(trained.model.as_ref(), &recipe, alpha)?;
+                }
                 let mut row = row_of(&train.model, None, &trained, on)?.0;
                 row.seed = Some(seed);
                 if fitted.is_some() && render.fit.contains(&crate::twin::run::Part::Texture) {

@@ -18,7 +18,7 @@ fn mean_sd(v: &[f64]) -> String {
 }
 
 /// The mean and sample standard deviation of `v` (sd 0 for one value; NaN for none).
-fn mean_and_sd(v: &[f64]) -> (f64, f64) {
+pub(super) fn mean_and_sd(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
     let mean = v.iter().sum::<f64>() / n;
     let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
@@ -156,12 +156,11 @@ struct Protocols {
     top1: Option<f64>,
     query_top1: Option<f64>,
     macro_f1: Option<f64>,
-    /// (1) by the renders' centred class means ([`crate::eval::prototypes`]): the query
-    /// walk's top-1 and within ±1 centred on the reference walk, top-1 centred on itself,
-    /// top-1 self-labelled on the reference walk, and (fine-tuned) top-1 with the labelled
-    /// real frames' class means joined, joined and self-labelled on the reference walk, and
-    /// alone.
-    prototypes: [Option<f64>; 7],
+    /// (1) by the renders' centred class means ([`crate::eval::prototypes`]).
+    renders: RenderMeanCells,
+    /// (1) with the class means of labelled real frames (fine-tuned runs; the control's
+    /// rows of their own).
+    labelled: LabelledMeanCells,
     twin_top1: Option<f64>,
     twin_within_one: Option<f64>,
     /// (2) with each side less its own mean (what every real frame shares, and every render).
@@ -178,7 +177,8 @@ impl Protocols {
             top1: Some(f.classification.top1),
             query_top1: f.query_classification.as_ref().map(|c| c.top1),
             macro_f1: Some(f.classification.macro_f1),
-            prototypes: prototype_cells(&f.prototypes),
+            renders: RenderMeanCells::of(&f.prototypes),
+            labelled: LabelledMeanCells::of(f.prototypes.as_ref().and_then(|p| p.with_real.first())),
             twin_top1: f.localisation.as_ref().map(|l| l.top1),
             twin_within_one: f.localisation.as_ref().map(|l| l.within_one),
             twin_centred: [f.localisation.as_ref().map(|l| l.centred_top1), f.localisation.as_ref().map(|l| l.centred_within_one)],
@@ -193,7 +193,8 @@ impl Protocols {
             top1: c.target.as_ref().map(|t| t.top1),
             query_top1: c.target_query.as_ref().map(|t| t.top1),
             macro_f1: c.target.as_ref().map(|t| t.macro_f1),
-            prototypes: prototype_cells(&c.target_prototypes),
+            renders: RenderMeanCells::of(&c.target_prototypes),
+            labelled: LabelledMeanCells::of(c.target_prototypes.as_ref().and_then(|p| p.with_real.first())),
             twin_top1: c.target_localisation.as_ref().map(|l| l.top1),
             twin_within_one: c.target_localisation.as_ref().map(|l| l.within_one),
             twin_centred: [c.target_localisation.as_ref().map(|l| l.centred_top1), c.target_localisation.as_ref().map(|l| l.centred_within_one)],
@@ -204,14 +205,39 @@ impl Protocols {
     }
 }
 
-/// The [`Protocols::prototypes`] cells of a run's prototype classification.
-fn prototype_cells(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> [Option<f64>; 7] {
-    match p {
-        Some(p) => {
-            let real = p.with_real.first();
-            [Some(p.by_reference.top1), Some(p.by_reference.within_one()), Some(p.by_walk.top1), p.self_labelled.as_ref().map(|c| c.top1), real.map(|w| w.joined.top1), real.and_then(|w| w.joined_self_labelled.as_ref()).map(|c| c.top1), real.map(|w| w.real_only.top1)]
-        }
-        None => [None; 7],
+/// The query walk by the renders' class means: top-1 and within ±1 centred on the
+/// reference walk, top-1 centred on itself, top-1 self-labelled on the reference walk.
+#[derive(Default)]
+struct RenderMeanCells {
+    strict: Option<f64>,
+    within_one: Option<f64>,
+    walk_centred: Option<f64>,
+    self_labelled: Option<f64>,
+}
+
+impl RenderMeanCells {
+    fn of(p: &Option<crate::eval::prototypes::PrototypeFigures>) -> Self {
+        p.as_ref().map_or_else(Self::default, |p| RenderMeanCells {
+            strict: Some(p.by_reference.top1),
+            within_one: Some(p.by_reference.within_one()),
+            walk_centred: Some(p.by_walk.top1),
+            self_labelled: p.self_labelled.as_ref().map(|c| c.top1),
+        })
+    }
+}
+
+/// The query walk by the class means of labelled reference frames: joined with the
+/// renders', joined and self-labelled on the rest of the reference walk, and alone (top-1).
+#[derive(Default)]
+struct LabelledMeanCells {
+    joined: Option<f64>,
+    joined_self_labelled: Option<f64>,
+    alone: Option<f64>,
+}
+
+impl LabelledMeanCells {
+    fn of(w: Option<&crate::eval::prototypes::WithReal>) -> Self {
+        w.map_or_else(Self::default, |w| LabelledMeanCells { joined: Some(w.joined.top1), joined_self_labelled: w.joined_self_labelled.as_ref().map(|c| c.top1), alone: Some(w.real_only.top1) })
     }
 }
 
@@ -226,16 +252,12 @@ fn protocols_table(r: &Results) -> String {
     if let Some(u) = &r.untrained {
         let control = if r.init.is_some() { "the network at its initial weights (control)" } else { "the network untrained (control)" };
         // Its labelled-frame cells have rows of their own below.
-        let mut figures = Protocols::of(u);
-        figures.prototypes[4..].fill(None);
+        let figures = Protocols { labelled: LabelledMeanCells::default(), ..Protocols::of(u) };
         groups.push((control.to_string(), vec![figures]));
         // The control with each fraction's labelled reference frames as class means alone:
         // only their two cells.
         for w in u.prototypes.iter().flat_map(|p| &p.with_real) {
-            let mut cells = Protocols::default();
-            cells.prototypes[4] = Some(w.joined.top1);
-            cells.prototypes[5] = w.joined_self_labelled.as_ref().map(|c| c.top1);
-            cells.prototypes[6] = Some(w.real_only.top1);
+            let cells = Protocols { labelled: LabelledMeanCells::of(Some(w)), ..Protocols::default() };
             groups.push((format!("{control}, class means of {} labelled ref frames", w.frames), vec![cells]));
         }
     }
@@ -251,7 +273,7 @@ fn protocols_table(r: &Results) -> String {
     let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; self-labelled on ref: the class means joined with those of the unlabelled reference walk labelled by them, until the labels settle; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders', joined and self-labelled on the rest of the reference walk, and alone); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means self-labelled on ref | (1) class means with the labelled real frames | (1) with the labelled real frames, self-labelled on ref | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.prototypes[0]), col(&|p| p.prototypes[1]), col(&|p| p.prototypes[2]), col(&|p| p.prototypes[3]), col(&|p| p.prototypes[4]), col(&|p| p.prototypes[5]), col(&|p| p.prototypes[6]), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.renders.strict), col(&|p| p.renders.within_one), col(&|p| p.renders.walk_centred), col(&|p| p.renders.self_labelled), col(&|p| p.labelled.joined), col(&|p| p.labelled.joined_self_labelled), col(&|p| p.labelled.alone), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }

@@ -125,9 +125,7 @@ impl SeedFigures {
 
 /// `mean ± sd` (sample sd) of a figure over seeds, in per cent or plain.
 fn spread(values: &[f64], percent: bool) -> String {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let sd = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+    let (mean, sd) = crate::workbench::report::mean_and_sd(values);
     if percent { format!("{:.1} ± {:.1} %", 100.0 * mean, 100.0 * sd) } else { format!("{mean:.3} ± {sd:.3}") }
 }
 
