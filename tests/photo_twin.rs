@@ -29,7 +29,7 @@ fn a_lever_renders_the_twin_with_photo_textures_baked_from_the_reference_walk() 
     m.params().save(&weights).unwrap();
     let text = |fit_main: &str, real_table: &str| {
         format!(
-            "[experiment]\nname = \"photo\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 2\n{fit_main}[train]\nmodel = \"vil-micro\"\nsize = 32\nepochs = 1\n{real_table}[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n[twin]\npose_set = \"walk\"\nfit = [\"texture\"]\nweights = \"{}\"\nsize = [64, 48]\n[[levers]]\nname = \"photo\"\nrender = {{ fit = [\"texture\"] }}\n",
+            "[experiment]\nname = \"photo\"\n[render]\nscene = \"{}\"\npose_set = \"places\"\nprofile = \"none\"\nper_class = 2\n{fit_main}[train]\nmodel = \"vil-micro\"\nsize = 32\nepochs = 1\n{real_table}[finetune]\nfractions = []\nfreeze = 1\nepochs = 1\nlr = 1e-3\n[twin]\npose_set = \"walk\"\nfit = [\"texture\"]\nweights = \"{}\"\nsize = [64, 48]\n[[levers]]\nname = \"photo\"\nrender = {{ fit = [\"texture\"] }}\n[[levers]]\nname = \"photo, 2 m tiles\"\nrender = {{ fit = [\"texture\"], texture_tile_m = 2.0 }}\n",
             scene.display(),
             weights.display()
         )
@@ -63,6 +63,15 @@ fn a_lever_renders_the_twin_with_photo_textures_baked_from_the_reference_walk() 
     assert_eq!(r.twin.len(), 3);
     assert!(r.twin[2].scene.ends_with("twin/fit/fitted.toml"), "{}", r.twin[2].scene.display());
     assert_eq!(std::fs::read(out.join("twin/fit/photo-texture/atlas.json")).unwrap(), std::fs::read(out.join("fit-texture/photo-texture/atlas.json")).unwrap(), "one bake, deterministic");
+    // `texture_tile_m`: the second lever's bake has 2 m tiles, in a folder of its own (the
+    // first's keeps the default 4 m), and its renders come from it.
+    let tile_m = |atlas: &Path| -> f64 { serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(atlas).unwrap()).unwrap()["tile_m"].as_f64().unwrap() };
+    assert_eq!(tile_m(&out.join("fit-texture/photo-texture/atlas.json")), 4.0);
+    let fine: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).filter(|n| n.starts_with("fit-texture-")).collect();
+    let [fine] = &fine[..] else { panic!("one fit folder for 2 m tiles: {fine:?}") };
+    assert_eq!(tile_m(&out.join(fine).join("photo-texture/atlas.json")), 2.0);
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("render-lever-photo--2-m-tiles/data/run.json")).unwrap()).unwrap();
+    assert!(run["scene"].as_str().unwrap().ends_with(&format!("{fine}/fitted.toml")), "{}", run["scene"]);
     // A fit needs the reference walk.
     std::fs::write(tmp.path().join("no-real.toml"), text("fit = [\"texture\"]\n", "")).unwrap();
     let exp = Experiment::load(&tmp.path().join("no-real.toml")).unwrap();

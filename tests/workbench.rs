@@ -393,6 +393,8 @@ fn every_shipped_experiment_file_loads() {
         ("[test_renders]\nper_class = 5\nseed = 1\n", "[test_renders] needs per_class > 0 and a seed other than [render] seed 1"),
         ("[[levers]]\nname = \"k\"\nrender = { pose_set = \"walk\" }\n", "lever `k`: `pose_set` cannot change in a lever"),
         ("[[levers]]\nname = \"l\"\ntrain = { interpolate = 1.5 }\n", "lever `l`: train.interpolate = 1.5: the weight of the trained weights must lie in [0, 1]"),
+        ("[[levers]]\nname = \"m\"\nrender = { fit = [], texture_tile_m = 2.0 }\n", "lever `m`: render.texture_tile_m needs `texture` among the fitted parts"),
+        ("[[levers]]\nname = \"n\"\nrender = { texture_tile_m = 0.01 }\n", "lever `n`: render.texture_tile_m = 0.01 must be in [0.05, 100] metres"),
     ] {
         // The default experiment has its own [test_renders]: replaced, not repeated.
         let text = match extra.strip_prefix("[test_renders]\n") {

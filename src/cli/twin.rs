@@ -83,7 +83,7 @@ pub enum TwinAction {
         #[arg(long, value_delimiter = ',', default_value = "camera,appearance")]
         parts: Vec<twin::run::Part>,
         /// Side of a photo-texture tile in metres (`--parts texture`).
-        #[arg(long, default_value_t = 4.0)]
+        #[arg(long, default_value_t = twin::run::TILE_M)]
         tile_m: f32,
         /// The descriptor the objective compares: the pretrained grid (default) or HOG.
         #[arg(long)]

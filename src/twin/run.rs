@@ -225,6 +225,11 @@ impl Parts {
     }
 }
 
+/// The side of a photo-texture tile (m) unless one is asked for: 4 m, measured on the real
+/// corridor as the best plain-descriptor fidelity (docs/twin.md, "Photo textures on the real
+/// corridor").
+pub const TILE_M: f32 = 4.0;
+
 /// How to fit: every `every`-th real frame (the texture and the trajectory read every
 /// frame), `rounds` rounds of the camera's search and of each frame's, `updates` updates of the materials, photo-texture tiles
 /// of `tile_m` metres.

@@ -421,6 +421,11 @@ pub struct Render {
     /// The renders come from the fitted scene; the query walk stays the test.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fit: Vec<crate::twin::run::Part>,
+    /// Side of the photo-texture tiles `fit = ["texture"]` bakes, in metres (default
+    /// [`crate::twin::run::TILE_M`]); finer tiles are sharper where the walk saw a surface
+    /// closely and blurrier where few frames saw it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub texture_tile_m: Option<f32>,
 }
 
 /// `[train]`.
@@ -718,6 +723,12 @@ impl Experiment {
         let fit_check = |r: &Render, what: &str| {
             if r.fit.contains(&crate::twin::run::Part::Camera) {
                 return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `camera` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display())));
+            }
+            if let Some(tile_m) = r.texture_tile_m {
+                if !r.fit.contains(&crate::twin::run::Part::Texture) {
+                    return Err(WorkbenchError::Experiment(format!("{}: {what}texture_tile_m needs `texture` among the fitted parts (fit = [\"texture\"])", path.display())));
+                }
+                crate::scene::photo_texture::check_tile_m(tile_m).map_err(|e| WorkbenchError::Experiment(format!("{}: {what}texture_{e}", path.display())))?;
             }
             crate::twin::run::Parts::of(&r.fit).check().map_err(|e| WorkbenchError::Experiment(format!("{}: {what}fit: {e}", path.display())))
         };

@@ -67,7 +67,7 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
         // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
         let fit_dir = out.join("twin").join("fit");
         let req = WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set, camera, places, out: &fit_dir };
-        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6, tile_m: 4.0 };
+        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6, tile_m: crate::twin::run::TILE_M };
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
         // The fitted scene as a user would load it (photo textures change its geometry).
         drop(renderer);
@@ -98,9 +98,13 @@ impl super::Workbench<'_> {
         let walks = PlaceSet::open(&real.data, real.on_corrupt())?;
         let parts: Vec<&str> = render.fit.iter().map(|p| p.name()).collect();
         let scene_sha = crate::dataset::manifest::sha256_hex(&std::fs::read(&render.scene).map_err(|e| super::io(&render.scene, e))?);
-        let key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
+        let mut key = serde_json::json!({"scene": scene_sha, "parts": parts, "reference": walks.references, "twin": exp.twin.as_ref().map(|t| (&t.pose_set, &t.camera))});
+        if let Some(tile_m) = render.texture_tile_m {
+            key["tile_m"] = tile_m.into();
+        }
         let hash = super::stage::hash_of(&key);
-        let dir = if render.scene == exp.render.scene { format!("fit-{}", parts.join("-")) } else { format!("fit-{}-{}", parts.join("-"), &hash[..8]) };
+        let main_fit = render.scene == exp.render.scene && render.texture_tile_m == exp.render.texture_tile_m;
+        let dir = if main_fit { format!("fit-{}", parts.join("-")) } else { format!("fit-{}-{}", parts.join("-"), &hash[..8]) };
         self.stage(&dir, &format!("fit the twin ({})", parts.join(", ")), super::Stage::Render, &hash, |d, log| fit_scene(exp, render, &walks, d, log))?;
         Ok(Some(self.out.join(dir).join("fitted.toml")))
     }
@@ -117,7 +121,7 @@ fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, wa
     let (pose_set, camera) = exp.twin.as_ref().map_or((None, None), |t| (t.pose_set.as_deref(), t.camera.as_deref()));
     let req = WalkRequest { scene: &render.scene, real: &real, frames: &walks.references, pose_set, camera, places: 1, out: dir };
     // Six rounds of each frame's search when the trajectory is fitted.
-    let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 6, updates: 6, tile_m: 4.0 };
+    let settings = crate::twin::run::FitSettings { parts, every: 3, rounds: 6, updates: 6, tile_m: render.texture_tile_m.unwrap_or(crate::twin::run::TILE_M) };
     crate::twin::run::fit_walk(&req, &mut renderer, &Descriptor::Hog, settings, |line| log(format!("fit: {line}"))).map_err(|e| WorkbenchError::Experiment(format!("[render] fit: {e}")))?;
     Ok(())
 }
