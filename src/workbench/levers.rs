@@ -30,9 +30,10 @@ impl Workbench<'_> {
         // The main recipe's own runs count among them, under the stages that trained them (a
         // lever that only measures other weights, e.g. `interpolate`, trains nothing, and
         // `--from levers` does not retrain the main model).
+        let run_key = |render_hash: &str, recipe: &Recipe| super::hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
         let mut folders: std::collections::HashMap<String, (String, Stage)> = std::iter::once((main.seed, "train".to_string(), Stage::Train))
             .chain(exp.train.spread_seeds.iter().map(|&s| (s, format!("train-seed-{s}"), Stage::Compare)))
-            .map(|(seed, dir, stage)| (super::hash_of(&serde_json::json!({"render": main_render_hash, "recipe": Recipe { seed, ..main.clone() }})), (dir, stage)))
+            .map(|(seed, dir, stage)| (run_key(main_render_hash, &Recipe { seed, ..main.clone() }), (dir, stage)))
             .collect();
         let mut renders: std::collections::HashMap<String, String> = std::collections::HashMap::new();
         for lever in &exp.levers {
@@ -52,8 +53,7 @@ impl Workbench<'_> {
             let mut runs = Vec::new();
             for seed in std::iter::once(main.seed).chain(exp.train.spread_seeds.iter().copied()) {
                 let recipe = Recipe { seed, ..recipe_of(&train, &main.classes, data.clone())? };
-                let key = super::hash_of(&serde_json::json!({"render": render_hash, "recipe": recipe}));
-                let (dir, stage) = folders.entry(key).or_insert_with(|| (format!("train-lever-{slug}-seed-{seed}"), Stage::Levers)).clone();
+                let (dir, stage) = folders.entry(run_key(&render_hash, &recipe)).or_insert_with(|| (format!("train-lever-{slug}-seed-{seed}"), Stage::Levers)).clone();
                 let trained = self.train(&dir, &format!("train lever {} seed {seed}", lever.name), stage, &recipe, &render_hash, train.weights)?;
                 if let Some(alpha) = train.interpolate {
                     crate::train::interpolate_to_start(trained.model.as_ref(), &recipe, alpha)?;
