@@ -90,8 +90,11 @@ fn a_lever_renders_the_twin_with_photo_textures_baked_from_the_reference_walk() 
         assert!(run["scene"].as_str().unwrap().ends_with("scenes/office_corridor.toml"), "{dir}: {}", run["scene"]);
     }
     assert!(r.levers[0].runs[0].real_data.as_deref().is_none_or(|d| !d.contains("photo textures")), "{:?}", r.levers[0].runs[0].real_data);
-    // The camera is not fitted there: refused on load, naming the lever.
-    std::fs::write(tmp.path().join("camera.toml"), text("", "").replace("fit = [\"texture\"] }", "fit = [\"camera\"] }")).unwrap();
-    let e = Experiment::load(&tmp.path().join("camera.toml")).unwrap_err().to_string();
-    assert!(e.contains("lever `photo`: render.fit") && e.contains("simgap twin fit"), "{e}");
+    // The camera and the layout are not fitted there: refused on load, naming the lever
+    // and the part.
+    for part in ["camera", "layout"] {
+        std::fs::write(tmp.path().join("searched.toml"), text("", "").replace("fit = [\"texture\"] }", &format!("fit = [\"{part}\", \"texture\"] }}"))).unwrap();
+        let e = Experiment::load(&tmp.path().join("searched.toml")).unwrap_err().to_string();
+        assert!(e.contains("lever `photo`: render.fit") && e.contains(&format!("`{part}` needs the descriptor's search")) && e.contains("simgap twin fit"), "{e}");
+    }
 }

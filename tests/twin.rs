@@ -452,3 +452,138 @@ fn a_trajectory_fit_recovers_each_frames_pose_and_bakes_sharper_textures() {
     let o = simgap(&["twin", "fit", &scene(), "--real", reference.to_str().unwrap(), "--out", tmp.path().join("alone").to_str().unwrap(), "--hog", "--parts", "trajectory"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("fit `texture` with it"), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn a_layout_renderer_renders_what_a_renderer_built_for_the_layout_renders() {
+    // The layout fit renders each candidate by setting its elements and lights on one
+    // renderer built without geometry; that must give the pixels of a renderer built for
+    // the candidate (here 0.3 m narrower, 0.2 m lower, most of its left wall's items 0.5 m
+    // on).
+    let path = std::path::PathBuf::from(scene());
+    let text = std::fs::read_to_string(&path).unwrap();
+    let (_, numbers) = simgap::scene::rewrite::corridor_numbers(&text, &path).unwrap();
+    let after_shutter = beyond_the_shutter(&numbers);
+    let values: Vec<f32> = numbers
+        .iter()
+        .map(|n| match n.key {
+            "width" => n.value - 0.3,
+            "height" => n.value - 0.2,
+            _ if n.item.is_some_and(|k| after_shutter.contains(&k)) => n.value + 0.5,
+            _ => n.value,
+        })
+        .collect();
+    let moved = simgap::scene::load_str(&simgap::scene::rewrite::with_corridor_numbers(&text, &numbers, &values), &path).unwrap();
+    let twin = simgap::scene::load(&path).unwrap();
+    let camera = twin.camera("fisheye").unwrap();
+    let views: Vec<simgap::render::View> = [2.0f32, 11.0, 27.0].iter().map(|&z| simgap::render::View { pose: simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.2, 1.1, -z), 8.0, 0.0, 0.0), ..simgap::render::View::of(camera) }).collect();
+    let gpu = simgap::render::device::open(None).unwrap();
+    let adapter = gpu.info.name.clone();
+    let mut fresh = simgap::render::Renderer::new(gpu, &moved).unwrap();
+    let mut layouts = simgap::twin::layout::LayoutRenderer::new(&adapter, &twin).unwrap();
+    // The twin first, so the moved layout replaces geometry the renderer holds.
+    let own = layouts.render(&twin, &views).unwrap();
+    let got = layouts.render(&moved, &views).unwrap();
+    for (k, v) in views.iter().enumerate() {
+        let f = fresh.render(v, simgap::render::Outputs::RGB).unwrap();
+        let want = image::RgbImage::from_raw(f.width, f.height, f.rgb).unwrap();
+        let (sum, n) = abs_difference(&want, &got[k]);
+        assert!(sum / n as f64 <= 0.05, "frame {k}: mean |difference| {}", sum / n as f64);
+        let (moved_by, _) = abs_difference(&want, &own[k]);
+        assert!(moved_by / n as f64 > 2.0, "frame {k}: the moved layout renders differently from the twin ({})", moved_by / n as f64);
+    }
+}
+
+/// The corridor's items on the left wall past its roller shutter (which stands at 2.9 m:
+/// the first door cannot move on), by index.
+fn beyond_the_shutter(numbers: &[simgap::scene::rewrite::CorridorNumber]) -> Vec<usize> {
+    numbers.iter().filter(|n| n.side.as_deref() == Some("left") && n.key == "from" && n.value > 4.0).map(|n| n.item.unwrap()).collect()
+}
+
+/// The corridor twin 0.2 m narrower with its left wall's items past the shutter 0.5 m
+/// further along, as `dir/moved-layout.toml`.
+fn moved_layout(dir: &Path) -> std::path::PathBuf {
+    let original = std::path::PathBuf::from(scene());
+    let text = std::fs::read_to_string(&original).unwrap();
+    let (_, numbers) = simgap::scene::rewrite::corridor_numbers(&text, &original).unwrap();
+    let after_shutter = beyond_the_shutter(&numbers);
+    let values: Vec<f32> = numbers
+        .iter()
+        .map(|n| match n.key {
+            "width" => n.value - 0.2,
+            _ if n.item.is_some_and(|k| after_shutter.contains(&k)) => n.value + 0.5,
+            _ => n.value,
+        })
+        .collect();
+    let path = dir.join("moved-layout.toml");
+    let new = simgap::scene::rewrite::rewrite(&simgap::scene::rewrite::with_corridor_numbers(&text, &numbers, &values), &original, &path, &[], "").unwrap();
+    std::fs::write(&path, new).unwrap();
+    path
+}
+
+#[test]
+fn a_layout_fit_recovers_a_narrower_corridor_and_moved_items_and_writes_them_into_the_scene() {
+    // A synthetic ground truth: the twin 0.2 m narrower with its left wall's doors, panels
+    // and lockers past the shutter 0.5 m further along renders the "real" walk; fitted from
+    // the twin (HOG, every 4th frame), the width and the items' shift come back and the
+    // other items stay where they are; the fitted scene carries the numbers and matches the walk
+    // better than the twin.
+    let tmp = tempfile::tempdir().unwrap();
+    let seed_frames = black_frames(tmp.path(), 111);
+    let moved = moved_layout(tmp.path());
+    let real = tmp.path().join("real");
+    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("fit");
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "4", "--rounds", "4", "--parts", "layout"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    assert!(fit["camera"].is_null() && fit["appearance"].is_null(), "{fit}");
+    let layout = &fit["layout"];
+    let objective = layout["objective"].as_array().unwrap();
+    assert!(objective[1].as_f64().unwrap() > objective[0].as_f64().unwrap() + 0.01, "{objective:?}");
+    let values = layout["values"].as_array().unwrap();
+    let value = |name: &str| values.iter().find(|v| v["name"] == name).unwrap_or_else(|| panic!("no {name}"))["fitted"].as_f64().unwrap() as f32;
+    assert!((value("corridor[0].width") - 1.8).abs() <= 0.1, "width {}", value("corridor[0].width"));
+    // The mean move of each wall's items' edges.
+    let twin_text = std::fs::read_to_string(scene()).unwrap();
+    let (_, numbers) = simgap::scene::rewrite::corridor_numbers(&twin_text, Path::new(&scene())).unwrap();
+    let after_shutter = beyond_the_shutter(&numbers);
+    let shift = |moved: bool| {
+        let moves: Vec<f32> = numbers.iter().filter(|n| n.item.is_some_and(|k| after_shutter.contains(&k) == moved)).map(|n| value(&format!("corridor[0].items[{}].{}", n.item.unwrap(), n.key)) - n.value).collect();
+        moves.iter().sum::<f32>() / moves.len() as f32
+    };
+    assert!((shift(true) - 0.5).abs() <= 0.15, "the moved items moved by {} on average", shift(true));
+    assert!(shift(false).abs() <= 0.15, "the others moved by {} on average", shift(false));
+    // The fitted scene carries the fitted numbers.
+    let fitted = std::fs::read_to_string(out.join("fitted.toml")).unwrap();
+    let (_, written) = simgap::scene::rewrite::corridor_numbers(&fitted, &out.join("fitted.toml")).unwrap();
+    assert!(written.iter().zip(&numbers).all(|(w, n)| (w.value - value(&match n.item {
+        Some(k) => format!("corridor[0].items[{k}].{}", n.key),
+        None => format!("corridor[0].{}", n.key),
+    }))
+    .abs()
+        < 1e-3));
+    assert!(fitted.starts_with("# `") && fitted.contains("the corridor's layout"), "a header says what made the file");
+    // Scored as a plain scene, the fitted twin matches the walk better than the twin.
+    let own = |scene_file: &str, dir: &str| {
+        let o = simgap(&["twin", "score", scene_file, "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join(dir).to_str().unwrap(), "--hog-only"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        fidelity(&tmp.path().join(dir), "hog")["mean_own_similarity"].as_f64().unwrap()
+    };
+    let (before, after) = (own(&scene(), "twin-score"), own(out.join("fitted.toml").to_str().unwrap(), "fitted-score"));
+    assert!(after > before + 0.02, "own similarity {before} → {after}");
+    // A scene without a corridor, and one with photo textures, are refused by name.
+    let plain = tmp.path().join("plain.toml");
+    std::fs::write(&plain, "[scene]\nname = \"plain\"\n[[cameras]]\nname = \"fisheye\"\nmodel = \"fisheye\"\nresolution = [160, 120]\nfov_deg = 185\ncircle_px = 150\nposition = [0, 1.1, 0]\n[[materials]]\nname = \"white\"\n[[walls]]\npoints = [[1, 0], [1, -10]]\nheight = 2.5\nmaterial = \"white\"\n[[pose_sets]]\nname = \"walk\"\nkind = \"walk\"\npath = [[0, -0.5], [0, -9]]\nstep = 0.5\nheight = 1.1\n").unwrap();
+    let refused = |scene_file: &Path| {
+        let o = simgap(&["twin", "fit", scene_file.to_str().unwrap(), "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join("refused").to_str().unwrap(), "--hog", "--parts", "layout"]);
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let e = refused(&plain);
+    assert!(e.contains("plain.toml") && e.contains("no `[[corridor]]`"), "{e}");
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join("photo").to_str().unwrap(), "--parts", "texture", "--hog"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e = refused(&tmp.path().join("photo/fitted.toml"));
+    assert!(e.contains("fitted.toml") && e.contains("photo textures") && e.contains("fit the layout first"), "{e}");
+}

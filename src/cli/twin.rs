@@ -54,11 +54,12 @@ pub enum TwinAction {
         hog_only: bool,
     },
     /// Fit the twin to a real reference walk by analysis-by-synthesis: the camera (pose
-    /// offsets, fisheye focal length, centre and field of view), maximising each real
-    /// frame's similarity to the render at its pose plus a soft margin over the other
-    /// renders, then the materials' colours through the render's instance masks; writes
-    /// OUT/fit.json, OUT/fitted.toml (the scene with the fitted camera and materials
-    /// written in: score or render it as any scene) and, with
+    /// offsets, fisheye focal length, centre and field of view) and a corridor's layout,
+    /// maximising each real frame's similarity to the render at its pose plus a soft
+    /// margin over the other renders, then the materials' colours through the render's
+    /// instance masks, photo textures and the walk's trajectory; writes OUT/fit.json,
+    /// OUT/fitted.toml (the scene with the fitted parts written in: score or render it as
+    /// any scene) and, with
     /// --test, scores a held-out walk with the twin and with the fitted twin.
     Fit {
         /// The scene, the real reference walk (never the held-out walk) and where the
@@ -71,14 +72,16 @@ pub enum TwinAction {
         /// Fit on every k-th real frame.
         #[arg(long, default_value_t = 3)]
         every: usize,
-        /// Rounds of the camera's coordinate search, and of each frame's (`trajectory`).
+        /// Rounds of the camera's and the layout's coordinate searches, and of each
+        /// frame's (`trajectory`).
         #[arg(long, default_value_t = 6)]
         rounds: usize,
         /// Updates of the materials' colours.
         #[arg(long, default_value_t = 6)]
         updates: usize,
-        /// What to fit (`camera`, `appearance`, `trajectory`, `texture`; fitted in that
-        /// order; `trajectory` fits every frame's pose against a first bake of the texture
+        /// What to fit (`camera`, `layout`, `appearance`, `trajectory`, `texture`; fitted
+        /// in that order; `layout` moves a `[[corridor]]`'s width, height, branch and
+        /// items; `trajectory` fits every frame's pose against a first bake of the texture
         /// and bakes again from the fitted poses, so it needs `texture`).
         #[arg(long, value_delimiter = ',', default_value = "camera,appearance")]
         parts: Vec<twin::run::Part>,
@@ -135,13 +138,17 @@ pub fn run(action: TwinAction, adapter: Option<&str>) -> Result<()> {
             if let Some(c) = &result.camera {
                 println!("camera: {:?}", c.camera);
             }
+            if let Some(l) = &result.layout {
+                println!("layout: {}", l.summary());
+            }
             if let Some(test) = test {
                 let test_frames = twin::run::real_frames(&test)?;
-                // The twin as it was, then the fitted scene as a user would load it.
-                renderer.set_materials(&s.materials)?;
+                // The twin as it was (the fit left `renderer` with the fitted layout and
+                // materials), then the fitted scene as a user would load it.
+                let mut twin_renderer = super::preview::open_renderer(&s, adapter)?;
                 let fitted = crate::scene::load(&result.fitted_scene)?;
                 let mut fitted_renderer = super::preview::open_renderer(&fitted, adapter)?;
-                for (name, r, scene_file) in [("twin", &mut renderer, &scene), ("fitted", &mut fitted_renderer, &result.fitted_scene)] {
+                for (name, r, scene_file) in [("twin", &mut twin_renderer, &scene), ("fitted", &mut fitted_renderer, &result.fitted_scene)] {
                     let dir = out.join(format!("test-{name}"));
                     let req = WalkRequest { scene: scene_file, real: &test, frames: &test_frames, pose_set: poses.as_deref(), camera: camera.as_deref(), places, out: &dir };
                     let score = twin::score_walk(&req, r, &descriptors, |line| eprintln!("[{:>6.1} s] {name}: {line}", started.elapsed().as_secs_f64()))?;

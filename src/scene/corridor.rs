@@ -118,11 +118,17 @@ impl Run {
     }
 }
 
+/// A corridor's width when its `width` is not given (m).
+pub const DEFAULT_WIDTH_M: f32 = 2.0;
+
+/// A corridor's height when its `height` is not given (m).
+pub const DEFAULT_HEIGHT_M: f32 = 2.6;
+
 /// Expands a corridor into walls, slabs, fixtures and lights.
 pub(crate) fn build(def: &CorridorDef, ctx: &Ctx, span: Range<usize>, name: &str) -> Result<Built, SceneError> {
     let err = |field: &str, msg: String| ctx.err(span.clone(), &format!("{name}.{field}"), msg);
     let mat = |field: &str, value: &Option<String>, default: &str| ctx.material(value.as_deref().unwrap_or(default), span.clone(), &format!("{name}.{field}"));
-    let (len, w, h, t) = (def.length.0, num(def.width, 2.0), num(def.height, 2.6), num(def.wall_thickness, 0.15));
+    let (len, w, h, t) = (def.length.0, num(def.width, DEFAULT_WIDTH_M), num(def.height, DEFAULT_HEIGHT_M), num(def.wall_thickness, 0.15));
     if !(1.0..=2000.0).contains(&len) || !(0.8..=50.0).contains(&w) || !(1.8..=20.0).contains(&h) || !(0.02..=1.0).contains(&t) {
         return Err(err("length", format!("length {len} (1..=2000), width {w} (0.8..=50), height {h} (1.8..=20) or wall_thickness {t} (0.02..=1) out of range")));
     }

@@ -226,3 +226,115 @@ pub fn rewrite(text: &str, path: &Path, to: &Path, edits: &[Edit], header: &str)
     super::load_str(&out, to)?;
     Ok(out)
 }
+
+/// A number of a `[[corridor]]` entry or of one of its `[[corridor.items]]` in scene text:
+/// a value the layout fit (`twin::layout`) moves, and where [`with_corridor_numbers`]
+/// writes another.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorridorNumber {
+    /// The `[[corridor]]` entry, in file order.
+    pub corridor: usize,
+    /// Its item (`items[k]`), None for a key of the corridor itself.
+    pub item: Option<usize>,
+    /// The key: the corridor's `width`, `height` or `branch_at`; an item's `from` or `to`.
+    pub key: &'static str,
+    /// The item's wall (`left` or `right`); None for the corridor's keys.
+    pub side: Option<String>,
+    /// The value the text gives (the builder's default for a `width` or `height` it lacks).
+    pub value: f32,
+    /// Where the value is written: its span in the text, or, for a key the entry lacks, the
+    /// end of the entry's `length` value, after which a line is inserted.
+    at: Range<usize>,
+    /// Whether the key is missing (inserted after `at`) rather than replaced at `at`.
+    missing: bool,
+}
+
+/// The plan frame of a `[[corridor]]` entry: where its main corridor starts and which way
+/// it runs (`heading_deg`: 0° along −Z, 90° along −X).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CorridorFrame {
+    /// The corridor's start (m).
+    pub origin: glam::Vec3,
+    /// Its heading (degrees).
+    pub heading_deg: f32,
+}
+
+impl CorridorFrame {
+    /// The unit direction the main corridor runs along.
+    pub fn direction(&self) -> glam::Vec3 {
+        let h = self.heading_deg.to_radians();
+        glam::Vec3::new(-h.sin(), 0.0, -h.cos())
+    }
+
+    /// How far along the main corridor the point `p` lies (m).
+    pub fn along(&self, p: glam::Vec3) -> f32 {
+        (p - self.origin).dot(self.direction())
+    }
+}
+
+/// A number of a TOML value (an integer or a float).
+fn number(v: &DeValue) -> Option<f32> {
+    match v {
+        DeValue::Integer(i) => i.as_str().parse::<f64>().ok().map(|x| x as f32),
+        DeValue::Float(f) => f.as_str().parse::<f64>().ok().map(|x| x as f32),
+        _ => None,
+    }
+}
+
+/// Every `[[corridor]]` entry's frame, and the numbers of scene text `text` (the file
+/// `path`, for errors) that lay out its corridors: each corridor's `width` and `height`
+/// (with the builder's defaults where the text has none), its `branch_at` where the text
+/// gives one, and every item's `from` and `to`. Errors name the file: text that does not
+/// parse, a corridor without a numeric `length`, an item without numeric `from` / `to`.
+pub fn corridor_numbers(text: &str, path: &Path) -> Result<(Vec<CorridorFrame>, Vec<CorridorNumber>), SceneError> {
+    let doc = DeTable::parse(text).map_err(|e| SceneError::file(path, format!("not TOML: {}", e.message())))?;
+    let (mut frames, mut out) = (Vec::new(), Vec::new());
+    for (c, (_, def)) in entries(doc.get_ref(), "corridor").into_iter().enumerate() {
+        let length = def.get("length").filter(|v| number(v.get_ref()).is_some()).ok_or_else(|| SceneError::file(path, format!("corridor[{c}] has no numeric `length`")))?;
+        let origin = match def.get("origin").map(Spanned::get_ref) {
+            Some(DeValue::Array(a)) if a.len() == 3 => glam::Vec3::from_array([0, 1, 2].map(|k| number(a[k].get_ref()).unwrap_or(0.0))),
+            _ => glam::Vec3::ZERO,
+        };
+        frames.push(CorridorFrame { origin, heading_deg: def.get("heading_deg").and_then(|v| number(v.get_ref())).unwrap_or(0.0) });
+        for (key, default) in [("width", Some(super::corridor::DEFAULT_WIDTH_M)), ("height", Some(super::corridor::DEFAULT_HEIGHT_M)), ("branch_at", None)] {
+            match def.get(key) {
+                Some(v) => {
+                    let value = number(v.get_ref()).ok_or_else(|| SceneError::file(path, format!("corridor[{c}].{key} is not a number")))?;
+                    out.push(CorridorNumber { corridor: c, item: None, key, side: None, value, at: v.span(), missing: false });
+                }
+                None => {
+                    if let Some(value) = default {
+                        out.push(CorridorNumber { corridor: c, item: None, key, side: None, value, at: length.span(), missing: true });
+                    }
+                }
+            }
+        }
+        let Some(DeValue::Array(items)) = def.get("items").map(Spanned::get_ref) else { continue };
+        for (k, item) in items.iter().enumerate() {
+            let DeValue::Table(t) = item.get_ref() else { continue };
+            let side = t.get("side").and_then(|s| if let DeValue::String(s) = s.get_ref() { Some(s.to_string()) } else { None });
+            for key in ["from", "to"] {
+                let v = t.get(key).ok_or_else(|| SceneError::file(path, format!("corridor[{c}].items[{k}] has no `{key}`")))?;
+                let value = number(v.get_ref()).ok_or_else(|| SceneError::file(path, format!("corridor[{c}].items[{k}].{key} is not a number")))?;
+                out.push(CorridorNumber { corridor: c, item: Some(k), key, side: side.clone(), value, at: v.span(), missing: false });
+            }
+        }
+    }
+    Ok((frames, out))
+}
+
+/// Scene text `text` (the one [`corridor_numbers`] read) with `values[k]` written for
+/// `numbers[k]` (to the millimetre); everything else stays as written.
+pub fn with_corridor_numbers(text: &str, numbers: &[CorridorNumber], values: &[f32]) -> String {
+    let mut spans: Vec<(&CorridorNumber, f32)> = numbers.iter().zip(values.iter().copied()).collect();
+    spans.sort_by_key(|(n, _)| std::cmp::Reverse(n.at.start));
+    let mut out = text.to_string();
+    for (n, v) in spans {
+        if n.missing {
+            out.insert_str(n.at.end, &format!("\n{} = {v:.3}", n.key));
+        } else {
+            out.replace_range(n.at.clone(), &format!("{v:.3}"));
+        }
+    }
+    out
+}

@@ -148,6 +148,9 @@ pub struct TwinFit {
     pub frames: Vec<usize>,
     /// The camera fit, when the camera was fitted.
     pub camera: Option<Fitted>,
+    /// The corridor's layout fit, when the layout was fitted.
+    #[serde(default)]
+    pub layout: Option<super::layout::LayoutFit>,
     /// The materials' fit, when the appearance was fitted.
     pub appearance: Option<super::appearance::AppearanceFit>,
     /// The photo-texture bake, when the texture was fitted.
@@ -189,7 +192,12 @@ fn objective(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[Vec<f
         let f = renderer.render(&camera.view(base, pose), Outputs::RGB)?;
         images.push(RgbImage::from_raw(f.width, f.height, f.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?);
     }
-    let rendered = descriptor.describe_images(&images)?;
+    Ok(contrastive(real, &descriptor.describe_images(&images)?))
+}
+
+/// The mean over real frames i of s_ii + τ·log softmax_j(s_ij / τ)|_{j=i}: `real[i]` and
+/// `rendered[i]` describe real frame i and its own-pose render ([`objective`] says why).
+pub(super) fn contrastive(real: &[Vec<f32>], rendered: &[Vec<f32>]) -> f64 {
     let mut total = 0.0;
     for (i, r) in real.iter().enumerate() {
         let logits: Vec<f64> = rendered.iter().map(|d| cosine(r, d) / TEMPERATURE).collect();
@@ -197,7 +205,7 @@ fn objective(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[Vec<f
         let norm = top + logits.iter().map(|l| (l - top).exp()).sum::<f64>().ln();
         total += logits[i] * TEMPERATURE + TEMPERATURE * (logits[i] - norm);
     }
-    Ok(total / real.len().max(1) as f64)
+    total / real.len().max(1) as f64
 }
 
 /// Fits the camera: `poses[i]` is real frame i's nominal pose, `real[i]` its descriptor by

@@ -5,7 +5,8 @@
 //! top-1, within ±1 place, position error along the walk, and whether a frame's own-pose
 //! render is more similar to it than every other place's renders ([`score`]). A sheet of
 //! real frame | render | difference per place shows what differs ([`sheet`]). The camera
-//! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), the materials' colours
+//! is fitted to a reference walk by analysis-by-synthesis ([`fit`]), and so is a corridor's
+//! layout ([`layout`]: its width, height and where each item is), the materials' colours
 //! through the render's instance masks ([`appearance`]; `scene::rewrite` writes them into a
 //! scene file), and the walk's photos are baked onto the twin's surfaces as photo textures
 //! ([`texture`], `crate::scene::photo_texture`), from the walk's poses fitted frame by frame
@@ -17,6 +18,7 @@
 pub mod appearance;
 pub mod describe;
 pub mod fit;
+pub mod layout;
 pub mod run;
 pub mod score;
 pub mod sheet;

@@ -173,6 +173,9 @@ pub fn markdown(s: &TwinScore) -> String {
 pub enum Part {
     /// Pose offsets and the fisheye lens ([`super::fit`]).
     Camera,
+    /// A `[[corridor]]`'s width, height, branch and where each item is along its walls
+    /// ([`super::layout`]).
+    Layout,
     /// The materials' base colours and lamps' luminance ([`super::appearance`]).
     Appearance,
     /// Photo textures baked from every frame of the walk ([`super::texture`]).
@@ -182,12 +185,15 @@ pub enum Part {
     Trajectory,
 }
 
-/// What to fit ([`fit_walk`]), in this order: the camera, the appearance, the trajectory
-/// and the texture.
+/// What to fit ([`fit_walk`]), in this order: the camera, the layout, the appearance, the
+/// trajectory and the texture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Parts {
     /// Pose offsets and the fisheye lens.
     pub camera: bool,
+    /// The corridor's layout.
+    #[serde(default)]
+    pub layout: bool,
     /// The materials' colours.
     pub appearance: bool,
     /// Photo textures.
@@ -197,11 +203,12 @@ pub struct Parts {
 }
 
 impl Part {
-    /// Its name in experiment files and on the command line (`camera`, `appearance`,
-    /// `texture`, `trajectory`).
+    /// Its name in experiment files and on the command line (`camera`, `layout`,
+    /// `appearance`, `texture`, `trajectory`).
     pub fn name(self) -> &'static str {
         match self {
             Part::Camera => "camera",
+            Part::Layout => "layout",
             Part::Appearance => "appearance",
             Part::Texture => "texture",
             Part::Trajectory => "trajectory",
@@ -221,7 +228,7 @@ impl Parts {
 
     /// The parts `list` names.
     pub fn of(list: &[Part]) -> Self {
-        Parts { camera: list.contains(&Part::Camera), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture), trajectory: list.contains(&Part::Trajectory) }
+        Parts { camera: list.contains(&Part::Camera), layout: list.contains(&Part::Layout), appearance: list.contains(&Part::Appearance), texture: list.contains(&Part::Texture), trajectory: list.contains(&Part::Trajectory) }
     }
 }
 
@@ -250,15 +257,16 @@ pub struct FitSettings {
 /// Fits the twin to the real walk of `req` (its reference walk: never the walk it is
 /// tested on) with `descriptor` as the camera's objective, and writes `fit.json` and
 /// `fitted.toml` (the scene with the fitted parts written in: the walk camera's lens and
-/// mount, the materials' colours) into `req.out`. `renderer` renders the scene; it is left
-/// with the fitted materials.
+/// mount, the corridor's layout, the materials' colours) into `req.out`. `renderer` renders
+/// the scene; it is left with the fitted layout and materials.
 pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descriptor, settings: FitSettings, mut log: impl FnMut(String)) -> Result<super::fit::TwinFit, TwinError> {
     if settings.every == 0 {
         return Err(TwinError::Input("fit on every k-th frame: k must be at least 1".into()));
     }
     settings.parts.check().map_err(TwinError::Input)?;
-    let scene = crate::scene::load(req.scene)?;
+    let mut scene = crate::scene::load(req.scene)?;
     let Walk { frames: walk, camera, .. } = walk_of(req.scene, &scene, req.pose_set, req.camera)?;
+    let camera = camera.clone();
     let n = req.frames.len();
     if n < 2 {
         return Err(TwinError::Input(format!("{}: a fit needs at least two real frames", req.real.display())));
@@ -267,19 +275,31 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     let poses: Vec<crate::scene::Pose> = picked.iter().map(|&i| walk[walk_index(i, n, walk.len())].0).collect();
     // The chosen frames, decoded once for the camera's objective and the materials.
     let photos: Vec<image::RgbImage> = picked.iter().map(|&i| decode_image(&req.frames[i]).map(|img| img.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;
-    let base = View::of(camera);
+    let base = View::of(&camera);
     // The fitted camera's view of nominal pose `p` (the twin's before the camera is fitted).
     let view_of = |fit: &super::fit::TwinFit, p: &crate::scene::Pose| fit.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p));
-    let text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
+    let mut text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
     let path = req.out.join("fitted.toml");
-    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, appearance: None, texture: None, trajectory: None, fitted_scene: path.clone() };
+    let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, layout: None, appearance: None, texture: None, trajectory: None, fitted_scene: path.clone() };
     let mut edits = Vec::new();
+    let real = if settings.parts.camera || settings.parts.layout { descriptor.describe_images(&photos)? } else { Vec::new() };
     if settings.parts.camera {
-        let real = descriptor.describe_images(&photos)?;
         let fitted = super::fit::fit_camera(renderer, &base, &poses, &real, descriptor, settings.rounds, |step| log(format!("camera evaluation {}: {} = {:.3} → objective {:.4}", step.evaluation, step.parameter, step.value, step.objective)))?;
         log(format!("camera fitted in {} evaluations: objective {:.4} → {:.4}", fitted.evaluations, fitted.objective[0], fitted.objective[1]));
-        edits.extend(crate::scene::rewrite::camera_edits(&fitted.camera.applied_to(camera)));
+        edits.extend(crate::scene::rewrite::camera_edits(&fitted.camera.applied_to(&camera)));
         result.camera = Some(fitted);
+    }
+    if settings.parts.layout {
+        // Seen through the fitted camera when it was fitted first; the parts after it are
+        // fitted on the fitted layout, and the scene file is written from its text.
+        let views: Vec<View> = poses.iter().map(|p| view_of(&result, p)).collect();
+        let adapter = renderer.adapter().name.clone();
+        let (fit, fitted_text) = super::layout::fit_layout(&adapter, req.scene, &text, &scene, &views, &real, descriptor, settings.rounds, |step| log(format!("layout evaluation {}: {} = {:.3} → objective {:.4}", step.evaluation, step.parameter, step.value, step.objective)))?;
+        log(format!("layout fitted in {} evaluations ({} renders): objective {:.4} → {:.4}; {}", fit.evaluations, fit.renders, fit.objective[0], fit.objective[1], fit.summary()));
+        scene = crate::scene::load_str(&fitted_text, req.scene)?;
+        *renderer = Renderer::new(crate::render::device::open(Some(&adapter))?, &scene)?;
+        text = fitted_text;
+        result.layout = Some(fit);
     }
     std::fs::create_dir_all(req.out).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", req.out.display())))?;
     if settings.parts.appearance {
@@ -329,7 +349,7 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
         edits.push(photo_table(&fit.sha256, if settings.parts.trajectory { "their fitted poses" } else { "the walk's poses" }));
         result.texture = Some(fit);
     }
-    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.appearance, "the materials' colours"), (settings.parts.texture && !settings.parts.trajectory, "photo textures"), (settings.parts.trajectory, "photo textures from the walk's poses fitted frame by frame")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
+    let fitted_parts: Vec<&str> = [(settings.parts.camera, "the camera's lens and mount"), (settings.parts.layout, "the corridor's layout"), (settings.parts.appearance, "the materials' colours"), (settings.parts.texture && !settings.parts.trajectory, "photo textures"), (settings.parts.trajectory, "photo textures from the walk's poses fitted frame by frame")].into_iter().filter_map(|(on, name)| on.then_some(name)).collect();
     let header = format!(
         "`{}` fitted to the real walk `{}` (one frame in {}: {} frames) by `simgap twin fit` (simgap {}): {}.\nfit.json beside this file holds every step. Generated: edit the original, not this file.",
         req.scene.display(),
@@ -352,7 +372,7 @@ mod tests {
 
     #[test]
     fn a_parts_name_is_how_experiment_files_and_the_command_line_spell_it() {
-        for p in [Part::Camera, Part::Appearance, Part::Texture, Part::Trajectory] {
+        for p in [Part::Camera, Part::Layout, Part::Appearance, Part::Texture, Part::Trajectory] {
             assert_eq!(serde_json::to_value(p).unwrap(), p.name());
             assert_eq!(<Part as clap::ValueEnum>::from_str(p.name(), false), Ok(p));
         }

@@ -719,10 +719,11 @@ impl Experiment {
             // measure interpolated weights.
             return Err(WorkbenchError::Experiment(format!("{}: [train] interpolate is a lever setting (`[[levers]] train = {{ interpolate = 0.5 }}`): the main model is the trained one", path.display())));
         }
-        // `[render] fit` fits what needs no descriptor (the camera's search does).
+        // `[render] fit` fits what needs no descriptor (the camera's and the layout's
+        // searches do).
         let fit_check = |r: &Render, what: &str| {
-            if r.fit.contains(&crate::twin::run::Part::Camera) {
-                return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `camera` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display())));
+            if let Some(part) = r.fit.iter().find(|p| matches!(p, crate::twin::run::Part::Camera | crate::twin::run::Part::Layout)) {
+                return Err(WorkbenchError::Experiment(format!("{}: {what}fit: `{}` needs the descriptor's search: fit it with `simgap twin fit` and name its fitted.toml as the scene", path.display(), part.name())));
             }
             if let Some(tile_m) = r.texture_tile_m {
                 if !r.fit.contains(&crate::twin::run::Part::Texture) {

@@ -114,8 +114,9 @@ impl super::Workbench<'_> {
 /// camera) into `dir` (`fit.json`, `fitted.toml` and its photo textures), through the
 /// `[twin]` pose set and camera when the experiment has one.
 fn fit_scene(exp: &Experiment, render: &crate::workbench::experiment::Render, walks: &PlaceSet, dir: &Path, log: &mut dyn FnMut(String)) -> Result<(), WorkbenchError> {
-    // `Experiment::load` refuses the camera here (its search needs the descriptor).
-    let parts = crate::twin::run::Parts { camera: false, ..crate::twin::run::Parts::of(&render.fit) };
+    // `Experiment::load` refuses the camera and the layout here (their searches need the
+    // descriptor).
+    let parts = crate::twin::run::Parts { camera: false, layout: false, ..crate::twin::run::Parts::of(&render.fit) };
     let mut renderer = renderer_of(&render.scene, "[render] fit")?;
     let real = folder_of(&walks.references);
     let (pose_set, camera) = exp.twin.as_ref().map_or((None, None), |t| (t.pose_set.as_deref(), t.camera.as_deref()));
