@@ -114,6 +114,31 @@ fn moved_camera(dir: &Path, mount: simgap::scene::Pose, centre: (f32, f32)) -> s
     path
 }
 
+/// A synthetic ground truth fitted back: the walk of the scene `moved` (a perturbed copy
+/// of the twin) rendered once as the "real" walk (`dir/real/renders`), and the twin fitted
+/// to it with HOG and `args` into `dir/fit`. Returns the walk's folder, the fit's folder and
+/// its `fit.json`.
+fn fitted_back(dir: &Path, moved: &Path, args: &[&str]) -> (std::path::PathBuf, std::path::PathBuf, serde_json::Value) {
+    let seed_frames = black_frames(dir, 111);
+    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", dir.join("real").to_str().unwrap(), "--hog-only"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (real, out) = (dir.join("real").join("renders"), dir.join("fit"));
+    let mut all = vec!["twin", "fit", &scene(), "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog"].into_iter().map(str::to_string).collect::<Vec<_>>();
+    all.extend(args.iter().map(|a| a.to_string()));
+    let o = simgap(&all.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let fit = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    (real, out, fit)
+}
+
+/// The mean similarity of the frames of `real` to their own-pose renders of `scene_file`
+/// (HOG), scored into `out`.
+fn own_similarity(scene_file: &str, real: &Path, out: &Path) -> f64 {
+    let o = simgap(&["twin", "score", scene_file, "--real", real.to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog-only"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    fidelity(out, "hog")["mean_own_similarity"].as_f64().unwrap()
+}
+
 #[test]
 fn a_mounted_camera_renders_from_the_rig_pose_followed_by_its_mount() {
     // The same pose set rendered through the twin's camera and through a copy mounted 0.2 m
@@ -157,15 +182,8 @@ fn a_camera_fit_recovers_a_known_perturbation_and_writes_it_into_the_scene() {
     // camera (HOG objective, every 6th frame), the offsets come back, and the fitted scene
     // (the mount and lens written into its camera) matches the walk better than the twin.
     let tmp = tempfile::tempdir().unwrap();
-    let seed_frames = black_frames(tmp.path(), 111);
     let moved = moved_camera(tmp.path(), simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.3, 0.0, 0.0), 5.0, 0.0, 0.0), (80.0, 60.0));
-    let real = tmp.path().join("real");
-    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out = tmp.path().join("fit");
-    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "6", "--rounds", "4", "--parts", "camera"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let (real, out, fit) = fitted_back(tmp.path(), &moved, &["--every", "6", "--rounds", "4", "--parts", "camera"]);
     assert!(fit["appearance"].is_null(), "{fit}");
     let c = &fit["camera"]["camera"];
     let got = |k: &str| c[k].as_f64().unwrap() as f32;
@@ -180,12 +198,7 @@ fn a_camera_fit_recovers_a_known_perturbation_and_writes_it_into_the_scene() {
     assert!((mount.position - want.position).length() < 1e-3 && mount.rotation.dot(want.rotation).abs() > 1.0 - 1e-6, "{mount:?}");
     assert!(std::fs::read_to_string(out.join("fitted.toml")).unwrap().starts_with("# `"), "a header says what made the file");
     // Scored as a plain scene, the fitted twin matches the walk better than the twin.
-    let own = |scene_file: &str, dir: &str| {
-        let o = simgap(&["twin", "score", scene_file, "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join(dir).to_str().unwrap(), "--hog-only"]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        fidelity(&tmp.path().join(dir), "hog")["mean_own_similarity"].as_f64().unwrap()
-    };
-    let (before, after) = (own(&scene(), "twin-score"), own(out.join("fitted.toml").to_str().unwrap(), "fitted-score"));
+    let (before, after) = (own_similarity(&scene(), &real, &tmp.path().join("twin-score")), own_similarity(out.join("fitted.toml").to_str().unwrap(), &real, &tmp.path().join("fitted-score")));
     assert!(after > before + 0.02, "own similarity {before} → {after}");
 }
 
@@ -460,19 +473,7 @@ fn a_layout_renderer_renders_what_a_renderer_built_for_the_layout_renders() {
     // the candidate (here 0.3 m narrower, 0.2 m lower, most of its left wall's items 0.5 m
     // on).
     let path = std::path::PathBuf::from(scene());
-    let text = std::fs::read_to_string(&path).unwrap();
-    let (_, numbers) = simgap::scene::rewrite::corridor_numbers(&text, &path).unwrap();
-    let after_shutter = beyond_the_shutter(&numbers);
-    let values: Vec<f32> = numbers
-        .iter()
-        .map(|n| match n.key {
-            "width" => n.value - 0.3,
-            "height" => n.value - 0.2,
-            _ if n.item.is_some_and(|k| after_shutter.contains(&k)) => n.value + 0.5,
-            _ => n.value,
-        })
-        .collect();
-    let moved = simgap::scene::load_str(&simgap::scene::rewrite::with_corridor_numbers(&text, &numbers, &values), &path).unwrap();
+    let moved = simgap::scene::load_str(&twin_layout_moved(-0.3, -0.2), &path).unwrap();
     let twin = simgap::scene::load(&path).unwrap();
     let camera = twin.camera("fisheye").unwrap();
     let views: Vec<simgap::render::View> = [2.0f32, 11.0, 27.0].iter().map(|&z| simgap::render::View { pose: simgap::scene::Pose::from_ypr_deg(glam::Vec3::new(0.2, 1.1, -z), 8.0, 0.0, 0.0), ..simgap::render::View::of(camera) }).collect();
@@ -499,9 +500,9 @@ fn beyond_the_shutter(numbers: &[simgap::scene::rewrite::CorridorNumber]) -> Vec
     numbers.iter().filter(|n| n.side.as_deref() == Some("left") && n.key == "from" && n.value > 4.0).map(|n| n.item.unwrap()).collect()
 }
 
-/// The corridor twin 0.2 m narrower with its left wall's items past the shutter 0.5 m
-/// further along, as `dir/moved-layout.toml`.
-fn moved_layout(dir: &Path) -> std::path::PathBuf {
+/// The corridor twin's text with its width and height changed by `width` and `height`
+/// (m) and its left wall's items past the shutter 0.5 m further along.
+fn twin_layout_moved(width: f32, height: f32) -> String {
     let original = std::path::PathBuf::from(scene());
     let text = std::fs::read_to_string(&original).unwrap();
     let (_, numbers) = simgap::scene::rewrite::corridor_numbers(&text, &original).unwrap();
@@ -509,13 +510,21 @@ fn moved_layout(dir: &Path) -> std::path::PathBuf {
     let values: Vec<f32> = numbers
         .iter()
         .map(|n| match n.key {
-            "width" => n.value - 0.2,
+            "width" => n.value + width,
+            "height" => n.value + height,
             _ if n.item.is_some_and(|k| after_shutter.contains(&k)) => n.value + 0.5,
             _ => n.value,
         })
         .collect();
+    simgap::scene::rewrite::with_corridor_numbers(&text, &numbers, &values)
+}
+
+/// The corridor twin 0.2 m narrower with its left wall's items past the shutter 0.5 m
+/// further along, as `dir/moved-layout.toml`.
+fn moved_layout(dir: &Path) -> std::path::PathBuf {
+    let original = std::path::PathBuf::from(scene());
     let path = dir.join("moved-layout.toml");
-    let new = simgap::scene::rewrite::rewrite(&simgap::scene::rewrite::with_corridor_numbers(&text, &numbers, &values), &original, &path, &[], "").unwrap();
+    let new = simgap::scene::rewrite::rewrite(&twin_layout_moved(-0.2, 0.0), &original, &path, &[], "").unwrap();
     std::fs::write(&path, new).unwrap();
     path
 }
@@ -528,15 +537,8 @@ fn a_layout_fit_recovers_a_narrower_corridor_and_moved_items_and_writes_them_int
     // other items stay where they are; the fitted scene carries the numbers and matches the walk
     // better than the twin.
     let tmp = tempfile::tempdir().unwrap();
-    let seed_frames = black_frames(tmp.path(), 111);
     let moved = moved_layout(tmp.path());
-    let real = tmp.path().join("real");
-    let o = simgap(&["twin", "score", moved.to_str().unwrap(), "--real", seed_frames.to_str().unwrap(), "--out", real.to_str().unwrap(), "--hog-only"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out = tmp.path().join("fit");
-    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", out.to_str().unwrap(), "--hog", "--every", "4", "--rounds", "4", "--parts", "layout"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let fit: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    let (real, out, fit) = fitted_back(tmp.path(), &moved, &["--every", "4", "--rounds", "4", "--parts", "layout"]);
     assert!(fit["camera"].is_null() && fit["appearance"].is_null(), "{fit}");
     let layout = &fit["layout"];
     let objective = layout["objective"].as_array().unwrap();
@@ -565,24 +567,19 @@ fn a_layout_fit_recovers_a_narrower_corridor_and_moved_items_and_writes_them_int
         < 1e-3));
     assert!(fitted.starts_with("# `") && fitted.contains("the corridor's layout"), "a header says what made the file");
     // Scored as a plain scene, the fitted twin matches the walk better than the twin.
-    let own = |scene_file: &str, dir: &str| {
-        let o = simgap(&["twin", "score", scene_file, "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join(dir).to_str().unwrap(), "--hog-only"]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        fidelity(&tmp.path().join(dir), "hog")["mean_own_similarity"].as_f64().unwrap()
-    };
-    let (before, after) = (own(&scene(), "twin-score"), own(out.join("fitted.toml").to_str().unwrap(), "fitted-score"));
+    let (before, after) = (own_similarity(&scene(), &real, &tmp.path().join("twin-score")), own_similarity(out.join("fitted.toml").to_str().unwrap(), &real, &tmp.path().join("fitted-score")));
     assert!(after > before + 0.02, "own similarity {before} → {after}");
     // A scene without a corridor, and one with photo textures, are refused by name.
     let plain = tmp.path().join("plain.toml");
     std::fs::write(&plain, "[scene]\nname = \"plain\"\n[[cameras]]\nname = \"fisheye\"\nmodel = \"fisheye\"\nresolution = [160, 120]\nfov_deg = 185\ncircle_px = 150\nposition = [0, 1.1, 0]\n[[materials]]\nname = \"white\"\n[[walls]]\npoints = [[1, 0], [1, -10]]\nheight = 2.5\nmaterial = \"white\"\n[[pose_sets]]\nname = \"walk\"\nkind = \"walk\"\npath = [[0, -0.5], [0, -9]]\nstep = 0.5\nheight = 1.1\n").unwrap();
     let refused = |scene_file: &Path| {
-        let o = simgap(&["twin", "fit", scene_file.to_str().unwrap(), "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join("refused").to_str().unwrap(), "--hog", "--parts", "layout"]);
+        let o = simgap(&["twin", "fit", scene_file.to_str().unwrap(), "--real", real.to_str().unwrap(), "--out", tmp.path().join("refused").to_str().unwrap(), "--hog", "--parts", "layout"]);
         assert!(!o.status.success());
         String::from_utf8_lossy(&o.stderr).to_string()
     };
     let e = refused(&plain);
     assert!(e.contains("plain.toml") && e.contains("no `[[corridor]]`"), "{e}");
-    let o = simgap(&["twin", "fit", &scene(), "--real", real.join("renders").to_str().unwrap(), "--out", tmp.path().join("photo").to_str().unwrap(), "--parts", "texture", "--hog"]);
+    let o = simgap(&["twin", "fit", &scene(), "--real", real.to_str().unwrap(), "--out", tmp.path().join("photo").to_str().unwrap(), "--parts", "texture", "--hog"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let e = refused(&tmp.path().join("photo/fitted.toml"));
     assert!(e.contains("fitted.toml") && e.contains("photo textures") && e.contains("fit the layout first"), "{e}");
