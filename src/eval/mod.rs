@@ -2,7 +2,7 @@
 //! precision, recall and F1, per-class figures, confusion matrix) and embedding retrieval
 //! (nearest reference by cosine similarity, Recall@k, pose errors of the retrieved pose),
 //! and classification of real frames by the centred class means of labelled renders
-//! ([`prototypes`]).
+//! ([`prototypes`]), single frames or filtered along the walk ([`walk_filter`]).
 
 pub mod gap;
 pub mod localise;
@@ -13,6 +13,7 @@ pub mod prototypes;
 pub mod retrieval;
 pub mod sequence;
 pub mod vpr;
+pub mod walk_filter;
 
 pub use metrics::Classification;
 pub use predict::{predict, unit_embeddings, Predictions};

@@ -23,6 +23,7 @@
 use super::metrics::Classification;
 use super::retrieval::cosine;
 use super::vpr::mean;
+use super::walk_filter::WALK_FILTER;
 use serde::{Deserialize, Serialize};
 
 /// Unit-length class means of unit-length centred descriptors.
@@ -116,15 +117,33 @@ impl Prototypes {
     /// cosine similarity ([`cosine`]), the first on a tie; class 0 when there are no
     /// prototypes.
     pub fn classify(&self, frames: &[Vec<f32>], centre: &[f32]) -> Vec<usize> {
+        self.similarities(frames, centre).iter().map(|s| s.iter().enumerate().fold((0, f64::NEG_INFINITY), |best, (c, &s)| if s > best.1 { (c, s) } else { best }).0).collect()
+    }
+
+    /// Each of `frames` (less `centre`) by its cosine similarity ([`cosine`]) to every
+    /// class mean, −∞ for a class without one: what [`Prototypes::classify`] and the walk
+    /// filter ([`super::walk_filter`]) read.
+    pub fn similarities(&self, frames: &[Vec<f32>], centre: &[f32]) -> Vec<Vec<f64>> {
         frames
             .iter()
             .map(|f| {
                 let u: Vec<f32> = f.iter().zip(centre).map(|(a, c)| a - c).collect();
-                let similarities = self.means.iter().enumerate().filter_map(|(c, m)| m.as_ref().map(|m| (c, cosine(&u, m))));
-                similarities.fold((0, f64::NEG_INFINITY), |best, (c, s)| if s > best.1 { (c, s) } else { best }).0
+                self.means.iter().map(|m| m.as_ref().map_or(f64::NEG_INFINITY, |m| cosine(&u, m))).collect()
             })
             .collect()
     }
+}
+
+/// The walk classified along its frames' order by the forward filter
+/// ([`super::walk_filter::WALK_FILTER`]) over the class means' similarities: an own
+/// protocol beside the single-image figures, causal (each frame's place from it and the
+/// frames before it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AlongWalk {
+    /// By the renders' class means, centred on the reference walk's mean.
+    pub strict: Classification,
+    /// By the renders' class means self-labelled on the reference walk.
+    pub self_labelled: Classification,
 }
 
 /// The walk classified with the class means of labelled real frames (those a model was
@@ -168,6 +187,10 @@ pub struct PrototypeFigures {
     /// empty when no real frame was labelled.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub with_real: Vec<WithReal>,
+    /// The walk classified along its order ([`AlongWalk`]); None in figures written before
+    /// it was measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub along_walk: Option<AlongWalk>,
 }
 
 impl PrototypeFigures {
@@ -175,7 +198,8 @@ impl PrototypeFigures {
     /// `labels`), centred once on `reference`'s mean and once on the walk's own; and, for
     /// each set in `labelled` (frames of `reference` with their classes: index, class), by
     /// the set's class means alone and joined with the renders', centred on `reference`'s
-    /// mean; and by the renders' prototypes self-labelled on `reference`.
+    /// mean; and by the renders' prototypes self-labelled on `reference`; and both kinds of
+    /// the renders' prototypes along the walk's order (`walk` in walk order).
     pub fn of(classes: &[String], renders: &[Vec<f32>], labels: &[usize], reference: &[Vec<f32>], labelled: &[Vec<(usize, usize)>], walk: &[Vec<f32>], truth: &[usize]) -> Self {
         let p = Prototypes::of_renders(renders, labels, classes.len());
         let centre = mean(reference);
@@ -194,8 +218,16 @@ impl PrototypeFigures {
                 }
             })
             .collect();
-        let self_labelled = Classification::of(classes, truth, &p.self_labelled(reference, &[], &centre, SELF_LABEL_ROUNDS).0.classify(walk, &centre));
-        PrototypeFigures { by_reference: Classification::of(classes, truth, &p.classify(walk, &centre)), by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))), self_labelled: Some(self_labelled), with_real }
+        let adapted = p.self_labelled(reference, &[], &centre, SELF_LABEL_ROUNDS).0;
+        let filtered = |p: &Prototypes| Classification::of(classes, truth, &WALK_FILTER.classify(&p.similarities(walk, &centre)));
+        let along_walk = Some(AlongWalk { strict: filtered(&p), self_labelled: filtered(&adapted) });
+        PrototypeFigures {
+            by_reference: Classification::of(classes, truth, &p.classify(walk, &centre)),
+            by_walk: Classification::of(classes, truth, &p.classify(walk, &mean(walk))),
+            self_labelled: Some(Classification::of(classes, truth, &adapted.classify(walk, &centre))),
+            with_real,
+            along_walk,
+        }
     }
 }
 
@@ -237,6 +269,9 @@ mod tests {
         assert_eq!(f.by_walk.top1, 0.5);
         assert_eq!(f.by_walk.confusion, vec![vec![1, 1], vec![0, 0]]);
         assert!(f.with_real.is_empty(), "no labelled real frame");
+        // Along the walk, centred on the reference walk: both frames read as a.
+        let along = f.along_walk.expect("measured");
+        assert_eq!((along.strict.top1, along.strict.confusion.clone()), (1.0, vec![vec![2, 0], vec![0, 0]]));
     }
 
     #[test]

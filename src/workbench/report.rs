@@ -137,6 +137,15 @@ fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
     if !self_labelled.is_empty() {
         md += &format!("- the same, self-labelled on the unlabelled reference walk: {}\n", against(&self_labelled, control.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)));
     }
+    let (along, along_self) = (of(&|p| p.along_walk.as_ref().map(|a| a.strict.top1)), of(&|p| p.along_walk.as_ref().map(|a| a.self_labelled.top1)));
+    if !along.is_empty() {
+        let theirs = control.and_then(|c| c.along_walk.as_ref());
+        md += &format!(
+            "- along the walk (an own protocol: the class means' similarities filtered forward in frame order, `eval::walk_filter`; each frame's place from it and the frames before it): {}; self-labelled {}\n",
+            against(&along, theirs.map(|a| a.strict.top1)),
+            against(&along_self, theirs.map(|a| a.self_labelled.top1))
+        );
+    }
     md += &format!("- by the network's head: {}\n", mean_sd(&std::iter::once(b.query_classification.as_ref().unwrap_or(&b.classification).top1).chain(r.spread.iter().filter_map(|c| c.target_query.as_ref().or(c.target.as_ref()).map(|t| t.top1))).collect::<Vec<_>>()));
     for (k, (fraction, a)) in r.after.iter().enumerate() {
         let tuned: Vec<&WithReal> = std::iter::once(a).chain(r.after_seeds.iter().filter_map(|(_, after)| after.get(k).map(|(_, f)| f))).filter_map(|f| f.prototypes.as_ref().and_then(|p| p.with_real.first())).collect();
@@ -206,13 +215,16 @@ impl Protocols {
 }
 
 /// The query walk by the renders' class means: top-1 and within ±1 centred on the
-/// reference walk, top-1 centred on itself, top-1 self-labelled on the reference walk.
+/// reference walk, top-1 centred on itself, top-1 self-labelled on the reference walk, and
+/// top-1 strict and self-labelled along the walk.
 #[derive(Default)]
 struct RenderMeanCells {
     strict: Option<f64>,
     within_one: Option<f64>,
     walk_centred: Option<f64>,
     self_labelled: Option<f64>,
+    /// Strict and self-labelled, filtered along the walk's order.
+    along_walk: [Option<f64>; 2],
 }
 
 impl RenderMeanCells {
@@ -222,6 +234,7 @@ impl RenderMeanCells {
             within_one: Some(p.by_reference.within_one()),
             walk_centred: Some(p.by_walk.top1),
             self_labelled: p.self_labelled.as_ref().map(|c| c.top1),
+            along_walk: [p.along_walk.as_ref().map(|a| a.strict.top1), p.along_walk.as_ref().map(|a| a.self_labelled.top1)],
         })
     }
 }
@@ -270,10 +283,10 @@ fn protocols_table(r: &Results) -> String {
     for c in r.comparison.iter().skip(1) {
         groups.push((format!("{} beside it, renders only", c.model), vec![Protocols::of_row(c)]));
     }
-    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; self-labelled on ref: the class means joined with those of the unlabelled reference walk labelled by them, until the labels settle; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders', joined and self-labelled on the rest of the reference walk, and alone); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means self-labelled on ref | (1) class means with the labelled real frames | (1) with the labelled real frames, self-labelled on ref | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
+    let mut md = "## Three protocols on the real walks\n\n(1) place classification of the real frames (renders only: every ref and query frame, and the query walk alone; fine-tuned: the held-out query walk) by the network's head, and of the query walk by the class means of its 4×4 grid descriptors of the test renders (each render less the renders' mean, each query frame less the reference walk's mean or, transductively, the query walk's own; self-labelled on ref: the class means joined with those of the unlabelled reference walk labelled by them, until the labels settle; `eval::prototypes`; fine-tuned, also with the class means of the labelled reference frames joined to the renders', joined and self-labelled on the rest of the reference walk, and alone; along the walk: an own protocol, the class means' similarities of the query walk's frames filtered forward in their order, `eval::walk_filter`); (2) localisation against the twin: each query frame placed by its nearest render (4×4 grid descriptor, cosine; the test renders are the map), no classifier, as described and centred (each side less its own mean: the query walk's and the map's); (3) real-to-real retrieval of the query walk against the reference walk. Mean ± sd over the row's seeds.\n\n| model | seeds | (1) top-1 | (1) top-1, query walk | (1) macro F1 | (1) class means top-1 | (1) class means ±1 | (1) class means, walk-centred top-1 | (1) class means self-labelled on ref | (1) class means along the walk | (1) self-labelled, along the walk | (1) class means with the labelled real frames | (1) with the labelled real frames, self-labelled on ref | (1) labelled real frames' class means alone | (2) place top-1 | (2) within ±1 | (2) centred top-1 | (2) centred ±1 | (3) R@1 pooled | (3) R@1 grid | (3) AUC-PR grid |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n".to_string();
     for (name, runs) in &groups {
         let col = |f: &dyn Fn(&Protocols) -> Option<f64>| mean_sd(&runs.iter().filter_map(f).collect::<Vec<_>>());
-        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.renders.strict), col(&|p| p.renders.within_one), col(&|p| p.renders.walk_centred), col(&|p| p.renders.self_labelled), col(&|p| p.labelled.joined), col(&|p| p.labelled.joined_self_labelled), col(&|p| p.labelled.alone), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
+        md += &format!("| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n", runs.len(), col(&|p| p.top1), col(&|p| p.query_top1), col(&|p| p.macro_f1), col(&|p| p.renders.strict), col(&|p| p.renders.within_one), col(&|p| p.renders.walk_centred), col(&|p| p.renders.self_labelled), col(&|p| p.renders.along_walk[0]), col(&|p| p.renders.along_walk[1]), col(&|p| p.labelled.joined), col(&|p| p.labelled.joined_self_labelled), col(&|p| p.labelled.alone), col(&|p| p.twin_top1), col(&|p| p.twin_within_one), col(&|p| p.twin_centred[0]), col(&|p| p.twin_centred[1]), col(&|p| p.pooled), col(&|p| p.grid), col(&|p| p.grid_auc));
     }
     md + "\nChance: one place in the number of places for (1) and (2).\n\n"
 }
@@ -665,6 +678,10 @@ pub fn headline(r: &Results) -> Vec<(String, f64)> {
             out.push(("real query walk by the renders' class means, top-1 (before)".into(), p.by_reference.top1));
             out.push(("real query walk by the renders' class means, within ±1 place (before)".into(), p.by_reference.within_one()));
             out.extend(p.self_labelled.as_ref().map(|c| ("real query walk by the renders' class means self-labelled on ref, top-1 (before)".to_string(), c.top1)));
+            if let Some(a) = &p.along_walk {
+                out.push(("real query walk by the renders' class means along the walk, top-1 (before)".into(), a.strict.top1));
+                out.push(("real query walk by the renders' class means self-labelled on ref, along the walk, top-1 (before)".into(), a.self_labelled.top1));
+            }
         }
     }
     if let Some(u) = &r.untrained {
