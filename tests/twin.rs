@@ -569,16 +569,18 @@ fn a_layout_fit_recovers_a_narrower_corridor_and_moved_items_and_writes_them_int
     // Scored as a plain scene, the fitted twin matches the walk better than the twin.
     let (before, after) = (own_similarity(&scene(), &real, &tmp.path().join("twin-score")), own_similarity(out.join("fitted.toml").to_str().unwrap(), &real, &tmp.path().join("fitted-score")));
     assert!(after > before + 0.02, "own similarity {before} → {after}");
-    // A scene without a corridor, and one with photo textures, are refused by name.
+    // A scene without a corridor, and one with photo textures, are refused by name, before
+    // the camera is fitted (nothing is written).
     let plain = tmp.path().join("plain.toml");
     std::fs::write(&plain, "[scene]\nname = \"plain\"\n[[cameras]]\nname = \"fisheye\"\nmodel = \"fisheye\"\nresolution = [160, 120]\nfov_deg = 185\ncircle_px = 150\nposition = [0, 1.1, 0]\n[[materials]]\nname = \"white\"\n[[walls]]\npoints = [[1, 0], [1, -10]]\nheight = 2.5\nmaterial = \"white\"\n[[pose_sets]]\nname = \"walk\"\nkind = \"walk\"\npath = [[0, -0.5], [0, -9]]\nstep = 0.5\nheight = 1.1\n").unwrap();
     let refused = |scene_file: &Path| {
-        let o = simgap(&["twin", "fit", scene_file.to_str().unwrap(), "--real", real.to_str().unwrap(), "--out", tmp.path().join("refused").to_str().unwrap(), "--hog", "--parts", "layout"]);
+        let o = simgap(&["twin", "fit", scene_file.to_str().unwrap(), "--real", real.to_str().unwrap(), "--out", tmp.path().join("refused").to_str().unwrap(), "--hog", "--parts", "camera,layout"]);
         assert!(!o.status.success());
         String::from_utf8_lossy(&o.stderr).to_string()
     };
     let e = refused(&plain);
-    assert!(e.contains("plain.toml") && e.contains("no `[[corridor]]`"), "{e}");
+    assert!(e.contains("plain.toml") && e.contains("no `[[corridor]]`") && !e.contains("camera evaluation"), "{e}");
+    assert!(!tmp.path().join("refused").join("fit.json").exists());
     let o = simgap(&["twin", "fit", &scene(), "--real", real.to_str().unwrap(), "--out", tmp.path().join("photo").to_str().unwrap(), "--parts", "texture", "--hog"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let e = refused(&tmp.path().join("photo/fitted.toml"));

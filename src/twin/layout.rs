@@ -245,6 +245,21 @@ impl Search<'_> {
     }
 }
 
+/// The corridors' frames and layout numbers of scene text `text` (the file `path`; `scene`
+/// is it loaded), or why its layout cannot be fitted: the scene has no `[[corridor]]`, or it
+/// has photo textures (they are baked onto a layout: fit it first). `fit_walk` asks before
+/// it fits anything.
+pub fn fittable(path: &Path, text: &str, scene: &Scene) -> Result<(Vec<CorridorFrame>, Vec<CorridorNumber>), TwinError> {
+    let (frames, numbers) = corridor_numbers(text, path)?;
+    if frames.is_empty() {
+        return Err(TwinError::Input(format!("{}: the layout fit moves a `[[corridor]]`'s width, height and items, and the scene has no `[[corridor]]`", path.display())));
+    }
+    if scene.materials.iter().any(|m| m.photo) {
+        return Err(TwinError::Input(format!("{}: the scene has photo textures, which are baked onto its layout: fit the layout first (`--parts layout,texture` bakes onto the fitted one)", path.display())));
+    }
+    Ok((frames, numbers))
+}
+
 /// Fits the layout of the `[[corridor]]` entries of scene text `text` (the file `path`;
 /// `scene` is it loaded) to real frames whose descriptors by `descriptor` are `real`,
 /// seen from `views` (at least two). A coordinate search: each round tries every parameter
@@ -255,13 +270,7 @@ impl Search<'_> {
 /// (they are baked onto a layout: fit it first), is refused.
 #[allow(clippy::too_many_arguments)]
 pub fn fit_layout(adapter: &str, path: &Path, text: &str, scene: &Scene, views: &[View], real: &[Vec<f32>], descriptor: &Descriptor, rounds: usize, mut log: impl FnMut(&Step)) -> Result<(LayoutFit, String), TwinError> {
-    let (frames, numbers) = corridor_numbers(text, path)?;
-    if frames.is_empty() {
-        return Err(TwinError::Input(format!("{}: the layout fit moves a `[[corridor]]`'s width, height and items, and the scene has no `[[corridor]]`", path.display())));
-    }
-    if scene.materials.iter().any(|m| m.photo) {
-        return Err(TwinError::Input(format!("{}: the scene has photo textures, which are baked onto its layout: fit the layout first (`--parts layout,texture` bakes onto the fitted one)", path.display())));
-    }
+    let (frames, numbers) = fittable(path, text, scene)?;
     if views.len() < 2 || views.len() != real.len() {
         return Err(TwinError::Input(format!("{}: a layout fit needs at least two real frames, each with a view ({} frames, {} views)", path.display(), real.len(), views.len())));
     }

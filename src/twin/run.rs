@@ -279,6 +279,10 @@ pub fn fit_walk(req: &WalkRequest, renderer: &mut Renderer, descriptor: &Descrip
     // The fitted camera's view of nominal pose `p` (the twin's before the camera is fitted).
     let view_of = |fit: &super::fit::TwinFit, p: &crate::scene::Pose| fit.camera.as_ref().map_or(View { pose: *p, ..base }, |c| c.camera.view(&base, p));
     let mut text = std::fs::read_to_string(req.scene).map_err(|e| TwinError::Input(format!("{}: cannot read: {e}", req.scene.display())))?;
+    if settings.parts.layout {
+        // Refused before any part is fitted.
+        super::layout::fittable(req.scene, &text, &scene)?;
+    }
     let path = req.out.join("fitted.toml");
     let mut result = super::fit::TwinFit { scene: req.scene.to_path_buf(), real: req.real.to_path_buf(), frames: picked, camera: None, layout: None, appearance: None, texture: None, trajectory: None, fitted_scene: path.clone() };
     let mut edits = Vec::new();

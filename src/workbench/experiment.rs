@@ -616,6 +616,10 @@ pub struct Gates {
     /// ([`crate::eval::prototypes::Prototypes::self_labelled`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_class_means_self_labelled_top1: Option<f64>,
+    /// The same by the renders' class means read along the walk's order
+    /// ([`crate::eval::walk_filter`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_class_means_along_walk_top1: Option<f64>,
     /// Minimum ROC area of the `[clips]` clip model on the real walk pairs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clips_auc: Option<f64>,

@@ -663,6 +663,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     gate("test renders top-1", results.test_renders.as_ref().map(|t| t.top1), g.test_renders_top1);
     gate("real query walk by the renders' class means, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).map(|p| p.by_reference.top1), g.real_class_means_top1);
     gate("real query walk by the renders' class means self-labelled on ref, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).and_then(|p| p.self_labelled.as_ref()).map(|c| c.top1), g.real_class_means_self_labelled_top1);
+    gate("real query walk by the renders' class means along the walk, top-1 before fine-tuning", results.before.as_ref().and_then(|b| b.prototypes.as_ref()).and_then(|p| p.along_walk.as_ref()).map(|a| a.strict.top1), g.real_class_means_along_walk_top1);
     gate("real walk clip pairs: clip model ROC AUC", results.clips.as_ref().and_then(|c| c.rows.first()).map(|r| r.auc), g.clips_auc);
     let lite0 = |k: usize| results.twin.get(k).and_then(|s| s.descriptors.iter().find(|(d, _)| d.starts_with("lite0"))).map(|(_, f)| f.place_top1);
     gate("twin fidelity: query frames' place top-1 among the renders (pretrained grid)", lite0(1), g.twin_query_top1);
