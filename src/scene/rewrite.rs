@@ -249,6 +249,21 @@ pub struct CorridorNumber {
     missing: bool,
 }
 
+impl CorridorNumber {
+    /// Its key within its corridor: `width`, `items[3].from` …
+    pub fn key_path(&self) -> String {
+        match self.item {
+            Some(k) => format!("items[{k}].{}", self.key),
+            None => self.key.to_string(),
+        }
+    }
+
+    /// Its name in the file: `corridor[0].width`, `corridor[0].items[3].from` …
+    pub fn name(&self) -> String {
+        format!("corridor[{}].{}", self.corridor, self.key_path())
+    }
+}
+
 /// The plan frame of a `[[corridor]]` entry: where its main corridor starts and which way
 /// it runs (`heading_deg`: 0° along −Z, 90° along −X).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -141,10 +141,6 @@ impl LayoutRenderer {
 /// boundary along the wall (0.3 m): an item's edge, or the end of one and the start of the
 /// next where they are at most [`TIED_GAP_M`] apart.
 fn parameters(numbers: &[CorridorNumber]) -> Vec<Parameter> {
-    let name = |n: &CorridorNumber| match n.item {
-        Some(k) => format!("items[{k}].{}", n.key),
-        None => n.key.to_string(),
-    };
     let mut out = Vec::new();
     let corridors = numbers.iter().map(|n| n.corridor + 1).max().unwrap_or(0);
     for c in 0..corridors {
@@ -154,7 +150,7 @@ fn parameters(numbers: &[CorridorNumber]) -> Vec<Parameter> {
                 "height" => 0.15,
                 _ => 0.5,
             };
-            out.push(Parameter { name: format!("corridor[{c}].{}", n.key), members: vec![i], step, local: None });
+            out.push(Parameter { name: n.name(), members: vec![i], step, local: None });
         }
         for side in ["left", "right"] {
             let on_side: Vec<usize> = (0..numbers.len()).filter(|&i| numbers[i].corridor == c && numbers[i].side.as_deref() == Some(side)).collect();
@@ -171,7 +167,7 @@ fn parameters(numbers: &[CorridorNumber]) -> Vec<Parameter> {
                 let tied = numbers[e].key == "to" && edges.get(k + 1).is_some_and(|&n| numbers[n].key == "from" && numbers[n].value - numbers[e].value <= TIED_GAP_M);
                 let members = if tied { vec![e, edges[k + 1]] } else { vec![e] };
                 let at = members.iter().map(|&m| numbers[m].value).sum::<f32>() / members.len() as f32;
-                let label = members.iter().map(|&m| name(&numbers[m])).collect::<Vec<_>>().join("+");
+                let label = members.iter().map(|&m| numbers[m].key_path()).collect::<Vec<_>>().join("+");
                 out.push(Parameter { name: format!("corridor[{c}].{label}"), members: members.clone(), step: 0.3, local: Some((c, at)) });
                 k += members.len();
             }
@@ -320,11 +316,7 @@ pub fn fit_layout(adapter: &str, path: &Path, text: &str, scene: &Scene, views: 
             scale *= 0.5;
         }
     }
-    let name = |n: &CorridorNumber| match n.item {
-        Some(k) => format!("corridor[{}].items[{k}].{}", n.corridor, n.key),
-        None => format!("corridor[{}].{}", n.corridor, n.key),
-    };
-    let values = search.numbers.iter().zip(&best).map(|(n, &fitted)| LayoutValue { name: name(n), start: n.value, fitted }).collect();
+    let values = search.numbers.iter().zip(&best).map(|(n, &fitted)| LayoutValue { name: n.name(), start: n.value, fitted }).collect();
     let fitted_text = with_corridor_numbers(text, &search.numbers, &best);
     Ok((LayoutFit { values, objective: [first, value], steps, evaluations: search.evaluations, renders: search.renders }, fitted_text))
 }
