@@ -267,6 +267,12 @@ fn stages_run_cache_and_rerun_only_what_changed() {
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 1), &out, None, |l| log.push(l)).unwrap();
     assert!(log.iter().filter(|l| l.contains(": running")).count() == 0, "{log:?}");
+    // Its file and its output folder named another way (as from another working
+    // directory): the stage keys hold the resolved paths, so everything is still cached.
+    let mut log = Vec::new();
+    let other = Experiment::load(&real.join("../exp.toml")).unwrap();
+    workbench::run(&other, &real.join("../out"), None, |l| log.push(l)).unwrap();
+    assert!(log.iter().filter(|l| l.contains(": running")).count() == 0, "{log:?}");
     // A fine-tuning setting changed: only fine-tuning reruns.
     let mut log = Vec::new();
     workbench::run(&experiment(tmp.path(), real.to_str().unwrap(), 2), &out, None, |l| log.push(l)).unwrap();

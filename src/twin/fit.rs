@@ -208,48 +208,61 @@ pub(super) fn contrastive(real: &[Vec<f32>], rendered: &[Vec<f32>]) -> f64 {
     total / real.len().max(1) as f64
 }
 
+/// The camera fit as a coordinate search ([`super::search`]): the renders at the walk's
+/// poses through each candidate camera, scored by [`objective`].
+struct CameraSearch<'a, L: FnMut(&Step)> {
+    renderer: &'a mut Renderer,
+    base: &'a View,
+    poses: &'a [Pose],
+    real: &'a [Vec<f32>],
+    descriptor: &'a Descriptor,
+    best: CameraFit,
+    evaluations: usize,
+    steps: Vec<Step>,
+    log: L,
+}
+
+impl<L: FnMut(&Step)> super::search::Coordinates for CameraSearch<'_, L> {
+    type Move = CameraFit;
+
+    fn parameters(&self) -> usize {
+        PARAMETERS.len()
+    }
+
+    fn moves(&mut self, k: usize, scale: f32) -> Result<Vec<(f64, CameraFit)>, TwinError> {
+        let mut candidates = Vec::with_capacity(2);
+        for sign in [1.0f32, -1.0] {
+            let mut v = self.best.values();
+            v[k] += sign * STEPS[k] * scale;
+            let c = CameraFit::from_values(v);
+            if c.focal_px <= 1.0 || c.fov_deg <= 10.0 || c.fov_deg > 360.0 {
+                continue;
+            }
+            candidates.push((objective(self.renderer, self.base, self.poses, self.real, self.descriptor, &c)?, c));
+            self.evaluations += 1;
+        }
+        Ok(candidates)
+    }
+
+    fn accept(&mut self, k: usize, objective: f64, c: CameraFit) {
+        self.best = c;
+        let s = Step { evaluation: self.evaluations, parameter: PARAMETERS[k].into(), value: c.values()[k], objective };
+        (self.log)(&s);
+        self.steps.push(s);
+    }
+}
+
 /// Fits the camera: `poses[i]` is real frame i's nominal pose, `real[i]` its descriptor by
 /// `descriptor` (at least two frames); `base` is the twin's view (a fisheye). A coordinate
-/// search from `base`:
-/// each round tries every parameter one step up and down and keeps the better move when
-/// it raises the objective; a round with no move halves every step; `rounds` rounds at
-/// most. `log` gets every accepted move.
+/// search from `base` ([`super::search`]: every parameter one step up and down, the better
+/// move kept when it raises the objective, the steps halved after a round with no move),
+/// `rounds` rounds at most. `log` gets every accepted move.
 pub fn fit_camera(renderer: &mut Renderer, base: &View, poses: &[Pose], real: &[Vec<f32>], descriptor: &Descriptor, rounds: usize, mut log: impl FnMut(&Step)) -> Result<Fitted, TwinError> {
     let start = CameraFit::of(base).ok_or_else(|| TwinError::Input("the camera fit needs a fisheye camera (`model = \"fisheye\"`)".into()))?;
-    let mut best = start;
-    let mut value = objective(renderer, base, poses, real, descriptor, &best)?;
-    let first = value;
-    let mut evaluations = 1;
-    let mut steps = vec![Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: value }];
+    let first = objective(renderer, base, poses, real, descriptor, &start)?;
+    let steps = vec![Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: first }];
     log(&steps[0]);
-    let mut step = STEPS;
-    for _ in 0..rounds {
-        let mut moved = false;
-        for k in 0..PARAMETERS.len() {
-            let mut candidates = Vec::with_capacity(2);
-            for sign in [1.0f32, -1.0] {
-                let mut v = best.values();
-                v[k] += sign * step[k];
-                let c = CameraFit::from_values(v);
-                if c.focal_px <= 1.0 || c.fov_deg <= 10.0 || c.fov_deg > 360.0 {
-                    continue;
-                }
-                candidates.push((objective(renderer, base, poses, real, descriptor, &c)?, c));
-                evaluations += 1;
-            }
-            // The better of the two moves; the step up on a tie.
-            if let Some((o, c)) = candidates.into_iter().reduce(|a, x| if x.0 > a.0 { x } else { a }) {
-                if o > value {
-                    (value, best, moved) = (o, c, true);
-                    let s = Step { evaluation: evaluations, parameter: PARAMETERS[k].into(), value: c.values()[k], objective: o };
-                    log(&s);
-                    steps.push(s);
-                }
-            }
-        }
-        if !moved {
-            step.iter_mut().for_each(|s| *s *= 0.5);
-        }
-    }
-    Ok(Fitted { start, camera: best, objective: [first, value], steps, evaluations })
+    let mut fit = CameraSearch { renderer, base, poses, real, descriptor, best: start, evaluations: 1, steps, log };
+    let value = super::search::search(&mut fit, first, rounds)?;
+    Ok(Fitted { start, camera: fit.best, objective: [first, value], steps: fit.steps, evaluations: fit.evaluations })
 }

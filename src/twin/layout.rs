@@ -202,22 +202,27 @@ struct Evaluated {
     rendered: Vec<Vec<f32>>,
 }
 
-/// The search's state: the scene text, the numbers, the real frames' descriptors and the
-/// current renders' descriptors.
-struct Search<'a> {
+/// The search's state: the scene text, the numbers and the parameters moving them, the
+/// real frames' descriptors, the best layout so far and its renders' descriptors.
+struct Search<'a, L: FnMut(&Step)> {
     path: &'a Path,
     text: &'a str,
     frames: Vec<CorridorFrame>,
     numbers: Vec<CorridorNumber>,
+    params: Vec<Parameter>,
     views: &'a [View],
     real: &'a [Vec<f32>],
     descriptor: &'a Descriptor,
     renderer: LayoutRenderer,
+    best: Vec<f32>,
+    rendered: Vec<Vec<f32>>,
     evaluations: usize,
     renders: usize,
+    steps: Vec<Step>,
+    log: L,
 }
 
-impl Search<'_> {
+impl<L: FnMut(&Step)> Search<'_, L> {
     /// The objective of the layout `values` and the renders' descriptors it gives, with
     /// only the frames `which` rendered again (the others keep `current`'s); None when the
     /// candidate does not load (the builder refuses it).
@@ -238,6 +243,56 @@ impl Search<'_> {
     /// The frames a move of `p` by up to `step` may change: all for a global parameter.
     fn affected(&self, p: &Parameter, step: f32) -> Vec<usize> {
         (0..self.views.len()).filter(|&i| p.local.is_none_or(|(c, at)| sees(&self.frames[c], &self.views[i], (at - step, at + step)))).collect()
+    }
+}
+
+impl<L: FnMut(&Step)> super::search::Coordinates for Search<'_, L> {
+    /// The moved numbers and the renders' descriptors with them.
+    type Move = (Vec<f32>, Vec<Vec<f32>>);
+
+    fn parameters(&self) -> usize {
+        self.params.len()
+    }
+
+    /// Only the frames that see the moved edge are rendered again.
+    fn moves(&mut self, k: usize, scale: f32) -> Result<Vec<(f64, Self::Move)>, TwinError> {
+        let step = self.params[k].step * scale;
+        let which = self.affected(&self.params[k], step);
+        let mut candidates = Vec::with_capacity(2);
+        if which.is_empty() {
+            return Ok(candidates);
+        }
+        for sign in [1.0f32, -1.0] {
+            let mut v = self.best.clone();
+            self.params[k].members.iter().for_each(|&m| v[m] += sign * step);
+            if !plausible(&self.numbers, &v) {
+                continue;
+            }
+            let current = std::mem::take(&mut self.rendered);
+            let evaluated = self.evaluate(&v, &which, &current);
+            self.rendered = current;
+            if let Some(e) = evaluated? {
+                candidates.push((e.objective, (v, e.rendered)));
+            }
+        }
+        Ok(candidates)
+    }
+
+    fn accept(&mut self, k: usize, objective: f64, (v, rendered): Self::Move) {
+        let p = &self.params[k];
+        let s = Step { evaluation: self.evaluations, parameter: p.name.clone(), value: v[p.members[0]], objective };
+        (self.best, self.rendered) = (v, rendered);
+        (self.log)(&s);
+        self.steps.push(s);
+    }
+
+    /// Every frame again: the renders kept by the local moves become the fitted layout's,
+    /// and the objective exact.
+    fn end_round(&mut self, _: f64) -> Result<f64, TwinError> {
+        let (all, best, current) = ((0..self.views.len()).collect::<Vec<_>>(), self.best.clone(), std::mem::take(&mut self.rendered));
+        let e = self.evaluate(&best, &all, &current)?.expect("an accepted layout loads");
+        self.rendered = e.rendered;
+        Ok(e.objective)
     }
 }
 
@@ -272,53 +327,17 @@ pub fn fit_layout(adapter: &str, path: &Path, text: &str, scene: &Scene, views: 
     }
     let params = parameters(&numbers);
     let start: Vec<f32> = numbers.iter().map(|n| n.value).collect();
-    let mut search = Search { path, text, frames, numbers, views, real, descriptor, renderer: LayoutRenderer::new(adapter, scene)?, evaluations: 0, renders: 0 };
+    let mut search = Search { path, text, frames, numbers, params, views, real, descriptor, renderer: LayoutRenderer::new(adapter, scene)?, best: start.clone(), rendered: Vec::new(), evaluations: 0, renders: 0, steps: Vec::new(), log: &mut log };
     let all: Vec<usize> = (0..views.len()).collect();
-    let Evaluated { objective: mut value, mut rendered } = search.evaluate(&start, &all, &vec![Vec::new(); views.len()])?.ok_or_else(|| TwinError::Input(format!("{}: the scene's own layout does not load", path.display())))?;
-    let first = value;
-    let mut steps = vec![Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: value }];
-    log(&steps[0]);
-    let mut best = start.clone();
-    let mut scale = 1.0f32;
-    for _ in 0..rounds {
-        let mut moved = false;
-        for p in &params {
-            let step = p.step * scale;
-            let which = search.affected(p, step);
-            if which.is_empty() {
-                continue;
-            }
-            let mut candidates = Vec::with_capacity(2);
-            for sign in [1.0f32, -1.0] {
-                let mut v = best.clone();
-                p.members.iter().for_each(|&m| v[m] += sign * step);
-                if !plausible(&search.numbers, &v) {
-                    continue;
-                }
-                if let Some(e) = search.evaluate(&v, &which, &rendered)? {
-                    candidates.push((e.objective, v, e.rendered));
-                }
-            }
-            // The better of the two moves; the step up on a tie.
-            if let Some((o, v, r)) = candidates.into_iter().reduce(|a, x| if x.0 > a.0 { x } else { a }) {
-                if o > value {
-                    let s = Step { evaluation: search.evaluations, parameter: p.name.clone(), value: v[p.members[0]], objective: o };
-                    (value, best, rendered, moved) = (o, v, r, true);
-                    log(&s);
-                    steps.push(s);
-                }
-            }
-        }
-        // Every frame again: the renders kept by the local moves become the fitted
-        // layout's, and the objective exact.
-        Evaluated { objective: value, rendered } = search.evaluate(&best, &all, &rendered)?.expect("an accepted layout loads");
-        if !moved {
-            scale *= 0.5;
-        }
-    }
-    let values = search.numbers.iter().zip(&best).map(|(n, &fitted)| LayoutValue { name: n.name(), start: n.value, fitted }).collect();
-    let fitted_text = with_corridor_numbers(text, &search.numbers, &best);
-    Ok((LayoutFit { values, objective: [first, value], steps, evaluations: search.evaluations, renders: search.renders }, fitted_text))
+    let Evaluated { objective: first, rendered } = search.evaluate(&start, &all, &vec![Vec::new(); views.len()])?.ok_or_else(|| TwinError::Input(format!("{}: the scene's own layout does not load", path.display())))?;
+    search.rendered = rendered;
+    search.steps.push(Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: first });
+    (search.log)(&search.steps[0]);
+    let value = super::search::search(&mut search, first, rounds)?;
+    let best = &search.best;
+    let values = search.numbers.iter().zip(best).map(|(n, &fitted)| LayoutValue { name: n.name(), start: n.value, fitted }).collect();
+    let fitted_text = with_corridor_numbers(text, &search.numbers, best);
+    Ok((LayoutFit { values, objective: [first, value], steps: search.steps, evaluations: search.evaluations, renders: search.renders }, fitted_text))
 }
 
 #[cfg(test)]

@@ -21,6 +21,7 @@ pub mod fit;
 pub mod layout;
 pub mod run;
 pub mod score;
+mod search;
 pub mod sheet;
 pub mod texture;
 pub mod trajectory;

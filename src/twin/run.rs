@@ -135,7 +135,7 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
         // As described, and each side less its own mean (what every real frame shares, and
         // what every render shares: the domain, not the place).
         for (name, f) in [(d.name(), fidelity(&r, &t, &along, req.places)), (format!("{}_centred", d.name()), fidelity(&centred(&r), &centred(&t), &along, req.places))] {
-            log(format!("{name}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3}", f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first));
+            log(format!("{name}: place top-1 {:.3}, within ±1 {:.3}, median error {:.2} m, own render first {:.3} ({:.3} beyond {} m)", f.place_top1, f.within_one_place, f.median_error_m, f.own_render_first, f.own_render_first_beyond_near, super::score::NEAR_M));
             rows.push((name, f));
         }
     }
@@ -153,12 +153,13 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
 /// The scores as a Markdown table.
 pub fn markdown(s: &TwinScore) -> String {
     let mut out = format!(
-        "# Twin fidelity\n\nScene `{}`, real frames `{}`, poses of `{}`, camera `{}`{}. Each real frame is placed by its nearest render (cosine similarity of frozen descriptors); chance is 1/places.\n\n| descriptor | frames | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "# Twin fidelity\n\nScene `{}`, real frames `{}`, poses of `{}`, camera `{}`{}. Each real frame is placed by its nearest render (cosine similarity of frozen descriptors); chance is 1/places.\n\n| descriptor | frames | {} |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         s.scene.display(),
         s.real.display(),
         s.pose_set,
         s.camera,
-        s.rendered.map(|c| format!(" ({})", c.summary())).unwrap_or_default()
+        s.rendered.map(|c| format!(" ({})", c.summary())).unwrap_or_default(),
+        super::Fidelity::HEADER
     );
     for (name, f) in &s.descriptors {
         out += &format!("| {name} | {} | {} |\n", f.frames, f.cells());

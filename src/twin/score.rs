@@ -22,6 +22,12 @@ pub struct Fidelity {
     /// Fraction of real frames more similar to their own-pose render than to every render
     /// of another place.
     pub own_render_first: f64,
+    /// The same against only the other places' renders more than [`NEAR_M`] along the walk
+    /// from the frame's pose: what is left when renders a step or two away, which look
+    /// alike whatever the twin, are not counted (`own_render_first` less this is the part
+    /// lost to neighbouring poses).
+    #[serde(default)]
+    pub own_render_first_beyond_near: f64,
     /// Mean cosine similarity of a real frame to its own-pose render.
     pub mean_own_similarity: f64,
     /// Mean over real frames of the highest similarity to another place's render.
@@ -29,15 +35,23 @@ pub struct Fidelity {
 }
 
 impl Fidelity {
+    /// The header cells of [`Fidelity::cells`] (no leading or trailing bar).
+    pub const HEADER: &'static str = "place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own first, beyond 1 m | own similarity | best other";
+
     /// Its figures as Markdown table cells, from place top-1 to the best other similarity
-    /// (the columns of `twin.md` and of the workbench report).
+    /// (the columns of `twin.md` and of the workbench report, [`Fidelity::HEADER`]).
     pub fn cells(&self) -> String {
         format!(
-            "{:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3}",
-            self.place_top1, self.within_one_place, self.median_error_m, self.p90_error_m, self.own_render_first, self.mean_own_similarity, self.mean_best_other_similarity
+            "{:.3} | {:.3} | {:.2} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3}",
+            self.place_top1, self.within_one_place, self.median_error_m, self.p90_error_m, self.own_render_first, self.own_render_first_beyond_near, self.mean_own_similarity, self.mean_best_other_similarity
         )
     }
 }
+
+/// Other places' renders nearer than this along the walk (m) do not count against a frame's
+/// own render in [`Fidelity::own_render_first_beyond_near`]: three frames of the real
+/// corridor's walks (0.35 m apart), about the error of a nominal pose.
+pub const NEAR_M: f32 = 1.0;
 
 /// The place of frame `i` of `n` when a walk is cut into `places` equal parts, ⌊places·i/n⌋
 /// (the workbench's convention for the real corridor).
@@ -65,7 +79,7 @@ pub fn fidelity(real: &[Vec<f32>], renders: &[Vec<f32>], along: &[f32], places: 
     let n = real.len().min(renders.len()).min(along.len());
     let mut top1 = 0usize;
     let mut within = 0usize;
-    let mut own_first = 0usize;
+    let (mut own_first, mut own_first_far) = (0usize, 0usize);
     let mut errors = Vec::with_capacity(n);
     let (mut own_sum, mut other_sum) = (0f64, 0f64);
     for (i, r) in real.iter().take(n).enumerate() {
@@ -77,6 +91,8 @@ pub fn fidelity(real: &[Vec<f32>], renders: &[Vec<f32>], along: &[f32], places: 
         errors.push(f64::from((along[i] - along[best]).abs()));
         let best_other = (0..n).filter(|&j| place_of(j, n, places) != pi).map(|j| sims[j]).fold(f64::NEG_INFINITY, f64::max);
         own_first += usize::from(sims[i] > best_other);
+        let best_far = (0..n).filter(|&j| place_of(j, n, places) != pi && (along[j] - along[i]).abs() > NEAR_M).map(|j| sims[j]).fold(f64::NEG_INFINITY, f64::max);
+        own_first_far += usize::from(sims[i] > best_far);
         own_sum += sims[i];
         other_sum += if best_other.is_finite() { best_other } else { 0.0 };
     }
@@ -89,6 +105,7 @@ pub fn fidelity(real: &[Vec<f32>], renders: &[Vec<f32>], along: &[f32], places: 
         median_error_m: quantile(&errors, 0.5),
         p90_error_m: quantile(&errors, 0.9),
         own_render_first: frac(own_first),
+        own_render_first_beyond_near: frac(own_first_far),
         mean_own_similarity: if n == 0 { f64::NAN } else { own_sum / n as f64 },
         mean_best_other_similarity: if n == 0 { f64::NAN } else { other_sum / n as f64 },
     }
@@ -126,6 +143,24 @@ mod tests {
         let own2 = 0.2 / 1.04f64.sqrt();
         let own3 = 0.9 / 1.81f64.sqrt();
         assert!((f.mean_own_similarity - (4.0 + own2 + own3) / 6.0).abs() < 1e-6, "{f:?}");
+    }
+
+    #[test]
+    fn own_renders_beyond_the_near_poses() {
+        // Four frames, two places (0, 0, 1, 1) at 0, 0.5, 1.0 and 3.0 m. Real frame 1 looks
+        // a little more like render 2 (the other place, 0.5 m on) than like its own render:
+        // not first; beyond 1 m only render 3 counts against it, which it does not resemble.
+        let renders = vec![vec![1.0, 0.0, 0.0, 0.0], vec![0.0, 1.0, 0.0, 0.0], vec![0.0, 0.0, 1.0, 0.0], vec![0.0, 0.0, 0.0, 1.0]];
+        let mut real = renders.clone();
+        real[1] = vec![0.0, 0.8, 0.9, 0.1];
+        let f = fidelity(&real, &renders, &[0.0, 0.5, 1.0, 3.0], 2);
+        assert!((f.own_render_first - 0.75).abs() < 1e-12, "{f:?}");
+        assert!((f.own_render_first_beyond_near - 1.0).abs() < 1e-12, "{f:?}");
+        // Frame 2 (1.0 m) is exactly 1 m from frame 0: still near, so it does not count.
+        real[2] = vec![1.0, 0.0, 0.5, 0.0];
+        let f = fidelity(&real, &renders, &[0.0, 0.5, 1.0, 3.0], 2);
+        assert!((f.own_render_first - 0.5).abs() < 1e-12 && (f.own_render_first_beyond_near - 1.0).abs() < 1e-12, "{f:?}");
+        assert_eq!(f.cells().split('|').count(), Fidelity::HEADER.split('|').count());
     }
 
     #[test]

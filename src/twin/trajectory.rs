@@ -134,13 +134,49 @@ fn score(renderer: &mut Renderer, nominal: &View, candidates: &[CameraFit], real
     Ok(out)
 }
 
+/// One frame's pose offsets as a coordinate search ([`super::search`]) within [`LIMITS`],
+/// both moves of an offset rendered in one batch.
+struct FrameSearch<'a> {
+    renderer: &'a mut Renderer,
+    nominal: &'a View,
+    real: &'a Half,
+    best: CameraFit,
+    evaluations: usize,
+}
+
+impl super::search::Coordinates for FrameSearch<'_> {
+    type Move = CameraFit;
+
+    fn parameters(&self) -> usize {
+        STEPS.len()
+    }
+
+    fn moves(&mut self, k: usize, scale: f32) -> Result<Vec<(f64, CameraFit)>, TwinError> {
+        let candidates: Vec<CameraFit> = [1.0f32, -1.0]
+            .iter()
+            .filter_map(|sign| {
+                let mut o = offsets(&self.best);
+                o[k] += sign * STEPS[k] * scale;
+                (o[k].abs() <= LIMITS[k]).then(|| with_offsets(self.best, o))
+            })
+            .collect();
+        let s = score(self.renderer, self.nominal, &candidates, self.real)?;
+        self.evaluations += candidates.len();
+        Ok(s.into_iter().zip(candidates).collect())
+    }
+
+    fn accept(&mut self, _: usize, _: f64, c: CameraFit) {
+        self.best = c;
+    }
+}
+
 /// One pass of the fit: every frame's pose. `walk[i]` is real frame i's nominal view (a
 /// fisheye, mount and camera fit applied) and the frame (of the render's size); `from[i]`,
 /// when given, the offsets the search starts from (an earlier pass's), else the nominal
 /// pose; `renderer` renders the twin to compare with (the photo-textured one). `rounds`
-/// rounds of the coordinate search per frame: each tries every offset one step up and down
-/// and keeps the better move when it raises the similarity; a round with no move halves
-/// the steps. Returns the fitted views and the fit (its one pass); `log` gets a line
+/// rounds of the coordinate search per frame ([`super::search`]: every offset one step up
+/// and down, the better move kept when it raises the similarity, the steps halved after a
+/// round with no move). Returns the fitted views and the fit (its one pass); `log` gets a line
 /// every tenth frame.
 pub fn fit_trajectory(renderer: &mut Renderer, walk: &[(View, RgbImage)], from: Option<&[CameraFit]>, rounds: usize, mut log: impl FnMut(String)) -> Result<(Vec<View>, TrajectoryFit), TwinError> {
     let mut fitted = Vec::with_capacity(walk.len());
@@ -159,32 +195,11 @@ pub fn fit_trajectory(renderer: &mut Renderer, walk: &[(View, RgbImage)], from: 
         let at_start = score(renderer, nominal, &starts, &real)?;
         evaluations += starts.len();
         before += at_start[0];
-        let (mut value, mut best) = if at_start.len() > 1 && at_start[1] > at_start[0] { (at_start[1], starts[1]) } else { (at_start[0], starts[0]) };
-        let mut step = STEPS;
-        for _ in 0..rounds {
-            let mut moved = false;
-            for k in 0..STEPS.len() {
-                let candidates: Vec<CameraFit> = [1.0f32, -1.0]
-                    .iter()
-                    .filter_map(|sign| {
-                        let mut o = offsets(&best);
-                        o[k] += sign * step[k];
-                        (o[k].abs() <= LIMITS[k]).then(|| with_offsets(best, o))
-                    })
-                    .collect();
-                let s = score(renderer, nominal, &candidates, &real)?;
-                evaluations += candidates.len();
-                // The better of the two moves; the step up on a tie.
-                if let Some((o, c)) = s.into_iter().zip(candidates).reduce(|a, x| if x.0 > a.0 { x } else { a }) {
-                    if o > value {
-                        (value, best, moved) = (o, c, true);
-                    }
-                }
-            }
-            if !moved {
-                step.iter_mut().for_each(|s| *s *= 0.5);
-            }
-        }
+        let (value, best) = if at_start.len() > 1 && at_start[1] > at_start[0] { (at_start[1], starts[1]) } else { (at_start[0], starts[0]) };
+        let mut frame = FrameSearch { renderer: &mut *renderer, nominal, real: &real, best, evaluations: 0 };
+        let value = super::search::search(&mut frame, value, rounds)?;
+        let best = frame.best;
+        evaluations += frame.evaluations;
         after += value;
         if i % 10 == 0 {
             log(format!("trajectory frame {i}: similarity {:.3} → {value:.3}, {}", at_start[0], best.summary()));

@@ -71,7 +71,8 @@ pub struct TwinCheck {
     #[serde(default = "TwinCheck::size")]
     pub size: crate::model::InputSize,
     /// Parts of the twin to fit to the reference walk (`["camera", "appearance"]`; none by
-    /// default); the query walk is then scored again with the fitted twin.
+    /// default); the query walk is then scored again with the fitted twin (photo textures
+    /// with `[render] texture_tile_m` when it is set).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fit: Vec<crate::twin::run::Part>,
     /// Blocks of the frozen network to measure as the descriptor's layer, training-free:
@@ -665,8 +666,23 @@ fn check_train_settings(exp: &Experiment, train: &TrainSettings, prefix: &str) -
     Ok(())
 }
 
+/// The folder an experiment file's relative paths are read from: its own, canonical (the
+/// file was just read, so it exists), so that every resolved path — and every stage key
+/// holding one — is the same whichever working directory the experiment runs from.
+pub(crate) fn base_of(file: &Path) -> PathBuf {
+    let dir = file.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf())
+}
+
+/// `path` read from `base` ([`base_of`]): canonical where it exists (no `..`, no links), else
+/// joined as written (a missing real folder is skipped, or named in the error, later).
+pub(crate) fn resolved(base: &Path, path: &Path) -> PathBuf {
+    let joined = base.join(path);
+    std::fs::canonicalize(&joined).unwrap_or(joined)
+}
+
 impl Experiment {
-    /// Reads an experiment file, resolving its paths relative to it.
+    /// Reads an experiment file, resolving its paths relative to it ([`resolved`]).
     pub fn load(path: &Path) -> Result<Self, WorkbenchError> {
         let text = std::fs::read_to_string(path).map_err(|e| WorkbenchError::Experiment(format!("{}: cannot read: {e}", path.display())))?;
         let lines = crate::scene::error::LineIndex::new(&text);
@@ -674,36 +690,37 @@ impl Experiment {
         if let Some(kind) = exp.experiment.kind.as_deref().filter(|k| *k != "corridor") {
             return Err(WorkbenchError::Experiment(format!("{}: experiment.kind = `{kind}` is not read by the corridor workbench (use `simgap workbench`, which reads each kind)", path.display())));
         }
-        let base = path.parent().unwrap_or(Path::new(""));
-        exp.render.scene = base.join(&exp.render.scene);
+        let base = &base_of(path);
+        let resolve = |p: &Path| resolved(base, p);
+        exp.render.scene = resolve(&exp.render.scene);
         if let Some(r) = &mut exp.real {
-            r.data = base.join(&r.data);
+            r.data = resolve(&r.data);
         }
         if let Some(init) = &mut exp.train.init {
-            *init = crate::model::pretrained::resolve(init, &exp.train.model).map(|p| if p == *init { base.join(&p) } else { p }).map_err(|e| WorkbenchError::Experiment(format!("{}: train.init: {e}", path.display())))?;
+            *init = crate::model::pretrained::resolve(init, &exp.train.model).map(|p| if p == *init { resolve(&p) } else { p }).map_err(|e| WorkbenchError::Experiment(format!("{}: train.init: {e}", path.display())))?;
         }
         if let Some(a) = &mut exp.train.adapt {
-            a.target = base.join(&a.target);
+            a.target = resolve(&a.target);
         }
         if let Some(t) = &mut exp.twin {
             if t.weights != Path::new(crate::model::pretrained::IMAGENET) {
-                t.weights = base.join(&t.weights);
+                t.weights = resolve(&t.weights);
             }
         }
         if let Some(a) = &mut exp.train.align {
-            a.target = base.join(&a.target);
+            a.target = resolve(&a.target);
         }
         // A lever's scene and adaptation targets are relative to the experiment file too.
         for lever in &mut exp.levers {
             if let Some(toml::Value::String(s)) = lever.render.get("scene") {
-                let resolved = base.join(s).to_string_lossy().into_owned();
-                lever.render.insert("scene".into(), toml::Value::String(resolved));
+                let scene = resolve(Path::new(s)).to_string_lossy().into_owned();
+                lever.render.insert("scene".into(), toml::Value::String(scene));
             }
             for key in ["adapt", "align"] {
                 if let Some(toml::Value::Table(a)) = lever.train.get_mut(key) {
                     if let Some(toml::Value::String(t)) = a.get("target") {
-                        let resolved = base.join(t).to_string_lossy().into_owned();
-                        a.insert("target".into(), toml::Value::String(resolved));
+                        let target = resolve(Path::new(t)).to_string_lossy().into_owned();
+                        a.insert("target".into(), toml::Value::String(target));
                     }
                 }
             }

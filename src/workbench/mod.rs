@@ -516,7 +516,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
     if let Some(p) = &exp.train.init {
         init_hashes.insert(p.clone(), dataset::manifest::sha256_hex(&std::fs::read(p).map_err(|e| WorkbenchError::Experiment(format!("train.init: {}: {e} (download the checkpoint first; see the experiment file)", p.display())))?));
     }
-    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    let out = &stage::out_folder(out)?;
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
     let scene_hash = dataset::manifest::sha256_hex(&std::fs::read(&exp.render.scene).map_err(|e| io(&exp.render.scene, e))?);
     let mut wb = Workbench { exp, out, from, stages: Stages::new(out, &mut log), scene_hash, settings: settings.clone(), init_hashes };

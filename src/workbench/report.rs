@@ -325,7 +325,7 @@ fn sequence_table(r: &Results) -> String {
 /// Twin fidelity on the real walks (`[twin]`).
 fn twin_table(r: &Results) -> String {
     let Some(first) = r.twin.first() else { return String::new() };
-    let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)\n\n| walk | descriptor | place top-1 | within ±1 place | median error (m) | 90th pct (m) | own render first | own similarity | best other |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n", first.pose_set, first.camera);
+    let mut md = format!("## Twin fidelity (training-free: each real frame placed among the twin's renders at the walk's poses, pose set `{}`, camera `{}`)\n\n| walk | descriptor | {} |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n", first.pose_set, first.camera, crate::twin::Fidelity::HEADER);
     for (walk, s) in ["ref", "query", "query, twin fitted on ref"].iter().zip(&r.twin) {
         for (name, f) in &s.descriptors {
             md += &format!("| {walk} | {name} | {} |\n", f.cells());

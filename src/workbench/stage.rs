@@ -18,6 +18,14 @@ pub(crate) fn hash_of(v: &serde_json::Value) -> String {
     crate::dataset::manifest::sha256_hex(v.to_string().as_bytes())
 }
 
+/// Creates the output folder `out` and returns it canonical: the stage keys hold paths
+/// under it (the renders a recipe trains on), so they must not depend on how `--out` was
+/// spelled or which directory the run started from.
+pub(crate) fn out_folder(out: &Path) -> Result<PathBuf, WorkbenchError> {
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    std::fs::canonicalize(out).map_err(|e| io(out, e))
+}
+
 /// The stages of one run of an experiment: where they write, where progress goes, and
 /// which ran in this run.
 pub(crate) struct Stages<'a> {

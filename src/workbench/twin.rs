@@ -67,7 +67,9 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
         // Fitted on the reference walk (the pretrained descriptor's objective), tested on the query walk.
         let fit_dir = out.join("twin").join("fit");
         let req = WalkRequest { scene: &exp.render.scene, real: &ref_dir, frames: &walks.references, pose_set, camera, places, out: &fit_dir };
-        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6, tile_m: crate::twin::run::TILE_M };
+        // Photo textures baked with the tiles the experiment trains on.
+        let tile_m = exp.render.texture_tile_m.unwrap_or(crate::twin::run::TILE_M);
+        let settings = crate::twin::run::FitSettings { parts: crate::twin::run::Parts::of(&t.fit), every: 3, rounds: 6, updates: 6, tile_m };
         let fitted = crate::twin::run::fit_walk(&req, &mut renderer, &descriptors[1], settings, |line| log(format!("twin fit: {line}"))).map_err(twin_err)?;
         // The fitted scene as a user would load it (photo textures change its geometry).
         drop(renderer);

@@ -359,10 +359,11 @@ impl JunctionsExperiment {
         let lines = crate::scene::error::LineIndex::new(&text);
         let mut exp: JunctionsExperiment = toml::from_str(&text).map_err(|e| WorkbenchError::Experiment(format!("{}:{}: {}", path.display(), lines.line(e.span().map_or(0, |s| s.start)), e.message().trim())))?;
         let bad = |m: String| WorkbenchError::Experiment(format!("{}: {m}", path.display()));
-        exp.junctions.scene = path.parent().unwrap_or(Path::new("")).join(&exp.junctions.scene);
+        let base = crate::workbench::experiment::base_of(path);
+        exp.junctions.scene = crate::workbench::experiment::resolved(&base, &exp.junctions.scene);
         exp.junctions.check().map_err(bad)?;
         if let Some(r) = &mut exp.real_clips {
-            r.data = path.parent().unwrap_or(Path::new("")).join(&r.data);
+            r.data = crate::workbench::experiment::resolved(&base, &r.data);
         }
         if exp.lighting.is_empty() {
             return Err(bad("needs at least one [[lighting]] setting".into()));

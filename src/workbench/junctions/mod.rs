@@ -514,7 +514,7 @@ fn real_clips(folder: &ClipFolder, settings: &experiment::RealClips, encoder: &d
 /// Runs the junction experiment into `out`; `from` reruns that stage and every later one
 /// even when cached; `log` receives progress lines.
 pub fn run(exp: &JunctionsExperiment, out: &Path, from: Option<JunctionStage>, mut log: impl FnMut(String)) -> Result<JunctionResults, WorkbenchError> {
-    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    let out = &crate::workbench::stage::out_folder(out)?;
     let base_text = std::fs::read_to_string(&exp.junctions.scene).map_err(|e| io(&exp.junctions.scene, e))?;
     let junctions = exp.junctions.junctions();
     let settings = serde_json::to_value(exp).map_err(|e| io(out, e))?;
