@@ -774,4 +774,27 @@ fn the_twin_section_measures_the_descriptor_blocks_training_free() {
     assert_ne!(r.descriptor_blocks[0].twin.mean_own_similarity, r.descriptor_blocks[1].twin.mean_own_similarity, "two blocks, two descriptors");
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Descriptor block (training-free") && md.contains(&format!("| 12 | {:.3} |", r.descriptor_blocks[1].grid.recall_at[0])), "{md}");
+
+    // The walk map: the training scene at the walk's nominal poses, one render per query
+    // frame — the very renders `[twin]` scores the query walk against (same scene, pose set
+    // and camera) — and the query walk classified by its class means, as by hand.
+    let map: Vec<std::path::PathBuf> = (0..24).map(|i| out.join(format!("render-walk/renders/{i:07}.png"))).collect();
+    for (i, p) in map.iter().enumerate() {
+        let twin = image::open(out.join(format!("twin/query/renders/{i:07}.png"))).unwrap();
+        assert_eq!(image::open(p).unwrap().as_bytes(), twin.as_bytes(), "walk map render {i}");
+    }
+    let walk_means = r.before.as_ref().and_then(|b| b.walk_prototypes.as_ref()).expect("the walk map's class means");
+    assert!(r.untrained.as_ref().is_some_and(|u| u.walk_prototypes.is_some()), "the control's too");
+    let (_, m) = simgap::train::load_run(&out.join("train/run"), "best", &simgap::model::device()).unwrap();
+    let classes = simgap::train::data::ImageSet::open(&out.join("render/data")).unwrap().classes;
+    let samples = |paths: &[std::path::PathBuf]| paths.iter().enumerate().map(|(i, p)| simgap::train::data::Sample { path: p.clone(), label: i * 12 / paths.len(), split: "test".into(), pose: None }).collect::<Vec<_>>();
+    let w = simgap::eval::predict(m.as_ref(), &samples(&map)).unwrap();
+    // Both walks in one pass, references first, as the workbench describes them.
+    let both = simgap::eval::predict(m.as_ref(), &[samples(&walks.references), samples(&walks.queries)].concat()).unwrap();
+    let nr = walks.references.len();
+    let want = simgap::eval::prototypes::PrototypeFigures::of(&classes, &w.grids, &w.truth, &both.grids[..nr], &[], &both.grids[nr..], &both.truth[nr..]);
+    assert_eq!(walk_means.by_reference, want.by_reference);
+    assert_eq!(walk_means.self_labelled, want.self_labelled);
+    assert_eq!(walk_means.by_reference.confusion.iter().flatten().sum::<usize>(), 24, "every query frame");
+    assert!(md.contains("by the class means of the walk map"), "{md}");
 }

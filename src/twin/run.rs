@@ -100,6 +100,26 @@ pub fn walk_index(i: usize, n: usize, m: usize) -> usize {
     }
 }
 
+/// Renders the twin through `camera` at the nominal pose of each of `n` real frames of a walk
+/// whose nominal frames are `walk` (real frame i at [`walk_index`]`(i, n, walk.len())`) into
+/// `dir/0000000.png` …; returns the renders and each pose's distance along the walk (m).
+/// `renderer` renders the scene.
+pub fn render_walk(renderer: &mut Renderer, walk: &[(crate::scene::Pose, f32)], camera: &crate::scene::CameraSpec, n: usize, dir: &Path) -> Result<(Vec<image::RgbImage>, Vec<f32>), TwinError> {
+    std::fs::create_dir_all(dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", dir.display())))?;
+    let mut along = Vec::with_capacity(n);
+    let mut renders = Vec::with_capacity(n);
+    for i in 0..n {
+        let (pose, s) = walk[walk_index(i, n, walk.len())];
+        let view = View { pose, ..View::of(camera) };
+        let frame = renderer.render(&view, Outputs::RGB)?;
+        let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
+        super::write_file(&dir.join(format!("{i:07}.png")), |f| img.write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+        along.push(s);
+        renders.push(img);
+    }
+    Ok((renders, along))
+}
+
 /// Renders the twin at the nominal pose of every real frame (real frame i of n at walk
 /// frame ⌊i·(m − 1)/(n − 1)⌉ of the pose set's m, the same frame when the counts agree),
 /// describes both with each of `descriptors` and scores them; writes `renders/`,
@@ -111,21 +131,8 @@ pub fn score_walk(req: &WalkRequest, renderer: &mut Renderer, descriptors: &[Des
     if frames.is_empty() {
         return Err(TwinError::Input(format!("{}: no real frames to score", req.real.display())));
     }
-    let (n, m) = (frames.len(), walk.len());
-    let renders_dir = req.out.join("renders");
-    std::fs::create_dir_all(&renders_dir).map_err(|e| TwinError::Input(format!("{}: cannot create: {e}", renders_dir.display())))?;
-    let mut along = Vec::with_capacity(n);
-    let mut renders = Vec::with_capacity(n);
-    for i in 0..n {
-        let (pose, s) = walk[walk_index(i, n, m)];
-        let view = View { pose, ..View::of(camera) };
-        let frame = renderer.render(&view, Outputs::RGB)?;
-        let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb).ok_or_else(|| TwinError::Input("a render of the wrong size".into()))?;
-        let path = renders_dir.join(format!("{i:07}.png"));
-        super::write_file(&path, |f| img.write_to(f, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-        along.push(s);
-        renders.push(img);
-    }
+    let n = frames.len();
+    let (renders, along) = render_walk(renderer, &walk, camera, n, &req.out.join("renders"))?;
     log(format!("rendered the twin at {n} poses of `{set_name}` through `{}`", camera.name));
     // Each real frame decoded once, for every descriptor and the sheet.
     let real: Vec<image::RgbImage> = frames.iter().map(|f| decode_image(f).map(|i| i.to_rgb8()).map_err(TwinError::Input)).collect::<Result<_, _>>()?;

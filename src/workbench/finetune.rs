@@ -39,8 +39,8 @@ impl Workbench<'_> {
     /// every k-th reference frame trains and the query walk tests; on a labelled set,
     /// every k-th photo of each class trains and the others test. `seed` names a spread
     /// run's model (its own folders, `finetune-NN-seed-S`); None is the main model.
-    /// `map`: the renders the query walk is localised against.
-    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: super::target::Map) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
+    /// `map`: the renders the query walk is localised against; `walk_map`: the walk map.
+    pub(super) fn finetune(&mut self, main: &Trained, seed: Option<u64>, target: &Target, classes: &[String], map: super::target::Map, walk_map: &[Sample]) -> Result<Vec<(f64, RealFigures)>, WorkbenchError> {
         let mut after = Vec::new();
         for &fraction in &self.exp.finetune.fractions {
             let step = fraction_step(fraction);
@@ -86,7 +86,7 @@ impl Workbench<'_> {
             let (_, tuned) = train::load_run(&run, "last", &model::device())?;
             (self.stages.log)(format!("evaluate after {label}"));
             let measured = match target {
-                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true, std::slice::from_ref(&seen), map)?,
+                Target::Walks { .. } => target.measure(tuned.as_ref(), classes, true, std::slice::from_ref(&seen), map, walk_map)?,
                 _ => target::classify(tuned.as_ref(), &rest, classes, true)?,
             };
             after.push((fraction, measured.walks.expect("real targets give real figures")));

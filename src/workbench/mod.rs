@@ -141,6 +141,10 @@ pub struct RealFigures {
     /// map's renders, each domain centred ([`crate::eval::prototypes`]; walks only).
     #[serde(default)]
     pub prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
+    /// The same by the class means of the walk map: the twin rendered at the walk's nominal
+    /// poses, one render per query frame (`Workbench::walk_map`; walks with `[twin]` only).
+    #[serde(default)]
+    pub walk_prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
     /// Place classification of the evaluated frames (classes by frame index ranges).
     pub classification: Classification,
     /// Which frames were classified.
@@ -541,7 +545,11 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         description += "; `[render] fit` skipped without the reference walk: trained on the scene as written";
     }
     (wb.stages.log)(format!("target: {description}"));
-    let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, classes: &classes, target: &target };
+    let walk_map = match &target {
+        Target::Walks { walks, places } => wb.walk_map(main_fitted.as_deref().unwrap_or(&exp.render.scene), &render_hash, walks.queries.len(), *places)?,
+        _ => Vec::new(),
+    };
+    let on = EvalSet { synthetic: &synthetic_samples, test_renders: &test_renders, walk_map: &walk_map, classes: &classes, target: &target };
     let (mut main_row, synthetic_pred, main_measured, main_test_renders) = row_of(&exp.train.model, None, &main, &on)?;
     if main_fitted.is_some() && exp.render.fit.contains(&crate::twin::run::Part::Texture) {
         main_row.real_data = Some(with_photo_textures(main_row.real_data.as_deref()));
@@ -618,7 +626,7 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
         // The control with each fine-tuning fraction's labelled reference frames as class
         // means: what a little real data gives without any render or training.
         let labelled: Vec<Vec<usize>> = exp.finetune.fractions.iter().map(|&f| finetune::labelled_references(walks.references.len(), f)).collect();
-        results.untrained = target.measure(untrained.as_ref(), &classes, false, &labelled, on.map())?.walks;
+        results.untrained = target.measure(untrained.as_ref(), &classes, false, &labelled, on.map(), on.walk_map)?.walks;
         let descriptors = walk_descriptors(walks)?;
         let [[sad, sad_centred, sad_sequence], [hog, hog_centred, hog_sequence]] = baselines(walks, &descriptors);
         results.sad_baseline = Some(sad);
@@ -638,12 +646,12 @@ pub fn run(exp: &Experiment, out: &Path, from: Option<Stage>, mut log: impl FnMu
             results.pose_retrieval = Some(crate::eval::Retrieval::of(&queries, &refs.embeddings, |q, r| samples[posed[q]].label == renders[r].label, Some((&qp, &rp))));
         }
     }
-    results.after = wb.finetune(&main, None, &target, &classes, on.map())?;
+    results.after = wb.finetune(&main, None, &target, &classes, on.map(), on.walk_map)?;
     if let (Some(c), Target::Walks { walks, .. }, Some(descriptors)) = (&exp.clips, &target, &walk_baselines) {
         results.clips = Some(wb.walk_clips(c, &main, walks, descriptors)?);
     }
     for (seed, trained) in &spread_models {
-        let after = wb.finetune(trained, Some(*seed), &target, &classes, on.map())?;
+        let after = wb.finetune(trained, Some(*seed), &target, &classes, on.map(), on.walk_map)?;
         results.after_seeds.push((*seed, after));
     }
     if let (Some(t), Target::Walks { walks, .. }) = (&exp.twin, &target) {

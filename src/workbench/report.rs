@@ -146,6 +146,18 @@ fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
             against(&along_self, theirs.map(|a| a.self_labelled.top1))
         );
     }
+    let walk_maps: Vec<&PrototypeFigures> = b.walk_prototypes.iter().chain(r.spread.iter().filter_map(|c| c.target_walk_prototypes.as_ref())).collect();
+    if !walk_maps.is_empty() {
+        let theirs = r.untrained.as_ref().and_then(|u| u.walk_prototypes.as_ref());
+        let of = |f: &dyn Fn(&PrototypeFigures) -> Option<f64>| walk_maps.iter().filter_map(|p| f(p)).collect::<Vec<_>>();
+        let self_along = |p: &PrototypeFigures| p.along_walk.as_ref().map(|a| a.self_labelled.top1);
+        md += &format!(
+            "- by the class means of the walk map (the twin rendered at the walk's nominal poses, one render per query frame, labelled by place): {}; self-labelled {}; self-labelled along the walk {}\n",
+            against(&of(&|p| Some(p.by_reference.top1)), theirs.map(|c| c.by_reference.top1)),
+            against(&of(&|p| p.self_labelled.as_ref().map(|c| c.top1)), theirs.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)),
+            against(&of(&self_along), theirs.and_then(self_along))
+        );
+    }
     md += &format!("- by the network's head: {}\n", mean_sd(&std::iter::once(b.query_classification.as_ref().unwrap_or(&b.classification).top1).chain(r.spread.iter().filter_map(|c| c.target_query.as_ref().or(c.target.as_ref()).map(|t| t.top1))).collect::<Vec<_>>()));
     for (k, (fraction, a)) in r.after.iter().enumerate() {
         let tuned: Vec<&WithReal> = std::iter::once(a).chain(r.after_seeds.iter().filter_map(|(_, after)| after.get(k).map(|(_, f)| f))).filter_map(|f| f.prototypes.as_ref().and_then(|p| p.with_real.first())).collect();

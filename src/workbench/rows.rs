@@ -69,6 +69,9 @@ pub struct ModelRow {
     /// ([`RealFigures::prototypes`]).
     #[serde(default)]
     pub target_prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
+    /// The same by the walk map's class means ([`RealFigures::walk_prototypes`]).
+    #[serde(default)]
+    pub target_walk_prototypes: Option<crate::eval::prototypes::PrototypeFigures>,
     /// What real data its training saw beside the renders (`none`, or the adaptation
     /// method and its unlabelled frames); `None` in results written before it was kept.
     #[serde(default)]
@@ -81,6 +84,8 @@ pub(super) struct EvalSet<'a> {
     pub(super) synthetic: &'a [Sample],
     /// The `[test_renders]` (empty without them).
     pub(super) test_renders: &'a [Sample],
+    /// The walk map (empty without `[twin]` or real walks; `Workbench::walk_map`).
+    pub(super) walk_map: &'a [Sample],
     /// The class names.
     pub(super) classes: &'a [String],
     /// The target.
@@ -102,7 +107,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
     let p = evaluation::predict(trained.model.as_ref(), on.synthetic)?;
     let t = if on.test_renders.is_empty() { None } else { Some(evaluation::predict(trained.model.as_ref(), on.test_renders)?) };
     // The map the real walk is localised against ([`EvalSet::map`]), already described.
-    let measured = target.measure(trained.model.as_ref(), classes, false, &[], Map::Described(t.as_ref().unwrap_or(&p)))?;
+    let measured = target.measure(trained.model.as_ref(), classes, false, &[], Map::Described(t.as_ref().unwrap_or(&p)), on.walk_map)?;
     let test_renders = t.map(|t| Classification::of(classes, &t.truth, &t.predicted));
     let domain_gap = (!measured.predictions.embeddings.is_empty()).then(|| gap::figures(&p.embeddings, &measured.predictions.embeddings));
     let recall_at_1 = |figures: fn(&RealFigures) -> &Option<VprFigures>| measured.walks.as_ref().and_then(|w| figures(w).as_ref()).map(|v| v.recall_at[0]);
@@ -128,6 +133,7 @@ pub(super) fn row_of(name: &str, without: Option<Factor>, trained: &Trained, on:
         real_data: Some(trained.real_data.clone()),
         target_localisation: measured.walks.as_ref().and_then(|w| w.localisation.clone()),
         target_prototypes: measured.walks.as_ref().and_then(|w| w.prototypes.clone()),
+        target_walk_prototypes: measured.walks.as_ref().and_then(|w| w.walk_prototypes.clone()),
     };
     Ok((row, p, measured, test_renders))
 }

@@ -85,7 +85,7 @@ pub(super) fn grid(samples: &[Sample], truth: &[usize], predicted: &[usize], cla
 pub(super) fn classify(m: &dyn ImageModel, samples: &[Sample], classes: &[String], real: bool) -> Result<Measured, WorkbenchError> {
     let p = evaluation::predict(m, samples)?;
     let classification = Classification::of(classes, &p.truth, &p.predicted);
-    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, prototypes: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()), query_classification: None }), None) } else { (None, Some(classification)) };
+    let (walks, held_out) = if real { (Some(RealFigures { localisation: None, prototypes: None, walk_prototypes: None, vpr: None, vpr_grid: None, vpr_grid_centred: None, vpr_sequence: None, classification, classified: format!("{} labelled real images", samples.len()), query_classification: None }), None) } else { (None, Some(classification)) };
     Ok(Measured { walks, held_out, samples: samples.to_vec(), predictions: p, first_classified: 0 })
 }
 
@@ -99,7 +99,9 @@ impl Target {
     /// the class means of ([`crate::eval::prototypes`]); `labelled`: sets of reference
     /// frames (indices) whose labels are known, each of which makes class means of its own
     /// (a fine-tuned model: the frames it was fine-tuned on; the control: each fraction's).
-    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, labelled: &[Vec<usize>], map: Map) -> Result<Measured, WorkbenchError> {
+    /// `walk_map` (labelled renders at the walk's poses, `Workbench::walk_map`; skipped when
+    /// empty) classifies the query walk by its class means the same way.
+    pub fn measure(&self, m: &dyn ImageModel, classes: &[String], queries_only: bool, labelled: &[Vec<usize>], map: Map, walk_map: &[Sample]) -> Result<Measured, WorkbenchError> {
         match self {
             Target::Walks { walks, places } => {
                 let walk = |frames: &[PathBuf]| frames.iter().enumerate().map(|(i, p)| Sample { path: p.clone(), label: PlaceSet::place_of(i, frames.len(), *places), split: "test".into(), pose: None }).collect::<Vec<_>>();
@@ -127,10 +129,13 @@ impl Target {
                 // on the reference walk (unlabelled) and on the query walk itself; and by
                 // the labelled reference frames' class means.
                 let seen: Vec<Vec<(usize, usize)>> = labelled.iter().map(|set| set.iter().map(|&i| (i, p.truth[i])).collect()).collect();
-                let prototypes = map.map(|r| PrototypeFigures::of(classes, &r.grids, &r.truth, &p.grids[..nr], &seen, &p.grids[nr..], &p.truth[nr..]));
+                let by_means = |r: &Predictions| PrototypeFigures::of(classes, &r.grids, &r.truth, &p.grids[..nr], &seen, &p.grids[nr..], &p.truth[nr..]);
+                let prototypes = map.map(by_means);
+                let walk_prototypes = if walk_map.is_empty() { None } else { Some(by_means(&evaluation::predict(m, walk_map)?)) };
                 let figures = RealFigures {
                     localisation,
                     prototypes,
+                    walk_prototypes,
                     vpr: Some(retrieval(&p.embeddings, vpr::match_walks)),
                     vpr_grid: Some(retrieval(&p.grids, vpr::match_walks)),
                     vpr_grid_centred: Some(retrieval(&p.grids, vpr::match_walks_centred)),

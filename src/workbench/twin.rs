@@ -82,6 +82,30 @@ pub(super) fn measure(exp: &Experiment, t: &TwinCheck, walks: &PlaceSet, places:
 }
 
 impl super::Workbench<'_> {
+    /// The walk map: the twin the main model trains on (`scene`, the fitted one when
+    /// `[render] fit` fitted it) rendered at the nominal pose of each of `frames` real
+    /// frames of the `[twin]` walk pose set, through its camera (`twin::run::render_walk`),
+    /// each labelled with its place (frame i of n is place ⌊places·i/n⌋, the real walks'
+    /// convention) — a labelled map that follows the real walk's track, where the test
+    /// renders are drawn about each place. Cached in `render-walk/` by the training
+    /// render's hash, the pose set, the camera and the counts. None without `[twin]`.
+    pub(super) fn walk_map(&mut self, scene: &Path, render_hash: &str, frames: usize, places: usize) -> Result<Vec<crate::train::data::Sample>, WorkbenchError> {
+        let Some(t) = self.exp.twin.as_ref() else { return Ok(Vec::new()) };
+        let (pose_set, camera) = (t.pose_set.as_deref(), t.camera.as_deref());
+        let hash = super::stage::hash_of(&serde_json::json!({"render": render_hash, "pose_set": pose_set, "camera": camera, "frames": frames, "places": places}));
+        self.stage("render-walk", "render the walk map", super::Stage::Render, &hash, |d, log| {
+            let err = |e: TwinError| WorkbenchError::Experiment(format!("[twin] walk map: {e}"));
+            let loaded = crate::scene::load(scene).map_err(|e| err(e.into()))?;
+            let walk = crate::twin::run::walk_of(scene, &loaded, pose_set, camera).map_err(err)?;
+            let mut renderer = renderer_of(scene, "[twin] walk map")?;
+            crate::twin::run::render_walk(&mut renderer, &walk.frames, walk.camera, frames, &d.join("renders")).map_err(err)?;
+            log(format!("rendered {frames} poses of `{}` through `{}`", walk.pose_set, walk.camera.name));
+            Ok(())
+        })?;
+        let dir = self.out.join("render-walk").join("renders");
+        Ok((0..frames).map(|i| crate::train::data::Sample { path: dir.join(format!("{i:07}.png")), label: PlaceSet::place_of(i, frames, places), split: "test".into(), pose: None }).collect())
+    }
+
     /// The scene `render` renders: with `fit`, `render.scene` fitted to the `[real]`
     /// reference walk into `out/fit-PARTS/` ([`fit_scene`]); None for the scene
     /// as it is — also when `[real]` names a walk that is not there, as on a machine
