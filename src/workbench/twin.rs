@@ -88,7 +88,7 @@ impl super::Workbench<'_> {
     /// each labelled with its place (frame i of n is place ⌊places·i/n⌋, the real walks'
     /// convention) — a labelled map that follows the real walk's track, where the test
     /// renders are drawn about each place. Cached in `render-walk/` by the training
-    /// render's hash, the pose set, the camera and the counts. None without `[twin]`.
+    /// render's hash, the pose set, the camera and the counts. Empty without `[twin]`.
     pub(super) fn walk_map(&mut self, scene: &Path, render_hash: &str, frames: usize, places: usize) -> Result<Vec<crate::train::data::Sample>, WorkbenchError> {
         let Some(t) = self.exp.twin.as_ref() else { return Ok(Vec::new()) };
         let (pose_set, camera) = (t.pose_set.as_deref(), t.camera.as_deref());
