@@ -16,5 +16,11 @@ pub mod vpr;
 pub mod walk_filter;
 
 pub use metrics::Classification;
+
+/// The index of the largest of `values`, the first on a tie; 0 when none is above −∞ (or
+/// there are none): how a class is read off similarities or beliefs.
+pub(crate) fn first_max(values: &[f64]) -> usize {
+    values.iter().enumerate().fold((0, f64::NEG_INFINITY), |best, (c, &v)| if v > best.1 { (c, v) } else { best }).0
+}
 pub use predict::{predict, unit_embeddings, Predictions};
 pub use retrieval::Retrieval;

@@ -117,7 +117,7 @@ impl Prototypes {
     /// cosine similarity ([`cosine`]), the first on a tie; class 0 when there are no
     /// prototypes.
     pub fn classify(&self, frames: &[Vec<f32>], centre: &[f32]) -> Vec<usize> {
-        self.similarities(frames, centre).iter().map(|s| s.iter().enumerate().fold((0, f64::NEG_INFINITY), |best, (c, &s)| if s > best.1 { (c, s) } else { best }).0).collect()
+        self.similarities(frames, centre).iter().map(|s| super::first_max(s)).collect()
     }
 
     /// Each of `frames` (less `centre`) by its cosine similarity ([`cosine`]) to every

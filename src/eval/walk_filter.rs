@@ -33,10 +33,10 @@ impl WalkFilter {
         let Some(k) = similarities.first().map(Vec::len) else { return Vec::new() };
         let mut belief = vec![1.0 / k as f64; k];
         let mut out = Vec::with_capacity(similarities.len());
+        let stay = 1.0 - 2.0 * self.move_probability - self.jump_probability;
         for s in similarities {
             // One step of the walk: stay, one place either way (the mass of a missing
             // neighbour at an end stays put), or a jump anywhere.
-            let stay = 1.0 - 2.0 * self.move_probability - self.jump_probability;
             let mut prior = vec![self.jump_probability / k as f64; k];
             for (j, &b) in belief.iter().enumerate() {
                 prior[j] += b * stay;
@@ -51,7 +51,7 @@ impl WalkFilter {
             }
             let total: f64 = prior.iter().sum();
             belief = if total > 0.0 { prior.iter().map(|p| p / total).collect() } else { vec![1.0 / k as f64; k] };
-            out.push(belief.iter().enumerate().fold((0, f64::NEG_INFINITY), |best, (c, &b)| if b > best.1 { (c, b) } else { best }).0);
+            out.push(super::first_max(&belief));
         }
         out
     }

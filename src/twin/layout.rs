@@ -224,14 +224,14 @@ struct Search<'a, L: FnMut(&Step)> {
 
 impl<L: FnMut(&Step)> Search<'_, L> {
     /// The objective of the layout `values` and the renders' descriptors it gives, with
-    /// only the frames `which` rendered again (the others keep `current`'s); None when the
+    /// only the frames `which` rendered again (the others keep the current renders'); None when the
     /// candidate does not load (the builder refuses it).
-    fn evaluate(&mut self, values: &[f32], which: &[usize], current: &[Vec<f32>]) -> Result<Option<Evaluated>, TwinError> {
+    fn evaluate(&mut self, values: &[f32], which: &[usize]) -> Result<Option<Evaluated>, TwinError> {
         let Ok(scene) = crate::scene::load_str(&with_corridor_numbers(self.text, &self.numbers, values), self.path) else { return Ok(None) };
         let views: Vec<View> = which.iter().map(|&i| self.views[i]).collect();
         let images = self.renderer.render(&scene, &views)?;
         let described = self.descriptor.describe_images(&images)?;
-        let mut rendered = current.to_vec();
+        let mut rendered = self.rendered.clone();
         for (&i, d) in which.iter().zip(described) {
             rendered[i] = d;
         }
@@ -268,10 +268,7 @@ impl<L: FnMut(&Step)> super::search::Coordinates for Search<'_, L> {
             if !plausible(&self.numbers, &v) {
                 continue;
             }
-            let current = std::mem::take(&mut self.rendered);
-            let evaluated = self.evaluate(&v, &which, &current);
-            self.rendered = current;
-            if let Some(e) = evaluated? {
+            if let Some(e) = self.evaluate(&v, &which)? {
                 candidates.push((e.objective, (v, e.rendered)));
             }
         }
@@ -289,8 +286,8 @@ impl<L: FnMut(&Step)> super::search::Coordinates for Search<'_, L> {
     /// Every frame again: the renders kept by the local moves become the fitted layout's,
     /// and the objective exact.
     fn end_round(&mut self, _: f64) -> Result<f64, TwinError> {
-        let (all, best, current) = ((0..self.views.len()).collect::<Vec<_>>(), self.best.clone(), std::mem::take(&mut self.rendered));
-        let e = self.evaluate(&best, &all, &current)?.expect("an accepted layout loads");
+        let (all, best) = ((0..self.views.len()).collect::<Vec<_>>(), self.best.clone());
+        let e = self.evaluate(&best, &all)?.expect("an accepted layout loads");
         self.rendered = e.rendered;
         Ok(e.objective)
     }
@@ -327,9 +324,9 @@ pub fn fit_layout(adapter: &str, path: &Path, text: &str, scene: &Scene, views: 
     }
     let params = parameters(&numbers);
     let start: Vec<f32> = numbers.iter().map(|n| n.value).collect();
-    let mut search = Search { path, text, frames, numbers, params, views, real, descriptor, renderer: LayoutRenderer::new(adapter, scene)?, best: start.clone(), rendered: Vec::new(), evaluations: 0, renders: 0, steps: Vec::new(), log: &mut log };
+    let mut search = Search { path, text, frames, numbers, params, views, real, descriptor, renderer: LayoutRenderer::new(adapter, scene)?, best: start.clone(), rendered: vec![Vec::new(); views.len()], evaluations: 0, renders: 0, steps: Vec::new(), log: &mut log };
     let all: Vec<usize> = (0..views.len()).collect();
-    let Evaluated { objective: first, rendered } = search.evaluate(&start, &all, &vec![Vec::new(); views.len()])?.ok_or_else(|| TwinError::Input(format!("{}: the scene's own layout does not load", path.display())))?;
+    let Evaluated { objective: first, rendered } = search.evaluate(&start, &all)?.ok_or_else(|| TwinError::Input(format!("{}: the scene's own layout does not load", path.display())))?;
     search.rendered = rendered;
     search.steps.push(Step { evaluation: 1, parameter: "start".into(), value: 0.0, objective: first });
     (search.log)(&search.steps[0]);

@@ -84,7 +84,7 @@ pub fn fidelity(real: &[Vec<f32>], renders: &[Vec<f32>], along: &[f32], places: 
     let (mut own_sum, mut other_sum) = (0f64, 0f64);
     for (i, r) in real.iter().take(n).enumerate() {
         let sims: Vec<f64> = renders.iter().take(n).map(|d| cosine(r, d)).collect();
-        let best = (0..n).fold(0, |b, j| if sims[j] > sims[b] { j } else { b });
+        let best = crate::eval::first_max(&sims);
         let (pi, pb) = (place_of(i, n, places), place_of(best, n, places));
         top1 += usize::from(pi == pb);
         within += usize::from(pi.abs_diff(pb) <= 1);

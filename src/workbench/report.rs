@@ -130,14 +130,15 @@ fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
             None => mean_sd(v),
         }
     };
-    let of = |f: &dyn Fn(&PrototypeFigures) -> Option<f64>| renders.iter().filter_map(|p| f(p)).collect::<Vec<_>>();
+    // One figure of every seed's figures of a map.
+    let of = |maps: &[&PrototypeFigures], f: &dyn Fn(&PrototypeFigures) -> Option<f64>| maps.iter().filter_map(|p| f(p)).collect::<Vec<_>>();
     let mut md = format!("Real place classification of the held-out query walk, top-1 over {} seed(s) (chance {:.3}; the seed paper: 91.25 % from renders only, 97.23 % after 10–20 % real):\n\n", renders.len(), 1.0 / first.by_reference.confusion.len().max(1) as f64);
-    md += &format!("- by the class means of the renders: {}\n", against(&of(&|p| Some(p.by_reference.top1)), control.map(|c| c.by_reference.top1)));
-    let self_labelled = of(&|p| p.self_labelled.as_ref().map(|c| c.top1));
+    md += &format!("- by the class means of the renders: {}\n", against(&of(&renders, &|p| Some(p.by_reference.top1)), control.map(|c| c.by_reference.top1)));
+    let self_labelled = of(&renders, &|p| p.self_labelled.as_ref().map(|c| c.top1));
     if !self_labelled.is_empty() {
         md += &format!("- the same, self-labelled on the unlabelled reference walk: {}\n", against(&self_labelled, control.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)));
     }
-    let (along, along_self) = (of(&|p| p.along_walk.as_ref().map(|a| a.strict.top1)), of(&|p| p.along_walk.as_ref().map(|a| a.self_labelled.top1)));
+    let (along, along_self) = (of(&renders, &|p| p.along_walk.as_ref().map(|a| a.strict.top1)), of(&renders, &|p| p.along_walk.as_ref().map(|a| a.self_labelled.top1)));
     if !along.is_empty() {
         let theirs = control.and_then(|c| c.along_walk.as_ref());
         md += &format!(
@@ -149,13 +150,12 @@ fn classification_headline(r: &Results, b: &super::RealFigures) -> String {
     let walk_maps: Vec<&PrototypeFigures> = b.walk_prototypes.iter().chain(r.spread.iter().filter_map(|c| c.target_walk_prototypes.as_ref())).collect();
     if !walk_maps.is_empty() {
         let theirs = r.untrained.as_ref().and_then(|u| u.walk_prototypes.as_ref());
-        let of = |f: &dyn Fn(&PrototypeFigures) -> Option<f64>| walk_maps.iter().filter_map(|p| f(p)).collect::<Vec<_>>();
         let self_along = |p: &PrototypeFigures| p.along_walk.as_ref().map(|a| a.self_labelled.top1);
         md += &format!(
             "- by the class means of the walk map (the twin rendered at the walk's nominal poses, one render per query frame, labelled by place): {}; self-labelled {}; self-labelled along the walk {}\n",
-            against(&of(&|p| Some(p.by_reference.top1)), theirs.map(|c| c.by_reference.top1)),
-            against(&of(&|p| p.self_labelled.as_ref().map(|c| c.top1)), theirs.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)),
-            against(&of(&self_along), theirs.and_then(self_along))
+            against(&of(&walk_maps, &|p| Some(p.by_reference.top1)), theirs.map(|c| c.by_reference.top1)),
+            against(&of(&walk_maps, &|p| p.self_labelled.as_ref().map(|c| c.top1)), theirs.and_then(|c| c.self_labelled.as_ref()).map(|c| c.top1)),
+            against(&of(&walk_maps, &self_along), theirs.and_then(self_along))
         );
     }
     md += &format!("- by the network's head: {}\n", mean_sd(&std::iter::once(b.query_classification.as_ref().unwrap_or(&b.classification).top1).chain(r.spread.iter().filter_map(|c| c.target_query.as_ref().or(c.target.as_ref()).map(|t| t.top1))).collect::<Vec<_>>()));
